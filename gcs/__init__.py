@@ -1,0 +1,1 @@
+"""persense ground-control station: MAVLink links, detections, guidance loop, CLI."""

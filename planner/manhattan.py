@@ -1,0 +1,139 @@
+"""The Manhattan-type city of paper section 3.2 and Table 1, every number a parameter."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
+
+from .citymap import Building, CityMap, Intersection, Segment
+from .errors import ConfigError
+from .geodesy import GeodeticOrigin
+
+__all__ = ["ManhattanSpec", "generate_manhattan"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ManhattanSpec:
+    """Parameters of the generated city (defaults: paper Table 1, except where marked ours).
+
+    Attributes:
+        blocks_x, blocks_y: blocks along x and y (paper: 10 x 10).
+        pitch: block pitch, m: lot plus road (paper: 100).
+        road_width: m (paper: 20).
+        building_density: fraction of lots with a building (paper: 0.6).
+        building_height: m (paper: 50).
+        occupancy: fraction of the lot's area the building covers, centred (paper: 0.8).
+        cell_size: m (paper: 10).
+        oneway_fraction: fraction of segments made one-way (ours: 0.3); the directed graph
+            stays strongly connected.
+        origin: geodetic origin of the map frame (ours).
+    """
+
+    blocks_x: int = 10
+    blocks_y: int = 10
+    pitch: float = 100.0
+    road_width: float = 20.0
+    building_density: float = 0.6
+    building_height: float = 50.0
+    occupancy: float = 0.8
+    cell_size: float = 10.0
+    oneway_fraction: float = 0.3
+    origin: GeodeticOrigin = GeodeticOrigin(40.7484, -73.9857, 0.0)
+
+    def __post_init__(self) -> None:
+        for name in ("blocks_x", "blocks_y"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"map.{name}", "must be >= 1")
+        for name in ("pitch", "road_width", "building_height", "cell_size"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"map.{name}", f"must be a finite number > 0, not {v!r}")
+        if self.road_width >= self.pitch:
+            raise ConfigError("map.road_width", "must be smaller than the pitch")
+        for name in ("building_density", "occupancy", "oneway_fraction"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ConfigError(f"map.{name}", f"must be in [0, 1], not {v!r}")
+
+
+def generate_manhattan(spec: ManhattanSpec, rng: np.random.Generator) -> CityMap:
+    """Generate a Manhattan grid city.
+
+    Road centrelines run along x = i·pitch and y = j·pitch (i, j = 0..blocks); intersection
+    (i, j) has id j·(blocks_x+1)+i. Lot (i, j) spans the square between its four roads' edges;
+    a building, when the lot has one, is the lot's square scaled by sqrt(occupancy) about the
+    lot's centre. Exactly round(density · lots) lots are built on, chosen by ``rng``.
+
+    One-way segments are chosen by visiting the segments in a random order and making each
+    one-way (in a random direction, else the other) only while the directed road graph stays
+    strongly connected, until ``oneway_fraction`` of the segments are one-way.
+    """
+    nx, ny, pitch = spec.blocks_x, spec.blocks_y, spec.pitch
+    intersections = tuple(
+        Intersection(j * (nx + 1) + i, i * pitch, j * pitch)
+        for j in range(ny + 1)
+        for i in range(nx + 1)
+    )
+    ends: list[tuple[int, int]] = []
+    for j in range(ny + 1):
+        for i in range(nx):
+            ends.append((j * (nx + 1) + i, j * (nx + 1) + i + 1))
+    for j in range(ny):
+        for i in range(nx + 1):
+            ends.append((j * (nx + 1) + i, (j + 1) * (nx + 1) + i))
+
+    lots = nx * ny
+    n_built = round(spec.building_density * lots)
+    built = np.sort(rng.choice(lots, size=n_built, replace=False))
+    half_lot = (pitch - spec.road_width) / 2.0
+    half_side = half_lot * math.sqrt(spec.occupancy)
+    buildings = []
+    for lot in built:
+        i, j = int(lot) % nx, int(lot) // nx
+        cx, cy = (i + 0.5) * pitch, (j + 0.5) * pitch
+        fp = np.array(
+            [[cx - half_side, cy - half_side], [cx + half_side, cy - half_side],
+             [cx + half_side, cy + half_side], [cx - half_side, cy + half_side]]
+        )
+        buildings.append(Building(fp, spec.building_height))
+
+    # One-way assignment: start from all two-way and flip while strongly connected.
+    n_nodes = len(intersections)
+    ends_arr = np.array(ends, dtype=np.int64)
+    fwd = np.ones(len(ends), dtype=bool)  # start -> end drivable
+    bwd = np.ones(len(ends), dtype=bool)  # end -> start drivable
+
+    def strongly_connected() -> bool:
+        rows = np.concatenate([ends_arr[fwd, 0], ends_arr[bwd, 1]])
+        cols = np.concatenate([ends_arr[fwd, 1], ends_arr[bwd, 0]])
+        graph = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_nodes, n_nodes))
+        n, _ = connected_components(graph, directed=True, connection="strong")
+        return bool(n == 1)
+
+    target = round(spec.oneway_fraction * len(ends))
+    count = 0
+    for k in rng.permutation(len(ends)):
+        if count >= target:
+            break
+        forward_first = bool(rng.random() < 0.5)
+        for forward in (forward_first, not forward_first):
+            fwd[k], bwd[k] = forward, not forward
+            if strongly_connected():
+                count += 1
+                break
+        else:
+            fwd[k] = bwd[k] = True
+    oneway = ~(fwd & bwd)
+    direction = [ends[k] if fwd[k] else ends[k][::-1] for k in range(len(ends))]
+    segments = tuple(
+        Segment(s, direction[s][0], direction[s][1], spec.road_width, bool(oneway[s]))
+        for s in range(len(ends))
+    )
+    return CityMap.build(
+        tuple(buildings), intersections, segments, cell_size=spec.cell_size, origin=spec.origin
+    )

@@ -1,0 +1,289 @@
+"""The persense map format (JSON), documented in docs/map-format.md and docs/map.schema.json.
+
+Only text and dicts cross this module's boundary: reading and writing files is the shell's
+job. :func:`map_from_dict` validates everything and names the offending element.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from scipy.sparse.csgraph import connected_components
+
+from .citymap import Building, CityMap, Intersection, Segment
+from .errors import MapError
+from .geodesy import GeodeticOrigin
+
+__all__ = [
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "map_from_dict",
+    "map_from_json",
+    "map_to_dict",
+    "map_to_json",
+    "point_in_polygon",
+    "validate_map",
+]
+
+FORMAT_NAME = "persense-map"
+FORMAT_VERSION = 1
+
+
+def _keys(obj: Any, path: str, required: set[str], optional: frozenset[str] | set[str] = frozenset()) -> None:
+    if not isinstance(obj, dict):
+        raise MapError(path, f"must be an object, not {type(obj).__name__}")
+    missing = required - obj.keys()
+    if missing:
+        raise MapError(path, f"missing key(s) {sorted(missing)}")
+    unknown = obj.keys() - required - optional
+    if unknown:
+        raise MapError(path, f"unknown key(s) {sorted(unknown)}")
+
+
+def _num(value: Any, path: str, *, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise MapError(path, f"must be a number, not {type(value).__name__}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise MapError(path, f"must be a finite number, not {value!r}")
+    if positive and v <= 0.0:
+        raise MapError(path, f"must be > 0, not {value!r}")
+    return v
+
+
+def _int(value: Any, path: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise MapError(path, f"must be an integer, not {value!r}")
+    return value
+
+
+def _list(value: Any, path: str) -> list[Any]:
+    if not isinstance(value, list):
+        raise MapError(path, f"must be a list, not {type(value).__name__}")
+    return value
+
+
+def map_from_dict(data: Any) -> CityMap:
+    """Parse and validate a map in the persense map format.
+
+    Raises:
+        MapError: naming the offending element, for any schema or consistency violation.
+    """
+    _keys(data, "map", {"origin", "cell_size", "buildings", "roads"}, {"format", "version"})
+    if data.get("format", FORMAT_NAME) != FORMAT_NAME:
+        raise MapError("format", f"must be {FORMAT_NAME!r}, not {data['format']!r}")
+    if data.get("version", FORMAT_VERSION) != FORMAT_VERSION:
+        raise MapError("version", f"unsupported version {data['version']!r}")
+    o = data["origin"]
+    _keys(o, "origin", {"lat", "lon"}, {"alt"})
+    lat = _num(o["lat"], "origin.lat")
+    lon = _num(o["lon"], "origin.lon")
+    if not -90 <= lat <= 90:
+        raise MapError("origin.lat", f"{lat} is outside [-90, 90]")
+    if not -180 <= lon <= 180:
+        raise MapError("origin.lon", f"{lon} is outside [-180, 180]")
+    origin = GeodeticOrigin(lat, lon, _num(o.get("alt", 0.0), "origin.alt"))
+    cell_size = _num(data["cell_size"], "cell_size", positive=True)
+
+    buildings = []
+    for i, b in enumerate(_list(data["buildings"], "buildings")):
+        p = f"buildings[{i}]"
+        _keys(b, p, {"footprint", "height"})
+        pts = _list(b["footprint"], f"{p}.footprint")
+        if len(pts) < 3:
+            raise MapError(f"{p}.footprint", f"needs at least 3 vertices, has {len(pts)}")
+        fp = []
+        for j, xy in enumerate(pts):
+            q = f"{p}.footprint[{j}]"
+            if not isinstance(xy, list) or len(xy) != 2:
+                raise MapError(q, "must be a pair [x, y]")
+            fp.append((_num(xy[0], f"{q}[0]"), _num(xy[1], f"{q}[1]")))
+        building = Building(np.array(fp), _num(b["height"], f"{p}.height", positive=True))
+        if building.area <= 1e-9:
+            raise MapError(f"{p}.footprint", "has zero area")
+        buildings.append(building)
+
+    roads = data["roads"]
+    _keys(roads, "roads", {"intersections", "segments"})
+    intersections = []
+    given_d: dict[int, list[int]] = {}
+    for i, n in enumerate(_list(roads["intersections"], "roads.intersections")):
+        p = f"roads.intersections[{i}]"
+        _keys(n, p, {"id", "x", "y"}, {"d"})
+        intersections.append(Intersection(_int(n["id"], f"{p}.id"), _num(n["x"], f"{p}.x"),
+                                          _num(n["y"], f"{p}.y")))
+        if "d" in n:
+            d = _list(n["d"], f"{p}.d")
+            if len(d) != 4 or any(v not in (0, 1) or isinstance(v, bool) for v in d):
+                raise MapError(f"{p}.d", "must be four 0/1 flags for [N, E, S, W]")
+            given_d[i] = d
+    segments = []
+    for i, s in enumerate(_list(roads["segments"], "roads.segments")):
+        p = f"roads.segments[{i}]"
+        _keys(s, p, {"id", "from", "to", "width"}, {"oneway"})
+        oneway = s.get("oneway", False)
+        if not isinstance(oneway, bool):
+            raise MapError(f"{p}.oneway", f"must be true or false, not {oneway!r}")
+        segments.append(Segment(_int(s["id"], f"{p}.id"), _int(s["from"], f"{p}.from"),
+                                _int(s["to"], f"{p}.to"),
+                                _num(s["width"], f"{p}.width", positive=True), oneway))
+    city = CityMap.build(tuple(buildings), tuple(intersections), tuple(segments),
+                         cell_size=cell_size, origin=origin)
+    validate_map(city)
+    for i, d in given_d.items():
+        derived = [int(v) for v in city.roads.allowed[i]]
+        if d != derived:
+            raise MapError(f"roads.intersections[{i}].d",
+                           f"says {d} but the segments allow {derived} ([N, E, S, W])")
+    return city
+
+
+def _segments_cross(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Whether segment p1-p2 (2,) properly or improperly meets each q1-q2 (E, 2)."""
+    def orient(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+        return np.sign((b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1])
+                       - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0]))
+    o1 = orient(p1, p2, q1)
+    o2 = orient(p1, p2, q2)
+    o3 = orient(q1, q2, p1)
+    o4 = orient(q1, q2, p2)
+    return (o1 != o2) & (o3 != o4)
+
+
+def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    t = np.clip(np.sum((p - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-12),
+                0.0, 1.0)
+    return np.asarray(np.linalg.norm(p - (a + t[..., None] * ab), axis=-1))
+
+
+def point_in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Even-odd rule: (P,) bool, whether each point (P, 2) lies inside ``polygon`` (K, 2)."""
+    x, y = points[:, 0:1], points[:, 1:2]
+    a = polygon[None, :, :]
+    b = np.roll(polygon, -1, axis=0)[None, :, :]
+    crosses = (a[..., 1] > y) != (b[..., 1] > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xint = a[..., 0] + (y - a[..., 1]) * (b[..., 0] - a[..., 0]) / (b[..., 1] - a[..., 1])
+    return np.asarray(np.sum(crosses & (x < xint), axis=1) % 2 == 1)
+
+
+def validate_map(city: CityMap) -> None:
+    """Check what the parts alone cannot: ids, geometry and the road graph.
+
+    Raises:
+        MapError: a duplicate id, a dangling or zero-length segment, two segments leaving one
+            intersection in the same cardinal direction, a road running through a building,
+            or a road graph that legal driving cannot traverse (not strongly connected).
+    """
+    roads = city.roads
+    ids: dict[int, int] = {}
+    for i, n in enumerate(roads.intersections):
+        if n.id in ids:
+            raise MapError(f"roads.intersections[{i}].id", f"duplicate id {n.id}")
+        ids[n.id] = i
+    seen: set[int] = set()
+    for i, s in enumerate(roads.segments):
+        p = f"roads.segments[{i}]"
+        if s.id in seen:
+            raise MapError(f"{p}.id", f"duplicate id {s.id}")
+        seen.add(s.id)
+        for end in ("start", "end"):
+            if getattr(s, end) not in ids:
+                key = "from" if end == "start" else "to"
+                raise MapError(f"{p}.{key}",
+                               f"dangling: no intersection has id {getattr(s, end)}")
+        if s.start == s.end:
+            raise MapError(p, "starts and ends at the same intersection")
+    if not roads.intersections:
+        raise MapError("roads.intersections", "a map needs at least one intersection")
+    try:
+        _ = roads.allowed
+    except MapError as exc:
+        raise MapError("roads." + exc.element, exc.reason) from None
+    if np.any(roads.seg_length <= 1e-6):
+        k = int(np.argmax(roads.seg_length <= 1e-6))
+        raise MapError(f"roads.segments[{k}]", "has zero length")
+    xy = roads.node_xy
+    ends = xy[roads.seg_nodes] if roads.segments else np.zeros((0, 2, 2))
+    half_w = roads.seg_width / 2.0
+    seg_lo = np.minimum(ends[:, 0], ends[:, 1]) - half_w[:, None]
+    seg_hi = np.maximum(ends[:, 0], ends[:, 1]) + half_w[:, None]
+    for bi, b in enumerate(city.buildings):
+        fp = b.footprint
+        q1, q2 = fp, np.roll(fp, -1, axis=0)
+        lo, hi = fp.min(axis=0), fp.max(axis=0)
+        near = np.flatnonzero(np.all(seg_lo <= hi, axis=1) & np.all(seg_hi >= lo, axis=1))
+        for k in near:
+            half = half_w[k]
+            a, c = ends[k, 0], ends[k, 1]
+            hit = bool(_segments_cross(a, c, q1, q2).any())
+            if not hit:
+                dmin = min(
+                    float(_point_segment_distance(a[None], q1, q2).min()),
+                    float(_point_segment_distance(c[None], q1, q2).min()),
+                    float(_point_segment_distance(q1, a[None], c[None]).min()),
+                )
+                mid = (a + c)[None] / 2.0
+                hit = dmin < half - 1e-6 or bool(point_in_polygon(mid, fp)[0])
+            if hit:
+                raise MapError(f"roads.segments[{k}]",
+                               f"runs through buildings[{bi}] (road width {2 * half:g} m)")
+    if not roads.is_strongly_connected():
+        _, labels = connected_components(roads.directed_graph(), directed=True,
+                                         connection="strong")
+        stuck = int(np.argmax(labels != labels[0]))
+        raise MapError(
+            "roads",
+            "the one-way road graph is not strongly connected: intersection "
+            f"{roads.intersections[stuck].id} and {roads.intersections[0].id} are not mutually "
+            "reachable by legal driving",
+        )
+
+
+def map_to_dict(city: CityMap) -> dict[str, Any]:
+    """The map in the persense map format (the inverse of :func:`map_from_dict`)."""
+    roads = city.roads
+    return {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "origin": {"lat": city.origin.lat_deg, "lon": city.origin.lon_deg,
+                   "alt": city.origin.alt_m},
+        "cell_size": city.cells.size,
+        "buildings": [
+            {"footprint": [[float(x), float(y)] for x, y in b.footprint],
+             "height": float(b.height)}
+            for b in city.buildings
+        ],
+        "roads": {
+            "intersections": [
+                {"id": n.id, "x": float(n.x), "y": float(n.y),
+                 "d": [int(v) for v in roads.allowed[i]]}
+                for i, n in enumerate(roads.intersections)
+            ],
+            "segments": [
+                {"id": s.id, "from": s.start, "to": s.end, "width": float(s.width),
+                 "oneway": s.oneway}
+                for s in roads.segments
+            ],
+        },
+    }
+
+
+def map_to_json(city: CityMap, *, indent: int | None = None) -> str:
+    """Canonical JSON text of the map (stable key order; the map hash is taken over it)."""
+    return json.dumps(map_to_dict(city), indent=indent, sort_keys=True, allow_nan=False)
+
+
+def map_from_json(text: str) -> CityMap:
+    """Parse JSON text; invalid JSON is a :class:`MapError` too."""
+    try:
+        data = json.loads(text, parse_constant=lambda c: float(c))
+    except json.JSONDecodeError as exc:
+        raise MapError("map", f"not valid JSON: {exc}") from None
+    return map_from_dict(data)
+

@@ -1,0 +1,1 @@
+"""persense simulation bridge: target behaviours, campaigns and the MAVLink vehicle simulator."""
