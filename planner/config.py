@@ -1,0 +1,314 @@
+"""Planner configuration: frozen dataclasses, parsed and validated once from a mapping.
+
+Defaults are the paper's Table 1 where it gives a value and ours elsewhere; configs/paper.yaml
+holds every value with its provenance. :func:`planner_config_from_mapping` takes the parsed
+YAML (a plain dict) and names the offending field in every error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Literal, TypeVar, get_args, get_origin
+
+from .errors import ConfigError
+
+__all__ = [
+    "INFORMATION_LEVELS",
+    "PLANNERS",
+    "GuidanceParams",
+    "PlannerConfig",
+    "PredictionParams",
+    "SensorParams",
+    "TargetParams",
+    "UavParams",
+    "dataclass_from_mapping",
+    "planner_config_from_mapping",
+]
+
+InformationLevel = Literal["none", "road", "dynamics", "all"]
+PlannerName = Literal["paper", "cooperative"]
+INFORMATION_LEVELS: tuple[str, ...] = ("none", "dynamics", "road", "all")
+PLANNERS: tuple[str, ...] = ("paper", "cooperative")
+
+
+@dataclass(frozen=True, kw_only=True)
+class UavParams:
+    """Fixed-wing UAV kinematics (paper 3.3, Eq. 10).
+
+    Attributes:
+        speed: constant airspeed v, m/s (paper Table 1: 29).
+        r_min: minimum turning radius R_min, m (paper Table 1: 100).
+        altitudes: flight height above the origin of UAV i, m, cycled when there are more
+            UAVs than entries (paper Table 1: 100; ours: 100 and 110 so that two UAVs never
+            share an altitude).
+    """
+
+    speed: float = 29.0
+    r_min: float = 100.0
+    altitudes: tuple[float, ...] = (100.0, 110.0)
+
+    @property
+    def u_max(self) -> float:
+        """Maximum lateral acceleration u_max = v² / R_min, m/s² (paper 3.3)."""
+        return self.speed**2 / self.r_min
+
+    @property
+    def psi_rate_max(self) -> float:
+        """Maximum heading rate ψ̇_max = u_max / v = v / R_min, rad/s (Eq. 50)."""
+        return self.speed / self.r_min
+
+    def altitude(self, i: int) -> float:
+        return self.altitudes[i % len(self.altitudes)]
+
+
+@dataclass(frozen=True, kw_only=True)
+class TargetParams:
+    """Ground-target dynamics (paper 3.4, 4.1.1, Table 1).
+
+    Attributes:
+        v1: no turn above, m/s (paper: 22).
+        v2: no U-turn above, m/s (paper: 18).
+        v3: speeds below count as v3 in prediction, m/s (paper: 4).
+        v_max: v_T,max, top speed, m/s (ours: 25).
+        r_min: minimum turning radius R_min^T, m (ours: 10).
+        accel_max: bound on acceleration and deceleration, m/s² (ours: 3).
+    """
+
+    v1: float = 22.0
+    v2: float = 18.0
+    v3: float = 4.0
+    v_max: float = 25.0
+    r_min: float = 10.0
+    accel_max: float = 3.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class SensorParams:
+    """The UAV camera.
+
+    Attributes:
+        range: maximum sensing range R_C, m (Eq. 45; ours: 400).
+        sigma: detection position noise, 1σ per axis, m (ours: 3).
+    """
+
+    range: float = 400.0
+    sigma: float = 3.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class PredictionParams:
+    """Monte Carlo prediction of future target positions (paper 4).
+
+    Attributes:
+        level: information level: none (Eq. 16-20), road (Alg. 3 with Eq. 24-25), dynamics
+            (road plus Eq. 27-29), all (dynamics plus every recognised pattern, Eq. 30-32).
+        n_sim: Monte Carlo propagations N_sim (ours: 100).
+        horizon: look-ahead t* in time steps (paper Table 1: 7).
+        midblock_uturn_prob: per-step probability of a U-turn between intersections (ours:
+            0.02; drawing Eq. 24 literally every second would U-turn half the samples).
+        k_reduction: K of Eq. 31 (paper: 0.95).
+        gamma: infraction threshold γ of Eq. 33 (ours: 3).
+        turn_ratio_threshold: T_r that triggers the high-turning-ratio pattern (paper: 0.85).
+        intersection_radius: a sample or a track is "at" an intersection within this
+            distance of its centre, m (ours: half the road width, 10).
+    """
+
+    level: InformationLevel = "all"
+    n_sim: int = 100
+    horizon: int = 7
+    midblock_uturn_prob: float = 0.02
+    k_reduction: float = 0.95
+    gamma: int = 3
+    turn_ratio_threshold: float = 0.85
+    intersection_radius: float = 10.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class GuidanceParams:
+    """Discretised receding-horizon guidance Π2 (paper 5.2).
+
+    Attributes:
+        planner: ``paper`` (Eq. 47-54 plus the documented tie-break) or ``cooperative``.
+        rate_fractions: the heading-rate set of Eq. 49 as fractions of ψ̇_max.
+        w1, w2, w3: weights of visibility loss (Eq. 51), control effort (Eq. 52, normalised
+            by u_max²) and collision penalty (Eq. 54) (ours: 1, 0.1, 10).
+        d_min, delta_d: collision-penalty distance and width of Eq. 54, m (ours: 50, 40).
+        tie_break: add the distance-to-prediction term that breaks ties when no candidate
+            sees any predicted position (ours: true; false is the strict paper).
+        tie_break_weight: its weight per metre (ours: 1e-4, far below one lost step).
+    """
+
+    planner: PlannerName = "paper"
+    rate_fractions: tuple[float, ...] = (-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0)
+    w1: float = 1.0
+    w2: float = 0.1
+    w3: float = 10.0
+    d_min: float = 50.0
+    delta_d: float = 40.0
+    tie_break: bool = True
+    tie_break_weight: float = 1e-4
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlannerConfig:
+    """Everything the planner session needs. ``dt`` is ΔT, s (paper Table 1: 1)."""
+
+    dt: float = 1.0
+    uav: UavParams = field(default_factory=UavParams)
+    target: TargetParams = field(default_factory=TargetParams)
+    sensor: SensorParams = field(default_factory=SensorParams)
+    prediction: PredictionParams = field(default_factory=PredictionParams)
+    guidance: GuidanceParams = field(default_factory=GuidanceParams)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    def replace(self, **changes: Any) -> PlannerConfig:
+        """A copy with top-level fields replaced (``cfg.replace(prediction=...)``)."""
+        return dataclasses.replace(self, **changes)
+
+    def with_level(self, level: str) -> PlannerConfig:
+        return self.replace(prediction=dataclasses.replace(self.prediction, level=level))
+
+    def with_planner(self, planner: str) -> PlannerConfig:
+        return self.replace(guidance=dataclasses.replace(self.guidance, planner=planner))
+
+
+def _positive(path: str, v: float) -> None:
+    if not (math.isfinite(v) and v > 0):
+        raise ConfigError(path, f"must be a finite number > 0, not {v!r}")
+
+
+def _validate(cfg: PlannerConfig) -> None:
+    _positive("dt", cfg.dt)
+    u = cfg.uav
+    _positive("uav.speed", u.speed)
+    _positive("uav.r_min", u.r_min)
+    if not u.altitudes:
+        raise ConfigError("uav.altitudes", "needs at least one altitude")
+    for i, a in enumerate(u.altitudes):
+        _positive(f"uav.altitudes[{i}]", a)
+    t = cfg.target
+    for name in ("v1", "v2", "v3", "v_max", "r_min", "accel_max"):
+        _positive(f"target.{name}", getattr(t, name))
+    if not t.v3 < t.v2 < t.v1 <= t.v_max:
+        raise ConfigError("target", "needs v3 < v2 < v1 <= v_max")
+    _positive("sensor.range", cfg.sensor.range)
+    if not (math.isfinite(cfg.sensor.sigma) and cfg.sensor.sigma >= 0):
+        raise ConfigError("sensor.sigma", "must be a finite number >= 0")
+    p = cfg.prediction
+    if p.level not in INFORMATION_LEVELS:
+        raise ConfigError("prediction.level", f"{p.level!r} is not one of {INFORMATION_LEVELS}")
+    if p.n_sim < 1:
+        raise ConfigError("prediction.n_sim", "must be >= 1")
+    if p.horizon < 1:
+        raise ConfigError("prediction.horizon", "must be >= 1")
+    if not 0.0 <= p.midblock_uturn_prob <= 1.0:
+        raise ConfigError("prediction.midblock_uturn_prob", "must be in [0, 1]")
+    if not 0.0 <= p.k_reduction < 1.0:
+        raise ConfigError("prediction.k_reduction", "must be in [0, 1)")
+    if p.gamma < 0:
+        raise ConfigError("prediction.gamma", "must be >= 0")
+    if not 0.0 <= p.turn_ratio_threshold <= 1.0:
+        raise ConfigError("prediction.turn_ratio_threshold", "must be in [0, 1]")
+    _positive("prediction.intersection_radius", p.intersection_radius)
+    g = cfg.guidance
+    if g.planner not in PLANNERS:
+        raise ConfigError("guidance.planner", f"{g.planner!r} is not one of {PLANNERS}")
+    if not g.rate_fractions:
+        raise ConfigError("guidance.rate_fractions", "needs at least one value")
+    for i, f in enumerate(g.rate_fractions):
+        if not (math.isfinite(f) and -1.0 <= f <= 1.0):
+            raise ConfigError(f"guidance.rate_fractions[{i}]", "must be in [-1, 1]")
+    for name in ("w1", "w2", "w3", "tie_break_weight"):
+        v = getattr(g, name)
+        if not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"guidance.{name}", "must be a finite number >= 0")
+    _positive("guidance.d_min", g.d_min)
+    _positive("guidance.delta_d", g.delta_d)
+
+
+T = TypeVar("T")
+
+
+def _coerce(value: Any, tp: Any, path: str) -> Any:
+    """Check ``value`` against the annotation ``tp`` and convert lists to tuples."""
+    origin = get_origin(tp)
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        return dataclass_from_mapping(tp, value, path)
+    if origin is Literal:
+        if value not in get_args(tp):
+            raise ConfigError(path, f"{value!r} is not one of {get_args(tp)}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(path, f"must be a list, not {type(value).__name__}")
+        (item_tp, _) = get_args(tp)
+        return tuple(_coerce(v, item_tp, f"{path}[{i}]") for i, v in enumerate(value))
+    if origin in (typing.Union, types.UnionType):
+        args = get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, path)
+            except ConfigError as exc:
+                errors.append(exc.reason)
+        raise ConfigError(path, "; ".join(errors))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(path, f"must be true or false, not {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(path, f"must be an integer, not {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(path, f"must be a number, not {value!r}")
+        if not math.isfinite(float(value)):
+            raise ConfigError(path, f"must be a finite number, not {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(path, f"must be a string, not {value!r}")
+        return value
+    return value
+
+
+def dataclass_from_mapping(cls: type[T], data: Any, path: str = "") -> T:
+    """Build the frozen dataclass ``cls`` from a mapping, field by field.
+
+    Missing fields take their defaults; unknown keys and wrongly typed values raise a
+    :class:`ConfigError` naming the dotted field path.
+    """
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(path or "config", f"must be a mapping, not {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = path or "config"
+        raise ConfigError(f"{where}.{unknown[0]}" if path else unknown[0],
+                          f"unknown field; {where} takes {sorted(fields)}")
+    kwargs = {}
+    for name, value in data.items():
+        kwargs[name] = _coerce(value, hints[name], f"{path}.{name}" if path else name)
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:
+        raise ConfigError(path or "config", str(exc)) from None
+
+
+def planner_config_from_mapping(data: Any) -> PlannerConfig:
+    """Parse the planner part of a configuration (``configs/paper.yaml``'s ``planner:``)."""
+    return dataclass_from_mapping(PlannerConfig, data)
