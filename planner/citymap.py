@@ -277,7 +277,7 @@ class CellGrid:
         """Index of the closest cell centre for each point (P, 2); points off the grid clip."""
         ix = np.clip(np.floor((points[..., 0] - self.x0) / self.size), 0, self.nx - 1)
         iy = np.clip(np.floor((points[..., 1] - self.y0) / self.size), 0, self.ny - 1)
-        return (iy * self.nx + ix).astype(np.int64)
+        return np.asarray(iy * self.nx + ix, dtype=np.int64)
 
 
 @dataclass(frozen=True, eq=False)

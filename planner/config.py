@@ -172,10 +172,14 @@ class PlannerConfig:
         return dataclasses.replace(self, **changes)
 
     def with_level(self, level: str) -> PlannerConfig:
-        return self.replace(prediction=dataclasses.replace(self.prediction, level=level))
+        """A copy at another information level (validated)."""
+        lv = typing.cast(InformationLevel, level)
+        return self.replace(prediction=dataclasses.replace(self.prediction, level=lv))
 
     def with_planner(self, planner: str) -> PlannerConfig:
-        return self.replace(guidance=dataclasses.replace(self.guidance, planner=planner))
+        """A copy with another planner mode (validated)."""
+        name = typing.cast(PlannerName, planner)
+        return self.replace(guidance=dataclasses.replace(self.guidance, planner=name))
 
 
 def _positive(path: str, v: float) -> None:

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
-
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -43,7 +42,7 @@ class ManhattanSpec:
     occupancy: float = 0.8
     cell_size: float = 10.0
     oneway_fraction: float = 0.3
-    origin: GeodeticOrigin = GeodeticOrigin(40.7484, -73.9857, 0.0)
+    origin: GeodeticOrigin = field(default_factory=lambda: GeodeticOrigin(40.7484, -73.9857))
 
     def __post_init__(self) -> None:
         for name in ("blocks_x", "blocks_y"):

@@ -11,7 +11,6 @@ import math
 from typing import Any
 
 import numpy as np
-
 from scipy.sparse.csgraph import connected_components
 
 from .citymap import Building, CityMap, Intersection, Segment
@@ -33,7 +32,9 @@ FORMAT_NAME = "persense-map"
 FORMAT_VERSION = 1
 
 
-def _keys(obj: Any, path: str, required: set[str], optional: frozenset[str] | set[str] = frozenset()) -> None:
+def _keys(
+    obj: Any, path: str, required: set[str], optional: frozenset[str] | set[str] = frozenset()
+) -> None:
     if not isinstance(obj, dict):
         raise MapError(path, f"must be an object, not {type(obj).__name__}")
     missing = required - obj.keys()
@@ -145,13 +146,13 @@ def map_from_dict(data: Any) -> CityMap:
 def _segments_cross(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     """Whether segment p1-p2 (2,) properly or improperly meets each q1-q2 (E, 2)."""
     def orient(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-        return np.sign((b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1])
-                       - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0]))
+        return np.asarray(np.sign((b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1])
+                                  - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])))
     o1 = orient(p1, p2, q1)
     o2 = orient(p1, p2, q2)
     o3 = orient(q1, q2, p1)
     o4 = orient(q1, q2, p2)
-    return (o1 != o2) & (o3 != o4)
+    return np.asarray((o1 != o2) & (o3 != o4))
 
 
 def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -218,7 +219,7 @@ def validate_map(city: CityMap) -> None:
         q1, q2 = fp, np.roll(fp, -1, axis=0)
         lo, hi = fp.min(axis=0), fp.max(axis=0)
         near = np.flatnonzero(np.all(seg_lo <= hi, axis=1) & np.all(seg_hi >= lo, axis=1))
-        for k in near:
+        for k in near.tolist():
             half = half_w[k]
             a, c = ends[k, 0], ends[k, 1]
             hit = bool(_segments_cross(a, c, q1, q2).any())
