@@ -34,6 +34,7 @@ __all__ = [
     "RoadNetwork",
     "Segment",
     "cardinal_of",
+    "check_road_ids",
 ]
 
 Float = NDArray[np.float64]
@@ -235,6 +236,30 @@ class RoadNetwork:
         return np.asarray(np.linalg.norm(points[:, None, :] - closest, axis=-1), dtype=float)
 
 
+def check_road_ids(
+    intersections: tuple[Intersection, ...], segments: tuple[Segment, ...]
+) -> None:
+    """Raise :class:`MapError` for duplicate ids and dangling or looping segments."""
+    if not intersections:
+        raise MapError("roads.intersections", "a map needs at least one intersection")
+    ids: set[int] = set()
+    for i, n in enumerate(intersections):
+        if n.id in ids:
+            raise MapError(f"roads.intersections[{i}].id", f"duplicate id {n.id}")
+        ids.add(n.id)
+    seen: set[int] = set()
+    for i, s in enumerate(segments):
+        p = f"roads.segments[{i}]"
+        if s.id in seen:
+            raise MapError(f"{p}.id", f"duplicate id {s.id}")
+        seen.add(s.id)
+        for key, node in (("from", s.start), ("to", s.end)):
+            if node not in ids:
+                raise MapError(f"{p}.{key}", f"dangling: no intersection has id {node}")
+        if s.start == s.end:
+            raise MapError(p, "starts and ends at the same intersection")
+
+
 @dataclass(frozen=True, eq=False)
 class CellGrid:
     """The cell decomposition (paper Eq. 6, 7): a regular grid of square cells.
@@ -324,6 +349,7 @@ class CityMap:
         A cell is a road cell when its centre lies on a road (within half a segment's width
         of its centreline). Validation of the parts is :func:`planner.mapformat.validate_map`'s.
         """
+        check_road_ids(intersections, segments)
         roads = RoadNetwork(intersections, segments)
         pts = [roads.node_xy] + [b.footprint for b in buildings]
         allpts = np.concatenate([p for p in pts if len(p)], axis=0)

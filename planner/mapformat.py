@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
-from .citymap import Building, CityMap, Intersection, Segment
+from .citymap import Building, CityMap, Intersection, Segment, check_road_ids
 from .errors import MapError
 from .geodesy import GeodeticOrigin
 
@@ -182,26 +182,7 @@ def validate_map(city: CityMap) -> None:
             or a road graph that legal driving cannot traverse (not strongly connected).
     """
     roads = city.roads
-    ids: dict[int, int] = {}
-    for i, n in enumerate(roads.intersections):
-        if n.id in ids:
-            raise MapError(f"roads.intersections[{i}].id", f"duplicate id {n.id}")
-        ids[n.id] = i
-    seen: set[int] = set()
-    for i, s in enumerate(roads.segments):
-        p = f"roads.segments[{i}]"
-        if s.id in seen:
-            raise MapError(f"{p}.id", f"duplicate id {s.id}")
-        seen.add(s.id)
-        for end in ("start", "end"):
-            if getattr(s, end) not in ids:
-                key = "from" if end == "start" else "to"
-                raise MapError(f"{p}.{key}",
-                               f"dangling: no intersection has id {getattr(s, end)}")
-        if s.start == s.end:
-            raise MapError(p, "starts and ends at the same intersection")
-    if not roads.intersections:
-        raise MapError("roads.intersections", "a map needs at least one intersection")
+    check_road_ids(roads.intersections, roads.segments)
     try:
         _ = roads.allowed
     except MapError as exc:

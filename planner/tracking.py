@@ -1,0 +1,179 @@
+"""Target track estimation: a constant-velocity Kalman filter with gating.
+
+Every caller (daemon, campaign, tests) estimates the target the same way, through this
+filter inside :class:`planner.session.PlannerSession`. State [x, y, vx, vy] in the map frame
+(m, m/s); process noise is white acceleration with spectral density ``accel_psd``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = ["Detection", "TrackEstimator", "TrackParams", "TrackUpdate"]
+
+Float = NDArray[np.float64]
+
+# χ² with 2 degrees of freedom, 99.9 %: the default innovation gate.
+CHI2_2DOF_999 = 13.815510557964274
+
+
+@dataclass(frozen=True, kw_only=True)
+class Detection:
+    """A timestamped target detection in the map frame.
+
+    Attributes:
+        t: s, on the vehicles' clock (the planner's time base).
+        x, y: m, map frame.
+        sigma: 1σ position accuracy per axis, m.
+        vx, vy: optional measured velocity, m/s (not fused; kept for the record).
+        source: id of the UAV (or pipeline) that saw the target.
+    """
+
+    t: float
+    x: float
+    y: float
+    sigma: float = 3.0
+    vx: float | None = None
+    vy: float | None = None
+    source: int = 0
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrackParams:
+    """Filter tuning.
+
+    Attributes:
+        accel_psd: white-acceleration spectral density q, m²/s³ (ours: 9, i.e. ~3 m/s²).
+        initial_speed_sigma: 1σ of the unknown initial velocity, m/s (ours: 10).
+        gate: Mahalanobis² innovation gate (ours: χ²₂ 99.9 % = 13.8).
+        reset_after_rejects: consecutive gated detections that re-initialise the track.
+    """
+
+    accel_psd: float = 9.0
+    initial_speed_sigma: float = 10.0
+    gate: float = CHI2_2DOF_999
+    reset_after_rejects: int = 3
+
+
+@dataclass(frozen=True)
+class TrackUpdate:
+    """What one detection did: ``accepted`` or why not (``stale``, ``gated``)."""
+
+    accepted: bool
+    reason: str = ""
+    mahalanobis2: float = 0.0
+
+
+class TrackEstimator:
+    """Constant-velocity Kalman filter; time is passed in, never read.
+
+    The estimate is ``None`` until the first detection (or :meth:`initialise`).
+    """
+
+    def __init__(self, params: TrackParams | None = None) -> None:
+        self.params = params or TrackParams()
+        self._x: Float | None = None  # (4,)
+        self._p: Float | None = None  # (4, 4)
+        self._t = -math.inf
+        self._last_detection_t = -math.inf
+        self._rejects = 0
+        self.accepted = 0
+        self.rejected: dict[str, int] = {"stale": 0, "gated": 0}
+
+    @property
+    def initialised(self) -> bool:
+        return self._x is not None
+
+    @property
+    def t(self) -> float:
+        """Time of the current estimate, s."""
+        return self._t
+
+    @property
+    def last_detection_t(self) -> float:
+        return self._last_detection_t
+
+    def initialise(
+        self, t: float, position: ArrayLike, velocity: ArrayLike = (0.0, 0.0), *,
+        position_sigma: float = 3.0, velocity_sigma: float | None = None,
+    ) -> None:
+        """Start (or restart) the track at a known state."""
+        vs = self.params.initial_speed_sigma if velocity_sigma is None else velocity_sigma
+        self._x = np.concatenate([np.asarray(position, float), np.asarray(velocity, float)])
+        self._p = np.diag([position_sigma**2] * 2 + [vs**2] * 2)
+        self._t = t
+        self._last_detection_t = t
+        self._rejects = 0
+
+    def _predicted(self, t: float) -> tuple[Float, Float]:
+        assert self._x is not None and self._p is not None
+        dt = max(0.0, t - self._t)
+        f = np.eye(4)
+        f[0, 2] = f[1, 3] = dt
+        q = self.params.accel_psd
+        q1 = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]) * q
+        qm = np.zeros((4, 4))
+        qm[np.ix_([0, 2], [0, 2])] = q1
+        qm[np.ix_([1, 3], [1, 3])] = q1
+        return f @ self._x, f @ self._p @ f.T + qm
+
+    def predict_to(self, t: float) -> None:
+        """Advance the estimate to time ``t`` (no-op for a past time)."""
+        if self._x is None or t <= self._t:
+            return
+        self._x, self._p = self._predicted(t)
+        self._t = t
+
+    def update(self, det: Detection) -> TrackUpdate:
+        """Fuse one detection (Kalman update with a position measurement, R = σ²·I)."""
+        if self._x is None:
+            self.initialise(det.t, (det.x, det.y), position_sigma=max(det.sigma, 0.1))
+            self.accepted += 1
+            return TrackUpdate(True, "initialised")
+        if det.t < self._t - 1e-9:
+            self.rejected["stale"] += 1
+            return TrackUpdate(False, "stale")
+        x, p = self._predicted(det.t)
+        h = np.zeros((2, 4))
+        h[0, 0] = h[1, 1] = 1.0
+        r = np.eye(2) * max(det.sigma, 0.1) ** 2
+        innov = np.array([det.x, det.y]) - h @ x
+        s = h @ p @ h.T + r
+        d2 = float(innov @ np.linalg.solve(s, innov))
+        if d2 > self.params.gate:
+            self._rejects += 1
+            if self._rejects >= self.params.reset_after_rejects:
+                self.initialise(det.t, (det.x, det.y), position_sigma=max(det.sigma, 0.1))
+                self.accepted += 1
+                return TrackUpdate(True, "reset", d2)
+            self.rejected["gated"] += 1
+            return TrackUpdate(False, "gated", d2)
+        k = p @ h.T @ np.linalg.inv(s)
+        self._x = x + k @ innov
+        self._p = (np.eye(4) - k @ h) @ p
+        self._p = (self._p + self._p.T) / 2.0
+        self._t = det.t
+        self._last_detection_t = det.t
+        self._rejects = 0
+        self.accepted += 1
+        return TrackUpdate(True, "", d2)
+
+    @property
+    def position(self) -> Float:
+        assert self._x is not None
+        return self._x[:2].copy()
+
+    @property
+    def velocity(self) -> Float:
+        assert self._x is not None
+        return self._x[2:].copy()
+
+    @property
+    def position_sigma(self) -> float:
+        """RMS 1σ of the position, m."""
+        assert self._p is not None
+        return float(math.sqrt(max(0.0, (self._p[0, 0] + self._p[1, 1]) / 2.0)))

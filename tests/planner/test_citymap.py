@@ -1,0 +1,169 @@
+"""The city model, its JSON format and the Table 1 generator."""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import json
+import math
+
+import numpy as np
+import pytest
+
+from planner.citymap import CityMap, cardinal_of
+from planner.errors import MapError
+from planner.manhattan import ManhattanSpec, generate_manhattan
+from planner.mapformat import map_from_dict, map_from_json, map_to_dict, map_to_json
+
+
+def test_table1_numbers(table1_city: CityMap) -> None:
+    city = table1_city
+    assert len(city.buildings) == 60  # 60 % of 10 x 10 lots
+    assert all(b.height == 50.0 for b in city.buildings)
+    # 80 % of an 80 m x 80 m lot, centred on the lot.
+    assert all(math.isclose(b.area, 0.8 * 80 * 80) for b in city.buildings)
+    assert len(city.roads.intersections) == 121
+    assert len(city.roads.segments) == 220
+    assert int(city.roads.seg_oneway.sum()) == 66  # 30 %
+    assert city.roads.is_strongly_connected()
+    assert city.cells.size == 10.0
+    # Roads are 20 m wide on a 100 m pitch: 11 roads each way across 1020 m of grid.
+    assert city.cells.nx == city.cells.ny == 102
+
+
+def test_cells_and_roads(table1_city: CityMap) -> None:
+    cells = table1_city.cells
+    # A cell centre on a road centreline is a road cell; one in the middle of a lot is not.
+    on_road = cells.cell_of(np.array([[55.0, 5.0]]))
+    mid_lot = cells.cell_of(np.array([[55.0, 55.0]]))
+    assert cells.is_road[on_road[0]]
+    assert not cells.is_road[mid_lot[0]]
+    np.testing.assert_allclose(cells.centres[on_road[0]], [55.0, 5.0])
+
+
+def test_d_m_follows_one_way(table1_city: CityMap) -> None:
+    roads = table1_city.roads
+    for k, seg in enumerate(roads.segments):
+        a, b = roads.seg_nodes[k]
+        d_ab = cardinal_of(*(roads.node_xy[b] - roads.node_xy[a]))
+        d_ba = (d_ab + 2) % 4
+        assert roads.allowed[a, d_ab]
+        assert roads.allowed[b, d_ba] == (not seg.oneway)
+    # Corner (0, 0) has exits only N and E.
+    assert list(roads.exit_segment[0] >= 0) == [True, True, False, False]
+
+
+def test_road_distance_is_dijkstra(table1_city: CityMap) -> None:
+    roads = table1_city.roads
+    d = roads.road_distance
+    assert d[0, 0] == 0.0
+    assert np.all(np.isfinite(d))
+    # Never shorter than the Manhattan distance on a grid, and routes add up.
+    manhattan = np.abs(roads.node_xy[:, None] - roads.node_xy[None]).sum(-1)
+    assert np.all(d >= manhattan - 1e-9)
+    route = roads.shortest_route(0, 120)
+    length = sum(d[a, b] for a, b in itertools.pairwise(route))
+    assert math.isclose(length, d[0, 120])
+
+
+def test_json_round_trip_is_unchanged(table1_city: CityMap) -> None:
+    data = map_to_dict(table1_city)
+    again = map_to_dict(map_from_json(json.dumps(data)))
+    assert again == data
+    assert map_from_json(map_to_json(table1_city)).content_hash == table1_city.content_hash
+
+
+def test_generator_is_seeded() -> None:
+    a = generate_manhattan(ManhattanSpec(), np.random.default_rng(1))
+    b = generate_manhattan(ManhattanSpec(), np.random.default_rng(1))
+    c = generate_manhattan(ManhattanSpec(), np.random.default_rng(2))
+    assert a.content_hash == b.content_hash != c.content_hash
+
+
+def test_generator_parameters() -> None:
+    spec = ManhattanSpec(blocks_x=3, blocks_y=2, building_density=1.0, oneway_fraction=0.0)
+    city = generate_manhattan(spec, np.random.default_rng(0))
+    assert len(city.buildings) == 6
+    assert not city.roads.seg_oneway.any()
+    with pytest.raises(ValueError, match="map.occupancy"):
+        ManhattanSpec(occupancy=1.5)
+
+
+def _small() -> dict:  # type: ignore[type-arg]
+    return map_to_dict(generate_manhattan(ManhattanSpec(blocks_x=2, blocks_y=2),
+                                          np.random.default_rng(3)))
+
+
+@pytest.mark.parametrize(
+    ("mutate", "element"),
+    [
+        (lambda d: d["roads"]["segments"][0].__setitem__("to", 999), r"segments\[0\]\.to"),
+        (lambda d: d["buildings"][0].__setitem__("height", float("nan")),
+         r"buildings\[0\]\.height"),
+        (lambda d: d["buildings"][0]["footprint"][1].__setitem__(0, float("inf")),
+         r"buildings\[0\]\.footprint\[1\]\[0\]"),
+        (lambda d: d.__setitem__("cell_size", -1), "cell_size"),
+        (lambda d: d["origin"].__setitem__("lat", 123.0), "origin.lat"),
+        (lambda d: d["roads"]["segments"][1].__setitem__("id", d["roads"]["segments"][0]["id"]),
+         r"segments\[1\]\.id"),
+        (lambda d: d["roads"]["intersections"][0].__setitem__("d", [0, 0, 0, 0]),
+         r"intersections\[0\]\.d"),
+        (lambda d: d.__setitem__("colour", "red"), "unknown key"),
+    ],
+)
+def test_loader_names_the_offending_element(mutate, element) -> None:  # type: ignore[no-untyped-def]
+    data = _small()
+    mutate(data)
+    with pytest.raises(MapError, match=element):
+        map_from_dict(data)
+
+
+def test_road_through_building_rejected() -> None:
+    data = _small()
+    # A building straddling the centreline of the road y = 0 between x = 0 and x = 100.
+    data["buildings"].append({"footprint": [[40.0, -5.0], [60.0, -5.0], [60.0, 5.0], [40.0, 5.0]],
+                              "height": 20.0})
+    with pytest.raises(MapError, match=r"segments\[0\]: runs through buildings"):
+        map_from_dict(data)
+
+
+def test_building_touching_road_edge_rejected_but_clear_one_accepted() -> None:
+    data = _small()
+    # 20 m road centred on y = 0: its edge is y = 10. A building from y = 9 overlaps it.
+    overlap = copy.deepcopy(data)
+    overlap["buildings"].append(
+        {"footprint": [[30.0, 9.0], [70.0, 9.0], [70.0, 40.0], [30.0, 40.0]], "height": 20.0})
+    with pytest.raises(MapError, match="runs through"):
+        map_from_dict(overlap)
+    clear = copy.deepcopy(data)
+    clear["buildings"] = [
+        {"footprint": [[30.0, 11.0], [70.0, 11.0], [70.0, 40.0], [30.0, 40.0]], "height": 20.0}]
+    map_from_dict(clear)
+
+
+def test_not_strongly_connected_rejected() -> None:
+    data = _small()
+    # Make every segment leaving node 0 one-way into it: node 0 becomes a sink.
+    for s in data["roads"]["segments"]:
+        if 0 in (s["from"], s["to"]):
+            s["from"], s["to"] = (s["to"], 0) if s["from"] == 0 else (s["from"], 0)
+            s["oneway"] = True
+    for n in data["roads"]["intersections"]:
+        n.pop("d")
+    with pytest.raises(MapError, match="not strongly connected"):
+        map_from_dict(data)
+
+
+def test_invalid_json_is_a_map_error() -> None:
+    with pytest.raises(MapError, match="not valid JSON"):
+        map_from_json("{")
+    with pytest.raises(MapError, match="must be a finite number"):
+        map_from_json(map_to_json(generate_manhattan(
+            ManhattanSpec(blocks_x=1, blocks_y=1), np.random.default_rng(0))).replace(
+            '"cell_size": 10.0', '"cell_size": NaN'))
+
+
+def test_cardinal_of() -> None:
+    assert [cardinal_of(0, 1), cardinal_of(1, 0), cardinal_of(0, -1), cardinal_of(-1, 0)] == [
+        0, 1, 2, 3]
+    assert cardinal_of(0.3, 1.0) == 0
