@@ -1,0 +1,609 @@
+"""Monte Carlo prediction of future target positions: paper section 4 (Eq. 15-38, Alg. 1-3).
+
+For horizon steps m = 1..k* (k* = ``PredictionParams.horizon``, step m at ``m·dt`` after now)
+the :class:`Predictor` draws N_sim samples and turns them into a probability map per step,
+P(c, m) = N_rep(c, m) / N_sim (Eq. 15). Each step is normalised on its own, so every row of
+the map sums to one. The paper divides by N_sam = k*·N_sim instead (Eq. 18); that only scales
+the guidance objective (Eq. 51) by the constant 1/k* and changes no decision.
+
+What each information level uses (docs/prediction.md has the full account):
+
+* ``none``: Eq. 16-20. A uniform disk around the last estimate, radius
+  v_T,max·(m·dt + lost_for) at step m; draws in a building or off the map are redrawn. Each
+  sample goes to the closest cell, road or not. Velocity, roads and patterns are unused.
+* ``road``: Alg. 3 with Eq. 24-25 on the road graph, one-way flags ignored. At an
+  intersection any existing exit, uniformly (Eq. 24 with E_I = 1); between intersections a
+  U-turn with probability ``midblock_uturn_prob`` per step, else straight on. Samples go to
+  the nearest road cell.
+* ``dynamics``: as ``road`` with Eq. 27-29 in place of Eq. 24.
+* ``all``: as ``dynamics``, then every recognised pattern refines the PMF (Eq. 30-32).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from ._free_space import FreeSpace
+from ._road_samples import RoadTables, snap_to_road
+from .citymap import DIRECTION_VECTORS, CityMap, cardinal_of
+from .config import INFORMATION_LEVELS, PredictionParams, TargetParams
+from .errors import PlannerError
+from .patterns import PATTERNS, PatternAccuracies
+
+__all__ = [
+    "MANOEUVRE_CARDINAL_SHIFT",
+    "PredictionError",
+    "Predictor",
+    "ProbabilityMap",
+    "TargetEstimate",
+    "refine_pmf",
+    "turn_election",
+    "turn_pmf_dynamics",
+    "turn_pmf_road",
+    "velocity_update",
+]
+
+Float = NDArray[np.float64]
+Int = NDArray[np.int64]
+Bool = NDArray[np.bool_]
+
+# Manoeuvres, the random variable X of Eq. 22.
+STRAIGHT, U_TURN, RIGHT, LEFT = 0, 1, 2, 3
+
+# A projected speed below this counts as stopped: the travel direction is unknown and each
+# road sample draws its own, m/s.
+_STOPPED_SPEED = 0.5
+# Bounds on the vectorised loops: redraw rounds of the disk sampler, and intersections one
+# sample may cross in one resolution (a 25 m/s step crosses one 100 m block at most).
+_MAX_REDRAWS = 32
+_MAX_HOPS = 64
+
+
+class PredictionError(PlannerError, ValueError):
+    """Invalid prediction input. ``what`` names the offending argument or field."""
+
+    def __init__(self, what: str, reason: str) -> None:
+        super().__init__(what, reason)
+        self.what = what
+        self.reason = reason
+
+    def __str__(self) -> str:
+        return f"invalid prediction input: {self.what}: {self.reason}"
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class TargetEstimate:
+    """The target estimate a prediction starts from. ``eq=False``: it holds arrays.
+
+    Attributes:
+        t: time of the estimate, s.
+        position: (2,) m, map frame.
+        velocity: (2,) m/s, map frame.
+        position_sigma: 1σ position uncertainty, m.
+        lost_for: time since the last detection, s (0 while tracked): the paper's
+            t − t_lost (section 4). The estimate is then the last one before the loss.
+    """
+
+    t: float
+    position: Float
+    velocity: Float
+    position_sigma: float = 0.0
+    lost_for: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("position", "velocity"):
+            arr = np.array(getattr(self, name), dtype=float)
+            if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+                raise PredictionError(f"estimate.{name}", f"must be 2 finite numbers, not {arr}")
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        for name in ("position_sigma", "lost_for"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0.0):
+                raise PredictionError(f"estimate.{name}", f"must be finite and >= 0, not {v}")
+        if not math.isfinite(self.t):
+            raise PredictionError("estimate.t", f"must be finite, not {self.t}")
+
+
+@dataclass(frozen=True, eq=False)
+class ProbabilityMap:
+    """The probability map of Eq. 15, one row per horizon step m = 1..k*.
+
+    Step m holds the predicted positions ``m·dt`` after the time the prediction is made for
+    (the estimate's time plus ``lost_for``).
+
+    Attributes:
+        samples: (k*, N_sim, 2) predicted sample positions, m, map frame.
+        cells: (k*, P) int64 cell indices present at each step, ascending, padded with -1.
+        prob: (k*, P) P(c, m) = N_rep(c, m) / N_sim; 0 on padding; each row sums to 1.
+        cell_xy: (k*, P, 2) centres of those cells, m (padding: the row's first cell).
+        level: the information level that produced the map.
+    """
+
+    samples: Float
+    cells: Int
+    prob: Float
+    cell_xy: Float
+    level: str
+
+    @property
+    def horizon(self) -> int:
+        """k*, the number of steps."""
+        return int(self.samples.shape[0])
+
+
+# --- Eq. 22 and Alg. 2: manoeuvres as velocity rotations -------------------------------------
+
+
+def velocity_update(turn: ArrayLike, velocity: ArrayLike) -> Float:
+    """VELOCITY_UPDATE (Alg. 2) with the meaning of Eq. 22.
+
+    Alg. 2 as printed maps x = 1 to (v_y, v_x), a reflection, x = 2 to a left turn and x = 3
+    to a reversal, which contradicts Eq. 22 (1 U-turn, 2 right, 3 left); Eq. 22 is followed:
+    0 keeps v, 1 reverses it, 2 rotates it −90° (clockwise: N -> E), 3 rotates it +90°
+    (N -> W).
+
+    Args:
+        turn: (...,) manoeuvres in {0, 1, 2, 3}.
+        velocity: (..., 2) m/s, map frame (x east, y north).
+
+    Returns:
+        (..., 2) the updated velocities.
+    """
+    x = np.asarray(turn, dtype=np.int64)
+    v = np.asarray(velocity, dtype=float)
+    vx, vy = v[..., 0], v[..., 1]
+    new_x = np.select([x == STRAIGHT, x == U_TURN, x == RIGHT], [vx, -vx, vy], -vy)
+    new_y = np.select([x == STRAIGHT, x == U_TURN, x == RIGHT], [vy, -vy, -vx], vx)
+    return np.stack([new_x, new_y], axis=-1)
+
+
+# (4,) cardinal index step of each manoeuvre (0 N, 1 E, 2 S, 3 W): heading (h + shift) % 4.
+MANOEUVRE_CARDINAL_SHIFT: Int = np.array(
+    [cardinal_of(*velocity_update(x, DIRECTION_VECTORS[0])) for x in range(4)], dtype=np.int64
+)
+MANOEUVRE_CARDINAL_SHIFT.setflags(write=False)
+
+
+# --- PMFs of X: Eq. 24-25, Eq. 27-29, Eq. 30-32 and their election (Alg. 1) --------------------
+
+
+def turn_pmf_road(at_intersection: ArrayLike) -> Float:
+    """Eq. 24: f_X = E_I·U{0, 3} + (1 − E_I)·U{0, 1}, with E_I of Eq. 25.
+
+    Args:
+        at_intersection: (...,) bool, E_I.
+
+    Returns:
+        (..., 4) PMF over [straight, U-turn, right, left].
+    """
+    e = np.asarray(at_intersection, dtype=float)[..., None]
+    return np.asarray(e * np.full(4, 0.25) + (1.0 - e) * np.array([0.5, 0.5, 0.0, 0.0]))
+
+
+def turn_pmf_dynamics(speed: ArrayLike, at_intersection: ArrayLike, target: TargetParams) -> Float:
+    """Eq. 27, literally, with the indicator functions of Eq. 28 and Kronecker deltas of Eq. 29.
+
+    f_X(x) = (δ_x0 + I_[0,V2](v)·δ_x1 + 2·E_I·I_[0,V1](v)·U{2,3}(x))
+             / (1 + I_[0,V2](v) + 2·E_I·I_[0,V1](v)),
+    where a speed below V3 counts as V3 (section 4.1.1). The factor 2 gives each turn the
+    weight of going straight: at an intersection below V2 all four manoeuvres are equally
+    likely; between V2 and V1 straight, right and left have 1/3 each.
+
+    Args:
+        speed: (...,) m/s, >= 0.
+        at_intersection: (...,) bool, E_I of Eq. 25.
+        target: V1, V2, V3.
+
+    Returns:
+        (..., 4) PMF over [straight, U-turn, right, left] (broadcast shape of the inputs).
+    """
+    v = np.maximum(np.asarray(speed, dtype=float), target.v3)  # v < V3 counts as V3
+    e = np.asarray(at_intersection, dtype=float)
+    v, e = np.broadcast_arrays(v, e)
+    i2 = (v <= target.v2).astype(float)  # I_[0,V2](v), Eq. 28
+    i1 = (v <= target.v1).astype(float)  # I_[0,V1](v)
+    turn = 2.0 * e * i1 * 0.5  # 2·E_I·I_[0,V1](v)·U{2,3}(x) for x in {2, 3}
+    numerator = np.stack([np.ones_like(v), i2, turn, turn], axis=-1)
+    return np.asarray(numerator / (1.0 + i2 + 2.0 * e * i1)[..., None])
+
+
+def refine_pmf(pmf: ArrayLike, allowed_mask: ArrayLike, accuracy: float, k: float) -> Float:
+    """Eq. 30-32: shrink the manoeuvres a behavioural pattern does not allow.
+
+    r(x) = f_X(x)·A_i(x)·K (Eq. 31) with A_i(x) = 0 where the pattern allows x and A_i
+    elsewhere (Eq. 32); f̄_X(x) = (f_X(x) − r(x)) / Σ_x (f_X(x) − r(x)). Eq. 30 prints the
+    denominator as Σ f̄_X, the very quantity it defines; normalising by Σ (f_X − r) is the
+    only reading under which f̄_X is a PMF.
+
+    Args:
+        pmf: (..., 4) PMF(s) f_X, each summing to one.
+        allowed_mask: (..., 4) bool, the manoeuvres the pattern allows (broadcasts).
+        accuracy: A_i in [0, 1].
+        k: K of Eq. 31 in [0, 1) (paper: 0.95).
+
+    Returns:
+        (..., 4) the refined PMF(s) f̄_X.
+
+    Raises:
+        PredictionError: ``accuracy`` or ``k`` out of range, or a PMF with no mass.
+    """
+    if not 0.0 <= accuracy <= 1.0:
+        raise PredictionError("accuracy", f"must be in [0, 1], not {accuracy}")
+    if not 0.0 <= k < 1.0:
+        raise PredictionError("k", f"must be in [0, 1), not {k}")
+    f = np.asarray(pmf, dtype=float)
+    a = np.where(np.asarray(allowed_mask, dtype=bool), 0.0, accuracy)  # A_i(x), Eq. 32
+    reduced = f - f * a * k  # f_X − r, Eq. 31
+    total = reduced.sum(axis=-1, keepdims=True)
+    if np.any(total <= 0.0):
+        raise PredictionError("pmf", "has no probability mass to refine")
+    return np.asarray(reduced / total)  # Eq. 30, normalised by Σ (f_X − r)
+
+
+def turn_election(p_sel: ArrayLike, pmf: ArrayLike) -> Int:
+    """TURN_ELECTION (Alg. 1), vectorised: x with F_X(x−1) <= p_sel < F_X(x).
+
+    Args:
+        p_sel: (N,) draws of U_c(0, 1) (Eq. 26).
+        pmf: (N, 4) PMFs of X, one per draw.
+
+    Returns:
+        (N,) int64 elected manoeuvres; never one with zero probability (a CDF that rounds
+        below one cannot elect a trailing manoeuvre of zero mass).
+    """
+    f = np.asarray(pmf, dtype=float)
+    p = np.asarray(p_sel, dtype=float)
+    cdf = np.cumsum(f, axis=-1)  # F_X(0..3)
+    tail = np.cumsum(f[..., ::-1], axis=-1)[..., ::-1]  # Σ_{y >= x} f_X(y)
+    # F_X(x) for x = 0..2, as +inf where nothing of mass follows x: p_sel can pass it only
+    # through rounding.
+    bounds = np.where(tail[..., 1:] > 0.0, cdf[..., :3], np.inf)
+    return np.asarray(np.sum(bounds <= p[..., None], axis=-1), dtype=np.int64)
+
+
+# --- The predictor: Alg. 3 ---------------------------------------------------------------------
+
+
+class Predictor:
+    """Probability maps of the future target positions on one city map (Alg. 3).
+
+    Construction precomputes the per-map tables (road graph arrays, building footprints,
+    nearest road cell of every cell); :meth:`predict` is then cheap enough to call once per
+    planning step.
+    """
+
+    def __init__(
+        self, city: CityMap, *, params: PredictionParams, target: TargetParams, dt: float
+    ) -> None:
+        """Args:
+            city: the map.
+            params: N_sim, k*, level, mid-block U-turn rate, K, intersection radius.
+            target: V1, V2, V3 and v_T,max.
+            dt: Δt, s, > 0.
+
+        Raises:
+            PredictionError: ``dt`` not a positive finite number.
+        """
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise PredictionError("dt", f"must be a finite number > 0, not {dt}")
+        self.city = city
+        self.params = params
+        self.target = target
+        self.dt = float(dt)
+        self._roads = RoadTables.of(city.roads)
+        self._free = FreeSpace.of(city.buildings, city.extent)
+        cells = city.cells
+        road_cells = cells.road_cells
+        if road_cells.size:
+            _, nearest = cKDTree(cells.centres[road_cells]).query(cells.centres)
+            self._nearest_road_cell: Int = np.asarray(road_cells[nearest], dtype=np.int64)
+        else:
+            self._nearest_road_cell = np.full(cells.n_cells, -1, dtype=np.int64)
+        self._nearest_road_cell.setflags(write=False)
+
+    def predict(
+        self,
+        estimate: TargetEstimate,
+        rng: np.random.Generator,
+        *,
+        accuracies: PatternAccuracies | None = None,
+        level: str | None = None,
+    ) -> ProbabilityMap:
+        """The probability map of the next k* steps.
+
+        Args:
+            estimate: the target estimate; when the target is lost, the last one, with
+                ``lost_for`` the time since.
+            rng: every random draw comes from it.
+            accuracies: the recognised patterns (used at level ``all`` only; None: none).
+            level: information level; default ``params.level``.
+
+        Returns:
+            The map; same ``rng`` state, same map, bit for bit.
+
+        Raises:
+            PredictionError: unknown level, accuracies out of [0, 1], or a road level on a
+                map without roads.
+        """
+        lv = self.params.level if level is None else level
+        if lv not in INFORMATION_LEVELS:
+            raise PredictionError("level", f"{lv!r} is not one of {INFORMATION_LEVELS}")
+        acc = accuracies if accuracies is not None else PatternAccuracies()
+        for name in PATTERNS:
+            a = float(getattr(acc, name))
+            if not 0.0 <= a <= 1.0:
+                raise PredictionError(f"accuracies.{name}", f"must be in [0, 1], not {a}")
+        if lv == "none":
+            samples = self._sample_disk(estimate, rng)
+            cells = self.city.cells.cell_of(samples)  # closest cell, any cell (Eq. 15)
+        else:
+            if self._roads.seg_nodes.shape[0] == 0 or self._nearest_road_cell[0] < 0:
+                raise PredictionError("level", f"{lv!r} needs a map with roads")
+            samples = self._propagate(estimate, rng, lv, acc)
+            # Closest road cell (section 4): the cell holding the sample, moved to the
+            # nearest road cell when the sample sits at the road's very edge.
+            cells = self._nearest_road_cell[self.city.cells.cell_of(samples)]
+        return self._probability_map(samples, cells, lv)
+
+    # --- none: Eq. 16-20 ----------------------------------------------------------------------
+
+    def _sample_disk(self, estimate: TargetEstimate, rng: np.random.Generator) -> Float:
+        """(k*, N_sim, 2) uniform draws from the candidate region R_ftp of each step (Eq. 16).
+
+        Eq. 17 gives one radius, v_T,max·t*, for the whole window; here step m has its own,
+        r_m = v_T,max·(m·dt + lost_for): the region reachable by the time of step m, with
+        the lost-target substitution of section 4 (t* -> t + t* − t_lost) applied per step.
+        Eq. 18 writes the draws as r_j(cos θ_j, sin θ_j) without the centre; they are offsets
+        from the last estimate. Draws in a building or off the map (where no cell exists)
+        are redrawn, at most _MAX_REDRAWS times; a draw still infeasible after that is put
+        at the disk's centre, or at the nearest road cell's centre when the centre itself is
+        in a building.
+        """
+        k, n = self.params.horizon, self.params.n_sim
+        steps = np.arange(1, k + 1, dtype=float)
+        radius = self.target.v_max * (steps * self.dt + estimate.lost_for)  # (k,) m, Eq. 17
+        centre = estimate.position
+        flat = np.empty((k * n, 2))
+        todo = np.arange(k * n)
+        for _ in range(_MAX_REDRAWS):
+            r = radius[todo // n] * np.sqrt(rng.random(todo.size))  # r² ~ U(0, r_ftp²), Eq. 19
+            theta = rng.uniform(0.0, 2.0 * np.pi, todo.size)  # Eq. 20
+            flat[todo] = centre + r[:, None] * np.stack([np.cos(theta), np.sin(theta)], axis=1)
+            todo = todo[~self._free.contains(flat[todo])]
+            if todo.size == 0:
+                break
+        if todo.size:
+            fallback = centre
+            if not self._free.contains(centre[None, :])[0]:
+                cell = int(self.city.cells.cell_of(centre[None, :])[0])
+                fallback = self.city.cells.centres[self._nearest_road_cell[cell]]
+            flat[todo] = fallback
+        return flat.reshape(k, n, 2)
+
+    # --- road, dynamics, all: Alg. 3 on the road graph -----------------------------------------
+
+    def _propagate(
+        self, estimate: TargetEstimate, rng: np.random.Generator, level: str,
+        acc: PatternAccuracies,
+    ) -> Float:
+        """(k*, N_sim, 2) sample positions propagated along the road graph (Alg. 3, Eq. 12).
+
+        Initial state: the estimate snapped to its segment (:func:`snap_to_road`); the
+        along-road place spread by N(0, position_sigma); the direction from the velocity, or
+        drawn per sample when the target is stopped; a lateral place uniform across the
+        road width (section 3.1: the target may be anywhere across it), kept by the sample.
+        Speed: max(|v|, V3) for every sample, constant over the horizon (section 4.1.1:
+        a slower or stopped target is expected to drive on at V3; the paper predicts
+        manoeuvres, not accelerations).
+
+        Each step, a sample away from both ends of its segment (farther than the
+        intersection radius) draws straight or U-turn; then every sample drives speed·dt,
+        and one that reaches an intersection draws a manoeuvre there and carries the
+        leftover distance onto the segment it leaves by. A lost target (section 4) is first
+        propagated round(lost_for / dt) extra steps; the last k* steps are kept.
+        """
+        roads = self._roads
+        k, n = self.params.horizon, self.params.n_sim
+        extra = round(estimate.lost_for / self.dt)
+        speed = max(float(np.hypot(*estimate.velocity)), self.target.v3)  # m/s
+        snap = snap_to_road(
+            roads, self.city.roads, estimate.position, estimate.velocity,
+            radius=self.params.intersection_radius, stopped_speed=_STOPPED_SPEED,
+        )
+        lateral = rng.uniform(-0.5, 0.5, n)  # fraction of the road width
+        fwd = rng.random(n) < 0.5 if snap.direction == 0 else np.full(n, snap.direction > 0)
+        length = float(roads.seg_length[snap.seg])
+        along = snap.s_start + estimate.position_sigma * rng.standard_normal(n)  # from start
+        seg = np.full(n, snap.seg, dtype=np.int64)
+        # A sample spread behind the node it left is put at that node: which segment lies
+        # behind is not known. One spread past the node ahead is resolved as a crossing.
+        s = np.maximum(np.where(fwd, along, length - along), 0.0)
+        ctx = _Context(self, level, acc, speed)
+        ctx.cross_intersections(seg, fwd, s, rng)
+        out = np.empty((k, n, 2))
+        for step in range(extra + k):
+            ctx.midblock_manoeuvre(seg, fwd, s, rng)
+            s += speed * self.dt  # Eq. 12
+            ctx.cross_intersections(seg, fwd, s, rng)
+            if step >= extra:
+                out[step - extra] = roads.positions(seg, fwd, s, lateral)
+        return out
+
+    # --- Eq. 15 -----------------------------------------------------------------------------
+
+    def _probability_map(self, samples: Float, cells: Int, level: str) -> ProbabilityMap:
+        """Count samples per cell per step: P(c, m) = N_rep(c, m) / N_sim (Eq. 15)."""
+        k, n = cells.shape
+        n_cells = self.city.cells.n_cells
+        keys = (np.arange(k, dtype=np.int64)[:, None] * n_cells + cells).ravel()
+        unique, counts = np.unique(keys, return_counts=True)  # sorted by step, then cell
+        step, cell = unique // n_cells, unique % n_cells
+        per_step = np.bincount(step, minlength=k)
+        width = int(per_step.max())
+        col = np.arange(unique.size) - np.searchsorted(step, step)  # rank within its step
+        out_cells = np.full((k, width), -1, dtype=np.int64)
+        out_prob = np.zeros((k, width))
+        out_cells[step, col] = cell
+        out_prob[step, col] = counts / n
+        first = out_cells[:, :1]
+        out_xy = self.city.cells.centres[np.where(out_cells >= 0, out_cells, first)]
+        for arr in (samples, out_cells, out_prob, out_xy):
+            arr.setflags(write=False)
+        return ProbabilityMap(samples, out_cells, out_prob, out_xy, level)
+
+
+class _Context:
+    """The manoeuvre PMFs of one prediction (level, speed, pattern accuracies fixed)."""
+
+    def __init__(
+        self, predictor: Predictor, level: str, acc: PatternAccuracies, speed: float
+    ) -> None:
+        self.roads = predictor._roads
+        self.params = predictor.params
+        self.target = predictor.target
+        self.level = level
+        self.speed = speed
+        self.acc = acc
+        origin = acc.origin_node
+        self.origin_distance: Float | None = (
+            None if origin is None else predictor.city.roads.road_distance[origin]
+        )  # (M,) m, legal driving distance from p_T(0)'s node
+        # (pattern, A_i) in PATTERNS order, recognised ones only; the shortest-path pattern
+        # needs the node of p_T(0).
+        self.patterns = [
+            (name, float(getattr(acc, name)))
+            for name in PATTERNS
+            if level == "all" and float(getattr(acc, name)) > 0.0
+            and (name != "shortest_path" or origin is not None)
+        ]
+
+    # Mid-block (E_I = 0) ----------------------------------------------------------------------
+
+    def midblock_pmf(self, seg: Int, fwd: Bool) -> Float:
+        """(N, 4) per-step PMF between intersections for samples ``(seg, fwd)``.
+
+        Eq. 24 (and Eq. 27 below V2) gives a U-turn ½ whenever E_I = 0. Drawn every step, as
+        Alg. 3 does, that would turn half the samples round each second; a U-turn that the
+        equation allows is drawn with probability ``midblock_uturn_prob`` per step instead,
+        and straight on takes the rest. Turns have no mass mid-block.
+        """
+        if self.level == "road":
+            literal = turn_pmf_road(False)  # Eq. 24, E_I = 0
+        else:
+            literal = turn_pmf_dynamics(self.speed, False, self.target)  # Eq. 27, E_I = 0
+        p_u = self.params.midblock_uturn_prob if literal[U_TURN] > 0.0 else 0.0
+        pmf = np.zeros((seg.size, 4))
+        pmf[:, STRAIGHT] = 1.0 - p_u
+        pmf[:, U_TURN] = p_u
+        if not self.patterns:
+            return pmf
+        roads = self.roads
+        to_node = roads.to_node(seg, fwd)
+        from_node = roads.from_node(seg, fwd)
+        for name, a in self.patterns:
+            allowed = np.zeros((seg.size, 4), dtype=bool)
+            if name == "traffic_rules":
+                # Straight on if driving the legal way, U-turn if the reverse is legal: no
+                # U-turn on a one-way segment driven the right way.
+                allowed[:, STRAIGHT] = roads.legal(seg, fwd)
+                allowed[:, U_TURN] = roads.legal(seg, ~fwd)
+            elif name == "shortest_path":
+                # The move whose next node is farther (by road) from p_T(0) than the other end.
+                d = self.origin_distance
+                assert d is not None
+                allowed[:, STRAIGHT] = d[to_node] > d[from_node]
+                allowed[:, U_TURN] = d[from_node] > d[to_node]
+            else:
+                allowed[:] = self._turn_pattern_mask(name)
+            pmf = refine_pmf(pmf, allowed, a, self.params.k_reduction)
+        return pmf
+
+    def midblock_manoeuvre(
+        self, seg: Int, fwd: Bool, s: Float, rng: np.random.Generator
+    ) -> None:
+        """Draw straight / U-turn for the samples away from both ends (in place)."""
+        radius = self.params.intersection_radius
+        length = self.roads.seg_length[seg]
+        mid = np.flatnonzero((s > radius) & (length - s > radius))  # E_I = 0, Eq. 25
+        if mid.size == 0:
+            return
+        pmf = self.midblock_pmf(seg[mid], fwd[mid])
+        x = turn_election(rng.random(mid.size), pmf)  # Eq. 26, Alg. 1
+        u = mid[x == U_TURN]
+        fwd[u] = ~fwd[u]
+        s[u] = length[u] - s[u]
+
+    # At an intersection (E_I = 1) -------------------------------------------------------------
+
+    def intersection_pmf(self, node: Int, heading: Int) -> tuple[Float, Int]:
+        """PMF over the manoeuvres of samples reaching ``node`` (N,) with ``heading`` (N,).
+
+        Returns:
+            ``(pmf (N, 4), exit cardinal (N, 4))``: a manoeuvre whose exit does not exist has
+            zero mass (the rest renormalised, or every existing exit alike if nothing is
+            left), before any pattern refines the PMF.
+        """
+        roads = self.roads
+        cards = (heading[:, None] + MANOEUVRE_CARDINAL_SHIFT[None, :]) % 4  # (N, 4)
+        exits = roads.exit_segment[node[:, None], cards]
+        exists = exits >= 0
+        if self.level == "road":
+            base = turn_pmf_road(True)  # Eq. 24, E_I = 1
+        else:
+            base = turn_pmf_dynamics(self.speed, True, self.target)  # Eq. 27, E_I = 1
+        pmf = base[None, :] * exists
+        total = pmf.sum(axis=1)
+        none_left = total <= 0.0
+        pmf[none_left] = exists[none_left]
+        pmf /= pmf.sum(axis=1, keepdims=True)
+        for name, a in self.patterns:
+            if name == "traffic_rules":
+                allowed = roads.allowed[node[:, None], cards]  # d_M of the intersection
+            elif name == "shortest_path":
+                d = self.origin_distance
+                assert d is not None
+                nxt = roads.exit_node[node[:, None], cards]
+                allowed = exists & (d[np.maximum(nxt, 0)] > d[node][:, None])
+            else:
+                allowed = np.broadcast_to(self._turn_pattern_mask(name), pmf.shape)
+            pmf = refine_pmf(pmf, allowed, a, self.params.k_reduction)
+        return pmf, cards
+
+    def cross_intersections(
+        self, seg: Int, fwd: Bool, s: Float, rng: np.random.Generator
+    ) -> None:
+        """Move every sample past the end of its segment onto the next one (in place)."""
+        roads = self.roads
+        for _ in range(_MAX_HOPS):
+            over = np.flatnonzero(s >= roads.seg_length[seg])
+            if over.size == 0:
+                return
+            node = roads.to_node(seg[over], fwd[over])
+            heading = roads.heading_on_arrival(seg[over], fwd[over])
+            pmf, cards = self.intersection_pmf(node, heading)
+            x = turn_election(rng.random(over.size), pmf)  # Eq. 26, Alg. 1
+            new_seg = roads.exit_segment[node, cards[np.arange(over.size), x]]
+            s[over] -= roads.seg_length[seg[over]]  # carry the leftover distance
+            seg[over] = new_seg
+            fwd[over] = roads.seg_nodes[new_seg, 0] == node
+        # Still past the end after _MAX_HOPS crossings in one step (segments far shorter than
+        # a step): wait at the node.
+        length = roads.seg_length[seg]
+        s[:] = np.minimum(s, np.nextafter(length, 0.0))
+
+    def _turn_pattern_mask(self, name: str) -> Bool:
+        """(4,) allowed manoeuvres of the patterns that do not depend on the road."""
+        if name == "decelerating":
+            # Decelerating before an intersection announces a turn; not decelerating, going
+            # straight on.
+            turns = self.acc.slowing_down
+            return np.array([not turns, False, turns, turns])
+        if name == "high_turn_ratio":
+            return np.array([False, False, True, True])
+        raise AssertionError(name)
