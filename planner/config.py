@@ -30,9 +30,9 @@ __all__ = [
 ]
 
 InformationLevel = Literal["none", "road", "dynamics", "all"]
-PlannerName = Literal["paper", "cooperative"]
+PlannerName = Literal["paper"]
 INFORMATION_LEVELS: tuple[str, ...] = ("none", "dynamics", "road", "all")
-PLANNERS: tuple[str, ...] = ("paper", "cooperative")
+PLANNERS: tuple[str, ...] = ("paper",)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -132,14 +132,16 @@ class GuidanceParams:
     """Discretised receding-horizon guidance Π2 (paper 5.2).
 
     Attributes:
-        planner: ``paper`` (Eq. 47-54 plus the documented tie-break) or ``cooperative``.
+        planner: ``paper``: Eq. 47-54 plus the documented tie-break.
         rate_fractions: the heading-rate set of Eq. 49 as fractions of ψ̇_max.
         w1, w2, w3: weights of visibility loss (Eq. 51), control effort (Eq. 52, normalised
             by u_max²) and collision penalty (Eq. 54) (ours: 1, 0.1, 10).
         d_min, delta_d: collision-penalty distance and width of Eq. 54, m (ours: 50, 40).
         tie_break: add the distance-to-prediction term that breaks ties when no candidate
             sees any predicted position (ours: true; false is the strict paper).
-        tie_break_weight: its weight per metre (ours: 1e-4, far below one lost step).
+        tie_break_weight: its weight on the end-of-horizon distance to the last predicted
+            step, divided by the distance flown over the horizon (ours: 1.0, so closing by a
+            horizon's flight outweighs a full-rate turn's control effort).
     """
 
     planner: PlannerName = "paper"
@@ -150,7 +152,7 @@ class GuidanceParams:
     d_min: float = 50.0
     delta_d: float = 40.0
     tie_break: bool = True
-    tie_break_weight: float = 1e-4
+    tie_break_weight: float = 1.0
 
 
 @dataclass(frozen=True, kw_only=True)

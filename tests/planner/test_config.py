@@ -46,7 +46,7 @@ def test_errors_name_the_field(data: dict, field: str) -> None:  # type: ignore[
 
 
 def test_with_level_and_planner() -> None:
-    c = PlannerConfig().with_level("none").with_planner("cooperative")
-    assert (c.prediction.level, c.guidance.planner) == ("none", "cooperative")
+    c = PlannerConfig().with_level("none").with_planner("paper")
+    assert (c.prediction.level, c.guidance.planner) == ("none", "paper")
     with pytest.raises(ConfigError):
         PlannerConfig().with_level("bogus")

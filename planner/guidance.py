@@ -1,0 +1,298 @@
+"""Discretised receding-horizon guidance Π2 (paper 5.2, Eq. 47-54).
+
+Each UAV's candidate command is one heading rate from ψ̇_max·{−1, −¾, …, 1} (Eq. 49), held over
+the horizon. The commands of all UAVs are chosen jointly to minimise
+Σ_i (W1·J¹_i + W2·J²_i + W3·J³_i). Like a receding-horizon controller, only the first step is
+applied; the caller re-plans every ΔT.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .config import GuidanceParams, UavParams
+from .kinematics import UavState, propagate_uav
+
+__all__ = [
+    "CandidateTables",
+    "GuidanceResult",
+    "VisibilityFn",
+    "candidate_tables",
+    "collision_penalty",
+    "plan_guidance",
+]
+
+Float = NDArray[np.float64]
+Int = NDArray[np.int64]
+
+
+class VisibilityFn(Protocol):
+    """Eq. 45 evaluated with broadcasting: uav_xyz (..., 3), target_xy (..., 2) -> (...) bool."""
+
+    def visible(self, uav_xyz: ArrayLike, target_xy: ArrayLike) -> NDArray[np.bool_]: ...
+
+
+class PredictionLike(Protocol):
+    """The parts of a probability map guidance reads (see planner.prediction)."""
+
+    @property
+    def prob(self) -> Float: ...  # (k*, P)
+
+    @property
+    def cell_xy(self) -> Float: ...  # (k*, P, 2)
+
+
+def collision_penalty(d: ArrayLike, d_min: float, delta_d: float) -> Float:
+    """Eq. 54: f(d, d0, Δd) = ½·[1 − tanh((d − d0 − Δd/2) / (Δd/8))]."""
+    d = np.asarray(d, dtype=float)
+    return np.asarray(0.5 * (1.0 - np.tanh((d - d_min - delta_d / 2.0) / (delta_d / 8.0))))
+
+
+@dataclass(frozen=True, eq=False)
+class CandidateTables:
+    """Everything the joint search needs, per UAV i and candidate a (A candidates).
+
+    Attributes:
+        rates: (A,) heading-rate candidates, rad/s.
+        paths: (N, A, k*, 3) positions p_i(t + m·ΔT), m = 1..k*, map frame, m.
+        visible: (N, A, k*, P) Eq. 45 for each predicted cell.
+        visibility_loss: (N, A) J¹ (Eq. 51).
+        control: (N, A) J² (Eq. 52) divided by u_max².
+        tie_break: (N, A) the documented tie-break term (0 for UAVs that are not tied).
+        pair_penalty: (N, A, N, A) Σ_m f(s_ij(m)) (Eq. 54); zero on the diagonal i == j.
+    """
+
+    rates: Float
+    paths: Float
+    visible: NDArray[np.bool_]
+    visibility_loss: Float
+    control: Float
+    tie_break: Float
+    pair_penalty: Float
+
+
+def candidate_tables(
+    uavs: Sequence[UavState],
+    prediction: PredictionLike,
+    visibility: VisibilityFn,
+    *,
+    uav: UavParams,
+    params: GuidanceParams,
+    dt: float,
+) -> CandidateTables:
+    """Evaluate every candidate of every UAV against the probability map."""
+    n = len(uavs)
+    k = prediction.prob.shape[0]
+    rates = np.asarray(params.rate_fractions, dtype=float) * uav.psi_rate_max  # Eq. 49
+    x0 = np.array([u.x for u in uavs])[:, None]
+    y0 = np.array([u.y for u in uavs])[:, None]
+    psi0 = np.array([u.psi for u in uavs])[:, None]
+    v = np.array([u.speed for u in uavs])[:, None]
+    z = np.array([u.z for u in uavs])
+    px, py, _ = propagate_uav(x0, y0, psi0, v, rates[None, :], dt, k)  # (N, A, k*)
+    paths = np.stack([px, py, np.broadcast_to(z[:, None, None], px.shape)], axis=-1)
+
+    prob = prediction.prob  # (k*, P)
+    vis = visibility.visible(paths[:, :, :, None, :], prediction.cell_xy[None, None, :, :, :])
+    vis = vis & (prob[None, None] > 0.0)
+    # Eq. 51: J¹_i = Σ_m Σ_c (1 − V(c, p_i(t + mΔT))) · P(c, m).
+    loss = np.sum(prob[None, None]) - np.einsum("namp,mp->na", vis.astype(float), prob)
+    loss = np.asarray(loss, dtype=float)
+    # Eq. 52 with u = v·ψ̇ (Eq. 50), normalised by u_max² so W2 is dimensionless:
+    # J²_i = ½ Σ_m (u / u_max)², the command being held over the horizon.
+    frac = rates * v / uav.u_max  # (N, A)
+    control = 0.5 * k * frac**2
+
+    # Tie-break. When no candidate of UAV i sees any predicted position, all its J¹ are equal
+    # and the strict method flies straight on (least effort) and never returns. For such a UAV
+    # only, add the expected end-of-horizon distance to the last predicted step, divided by
+    # the distance flown over the horizon, so that turning back towards the target wins.
+    tie = np.zeros((n, len(rates)))
+    if params.tie_break:
+        sees_any = np.asarray(vis.any(axis=(1, 2, 3)))  # (N,)
+        end = paths[:, :, -1, :2]  # (N, A, 2)
+        cells = prediction.cell_xy[-1]  # (P, 2)
+        d = np.linalg.norm(end[:, :, None, :] - cells[None, None], axis=-1)  # (N, A, P)
+        expected = np.einsum("nap,p->na", d, prob[-1])
+        flown = np.maximum(v * k * dt, 1e-9)
+        tie = np.where(sees_any[:, None], 0.0, params.tie_break_weight * expected / flown)
+
+    # Eq. 53-54. The paper's Eq. 53 multiplies f by s_ij, which makes the penalty vanish as two
+    # UAVs close in, so it would reward collisions; we use J³_i = Σ_m Σ_{j≠i} f(s_ij(m)).
+    diff = paths[:, :, None, None, :, :] - paths[None, None, :, :, :, :]  # (N,A,N,A,k*,3)
+    s = np.linalg.norm(diff, axis=-1)
+    pair = collision_penalty(s, params.d_min, params.delta_d).sum(axis=-1)
+    eye = np.eye(n, dtype=bool)[:, None, :, None]
+    pair = np.where(eye, 0.0, pair)
+    return CandidateTables(rates, paths, vis, loss, control, tie, pair)
+
+
+@dataclass(frozen=True, eq=False)
+class GuidanceResult:
+    """A typed planning result; apply only ``psi_rates`` for the first step.
+
+    Attributes:
+        success: a command was chosen for every UAV.
+        psi_rates: (N,) heading-rate commands, rad/s, |ψ̇| ≤ ψ̇_max.
+        choice: (N,) index of each UAV's candidate in ``rate_fractions``.
+        cost: the minimised objective.
+        costs: the weighted terms of that cost: visibility (W1·ΣJ¹), control (W2·ΣJ²),
+            collision (W3·ΣJ³), tie_break.
+        visibility_loss: (N,) J¹ of each UAV's chosen candidate.
+        paths: (N, k*, 3) each UAV's predicted path under its command.
+        predicted_visibility: expected probability that some UAV sees the target, averaged
+            over the horizon.
+        search: ``exhaustive`` or ``coordinate``; evaluated: joint candidates costed.
+    """
+
+    success: bool
+    psi_rates: Float
+    choice: Int
+    cost: float
+    costs: dict[str, float] = field(default_factory=dict)
+    visibility_loss: Float = field(default_factory=lambda: np.zeros(0))
+    paths: Float = field(default_factory=lambda: np.zeros((0, 0, 3)))
+    predicted_visibility: float = 0.0
+    search: str = ""
+    evaluated: int = 0
+
+
+def _unary(t: CandidateTables, params: GuidanceParams) -> Float:
+    return params.w1 * t.visibility_loss + params.w2 * t.control + t.tie_break
+
+
+def _joint_cost(t: CandidateTables, params: GuidanceParams, choice: Sequence[int]) -> float:
+    unary = _unary(t, params)
+    total = float(sum(unary[i, a] for i, a in enumerate(choice)))
+    for i, a in enumerate(choice):
+        for j, b in enumerate(choice):
+            if i != j:
+                total += params.w3 * float(t.pair_penalty[i, a, j, b])
+    return total
+
+
+def _exhaustive(t: CandidateTables, params: GuidanceParams) -> tuple[Int, int]:
+    """Minimise over all A^N joint candidates, with broadcasting (small N only)."""
+    n, a = t.visibility_loss.shape
+    unary = _unary(t, params)
+    total = np.zeros((a,) * n)
+    for i in range(n):
+        shape = [1] * n
+        shape[i] = a
+        total = total + unary[i].reshape(shape)
+    for i, j in itertools.permutations(range(n), 2):
+        shape = [1] * n
+        shape[i] = a
+        shape[j] = a
+        block = t.pair_penalty[i, :, j, :]
+        if i > j:
+            block = block.T
+        total = total + params.w3 * block.reshape(shape)
+    best = np.unravel_index(int(np.argmin(total)), total.shape)
+    return np.asarray(best, dtype=np.int64), int(total.size)
+
+
+def _coordinate_descent(
+    t: CandidateTables, params: GuidanceParams, start: Int, max_sweeps: int = 20
+) -> tuple[Int, int]:
+    """Sequential best response: each UAV in turn picks its best candidate given the others'."""
+    n, a = t.visibility_loss.shape
+    unary = _unary(t, params)
+    choice = start.copy()
+    evaluated = 0
+    for _ in range(max_sweeps):
+        changed = False
+        for i in range(n):
+            cost = unary[i].copy()
+            for j in range(n):
+                if j != i:
+                    cost += 2.0 * params.w3 * t.pair_penalty[i, :, j, choice[j]]
+            evaluated += a
+            best = int(np.argmin(cost))
+            if cost[best] < cost[choice[i]] - 1e-12:
+                choice[i] = best
+                changed = True
+        if not changed:
+            break
+    return choice, evaluated
+
+
+def plan_guidance(
+    uavs: Sequence[UavState],
+    prediction: PredictionLike,
+    visibility: VisibilityFn,
+    *,
+    uav: UavParams,
+    params: GuidanceParams,
+    dt: float,
+    previous: Sequence[int] | None = None,
+    exhaustive_max_uavs: int = 3,
+) -> GuidanceResult:
+    """Solve Π2 (Eq. 47-49) for all UAVs jointly.
+
+    Args:
+        uavs: current states, one per UAV.
+        prediction: the probability map over the horizon.
+        visibility: an Eq. 45 model (see planner.visibility.VisibilityModel).
+        uav, params, dt: kinematics, guidance parameters and ΔT.
+        previous: last step's candidate indices, the start of coordinate descent.
+        exhaustive_max_uavs: up to this many UAVs the 9^N joint search is exhaustive.
+
+    Returns:
+        The chosen heading rates and the cost of each objective.
+    """
+    n = len(uavs)
+    if n == 0:
+        return GuidanceResult(True, np.zeros(0), np.zeros(0, dtype=np.int64), 0.0)
+    t = candidate_tables(uavs, prediction, visibility, uav=uav, params=params, dt=dt)
+    if n <= exhaustive_max_uavs:
+        choice, evaluated = _exhaustive(t, params)
+        search = "exhaustive"
+    else:
+        start = np.argmin(_unary(t, params), axis=1).astype(np.int64)
+        if previous is not None and len(previous) == n:
+            prev = np.asarray(previous, dtype=np.int64)
+            if _joint_cost(t, params, prev.tolist()) < _joint_cost(t, params, start.tolist()):
+                start = prev
+        choice, evaluated = _coordinate_descent(t, params, start)
+        search = "coordinate"
+    idx = np.arange(n)
+    j1 = t.visibility_loss[idx, choice]
+    j2 = t.control[idx, choice]
+    tie = t.tie_break[idx, choice]
+    j3 = sum(
+        float(t.pair_penalty[i, choice[i], j, choice[j]])
+        for i in range(n)
+        for j in range(n)
+        if i != j
+    )
+    vis = t.visible[idx, choice]  # (N, k*, P)
+    seen = vis.any(axis=0)  # (k*, P)
+    k = prediction.prob.shape[0]
+    predicted_visibility = float(np.sum(seen * prediction.prob) / max(k, 1))
+    costs = {
+        "visibility": params.w1 * float(j1.sum()),
+        "control": params.w2 * float(j2.sum()),
+        "collision": params.w3 * j3,
+        "tie_break": float(tie.sum()),
+    }
+    return GuidanceResult(
+        success=True,
+        psi_rates=t.rates[choice],
+        choice=choice,
+        cost=float(sum(costs.values())),
+        costs=costs,
+        visibility_loss=j1,
+        paths=t.paths[idx, choice],
+        predicted_visibility=predicted_visibility,
+        search=search,
+        evaluated=evaluated,
+    )
+
+
