@@ -167,3 +167,18 @@ def test_cardinal_of() -> None:
     assert [cardinal_of(0, 1), cardinal_of(1, 0), cardinal_of(0, -1), cardinal_of(-1, 0)] == [
         0, 1, 2, 3]
     assert cardinal_of(0.3, 1.0) == 0
+
+
+def test_generated_map_matches_the_published_schema(table1_city: CityMap) -> None:
+    import pathlib
+
+    import jsonschema
+
+    schema = json.loads(
+        (pathlib.Path(__file__).parents[2] / "docs/schemas/map.schema.json").read_text())
+    jsonschema.Draft202012Validator.check_schema(schema)
+    jsonschema.validate(map_to_dict(table1_city), schema)
+    bad = map_to_dict(table1_city)
+    bad["buildings"][0]["height"] = -1
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(bad, schema)

@@ -1,0 +1,67 @@
+# persense: the paper's method with every value it uses.
+# "paper" marks a value from Shin, Garcia & Alvarez, Table 1 or the text;
+# "ours" marks our choice where the paper leaves it open (see docs/defaults.md).
+# These are also the embedded defaults: running without --config gives the same values.
+
+map:
+  seed: 0                      # ours: the generated city's seed
+  manhattan:
+    blocks_x: 10               # paper: 10 x 10 blocks
+    blocks_y: 10
+    pitch: 100.0               # paper: 80 m lot + 20 m road
+    road_width: 20.0           # paper: R_W = 20 m
+    building_density: 0.6      # paper: rho_b = 60 %
+    building_height: 50.0      # paper: 50 m
+    occupancy: 0.8             # paper: F_b = 80 %
+    cell_size: 10.0            # paper: 10 m
+    oneway_fraction: 0.3       # ours: 30 % one-way, graph kept strongly connected
+
+planner:
+  dt: 1.0                      # paper: time step 1 s
+  uav:
+    speed: 29.0                # paper: UAV constant velocity 29 m/s
+    r_min: 100.0               # paper: minimum turning radius 100 m
+    altitudes: [100.0, 110.0]  # paper: 100 m; ours: the second UAV 10 m higher
+  target:
+    v1: 22.0                   # paper: no turn above V1
+    v2: 18.0                   # paper: no U-turn above V2
+    v3: 4.0                    # paper: slower counts as V3
+    v_max: 25.0                # ours: v_T,max
+    r_min: 10.0                # ours: R_min^T
+    accel_max: 3.0             # ours: +-3 m/s^2
+  sensor:
+    range: 400.0               # ours: R_C
+    sigma: 3.0                 # ours: detection noise, 1 sigma per axis
+  prediction:
+    level: all                 # none | dynamics | road | all
+    n_sim: 100                 # ours: N_sim
+    horizon: 7                 # paper: t* = 7 time steps
+    midblock_uturn_prob: 0.02  # ours: per-step U-turn probability between intersections
+    k_reduction: 0.95          # paper: K of Eq. 31
+    gamma: 3                   # ours: infraction threshold of Eq. 33
+    turn_ratio_threshold: 0.85 # paper: Eq. 38 applies from T_r = 0.85
+    intersection_radius: 10.0  # ours: "at an intersection" within half a road width
+  guidance:
+    planner: paper
+    rate_fractions: [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]  # paper: Eq. 49
+    w1: 1.0                    # ours: visibility loss weight
+    w2: 0.1                    # ours: control effort, normalised by u_max^2
+    w3: 10.0                   # ours: collision penalty weight
+    d_min: 50.0                # ours: Eq. 54 d_min
+    delta_d: 40.0              # ours: Eq. 54 delta d
+    tie_break: true            # ours: the documented fix; false is the strict paper
+    tie_break_weight: 1.0      # ours
+
+vehicle:
+  airspeed: 29.0               # paper: 29 m/s
+  roll_tau: 0.5                # ours: roll time constant, s
+  bank_limit_deg: 45.0         # ArduPlane ROLL_LIMIT_DEG default
+  physics_hz: 50.0             # ours: fixed physics rate
+  climb_rate: 5.0              # ours: m/s
+  loiter_radius: 100.0         # ours: LOITER radius = R_min
+
+scenario:
+  duration: 300.0              # ours: 300 s per scenario
+  n_uavs: 2                    # paper: 2 UAVs
+  start_distance: [150.0, 300.0]  # ours: UAVs start 150-300 m from the target
+  record_length: 10            # ours: passages in the initial behavioural record
