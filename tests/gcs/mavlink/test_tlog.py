@@ -27,7 +27,8 @@ def read_with_mavutil(path: Path) -> list[tuple[int, str, int, Any]]:
     try:
         while (msg := log.recv_match()) is not None:
             if msg.get_type() != "BAD_DATA":
-                found.append((round(msg._timestamp * 1e6), msg.get_type(), msg.get_srcSystem(), msg))
+                t_us = round(msg._timestamp * 1e6)
+                found.append((t_us, msg.get_type(), msg.get_srcSystem(), msg))
     finally:
         log.close()
     return found
@@ -60,12 +61,12 @@ def test_both_directions_read_back_by_mavutil_and_by_read_tlog(tmp_path: Path) -
     theirs = read_with_mavutil(path)
     ours = list(read_tlog(path))
 
-    assert [(t, kind, src) for t, kind, src, _ in theirs] == [
-        (t, kind, src)
-        for t, kind, src in zip(
-            [t for t, _ in records], ["GLOBAL_POSITION_INT", "HEARTBEAT"] * 5, [1, 255] * 5, strict=True
-        )
-    ]
+    kinds = ["GLOBAL_POSITION_INT", "HEARTBEAT"] * 5
+    sources = [1, 255] * 5
+    times = [t for t, _ in records]
+    assert [(t, kind, src) for t, kind, src, _ in theirs] == list(
+        zip(times, kinds, sources, strict=True)
+    )
     assert [r.t_us for r in ours] == [t for t, _ in records]
     assert [r.message.get_srcSystem() for r in ours] == [1, 255] * 5
     assert [r.message.lat for r in ours[::2]] == [0, 1, 2, 3, 4]
@@ -178,7 +179,7 @@ def test_signatures_are_stripped_and_crc_stays_valid(tmp_path: Path) -> None:
     logged = [r.message for r in read_tlog(path)]
     assert len(logged) == len(records)
     assert all(m.get_msgbuf()[2] & 0x01 == 0 for m in logged)
-    assert all(len(m.get_msgbuf()) == len(f) - 13 for m, (_, f) in zip(logged, records, strict=True))
+    assert [len(m.get_msgbuf()) for m in logged] == [len(f) - 13 for _, f in records]
     assert len(read_with_mavutil(path)) == len(records)  # pymavlink agrees the CRCs are good
 
 
