@@ -1,0 +1,224 @@
+"""The planner's one entry point: observations in, heading-rate commands out, every ΔT.
+
+The daemon, the in-process campaign and the tests all drive :class:`PlannerSession`; there is
+one implementation of the method. A session owns the track estimator, the behaviour record,
+the predictor and the guidance, and one explicit random generator: the same seed and the same
+observations give the same commands, bit for bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .behaviour import BehaviourHistory, PassageDetector, PassageLike, pattern_accuracies
+from .citymap import CityMap
+from .config import PlannerConfig
+from .guidance import GuidanceResult, plan_guidance
+from .kinematics import UavState
+from .patterns import PatternAccuracies
+from .prediction import Predictor, ProbabilityMap, TargetEstimate
+from .tracking import Detection, TrackEstimator, TrackParams, TrackUpdate
+from .visibility import VisibilityModel
+
+__all__ = ["GRAVITY", "PlanStep", "PlannerSession", "UavCommand"]
+
+GRAVITY = 9.80665  # m/s²
+
+
+@dataclass(frozen=True, kw_only=True)
+class UavCommand:
+    """The command for one UAV for the next ΔT.
+
+    Attributes:
+        uav_id: as in the UavState it answers.
+        psi_rate: heading rate ψ̇, rad/s (right turn positive), |ψ̇| ≤ ψ̇_max.
+        lateral_accel: u = v·ψ̇ (Eq. 50), m/s², |u| ≤ u_max.
+        bank_angle: the coordinated-turn bank φ = atan(v·ψ̇/g), rad.
+        path: (k*, 3) the planned path under this command, map frame, m.
+    """
+
+    uav_id: int
+    psi_rate: float
+    lateral_accel: float
+    bank_angle: float
+    path: np.ndarray = field(repr=False)
+
+
+@dataclass(frozen=True, eq=False)
+class PlanStep:
+    """What one :meth:`PlannerSession.step` produced.
+
+    Attributes:
+        t: the step's time, s.
+        commands: one per UAV passed in, in the same order; empty while there is no track.
+        guidance: the typed guidance result (costs, paths), or None without a track.
+        estimate: the target estimate the prediction started from (the last one while lost).
+        prediction: the probability map over the horizon, or None.
+        accuracies: the recognised behaviour patterns' accuracies.
+        detections: how each detection of this step was handled.
+    """
+
+    t: float
+    commands: tuple[UavCommand, ...]
+    guidance: GuidanceResult | None
+    estimate: TargetEstimate | None
+    prediction: ProbabilityMap | None
+    accuracies: PatternAccuracies
+    detections: tuple[TrackUpdate, ...] = ()
+
+    @property
+    def tracked(self) -> bool:
+        """A detection was accepted in this step."""
+        return any(u.accepted for u in self.detections)
+
+
+class PlannerSession:
+    """Persistent-sensing planner for one target and any number of UAVs.
+
+    Args:
+        city: the map.
+        config: all planner parameters (validated).
+        seed: the seed of the session's generator (an int, a SeedSequence or a Generator).
+        initial_record: the "initial behavioural record" of paper section 6 (passages).
+        visibility: a shared Eq. 45 model for ``city`` (built when omitted).
+        predictor: a shared predictor for ``city`` (built when omitted).
+        track: track-estimator tuning.
+    """
+
+    def __init__(
+        self,
+        city: CityMap,
+        config: PlannerConfig | None = None,
+        *,
+        seed: int | np.random.SeedSequence | np.random.Generator = 0,
+        initial_record: Iterable[PassageLike] = (),
+        visibility: VisibilityModel | None = None,
+        predictor: Predictor | None = None,
+        track: TrackParams | None = None,
+    ) -> None:
+        self.city = city
+        self.config = config or PlannerConfig()
+        self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        self.visibility = visibility or VisibilityModel.for_map(
+            city, sensor_range=self.config.sensor.range
+        )
+        self.predictor = predictor or Predictor(
+            city, params=self.config.prediction, target=self.config.target, dt=self.config.dt
+        )
+        self.tracker = TrackEstimator(track)
+        self.history = BehaviourHistory.seeded(initial_record)
+        self._detector = PassageDetector(
+            city, params=self.config.prediction, target=self.config.target
+        )
+        self._last_fix: TargetEstimate | None = None
+        self._speeds: list[tuple[float, float]] = []  # (t, speed) of fresh estimates
+        self._previous_choice: list[int] | None = None
+
+    # Operator controls -------------------------------------------------------------------
+    def set_level(self, level: str) -> None:
+        """Switch the information level (validated like the configuration)."""
+        self.config = self.config.with_level(level)
+
+    def set_planner(self, planner: str) -> None:
+        """Switch the planner mode (validated like the configuration)."""
+        self.config = self.config.with_planner(planner)
+
+    # Observations ------------------------------------------------------------------------
+    def cue(
+        self, t: float, position: ArrayLike, velocity: ArrayLike = (0.0, 0.0), *,
+        sigma: float = 3.0,
+    ) -> None:
+        """Start the track from a cue "by other means" (paper 3.1: initially detected)."""
+        self.tracker.initialise(t, position, velocity, position_sigma=sigma,
+                                velocity_sigma=max(sigma, 1.0))
+        self._fix(t)
+
+    def _fix(self, t: float) -> None:
+        pos, vel = self.tracker.position, self.tracker.velocity
+        self._last_fix = TargetEstimate(
+            t=t, position=pos, velocity=vel, position_sigma=self.tracker.position_sigma
+        )
+        self._speeds.append((t, float(np.hypot(*vel))))
+        del self._speeds[:-8]
+
+    def _acceleration(self) -> float:
+        """Along-track acceleration from the recent fresh estimates, m/s²."""
+        if len(self._speeds) < 3:
+            return 0.0
+        ts = np.array([s[0] for s in self._speeds[-4:]])
+        vs = np.array([s[1] for s in self._speeds[-4:]])
+        if ts[-1] - ts[0] <= 0:
+            return 0.0
+        return float(np.polyfit(ts - ts[0], vs, 1)[0])
+
+    def step(
+        self, t: float, uavs: Sequence[UavState], detections: Sequence[Detection] = ()
+    ) -> PlanStep:
+        """Fuse this step's detections and plan the next ΔT.
+
+        Args:
+            t: the current time, s (the vehicles' clock).
+            uavs: every UAV to plan for, in the order the commands come back.
+            detections: the detections since the last step; one exists only when some UAV
+                could see the target.
+
+        Returns:
+            The commands and everything that led to them.
+        """
+        updates = []
+        fresh = False
+        for det in sorted(detections, key=lambda d: d.t):
+            u = self.tracker.update(det)
+            updates.append(u)
+            fresh = fresh or u.accepted
+        if fresh:
+            self.tracker.predict_to(t)
+            self._fix(t)
+            passage = self._detector.update(t, self.tracker.position, self.tracker.velocity)
+            if passage is not None:
+                self.history = self.history.with_passage(passage)
+        accuracies = PatternAccuracies()
+        if self._last_fix is None:
+            return PlanStep(t, (), None, None, None, accuracies, tuple(updates))
+
+        fix = self._last_fix
+        estimate = dataclasses.replace(fix, lost_for=max(0.0, t - fix.t))
+        if self.config.prediction.level == "all":
+            accuracies = pattern_accuracies(
+                self.history,
+                city=self.city,
+                params=self.config.prediction,
+                target=self.config.target,
+                velocity=fix.velocity,
+                acceleration=self._acceleration(),
+            )
+        prediction = self.predictor.predict(
+            estimate, self.rng, accuracies=accuracies, level=self.config.prediction.level
+        )
+        result = plan_guidance(
+            uavs,
+            prediction,
+            self.visibility,
+            uav=self.config.uav,
+            params=self.config.guidance,
+            dt=self.config.dt,
+            previous=self._previous_choice,
+        )
+        self._previous_choice = [int(c) for c in result.choice]
+        commands = tuple(
+            UavCommand(
+                uav_id=u.uav_id,
+                psi_rate=float(rate),
+                lateral_accel=float(u.speed * rate),
+                bank_angle=math.atan(u.speed * float(rate) / GRAVITY),
+                path=result.paths[i],
+            )
+            for i, (u, rate) in enumerate(zip(uavs, result.psi_rates, strict=True))
+        )
+        return PlanStep(t, commands, result, estimate, prediction, accuracies, tuple(updates))

@@ -1,0 +1,119 @@
+"""PlannerSession: the one entry point, closed over the planner's own kinematics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from planner.citymap import CityMap
+from planner.config import GuidanceParams, PlannerConfig
+from planner.kinematics import UavState, step_uav
+from planner.session import PlannerSession
+from planner.tracking import Detection
+from planner.visibility import VisibilityModel
+
+
+def scripted_target(t: float) -> tuple[float, float, float, float]:
+    """A target driving east along the road y = 500 at 8 m/s from x = 100 (x, y, vx, vy)."""
+    return 100.0 + 8.0 * t, 500.0, 8.0, 0.0
+
+
+def fly(
+    city: CityMap, config: PlannerConfig, uavs: list[UavState], steps: int, seed: int,
+    target=scripted_target,  # type: ignore[no-untyped-def]
+) -> tuple[list[list[float]], list[bool]]:
+    """Closed loop over Eq. 10; returns the commands and whether any UAV saw the target."""
+    session = PlannerSession(city, config, seed=seed)
+    vis = VisibilityModel.for_map(city, sensor_range=config.sensor.range)
+    x, y, vx, vy = target(0.0)
+    session.cue(0.0, (x, y), (vx, vy))
+    rng = np.random.default_rng(seed + 1)
+    commands, seen_log = [], []
+    for k in range(steps):
+        t = float(k)
+        x, y, vx, vy = target(t)
+        seen = vis.visible(np.array([[u.x, u.y, u.z] for u in uavs]),
+                           np.broadcast_to([x, y], (len(uavs), 2)))
+        seen_log.append(bool(seen.any()))
+        dets = [Detection(t=t, x=x + rng.normal(0, 3), y=y + rng.normal(0, 3), source=u.uav_id)
+                for u, s in zip(uavs, seen, strict=True) if s]
+        plan = session.step(t, uavs, dets)
+        commands.append([c.psi_rate for c in plan.commands])
+        uavs = [
+            UavState(uav_id=u.uav_id, x=float(nx), y=float(ny), z=u.z, psi=float(np_),
+                     speed=u.speed)
+            for u, c in zip(uavs, plan.commands, strict=True)
+            for nx, ny, np_ in [step_uav(u.x, u.y, u.psi, u.speed, c.psi_rate, config.dt)]
+        ]
+    return commands, seen_log
+
+
+def two_uavs() -> list[UavState]:
+    return [UavState(uav_id=1, x=300.0, y=300.0, z=100.0, psi=0.0, speed=29.0),
+            UavState(uav_id=2, x=-100.0, y=700.0, z=110.0, psi=2.0, speed=29.0)]
+
+
+def test_same_seed_same_commands_over_100_steps(table1_city: CityMap) -> None:
+    a, _ = fly(table1_city, PlannerConfig(), two_uavs(), 100, seed=5)
+    b, _ = fly(table1_city, PlannerConfig(), two_uavs(), 100, seed=5)
+    assert a == b
+    c, _ = fly(table1_city, PlannerConfig(), two_uavs(), 100, seed=6)
+    assert c != a
+
+
+def test_uav_far_away_comes_back_and_sees_the_target(table1_city: CityMap) -> None:
+    # One UAV 1 km from a slow target, flying away from it.
+    far = [UavState(uav_id=1, x=100.0, y=1500.0, z=100.0, psi=0.0, speed=29.0)]
+    _, seen = fly(table1_city, PlannerConfig(), far, 150, seed=3,
+                  target=lambda t: (100.0 + 2.0 * t, 500.0, 2.0, 0.0))
+    assert not seen[0]
+    # Turning round and flying back 1 km takes some 40 s at 29 m/s.
+    assert any(seen[:70]), "the UAV never came back to see the target"
+    assert np.mean(seen[60:]) > 0.3, "it came back but did not keep the target in sight"
+    strict = PlannerConfig().replace(guidance=GuidanceParams(tie_break=False))
+    _, seen_strict = fly(table1_city, strict, far, 150, seed=3,
+                         target=lambda t: (100.0 + 2.0 * t, 500.0, 2.0, 0.0))
+    assert not any(seen_strict), "the strict paper's method flies straight on"
+
+
+def test_no_commands_before_any_observation(table1_city: CityMap) -> None:
+    session = PlannerSession(table1_city, seed=0)
+    plan = session.step(0.0, two_uavs(), [])
+    assert plan.commands == () and plan.guidance is None and plan.estimate is None
+
+
+def test_detection_starts_track_and_lost_time_grows(table1_city: CityMap) -> None:
+    session = PlannerSession(table1_city, seed=0)
+    uavs = two_uavs()
+    for k in range(5):
+        plan = session.step(float(k), uavs, [Detection(t=float(k), x=100 + 8.0 * k, y=500.0)])
+        assert plan.tracked
+    assert plan.estimate is not None and plan.estimate.lost_for == 0.0
+    assert len(plan.commands) == 2
+    for k in range(5, 15):
+        plan = session.step(float(k), uavs, [])
+    assert plan.estimate is not None
+    assert plan.estimate.lost_for == pytest.approx(10.0)
+    assert plan.estimate.t == pytest.approx(4.0)  # predicts from the last estimate
+
+
+def test_commands_match_bank_and_acceleration(table1_city: CityMap) -> None:
+    session = PlannerSession(table1_city, seed=0)
+    session.cue(0.0, (100.0, 500.0), (8.0, 0.0))
+    plan = session.step(0.0, two_uavs(), [])
+    for c in plan.commands:
+        assert c.lateral_accel == pytest.approx(29.0 * c.psi_rate)
+        assert c.bank_angle == pytest.approx(math.atan(29.0 * c.psi_rate / 9.80665))
+        assert abs(c.lateral_accel) <= PlannerConfig().uav.u_max + 1e-9
+
+
+def test_operator_can_switch_level(table1_city: CityMap) -> None:
+    session = PlannerSession(table1_city, seed=0)
+    session.cue(0.0, (100.0, 500.0), (8.0, 0.0))
+    session.set_level("none")
+    plan = session.step(0.0, two_uavs(), [])
+    assert plan.prediction is not None and plan.prediction.level == "none"
+    with pytest.raises(ValueError, match="prediction.level"):
+        session.set_level("psychic")
