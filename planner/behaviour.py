@@ -1,0 +1,593 @@
+"""Behaviour recognition: the target's record of intersection passages and the accuracies of
+the four behavioural patterns of paper section 4.1.2 (Eq. 33-38).
+
+:class:`PassageDetector` turns the estimated track (one sample per ΔT) into
+:class:`Passage` records; :class:`BehaviourHistory` holds them, immutably; and
+:func:`pattern_accuracies` measures how well the record matches each pattern, as the
+:class:`~planner.patterns.PatternAccuracies` the prediction consumes (Eq. 30-32).
+
+Frame: x east, y north, metres; speeds m/s. Cardinal directions 0 N, 1 E, 2 S, 3 W (the order
+of the paper's d_M). Manoeuvres are Eq. 22's: 0 straight, 1 U-turn, 2 right, 3 left.
+docs/behaviour.md gives every choice made where the paper leaves room, with its reason.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Protocol, SupportsFloat, SupportsInt
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .citymap import CityMap, cardinal_of
+from .config import PredictionParams, TargetParams
+from .errors import PlannerError
+from .patterns import PatternAccuracies
+
+__all__ = [
+    "STRAIGHT",
+    "TURNINGS",
+    "UTURN",
+    "BehaviourError",
+    "BehaviourHistory",
+    "Passage",
+    "PassageDetector",
+    "PassageLike",
+    "manoeuvre_of",
+    "pattern_accuracies",
+]
+
+Float = NDArray[np.float64]
+
+STRAIGHT = 0
+UTURN = 1
+# "Turnings" (Eq. 37, 38) are right and left turns. A U-turn is not one: the paper keeps it a
+# manoeuvre apart (Eq. 21, 22) with its own speed limit V2 (section 4.1.1).
+TURNINGS = (2, 3)
+
+
+class BehaviourError(PlannerError, ValueError):
+    """A passage record or a track sample is invalid. ``what`` names it."""
+
+    def __init__(self, what: str, reason: str) -> None:
+        super().__init__(what, reason)
+        self.what = what
+        self.reason = reason
+
+    def __str__(self) -> str:
+        return f"invalid behaviour record: {self.what}: {self.reason}"
+
+
+def manoeuvre_of(entry_dir: int, exit_dir: int) -> int:
+    """Eq. 22's manoeuvre for a passage arriving heading ``entry_dir``, leaving ``exit_dir``.
+
+    Same direction 0 (straight), opposite 1 (U-turn), one step clockwise 2 (right), one step
+    counter-clockwise 3 (left); directions are cardinal indices 0 N, 1 E, 2 S, 3 W.
+    """
+    return (0, 2, 1, 3)[(exit_dir - entry_dir) % 4]
+
+
+class PassageLike(Protocol):
+    """Anything with :class:`Passage`'s attributes (e.g. sim_bridge's IntersectionPassage);
+    numpy scalars are accepted and converted."""
+
+    @property
+    def t(self) -> SupportsFloat: ...
+    @property
+    def node(self) -> SupportsInt: ...
+    @property
+    def entry_dir(self) -> SupportsInt: ...
+    @property
+    def exit_dir(self) -> SupportsInt: ...
+    @property
+    def manoeuvre(self) -> SupportsInt: ...
+    @property
+    def approach_speed(self) -> SupportsFloat: ...
+    @property
+    def speed_at_node(self) -> SupportsFloat: ...
+    @property
+    def decelerated(self) -> bool | np.bool_: ...
+    @property
+    def legal(self) -> bool | np.bool_: ...
+
+
+@dataclass(frozen=True, kw_only=True)
+class Passage:
+    """One intersection the target passed.
+
+    Attributes:
+        t: time of the closest approach to the intersection's centre, s.
+        node: row index of the intersection in the map's node arrays.
+        entry_dir: cardinal direction of travel when arriving (0 N, 1 E, 2 S, 3 W).
+        exit_dir: cardinal direction of the road it left by.
+        manoeuvre: Eq. 22 (0 straight, 1 U-turn, 2 right, 3 left); must agree with the pair
+            of directions (:func:`manoeuvre_of`).
+        approach_speed: cruise speed on the approach road, m/s.
+        speed_at_node: lowest speed in the intersection, m/s.
+        decelerated: the target slowed down materially on the approach.
+        legal: the exit was allowed by d_M (paper section 3.2).
+
+    Raises:
+        BehaviourError: a direction or manoeuvre out of range or inconsistent, a negative
+            node, or a speed or time that is not a finite number (speeds >= 0).
+    """
+
+    t: float
+    node: int
+    entry_dir: int
+    exit_dir: int
+    manoeuvre: int
+    approach_speed: float
+    speed_at_node: float
+    decelerated: bool
+    legal: bool
+
+    def __post_init__(self) -> None:
+        for name in ("entry_dir", "exit_dir", "manoeuvre"):
+            value = getattr(self, name)
+            if value not in (0, 1, 2, 3):
+                raise BehaviourError(f"passage.{name}", f"must be 0..3, not {value!r}")
+        expected = manoeuvre_of(self.entry_dir, self.exit_dir)
+        if self.manoeuvre != expected:
+            raise BehaviourError(
+                "passage.manoeuvre",
+                f"{self.manoeuvre} disagrees with entry {self.entry_dir} -> exit "
+                f"{self.exit_dir} (Eq. 22 gives {expected})",
+            )
+        if self.node < 0:
+            raise BehaviourError("passage.node", f"must be >= 0, not {self.node}")
+        if not math.isfinite(self.t):
+            raise BehaviourError("passage.t", f"must be finite, not {self.t!r}")
+        for name in ("approach_speed", "speed_at_node"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise BehaviourError(f"passage.{name}", f"must be a finite number >= 0, not {v!r}")
+
+    @classmethod
+    def of(cls, p: PassageLike) -> Passage:
+        """A :class:`Passage` with the attributes of ``p`` (converted to builtin types)."""
+        if isinstance(p, Passage):
+            return p
+        return cls(
+            t=float(p.t),
+            node=int(p.node),
+            entry_dir=int(p.entry_dir),
+            exit_dir=int(p.exit_dir),
+            manoeuvre=int(p.manoeuvre),
+            approach_speed=float(p.approach_speed),
+            speed_at_node=float(p.speed_at_node),
+            decelerated=bool(p.decelerated),
+            legal=bool(p.legal),
+        )
+
+
+@dataclass(frozen=True)
+class BehaviourHistory:
+    """The target's record of passages, oldest first. Immutable: adding returns a new record.
+
+    Attributes:
+        passages: in time order (non-decreasing ``t``).
+    """
+
+    passages: tuple[Passage, ...] = ()
+
+    def __post_init__(self) -> None:
+        ts = [p.t for p in self.passages]
+        for i in range(1, len(ts)):
+            if ts[i] < ts[i - 1]:
+                raise BehaviourError(
+                    f"passages[{i}]", f"t = {ts[i]} is earlier than the previous {ts[i - 1]}"
+                )
+
+    def with_passage(self, passage: PassageLike) -> BehaviourHistory:
+        """This record with ``passage`` appended.
+
+        Raises:
+            BehaviourError: the passage is invalid or earlier than the last one.
+        """
+        return BehaviourHistory((*self.passages, Passage.of(passage)))
+
+    @classmethod
+    def seeded(cls, record: Iterable[PassageLike]) -> BehaviourHistory:
+        """The "initial behavioural record" of paper section 6: the target's passages before
+        the track starts, oldest first and contiguous with the live track (the node of the
+        last one is the last intersection the target passed before it was first seen).
+
+        Raises:
+            BehaviourError: a passage is invalid or the record is out of time order.
+        """
+        return cls(tuple(Passage.of(p) for p in record))
+
+
+# --------------------------------------------------------------------------------------------
+# Accuracies, Eq. 33-38
+
+
+def traffic_rules_accuracy(
+    passages: tuple[Passage, ...], *, gamma: int, restricted: NDArray[np.bool_]
+) -> float:
+    """Eq. 33. ``restricted`` (M,): the node has an existing exit that d_M forbids.
+
+    Evidence first: the accuracy is 0 until the target has passed at least one intersection
+    where it could have broken a rule (the paper's formula gives 1 with no passage at all; a
+    passage through a node where every exit is allowed cannot show an infraction either).
+    """
+    if not any(restricted[p.node] for p in passages):
+        return 0.0
+    infractions = sum(1 for p in passages if not p.legal)
+    if infractions > gamma:
+        return 0.0
+    return 1.0 - infractions / (infractions + 2.0)
+
+
+def shortest_path_route(
+    passages: tuple[Passage, ...], road_distance: Float
+) -> tuple[int | None, bool]:
+    """Eq. 34 over the sequence of nodes passed: the current route's origin and Cond_SP.
+
+    The origin starts at the first node passed. Cond_SP at a passage is whether the road
+    distance from the origin to the node reached exceeds that to the previous node. A shortest-
+    path target drives to a sequence of destinations, so when the condition fails a new route
+    has begun: the origin moves to the previous node (the farthest point of the old route,
+    where the target turned towards its next destination). Cond_SP of that step stays false.
+
+    Returns:
+        (origin node or None without passages, Cond_SP at the last passage).
+    """
+    if not passages:
+        return None, False
+    origin = passages[0].node
+    cond = False
+    for prev, cur in itertools.pairwise(passages):
+        d_prev = road_distance[origin, prev.node]
+        d_cur = road_distance[origin, cur.node]
+        cond = bool(np.isfinite(d_cur) and d_cur > d_prev)
+        if not cond:
+            origin = prev.node
+    return origin, cond
+
+
+def decelerating_accuracy(passages: tuple[Passage, ...], *, v1: float) -> float:
+    """Eq. 36-37 over the passages approached above V1.
+
+    The section's precondition (straights driven faster than the maximum turning speed V1, so
+    that turning needs a deceleration) is checked passage by passage: a passage approached at
+    or below V1 says nothing about decelerating before turning and is left out of every count.
+    A term whose denominator is 0 is 0.
+    """
+    fast = [p for p in passages if p.approach_speed > v1]
+    turnings = [p for p in fast if p.manoeuvre in TURNINGS]
+    forward = [p for p in fast if p.manoeuvre == STRAIGHT]
+    n1 = sum(p.decelerated for p in turnings) / len(turnings) if turnings else 0.0
+    n2 = sum(not p.decelerated for p in forward) / len(forward) if forward else 0.0
+    return 0.2 * n1 + 0.8 * n2
+
+
+def high_turn_ratio_accuracy(passages: tuple[Passage, ...], *, threshold: float) -> float:
+    """Eq. 38: T_r = turnings / intersections passed; A = 5/3·T_r − 2/3 when T_r ≥ threshold.
+
+    Clipped at 0: the line crosses 0 at T_r = 0.4, which matters only for a threshold below
+    the paper's 0.85. No passage, no ratio: 0.
+    """
+    if not passages:
+        return 0.0
+    ratio = sum(1 for p in passages if p.manoeuvre in TURNINGS) / len(passages)
+    if ratio < threshold:
+        return 0.0
+    return min(1.0, max(0.0, 5.0 / 3.0 * ratio - 2.0 / 3.0))
+
+
+def pattern_accuracies(
+    history: BehaviourHistory,
+    *,
+    city: CityMap,
+    params: PredictionParams,
+    target: TargetParams,
+    velocity: ArrayLike,
+    acceleration: float,
+    slowing_accel: float = 0.5,
+) -> PatternAccuracies:
+    """The accuracy A_i of each behavioural pattern (Eq. 32) for the record so far.
+
+    Args:
+        history: the target's passages.
+        city: the map the passages' nodes index into.
+        params: ``gamma`` (Eq. 33) and ``turn_ratio_threshold`` (Eq. 38).
+        target: ``v1`` and ``v3`` (section 4.1.1).
+        velocity: (2,) the track estimate's velocity now, map frame, m/s.
+        acceleration: the along-track acceleration d|v|/dt now, m/s².
+        slowing_accel: the target is slowing down when ``acceleration < -slowing_accel``,
+            m/s² (ours: 0.5; half the ~0.9 m/s² that brings v_max = 25 down to V1 = 22 over
+            the 80 m between two Table 1 intersections).
+
+    Returns:
+        The accuracies, ``slowing_down`` and the shortest-path route's ``origin_node``.
+
+    Raises:
+        BehaviourError: a passage's node is not a node of ``city``.
+    """
+    passages = history.passages
+    roads = city.roads
+    n_nodes = len(roads.intersections)
+    for i, p in enumerate(passages):
+        if p.node >= n_nodes:
+            raise BehaviourError(f"passages[{i}].node", f"{p.node} is not one of {n_nodes} nodes")
+    v = np.asarray(velocity, dtype=float).reshape(2)
+    speed = float(np.hypot(v[0], v[1]))
+    slowing_down = bool(acceleration < -slowing_accel)
+
+    restricted = np.any((roads.exit_segment >= 0) & ~roads.allowed, axis=1)
+    traffic = traffic_rules_accuracy(passages, gamma=params.gamma, restricted=restricted)
+
+    origin, cond_sp = shortest_path_route(passages, roads.road_distance)
+    if cond_sp and speed >= target.v3:
+        # Between passages Eq. 34 is checked on the road the target left by: driving back
+        # towards the node it last passed (a mid-block U-turn) brings it nearer the origin.
+        last = passages[-1]
+        seg = roads.exit_segment[last.node, last.exit_dir]
+        if seg >= 0:
+            away = roads.node_xy[roads.exit_node[last.node, last.exit_dir]] - roads.node_xy[
+                last.node
+            ]
+            cond_sp = bool(np.dot(v, away) > 0.0)
+    shortest = 1.0 if cond_sp else 0.0  # Eq. 35
+
+    # Section 4.1.2's precondition holds now only while the target drives faster than V1 or
+    # is braking (at or below V1, not braking, it can turn without decelerating).
+    decel = decelerating_accuracy(passages, v1=target.v1)
+    if not (speed > target.v1 or slowing_down):
+        decel = 0.0
+
+    turn_ratio = high_turn_ratio_accuracy(passages, threshold=params.turn_ratio_threshold)
+    return PatternAccuracies(
+        traffic_rules=traffic,
+        shortest_path=shortest,
+        decelerating=decel,
+        high_turn_ratio=turn_ratio,
+        slowing_down=slowing_down,
+        origin_node=origin,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Passage detection
+
+
+@dataclass
+class _Visit:
+    """The intersection the track is in now (mutable, owned by one PassageDetector)."""
+
+    node: int
+    entry_dir: int | None  # None: the track began here, arriving from an unknown road
+    approach_speed: float
+    t_closest: float
+    d_closest: float
+    speed_min: float
+
+
+class PassageDetector:
+    """Turns the estimated track, one sample per ΔT, into :class:`Passage` records.
+
+    The track is "at" an intersection once the straight step between two consecutive samples
+    comes within ``params.intersection_radius`` of its centre (a segment/circle test, so a
+    target crossing the radius between samples at 25 m/s is not missed). It leaves when a
+    sample is beyond ``exit_radius`` and moving away faster than V3, or beyond twice that, or
+    when the track reaches the next intersection. The hysteresis keeps a target stopped at
+    the stop line, its estimate jittering across the radius, from making passages. If neither
+    end of a step is near a node but the two ends lie on two roads meeting at one, the step
+    passed that intersection (a corner cut between samples).
+
+    Entry and exit directions are the roads, among those the node has, nearest in bearing to
+    where the track was before and after; legality is d_M of the exit. A step longer than
+    ``max_gap`` seconds or than V_T,max allows restarts the detector without a passage.
+
+    Args:
+        city: the map.
+        params: ``intersection_radius``.
+        target: ``v3`` (the speed below which a target counts as stopped) and ``v_max``.
+        exit_radius: m (ours: twice the intersection radius, i.e. one Table 1 road width).
+        approach_length: the approach (cruise) speed is the highest speed over this length of
+            track before the step that reaches the intersection, m (ours: 100, a Table 1
+            block: braking from 25 m/s at the 3 m/s² bound for a U-turn takes 100 m).
+        deceleration_fraction: a passage is ``decelerated`` when the speed at the node is
+            below (1 − fraction) × approach speed (ours: 0.1).
+        max_gap: longest step between samples that is traced as one move, s (ours: the
+            shortest segment's length over V_T,max, 4 s on Table 1's map: in that time the
+            target can have passed at most one intersection, which the step then finds).
+
+    Ownership: a detector is mutable and belongs to one track; :meth:`update` returns the
+    passage completed by the new sample, if any.
+    """
+
+    def __init__(
+        self,
+        city: CityMap,
+        *,
+        params: PredictionParams,
+        target: TargetParams,
+        exit_radius: float | None = None,
+        approach_length: float = 100.0,
+        deceleration_fraction: float = 0.1,
+        max_gap: float | None = None,
+    ) -> None:
+        roads = city.roads
+        self._roads = roads
+        self._xy: Float = roads.node_xy
+        self._radius = float(params.intersection_radius)
+        self._exit_radius = float(exit_radius) if exit_radius is not None else 2.0 * self._radius
+        if not self._exit_radius >= self._radius:
+            raise BehaviourError("exit_radius", "must be >= the intersection radius")
+        self._v3 = float(target.v3)
+        self._v_max = float(target.v_max)
+        self._approach_length = float(approach_length)
+        self._decel_fraction = float(deceleration_fraction)
+        if max_gap is None:
+            shortest = float(roads.seg_length.min()) if len(roads.segments) else 0.0
+            max_gap = shortest / float(target.v_max)
+        self._max_gap = float(max_gap)
+        # (M, 4, 2) unit vector of each exit road, NaN where the node has none.
+        far = roads.exit_node
+        vec = self._xy[np.maximum(far, 0)] - self._xy[:, None]
+        vec = np.where((far >= 0)[..., None], vec, np.nan)
+        norm = np.linalg.norm(vec, axis=-1, keepdims=True)
+        self._exit_unit: Float = vec / np.where(norm > 0, norm, np.nan)
+        self._last: tuple[float, Float, float] | None = None  # t, position, speed
+        self._visit: _Visit | None = None
+        self._recent: deque[tuple[float, float]] = deque()  # (track length so far, speed)
+        self._length = 0.0
+        self._pending: deque[Passage] = deque()
+
+    # Public --------------------------------------------------------------------------------
+    def update(self, t: float, position: ArrayLike, velocity: ArrayLike) -> Passage | None:
+        """Feed one track sample; return the passage it completes, if any.
+
+        Args:
+            t: s, increasing from call to call.
+            position: (2,) map frame, m.
+            velocity: (2,) map frame, m/s.
+
+        Returns:
+            The oldest passage not yet returned. A step that completes two (a step across a
+            segment shorter than itself) returns the second on the next call.
+
+        Raises:
+            BehaviourError: ``t`` does not increase, or a value is not finite.
+        """
+        p1 = np.asarray(position, dtype=float).reshape(2)
+        v1 = np.asarray(velocity, dtype=float).reshape(2)
+        if not (math.isfinite(t) and np.all(np.isfinite(p1)) and np.all(np.isfinite(v1))):
+            raise BehaviourError("track sample", f"t, position, velocity must be finite at t={t}")
+        speed1 = float(np.hypot(v1[0], v1[1]))
+        if self._last is None:
+            self._restart(t, p1, v1, speed1)
+            return self._pop()
+        t0, p0, speed0 = self._last
+        if t <= t0:
+            raise BehaviourError("track sample", f"t = {t} does not follow t = {t0}")
+        step = float(np.hypot(*(p1 - p0)))
+        if t - t0 > self._max_gap or step > self._v_max * (t - t0) + 2.0 * self._radius:
+            self._restart(t, p1, v1, speed1)
+            return self._pop()
+        self._step(t0, p0, speed0, t, p1, v1, speed1)
+        self._length += step
+        self._remember(speed1)
+        self._last = (t, p1, speed1)
+        return self._pop()
+
+    # Internals -----------------------------------------------------------------------------
+    def _pop(self) -> Passage | None:
+        return self._pending.popleft() if self._pending else None
+
+    def _restart(self, t: float, p: Float, v: Float, speed: float) -> None:
+        """Begin a new track piece at (t, p) with no known past."""
+        self._visit = None
+        self._length = 0.0
+        self._recent.clear()
+        self._remember(speed)
+        d = np.hypot(*(self._xy - p).T)
+        n = int(np.argmin(d)) if len(d) else -1
+        if n >= 0 and d[n] <= self._radius:
+            # Started inside an intersection: the road it came by is behind its velocity.
+            # Unknown when it is (nearly) stopped or no road lies within 45° behind it.
+            entry = None
+            if speed >= self._v3:
+                back = self._road_towards(n, -v)
+                if float(self._exit_unit[n, back] @ (-v / speed)) >= math.sqrt(0.5):
+                    entry = (back + 2) % 4
+            self._visit = _Visit(n, entry, speed, t, float(d[n]), speed)
+        self._last = (t, p, speed)
+
+    def _road_towards(self, node: int, direction: Float) -> int:
+        """Cardinal index of the node's road nearest in bearing to ``direction``."""
+        norm = float(np.hypot(direction[0], direction[1]))
+        cos = self._exit_unit[node] @ (direction / norm if norm > 0 else direction)
+        if np.all(np.isnan(cos)):
+            return cardinal_of(float(direction[0]), float(direction[1]))
+        return int(np.nanargmax(cos))
+
+    def _remember(self, speed: float) -> None:
+        """Keep the speeds of the last ``approach_length`` metres of track (and one more)."""
+        self._recent.append((self._length, speed))
+        while len(self._recent) > 1 and self._recent[1][0] < self._length - self._approach_length:
+            self._recent.popleft()
+
+    def _approach_speed(self) -> float:
+        """The highest speed over the last ``approach_length`` metres up to the last sample."""
+        start = self._length - self._approach_length
+        return max(s for length, s in self._recent if length >= start)
+
+    def _step(
+        self, t0: float, p0: Float, speed0: float, t1: float, p1: Float, v1: Float, speed1: float
+    ) -> None:
+        xy = self._xy
+        ab = p1 - p0
+        denom = float(ab @ ab)
+        s = np.clip(((xy - p0) @ ab) / denom, 0.0, 1.0) if denom > 0 else np.zeros(len(xy))
+        closest = p0 + s[:, None] * ab
+        dist = np.hypot(*(xy - closest).T)
+        touched = np.flatnonzero(dist <= self._radius)
+        if len(touched) == 0 and self._visit is None:
+            touched = self._corner_cut(p0, p1)
+        for n in touched[np.argsort(s[touched], kind="stable")]:
+            node = int(n)
+            t_n = t0 + float(s[n]) * (t1 - t0)
+            speed_n = speed0 + float(s[n]) * (speed1 - speed0)
+            visit = self._visit
+            if visit is not None and visit.node == node:
+                self._note(visit, t_n, float(dist[n]), speed_n)
+                continue
+            if visit is not None:  # reached the next intersection before leaving this one
+                self._finish(visit, self._road_towards(visit.node, closest[n] - xy[visit.node]))
+            entry = (self._road_towards(node, p0 - xy[node]) + 2) % 4
+            self._visit = _Visit(
+                node, entry, self._approach_speed(), t_n, float(dist[n]), speed_n
+            )
+        visit = self._visit
+        if visit is None:
+            return
+        rel = p1 - xy[visit.node]
+        d1 = float(np.hypot(rel[0], rel[1]))
+        if d1 <= self._radius:
+            self._note(visit, t1, d1, speed1)
+        radial = float(v1 @ rel) / d1 if d1 > 0 else 0.0
+        if d1 > self._exit_radius and (radial > self._v3 or d1 > 2.0 * self._exit_radius):
+            self._finish(visit, self._road_towards(visit.node, rel))
+
+    def _corner_cut(self, p0: Float, p1: Float) -> NDArray[np.int64]:
+        """The node shared by the roads nearest to p0 and to p1, when those differ."""
+        roads = self._roads
+        if not roads.segments:
+            return np.zeros(0, dtype=np.int64)
+        segs = np.argmin(roads.point_to_segment_distance(np.stack([p0, p1])), axis=1)
+        if segs[0] == segs[1]:
+            return np.zeros(0, dtype=np.int64)
+        shared = np.intersect1d(roads.seg_nodes[segs[0]], roads.seg_nodes[segs[1]])
+        return np.asarray(shared[:1], dtype=np.int64)
+
+    @staticmethod
+    def _note(visit: _Visit, t: float, d: float, speed: float) -> None:
+        if d < visit.d_closest:
+            visit.t_closest, visit.d_closest = t, d
+        visit.speed_min = min(visit.speed_min, speed)
+
+    def _finish(self, visit: _Visit, exit_dir: int) -> None:
+        self._visit = None
+        if visit.entry_dir is None:
+            return
+        self._pending.append(
+            Passage(
+                t=visit.t_closest,
+                node=visit.node,
+                entry_dir=visit.entry_dir,
+                exit_dir=exit_dir,
+                manoeuvre=manoeuvre_of(visit.entry_dir, exit_dir),
+                approach_speed=visit.approach_speed,
+                speed_at_node=visit.speed_min,
+                decelerated=visit.speed_min < (1.0 - self._decel_fraction) * visit.approach_speed,
+                legal=bool(self._roads.allowed[visit.node, exit_dir]),
+            )
+        )
