@@ -1,0 +1,443 @@
+"""Line of sight from a UAV to a ground point: the visibility V of paper Eq. 45.
+
+V = 1 iff the 3-D segment r from the UAV (x, y, z) to the target (x, y, 0) meets no building
+of the environment E (Eq. 2, 3) and |r| < R_C. Frame: x east, y north, z up, metres.
+
+Boundary convention (ours; the paper does not say): a building blocks only where the segment
+passes through its *interior*, strictly inside the footprint and strictly below the roof
+(0 < z < h). So a ray that grazes a roof edge, runs along a wall or a roof, or touches a
+corner is visible; a target standing exactly on a wall is visible when the ray reaches it from
+outside the building and hidden when the ray comes down through the building; a target
+strictly inside a footprint is never visible. The range test is strict, as in Eq. 45.
+
+Reduction to 2-D (exact for prisms). Parameterise the ray from the target, P(τ) = T + τ·w
+with w = U_xy − T_xy, τ in [0, 1]; its height is z(τ) = τ·z_u. A building of height h can
+block only where 0 < z(τ) < h, that is on τ < τ_h = min(h / z_u, 1); measured from the UAV
+(t = 1 − τ) this is the paper-style t > 1 − h / z_u. The building blocks iff the 2-D
+sub-segment P([0, τ_h]) meets the open footprint. Parameterising from the target keeps the
+target end exact, which is where the boundary convention matters.
+
+The vectorised kernel, per chunk of pairs:
+  1. range test (Eq. 45) and, for the pairs in range, a cull of the buildings whose bounding
+     box the pair's longest blocking sub-segment (τ up to max h / z_u) can reach;
+  2. for each surviving (pair, building), the slab test of the sub-segment against the open
+     bounding box, which is the whole exact answer for an axis-aligned rectangle;
+  3. for the other footprints (grouped by vertex count), the sub-segment is cut at every
+     parameter where it can meet the boundary and the midpoint of each piece is tested for
+     lying strictly inside the polygon, which is exact for any simple polygon, convex or not.
+:func:`line_of_sight_reference` decides the same question one ray and one edge at a time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from itertools import pairwise
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .citymap import CityMap
+from .errors import ConfigError
+
+__all__ = ["VisibilityModel", "line_of_sight_reference"]
+
+Float = NDArray[np.float64]
+Int = NDArray[np.intp]
+Bool = NDArray[np.bool_]
+
+# Elements in the kernel's largest temporaries: the (pairs, buildings) cull masks, the
+# per-candidate arrays and the (candidates, pieces, edges) tables of step 3. 2**18 float64 is
+# 2 MiB per array and the kernel holds at most about a dozen at once.
+_CHUNK_ELEMENTS = 2**18
+
+
+@dataclass(frozen=True, eq=False)
+class _PolygonGroup:
+    """The footprints with K vertices that are not axis-aligned rectangles, stacked.
+
+    Attributes:
+        buildings: (n,) indices into ``CityMap.buildings``.
+        start: (n, K, 2) vertex q_j, map frame, m.
+        end: (n, K, 2) vertex q_{j+1} (cyclic), m.
+    """
+
+    buildings: Int
+    start: Float
+    end: Float
+
+
+@dataclass(frozen=True, eq=False)
+class _Footprints:
+    """Per-building arrays of a map, B buildings.
+
+    Attributes:
+        box: (B, 4) footprint bounding box xmin, ymin, xmax, ymax, m.
+        cull_box: (B, 4) ``box`` grown by a rounding margin, for the conservative cull.
+        height: (B,) m.
+        max_height: m (0 for an empty map).
+        is_box: (B,) the footprint is its own bounding box (step 2 is the exact answer).
+        group: (B,) index into ``groups`` of the other footprints, -1 for rectangles.
+        row: (B,) row of the building within its group, -1 for rectangles.
+        groups: the non-rectangular footprints, one group per vertex count.
+    """
+
+    box: Float
+    cull_box: Float
+    height: Float
+    max_height: float
+    is_box: Bool
+    group: Int
+    row: Int
+    groups: tuple[_PolygonGroup, ...]
+
+
+def _is_axis_aligned_rectangle(fp: Float) -> bool:
+    """Whether the (K, 2) footprint is exactly the rectangle of its bounding box."""
+    if len(fp) != 4:
+        return False
+    (x0, y0), (x1, y1) = fp.min(axis=0), fp.max(axis=0)
+    if {(float(x), float(y)) for x, y in fp} != {(x0, y0), (x1, y0), (x1, y1), (x0, y1)}:
+        return False
+    # Consecutive corners share one coordinate: a rectangle, not a bow tie.
+    nxt = np.roll(fp, -1, axis=0)
+    return bool(np.all(np.sum(fp == nxt, axis=1) == 1))
+
+
+def _footprints(city: CityMap) -> _Footprints:
+    fps = [b.footprint for b in city.buildings]
+    n = len(fps)
+    box = np.array(
+        [[*fp.min(axis=0), *fp.max(axis=0)] for fp in fps], dtype=float
+    ).reshape(n, 4)
+    scale = max(1.0, float(np.abs(box).max(initial=0.0)))
+    margin = 1e-9 * scale
+    cull_box = box + np.array([-margin, -margin, margin, margin])
+    height = np.array([b.height for b in city.buildings], dtype=float)
+    is_box = np.array([_is_axis_aligned_rectangle(fp) for fp in fps], dtype=bool)
+    group = np.full(n, -1, dtype=np.intp)
+    row = np.full(n, -1, dtype=np.intp)
+    by_k: dict[int, list[int]] = {}
+    for i, fp in enumerate(fps):
+        if not is_box[i]:
+            by_k.setdefault(len(fp), []).append(i)
+    groups = []
+    for g, (_, members) in enumerate(sorted(by_k.items())):
+        start = np.stack([fps[i] for i in members]).astype(float)
+        groups.append(
+            _PolygonGroup(np.array(members, dtype=np.intp), start, np.roll(start, -1, axis=1))
+        )
+        group[members] = g
+        row[members] = np.arange(len(members))
+    arrays = (box, cull_box, height, is_box, group, row)
+    for a in arrays:
+        a.setflags(write=False)
+    return _Footprints(
+        box, cull_box, height, float(height.max(initial=0.0)), is_box, group, row, tuple(groups)
+    )
+
+
+def _check_pairs(uav: Float, target: Float) -> None:
+    if not (np.all(np.isfinite(uav)) and np.all(np.isfinite(target))):
+        raise ValueError("uav_xyz and target_xy must be finite")
+    if np.any(uav[..., 2] <= 0.0):
+        raise ValueError("every UAV altitude uav_xyz[..., 2] must be > 0 m (above the ground)")
+
+
+@dataclass(frozen=True, eq=False)
+class VisibilityModel:
+    """Eq. 45 on one city map: visibility of ground points from UAVs.
+
+    Build it once per map with :meth:`for_map`; it keeps the per-building arrays the kernel
+    needs and is safe to share (immutable).
+
+    Attributes:
+        city: the map whose buildings occlude.
+        sensor_range: R_C, m, > 0 (``math.inf`` for no range limit).
+    """
+
+    city: CityMap
+    sensor_range: float  # R_C, m
+    _footprints: _Footprints = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        r = float(self.sensor_range)
+        if not r > 0.0:  # also rejects NaN
+            raise ConfigError("visibility.sensor_range", f"must be > 0 m, not {r!r}")
+        object.__setattr__(self, "sensor_range", r)
+        object.__setattr__(self, "_footprints", _footprints(self.city))
+
+    @classmethod
+    def for_map(cls, city: CityMap, *, sensor_range: float) -> VisibilityModel:
+        """The visibility model of ``city``: bounding boxes and edge arrays precomputed.
+
+        Args:
+            city: the map.
+            sensor_range: R_C, m (Eq. 45).
+
+        Raises:
+            ConfigError: ``sensor_range`` is not > 0.
+        """
+        return cls(city, sensor_range)
+
+    def visible(self, uav_xyz: ArrayLike, target_xy: ArrayLike) -> Bool:
+        """V of Eq. 45 for every UAV/target combination, with numpy broadcasting.
+
+        Args:
+            uav_xyz: (..., 3) UAV positions x, y, z, map frame, m; z > 0.
+            target_xy: (..., 2) target ground points x, y (z = 0), m.
+
+        Returns:
+            (...) bool, the batch shapes broadcast together: True where the target is seen.
+
+        Raises:
+            ValueError: wrong trailing dimensions, batch shapes that do not broadcast,
+                non-finite values, or a UAV at or below the ground.
+        """
+        uav = np.asarray(uav_xyz, dtype=float)
+        target = np.asarray(target_xy, dtype=float)
+        if uav.ndim < 1 or uav.shape[-1] != 3:
+            raise ValueError(f"uav_xyz must have shape (..., 3), not {uav.shape}")
+        if target.ndim < 1 or target.shape[-1] != 2:
+            raise ValueError(f"target_xy must have shape (..., 2), not {target.shape}")
+        shape = np.broadcast_shapes(uav.shape[:-1], target.shape[:-1])
+        flat_uav = np.broadcast_to(uav, (*shape, 3)).reshape(-1, 3)
+        flat_target = np.broadcast_to(target, (*shape, 2)).reshape(-1, 2)
+        return self.visible_pairs(flat_uav, flat_target).reshape(shape)
+
+    def visible_pairs(self, uav_xyz: ArrayLike, target_xy: ArrayLike) -> Bool:
+        """V of Eq. 45 for P (UAV, target) pairs: the flat vectorised kernel.
+
+        Args:
+            uav_xyz: (P, 3) UAV positions, map frame, m; z > 0.
+            target_xy: (P, 2) target ground points, m.
+
+        Returns:
+            (P,) bool.
+
+        Raises:
+            ValueError: shapes other than (P, 3) and (P, 2), non-finite values, or a UAV at
+                or below the ground.
+        """
+        uav = np.asarray(uav_xyz, dtype=float)
+        target = np.asarray(target_xy, dtype=float)
+        if uav.ndim != 2 or uav.shape[1] != 3 or target.shape != (len(uav), 2):
+            raise ValueError(
+                f"need uav_xyz (P, 3) and target_xy (P, 2), not {uav.shape} and {target.shape}"
+            )
+        _check_pairs(uav, target)
+        w = uav[:, :2] - target  # (P, 2) target -> UAV, horizontal, m
+        z = uav[:, 2]  # (P,) m
+        slant = np.sqrt(w[:, 0] * w[:, 0] + w[:, 1] * w[:, 1] + z * z)  # |r|, m
+        seen: Bool = slant < self.sensor_range  # Eq. 45, strict
+        todo = np.flatnonzero(seen)
+        n_buildings = len(self._footprints.height)
+        if n_buildings == 0:
+            return seen
+        step = max(1, _CHUNK_ELEMENTS // n_buildings)
+        for lo in range(0, todo.size, step):
+            idx = todo[lo : lo + step]
+            seen[idx[self._blocked(target[idx], w[idx], z[idx])]] = False
+        return seen
+
+    def _blocked(self, target: Float, w: Float, z: Float) -> Bool:
+        """(n,) whether some building meets the segment: target (n, 2), w (n, 2), z (n,)."""
+        fp = self._footprints
+        # Step 1: the sub-segment P([0, max h / z]) that any building could block on.
+        tau_any = np.minimum(fp.max_height / z, 1.0)  # (n,)
+        far = target + tau_any[:, None] * w  # (n, 2) m
+        x_lo, x_hi = np.minimum(target[:, 0], far[:, 0]), np.maximum(target[:, 0], far[:, 0])
+        y_lo, y_hi = np.minimum(target[:, 1], far[:, 1]), np.maximum(target[:, 1], far[:, 1])
+        cb = fp.cull_box
+        # (B, n), pairs along the fast axis: long contiguous inner loops.
+        near = (cb[:, 2:3] >= x_lo) & (cb[:, 0:1] <= x_hi)
+        near &= (cb[:, 3:4] >= y_lo) & (cb[:, 1:2] <= y_hi)
+        bld, pair = np.nonzero(near)  # candidates, (C,) each
+        tau_h = np.minimum(fp.height[bld] / z[pair], 1.0)  # (C,) blocking reach, Eq. 45
+        o, d = target[pair], w[pair]
+        # Step 2: exact for rectangles, a necessary condition for the other footprints.
+        hit = _meets_open_box(o, d, fp.box[bld], tau_h)
+        rest = np.flatnonzero(hit & ~fp.is_box[bld])
+        if rest.size:
+            hit[rest] = self._meets_polygons(o[rest], d[rest], bld[rest], tau_h[rest])
+        blocked = np.zeros(len(z), dtype=bool)
+        blocked[pair[hit]] = True
+        return blocked
+
+    def _meets_polygons(self, o: Float, d: Float, bld: Int, tau_h: Float) -> Bool:
+        """Step 3 for candidates on non-rectangular footprints, one vertex count at a time."""
+        fp = self._footprints
+        out = np.zeros(len(bld), dtype=bool)
+        group_of = fp.group[bld]
+        for g, grp in enumerate(fp.groups):
+            sel = np.flatnonzero(group_of == g)
+            k = grp.start.shape[1]
+            step = max(1, _CHUNK_ELEMENTS // ((k + 1) * k))
+            for lo in range(0, sel.size, step):
+                part = sel[lo : lo + step]
+                rows = fp.row[bld[part]]
+                out[part] = _meets_open_polygon(
+                    o[part], d[part], tau_h[part], grp.start[rows], grp.end[rows]
+                )
+        return out
+
+
+def _slab(o: Float, d: Float, a: Float, b: Float) -> tuple[Float, Float]:
+    """Open τ-interval on which a < o + τ·d < b; (C,) each. Empty means lo >= hi."""
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        ta = (a - o) / d
+        tb = (b - o) / d
+    lo = np.minimum(ta, tb)
+    hi = np.maximum(ta, tb)
+    flat = d == 0.0
+    if np.any(flat):
+        inside = (a < o) & (o < b)
+        lo = np.where(flat, np.where(inside, -np.inf, np.inf), lo)
+        hi = np.where(flat, np.where(inside, np.inf, -np.inf), hi)
+    return lo, hi
+
+
+def _meets_open_box(o: Float, d: Float, box: Float, tau_h: Float) -> Bool:
+    """Whether o + τ·d, τ in [0, tau_h], meets the open box (C, 4); o, d (C, 2), tau_h (C,).
+
+    The open τ-intervals of the two axes and the closed [0, tau_h] intersect iff the largest
+    lower end is below the smallest upper end (tau_h > 0 always).
+    """
+    lo_x, hi_x = _slab(o[:, 0], d[:, 0], box[:, 0], box[:, 2])
+    lo_y, hi_y = _slab(o[:, 1], d[:, 1], box[:, 1], box[:, 3])
+    enter = np.maximum(np.maximum(lo_x, lo_y), 0.0)
+    leave = np.minimum(np.minimum(hi_x, hi_y), tau_h)
+    return np.asarray(enter < leave)
+
+
+def _meets_open_polygon(o: Float, d: Float, tau_h: Float, q: Float, q_next: Float) -> Bool:
+    """Whether o + τ·d, τ in [0, tau_h], meets the open polygon with edges q -> q_next.
+
+    Shapes: o, d (C, 2), tau_h (C,), q and q_next (C, K, 2), map frame, m.
+
+    The segment is cut at every τ where it crosses the line of an edge not parallel to it.
+    That includes every point where it touches the boundary: a run along edges parallel to it
+    ends at vertices shared with non-parallel edges, whose lines it crosses there. Between two
+    consecutive cuts the segment is wholly inside, wholly outside or wholly on the boundary,
+    so the midpoint of each piece decides; a midpoint on an edge is boundary, not interior.
+    """
+    n = len(q)
+    e = q_next - q  # (C, K, 2) edge vectors
+    g = q - o[:, None, :]  # (C, K, 2) vertex relative to the target
+    dx, dy = d[:, 0:1], d[:, 1:2]  # (C, 1)
+    denom = dx * e[..., 1] - dy * e[..., 0]  # (C, K) d x e
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        crossing = (g[..., 0] * e[..., 1] - g[..., 1] * e[..., 0]) / denom
+    # A parallel edge (or d = 0, the UAV straight overhead) adds the cut τ = 0 it already has.
+    cut = np.clip(np.where(denom != 0.0, crossing, 0.0), 0.0, tau_h[:, None])
+    cuts = np.sort(
+        np.concatenate([np.zeros((n, 1)), cut, tau_h[:, None]], axis=1), axis=1
+    )  # (C, K + 2)
+    piece = cuts[:, 1:] > cuts[:, :-1]  # (C, K + 1) non-empty pieces
+    mid = 0.5 * (cuts[:, 1:] + cuts[:, :-1])
+    mx = (o[:, 0:1] + mid * dx)[:, :, None]  # (C, K + 1, 1) m
+    my = (o[:, 1:2] + mid * dy)[:, :, None]
+    q1x, q1y = q[:, None, :, 0], q[:, None, :, 1]  # (C, 1, K)
+    q2x, q2y = q_next[:, None, :, 0], q_next[:, None, :, 1]
+    ex, ey = e[:, None, :, 0], e[:, None, :, 1]
+    side = ex * (my - q1y) - ey * (mx - q1x)  # (C, K + 1, K) e x (m - q)
+    # Even-odd rule, ray towards +x, half-open in y: the ray meets the edge iff the edge
+    # straddles the midpoint's y and the midpoint lies on its left for an upward edge (right
+    # for a downward one).
+    straddle = (q1y > my) != (q2y > my)
+    ray_hits = straddle & (side != 0.0) & ((side > 0.0) == (ey > 0.0))
+    on_edge = (
+        (side == 0.0)
+        & (np.minimum(q1x, q2x) <= mx)
+        & (mx <= np.maximum(q1x, q2x))
+        & (np.minimum(q1y, q2y) <= my)
+        & (my <= np.maximum(q1y, q2y))
+    )
+    inside = (np.count_nonzero(ray_hits, axis=2) % 2 == 1) & ~np.any(on_edge, axis=2)
+    return np.asarray(np.any(inside & piece, axis=1))
+
+
+def line_of_sight_reference(city: CityMap, uav_xyz: ArrayLike, target_xy: ArrayLike) -> bool:
+    """Condition (a) of Eq. 45 for one ray, decided building by building and edge by edge.
+
+    A deliberately plain implementation of the same boundary convention as
+    :class:`VisibilityModel` (no range test here), for cross-checking and benchmarking it.
+    Along the ray from the UAV (t = 0) to the target (t = 1) a building of height h can block
+    only on t > t_h = 1 − h / z_u; the 2-D sub-segment from P(max(t_h, 0)) to the target is
+    intersected with every edge, and the midpoint of each piece between intersections is
+    tested for lying strictly inside the footprint.
+
+    Args:
+        city: the map.
+        uav_xyz: (3,) UAV position, map frame, m; z > 0.
+        target_xy: (2,) target ground point, m.
+
+    Returns:
+        True when no building's interior meets the segment.
+
+    Raises:
+        ValueError: wrong shapes, non-finite values or a UAV at or below the ground.
+    """
+    ux, uy, uz = (float(v) for v in np.asarray(uav_xyz, dtype=float).reshape(3))
+    tx, ty = (float(v) for v in np.asarray(target_xy, dtype=float).reshape(2))
+    if not all(math.isfinite(v) for v in (ux, uy, uz, tx, ty)):
+        raise ValueError("uav_xyz and target_xy must be finite")
+    if uz <= 0.0:
+        raise ValueError(f"the UAV altitude must be > 0 m (above the ground), not {uz}")
+    for building in city.buildings:
+        t_h = max(1.0 - building.height / uz, 0.0)
+        ax, ay = ux + t_h * (tx - ux), uy + t_h * (ty - uy)
+        vertices = [(float(x), float(y)) for x, y in building.footprint]
+        if _reference_segment_enters(ax, ay, tx, ty, vertices):
+            return False
+    return True
+
+
+def _reference_segment_enters(
+    ax: float, ay: float, bx: float, by: float, vertices: list[tuple[float, float]]
+) -> bool:
+    """Whether the closed 2-D segment a-b meets the open polygon ``vertices``."""
+    rx, ry = bx - ax, by - ay
+    if rx == 0.0 and ry == 0.0:
+        return _reference_strictly_inside(bx, by, vertices)
+    cuts = [0.0, 1.0]  # parameters s along a + s·r where the segment meets an edge
+    for j, (px, py) in enumerate(vertices):
+        qx, qy = vertices[(j + 1) % len(vertices)]
+        sx, sy = qx - px, qy - py
+        gx, gy = px - ax, py - ay
+        denom = rx * sy - ry * sx
+        if denom != 0.0:
+            s = (gx * sy - gy * sx) / denom
+            u = (gx * ry - gy * rx) / denom
+            if 0.0 <= s <= 1.0 and 0.0 <= u <= 1.0:
+                cuts.append(s)
+        elif gx * ry - gy * rx == 0.0:  # collinear: an overlap ends at a vertex
+            for vx, vy in ((px, py), (qx, qy)):
+                s = (vx - ax) / rx if abs(rx) >= abs(ry) else (vy - ay) / ry
+                if 0.0 <= s <= 1.0:
+                    cuts.append(s)
+    cuts.sort()
+    for s0, s1 in pairwise(cuts):
+        if s1 > s0:
+            s = (s0 + s1) / 2.0
+            if _reference_strictly_inside(ax + s * rx, ay + s * ry, vertices):
+                return True
+    return False
+
+
+def _reference_strictly_inside(x: float, y: float, vertices: list[tuple[float, float]]) -> bool:
+    """Even-odd ray casting; a point on an edge is not inside."""
+    inside = False
+    for j, (px, py) in enumerate(vertices):
+        qx, qy = vertices[(j + 1) % len(vertices)]
+        if (
+            (qx - px) * (y - py) == (qy - py) * (x - px)
+            and min(px, qx) <= x <= max(px, qx)
+            and min(py, qy) <= y <= max(py, qy)
+        ):
+            return False
+        if (py > y) != (qy > y):
+            x_cross = px + (y - py) * (qx - px) / (qy - py)
+            if x < x_cross:
+                inside = not inside
+    return inside

@@ -1,0 +1,361 @@
+"""Eq. 45 line of sight: known answers, kernel-vs-reference agreement, shapes and errors."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from planner.citymap import Building, CityMap, Intersection, Segment
+from planner.errors import ConfigError
+from planner.geodesy import GeodeticOrigin
+from planner.visibility import VisibilityModel, line_of_sight_reference
+
+ORIGIN = GeodeticOrigin(40.7484, -73.9857, 0.0)
+
+# L-shaped footprint: the notch is the open square 20 < x < 60, 20 < y < 60.
+L_SHAPE = [(0, 0), (60, 0), (60, 20), (20, 20), (20, 60), (0, 60)]
+U_SHAPE = [(100, 0), (200, 0), (200, 100), (170, 100), (170, 30), (130, 30), (130, 100), (100, 100)]
+
+
+def city_of(*buildings: Building) -> CityMap:
+    """A map with the given buildings and one road (it does not matter to visibility)."""
+    road = (Intersection(0, -300.0, -300.0), Intersection(1, 300.0, -300.0))
+    return CityMap.build(
+        buildings, road, (Segment(0, 0, 1, 20.0),), cell_size=10.0, origin=ORIGIN
+    )
+
+
+def prism(vertices: list[tuple[float, float]], height: float) -> Building:
+    return Building(np.array(vertices, dtype=float), height)
+
+
+def rectangle(x0: float, y0: float, x1: float, y1: float, height: float, *, shape: str) -> Building:
+    """An axis-aligned rectangle, as 4 corners or with a 5th vertex mid-way along its south
+    side: the same prism, taken down the kernel's rectangle path or its polygon path."""
+    corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+    if shape == "pentagon":
+        corners.insert(1, ((x0 + x1) / 2, y0))
+    return prism(corners, height)
+
+
+LineOfSight = Callable[[CityMap, tuple[float, float, float], tuple[float, float]], bool]
+
+
+def kernel_los(city: CityMap, uav: tuple[float, float, float], target: tuple[float, float]) -> bool:
+    model = VisibilityModel.for_map(city, sensor_range=math.inf)
+    return bool(model.visible(uav, target))
+
+
+IMPLEMENTATIONS: dict[str, LineOfSight] = {
+    "kernel": kernel_los,
+    "reference": line_of_sight_reference,
+}
+
+
+@pytest.fixture(params=sorted(IMPLEMENTATIONS))
+def los(request: pytest.FixtureRequest) -> LineOfSight:
+    return IMPLEMENTATIONS[request.param]
+
+
+@pytest.fixture(params=["rectangle", "pentagon"])
+def shape(request: pytest.FixtureRequest) -> str:
+    return str(request.param)
+
+
+# --- known answers -----------------------------------------------------------------------
+
+
+def test_empty_map_sees_within_range_only() -> None:
+    model = VisibilityModel.for_map(city_of(), sensor_range=300.0)
+    uav = (0.0, 0.0, 100.0)
+    # Slant ranges: sqrt(200² + 100²) = 223.6 m, sqrt(282² + 100²) = 299.2 m,
+    # sqrt(300² + 100²) = 316.2 m, sqrt(1000² + 100²) = 1005 m.
+    targets = [(0.0, 200.0), (282.0, 0.0), (0.0, 300.0), (-1000.0, 0.0)]
+    assert model.visible(uav, targets).tolist() == [True, True, False, False]
+    assert all(line_of_sight_reference(city_of(), uav, t) for t in targets)
+
+
+def test_range_cut_off_is_strict() -> None:
+    # UAV 400 m up, target 300 m away on the ground: slant range exactly 500 m (3-4-5).
+    model = VisibilityModel.for_map(city_of(), sensor_range=500.0)
+    uav = (0.0, 0.0, 400.0)
+    got = model.visible(uav, [(299.99, 0.0), (300.0, 0.0), (300.01, 0.0)])
+    assert got.tolist() == [True, False, False]
+
+
+def test_wall_between_uav_and_target(los: LineOfSight, shape: str) -> None:
+    city = city_of(rectangle(40, -50, 60, 50, 50.0, shape=shape))
+    # From (0, 0, z_u) to (100, 0) the ray leaves the far wall x = 60 at t = 0.6, at height
+    # z_u·0.4: 40 m (< 50, inside the building) for z_u = 100, 80 m (over it) for z_u = 200.
+    assert not los(city, (0.0, 0.0, 100.0), (100.0, 0.0))
+    assert los(city, (0.0, 0.0, 200.0), (100.0, 0.0))
+    # The same low UAV sees a target in front of the wall, or off to the side of it.
+    assert los(city, (0.0, 0.0, 100.0), (30.0, 0.0))
+    assert los(city, (0.0, 0.0, 100.0), (100.0, 150.0))
+
+
+@pytest.mark.parametrize(
+    ("height", "seen"),
+    [(49.99, True), (50.0, True), (50.01, False)],
+    ids=["1 cm over", "grazing", "1 cm under"],
+)
+def test_ray_over_roof_edge(los: LineOfSight, shape: str, height: float, seen: bool) -> None:
+    # From (0, 0, 100) to (100, 0) the ray is at z = 100·(1 − x/100): 75 m over the near
+    # wall x = 25, exactly 50 m over the far roof edge x = 50. A roof 1 cm lower clears it,
+    # a roof 1 cm higher blocks it, and a ray grazing the edge is visible (convention).
+    city = city_of(rectangle(25, -50, 50, 50, height, shape=shape))
+    assert los(city, (0.0, 0.0, 100.0), (100.0, 0.0)) is seen
+
+
+def test_uav_directly_overhead(los: LineOfSight, shape: str) -> None:
+    city = city_of(rectangle(10, 10, 90, 90, 50.0, shape=shape))
+    assert los(city, (0.0, 0.0, 100.0), (0.0, 0.0))  # on the road beside the building
+    assert not los(city, (50.0, 50.0, 100.0), (50.0, 50.0))  # under the roof
+    # Standing on a wall, seen straight down the wall's face: visible (convention).
+    assert los(city, (10.0, 50.0, 100.0), (10.0, 50.0))
+
+
+def test_uav_lower_than_building(los: LineOfSight, shape: str) -> None:
+    # A UAV at 30 m is below the 50 m roof: the whole ray is at roof height or lower.
+    city = city_of(rectangle(40, -50, 60, 50, 50.0, shape=shape))
+    assert not los(city, (0.0, 0.0, 30.0), (100.0, 0.0))
+    assert not los(city, (0.0, 0.0, 30.0), (100.0, 40.0))
+    assert los(city, (0.0, 0.0, 30.0), (30.0, 0.0))
+    assert los(city, (0.0, 0.0, 30.0), (0.0, 100.0))
+
+
+def test_target_on_a_wall(los: LineOfSight, shape: str) -> None:
+    city = city_of(rectangle(40, -50, 60, 50, 50.0, shape=shape))
+    # On the west wall x = 40: from the west the ray stays outside, visible (convention);
+    # from (100, 0, 100) it crosses the east wall x = 60 at z = 100·20/60 = 33 m, hidden.
+    assert los(city, (0.0, 0.0, 100.0), (40.0, 0.0))
+    assert not los(city, (100.0, 0.0, 100.0), (40.0, 0.0))
+    # At a corner, from outside both walls: visible.
+    assert los(city, (0.0, -100.0, 100.0), (40.0, -50.0))
+
+
+def test_target_inside_a_footprint_is_hidden(los: LineOfSight, shape: str) -> None:
+    city = city_of(rectangle(40, -50, 60, 50, 50.0, shape=shape))
+    for uav in [(50.0, 0.0, 100.0), (0.0, 0.0, 300.0), (50.0, 200.0, 1000.0)]:
+        assert not los(city, uav, (50.0, 1.0))
+
+
+def test_l_shaped_building_notch(los: LineOfSight) -> None:
+    city = city_of(prism(L_SHAPE, 50.0))
+    target = (40.0, 40.0)  # in the notch, inside the L's bounding box
+    # From the open side the ray stays in the notch: seen, though it runs inside the
+    # building's bounding box all the way from x = 60.
+    assert los(city, (100.0, 40.0, 60.0), target)
+    assert los(city, (100.0, 100.0, 60.0), target)
+    # From the west it crosses the arm 0 <= x <= 20; at the arm's inner wall x = 20 the ray
+    # (from x = -20) is at z = z_u·20/60: 33 m < 50 for z_u = 100, 67 m > 50 for z_u = 200.
+    assert not los(city, (-20.0, 40.0, 100.0), target)
+    assert los(city, (-20.0, 40.0, 200.0), target)
+    assert not los(city, (-60.0, 40.0, 60.0), target)
+    # From the south, through the foot of the L.
+    assert not los(city, (40.0, -40.0, 60.0), target)
+
+
+def test_l_shaped_building_touching(los: LineOfSight) -> None:
+    city = city_of(prism(L_SHAPE, 50.0))
+    # A low ray from the notch to (80, 0) passes exactly through the convex corner (60, 20):
+    # touching a corner is visible.
+    assert los(city, (40.0, 40.0, 10.0), (80.0, 0.0))
+    # A low ray along the south wall y = 0: visible; 1 cm further north it is inside.
+    assert los(city, (-20.0, 0.0, 10.0), (80.0, 0.0))
+    assert not los(city, (-20.0, 0.01, 10.0), (80.0, 0.01))
+    # The chord from the reflex corner (20, 20) to the outer corner (0, 0) is inside.
+    assert not los(city, (20.0, 20.0, 10.0), (0.0, 0.0))
+
+
+def test_u_shaped_building_courtyard_wall(los: LineOfSight) -> None:
+    # A U open to the north; its courtyard is 130 < x < 170, 30 < y < 100.
+    city = city_of(prism(U_SHAPE, 35.0))
+    # A low ray running down the courtyard's east wall x = 170 is visible; 1 cm into the
+    # wall it is hidden, 1 cm into the courtyard visible.
+    assert los(city, (170.0, 150.0, 10.0), (170.0, 50.0))
+    assert not los(city, (170.01, 150.0, 10.0), (170.01, 50.0))
+    assert los(city, (169.99, 150.0, 10.0), (169.99, 50.0))
+    # Over the courtyard from the north-west at 100 m: the ray reaches the 35 m roof height
+    # at τ = 0.35 of the way from the target, still over the courtyard: seen.
+    assert los(city, (100.0, 250.0, 100.0), (150.0, 50.0))
+
+
+def test_uav_inside_a_building_is_blind(los: LineOfSight) -> None:
+    city = city_of(prism(L_SHAPE, 50.0))
+    assert not los(city, (10.0, 10.0, 30.0), (100.0, 100.0))
+
+
+# --- kernel against the reference ----------------------------------------------------------
+
+
+def stable_pairs(model: VisibilityModel, uav: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(P,) pairs whose answer a 1 µm move of either end cannot change (no exact ties)."""
+    got = model.visible_pairs(uav, target)
+    stable = np.abs(np.linalg.norm(np.c_[uav[:, :2] - target, uav[:, 2]], axis=1)
+                    - model.sensor_range) > 1e-6
+    step = 1e-6
+    for axis in range(5):
+        for sign in (-1.0, 1.0):
+            du, dt = np.zeros(3), np.zeros(2)
+            if axis < 3:
+                du[axis] = sign * step
+            else:
+                dt[axis - 3] = sign * step
+            stable &= model.visible_pairs(uav + du, target + dt) == got
+    return stable
+
+
+def assert_kernel_matches_reference(
+    model: VisibilityModel, uav: np.ndarray, target: np.ndarray
+) -> np.ndarray:
+    got = model.visible_pairs(uav, target)
+    for i in np.flatnonzero(stable_pairs(model, uav, target)):
+        slant = math.dist((*uav[i, :2], uav[i, 2]), (*target[i], 0.0))
+        expected = line_of_sight_reference(model.city, uav[i], target[i]) and (
+            slant < model.sensor_range
+        )
+        assert got[i] == expected, (uav[i].tolist(), target[i].tolist())
+    return got
+
+
+coordinate = st.floats(-150.0, 1150.0, allow_nan=False)
+altitude = st.floats(1.0, 250.0, allow_nan=False)
+pair = st.tuples(coordinate, coordinate, altitude, coordinate, coordinate)
+
+
+@settings(max_examples=60, deadline=None)
+@given(pairs=st.lists(pair, min_size=1, max_size=40))
+def test_kernel_matches_reference_on_table1_map(
+    table1_city: CityMap, pairs: list[tuple[float, ...]]
+) -> None:
+    model = VisibilityModel.for_map(table1_city, sensor_range=450.0)
+    arr = np.array(pairs, dtype=float)
+    assert_kernel_matches_reference(model, arr[:, :3], arr[:, 3:])
+
+
+def non_convex_city() -> CityMap:
+    star = [
+        (300 + (60 if k % 2 == 0 else 25) * math.cos(k * math.pi / 5),
+         300 + (60 if k % 2 == 0 else 25) * math.sin(k * math.pi / 5))
+        for k in range(10)
+    ]
+    return city_of(
+        prism(L_SHAPE, 50.0),
+        prism(U_SHAPE, 35.0),
+        prism([(50, 150), (100, 200), (50, 250), (0, 200)], 80.0),  # a diamond
+        prism(star, 60.0),
+        prism([(150, 200), (250, 180), (180, 260)], 20.0),  # a triangle
+        prism([(0, 300), (40, 300), (80, 300), (80, 340), (0, 340)], 45.0),  # a pentagon
+        prism([(400, 0), (450, 0), (450, 100), (400, 100)], 70.0),  # a plain rectangle
+    )
+
+
+NON_CONVEX = non_convex_city()
+local = st.floats(-50.0, 500.0, allow_nan=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(pairs=st.lists(st.tuples(local, local, altitude, local, local), min_size=1, max_size=40))
+def test_kernel_matches_reference_on_non_convex_map(pairs: list[tuple[float, ...]]) -> None:
+    model = VisibilityModel.for_map(NON_CONVEX, sensor_range=400.0)
+    arr = np.array(pairs, dtype=float)
+    assert_kernel_matches_reference(model, arr[:, :3], arr[:, 3:])
+
+
+@pytest.mark.parametrize("which", ["table1", "non-convex"])
+def test_kernel_matches_reference_on_random_batch(table1_city: CityMap, which: str) -> None:
+    city, hi = (table1_city, 1050.0) if which == "table1" else (NON_CONVEX, 480.0)
+    rng = np.random.default_rng(3)
+    n = 1500
+    uav = np.c_[rng.uniform(-50.0, hi, (n, 2)), rng.uniform(5.0, 150.0, n)]
+    target = rng.uniform(-50.0, hi, (n, 2))
+    model = VisibilityModel.for_map(city, sensor_range=300.0)
+    got = assert_kernel_matches_reference(model, uav, target)
+    # The batch exercises both outcomes of both tests, not only the range cut.
+    near = np.linalg.norm(np.c_[uav[:, :2] - target, uav[:, 2]], axis=1) < 300.0
+    assert 0.2 * near.sum() < got.sum() < 0.95 * near.sum()
+
+
+def test_large_batch_equals_small_batches(table1_city: CityMap) -> None:
+    # 20 000 pairs span several of the kernel's chunks; small batches of 7 span none.
+    rng = np.random.default_rng(5)
+    n = 20_000
+    target = rng.uniform(0.0, 1000.0, (n, 2))
+    uav = np.c_[target + rng.uniform(-300.0, 300.0, (n, 2)), rng.uniform(20.0, 120.0, n)]
+    model = VisibilityModel.for_map(table1_city, sensor_range=400.0)
+    whole = model.visible_pairs(uav, target)
+    parts = np.concatenate(
+        [model.visible_pairs(uav[i : i + 7], target[i : i + 7]) for i in range(0, n, 7)]
+    )
+    np.testing.assert_array_equal(whole, parts)
+    sample = rng.choice(n, 300, replace=False)
+    assert_kernel_matches_reference(model, uav[sample], target[sample])
+
+
+# --- shapes and errors ---------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def model() -> VisibilityModel:
+    return VisibilityModel.for_map(city_of(prism(L_SHAPE, 50.0)), sensor_range=150.0)
+
+
+def test_broadcasting(model: VisibilityModel) -> None:
+    rng = np.random.default_rng(11)
+    uav = np.c_[rng.uniform(-50, 110, (4, 2)), rng.uniform(10, 100, 4)]
+    target = rng.uniform(-50, 110, (5, 2))
+    grid = model.visible(uav[:, None, :], target[None, :, :])
+    assert grid.shape == (4, 5)
+    assert grid.dtype == np.bool_
+    pairs = model.visible_pairs(np.repeat(uav, 5, axis=0), np.tile(target, (4, 1)))
+    np.testing.assert_array_equal(grid.ravel(), pairs)
+    np.testing.assert_array_equal(model.visible(uav[2], target), grid[2])
+    one = model.visible(uav[1], target[3])
+    assert one.shape == ()
+    assert bool(one) == grid[1, 3]
+    # The guidance layer's layout: paths (N, A, k, 1, 3) against cells (1, 1, k, P, 2).
+    paths = np.broadcast_to(uav[None, :, None, None, :], (2, 4, 3, 1, 3))
+    cells = np.broadcast_to(target[None, None, None, :, :], (1, 1, 3, 5, 2))
+    out = model.visible(paths, cells)
+    assert out.shape == (2, 4, 3, 5)
+    np.testing.assert_array_equal(out[1, :, 2], grid)
+    assert model.visible(np.zeros((0, 3)), np.zeros((0, 2))).shape == (0,)
+
+
+@pytest.mark.parametrize(
+    ("uav", "target"),
+    [
+        (np.zeros((4, 2)), np.zeros((4, 2))),  # UAV without z
+        (np.ones((4, 3)), np.zeros((4, 3))),  # target with z
+        (np.ones((4, 3)), np.zeros((3, 2))),  # batch shapes do not broadcast
+        (np.array([1.0, 2.0, 0.0]), np.zeros(2)),  # UAV on the ground
+        (np.array([1.0, 2.0, -5.0]), np.zeros(2)),  # below it
+        (np.array([1.0, np.nan, 50.0]), np.zeros(2)),
+        (np.array([1.0, 2.0, 50.0]), np.array([np.inf, 0.0])),
+    ],
+)
+def test_invalid_inputs(model: VisibilityModel, uav: np.ndarray, target: np.ndarray) -> None:
+    with pytest.raises(ValueError):
+        model.visible(uav, target)
+    if uav.shape == (3,) and target.shape == (2,):
+        with pytest.raises(ValueError):
+            line_of_sight_reference(model.city, uav, target)
+
+
+def test_visible_pairs_wants_flat_matching_arrays(model: VisibilityModel) -> None:
+    with pytest.raises(ValueError):
+        model.visible_pairs(np.ones((4, 3)), np.zeros((5, 2)))
+    with pytest.raises(ValueError):
+        model.visible_pairs(np.ones(3), np.zeros(2))
+
+
+@pytest.mark.parametrize("sensor_range", [0.0, -1.0, math.nan])
+def test_invalid_sensor_range(sensor_range: float) -> None:
+    with pytest.raises(ConfigError, match="sensor_range"):
+        VisibilityModel.for_map(city_of(), sensor_range=sensor_range)
