@@ -1,0 +1,29 @@
+# persense sim: defaults of the MAVLink simulator (docs/simulator.md).
+# The map, planner (dt, altitudes, sensor), vehicle and scenario sections are those of
+# configs/paper.yaml, whose values are also the embedded defaults.
+
+sim:
+  uavs: 2
+  behaviour: traffic_rules
+  seed: 1
+  autopilot: ardupilot         # ardupilot (ArduPlane 4.5 GUIDED) | px4 (OFFBOARD)
+  mavlink: [udpout:127.0.0.1:14550]   # QGroundControl / MAVProxy listen here
+  speed: 1.0                   # simulated seconds per wall second (real-time mode)
+  duration: 3600.0             # simulated seconds
+  lockstep_timeout: 2.0        # wall seconds a lockstep step waits for the setpoints
+  mqtt_topic: persense/detections
+  camera:
+    rate_hz: null              # null: one frame per planner dt (the campaign's rate)
+    sigma: null                # null: planner.sensor.sigma (m, 1 sigma per axis)
+    sigma_alt: 2.0             # m
+    sigma_vel: 0.5             # m/s per axis
+    range: null                # null: planner.sensor.range (m)
+  rates:                       # Hz; ArduPlane-like SRn_ stream rates
+    HEARTBEAT: 1.0
+    SYS_STATUS: 1.0
+    SYSTEM_TIME: 1.0
+    GPS_RAW_INT: 2.0
+    ATTITUDE: 4.0
+    GLOBAL_POSITION_INT: 4.0
+    VFR_HUD: 2.0
+    HOME_POSITION: 0.2

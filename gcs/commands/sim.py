@@ -1,0 +1,148 @@
+"""``persense sim``: MAVLink 2 multi-UAV simulator (ArduPlane GUIDED / PX4 OFFBOARD).
+
+See docs/simulator.md. Command-line options override the ``sim:`` section of the
+configuration file (``configs/sim.yaml``), which overrides the embedded defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import logging
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from gcs.mavlink import SigningConfig, UdpInUrl, UdpOutUrl, parse_link_url, read_key_file
+from gcs.settings import load_map, load_settings, read_map_file
+from planner.config import dataclass_from_mapping
+from planner.errors import ConfigError
+from sim_bridge.faults import FaultSchedule, load_fault_schedule
+from sim_bridge.mavlink_vehicle import Autopilot, StreamRates
+from sim_bridge.sim_shell import SimOutput, run_simulator
+from sim_bridge.simulator import CameraParams, SimConfig, Simulator
+from sim_bridge.target import BEHAVIOURS
+
+__all__ = ["SimSection", "add_parser", "run"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimSection:
+    """The ``sim:`` configuration section (every field is also a command-line option)."""
+
+    uavs: int = 2
+    behaviour: str = "traffic_rules"
+    seed: int = 1
+    autopilot: str = "ardupilot"
+    mavlink: tuple[str, ...] = ("udpout:127.0.0.1:14550",)
+    speed: float = 1.0
+    duration: float = 3600.0
+    lockstep_timeout: float = 2.0
+    mqtt_topic: str = "persense/detections"
+    initial_mode: int | None = None
+    camera: CameraParams = field(default_factory=CameraParams)
+    rates: StreamRates = field(default_factory=StreamRates)
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("sim", help="MAVLink 2 simulator of N fixed-wing UAVs and a ground target")
+    p.add_argument("--config", help="configuration file (e.g. configs/sim.yaml)")
+    p.add_argument("--uavs", type=int, metavar="N")
+    p.add_argument("--map", help="persense map JSON (default: the configured map)")
+    p.add_argument("--behaviour", choices=BEHAVIOURS)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--mavlink", action="append", metavar="URL",
+                   help="udpout:HOST:PORT or udpin:HOST:PORT; repeat for more outputs "
+                        "(default udpout:127.0.0.1:14550)")
+    p.add_argument("--port-per-vehicle", type=int, metavar="BASE",
+                   help="vehicle i on its own port BASE+10*i (scheme and host of --mavlink)")
+    p.add_argument("--autopilot", choices=[a.value for a in Autopilot])
+    clock = p.add_mutually_exclusive_group()
+    clock.add_argument("--speed", type=float, metavar="X", help="simulated/wall time ratio")
+    clock.add_argument("--lockstep", action="store_true", help="the lockstep handshake")
+    p.add_argument("--signing-key", metavar="FILE", help="passphrase file (first line)")
+    p.add_argument("--mqtt", metavar="HOST:PORT", help="publish detections to this broker")
+    p.add_argument("--truth-log", metavar="FILE", help="truth CSV (the campaign's columns)")
+    p.add_argument("--faults", metavar="FILE", help="fault schedule (YAML)")
+    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds")
+    p.add_argument("--initial-mode", type=int, metavar="MODE",
+                   help="custom mode to start in (default LOITER; PX4 Hold)")
+    p.add_argument("--verbose", "-v", action="store_true")
+    p.set_defaults(run=run)
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit():
+        raise ConfigError("--mqtt", f"{text!r} is not HOST:PORT")
+    return host or "127.0.0.1", int(port)
+
+
+def _outputs_spec(section: SimSection, args: argparse.Namespace) -> list[tuple[str, list[int]]]:
+    urls = list(args.mavlink or section.mavlink)
+    everyone = list(range(section.uavs))
+    for url in urls:
+        if not isinstance(parse_link_url(url), UdpInUrl | UdpOutUrl):
+            raise ConfigError("--mavlink", f"{url!r}: the simulator speaks UDP (udpin/udpout)")
+    if args.port_per_vehicle is None:
+        return [(u, everyone) for u in urls]
+    first = parse_link_url(urls[0])
+    assert isinstance(first, UdpInUrl | UdpOutUrl)
+    scheme = "udpin" if isinstance(first, UdpInUrl) else "udpout"
+    return [(f"{scheme}:{first.host}:{args.port_per_vehicle + 10 * i}", [i]) for i in everyone]
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="persense sim: %(message)s", stream=sys.stderr)
+    settings = load_settings(args.config)
+    section = dataclass_from_mapping(SimSection, settings.section("sim"), "sim")
+    overrides = {k: getattr(args, k) for k in ("uavs", "behaviour", "seed", "autopilot",
+                                               "speed", "duration", "initial_mode")
+                 if getattr(args, k) is not None}
+    section = dataclasses.replace(section, **overrides)
+    if not 1 <= section.uavs <= 250:
+        raise ConfigError("sim.uavs", "must be 1..250")
+    if section.speed <= 0 or section.duration <= 0:
+        raise ConfigError("sim.speed", "speed and duration must be > 0")
+    city = read_map_file(args.map) if args.map else load_map(settings.map)
+    faults = (load_fault_schedule(args.faults, n_uavs=section.uavs) if args.faults
+              else FaultSchedule())
+    signing = None
+    if args.signing_key:
+        signing = SigningConfig(key=read_key_file(args.signing_key))
+    config = SimConfig(n_uavs=section.uavs, behaviour=section.behaviour, seed=section.seed,
+                       autopilot=Autopilot(section.autopilot), lockstep=args.lockstep,
+                       initial_mode=section.initial_mode, camera=section.camera,
+                       rates=section.rates)
+    boot_unix_us = time.time_ns() // 1000
+    sim = Simulator(city, settings.planner, settings.vehicle, settings.scenario, config,
+                    faults=faults, boot_unix_us=boot_unix_us)
+    spec = _outputs_spec(section, args)
+    mqtt = _host_port(args.mqtt) if args.mqtt else None
+
+    async def main() -> int:
+        outputs = [SimOutput(url, uavs, sim, signing) for url, uavs in spec]
+        try:
+            for out in outputs:
+                await out.open()
+                logging.info("%s carries sysid %s (local %s)", out.url,
+                             ",".join(str(i + 1) for i in sorted(out.uavs)), out.local_address)
+            result = await run_simulator(
+                sim, outputs, duration=section.duration, speed=section.speed,
+                lockstep=args.lockstep, lockstep_timeout_s=section.lockstep_timeout,
+                truth_log=args.truth_log, mqtt=mqtt, mqtt_topic=section.mqtt_topic,
+                boot_unix_us=boot_unix_us)
+        finally:
+            for out in outputs:
+                out.close()
+        logging.info("done: %d steps, %.1f s simulated in %.2f s wall (x%.1f); "
+                     "%d lockstep timeouts; %d packets rejected", result.steps,
+                     result.sim_time, result.wall_time,
+                     result.sim_time / max(result.wall_time, 1e-9), result.lockstep_timeouts,
+                     result.rejected)
+        return 0
+
+    return asyncio.run(main())

@@ -1,0 +1,265 @@
+"""asyncio shell of ``persense sim``: UDP sockets, the clocks, the truth log and MQTT.
+
+The shell only moves bytes and time: datagrams go into :class:`gcs.mavlink.MavlinkCodec`
+(the project's one MAVLink stack), decoded messages into
+:meth:`sim_bridge.simulator.Simulator.deliver`, and the messages that come back are encoded
+by the sending vehicle's own codec (its sysid, its sequence numbers, its signature).
+``gcs.mavlink.MavlinkLink`` carries one system id per link; a simulator puts N vehicles on
+one socket, so this shell keeps one codec per vehicle per socket and one for receiving.
+
+Every output socket carries every vehicle (``--mavlink`` may repeat), or, with
+``--port-per-vehicle``, vehicle i has its own. Replies go back through the socket (and, for
+``udpin``, to the address) the request came from.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import csv
+import json
+import logging
+import time
+import typing
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from gcs.mavlink import (
+    MavlinkCodec,
+    MessageReceived,
+    SigningConfig,
+    UdpInUrl,
+    UdpOutUrl,
+    parse_link_url,
+)
+
+from .simulator import CameraReport, Outgoing, Simulator
+
+__all__ = ["SimOutput", "SimRunResult", "detection_json", "run_simulator"]
+
+logger = logging.getLogger(__name__)
+
+
+def _wall_us() -> int:
+    return time.time_ns() // 1_000
+
+
+class SimOutput(asyncio.DatagramProtocol):
+    """One UDP socket carrying some of the simulator's vehicles.
+
+    Args:
+        url: ``udpout:HOST:PORT`` (send there, hear replies) or ``udpin:HOST:PORT`` (listen;
+            send to whoever was heard).
+        uavs: indices of the vehicles this socket carries.
+        sim: the world.
+        signing: the signing key and rules, None for an unsigned link.
+    """
+
+    def __init__(
+        self, url: str, uavs: Sequence[int], sim: Simulator, signing: SigningConfig | None
+    ) -> None:
+        parsed = parse_link_url(url)
+        if not isinstance(parsed, UdpInUrl | UdpOutUrl):
+            raise ValueError(f"the simulator speaks UDP only, not {url!r}")
+        self.url = parsed
+        self.uavs = frozenset(uavs)
+        self.sim = sim
+        self.rx = MavlinkCodec(system_id=255, component_id=0, signing=signing)
+        self.tx = {
+            i: MavlinkCodec(system_id=sim.vehicles[i].system_id,
+                            component_id=sim.vehicles[i].component_id, signing=signing)
+            for i in uavs
+        }
+        self.transport: asyncio.DatagramTransport | None = None
+        self.peers: dict[Any, None] = {}
+        self.paused = False
+        self.on_message: Any = None  # called after each delivered message (lockstep wake-up)
+
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        addr = (self.url.host, self.url.port)
+        if isinstance(self.url, UdpOutUrl):
+            await loop.create_datagram_endpoint(lambda: self, remote_addr=addr)
+        else:
+            await loop.create_datagram_endpoint(lambda: self, local_addr=addr)
+
+    @property
+    def local_address(self) -> Any:
+        return self.transport.get_extra_info("sockname") if self.transport else None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        # Python 3.11's selector datagram transport does not subclass DatagramTransport.
+        self.transport = typing.cast(asyncio.DatagramTransport, transport)
+
+    def error_received(self, exc: Exception) -> None:
+        logger.debug("%s: %s", self.url, exc)  # ECONNREFUSED: nobody listens yet
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        if self.paused:
+            return
+        self.rx.receive_datagram(data, now_us=_wall_us())
+        for event in self.rx.events_received():
+            if not isinstance(event, MessageReceived):
+                continue  # rejected (bad CRC, unsigned, bad signature): counted by the codec
+            if isinstance(self.url, UdpInUrl):
+                self.peers[addr] = None
+            replies = [(i, m) for i, m in self.sim.deliver(event.msg) if i in self.uavs]
+            for i, reply in replies:
+                self._send(i, reply, addr)
+            if self.on_message is not None:
+                self.on_message()
+
+    def send(self, uav: int, msg: Any) -> None:
+        """Send ``msg`` from vehicle ``uav`` to this socket's peer(s)."""
+        if uav in self.uavs:
+            self._send(uav, msg, None)
+
+    def _send(self, uav: int, msg: Any, addr: Any) -> None:
+        if self.transport is None or not self.sim.sends(uav):
+            return
+        frame = self.tx[uav].encode(msg, now_us=_wall_us())  # signing follows the wall clock
+        if isinstance(self.url, UdpOutUrl):
+            self.transport.sendto(frame)
+        elif addr is not None:
+            self.transport.sendto(frame, addr)
+        else:
+            for peer in self.peers:
+                self.transport.sendto(frame, peer)
+
+    @property
+    def rejected(self) -> int:
+        return self.rx.stats.rejected_total
+
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+
+
+def detection_json(report: CameraReport, *, target_id: int, boot_unix_us: int) -> str:
+    """The MQTT detection document (docs/schemas/detection.schema.json)."""
+    doc = {
+        "target_id": target_id,
+        "time_unix_us": boot_unix_us + report.time_boot_ms * 1000,
+        "time_boot_ms": report.time_boot_ms,
+        "lat": report.lat,
+        "lon": report.lon,
+        "alt": report.alt,
+        "velocity": {"north": report.vel_n, "east": report.vel_e, "down": report.vel_d},
+        "h_acc": report.h_acc,
+        "vel_acc": report.vel_acc,
+        "source": {"sysid": report.uav + 1, "compid": 1},
+    }
+    return json.dumps(doc, separators=(",", ":"))
+
+
+@dataclass(frozen=True)
+class SimRunResult:
+    steps: int
+    sim_time: float
+    wall_time: float
+    lockstep_timeouts: int
+    rejected: int
+
+
+async def run_simulator(
+    sim: Simulator,
+    outputs: Sequence[SimOutput],
+    *,
+    duration: float,
+    speed: float = 1.0,
+    lockstep: bool = False,
+    lockstep_timeout_s: float = 2.0,
+    truth_log: str | Path | None = None,
+    mqtt: tuple[str, int] | None = None,
+    mqtt_topic: str = "persense/detections",
+    boot_unix_us: int = 0,
+    ready: asyncio.Event | None = None,
+) -> SimRunResult:
+    """Run the world for ``duration`` simulated seconds over already-opened ``outputs``.
+
+    Real time: ticks are paced so that simulated time runs ``speed`` times the wall clock.
+    Lockstep: each step waits until :meth:`Simulator.lockstep_ready`, or
+    ``lockstep_timeout_s`` of wall clock (logged and counted).
+    """
+    loop = asyncio.get_running_loop()
+    wake = asyncio.Event()
+    for out in outputs:
+        out.on_message = wake.set
+    started = loop.time()
+    steps_total = round(duration / sim.dt)
+    async with contextlib.AsyncExitStack() as stack:
+        truth_file: IO[str] | None = None
+        writer: Any = None
+        if truth_log is not None:
+            truth_file = stack.enter_context(
+                Path(truth_log).open("w", newline="", encoding="utf-8"))  # noqa: SIM115
+            writer = csv.writer(truth_file)
+            writer.writerow(sim.columns)
+        client: Any = None
+        if mqtt is not None:
+            import aiomqtt
+
+            client = await stack.enter_async_context(
+                aiomqtt.Client(hostname=mqtt[0], port=mqtt[1]))
+        if ready is not None:
+            ready.set()
+
+        async def flush(messages: list[Outgoing]) -> None:
+            for i, msg in messages:
+                for out in outputs:
+                    out.send(i, msg)
+            if writer is not None:
+                writer.writerows(sim.truth)
+            sim.truth.clear()
+            reports, sim.reports = sim.reports, []
+            if client is not None:
+                for r in reports:
+                    await client.publish(mqtt_topic, detection_json(
+                        r, target_id=sim.config.target_id, boot_unix_us=boot_unix_us))
+
+        async def pause_if_due(t0: float, t1: float) -> None:
+            fault = sim.faults.pause_starting(t0, t1)
+            if fault is None:
+                return
+            for out in outputs:
+                out.paused = True
+            await asyncio.sleep(fault.duration)
+            for out in outputs:
+                out.paused = False
+
+        paused_wall = 0.0
+        while sim.stats.steps < steps_total:
+            t_step = sim.t
+            if lockstep:
+                await pause_if_due(t_step, t_step + sim.dt)
+                wake.clear()
+                await flush(sim.step_begin())
+                deadline = loop.time() + lockstep_timeout_s
+                while not sim.lockstep_ready():
+                    remaining = deadline - loop.time()
+                    if remaining <= 0:
+                        sim.stats.lockstep_timeouts += 1
+                        logger.warning("lockstep step %d: timed out after %.1f s; advancing",
+                                       sim.k, lockstep_timeout_s)
+                        break
+                    with contextlib.suppress(TimeoutError):
+                        async with asyncio.timeout(remaining):
+                            await wake.wait()
+                    wake.clear()
+                await flush(sim.step_end())
+                await asyncio.sleep(0)
+            else:
+                before = loop.time()
+                await pause_if_due(t_step, t_step + 1.0 / sim.physics_hz)
+                paused_wall += loop.time() - before
+                await flush(sim.tick())
+                due = started + paused_wall + sim.t / speed
+                delay = due - loop.time()
+                await asyncio.sleep(max(0.0, delay))
+    return SimRunResult(
+        steps=sim.stats.steps, sim_time=sim.t, wall_time=loop.time() - started,
+        lockstep_timeouts=sim.stats.lockstep_timeouts,
+        rejected=sum(out.rejected for out in outputs),
+    )
