@@ -1,0 +1,907 @@
+"""Ground-target behaviour simulators: the truth of paper section 6's five scenario sets.
+
+The target is the paper's point mass (section 3.4, Eq. 11-12) driving on road centrelines,
+segment by segment, under the dynamic constraints of section 3.4 and 4.1.1 (V1, V2, V3,
+R_min^T; values from Table 1) plus a top speed and bounded acceleration. At each intersection
+it takes one of the manoeuvres of Eq. 21-22 that exists there and that it can still brake for;
+which one depends on its behaviour set (section 6; the patterns of section 4.1.2):
+
+=================  ==========================================================================
+``random``         uniform among the feasible manoeuvres, varying speed
+``traffic_rules``  as ``random``, but only exits that d_M allows (never against a one-way)
+``shortest_path``  shortest legal routes to a sequence of random destinations
+``high_turn_ratio`` turns left or right at 90 % or more of the intersections
+``decelerating``   cruises above V1; slows below V1 before every turn, never before a straight
+=================  ==========================================================================
+
+Model (docs/target-behaviours.md gives the reasons):
+
+* A manoeuvre happens at the intersection centre: the velocity rotates there, as in the
+  paper's Algorithm 2, and the position never leaves the centrelines. What makes it honest is
+  the speed at the node: at most ``min(V1, sqrt(a_lat·R_min^T))`` for a turn and
+  ``min(V2, sqrt(a_lat·R_min^T))`` for a U-turn, less a margin.
+* Speed follows a per-block cruise speed at ±3 m/s², under a braking envelope: for every
+  constraint ahead (an intersection's cap, a planned stop) ``v² <= cap² + 2·a_dec·distance``.
+  The target commits to a manoeuvre ``decision_distance`` before the intersection, choosing
+  among those whose cap it can still brake to; that is the paper's "dynamically feasible".
+* The motion is piecewise constant acceleration, integrated exactly on a fixed time grid
+  (``integration_step``) with events (intersections, stops, U-turns) at their exact times.
+  The trajectory therefore does not depend on the ``dt`` passed to :meth:`step`: querying
+  ``step(1.0)`` or fifty ``step(0.02)`` lands on the same trajectory, and the same seed with
+  the same ``dt`` sequence gives the same floats bit for bit.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections import deque
+from dataclasses import dataclass, fields, replace
+from typing import TypeVar
+
+import numpy as np
+from scipy.sparse.csgraph import dijkstra
+
+from planner.behaviour import STRAIGHT, TURNINGS, UTURN, manoeuvre_of
+from planner.citymap import CityMap
+from planner.config import TargetParams
+from planner.errors import ConfigError
+
+from ._target_legs import LegTable, safe_speeds
+
+__all__ = [
+    "BEHAVIOURS",
+    "IntersectionPassage",
+    "MidblockUTurn",
+    "TargetDynamics",
+    "TargetSimulator",
+    "TargetState",
+    "UnknownBehaviourError",
+    "initial_behavioural_record",
+]
+
+BEHAVIOURS: tuple[str, ...] = (
+    "random",
+    "traffic_rules",
+    "shortest_path",
+    "high_turn_ratio",
+    "decelerating",
+)
+
+_EPS_T = 1e-9  # s: two times closer than this are the same instant
+_STOP_TOLERANCE = 1e-3  # m: at rest this close to a planned stop point is "there"
+
+
+class UnknownBehaviourError(ConfigError):
+    """A behaviour key that is not one of :data:`BEHAVIOURS`."""
+
+    def __init__(self, key: str) -> None:
+        super().__init__(
+            "target.behaviour", f"unknown behaviour {key!r}; valid: {', '.join(BEHAVIOURS)}"
+        )
+        self.key = key
+        self.valid = BEHAVIOURS
+
+
+def _check_behaviour(behaviour: str) -> None:
+    if behaviour not in BEHAVIOURS:
+        raise UnknownBehaviourError(behaviour)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TargetDynamics:
+    """Dynamic limits and behaviour parameters of the simulated target.
+
+    Defaults are the paper's (Table 1, sections 3.4 and 4.1.1) where it gives one; the rest
+    are ours, chosen for a Table 1 city of 100-m blocks.
+
+    Attributes:
+        v1: V1, m/s: no left or right turn above it (paper: 22).
+        v2: V2, m/s: no U-turn above it (paper: 18).
+        v3: V3, m/s: below it a target is "slow" and the predictor assumes V3
+            (paper: 4). The simulator itself may really stop.
+        r_min: R_min^T, m (paper: 10).
+        v_max: v_T,max, m/s (ours: 25).
+        accel_max: m/s² (ours: 3).
+        decel_max: m/s², the braking the envelope plans with (ours: 3).
+        lateral_accel_max: m/s²: a manoeuvre at the node also needs v²/R_min^T <= this
+            (ours: 48.4 = V1²/R_min^T, the value the paper's V1 and R_min^T imply; lower it
+            for a more cautious driver).
+        manoeuvre_speed_margin: m/s: the target plans turns and U-turns this far below their
+            limits, so that "below V1" holds with room for estimation noise (ours: 1).
+        cruise_speed_range: (lo, hi), m/s: a new cruise speed is drawn uniformly at every
+            block (ours: 5 to 25).
+        fast_cruise_speed_range: (lo, hi), m/s: cruise speeds of ``decelerating``; lo must
+            exceed V1 (ours: 23.5 to 25).
+        decision_distance: m before an intersection at which the target commits to its
+            manoeuvre (ours: 40, under 2 s at top speed; from 25 m/s a turn is then still
+            feasible, a U-turn is not).
+        approach_window: m before an intersection over which ``approach_speed`` is measured
+            (ours: 50).
+        deceleration_threshold: m/s: a passage is ``decelerated`` when the speed at the node
+            is at least this much below the approach speed (ours: 1).
+        stop_probability: per block, for every behaviour but ``decelerating`` (ours: 0.05).
+        stop_duration_range: (lo, hi), s (ours: 2 to 15).
+        stop_clearance: m: stops and mid-block U-turns keep this far from either end of the
+            block (ours: 10, half the Table 1 road width: outside the intersection).
+        midblock_uturn_probability: per block, ``random`` only, and only when both its speed
+            entering the block and its cruise speed allow a U-turn (ours: 0.1).
+        turn_probability: ``high_turn_ratio``: chance of turning where it may go on (ours: 0.95).
+        min_turn_ratio: ``high_turn_ratio`` never lets its turn ratio fall below this
+            (ours: 0.9; the paper's pattern fires at 0.85, Eq. 38).
+        integration_step: s, the fixed grid the motion is integrated on, <= 0.1 (ours: 0.05).
+    """
+
+    v1: float = 22.0
+    v2: float = 18.0
+    v3: float = 4.0
+    r_min: float = 10.0
+    v_max: float = 25.0
+    accel_max: float = 3.0
+    decel_max: float = 3.0
+    lateral_accel_max: float = 48.4
+    manoeuvre_speed_margin: float = 1.0
+    cruise_speed_range: tuple[float, float] = (5.0, 25.0)
+    fast_cruise_speed_range: tuple[float, float] = (23.5, 25.0)
+    decision_distance: float = 40.0
+    approach_window: float = 50.0
+    deceleration_threshold: float = 1.0
+    stop_probability: float = 0.05
+    stop_duration_range: tuple[float, float] = (2.0, 15.0)
+    stop_clearance: float = 10.0
+    midblock_uturn_probability: float = 0.1
+    turn_probability: float = 0.95
+    min_turn_ratio: float = 0.9
+    integration_step: float = 0.05
+
+    def __post_init__(self) -> None:
+        def bad(name: str, reason: str) -> ConfigError:
+            return ConfigError(f"target.{name}", reason)
+
+        for f in fields(self):
+            value = getattr(self, f.name)
+            values = value if isinstance(value, tuple) else (value,)
+            if not all(isinstance(v, int | float) and math.isfinite(v) for v in values):
+                raise bad(f.name, f"must be finite number(s), not {value!r}")
+        positive = (
+            "v1", "v2", "v3", "r_min", "v_max",
+            "accel_max", "decel_max", "lateral_accel_max", "decision_distance",
+            "approach_window", "integration_step",
+        )  # fmt: skip
+        for name in positive:
+            if getattr(self, name) <= 0.0:
+                raise bad(name, f"must be > 0, not {getattr(self, name)!r}")
+        for name in ("manoeuvre_speed_margin", "deceleration_threshold", "stop_clearance"):
+            if getattr(self, name) < 0.0:
+                raise bad(name, f"must be >= 0, not {getattr(self, name)!r}")
+        if not self.v3 < self.v2 <= self.v1 <= self.v_max:
+            raise bad("v1", "need v3 < V2 <= V1 <= v_max")
+        if self.integration_step > 0.1:
+            raise bad("integration_step", f"must be <= 0.1 s, not {self.integration_step!r}")
+        for name in ("stop_probability", "midblock_uturn_probability", "turn_probability",
+                     "min_turn_ratio"):  # fmt: skip
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise bad(name, f"must be in [0, 1], not {getattr(self, name)!r}")
+        for name in ("cruise_speed_range", "fast_cruise_speed_range", "stop_duration_range"):
+            lo, hi = getattr(self, name)
+            if not 0.0 < lo <= hi:
+                raise bad(name, f"must be (lo, hi) with 0 < lo <= hi, not {(lo, hi)!r}")
+        for name in ("cruise_speed_range", "fast_cruise_speed_range"):
+            if getattr(self, name)[1] > self.v_max:
+                raise bad(name, f"must not exceed v_max {self.v_max}")
+        if self.fast_cruise_speed_range[0] <= self.v1:
+            raise bad("fast_cruise_speed_range", "must lie above v1 (V1)")
+        if self.uturn_speed_cap <= 0.0:
+            raise bad("manoeuvre_speed_margin", "leaves no speed at which to U-turn")
+
+    @classmethod
+    def from_params(cls, params: TargetParams) -> TargetDynamics:
+        """The truth matching the predictor's model of the target (``planner.config``).
+
+        V1, V2, V3, v_T,max, R_min^T and the acceleration bound (for both acceleration and
+        braking) come from ``params``; the cruise ranges scale with them (the defaults' rule:
+        any speed from 5 m/s up, and for ``decelerating`` the upper half of (V1, v_T,max]);
+        everything else keeps its default. ``dataclasses.replace`` adjusts the rest.
+        """
+        return cls(
+            v1=params.v1,
+            v2=params.v2,
+            v3=params.v3,
+            v_max=params.v_max,
+            r_min=params.r_min,
+            accel_max=params.accel_max,
+            decel_max=params.accel_max,
+            lateral_accel_max=params.v1**2 / params.r_min,
+            cruise_speed_range=(min(5.0, params.v_max), params.v_max),
+            fast_cruise_speed_range=((params.v1 + params.v_max) / 2.0, params.v_max),
+        )
+
+    @property
+    def turn_speed_cap(self) -> float:
+        """Highest planned speed at a left or right turn, m/s."""
+        limit = min(self.v1, math.sqrt(self.lateral_accel_max * self.r_min))
+        return limit - self.manoeuvre_speed_margin
+
+    @property
+    def uturn_speed_cap(self) -> float:
+        """Highest planned speed at a U-turn, m/s."""
+        limit = min(self.v2, math.sqrt(self.lateral_accel_max * self.r_min))
+        return limit - self.manoeuvre_speed_margin
+
+    @property
+    def manoeuvre_caps(self) -> tuple[float, float, float, float]:
+        """Highest planned speed at the node per manoeuvre of Eq. 22, m/s."""
+        return (self.v_max, self.uturn_speed_cap, self.turn_speed_cap, self.turn_speed_cap)
+
+
+@dataclass(frozen=True)
+class TargetState:
+    """The target's state x_T (Eq. 11) at time ``t``: map frame, m and m/s."""
+
+    t: float
+    x: float
+    y: float
+    vx: float
+    vy: float
+
+    @property
+    def speed(self) -> float:
+        """|v_T|, m/s."""
+        return math.hypot(self.vx, self.vy)
+
+    @property
+    def heading(self) -> float:
+        """ψ, rad in [0, 2π), from north clockwise; 0 when the target is at rest."""
+        return math.atan2(self.vx, self.vy) % (2.0 * math.pi)
+
+
+@dataclass(frozen=True)
+class IntersectionPassage:
+    """One intersection passed (truth).
+
+    Attributes:
+        t: time the target was at the node centre, s.
+        node: intersection row index.
+        entry_dir: cardinal it drove towards on arrival (0 N, 1 E, 2 S, 3 W).
+        exit_dir: cardinal of the exit it took.
+        manoeuvre: Eq. 22: 0 straight, 1 U-turn, 2 right, 3 left.
+        approach_speed: highest speed over the last ``approach_window`` m before the node, m/s.
+        speed_at_node: m/s.
+        decelerated: ``approach_speed - speed_at_node >= deceleration_threshold``.
+        legal: the exit is allowed by d_M.
+    """
+
+    t: float
+    node: int
+    entry_dir: int
+    exit_dir: int
+    manoeuvre: int
+    approach_speed: float
+    speed_at_node: float
+    decelerated: bool
+    legal: bool
+
+
+@dataclass(frozen=True)
+class MidblockUTurn:
+    """A U-turn between intersections (``random`` only; Eq. 24's off-intersection case).
+
+    Attributes:
+        t: s. segment: segment index. x, y: map frame, m. speed: m/s.
+    """
+
+    t: float
+    segment: int
+    x: float
+    y: float
+    speed: float
+
+
+_T = TypeVar("_T", IntersectionPassage, MidblockUTurn)
+
+# One stretch of constant acceleration on one leg: the unit the trajectory is made of.
+# (t_start, duration, leg, s0, v0, a, odometer0)
+_Piece = tuple[float, float, int, float, float, float, float]
+
+_NODE, _DECIDE, _UTURN_POINT, _REST = 1, 2, 3, 4
+
+
+class TargetSimulator:
+    """A ground target driving one behaviour set on a city's roads, stepped in time.
+
+    Args:
+        city: the map; the target drives its road centrelines.
+        behaviour: one of :data:`BEHAVIOURS`.
+        rng: the only source of randomness; consumed as the target drives.
+        dynamics: limits and behaviour parameters.
+        start_node: intersection row index the target starts at; ``None`` draws one.
+        t0: time of the initial state, s.
+
+    Raises:
+        UnknownBehaviourError: ``behaviour`` is not a key of :data:`BEHAVIOURS`.
+        ConfigError: ``start_node`` is out of range or has no exit.
+
+    The target starts at ``start_node`` already moving along one of its exits at its cruise
+    speed (capped so that it can brake for what lies ahead): section 6 begins with a target
+    detected on the move.
+    """
+
+    def __init__(
+        self,
+        city: CityMap,
+        behaviour: str,
+        rng: np.random.Generator,
+        *,
+        dynamics: TargetDynamics = TargetDynamics(),
+        start_node: int | None = None,
+        t0: float = 0.0,
+    ) -> None:
+        _check_behaviour(behaviour)
+        self.city = city
+        self.behaviour = behaviour
+        self.dynamics = dynamics
+        self._rng = rng
+        legs = LegTable.of(city)
+        self._legs = legs
+        obey = behaviour in ("traffic_rules", "shortest_path")
+        self._permitted = legs.permitted(obey_oneway=obey)
+        self._caps = dynamics.manoeuvre_caps
+        self._safe_entry, self._best = safe_speeds(
+            legs, self._permitted, self._caps,
+            decel=dynamics.decel_max, v_max=dynamics.v_max,
+        )  # fmt: skip
+        self._brake_max = dynamics.v_max**2 / (2.0 * dynamics.decel_max)
+        # Shortest-path targets keep their route planned this far ahead of the current block's
+        # end, so that every manoeuvre on it is decided well beyond braking distance.
+        self._route_horizon = self._brake_max + dynamics.decision_distance
+        self._h = dynamics.integration_step
+        self._t0 = float(t0)
+        self._t = float(t0)
+        self._t_carry = 0.0  # Kahan compensation: many small dt sum to the exact total
+        self._k = 0  # grid substeps integrated
+
+        self._leg = -1
+        self._s = 0.0  # m along the current leg
+        self._v = 0.0  # m/s
+        self._odo = 0.0  # m driven
+        self._v_des = 0.0  # cruise speed, m/s
+        self._plan: deque[int] = deque()  # exits decided at the nodes ahead, in order
+        self._plan_length = 0.0  # m from the current leg's end to the plan's end
+        self._plan_end = -1  # node the plan ends at
+        self._stop_at: float | None = None  # s of a planned stop on this leg
+        self._stop_duration = 0.0
+        self._stopped_until: float | None = None
+        self._uturn_at: float | None = None  # s of a planned mid-block U-turn on this leg
+        self._constraints: list[tuple[float, float]] | None = None  # (s of point, cap)
+        self._n_decided = 0
+        self._n_decided_turns = 0
+        self._passages: list[IntersectionPassage] = []
+        self._uturns: list[MidblockUTurn] = []
+        self._destinations: list[int] = []
+        self._samples: deque[tuple[float, float]] = deque()  # (odometer, speed)
+
+        start = self._pick_start(start_node)
+        if behaviour == "shortest_path":
+            self._plan_end = start
+            self._append_route(self._next_destination(start))
+            exit_dir = self._pop_exit(start)
+        else:
+            options = self._permitted[start]
+            exit_dir = options[int(rng.integers(len(options)))]
+        self._leg = start * 4 + exit_dir
+        self._enter_leg(initial=True)
+        self._samples.append((0.0, self._v))
+        self._pieces: list[_Piece] = [(self._t0, 0.0, self._leg, 0.0, self._v, 0.0, 0.0)]
+        self._state = self._state_at(self._t)
+
+    # -- public surface -------------------------------------------------------------------
+
+    @property
+    def state(self) -> TargetState:
+        """The state at the current time."""
+        return self._state
+
+    @property
+    def t(self) -> float:
+        """Current time, s."""
+        return self._t
+
+    @property
+    def passages(self) -> list[IntersectionPassage]:
+        """Intersections passed up to now, oldest first (truth)."""
+        return self._visible(self._passages)
+
+    @property
+    def midblock_uturns(self) -> list[MidblockUTurn]:
+        """U-turns made between intersections up to now, oldest first (``random`` only)."""
+        return self._visible(self._uturns)
+
+    @property
+    def destinations(self) -> tuple[int, ...]:
+        """``shortest_path``: the destinations drawn so far, in order (the last ones lie
+        ahead: the route is planned beyond braking distance). Empty for other behaviours."""
+        return tuple(self._destinations)
+
+    @property
+    def odometer(self) -> float:
+        """Distance driven along the roads since the start, m."""
+        _, _, _, odo = self._evaluate(self._t)
+        return odo
+
+    def step(self, dt: float) -> TargetState:
+        """Advance the target by ``dt`` seconds and return its new state.
+
+        Raises:
+            ValueError: ``dt`` is negative or not finite.
+        """
+        if not (math.isfinite(dt) and dt >= 0.0):
+            raise ValueError(f"dt must be a finite number >= 0, not {dt!r}")
+        y = dt - self._t_carry
+        t = self._t + y
+        self._t_carry = (t - self._t) - y
+        self._t = t
+        while self._t0 + self._k * self._h < self._t - _EPS_T:
+            self._integrate_substep()
+        self._state = self._state_at(self._t)
+        return self._state
+
+    # -- evaluation -----------------------------------------------------------------------
+
+    def _visible(self, items: list[_T]) -> list[_T]:
+        n = len(items)
+        while n and items[n - 1].t > self._t + _EPS_T:
+            n -= 1
+        return items[:n]
+
+    def _evaluate(self, t: float) -> tuple[int, float, float, float]:
+        """(leg, s, v, odometer) at time t within the last integrated substep."""
+        piece = self._pieces[0]
+        for p in reversed(self._pieces):
+            if p[0] <= t + _EPS_T:
+                piece = p
+                break
+        t_start, dur, leg, s0, v0, a, odo0 = piece
+        tau = min(max(t - t_start, 0.0), dur)
+        if t >= t_start + dur - _EPS_T:
+            tau = dur
+        ds = v0 * tau + 0.5 * a * tau * tau
+        return leg, s0 + ds, max(v0 + a * tau, 0.0), odo0 + ds
+
+    def _state_at(self, t: float) -> TargetState:
+        leg, s, v, _ = self._evaluate(t)
+        lg = self._legs
+        ux, uy = lg.ux[leg], lg.uy[leg]
+        return TargetState(t, lg.x0[leg] + s * ux, lg.y0[leg] + s * uy, v * ux, v * uy)
+
+    # -- set-up and planning --------------------------------------------------------------
+
+    def _pick_start(self, start_node: int | None) -> int:
+        m = self._legs.n_nodes
+        if start_node is None:
+            candidates = [n for n in range(m) if self._permitted[n]]
+            if not candidates:
+                raise ConfigError("target.start_node", "the map has no road to drive on")
+            return candidates[int(self._rng.integers(len(candidates)))]
+        if not 0 <= start_node < m:
+            raise ConfigError("target.start_node", f"{start_node} is not in [0, {m})")
+        if not self._permitted[start_node]:
+            raise ConfigError("target.start_node", f"intersection {start_node} has no exit")
+        return int(start_node)
+
+    def _draw_cruise(self) -> float:
+        dyn = self.dynamics
+        lo, hi = (
+            dyn.fast_cruise_speed_range
+            if self.behaviour == "decelerating"
+            else dyn.cruise_speed_range
+        )
+        return float(self._rng.uniform(lo, hi))
+
+    def _next_destination(self, frm: int) -> int:
+        """A random destination reachable from ``frm`` by legal roads."""
+        dist = self.city.roads.road_distance[frm]
+        candidates = np.flatnonzero(np.isfinite(dist) & (np.arange(len(dist)) != frm))
+        if len(candidates) == 0:
+            raise ConfigError("target.start_node", f"no intersection reachable from {frm}")
+        return int(candidates[int(self._rng.integers(len(candidates)))])
+
+    def _append_route(self, destination: int) -> None:
+        route = self.city.roads.shortest_route(self._plan_end, destination)
+        for here, there in itertools.pairwise(route):
+            self._push_exit(here, self._legs.direction_to(here, there))
+        self._destinations.append(destination)
+
+    def _push_exit(self, node: int, exit_dir: int) -> None:
+        leg = node * 4 + exit_dir
+        self._plan.append(exit_dir)
+        self._plan_length += self._legs.length[leg]
+        self._plan_end = self._legs.to[leg]
+        self._constraints = None
+
+    def _pop_exit(self, node: int) -> int:
+        exit_dir = self._plan.popleft()
+        self._plan_length -= self._legs.length[node * 4 + exit_dir]
+        if not self._plan:
+            self._plan_length = 0.0
+        return exit_dir
+
+    def _enter_leg(self, *, initial: bool = False) -> None:
+        """Start a block: a new cruise speed, route extension, and maybe a stop or U-turn."""
+        self._s = 0.0
+        self._stop_at = self._uturn_at = None
+        self._constraints = None
+        self._v_des = self._draw_cruise()
+        if self.behaviour == "shortest_path":
+            while self._plan_length < self._route_horizon:
+                self._append_route(self._next_destination(self._plan_end))
+        if initial:
+            self._v = min(self._v_des, self._envelope_speed())
+        self._plan_block_events()
+        self._constraints = None
+
+    def _plan_block_events(self) -> None:
+        """Maybe a stop (every behaviour but ``decelerating``: a stop and the re-acceleration
+        after it would read as slowing before a straight), else maybe a mid-block U-turn
+        (``random`` only, and only when already slow enough for one)."""
+        dyn, rng = self.dynamics, self._rng
+        length = self._legs.length[self._leg]
+        if self.behaviour != "decelerating" and dyn.stop_probability > 0.0:
+            # Far enough in to brake from the entry speed; clear of both intersections.
+            lo = max(dyn.stop_clearance, self._v * self._v / (2.0 * dyn.decel_max))
+            hi = length - dyn.stop_clearance
+            if hi > lo and rng.random() < dyn.stop_probability:
+                self._stop_at = float(rng.uniform(lo, hi))
+                self._stop_duration = float(rng.uniform(*dyn.stop_duration_range))
+                return
+        if self.behaviour == "random" and dyn.midblock_uturn_probability > 0.0:
+            cap = self._caps[UTURN]
+            # Before the decision point, so that the next intersection is still undecided.
+            hi = length - max(dyn.decision_distance, dyn.stop_clearance)
+            if (
+                self._v <= cap
+                and self._v_des <= cap
+                and hi > dyn.stop_clearance
+                and rng.random() < dyn.midblock_uturn_probability
+            ):
+                self._uturn_at = float(rng.uniform(dyn.stop_clearance, hi))
+
+    def _effective_cap(self, node: int, arrive: int, exit_dir: int) -> float:
+        """Speed cap at ``node`` for taking ``exit_dir``, including what lies beyond it."""
+        return min(
+            self._caps[manoeuvre_of(arrive, exit_dir)], self._safe_entry[node * 4 + exit_dir]
+        )
+
+    def _build_constraints(self) -> list[tuple[float, float]]:
+        """(s of point on the current leg's axis, speed cap there), nearest first."""
+        legs, leg = self._legs, self._leg
+        cons: list[tuple[float, float]] = []
+        if self._stop_at is not None:
+            cons.append((self._stop_at, 0.0))
+        if self._uturn_at is not None:
+            # After the U-turn the leg's start node lies s_u ahead, arriving reversed.
+            s_u = self._uturn_at
+            node, arrive = leg // 4, (leg % 4 + 2) % 4
+            beyond = self._best[node * 4 + arrive]
+            c = min(self._caps[UTURN], math.sqrt(beyond**2 + 2.0 * self.dynamics.decel_max * s_u))
+            cons.append((s_u, c))
+            return cons
+        dist = legs.length[leg]
+        node, arrive = legs.to[leg], legs.arrive[leg]
+        limit = dist + self._brake_max
+        for exit_dir in self._plan:
+            cons.append((dist, self._effective_cap(node, arrive, exit_dir)))
+            nxt = node * 4 + exit_dir
+            dist += legs.length[nxt]
+            node, arrive = legs.to[nxt], legs.arrive[nxt]
+            if dist > limit:
+                return cons
+        cons.append((dist, self._best[node * 4 + arrive]))
+        return cons
+
+    def _constraint_list(self) -> list[tuple[float, float]]:
+        if self._constraints is None:
+            self._constraints = self._build_constraints()
+        return self._constraints
+
+    def _envelope_speed(self) -> float:
+        """The highest speed from which every constraint ahead can still be met, m/s."""
+        two_a = 2.0 * self.dynamics.decel_max
+        v = self.dynamics.v_max
+        for point, cap in self._constraint_list():
+            v = min(v, math.sqrt(cap * cap + two_a * max(point - self._s, 0.0)))
+        return v
+
+    def _decision_pending(self) -> bool:
+        return self.behaviour != "shortest_path" and not self._plan and self._uturn_at is None
+
+    def _decide(self) -> None:
+        """Commit to the manoeuvre at the end of the current leg (section 6's behaviours)."""
+        legs, dyn, rng = self._legs, self.dynamics, self._rng
+        node, arrive = legs.to[self._leg], legs.arrive[self._leg]
+        dist = legs.length[self._leg] - self._s
+        v = self._v
+        options = self._permitted[node]
+        reach = v * v - 2.0 * dyn.decel_max * dist  # cap² needed to brake for it in time
+        feasible = [e for e in options if self._effective_cap(node, arrive, e) ** 2 >= reach - 1e-9]
+        if not feasible:  # only by rounding: the envelope keeps the best option feasible
+            feasible = [max(options, key=lambda e: self._effective_cap(node, arrive, e))]
+        pool = feasible
+        if self.behaviour == "high_turn_ratio":
+            turns = [e for e in feasible if manoeuvre_of(arrive, e) in TURNINGS]
+            others = [e for e in feasible if manoeuvre_of(arrive, e) not in TURNINGS]
+            if turns and others:
+                may_go_on = self._n_decided_turns / (self._n_decided + 1) >= dyn.min_turn_ratio
+                go_on = may_go_on and rng.random() >= dyn.turn_probability
+                pool = others if go_on else turns
+        elif self.behaviour == "decelerating":
+            onward = [e for e in feasible if manoeuvre_of(arrive, e) == STRAIGHT]
+            others = [e for e in feasible if manoeuvre_of(arrive, e) != STRAIGHT]
+            if onward and others:
+                # Go on only if the whole approach stays above V1: no slowing before straights.
+                _, slowest = self._window(self._odo + dist - dyn.approach_window)
+                if min(slowest, v) <= dyn.v1:
+                    pool = others
+        exit_dir = pool[int(rng.integers(len(pool)))] if len(pool) > 1 else pool[0]
+        self._n_decided += 1
+        self._n_decided_turns += manoeuvre_of(arrive, exit_dir) in TURNINGS
+        self._push_exit(node, exit_dir)
+
+    def _window(self, start: float) -> tuple[float, float]:
+        """(max, min) speed since odometer ``start`` up to now, m/s."""
+        hi, lo = -math.inf, math.inf
+        later: tuple[float, float] | None = None
+        for odo, v in reversed(self._samples):
+            if odo < start:
+                if later is not None:  # v² is linear in distance under constant acceleration
+                    o1, v1 = later
+                    f = (start - odo) / (o1 - odo)
+                    v_start = math.sqrt(max(v * v + (v1 * v1 - v * v) * f, 0.0))
+                    hi, lo = max(hi, v_start), min(lo, v_start)
+                break
+            hi, lo = max(hi, v), min(lo, v)
+            later = (odo, v)
+        return hi, lo
+
+    # -- integration ----------------------------------------------------------------------
+
+    def _integrate_substep(self) -> None:
+        """Integrate one grid substep, event by event."""
+        h = self._h
+        t = self._t0 + self._k * h
+        t_end = self._t0 + (self._k + 1) * h
+        pieces: list[_Piece] = []
+        for _ in range(10_000):
+            if t_end - t <= _EPS_T:
+                break
+            if self._stopped_until is not None:
+                if self._stopped_until > t + _EPS_T:
+                    pieces.append((t, t_end - t, self._leg, self._s, 0.0, 0.0, self._odo))
+                    break
+                self._stopped_until = None
+                self._v_des = self._draw_cruise()
+            t += self._piece(t, t_end - t, pieces)
+        else:  # pragma: no cover - every event moves the target or consumes itself
+            raise RuntimeError(f"target simulation made no progress at t = {t}")
+        if not pieces:
+            pieces.append((t_end, 0.0, self._leg, self._s, self._v, 0.0, self._odo))
+        self._pieces = pieces
+        self._k += 1
+        keep = self._odo - self.dynamics.approach_window
+        while len(self._samples) > 2 and self._samples[1][0] < keep:
+            self._samples.popleft()
+
+    def _choose_accel(self, rem: float) -> float:
+        """The acceleration for the next ``rem`` seconds: towards the cruise speed, and no
+        faster than every constraint ahead allows (max braking always satisfies them)."""
+        dyn = self.dynamics
+        v, s, dec = self._v, self._s, dyn.decel_max
+        a = min((self._v_des - v) / rem, dyn.accel_max, (dyn.v_max - v) / rem)
+        a = max(a, -dec)
+        # Constraint (point, cap): after rem at acceleration a, v'² <= cap² + 2·dec·(d - Δs);
+        # that is alpha·a² + beta·a + gamma <= 0 and holds at a = -dec.
+        alpha = rem * rem
+        beta = 2.0 * v * rem + dec * alpha
+        for point, cap in self._constraint_list():
+            gamma = v * v - cap * cap - 2.0 * dec * (point - s) + 2.0 * dec * v * rem
+            if (alpha * a + beta) * a + gamma > 0.0:
+                disc = max(beta * beta - 4.0 * alpha * gamma, 0.0)
+                a = min(a, -2.0 * gamma / (beta + math.sqrt(disc)))  # the upper root
+        a = max(a, -dec)
+        if v + a * rem < 0.0:
+            a = -dec  # it comes to rest within rem: brake fully, the safe side
+        return a
+
+    def _piece(self, t: float, rem: float, pieces: list[_Piece]) -> float:
+        """Drive at constant acceleration until the next event or ``rem``; return the time."""
+        dyn, legs = self.dynamics, self._legs
+        if self._decision_pending() and (
+            legs.length[self._leg] - self._s <= dyn.decision_distance + 1e-9
+        ):
+            self._decide()
+        a = self._choose_accel(rem)
+        v, s = self._v, self._s
+        if v <= 0.0 and a <= 0.0:
+            pieces.append((t, rem, self._leg, s, 0.0, 0.0, self._odo))
+            self._v = 0.0
+            self._maybe_begin_stop(t + rem)
+            return rem
+
+        length = legs.length[self._leg]
+        point, kind = (
+            (self._uturn_at, _UTURN_POINT) if self._uturn_at is not None else (length, _NODE)
+        )
+        if self._decision_pending() and length - dyn.decision_distance > s:
+            point, kind = min((point, kind), (length - dyn.decision_distance, _DECIDE))
+        tau, event = rem, 0
+        if a < 0.0 and v + a * rem <= 0.0:
+            tau, event = v / -a, _REST
+        delta = point - s
+        disc = v * v + 2.0 * a * delta
+        if delta <= 0.0:
+            tau_hit = 0.0
+        elif disc >= 0.0 and v + math.sqrt(disc) > 0.0:
+            tau_hit = 2.0 * delta / (v + math.sqrt(disc))
+        else:
+            tau_hit = math.inf
+        if tau_hit <= tau:
+            tau, event = tau_hit, kind
+
+        pieces.append((t, tau, self._leg, s, v, a, self._odo))
+        ds = v * tau + 0.5 * a * tau * tau
+        if event in (_NODE, _UTURN_POINT, _DECIDE):
+            ds = point - s
+        self._s = s + ds
+        self._odo += ds
+        self._v = 0.0 if event == _REST else max(v + a * tau, 0.0)
+        self._samples.append((self._odo, self._v))
+        t_event = t + tau
+        if event == _NODE:
+            self._cross_node(t_event)
+        elif event == _UTURN_POINT:
+            self._midblock_uturn(t_event)
+        elif event == _REST:
+            self._maybe_begin_stop(t_event)
+        return tau
+
+    def _maybe_begin_stop(self, t: float) -> None:
+        if self._stop_at is not None and abs(self._s - self._stop_at) <= _STOP_TOLERANCE:
+            self._stopped_until = t + self._stop_duration
+            self._stop_at = None
+            self._constraints = None
+
+    def _cross_node(self, t: float) -> None:
+        legs, dyn = self._legs, self.dynamics
+        node, arrive = legs.to[self._leg], legs.arrive[self._leg]
+        exit_dir = self._pop_exit(node)
+        approach, _ = self._window(self._odo - dyn.approach_window)
+        v = self._v
+        self._passages.append(
+            IntersectionPassage(
+                t=t,
+                node=node,
+                entry_dir=arrive,
+                exit_dir=exit_dir,
+                manoeuvre=manoeuvre_of(arrive, exit_dir),
+                approach_speed=approach,
+                speed_at_node=v,
+                decelerated=approach - v >= dyn.deceleration_threshold,
+                legal=legs.legal[node * 4 + exit_dir],
+            )
+        )
+        self._leg = node * 4 + exit_dir
+        self._enter_leg()
+
+    def _midblock_uturn(self, t: float) -> None:
+        legs = self._legs
+        leg = self._leg
+        far = legs.to[leg]
+        back = next(e for e in range(4) if legs.seg[far * 4 + e] == legs.seg[leg])
+        x = legs.x0[leg] + self._s * legs.ux[leg]
+        y = legs.y0[leg] + self._s * legs.uy[leg]
+        self._uturns.append(MidblockUTurn(t, legs.seg[leg], x, y, self._v))
+        s_back = legs.length[leg] - self._s
+        self._leg = far * 4 + back
+        self._uturn_at = None
+        self._constraints = None
+        self._s = s_back
+
+
+class _RecordDrive(TargetSimulator):
+    """A ``shortest_path`` drive whose first destination is given."""
+
+    def __init__(
+        self,
+        city: CityMap,
+        rng: np.random.Generator,
+        *,
+        dynamics: TargetDynamics,
+        start_node: int,
+        first_destination: int,
+    ) -> None:
+        self._first_destination: int | None = first_destination
+        super().__init__(city, "shortest_path", rng, dynamics=dynamics, start_node=start_node)
+
+    def _next_destination(self, frm: int) -> int:
+        if self._first_destination is not None:
+            destination, self._first_destination = self._first_destination, None
+            return destination
+        return super()._next_destination(frm)
+
+
+def _far_pair(city: CityMap, hops: int, rng: np.random.Generator) -> tuple[int, int]:
+    """A random (origin, destination) whose shortest legal route has at least ``hops`` legs."""
+    graph = city.roads.directed_graph()
+    m = len(city.roads.intersections)
+    for origin in rng.permutation(m):
+        _, pred = dijkstra(graph, directed=True, indices=int(origin), return_predecessors=True)
+        count = [-1] * m
+        count[int(origin)] = 0
+        for node in range(m):
+            chain, up = [], node
+            while count[up] < 0 and pred[up] >= 0:
+                chain.append(up)
+                up = int(pred[up])
+            if count[up] >= 0:  # else unreachable: leave the chain at -1
+                for k, c in enumerate(reversed(chain), start=1):
+                    count[c] = count[up] + k
+        far = [node for node in range(m) if count[node] >= hops]
+        if far:
+            return int(origin), far[int(rng.integers(len(far)))]
+    raise ConfigError(
+        "target.record_length", f"no shortest route on this map passes {hops} intersections"
+    )
+
+
+def initial_behavioural_record(
+    city: CityMap,
+    behaviour: str,
+    rng: np.random.Generator,
+    *,
+    n: int = 10,
+    dynamics: TargetDynamics = TargetDynamics(),
+    t_end: float = 0.0,
+) -> list[IntersectionPassage]:
+    """Section 6's "initial behavioural record": ``n`` past passages true to the behaviour.
+
+    The record is a drive of the same simulator on the same map, so every passage is as the
+    behaviour produces them: ``traffic_rules`` all legal; ``high_turn_ratio`` at least
+    ``min_turn_ratio`` turns; ``decelerating`` slowed before every turn and never before a
+    straight; ``shortest_path`` the first intersections of one long shortest route, so that the
+    road distance from its origin grows at every one (Cond_SP, Eq. 34). Its times are shifted
+    so that the last passage is at ``t_end - 1`` s: the record is the past of a live target.
+
+    Args:
+        city: the map.
+        behaviour: one of :data:`BEHAVIOURS`.
+        rng: source of randomness.
+        n: number of passages, >= 1.
+        dynamics: as for :class:`TargetSimulator`.
+        t_end: the record lies before this time, s.
+
+    Returns:
+        ``n`` passages, oldest first.
+
+    Raises:
+        UnknownBehaviourError: ``behaviour`` is not a key of :data:`BEHAVIOURS`.
+        ConfigError: ``n < 1``; or, for ``shortest_path``, no shortest route on the map passes
+            ``n + 1`` intersections.
+    """
+    _check_behaviour(behaviour)
+    if n < 1:
+        raise ConfigError("target.record_length", f"must be >= 1, not {n!r}")
+    sim: TargetSimulator
+    if behaviour == "shortest_path":
+        origin, destination = _far_pair(city, n + 1, rng)
+        sim = _RecordDrive(
+            city, rng, dynamics=dynamics, start_node=origin, first_destination=destination
+        )
+    else:
+        sim = TargetSimulator(city, behaviour, rng, dynamics=dynamics)
+    # A block takes well under 1000 s even at the slowest cruise speed with a stop.
+    while len(sim.passages) < n:
+        if sim.t > 1000.0 * n:
+            raise ConfigError("target.record_length", f"{n} passages took over {sim.t:.0f} s")
+        sim.step(1.0)
+    record = sim.passages[:n]
+    shift = t_end - 1.0 - record[-1].t
+    return [replace(p, t=p.t + shift) for p in record]
