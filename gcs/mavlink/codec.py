@@ -105,7 +105,7 @@ class MavlinkCodec:
             self._packer.signing.secret_key = signing.key
             self._packer.signing.link_id = signing.link_id
             self._packer.signing.sign_outgoing = True
-        self._buffer = bytearray()
+        self._buffers: dict[object, bytearray] = {}  # partial frames, per input stream
         self._events: list[Event] = []
         self._rejected: Counter[RejectReason] = Counter()
         self._messages_received = 0
@@ -142,7 +142,9 @@ class MavlinkCodec:
 
     # -- receiving -------------------------------------------------------------------------
 
-    def receive_data(self, data: bytes | bytearray | memoryview, *, now_us: int) -> None:
+    def receive_data(
+        self, data: bytes | bytearray | memoryview, *, now_us: int, stream: object = None
+    ) -> None:
         """Feed bytes from a byte stream (serial, TCP); frames may span calls.
 
         Never raises for any content of ``data``. Events are queued for
@@ -151,9 +153,12 @@ class MavlinkCodec:
         Args:
             data: the bytes, in arrival order.
             now_us: wall time, Unix microseconds (judges new signing streams).
+            stream: which input stream the bytes belong to, when one codec serves several
+                (the clients of a TCP server): each has its own partial frame, while the
+                signing state, sequence numbers and counters stay shared.
         """
         self._bytes_received += len(data)
-        buf = self._buffer
+        buf = self._buffers.setdefault(stream, bytearray())
         buf.extend(data)
         pos = 0
         end = len(buf)
@@ -183,15 +188,17 @@ class MavlinkCodec:
             self._receive_frame(bytes(buf[pos : pos + length]), now_us)
             pos += length
         del buf[:pos]
+        if not buf:
+            del self._buffers[stream]
 
-    def receive_eof(self) -> None:
+    def receive_eof(self, *, stream: object = None) -> None:
         """The byte stream ended (connection closed); a partial frame is rejected.
 
         The codec stays usable: a following :meth:`receive_data` starts a new stream.
         """
-        if self._buffer:
-            self._reject(RejectReason.TRUNCATED, self._buffer, "stream ended inside a frame")
-            self._buffer = bytearray()
+        partial = self._buffers.pop(stream, None)
+        if partial:
+            self._reject(RejectReason.TRUNCATED, partial, "stream ended inside a frame")
 
     def receive_datagram(self, data: bytes | bytearray | memoryview, *, now_us: int) -> None:
         """Feed one datagram (UDP): it holds whole frames, a partial one at its end is rejected.

@@ -386,20 +386,39 @@ class _SerialStream:
 
 
 class _StreamPort:
-    """The link's port while it runs over byte streams: writes go to the current stream."""
+    """The link's port over byte streams: one for tcp/serial, the clients of a tcpin server.
 
-    def __init__(self) -> None:
-        self.stream: _Stream | None = None
+    As on udpin, a packet addressed to a system goes to the stream that system was last
+    heard on, anything else to every stream; only accepted packets teach the routes.
+    """
+
+    def __init__(self, max_streams: int) -> None:
+        self.max_streams = max_streams
+        self.streams: dict[_Stream, None] = {}  # insertion-ordered set
+        self._systems: dict[int, _Stream] = {}
+
+    def heard(self, stream: _Stream, sources: list[int]) -> None:
+        for system_id in sources:
+            self._systems[system_id] = stream
+
+    def remove(self, stream: _Stream) -> None:
+        self.streams.pop(stream, None)
+        self._systems = {s: st for s, st in self._systems.items() if st is not stream}
 
     def ready(self, target_system: int) -> bool:
-        return self.stream is not None
+        return bool(self.streams)
 
     def write(self, frame: bytes, target_system: int) -> bool:
-        return self.stream is not None and self.stream.write(frame)
+        routed = self._systems.get(target_system) if target_system else None
+        destinations = [routed] if routed is not None else list(self.streams)
+        sent = False
+        for stream in destinations:
+            sent = stream.write(frame) or sent
+        return sent
 
     def close(self) -> None:
-        if self.stream is not None:
-            self.stream.close()
+        for stream in list(self.streams):
+            stream.close()
 
 
 # -- the link -----------------------------------------------------------------------------
@@ -412,7 +431,9 @@ class MavlinkLink:
 
     Use as ``async with MavlinkLink("udpin:0.0.0.0:14550") as link:``. Receiving runs in the
     transport's callbacks; TCP-client and serial links keep a reconnect task in the link's
-    TaskGroup. Packets sent while there is nobody to send to are dropped and counted.
+    TaskGroup. Packets sent while there is nobody to send to are dropped and counted. A
+    tcpin link serves several clients at once, each with its own framing; all share one
+    signing state, so a packet replayed on another connection is still a replay.
 
     Args:
         url: a link URL (see :mod:`gcs.mavlink.urls`), parsed or not.
@@ -425,6 +446,7 @@ class MavlinkLink:
         backoff: reconnect delays for TCP-client and serial links.
         rng: jitter source for ``backoff``; default a fresh ``random.Random()``.
         peer_timeout_s: udpin: a peer silent this long stops receiving broadcasts.
+        max_tcp_clients: tcpin: connections served at once; further ones are closed.
         max_queued_events: events kept for :meth:`recv`; beyond that the oldest is dropped.
         command_policy: default retry policy of :meth:`command_long` / :meth:`command_int`.
 
@@ -445,6 +467,7 @@ class MavlinkLink:
         backoff: Backoff | None = None,
         rng: random.Random | None = None,
         peer_timeout_s: float = 30.0,
+        max_tcp_clients: int = 8,
         max_queued_events: int = 10_000,
         command_policy: RetryPolicy | None = None,
     ) -> None:
@@ -455,6 +478,7 @@ class MavlinkLink:
         self._backoff = backoff if backoff is not None else Backoff()
         self._rng = rng if rng is not None else random.Random()
         self._peer_timeout_s = peer_timeout_s
+        self._max_tcp_clients = max_tcp_clients
         self._queue: asyncio.Queue[Event | object] = asyncio.Queue(maxsize=max_queued_events)
         self._command_policy = command_policy if command_policy is not None else RetryPolicy()
         self._commands = PendingCommands(system_id=system_id, component_id=component_id)
@@ -499,9 +523,9 @@ class MavlinkLink:
                 return port.transport.get_extra_info("sockname")
         if self._server is not None and self._server.sockets:
             return self._server.sockets[0].getsockname()
-        stream = self._streams.stream if self._streams is not None else None
-        if isinstance(stream, _TcpStream) and stream.transport is not None:
-            return stream.transport.get_extra_info("sockname")
+        streams = list(self._streams.streams) if self._streams is not None else []
+        if streams and isinstance(streams[0], _TcpStream) and streams[0].transport is not None:
+            return streams[0].transport.get_extra_info("sockname")
         return None
 
     @property
@@ -539,13 +563,13 @@ class MavlinkLink:
                     self._port = udp_out
                     self._set_ready(True)
                 case TcpInUrl(host=host, port=port):
-                    self._port = self._streams = _StreamPort()
+                    self._port = self._streams = _StreamPort(self._max_tcp_clients)
                     self._server = await loop.create_server(lambda: _TcpStream(self), host, port)
                 case TcpUrl(host=host, port=port):
-                    self._port = self._streams = _StreamPort()
+                    self._port = self._streams = _StreamPort(1)
                     self._start_task(self._keep_connected(self._tcp_connector(host, port)), "tcp")
                 case SerialUrl() as serial:
-                    self._port = self._streams = _StreamPort()
+                    self._port = self._streams = _StreamPort(1)
                     self._start_task(self._keep_connected(self._serial_connector(serial)), "serial")
         except BaseException:
             await self._shutdown()
@@ -633,20 +657,21 @@ class MavlinkLink:
 
     def _attach_stream(self, stream: _Stream) -> None:
         assert self._streams is not None
-        previous = self._streams.stream
-        self._streams.stream = stream
+        if len(self._streams.streams) >= self._streams.max_streams:
+            limit = self._streams.max_streams
+            logger.warning("%s: refusing a connection beyond %d", self._url, limit)
+            stream.close()
+            return
+        self._streams.streams[stream] = None
         self._connections += 1
-        if previous is not None and previous is not stream:
-            logger.info("%s: a new peer replaces the current connection", self._url)
-            previous.close()
         self._set_ready(True)
 
     def _detach_stream(self, stream: _Stream) -> None:
-        if self._streams is None or self._streams.stream is not stream:
+        if self._streams is None or stream not in self._streams.streams:
             return
-        self._streams.stream = None
-        self._set_ready(False)
-        self._codec.receive_eof()
+        self._streams.remove(stream)
+        self._set_ready(bool(self._streams.streams))
+        self._codec.receive_eof(stream=stream)
         self._drain()
 
     def _set_ready(self, ready: bool) -> None:
@@ -663,14 +688,17 @@ class MavlinkLink:
 
     def _feed(self, data: bytes, *, datagram: bool, stream: _Stream | None = None) -> list[int]:
         """Give received bytes to the codec; returns the source systems of accepted frames."""
-        if stream is not None and (self._streams is None or self._streams.stream is not stream):
-            return []  # a replaced connection's last bytes
+        if stream is not None and (self._streams is None or stream not in self._streams.streams):
+            return []  # a refused or closed connection's last bytes
         now = self._clock()
         if datagram:
             self._codec.receive_datagram(data, now_us=now)
         else:
-            self._codec.receive_data(data, now_us=now)
-        return self._drain(now)
+            self._codec.receive_data(data, now_us=now, stream=stream)
+        sources = self._drain(now)
+        if stream is not None and sources and self._streams is not None:
+            self._streams.heard(stream, sources)
+        return sources
 
     def _drain(self, now_us: int | None = None) -> list[int]:
         sources: list[int] = []

@@ -7,7 +7,7 @@ form                                    meaning
 ``udp:HOST:PORT``, ``HOST:PORT``        same as ``udpin`` (mavutil's default direction)
 ``udpout:HOST:PORT``                    send to HOST:PORT (and hear its replies)
 ``tcp:HOST:PORT``                       connect to a TCP server, reconnect when dropped
-``tcpin:HOST:PORT``                     accept TCP connections (one peer at a time)
+``tcpin:HOST:PORT``                     accept TCP connections (several clients at once)
 ``/dev/ttyUSB0``, ``/dev/ttyUSB0,57600`` serial device, optional baud rate
 ``serial:/dev/ttyACM0:115200``           same, explicit scheme (``,BAUD`` also accepted)
 ======================================  ==================================================

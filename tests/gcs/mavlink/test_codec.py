@@ -151,6 +151,22 @@ def test_eof_rejects_a_partial_frame_as_truncated_and_codec_recovers() -> None:
     assert [m.custom_mode for m in messages(gcs.events_received())] == [1]
 
 
+def test_interleaved_streams_are_framed_separately() -> None:
+    vehicle = vehicle_codec()
+    a = vehicle.encode(heartbeat(1), now_us=NOW_US)
+    b = vehicle.encode(heartbeat(2), now_us=NOW_US)
+    gcs = MavlinkCodec()
+
+    gcs.receive_data(a[:9], now_us=NOW_US, stream="client A")
+    gcs.receive_data(b[:4], now_us=NOW_US, stream="client B")
+    gcs.receive_eof(stream="client B")
+    gcs.receive_data(a[9:], now_us=NOW_US, stream="client A")
+
+    events = gcs.events_received()
+    assert [(r.reason, r.raw) for r in rejections(events)] == [(RejectReason.TRUNCATED, b[:4])]
+    assert [m.custom_mode for m in messages(events)] == [1]
+
+
 def test_datagram_does_not_wait_for_the_rest_of_a_frame() -> None:
     vehicle = vehicle_codec()
     a = vehicle.encode(heartbeat(1), now_us=NOW_US)

@@ -21,7 +21,7 @@ from gcs.mavlink.commands import RetryPolicy
 from gcs.mavlink.errors import CommandFailed, CommandTimeout, LinkClosed
 from gcs.mavlink.events import Direction, Event, MessageReceived, PacketRejected, RejectReason
 from gcs.mavlink.signing import SigningConfig, key_from_passphrase
-from gcs.mavlink.transport import Backoff, MavlinkLink
+from gcs.mavlink.transport import Backoff, MavlinkLink, wall_clock_us
 
 from .helpers import NOW_US, heartbeat
 
@@ -212,19 +212,61 @@ def test_tcp_client_waits_for_a_server_that_starts_late() -> None:
     run(scenario())
 
 
-def test_tcpin_new_client_replaces_the_old_one() -> None:
+def test_tcpin_serves_several_clients_and_routes_by_system() -> None:
     async def scenario() -> None:
         async with vehicle_link("tcpin:127.0.0.1:0") as vehicle:
             url = f"tcp:127.0.0.1:{port_of(vehicle)}"
-            async with gcs_link(url) as first:
+            async with gcs_link(url, system_id=254) as a, gcs_link(url, system_id=253) as b:
+                await a.wait_ready()
+                await b.wait_ready()
+                a.send(heartbeat(custom_mode=1))
+                b.send(heartbeat(custom_mode=2))
+                heard = {(await next_message(vehicle)).get_srcSystem() for _ in range(2)}
+                assert heard == {253, 254}
+                assert vehicle.stats.connections == 2
+
+                ack = dialect.MAVLink_command_ack_message(ARM, 0, 0, 0, 253, 190)
+                vehicle.send(ack)  # addressed to system 253 only
+                vehicle.send(heartbeat(custom_mode=7))  # to everyone
+                assert (await next_message(b)).get_type() == "COMMAND_ACK"
+                first = await next_message(a)
+                assert (first.get_type(), first.custom_mode) == ("HEARTBEAT", 7)
+
+    run(scenario())
+
+
+def test_tcpin_replay_on_another_connection_is_still_a_replay() -> None:
+    frame = MavlinkCodec(system_id=1, component_id=1, signing=SigningConfig(KEY)).encode(
+        heartbeat(custom_mode=3), now_us=wall_clock_us()
+    )
+
+    async def scenario() -> None:
+        async with gcs_link("tcpin:127.0.0.1:0", signing=SigningConfig(KEY)) as gcs:
+            _, first = await asyncio.open_connection("127.0.0.1", port_of(gcs))
+            first.write(frame)
+            assert (await next_message(gcs)).custom_mode == 3
+            _, second = await asyncio.open_connection("127.0.0.1", port_of(gcs))
+            second.write(frame)  # recorded on one connection, replayed on another
+            assert (await next_rejection(gcs)).reason is RejectReason.REPLAYED
+            for writer in (first, second):
+                writer.close()
+
+    run(scenario())
+
+
+def test_tcpin_closes_connections_beyond_its_limit() -> None:
+    async def scenario() -> None:
+        async with vehicle_link("tcpin:127.0.0.1:0", max_tcp_clients=1) as vehicle:
+            port = port_of(vehicle)
+            async with gcs_link(f"tcp:127.0.0.1:{port}") as first:
                 await first.wait_ready()
                 await until(lambda: vehicle.stats.connections == 1)
-                async with gcs_link(url, system_id=254) as second:
-                    await until(lambda: vehicle.stats.connections == 2)
-                    vehicle.send(heartbeat(custom_mode=8))
-                    assert (await next_message(second)).custom_mode == 8
-                    second.send(heartbeat())
-                    assert (await next_message(vehicle)).get_srcSystem() == 254
+                reader, writer = await asyncio.open_connection("127.0.0.1", port)
+                assert await reader.read() == b""  # closed by the server at once
+                writer.close()
+                vehicle.send(heartbeat(custom_mode=5))
+                assert (await next_message(first)).custom_mode == 5
+                assert vehicle.stats.connections == 1
 
     run(scenario())
 
