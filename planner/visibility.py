@@ -326,8 +326,9 @@ def _meets_open_polygon(o: Float, d: Float, tau_h: Float, q: Float, q_next: Floa
     g = q - o[:, None, :]  # (C, K, 2) vertex relative to the target
     dx, dy = d[:, 0:1], d[:, 1:2]  # (C, 1)
     denom = dx * e[..., 1] - dy * e[..., 0]  # (C, K) d x e
+    offset = g[..., 0] * e[..., 1] - g[..., 1] * e[..., 0]  # (C, K) g x e = e x (o - q)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        crossing = (g[..., 0] * e[..., 1] - g[..., 1] * e[..., 0]) / denom
+        crossing = offset / denom
     # A parallel edge (or d = 0, the UAV straight overhead) adds the cut τ = 0 it already has.
     cut = np.clip(np.where(denom != 0.0, crossing, 0.0), 0.0, tau_h[:, None])
     cuts = np.sort(
@@ -339,8 +340,10 @@ def _meets_open_polygon(o: Float, d: Float, tau_h: Float, q: Float, q_next: Floa
     my = (o[:, 1:2] + mid * dy)[:, :, None]
     q1x, q1y = q[:, None, :, 0], q[:, None, :, 1]  # (C, 1, K)
     q2x, q2y = q_next[:, None, :, 0], q_next[:, None, :, 1]
-    ex, ey = e[:, None, :, 0], e[:, None, :, 1]
-    side = ex * (my - q1y) - ey * (mx - q1x)  # (C, K + 1, K) e x (m - q)
+    ey = e[:, None, :, 1]
+    # e x (m - q) = e x (o - q) + τ_m·(e x d), (C, K + 1, K): exactly 0 on every piece of a
+    # run along an edge whenever that edge's parallelism and collinearity are exact.
+    side = offset[:, None, :] - mid[:, :, None] * denom[:, None, :]
     # Even-odd rule, ray towards +x, half-open in y: the ray meets the edge iff the edge
     # straddles the midpoint's y and the midpoint lies on its left for an upward edge (right
     # for a downward one).
@@ -363,9 +366,11 @@ def line_of_sight_reference(city: CityMap, uav_xyz: ArrayLike, target_xy: ArrayL
     A deliberately plain implementation of the same boundary convention as
     :class:`VisibilityModel` (no range test here), for cross-checking and benchmarking it.
     Along the ray from the UAV (t = 0) to the target (t = 1) a building of height h can block
-    only on t > t_h = 1 − h / z_u; the 2-D sub-segment from P(max(t_h, 0)) to the target is
-    intersected with every edge, and the midpoint of each piece between intersections is
-    tested for lying strictly inside the footprint.
+    only on t > t_h = 1 − h / z_u. The 2-D sub-segment from the target back to P(max(t_h, 0)),
+    that is target + s·(UAV − target) for s up to 1 − max(t_h, 0) = min(h / z_u, 1), is
+    intersected with every edge (in a point, or along a collinear edge), and the midpoint of
+    each piece between intersections that does not run along an edge is tested for lying
+    strictly inside the footprint.
 
     Args:
         city: the map.
@@ -385,22 +390,26 @@ def line_of_sight_reference(city: CityMap, uav_xyz: ArrayLike, target_xy: ArrayL
     if uz <= 0.0:
         raise ValueError(f"the UAV altitude must be > 0 m (above the ground), not {uz}")
     for building in city.buildings:
-        t_h = max(1.0 - building.height / uz, 0.0)
-        ax, ay = ux + t_h * (tx - ux), uy + t_h * (ty - uy)
+        reach = min(building.height / uz, 1.0)
         vertices = [(float(x), float(y)) for x, y in building.footprint]
-        if _reference_segment_enters(ax, ay, tx, ty, vertices):
+        if _reference_segment_enters(tx, ty, ux - tx, uy - ty, reach, vertices):
             return False
     return True
 
 
 def _reference_segment_enters(
-    ax: float, ay: float, bx: float, by: float, vertices: list[tuple[float, float]]
+    ax: float,
+    ay: float,
+    rx: float,
+    ry: float,
+    s_max: float,
+    vertices: list[tuple[float, float]],
 ) -> bool:
-    """Whether the closed 2-D segment a-b meets the open polygon ``vertices``."""
-    rx, ry = bx - ax, by - ay
+    """Whether the 2-D segment a + s·r, 0 <= s <= s_max, meets the open polygon."""
     if rx == 0.0 and ry == 0.0:
-        return _reference_strictly_inside(bx, by, vertices)
-    cuts = [0.0, 1.0]  # parameters s along a + s·r where the segment meets an edge
+        return _reference_strictly_inside(ax, ay, vertices)
+    cuts = [0.0, s_max]  # parameters s where the segment meets an edge
+    along = []  # (s_lo, s_hi) where it runs along a collinear edge
     for j, (px, py) in enumerate(vertices):
         qx, qy = vertices[(j + 1) % len(vertices)]
         sx, sy = qx - px, qy - py
@@ -409,19 +418,25 @@ def _reference_segment_enters(
         if denom != 0.0:
             s = (gx * sy - gy * sx) / denom
             u = (gx * ry - gy * rx) / denom
-            if 0.0 <= s <= 1.0 and 0.0 <= u <= 1.0:
+            if 0.0 <= s <= s_max and 0.0 <= u <= 1.0:
                 cuts.append(s)
-        elif gx * ry - gy * rx == 0.0:  # collinear: an overlap ends at a vertex
-            for vx, vy in ((px, py), (qx, qy)):
-                s = (vx - ax) / rx if abs(rx) >= abs(ry) else (vy - ay) / ry
-                if 0.0 <= s <= 1.0:
-                    cuts.append(s)
+        elif gx * ry - gy * rx == 0.0:  # collinear: the overlap ends at vertices or ends
+            sp, sq = (
+                ((px - ax) / rx, (qx - ax) / rx)
+                if abs(rx) >= abs(ry)
+                else ((py - ay) / ry, (qy - ay) / ry)
+            )
+            cuts.extend(s for s in (sp, sq) if 0.0 <= s <= s_max)
+            along.append((min(sp, sq), max(sp, sq)))
     cuts.sort()
     for s0, s1 in pairwise(cuts):
-        if s1 > s0:
-            s = (s0 + s1) / 2.0
-            if _reference_strictly_inside(ax + s * rx, ay + s * ry, vertices):
-                return True
+        s = (s0 + s1) / 2.0
+        if (
+            s1 > s0
+            and not any(lo <= s <= hi for lo, hi in along)
+            and _reference_strictly_inside(ax + s * rx, ay + s * ry, vertices)
+        ):
+            return True
     return False
 
 

@@ -268,6 +268,32 @@ def test_kernel_matches_reference_on_non_convex_map(pairs: list[tuple[float, ...
     assert_kernel_matches_reference(model, arr[:, :3], arr[:, 3:])
 
 
+def test_kernel_matches_reference_at_exact_ties() -> None:
+    # Exactly representable footprints; UAVs and targets on vertices, mid-edges and a 10 m
+    # grid, altitudes at simple multiples of roof heights: rays through corners, along walls
+    # and grazing roof edges. Both implementations apply the convention alike, unfiltered.
+    city = city_of(*(b for b in NON_CONVEX.buildings if len(b.footprint) != 10))  # no star
+    rng = np.random.default_rng(8)
+    special = np.concatenate(
+        [np.r_[b.footprint, (b.footprint + np.roll(b.footprint, -1, axis=0)) / 2]
+         for b in city.buildings]
+    )
+    n = 3000
+
+    def points() -> np.ndarray:
+        grid = np.round(rng.uniform(-50.0, 460.0, (n, 2)) / 10.0) * 10.0
+        return np.where(rng.random((n, 1)) < 0.6, special[rng.integers(len(special), size=n)],
+                        grid)
+
+    roofs = np.array([b.height for b in city.buildings])
+    z = roofs[rng.integers(len(roofs), size=n)] * rng.choice([0.5, 1.0, 1.25, 2.0, 2.5, 4.0], n)
+    uav, target = np.c_[points(), z], points()
+    got = VisibilityModel.for_map(city, sensor_range=math.inf).visible_pairs(uav, target)
+    expected = [line_of_sight_reference(city, u, t) for u, t in zip(uav, target, strict=True)]
+    np.testing.assert_array_equal(got, expected)
+    assert 0.2 < got.mean() < 0.8
+
+
 @pytest.mark.parametrize("which", ["table1", "non-convex"])
 def test_kernel_matches_reference_on_random_batch(table1_city: CityMap, which: str) -> None:
     city, hi = (table1_city, 1050.0) if which == "table1" else (NON_CONVEX, 480.0)
