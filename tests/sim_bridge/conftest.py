@@ -1,0 +1,252 @@
+"""Fixtures for the simulator tests: the simulator on real loopback UDP, a GCS client, a broker.
+
+:class:`SimHarness` runs ``sim_bridge.sim_shell.run_simulator`` on its own event loop in a
+thread, with one ``udpout`` output aimed at the client's socket; the client is a plain
+blocking UDP socket with the project's codec, so every test talks MAVLink bytes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import shutil
+import socket
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from gcs.mavlink import MavlinkCodec, MessageReceived, SigningConfig, dialect
+from gcs.settings import load_map, load_settings
+from planner.citymap import CityMap
+from sim_bridge.faults import FaultSchedule
+from sim_bridge.sim_shell import SimOutput, run_simulator
+from sim_bridge.simulator import SimConfig, Simulator
+
+M = dialect
+WAIT_S = 10.0  # wall-clock bound on every wait in these tests
+
+
+@pytest.fixture(scope="session")
+def city() -> CityMap:
+    return load_map(load_settings(None).map)
+
+
+def _wall_us() -> int:
+    return time.time_ns() // 1000
+
+
+class SimHarness:
+    """A running simulator and a GCS client socket (sysid 255) talking to it."""
+
+    def __init__(
+        self,
+        city: CityMap,
+        config: SimConfig,
+        *,
+        speed: float = 10.0,
+        duration: float = 600.0,
+        faults: FaultSchedule | None = None,
+        signing: SigningConfig | None = None,
+        client_signing: SigningConfig | None = None,
+        mqtt: tuple[str, int] | None = None,
+        truth_log: Path | None = None,
+    ) -> None:
+        s = load_settings(None)
+        self.sim = Simulator(city, s.planner, s.vehicle, s.scenario, config, faults=faults,
+                             boot_unix_us=_wall_us())
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.2)
+        self.port = self.sock.getsockname()[1]
+        self.codec = MavlinkCodec(system_id=255, component_id=190, signing=client_signing)
+        self.peer: Any = None
+        self.received: list[Any] = []
+        self.rejected = 0
+        self._args = dict(speed=speed, duration=duration, lockstep=config.lockstep,
+                          lockstep_timeout_s=2.0, mqtt=mqtt, truth_log=truth_log)
+        self._signing = signing
+        self._loop = asyncio.new_event_loop()
+        self._ready = threading.Event()
+        self.done = threading.Event()
+        self.result: Any = None
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._stop: asyncio.Event | None = None
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self._loop)
+        try:
+            self._loop.run_until_complete(self._main())
+        except BaseException as exc:  # reported by the test through .error
+            self.error = exc
+        finally:
+            self._loop.run_until_complete(self._loop.shutdown_asyncgens())
+            self._loop.close()
+            self.done.set()
+            self._ready.set()
+
+    async def _main(self) -> None:
+        self._stop = asyncio.Event()
+        out = SimOutput(f"udpout:127.0.0.1:{self.port}", range(len(self.sim.vehicles)),
+                        self.sim, self._signing)
+        self.output = out
+        await out.open()
+        ready = asyncio.Event()
+        task = asyncio.create_task(run_simulator(self.sim, [out], ready=ready, **self._args))
+        await ready.wait()
+        self._ready.set()
+        stop = asyncio.create_task(self._stop.wait())
+        await asyncio.wait({task, stop}, return_when=asyncio.FIRST_COMPLETED)
+        stop.cancel()
+        if task.done():
+            self.result = task.result()
+        else:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        out.close()
+
+    def start(self) -> SimHarness:
+        self._thread.start()
+        assert self._ready.wait(WAIT_S)
+        if self.error:
+            raise self.error
+        return self
+
+    def close(self) -> None:
+        if self._stop is not None and not self.done.is_set():
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(WAIT_S)
+        self.sock.close()
+
+    # -- client side ---------------------------------------------------------------------
+
+    def _pump(self) -> list[Any]:
+        try:
+            data, addr = self.sock.recvfrom(65536)
+        except TimeoutError:
+            return []
+        self.peer = addr
+        self.codec.receive_datagram(data, now_us=_wall_us())
+        got = []
+        for ev in self.codec.events_received():
+            if isinstance(ev, MessageReceived):
+                got.append(ev.msg)
+            else:
+                self.rejected += 1
+        self.received += got
+        return got
+
+    def send(self, msg: Any) -> None:
+        deadline = time.monotonic() + WAIT_S
+        while self.peer is None:  # the simulator's address comes with its first packet
+            self._pump()
+            assert time.monotonic() < deadline, "no packet from the simulator"
+        self.sock.sendto(self.codec.encode(msg, now_us=_wall_us()), self.peer)
+
+    def wait_for(self, pred: Callable[[Any], bool], timeout: float = WAIT_S) -> Any:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for m in self._pump():
+                if pred(m):
+                    return m
+        raise AssertionError("timed out waiting for a message")
+
+    def collect(self, pred: Callable[[Any], bool], wall_s: float) -> list[Any]:
+        deadline = time.monotonic() + wall_s
+        out = []
+        while time.monotonic() < deadline:
+            out += [m for m in self._pump() if pred(m)]
+        return out
+
+    def of(self, name: str, sysid: int = 1) -> Callable[[Any], bool]:
+        return lambda m: m.get_type() == name and m.get_srcSystem() == sysid
+
+    def command_long(self, command: int, *params: float, sysid: int = 1) -> int:
+        p = [*params, *[0.0] * (7 - len(params))]
+        self.send(M.MAVLink_command_long_message(sysid, 1, command, 0, *p))
+        return self._ack(command, sysid)
+
+    def command_int(self, command: int, *, frame: int = M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                    params: tuple[float, ...] = (), x: int = 0, y: int = 0, z: float = 0.0,
+                    sysid: int = 1) -> int:
+        p = [*params, *[0.0] * (4 - len(params))]
+        self.send(M.MAVLink_command_int_message(sysid, 1, frame, command, 0, 0, *p, x, y, z))
+        return self._ack(command, sysid)
+
+    def _ack(self, command: int, sysid: int) -> int:
+        ack = self.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == command
+                            and m.get_srcSystem() == sysid)
+        return int(ack.result)
+
+    def set_mode(self, mode: int, sysid: int = 1) -> int:
+        return self.command_long(M.MAV_CMD_DO_SET_MODE,
+                                 M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode, sysid=sysid)
+
+    def wait_mode(self, mode: int, sysid: int = 1) -> Any:
+        return self.wait_for(lambda m: self.of("HEARTBEAT", sysid)(m) and m.custom_mode == mode)
+
+    def bank(self, phi: float, sysid: int = 1, time_boot_ms: int = 0,
+             type_mask: int = 0b11000110) -> None:
+        q = [math.cos(phi / 2), math.sin(phi / 2), 0.0, 0.0]
+        self.send(M.MAVLink_set_attitude_target_message(
+            time_boot_ms, sysid, 1, type_mask, q, 0.0, 0.0, 0.0, 0.5))
+
+
+@pytest.fixture
+def harness(city: CityMap) -> Iterator[Callable[..., SimHarness]]:
+    made: list[SimHarness] = []
+
+    def make(config: SimConfig | None = None, **kw: Any) -> SimHarness:
+        h = SimHarness(city, config or SimConfig(n_uavs=2), **kw).start()
+        made.append(h)
+        return h
+
+    yield make
+    for h in made:
+        h.close()
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def mosquitto(tmp_path: Path) -> Iterator[tuple[str, int]]:
+    """A real mosquitto broker on a free loopback port, with its own configuration."""
+    exe = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
+    if not Path(exe).exists():
+        pytest.skip("mosquitto is not installed")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    conf = tmp_path / "mosquitto.conf"
+    conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
+    proc = subprocess.Popen([exe, "-c", str(conf)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while True:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            assert proc.poll() is None, "mosquitto exited"
+            assert time.monotonic() < deadline, "mosquitto did not start"
+            time.sleep(0.05)
+        yield "127.0.0.1", port
+    finally:
+        proc.terminate()
+        proc.wait(WAIT_S)
+
+
+def angle_diff(a: float, b: float) -> float:
+    return float((a - b + np.pi) % (2 * np.pi) - np.pi)
