@@ -37,8 +37,12 @@ __all__ = [
     "Passage",
     "PassageDetector",
     "PassageLike",
+    "decelerating_accuracy",
+    "high_turn_ratio_accuracy",
     "manoeuvre_of",
     "pattern_accuracies",
+    "shortest_path_route",
+    "traffic_rules_accuracy",
 ]
 
 Float = NDArray[np.float64]
@@ -106,9 +110,10 @@ class Passage:
         exit_dir: cardinal direction of the road it left by.
         manoeuvre: Eq. 22 (0 straight, 1 U-turn, 2 right, 3 left); must agree with the pair
             of directions (:func:`manoeuvre_of`).
-        approach_speed: cruise speed on the approach road, m/s.
+        approach_speed: cruise speed on the approach (the highest over the last ~100 m), m/s.
         speed_at_node: lowest speed in the intersection, m/s.
-        decelerated: the target slowed down materially on the approach.
+        decelerated: the target slowed down materially on the approach (by at least 10 % of
+            the approach speed, see :class:`PassageDetector`).
         legal: the exit was allowed by d_M (paper section 3.2).
 
     Raises:
@@ -289,6 +294,7 @@ def pattern_accuracies(
     target: TargetParams,
     velocity: ArrayLike,
     acceleration: float,
+    position: ArrayLike | None = None,
     slowing_accel: float = 0.5,
 ) -> PatternAccuracies:
     """The accuracy A_i of each behavioural pattern (Eq. 32) for the record so far.
@@ -300,6 +306,9 @@ def pattern_accuracies(
         target: ``v1`` and ``v3`` (section 4.1.1).
         velocity: (2,) the track estimate's velocity now, map frame, m/s.
         acceleration: the along-track acceleration d|v|/dt now, m/s².
+        position: (2,) the track estimate's position now, map frame, m. When given, the
+            shortest-path check between passages applies only while the target is on the
+            road it left the last intersection by (see :func:`_driving_back`).
         slowing_accel: the target is slowing down when ``acceleration < -slowing_accel``,
             m/s² (ours: 0.5; half the ~0.9 m/s² that brings v_max = 25 down to V1 = 22 over
             the 80 m between two Table 1 intersections).
@@ -316,6 +325,7 @@ def pattern_accuracies(
     for i, p in enumerate(passages):
         if p.node >= n_nodes:
             raise BehaviourError(f"passages[{i}].node", f"{p.node} is not one of {n_nodes} nodes")
+    pos = None if position is None else np.asarray(position, dtype=float).reshape(2)
     v = np.asarray(velocity, dtype=float).reshape(2)
     speed = float(np.hypot(v[0], v[1]))
     slowing_down = bool(acceleration < -slowing_accel)
@@ -324,16 +334,8 @@ def pattern_accuracies(
     traffic = traffic_rules_accuracy(passages, gamma=params.gamma, restricted=restricted)
 
     origin, cond_sp = shortest_path_route(passages, roads.road_distance)
-    if cond_sp and speed >= target.v3:
-        # Between passages Eq. 34 is checked on the road the target left by: driving back
-        # towards the node it last passed (a mid-block U-turn) brings it nearer the origin.
-        last = passages[-1]
-        seg = roads.exit_segment[last.node, last.exit_dir]
-        if seg >= 0:
-            away = roads.node_xy[roads.exit_node[last.node, last.exit_dir]] - roads.node_xy[
-                last.node
-            ]
-            cond_sp = bool(np.dot(v, away) > 0.0)
+    if cond_sp and speed >= target.v3 and _driving_back(passages[-1], pos, v, city):
+        cond_sp = False
     shortest = 1.0 if cond_sp else 0.0  # Eq. 35
 
     # Section 4.1.2's precondition holds now only while the target drives faster than V1 or
@@ -353,6 +355,26 @@ def pattern_accuracies(
     )
 
 
+def _driving_back(
+    last: Passage, position: Float | None, velocity: Float, city: CityMap
+) -> bool:
+    """Eq. 34 between passages: on the road it left ``last`` by (within one road width of
+    its centreline, room for the estimate's error; assumed when ``position`` is None), the
+    target drives back towards that node (a mid-block U-turn), which brings it nearer the
+    route's origin."""
+    roads = city.roads
+    seg = int(roads.exit_segment[last.node, last.exit_dir])
+    if seg < 0:
+        return False
+    a = roads.node_xy[last.node]
+    ab = roads.node_xy[roads.exit_node[last.node, last.exit_dir]] - a
+    if position is not None:
+        u = float(np.clip((position - a) @ ab / float(ab @ ab), 0.0, 1.0))
+        if float(np.hypot(*(position - a - u * ab))) > roads.seg_width[seg]:
+            return False
+    return float(velocity @ ab) < 0.0
+
+
 # --------------------------------------------------------------------------------------------
 # Passage detection
 
@@ -363,10 +385,11 @@ class _Visit:
 
     node: int
     entry_dir: int | None  # None: the track began here, arriving from an unknown road
-    approach_speed: float
+    approach_speed: float  # the highest speed on the approach
+    slowest_since: float  # the lowest speed since that highest one, up to now
     t_closest: float
     d_closest: float
-    speed_min: float
+    speed_min: float  # the lowest speed in the intersection
 
 
 class PassageDetector:
@@ -390,11 +413,15 @@ class PassageDetector:
         params: ``intersection_radius``.
         target: ``v3`` (the speed below which a target counts as stopped) and ``v_max``.
         exit_radius: m (ours: twice the intersection radius, i.e. one Table 1 road width).
-        approach_length: the approach (cruise) speed is the highest speed over this length of
-            track before the step that reaches the intersection, m (ours: 100, a Table 1
+        approach_length: the approach (cruise) speed is the highest speed over this distance
+            driven before the step that reaches the intersection, m (ours: 100, a Table 1
             block: braking from 25 m/s at the 3 m/s² bound for a U-turn takes 100 m).
-        deceleration_fraction: a passage is ``decelerated`` when the speed at the node is
-            below (1 − fraction) × approach speed (ours: 0.1).
+            Distance driven is ∫|v|dt, so an estimate jittering about a stopped target adds
+            little to it.
+        deceleration_fraction: a passage is ``decelerated`` when, after the approach speed,
+            the speed fell below (1 − fraction) × approach speed before the track left the
+            intersection (ours: 0.1; a turn from v_max = 25 m/s down to V1 = 22 m/s needs
+            12 %, and a filtered speed estimate jitters far less than 10 % at 10-25 m/s).
         max_gap: longest step between samples that is traced as one move, s (ours: the
             shortest segment's length over V_T,max, 4 s on Table 1's map: in that time the
             target can have passed at most one intersection, which the step then finds).
@@ -473,7 +500,7 @@ class PassageDetector:
             self._restart(t, p1, v1, speed1)
             return self._pop()
         self._step(t0, p0, speed0, t, p1, v1, speed1)
-        self._length += step
+        self._length += 0.5 * (speed0 + speed1) * (t - t0)
         self._remember(speed1)
         self._last = (t, p1, speed1)
         return self._pop()
@@ -498,7 +525,7 @@ class PassageDetector:
                 back = self._road_towards(n, -v)
                 if float(self._exit_unit[n, back] @ (-v / speed)) >= math.sqrt(0.5):
                     entry = (back + 2) % 4
-            self._visit = _Visit(n, entry, speed, t, float(d[n]), speed)
+            self._visit = _Visit(n, entry, speed, speed, t, float(d[n]), speed)
         self._last = (t, p, speed)
 
     def _road_towards(self, node: int, direction: Float) -> int:
@@ -510,15 +537,18 @@ class PassageDetector:
         return int(np.nanargmax(cos))
 
     def _remember(self, speed: float) -> None:
-        """Keep the speeds of the last ``approach_length`` metres of track (and one more)."""
+        """Keep the speeds of the last ``approach_length`` metres driven (and one more)."""
         self._recent.append((self._length, speed))
         while len(self._recent) > 1 and self._recent[1][0] < self._length - self._approach_length:
             self._recent.popleft()
 
-    def _approach_speed(self) -> float:
-        """The highest speed over the last ``approach_length`` metres up to the last sample."""
+    def _approach(self) -> tuple[float, float]:
+        """The highest speed over the last ``approach_length`` metres up to the last sample,
+        and the lowest speed since."""
         start = self._length - self._approach_length
-        return max(s for length, s in self._recent if length >= start)
+        speeds = [s for length, s in self._recent if length >= start]
+        k = int(np.argmax(speeds))
+        return speeds[k], min(speeds[k:])
 
     def _step(
         self, t0: float, p0: Float, speed0: float, t1: float, p1: Float, v1: Float, speed1: float
@@ -543,16 +573,13 @@ class PassageDetector:
             if visit is not None:  # reached the next intersection before leaving this one
                 self._finish(visit, self._road_towards(visit.node, closest[n] - xy[visit.node]))
             entry = (self._road_towards(node, p0 - xy[node]) + 2) % 4
-            self._visit = _Visit(
-                node, entry, self._approach_speed(), t_n, float(dist[n]), speed_n
-            )
+            peak, slowest = self._approach()
+            self._visit = _Visit(node, entry, peak, slowest, t_n, float(dist[n]), speed_n)
         visit = self._visit
         if visit is None:
             return
         rel = p1 - xy[visit.node]
         d1 = float(np.hypot(rel[0], rel[1]))
-        if d1 <= self._radius:
-            self._note(visit, t1, d1, speed1)
         radial = float(v1 @ rel) / d1 if d1 > 0 else 0.0
         if d1 > self._exit_radius and (radial > self._v3 or d1 > 2.0 * self._exit_radius):
             self._finish(visit, self._road_towards(visit.node, rel))
@@ -587,7 +614,8 @@ class PassageDetector:
                 manoeuvre=manoeuvre_of(visit.entry_dir, exit_dir),
                 approach_speed=visit.approach_speed,
                 speed_at_node=visit.speed_min,
-                decelerated=visit.speed_min < (1.0 - self._decel_fraction) * visit.approach_speed,
+                decelerated=min(visit.slowest_since, visit.speed_min)
+                < (1.0 - self._decel_fraction) * visit.approach_speed,
                 legal=bool(self._roads.allowed[visit.node, exit_dir]),
             )
         )
