@@ -166,6 +166,10 @@ def test_l_shaped_building_touching(los: LineOfSight) -> None:
     # A low ray from the notch to (80, 0) passes exactly through the convex corner (60, 20):
     # touching a corner is visible.
     assert los(city, (40.0, 40.0, 10.0), (80.0, 0.0))
+    # From (90, -10) to (0, 80): through the corner (60, 20) at a third of the way, across
+    # the notch, through the corner (20, 60) at two thirds. Visible.
+    assert los(city, (0.0, 80.0, 10.0), (90.0, -10.0))
+    assert not los(city, (0.0, 79.0, 10.0), (90.0, -10.0))
     # A low ray along the south wall y = 0: visible; 1 cm further north it is inside.
     assert los(city, (-20.0, 0.0, 10.0), (80.0, 0.0))
     assert not los(city, (-20.0, 0.01, 10.0), (80.0, 0.01))
