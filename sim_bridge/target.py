@@ -110,14 +110,14 @@ class TargetDynamics:
         manoeuvre_speed_margin: m/s: the target plans turns and U-turns this far below their
             limits, so that "below V1" holds with room for estimation noise (ours: 1).
         cruise_speed_range: (lo, hi), m/s: a new cruise speed is drawn uniformly at every
-            block (ours: 5 to 25).
-        fast_cruise_speed_range: (lo, hi), m/s: cruise speeds of ``decelerating``; lo must
-            exceed V1 (ours: 23.5 to 25).
+            block and after every stop (ours: 5 to 25).
+        fast_cruise_speed_range: (lo, hi), m/s: ``decelerating`` draws its one cruise speed
+            from it at the start; lo must exceed V1 (ours: 23.5 to 25).
         decision_distance: m before an intersection at which the target commits to its
             manoeuvre (ours: 40, under 2 s at top speed; from 25 m/s a turn is then still
             feasible, a U-turn is not).
-        approach_window: m before an intersection over which ``approach_speed`` is measured
-            (ours: 50).
+        approach_window: m before an intersection over which ``approach_speed`` is measured,
+            cut short at the previous intersection (ours: 50).
         deceleration_threshold: m/s: a passage is ``decelerated`` when the speed at the node
             is at least this much below the approach speed (ours: 1).
         stop_probability: per block, for every behaviour but ``decelerating`` (ours: 0.05).
@@ -265,7 +265,8 @@ class IntersectionPassage:
         entry_dir: cardinal it drove towards on arrival (0 N, 1 E, 2 S, 3 W).
         exit_dir: cardinal of the exit it took.
         manoeuvre: Eq. 22: 0 straight, 1 U-turn, 2 right, 3 left.
-        approach_speed: highest speed over the last ``approach_window`` m before the node, m/s.
+        approach_speed: highest speed on the road leading to the node: over the last
+            ``approach_window`` m, but not before the previous intersection, m/s.
         speed_at_node: m/s.
         decelerated: ``approach_speed - speed_at_node >= deceleration_threshold``.
         legal: the exit is allowed by d_M.
@@ -364,6 +365,7 @@ class TargetSimulator:
         self._s = 0.0  # m along the current leg
         self._v = 0.0  # m/s
         self._odo = 0.0  # m driven
+        self._last_manoeuvre = 0.0  # odometer at the last intersection or U-turn, m
         self._v_des = 0.0  # cruise speed, m/s
         self._plan: deque[int] = deque()  # exits decided at the nodes ahead, in order
         self._plan_length = 0.0  # m from the current leg's end to the plan's end
@@ -530,7 +532,10 @@ class TargetSimulator:
         self._s = 0.0
         self._stop_at = self._uturn_at = None
         self._constraints = None
-        self._v_des = self._draw_cruise()
+        if initial or self.behaviour != "decelerating":
+            # ``decelerating`` keeps the cruise speed it starts with: a change of cruise speed
+            # near an intersection would read as slowing down before a straight.
+            self._v_des = self._draw_cruise()
         if self.behaviour == "shortest_path":
             while self._plan_length < self._route_horizon:
                 self._append_route(self._next_destination(self._plan_end))
@@ -636,31 +641,30 @@ class TargetSimulator:
         elif self.behaviour == "decelerating":
             onward = [e for e in feasible if manoeuvre_of(arrive, e) == STRAIGHT]
             others = [e for e in feasible if manoeuvre_of(arrive, e) != STRAIGHT]
-            if onward and others:
-                # Go on only if the whole approach stays above V1: no slowing before straights.
-                _, slowest = self._window(self._odo + dist - dyn.approach_window)
-                if min(slowest, v) <= dyn.v1:
-                    pool = others
+            # Go on only where it need not brake for what lies beyond (a short dead end, on
+            # a hand-made map): it never slows down before a straight.
+            cruise = max(v, self._v_des)
+            if others and not any(self._effective_cap(node, arrive, e) >= cruise for e in onward):
+                pool = others
         exit_dir = pool[int(rng.integers(len(pool)))] if len(pool) > 1 else pool[0]
         self._n_decided += 1
         self._n_decided_turns += manoeuvre_of(arrive, exit_dir) in TURNINGS
         self._push_exit(node, exit_dir)
 
-    def _window(self, start: float) -> tuple[float, float]:
-        """(max, min) speed since odometer ``start`` up to now, m/s."""
-        hi, lo = -math.inf, math.inf
+    def _fastest_since(self, start: float) -> float:
+        """Highest speed since odometer ``start`` up to now, m/s."""
+        fastest = -math.inf
         later: tuple[float, float] | None = None
         for odo, v in reversed(self._samples):
             if odo < start:
                 if later is not None:  # v² is linear in distance under constant acceleration
                     o1, v1 = later
                     f = (start - odo) / (o1 - odo)
-                    v_start = math.sqrt(max(v * v + (v1 * v1 - v * v) * f, 0.0))
-                    hi, lo = max(hi, v_start), min(lo, v_start)
+                    fastest = max(fastest, math.sqrt(max(v * v + (v1 * v1 - v * v) * f, 0.0)))
                 break
-            hi, lo = max(hi, v), min(lo, v)
+            fastest = max(fastest, v)
             later = (odo, v)
-        return hi, lo
+        return fastest
 
     # -- integration ----------------------------------------------------------------------
 
@@ -773,7 +777,8 @@ class TargetSimulator:
         legs, dyn = self._legs, self.dynamics
         node, arrive = legs.to[self._leg], legs.arrive[self._leg]
         exit_dir = self._pop_exit(node)
-        approach, _ = self._window(self._odo - dyn.approach_window)
+        # The approach is the road leading here: the window stops at the previous manoeuvre.
+        approach = self._fastest_since(max(self._odo - dyn.approach_window, self._last_manoeuvre))
         v = self._v
         self._passages.append(
             IntersectionPassage(
@@ -789,6 +794,7 @@ class TargetSimulator:
             )
         )
         self._leg = node * 4 + exit_dir
+        self._last_manoeuvre = self._odo
         self._enter_leg()
 
     def _midblock_uturn(self, t: float) -> None:
@@ -799,6 +805,7 @@ class TargetSimulator:
         x = legs.x0[leg] + self._s * legs.ux[leg]
         y = legs.y0[leg] + self._s * legs.uy[leg]
         self._uturns.append(MidblockUTurn(t, legs.seg[leg], x, y, self._v))
+        self._last_manoeuvre = self._odo
         s_back = legs.length[leg] - self._s
         self._leg = far * 4 + back
         self._uturn_at = None
