@@ -46,9 +46,9 @@ Float = NDArray[np.float64]
 Int = NDArray[np.intp]
 Bool = NDArray[np.bool_]
 
-# Elements in the kernel's largest temporaries: the (pairs, buildings) cull masks, the
+# Elements in the kernel's largest temporaries: the (buildings, pairs) cull masks, the
 # per-candidate arrays and the (candidates, pieces, edges) tables of step 3. 2**18 float64 is
-# 2 MiB per array and the kernel holds at most about a dozen at once.
+# 2 MiB per array; with every pair near every building the working set peaks near 20 MiB.
 _CHUNK_ELEMENTS = 2**18
 
 
@@ -57,12 +57,10 @@ class _PolygonGroup:
     """The footprints with K vertices that are not axis-aligned rectangles, stacked.
 
     Attributes:
-        buildings: (n,) indices into ``CityMap.buildings``.
         start: (n, K, 2) vertex q_j, map frame, m.
         end: (n, K, 2) vertex q_{j+1} (cyclic), m.
     """
 
-    buildings: Int
     start: Float
     end: Float
 
@@ -124,9 +122,7 @@ def _footprints(city: CityMap) -> _Footprints:
     groups = []
     for g, (_, members) in enumerate(sorted(by_k.items())):
         start = np.stack([fps[i] for i in members]).astype(float)
-        groups.append(
-            _PolygonGroup(np.array(members, dtype=np.intp), start, np.roll(start, -1, axis=1))
-        )
+        groups.append(_PolygonGroup(start, np.roll(start, -1, axis=1)))
         group[members] = g
         row[members] = np.arange(len(members))
     arrays = (box, cull_box, height, is_box, group, row)
