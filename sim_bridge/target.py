@@ -320,7 +320,7 @@ class TargetSimulator:
 
     Raises:
         UnknownBehaviourError: ``behaviour`` is not a key of :data:`BEHAVIOURS`.
-        ConfigError: ``start_node`` is out of range or has no exit.
+        ConfigError: ``start_node`` is out of range or has no exit, or ``t0`` is not finite.
 
     The target starts at ``start_node`` already moving along one of its exits at its cruise
     speed (capped so that it can brake for what lies ahead): section 6 begins with a target
@@ -338,6 +338,8 @@ class TargetSimulator:
         t0: float = 0.0,
     ) -> None:
         _check_behaviour(behaviour)
+        if not math.isfinite(t0):
+            raise ConfigError("target.t0", f"must be a finite number, not {t0!r}")
         self.city = city
         self.behaviour = behaviour
         self.dynamics = dynamics
