@@ -1,0 +1,472 @@
+"""The Monte Carlo campaign of paper section 6: a grid of independent closed-loop runs.
+
+A campaign runs :func:`sim_bridge.closed_loop.run_scenario` for every planner, behaviour set,
+scenario index and information level. The four levels (and every planner) of one scenario
+share its map, target trajectory, initial UAV states and detection noise: common random
+numbers, so a difference between levels is the information's and not the dice's.
+
+Seeds. Run (behaviour b, scenario i) of a campaign with seed S is seeded with
+``SeedSequence([S, b, i])``, b being the behaviour's index in :data:`BEHAVIOURS` (not in the
+user's selection), so one run reproduces on its own whatever else the campaign holds.
+
+Maps. By default every scenario (b, i) drives on its own Manhattan city, generated from the
+sixth child of its seed sequence (``run_scenario`` spawns the first five, for the target, the
+UAVs, the noise, the planner and the behavioural record): the 100 scenarios of Table 2 then
+vary the building layout and the one-way streets as well as the target. ``maps="shared"`` or a
+user-supplied map runs every scenario on one city instead.
+
+Execution. In-process (one worker), a process pool, or a Dask cluster; outcomes are keyed by
+their place in the grid, so they do not depend on where or in which order runs execute.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing
+import os
+import socket
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from planner.citymap import CityMap
+from planner.config import INFORMATION_LEVELS, PLANNERS, PlannerConfig
+from planner.errors import ConfigError
+from planner.manhattan import ManhattanSpec, generate_manhattan
+from planner.prediction import Predictor, ProbabilityMap
+from planner.visibility import VisibilityModel
+
+from .closed_loop import ScenarioSpec, run_scenario
+from .target import BEHAVIOURS
+from .vehicle import VehicleParams
+
+__all__ = [
+    "MAP_MODES",
+    "Campaign",
+    "CampaignResult",
+    "CampaignSettings",
+    "ProgressFn",
+    "RunOutcome",
+    "RunTask",
+    "execute_run",
+    "map_seed",
+    "run_campaign",
+    "run_seed",
+    "select_keys",
+]
+
+MapMode = Literal["per_scenario", "shared"]
+MAP_MODES: tuple[str, ...] = ("per_scenario", "shared")
+ProgressFn = Callable[[int, int], None]
+
+# run_scenario spawns five streams off the run's seed sequence; the map takes the sixth.
+_MAP_CHILD = 5
+_SCHEDULER_TIMEOUT_S = 10.0
+
+
+def select_keys(values: Sequence[str], valid: Sequence[str], what: str) -> tuple[str, ...]:
+    """Check a selection of keys and put it in the canonical order of ``valid``.
+
+    Args:
+        values: the keys asked for.
+        valid: every key there is, in the order tables list them.
+        what: the kind of key, for the message (``behaviour``).
+
+    Returns:
+        The selected keys, in ``valid``'s order.
+
+    Raises:
+        ValueError: empty, a duplicate, or an unknown key; the message lists the valid keys.
+    """
+    if not values:
+        raise ValueError(f"needs at least one {what}; valid: {', '.join(valid)}")
+    for v in values:
+        if v not in valid:
+            raise ValueError(f"unknown {what} {v!r}; valid: {', '.join(valid)}")
+    if len(set(values)) != len(values):
+        dup = next(v for v in values if list(values).count(v) > 1)
+        raise ValueError(f"{what} {dup!r} given twice")
+    return tuple(v for v in valid if v in values)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CampaignSettings:
+    """The ``campaign:`` section of a configuration file (command-line options override it).
+
+    Attributes:
+        scenarios: scenarios per behaviour (paper section 6: 20, 100 in all).
+        behaviours: behaviour sets to run (:data:`BEHAVIOURS`).
+        levels: information levels to run (:data:`planner.config.INFORMATION_LEVELS`).
+        planners: planner modes to compare (:data:`planner.config.PLANNERS`).
+        seed: S of the run seeds ``SeedSequence([S, behaviour index, scenario index])``.
+        maps: ``per_scenario`` (a generated city per scenario) or ``shared`` (the ``map:``
+            section's city for all).
+        out: output directory.
+    """
+
+    scenarios: int = 20
+    behaviours: tuple[str, ...] = BEHAVIOURS
+    levels: tuple[str, ...] = INFORMATION_LEVELS
+    planners: tuple[str, ...] = ("paper",)
+    seed: int = 0
+    maps: MapMode = "per_scenario"
+    out: str = "runs/campaign"
+
+    def __post_init__(self) -> None:
+        if self.scenarios < 1:
+            raise ConfigError("campaign.scenarios", f"must be >= 1, not {self.scenarios}")
+        if self.seed < 0:
+            raise ConfigError("campaign.seed", f"must be >= 0, not {self.seed}")
+        if self.maps not in MAP_MODES:
+            raise ConfigError("campaign.maps", f"{self.maps!r} is not one of {MAP_MODES}")
+        for name, valid, what in (("behaviours", BEHAVIOURS, "behaviour"),
+                                  ("levels", INFORMATION_LEVELS, "level"),
+                                  ("planners", PLANNERS, "planner")):
+            try:
+                object.__setattr__(self, name, select_keys(getattr(self, name), valid, what))
+            except ValueError as exc:
+                raise ConfigError(f"campaign.{name}", str(exc)) from None
+
+
+def run_seed(seed: int, behaviour_index: int, index: int) -> np.random.SeedSequence:
+    """The seed sequence of scenario ``index`` of behaviour ``behaviour_index`` (fresh)."""
+    return np.random.SeedSequence([seed, behaviour_index, index])
+
+
+def map_seed(seed: int, behaviour_index: int, index: int) -> np.random.SeedSequence:
+    """The generated city's seed sequence: the run's sixth child, beyond run_scenario's five."""
+    return run_seed(seed, behaviour_index, index).spawn(_MAP_CHILD + 1)[_MAP_CHILD]
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """One run of the grid. ``trace``/``snapshot``: record the trace / the mid-run map."""
+
+    planner: str
+    behaviour: str
+    level: str
+    index: int
+    trace: bool = False
+    snapshot: bool = False
+
+
+@dataclass(frozen=True, kw_only=True)
+class Campaign:
+    """Everything a run needs; picklable, so that it travels to pool and Dask workers once.
+
+    Attributes:
+        config: the planner configuration; each run sets its level and planner.
+        vehicle: the simulated airframe.
+        scenario: duration, UAV count, start distances, record length (behaviour per run).
+        behaviours, levels, planners: the grid's keys, in table order.
+        scenarios: scenarios per behaviour.
+        seed: S.
+        manhattan: generator parameters of the per-scenario cities.
+        city: the one map of every scenario, or None for a generated city per scenario.
+        traces: record every run's trace (otherwise only the sample run's).
+    """
+
+    config: PlannerConfig
+    vehicle: VehicleParams
+    scenario: ScenarioSpec
+    behaviours: tuple[str, ...]
+    levels: tuple[str, ...]
+    planners: tuple[str, ...]
+    scenarios: int
+    seed: int
+    manhattan: ManhattanSpec = field(default_factory=ManhattanSpec)
+    city: CityMap | None = None
+    traces: bool = False
+
+    def __post_init__(self) -> None:
+        select_keys(self.behaviours, BEHAVIOURS, "behaviour")
+        select_keys(self.levels, INFORMATION_LEVELS, "level")
+        select_keys(self.planners, PLANNERS, "planner")
+        if self.scenarios < 1:
+            raise ConfigError("campaign.scenarios", f"must be >= 1, not {self.scenarios}")
+        if self.steps < 1:
+            raise ConfigError("scenario.duration", "is shorter than one time step")
+
+    @property
+    def steps(self) -> int:
+        """Time steps per run."""
+        return round(self.scenario.duration / self.config.dt)
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.planners) * len(self.behaviours) * self.scenarios * len(self.levels)
+
+    @property
+    def sample(self) -> RunTask:
+        """The run the figures show: the first planner, a ``traffic_rules`` target if there is
+        one (the paper's Fig. 6), the richest level run, scenario 0."""
+        behaviour = "traffic_rules" if "traffic_rules" in self.behaviours else self.behaviours[0]
+        return RunTask(self.planners[0], behaviour, self.levels[-1], 0, True, True)
+
+    def tasks(self) -> list[RunTask]:
+        """Every run, in table order: behaviour, scenario, planner, level."""
+        sample = self.sample
+        out = []
+        for b in self.behaviours:
+            for i in range(self.scenarios):
+                for p in self.planners:
+                    for lv in self.levels:
+                        is_sample = (p, b, lv, i) == (sample.planner, sample.behaviour,
+                                                      sample.level, sample.index)
+                        out.append(RunTask(p, b, lv, i, self.traces or is_sample, is_sample))
+        return out
+
+    def map_key(self, behaviour: str, index: int) -> tuple[str, int, int]:
+        """Which city scenario (behaviour, index) drives on: equal keys, equal cities."""
+        if self.city is not None:
+            return ("shared", 0, 0)
+        return ("generated", BEHAVIOURS.index(behaviour), index)
+
+    def map_for(self, behaviour: str, index: int) -> CityMap:
+        """The city of scenario (behaviour, index)."""
+        if self.city is not None:
+            return self.city
+        ss = map_seed(self.seed, BEHAVIOURS.index(behaviour), index)
+        return generate_manhattan(self.manhattan, np.random.default_rng(ss))
+
+
+@dataclass(frozen=True, eq=False)
+class RunOutcome:
+    """What one run produced.
+
+    Attributes:
+        task: the run.
+        visibility_ratio: fraction of steps with at least one UAV seeing the true target.
+        uav_visibility: per UAV, the fraction of steps it saw the target.
+        plan_step_s: (steps,) wall time of each planning step, s.
+        wall_s: wall time of the whole run, s.
+        trace: the trace columns (closed_loop.trace_columns) when recorded.
+        snapshot: the mid-run probability map, for the sample run.
+    """
+
+    task: RunTask
+    visibility_ratio: float
+    uav_visibility: tuple[float, ...]
+    plan_step_s: NDArray[np.float64]
+    wall_s: float
+    trace: dict[str, NDArray[np.float64]] | None = None
+    snapshot: ProbabilityMap | None = None
+
+    @property
+    def steps(self) -> int:
+        return int(self.plan_step_s.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class CampaignResult:
+    """Every outcome, in the order of :meth:`Campaign.tasks`, and the campaign's wall time."""
+
+    campaign: Campaign
+    outcomes: tuple[RunOutcome, ...]
+    wall_s: float
+
+    def outcome(self, task: RunTask) -> RunOutcome:
+        for o in self.outcomes:
+            if o.task == task:
+                return o
+        raise KeyError(task)
+
+
+@dataclass(frozen=True, eq=False)
+class _MapTables:
+    city: CityMap
+    visibility: VisibilityModel
+    predictor: Predictor
+
+
+_local = threading.local()
+_CACHE_SIZE = 4
+
+
+def _tables(campaign: Campaign, behaviour: str, index: int) -> _MapTables:
+    """The city and its precomputed visibility and prediction tables, cached per thread.
+
+    Runs of one scenario reuse them; the key holds what the tables depend on, so a long-lived
+    Dask worker serving several campaigns never mixes them up.
+    """
+    cache: OrderedDict[Any, _MapTables] | None = getattr(_local, "cache", None)
+    if cache is None:
+        cache = _local.cache = OrderedDict()
+    cfg = campaign.config
+    shared = campaign.city.content_hash if campaign.city is not None else None
+    key = (campaign.map_key(behaviour, index), campaign.seed, repr(campaign.manhattan), shared,
+           cfg.sensor.range, repr(cfg.prediction), repr(cfg.target), cfg.dt)
+    tables = cache.get(key)
+    if tables is None:
+        city = campaign.map_for(behaviour, index)
+        tables = _MapTables(
+            city=city,
+            visibility=VisibilityModel.for_map(city, sensor_range=cfg.sensor.range),
+            predictor=Predictor(city, params=cfg.prediction, target=cfg.target, dt=cfg.dt),
+        )
+        cache[key] = tables
+        while len(cache) > _CACHE_SIZE:
+            cache.popitem(last=False)
+    else:
+        cache.move_to_end(key)
+    return tables
+
+
+def execute_run(campaign: Campaign, task: RunTask) -> RunOutcome:
+    """Run one cell of the grid (what every worker calls)."""
+    tables = _tables(campaign, task.behaviour, task.index)
+    config = campaign.config.with_planner(task.planner).with_level(task.level)
+    spec = dataclasses.replace(campaign.scenario, behaviour=task.behaviour)
+    seed = run_seed(campaign.seed, BEHAVIOURS.index(task.behaviour), task.index)
+    started = time.perf_counter()
+    result = run_scenario(
+        tables.city, config, spec, seed,
+        vehicle=campaign.vehicle,
+        visibility=tables.visibility,
+        predictor=tables.predictor,
+        record_trace=task.trace,
+        snapshot_step=campaign.steps // 2 if task.snapshot else None,
+    )
+    wall = time.perf_counter() - started
+    per_uav = result.visible.mean(axis=0) if result.steps else np.zeros(spec.n_uavs)
+    return RunOutcome(
+        task=task,
+        visibility_ratio=result.visibility_ratio,
+        uav_visibility=tuple(float(v) for v in per_uav),
+        plan_step_s=result.plan_step_s,
+        wall_s=wall,
+        trace=result.trace,
+        snapshot=result.snapshot,
+    )
+
+
+# --- execution -------------------------------------------------------------------------------
+
+_worker_campaign: Campaign | None = None
+
+
+def _init_pool_worker(campaign: Campaign) -> None:
+    global _worker_campaign
+    _worker_campaign = campaign
+
+
+def _pool_run(i: int, task: RunTask) -> tuple[int, RunOutcome]:
+    assert _worker_campaign is not None, "pool worker started without its campaign"
+    return i, execute_run(_worker_campaign, task)
+
+
+def _dask_run(campaign: Campaign, i: int, task: RunTask) -> tuple[int, RunOutcome]:
+    return i, execute_run(campaign, task)
+
+
+def _serial(campaign: Campaign, tasks: list[RunTask]) -> Iterator[tuple[int, RunOutcome]]:
+    for i, task in enumerate(tasks):
+        yield i, execute_run(campaign, task)
+
+
+def _pool(
+    campaign: Campaign, tasks: list[RunTask], workers: int
+) -> Iterator[tuple[int, RunOutcome]]:
+    # spawn: workers start clean (no inherited threads or locks) on every platform.
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx,
+                             initializer=_init_pool_worker, initargs=(campaign,)) as pool:
+        pending: set[Future[tuple[int, RunOutcome]]] = {
+            pool.submit(_pool_run, i, t) for i, t in enumerate(tasks)
+        }
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    yield fut.result()
+        finally:
+            for fut in pending:
+                fut.cancel()
+
+
+def _probe(address: str) -> None:
+    """Fail fast, with the reason, when nothing listens at ``tcp://host:port``."""
+    host, _, port = address.removeprefix("tcp://").rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)),
+                                      timeout=_SCHEDULER_TIMEOUT_S):
+            pass
+    except (OSError, ValueError) as exc:
+        raise ConfigError("--scheduler", f"cannot reach {address}: {exc}") from None
+
+
+def _dask(
+    campaign: Campaign, tasks: list[RunTask], address: str
+) -> Iterator[tuple[int, RunOutcome]]:
+    try:
+        import distributed
+    except ImportError:
+        raise ConfigError("--scheduler", "needs dask.distributed "
+                          "(pip install 'persense[distributed]')") from None
+    dd: Any = distributed  # untyped library
+    _probe(address)
+    try:
+        client = dd.Client(address, timeout=_SCHEDULER_TIMEOUT_S, set_as_default=False)
+    except (OSError, TimeoutError) as exc:
+        raise ConfigError("--scheduler", f"cannot reach {address}: {exc}") from None
+    with client:
+        scattered = client.scatter(campaign, broadcast=True)
+        futures = [client.submit(_dask_run, scattered, i, t, pure=False)
+                   for i, t in enumerate(tasks)]
+        try:
+            for fut in dd.as_completed(futures, loop=client.loop):
+                yield fut.result()
+        finally:
+            client.cancel(futures)
+
+
+def run_campaign(
+    campaign: Campaign,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: ProgressFn | None = None,
+) -> CampaignResult:
+    """Run the whole grid.
+
+    Args:
+        campaign: what to run.
+        workers: processes of the local pool (None: every core; 1: in this process).
+        scheduler: a Dask scheduler address (``tcp://host:port``); overrides ``workers``.
+            Its workers need persense importable.
+        progress: called with (runs done, runs in all) at the start and after every run.
+
+    Returns:
+        The outcomes in :meth:`Campaign.tasks` order, whatever order they finished in.
+
+    Raises:
+        ConfigError: ``workers`` < 1, or the scheduler is unreachable or dask is missing.
+    """
+    n_workers = (os.cpu_count() or 1) if workers is None else workers
+    if n_workers < 1:
+        raise ConfigError("--workers", f"must be >= 1, not {n_workers}")
+    tasks = campaign.tasks()
+    started = time.perf_counter()
+    if progress is not None:
+        progress(0, len(tasks))
+    if scheduler is not None:
+        stream = _dask(campaign, tasks, scheduler)
+    elif n_workers == 1:
+        stream = _serial(campaign, tasks)
+    else:
+        stream = _pool(campaign, tasks, n_workers)
+    outcomes: list[RunOutcome | None] = [None] * len(tasks)
+    for done, (i, outcome) in enumerate(stream, start=1):
+        outcomes[i] = outcome
+        if progress is not None:
+            progress(done, len(tasks))
+    wall = time.perf_counter() - started
+    assert all(o is not None for o in outcomes)
+    return CampaignResult(campaign, tuple(o for o in outcomes if o is not None), wall)

@@ -1,0 +1,237 @@
+"""The campaign engine: seeds, maps, common random numbers, the grid and its summary."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from planner.config import INFORMATION_LEVELS, PlannerConfig, dataclass_from_mapping
+from planner.errors import ConfigError
+from planner.manhattan import ManhattanSpec, generate_manhattan
+from sim_bridge.campaign import (
+    Campaign,
+    CampaignResult,
+    CampaignSettings,
+    RunOutcome,
+    RunTask,
+    execute_run,
+    map_seed,
+    run_campaign,
+    run_seed,
+    select_keys,
+)
+from sim_bridge.campaign_report import SUMMARY_KEYS, format_tables, summarise, table_markdown
+from sim_bridge.closed_loop import ScenarioSpec, run_scenario, trace_columns
+from sim_bridge.target import BEHAVIOURS
+from sim_bridge.vehicle import VehicleParams
+
+
+def _campaign(**kw: object) -> Campaign:
+    base: dict[str, object] = dict(
+        config=PlannerConfig(), vehicle=VehicleParams(), scenario=ScenarioSpec(duration=20.0),
+        behaviours=("traffic_rules",), levels=INFORMATION_LEVELS, planners=("paper",),
+        scenarios=1, seed=3,
+    )
+    base.update(kw)
+    return Campaign(**base)  # type: ignore[arg-type]
+
+
+# --- keys and settings -----------------------------------------------------------------------
+
+def test_select_keys_puts_a_selection_in_table_order() -> None:
+    assert select_keys(["all", "none"], INFORMATION_LEVELS, "level") == ("none", "all")
+
+
+@pytest.mark.parametrize(("values", "message"), [
+    ([], "needs at least one level; valid: none, dynamics, road, all"),
+    (["none", "most"], "unknown level 'most'; valid: none, dynamics, road, all"),
+    (["road", "road"], "level 'road' given twice"),
+])
+def test_select_keys_rejects_bad_selections(values: list[str], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        select_keys(values, INFORMATION_LEVELS, "level")
+
+
+def test_campaign_section_is_validated_field_by_field() -> None:
+    cs = dataclass_from_mapping(CampaignSettings, {"scenarios": 3, "levels": ["all", "none"]},
+                                "campaign")
+    assert (cs.scenarios, cs.levels, cs.behaviours) == (3, ("none", "all"), BEHAVIOURS)
+    with pytest.raises(ConfigError, match="campaign.maps"):
+        dataclass_from_mapping(CampaignSettings, {"maps": "every"}, "campaign")
+    with pytest.raises(ConfigError, match=r"campaign.behaviours.*valid: random"):
+        dataclass_from_mapping(CampaignSettings, {"behaviours": ["zigzag"]}, "campaign")
+    with pytest.raises(ConfigError, match="campaign.scenarios"):
+        dataclass_from_mapping(CampaignSettings, {"scenarios": 0}, "campaign")
+
+
+# --- seeds and maps ----------------------------------------------------------------------------
+
+def test_run_seed_is_the_issue_s_seed_sequence() -> None:
+    ss = run_seed(7, 2, 11)
+    assert ss.entropy == np.random.SeedSequence([7, 2, 11]).entropy
+    assert ss.spawn_key == ()
+
+
+def test_map_seed_is_a_stream_the_closed_loop_does_not_use() -> None:
+    # run_scenario spawns five children (target, UAVs, noise, planner, record).
+    loop_keys = {c.spawn_key for c in run_seed(7, 2, 11).spawn(5)}
+    ms = map_seed(7, 2, 11)
+    assert ms.spawn_key == (5,)
+    assert ms.spawn_key not in loop_keys
+    assert ms.entropy == run_seed(7, 2, 11).entropy
+
+
+def test_each_scenario_has_its_own_city_and_its_levels_share_it() -> None:
+    c = _campaign(behaviours=("random", "traffic_rules"), scenarios=2)
+    hashes = {(b, i): c.map_for(b, i).content_hash for b in c.behaviours for i in range(2)}
+    assert len(set(hashes.values())) == 4
+    assert c.map_for("random", 1).content_hash == hashes[("random", 1)]
+    expected = generate_manhattan(ManhattanSpec(), np.random.default_rng(map_seed(3, 0, 1)))
+    assert hashes[("random", 1)] == expected.content_hash
+
+
+def test_a_shared_city_serves_every_scenario() -> None:
+    city = generate_manhattan(ManhattanSpec(blocks_x=4, blocks_y=4), np.random.default_rng(1))
+    c = _campaign(city=city, behaviours=("random", "decelerating"), scenarios=2)
+    assert {c.map_for(b, i) for b in c.behaviours for i in range(2)} == {city}
+
+
+# --- the grid ------------------------------------------------------------------------------
+
+def test_tasks_cover_the_grid_in_table_order_with_one_sample() -> None:
+    c = _campaign(behaviours=("random", "decelerating"), scenarios=2, levels=("none", "all"))
+    tasks = c.tasks()
+    assert len(tasks) == c.n_runs == 8
+    assert [(t.behaviour, t.index, t.level) for t in tasks[:3]] == [
+        ("random", 0, "none"), ("random", 0, "all"), ("random", 1, "none")]
+    samples = [t for t in tasks if t.snapshot]
+    assert samples == [RunTask("paper", "random", "all", 0, True, True)]
+    assert [t for t in tasks if t.trace] == samples
+
+
+def test_campaign_rejects_a_run_shorter_than_one_step() -> None:
+    with pytest.raises(ConfigError, match="scenario.duration"):
+        _campaign(scenario=ScenarioSpec(duration=0.4))
+
+
+def test_a_run_reproduces_on_its_own_from_its_seed() -> None:
+    c = _campaign(behaviours=("decelerating",), levels=("road",))
+    task = RunTask("paper", "decelerating", "road", 0)
+    out = execute_run(c, task)
+    b = BEHAVIOURS.index("decelerating")
+    city = generate_manhattan(ManhattanSpec(), np.random.default_rng(map_seed(3, b, 0)))
+    direct = run_scenario(city, PlannerConfig().with_level("road"),
+                          ScenarioSpec(behaviour="decelerating", duration=20.0),
+                          np.random.SeedSequence([3, b, 0]))
+    assert out.visibility_ratio == direct.visibility_ratio
+    assert out.uav_visibility == tuple(direct.visible.mean(axis=0))
+
+
+def test_levels_of_one_scenario_face_the_same_target_and_uav_starts() -> None:
+    c = _campaign(traces=True)
+    result = run_campaign(c, workers=1)
+    traces = [o.trace for o in result.outcomes]
+    assert all(t is not None for t in traces) and len(traces) == 4
+    first = traces[0]
+    assert first is not None
+    for t in traces[1:]:
+        assert t is not None
+        np.testing.assert_array_equal(t["target_x"], first["target_x"])
+        np.testing.assert_array_equal(t["target_y"], first["target_y"])
+        for col in ("uav0_x", "uav0_y", "uav0_psi", "uav1_x", "uav1_y", "uav1_psi"):
+            assert t[col][0] == first[col][0]
+    # The planner does act on its information: the UAVs' paths differ between levels.
+    assert any(not np.array_equal(t["uav0_x"], first["uav0_x"]) for t in traces[1:]
+               if t is not None)
+    assert set(first) == set(trace_columns(2))
+
+
+def test_progress_reports_every_run() -> None:
+    calls: list[tuple[int, int]] = []
+    run_campaign(_campaign(levels=("none", "all"), scenario=ScenarioSpec(duration=5.0)),
+                 workers=1, progress=lambda d, n: calls.append((d, n)))
+    assert calls == [(0, 2), (1, 2), (2, 2)]
+
+
+def test_workers_below_one_are_refused() -> None:
+    with pytest.raises(ConfigError, match="--workers"):
+        run_campaign(_campaign(), workers=0)
+
+
+# --- the summary ---------------------------------------------------------------------------
+
+def _synthetic(ratios: dict[tuple[str, str, int], float], levels: tuple[str, ...],
+               planners: tuple[str, ...] = ("paper",)) -> CampaignResult:
+    c = _campaign(behaviours=("random", "traffic_rules"), levels=levels, scenarios=2,
+                  planners=planners, scenario=ScenarioSpec(duration=4.0))
+    outcomes = tuple(
+        RunOutcome(task=t, visibility_ratio=ratios[(t.behaviour, t.level, t.index)],
+                   uav_visibility=(0.5, 0.5), plan_step_s=np.full(4, 0.002 * (t.index + 1)),
+                   wall_s=0.1)
+        for t in c.tasks()
+    )
+    return CampaignResult(c, outcomes, wall_s=1.5)
+
+
+RATIOS = {
+    ("random", "none", 0): 0.6, ("random", "none", 1): 0.8,
+    ("random", "all", 0): 0.7, ("random", "all", 1): 0.9,
+    ("traffic_rules", "none", 0): 0.5, ("traffic_rules", "none", 1): 0.5,
+    ("traffic_rules", "all", 0): 1.0, ("traffic_rules", "all", 1): 0.5,
+}
+
+
+def test_summary_has_the_issue_s_keys_nested_planner_first() -> None:
+    s = summarise(_synthetic(RATIOS, ("none", "all")), version="9.9")
+    assert tuple(s) == SUMMARY_KEYS
+    assert s["table"]["paper"]["random"] == {"none": pytest.approx(0.7), "all": 0.8}
+    assert s["std"]["paper"]["random"]["none"] == pytest.approx(np.std([0.6, 0.8], ddof=1))
+    assert s["std"]["paper"]["traffic_rules"]["none"] == 0.0
+    # Eq. 55: (0.75 - 0.5) / 0.5 = +50 %.
+    assert s["delta_pct"]["paper"]["traffic_rules"] == {"none": 0.0, "all": pytest.approx(50.0)}
+    assert s["delta_pct"]["paper"]["random"]["all"] == pytest.approx(100 * 0.1 / 0.7)
+    assert (s["runs"], s["scenarios_per_behaviour"], s["steps"], s["seed"]) == (8, 2, 4, 3)
+    assert s["sensor_range_m"] == 400.0
+    assert s["plan_step_ms_median"] == pytest.approx(3.0)
+    assert (s["wall_s"], s["version"]) == (1.5, "9.9")
+
+
+def test_delta_is_null_without_the_no_information_level() -> None:
+    ratios = {(b, "road" if lv == "none" else lv, i): v for (b, lv, i), v in RATIOS.items()}
+    s = summarise(_synthetic(ratios, ("road", "all")))
+    assert s["delta_pct"]["paper"]["random"] == {"road": None, "all": None}
+
+
+def test_table_is_printed_in_the_paper_s_layout() -> None:
+    text = format_tables(summarise(_synthetic(RATIOS, ("none", "all"))))
+    lines = text.splitlines()
+    assert "No information" in lines[1] and "All information" in lines[1]
+    assert lines[1].index("No information") < lines[1].index("All information")
+    row = next(line for line in lines if line.startswith("Target that follows traffic rules"))
+    assert row.split()[-6:] == ["0.50", "±", "0.00", "0.75", "±", "0.35"]
+    assert any(line.startswith("Average") for line in lines)
+
+
+def test_several_planners_sit_side_by_side() -> None:
+    s = summarise(_synthetic(RATIOS, ("none", "all")))
+    # A second planner's numbers, as another planner mode would produce them.
+    s["table"]["other"] = s["table"]["paper"]
+    s["std"]["other"] = s["std"]["paper"]
+    lines = format_tables(s).splitlines()
+    assert "planner paper" in lines[0] and "planner other" in lines[0]
+    assert all(line.count("Random behaviour") == 2 for line in lines
+               if "Random behaviour" in line)
+    md = table_markdown(s)
+    assert "## planner `paper`" in md and "## planner `other`" in md
+
+
+def test_summary_of_a_real_campaign_is_identical_when_run_again() -> None:
+    c = _campaign(behaviours=("random", "high_turn_ratio"), levels=("none", "all"),
+                  scenario=ScenarioSpec(duration=10.0))
+    first = summarise(run_campaign(c, workers=1))
+    again = summarise(run_campaign(dataclasses.replace(c), workers=1))
+    other = summarise(run_campaign(dataclasses.replace(c, seed=4), workers=1))
+    assert first["table"] == again["table"]
+    assert first["table"] != other["table"]
