@@ -1,0 +1,177 @@
+"""``persense campaign``: the Monte Carlo campaign of paper section 6, reproducing Table 2.
+
+Command-line options override the configuration's ``campaign:`` section, which overrides the
+defaults of :class:`sim_bridge.campaign.CampaignSettings`. Every invalid argument ends the
+program with exit status 2 and a message naming it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import re
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from gcs.progress import ProgressBar, format_duration
+from gcs.settings import load_map, load_settings, read_map_file
+from planner.config import INFORMATION_LEVELS, PLANNERS, dataclass_from_mapping
+from planner.errors import ConfigError, MapError
+from planner.manhattan import ManhattanSpec
+from sim_bridge.campaign import Campaign, CampaignSettings, run_campaign, select_keys
+from sim_bridge.campaign_report import format_tables, summarise, write_outputs
+from sim_bridge.target import BEHAVIOURS
+
+__all__ = ["add_parser", "run"]
+
+_SCHEDULER = re.compile(r"^tcp://(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(?P<port>\d{1,5})$")
+
+
+def _key_list(valid: Sequence[str], what: str) -> Callable[[str], tuple[str, ...]]:
+    def parse(text: str) -> tuple[str, ...]:
+        try:
+            return select_keys([v.strip() for v in text.split(",") if v.strip()], valid, what)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    return parse
+
+
+def _int_at_least(low: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, not {v}")
+        return v
+    return parse
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, not {text}")
+    return v
+
+
+def _scheduler(text: str) -> str:
+    m = _SCHEDULER.match(text)
+    if m is None:
+        raise argparse.ArgumentTypeError(f"{text!r} is not of the form tcp://HOST:PORT")
+    if not 1 <= int(m["port"]) <= 65535:
+        raise argparse.ArgumentTypeError(f"port {m['port']} is not in 1..65535")
+    return text
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser(
+        "campaign", help="run the Monte Carlo campaign of paper section 6 (Table 2)",
+        description="Run every behaviour, information level and planner over N scenarios "
+                    "per behaviour and print Table 2; write summary.json, runs.csv, "
+                    "table2.md and figures to --out.")
+    p.add_argument("--config", metavar="FILE",
+                   help="configuration file (default: embedded paper defaults)")
+    p.add_argument("--scenarios", type=_int_at_least(1), metavar="N",
+                   help="scenarios per behaviour (default 20, the paper's)")
+    p.add_argument("--behaviours", type=_key_list(BEHAVIOURS, "behaviour"), metavar="A,B",
+                   help=f"behaviour sets (default all: {','.join(BEHAVIOURS)})")
+    p.add_argument("--levels", type=_key_list(INFORMATION_LEVELS, "level"), metavar="A,B",
+                   help=f"information levels (default all: {','.join(INFORMATION_LEVELS)})")
+    p.add_argument("--planner", type=_key_list(PLANNERS, "planner"), metavar="NAME[,NAME]",
+                   help=f"planners, tables side by side (default paper; valid: "
+                        f"{','.join(PLANNERS)})")
+    p.add_argument("--map", metavar="FILE",
+                   help="run every scenario on this persense map instead of generated cities")
+    p.add_argument("--seed", type=_int_at_least(0), metavar="S",
+                   help="run seeds are SeedSequence([S, behaviour index, scenario index])")
+    p.add_argument("--duration", type=_positive, metavar="SECONDS",
+                   help="simulated seconds per run (default: scenario.duration, 300)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_int_at_least(1), metavar="K",
+                       help="processes (default: every core; 1 runs in this process)")
+    where.add_argument("--scheduler", type=_scheduler, metavar="tcp://HOST:PORT",
+                       help="send the runs to this Dask distributed scheduler")
+    p.add_argument("--out", metavar="DIR", help="output directory (default runs/campaign)")
+    p.add_argument("--traces", action="store_true",
+                   help="also write every run's trace CSV and the maps they ran on")
+    p.add_argument("--json", action="store_true",
+                   help="print summary.json's content as the last line of stdout")
+    p.set_defaults(run=run)
+
+
+def _error(argument: str, message: str) -> int:
+    print(f"persense campaign: argument {argument}: {message}", file=sys.stderr)
+    return 2
+
+
+def run(args: argparse.Namespace) -> int:
+    settings = load_settings(args.config)
+    where = settings.path or "<defaults>"
+    try:
+        cs = dataclass_from_mapping(CampaignSettings, settings.section("campaign"), "campaign")
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc.field}", exc.reason) from None
+    overrides = {"scenarios": args.scenarios, "behaviours": args.behaviours,
+                 "levels": args.levels, "planners": args.planner, "seed": args.seed,
+                 "out": args.out}
+    cs = dataclasses.replace(cs, **{k: v for k, v in overrides.items() if v is not None})
+    scenario = settings.scenario
+    if args.duration is not None:
+        scenario = dataclasses.replace(scenario, duration=args.duration)
+        if round(args.duration / settings.planner.dt) < 1:
+            return _error("--duration", f"{args.duration:g} s is shorter than one time step "
+                                        f"({settings.planner.dt:g} s)")
+    out = Path(cs.out)
+    if out.exists() and not out.is_dir():
+        return _error("--out", f"{out} exists and is not a directory")
+
+    if args.map is not None:
+        try:
+            city = read_map_file(args.map)
+        except MapError as exc:
+            return _error("--map", str(exc))
+        maps = f"the map {args.map}"
+    elif settings.map.file is not None:
+        city = load_map(settings.map)
+        maps = f"the map {settings.map.file}"
+    elif cs.maps == "shared":
+        city = load_map(settings.map)
+        maps = f"one generated city (map.seed {settings.map.seed})"
+    else:
+        city = None
+        maps = "a generated city per scenario"
+    manhattan = dataclass_from_mapping(ManhattanSpec, settings.map.manhattan, "map.manhattan")
+    campaign = Campaign(
+        config=settings.planner, vehicle=settings.vehicle, scenario=scenario,
+        behaviours=cs.behaviours, levels=cs.levels, planners=cs.planners,
+        scenarios=cs.scenarios, seed=cs.seed, manhattan=manhattan, city=city,
+        traces=args.traces,
+    )
+    runner = (f"Dask scheduler {args.scheduler}" if args.scheduler
+              else f"{args.workers or 'every core as'} worker(s)")
+    print(f"campaign: {campaign.n_runs} runs ({len(cs.planners)} planner(s) x "
+          f"{len(cs.behaviours)} behaviour(s) x {cs.scenarios} scenario(s) x "
+          f"{len(cs.levels)} level(s)), {campaign.steps} steps each, seed {cs.seed}, "
+          f"on {maps}, {runner}", flush=True)
+    result = run_campaign(campaign, workers=args.workers, scheduler=args.scheduler,
+                          progress=ProgressBar(sys.stderr))
+    summary = summarise(result)
+    written = write_outputs(result, out, summary)
+    print()
+    print(format_tables(summary))
+    print()
+    print(f"wall time {format_duration(result.wall_s)} ({result.wall_s:.1f} s), median "
+          f"planning step {summary['plan_step_ms_median']:.2f} ms")
+    traces = sum(1 for p in written if p.parent.name == "traces")
+    print(f"wrote {len(written) - traces} files to {out}"
+          + (f" and {traces} traces to {out / 'traces'}" if traces else ""))
+    if args.json:
+        print(json.dumps(json.loads((out / "summary.json").read_text(encoding="utf-8"))))
+    return 0

@@ -1,0 +1,279 @@
+"""``persense campaign`` through the real command-line entry point."""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import matplotlib.image
+import numpy as np
+import pytest
+
+from gcs.cli import main
+from planner.manhattan import ManhattanSpec, generate_manhattan
+from planner.mapformat import map_from_json, map_to_json
+from sim_bridge.campaign_report import RUNS_COLUMNS, SUMMARY_KEYS
+from sim_bridge.closed_loop import trace_columns
+from sim_bridge.target import BEHAVIOURS
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+FIGURES = ("fig5_probability_map.png", "fig6_trajectory.png", "fig7_visibility.png")
+# Every behaviour, 2 scenarios each, two levels, 20 s: the suite's small campaign.
+SMALL = ["--scenarios", "2", "--levels", "none,all", "--duration", "20", "--seed", "5"]
+
+
+@dataclass
+class Ran:
+    status: int
+    out: Path
+    stdout: str
+    stderr: str
+
+    @property
+    def summary(self) -> dict[str, Any]:
+        data: dict[str, Any] = json.loads((self.out / "summary.json").read_text())
+        return data
+
+
+Run = Callable[..., Ran]
+
+
+@pytest.fixture(scope="module")
+def run_cli(tmp_path_factory: pytest.TempPathFactory) -> Run:
+    capture = pytest.MonkeyPatch()
+
+    def run(*argv: str, name: str) -> Ran:
+        import io
+        import sys
+
+        out = tmp_path_factory.mktemp(name)
+        stdout, stderr = io.StringIO(), io.StringIO()
+        with capture.context() as m:
+            m.setattr(sys, "stdout", stdout)
+            m.setattr(sys, "stderr", stderr)
+            try:
+                status = main(["campaign", *argv, "--out", str(out)])
+            except SystemExit as exc:
+                status = int(exc.code or 0)
+        return Ran(status, out, stdout.getvalue(), stderr.getvalue())
+
+    return run
+
+
+@pytest.fixture(scope="module")
+def small(run_cli: Run) -> Ran:
+    ran = run_cli(*SMALL, "--workers", "1", "--traces", "--json", name="small1")
+    assert ran.status == 0, ran.stderr
+    return ran
+
+
+# --- the files ------------------------------------------------------------------------------
+
+def test_summary_has_the_issue_s_keys_and_shape(small: Ran) -> None:
+    s = small.summary
+    assert tuple(s) == SUMMARY_KEYS
+    for key in ("table", "std", "delta_pct"):
+        assert list(s[key]) == ["paper"]
+        assert list(s[key]["paper"]) == list(BEHAVIOURS)
+        assert all(list(row) == ["none", "all"] for row in s[key]["paper"].values())
+    assert all(0.0 <= v <= 1.0 for row in s["table"]["paper"].values() for v in row.values())
+    assert (s["runs"], s["scenarios_per_behaviour"], s["steps"], s["seed"]) == (20, 2, 20, 5)
+    assert s["sensor_range_m"] == 400.0
+    assert s["wall_s"] > 0 and s["plan_step_ms_median"] > 0
+    assert isinstance(s["version"], str) and s["version"]
+
+
+def test_json_prints_the_summary_as_the_last_line(small: Ran) -> None:
+    assert json.loads(small.stdout.splitlines()[-1]) == small.summary
+
+
+def test_table_2_is_printed_with_the_paper_s_rows_and_columns(small: Ran) -> None:
+    lines = small.stdout.splitlines()
+    header = next(line for line in lines if line.startswith("Target's behaviour"))
+    assert header.split("  ")[0] == "Target's behaviour"
+    assert header.index("No information") < header.index("All information")
+    s = small.summary["table"]["paper"]["decelerating"]
+    row = next(line for line in lines if line.startswith("Decelerating target (DT)"))
+    assert f"{s['none']:.2f} ±" in row and f"{s['all']:.2f} ±" in row
+    assert "Target's behaviour" in (small.out / "table2.md").read_text()
+
+
+def test_runs_csv_has_one_row_per_run(small: Ran) -> None:
+    with (small.out / "runs.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0]) == RUNS_COLUMNS
+    assert len(rows) == 20
+    assert {(r["behaviour"], r["level"], r["scenario"]) for r in rows} == {
+        (b, lv, str(i)) for b in BEHAVIOURS for lv in ("none", "all") for i in range(2)}
+    table = small.summary["table"]["paper"]
+    mean = np.mean([float(r["visibility_ratio"]) for r in rows
+                    if (r["behaviour"], r["level"]) == ("random", "all")])
+    assert mean == pytest.approx(table["random"]["all"], abs=1e-12)
+
+
+def test_figures_are_valid_pngs(small: Ran) -> None:
+    for name in FIGURES:
+        p = small.out / name
+        assert p.read_bytes()[:8] == PNG_SIGNATURE, name
+        image = matplotlib.image.imread(p)
+        assert image.shape[0] > 200 and image.shape[1] > 200
+        assert float(np.ptp(image[..., :3])) > 0.5, f"{name} is blank"
+
+
+def test_traces_have_the_issue_s_columns_and_a_map_per_scenario(small: Ran) -> None:
+    traces = sorted((small.out / "traces").iterdir())
+    assert [p.name for p in traces] == sorted(
+        f"{b}_{lv}_{i}.csv" for b in BEHAVIOURS for lv in ("none", "all") for i in range(2))
+    with traces[0].open() as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == trace_columns(2)
+    assert len(rows) == 1 + 20
+    data = np.array(rows[1:], dtype=float)
+    assert data[:, 0].tolist() == [float(k) for k in range(20)]
+    vis = data[:, [rows[0].index("uav0_visible"), rows[0].index("uav1_visible")]]
+    np.testing.assert_array_equal(data[:, -1], vis.max(axis=1))
+    maps = sorted(p.name for p in (small.out / "maps").iterdir())
+    assert maps == sorted(f"{b}_{i}.json" for b in BEHAVIOURS for i in range(2))
+    city = map_from_json((small.out / "maps" / "random_0.json").read_text())
+    x0, y0, x1, y1 = city.extent
+    with (small.out / "traces" / "random_none_0.csv").open() as f:
+        tr = list(csv.DictReader(f))
+    assert all(x0 <= float(r["target_x"]) <= x1 and y0 <= float(r["target_y"]) <= y1
+               for r in tr)
+
+
+# --- reproducibility and parallelism -------------------------------------------------------
+
+def test_two_workers_give_the_identical_table(small: Ran, run_cli: Run) -> None:
+    ran = run_cli(*SMALL, "--workers", "2", name="small2")
+    assert ran.status == 0, ran.stderr
+    for key in ("table", "std", "delta_pct"):
+        assert ran.summary[key] == small.summary[key]
+
+
+def test_another_seed_gives_another_table(small: Ran, run_cli: Run) -> None:
+    argv = [a if a != "5" else "6" for a in SMALL]
+    ran = run_cli(*argv, "--workers", "1", "--behaviours", "random,high_turn_ratio",
+                  name="seed6")
+    assert ran.status == 0, ran.stderr
+    assert ran.summary["table"] != {"paper": {b: small.summary["table"]["paper"][b]
+                                              for b in ("random", "high_turn_ratio")}}
+
+
+@pytest.mark.timeout(180)
+def test_a_dask_scheduler_gives_the_identical_table(small: Ran, run_cli: Run) -> None:
+    distributed = pytest.importorskip("distributed")
+    # Two threads on one worker: runs of one campaign execute concurrently in one process.
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  protocol="tcp://", host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        address = cluster.scheduler_address
+        assert address.startswith("tcp://127.0.0.1:")
+        ran = run_cli(*SMALL, "--scheduler", address, name="dask")
+    assert ran.status == 0, ran.stderr
+    assert ran.summary["table"] == small.summary["table"]
+    assert ran.summary["std"] == small.summary["std"]
+
+
+# --- maps and configuration -----------------------------------------------------------------
+
+def test_a_user_map_is_used_for_every_scenario_and_written_back(
+    run_cli: Run, tmp_path: Path
+) -> None:
+    city = generate_manhattan(ManhattanSpec(blocks_x=4, blocks_y=3), np.random.default_rng(2))
+    path = tmp_path / "city.json"
+    path.write_text(map_to_json(city))
+    ran = run_cli("--map", str(path), "--behaviours", "random,traffic_rules", "--levels",
+                  "road", "--scenarios", "1", "--duration", "8", "--workers", "1",
+                  "--traces", name="usermap")
+    assert ran.status == 0, ran.stderr
+    assert map_from_json((ran.out / "map.json").read_text()).content_hash == city.content_hash
+    assert not (ran.out / "maps").exists()
+    x0, y0, x1, y1 = city.extent
+    for name in ("random_road_0.csv", "traffic_rules_road_0.csv"):
+        with (ran.out / "traces" / name).open() as f:
+            xy = [(float(r["target_x"]), float(r["target_y"])) for r in csv.DictReader(f)]
+        assert xy and all(x0 <= x <= x1 and y0 <= y <= y1 for x, y in xy)
+
+
+def test_the_campaign_section_supplies_defaults(run_cli: Run, tmp_path: Path) -> None:
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("campaign:\n  scenarios: 1\n  behaviours: [shortest_path]\n"
+                   "  levels: [dynamics]\n  seed: 9\nscenario:\n  duration: 6\n")
+    ran = run_cli("--config", str(cfg), "--workers", "1", name="section")
+    assert ran.status == 0, ran.stderr
+    s = ran.summary
+    assert (s["runs"], s["steps"], s["seed"]) == (1, 6, 9)
+    assert list(s["table"]["paper"]) == ["shortest_path"]
+
+
+# --- bad arguments --------------------------------------------------------------------------
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--scenarios", "0"], "argument --scenarios: must be >= 1, not 0"),
+    (["--scenarios", "two"], "argument --scenarios: 'two' is not an integer"),
+    (["--workers", "0"], "argument --workers: must be >= 1, not 0"),
+    (["--seed", "-1"], "argument --seed: must be >= 0"),
+    (["--duration", "0"], "argument --duration: must be a finite number > 0"),
+    (["--duration", "0.2"], "argument --duration: 0.2 s is shorter than one time step"),
+    (["--behaviours", "random,zigzag"],
+     "argument --behaviours: unknown behaviour 'zigzag'; valid: random, traffic_rules, "
+     "shortest_path, high_turn_ratio, decelerating"),
+    (["--levels", "all,all"], "argument --levels: level 'all' given twice"),
+    (["--levels", "most"], "argument --levels: unknown level 'most'; valid: none, dynamics, "
+                           "road, all"),
+    (["--planner", "greedy"], "argument --planner: unknown planner 'greedy'; valid: paper"),
+    (["--scheduler", "http://127.0.0.1:8786"],
+     "argument --scheduler: 'http://127.0.0.1:8786' is not of the form tcp://HOST:PORT"),
+    (["--scheduler", "tcp://127.0.0.1"], "is not of the form tcp://HOST:PORT"),
+    (["--scheduler", "tcp://127.0.0.1:70000"], "argument --scheduler: port 70000"),
+    (["--workers", "2", "--scheduler", "tcp://127.0.0.1:8786"],
+     "argument --scheduler: not allowed with argument --workers"),
+])
+def test_bad_arguments_exit_2_naming_the_argument(
+    run_cli: Run, argv: list[str], message: str
+) -> None:
+    ran = run_cli(*argv, name="bad")
+    assert ran.status == 2
+    assert message in ran.stderr
+    assert not (ran.out / "summary.json").exists()
+
+
+def test_a_bad_map_file_names_the_file_and_the_element(run_cli: Run, tmp_path: Path) -> None:
+    city = generate_manhattan(ManhattanSpec(blocks_x=2, blocks_y=2), np.random.default_rng(0))
+    data = json.loads(map_to_json(city))
+    data["buildings"][1]["height"] = -5
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(data))
+    ran = run_cli("--map", str(bad), name="badmap")
+    assert ran.status == 2
+    assert f"argument --map: invalid map: {bad}: buildings[1].height" in ran.stderr
+    missing = tmp_path / "none.json"
+    ran = run_cli("--map", str(missing), name="nomap")
+    assert ran.status == 2
+    assert f"argument --map: invalid map: {missing}: cannot read" in ran.stderr
+
+
+def test_an_unreachable_scheduler_names_the_argument(run_cli: Run) -> None:
+    pytest.importorskip("distributed")
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ran = run_cli("--scenarios", "1", "--behaviours", "random", "--levels", "none",
+                  "--duration", "2", "--scheduler", f"tcp://127.0.0.1:{port}", name="nosched")
+    assert ran.status == 2
+    assert f"--scheduler: cannot reach tcp://127.0.0.1:{port}" in ran.stderr
+
+
+def test_a_bad_campaign_section_names_the_file_and_field(run_cli: Run, tmp_path: Path) -> None:
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("campaign:\n  levels: [none, everything]\n")
+    ran = run_cli("--config", str(cfg), name="badsection")
+    assert ran.status == 2
+    assert f"{cfg}: campaign.levels" in ran.stderr and "unknown level 'everything'" in ran.stderr
