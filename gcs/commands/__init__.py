@@ -1,0 +1,1 @@
+"""Subcommands of the ``persense`` command line, one module each."""

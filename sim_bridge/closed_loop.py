@@ -1,0 +1,179 @@
+"""The in-process closed loop: true target, simulated UAVs and cameras, one planner session.
+
+This is the fast path for Monte Carlo campaigns (no MAVLink). Truth and knowledge stay
+separate: the planner only ever sees noisy detections, produced when a UAV's camera has line
+of sight within range (the planner's own Eq. 45 model, evaluated on the true positions).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from planner.citymap import CityMap
+from planner.config import PlannerConfig
+from planner.kinematics import UavState
+from planner.prediction import Predictor, ProbabilityMap
+from planner.session import PlannerSession
+from planner.tracking import Detection
+from planner.visibility import VisibilityModel
+
+from .target import TargetSimulator, initial_behavioural_record
+from .vehicle import FixedWing, VehicleParams, VehicleState
+
+__all__ = ["TRACE_COLUMNS", "ScenarioResult", "ScenarioSpec", "run_scenario", "trace_columns"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScenarioSpec:
+    """One closed-loop run.
+
+    Attributes:
+        behaviour: the target's behaviour set (sim_bridge.target.BEHAVIOURS).
+        duration: simulated seconds (300 by default, as in section 6).
+        n_uavs: number of UAVs (2, Table 1).
+        start_distance: the UAVs start this far from the target's start, m (uniform).
+        record_length: passages in the initial behavioural record (section 6).
+    """
+
+    behaviour: str = "traffic_rules"
+    duration: float = 300.0
+    n_uavs: int = 2
+    start_distance: tuple[float, float] = (150.0, 300.0)
+    record_length: int = 10
+
+
+@dataclass(frozen=True, eq=False)
+class ScenarioResult:
+    """Outcome of one run.
+
+    Attributes:
+        visibility_ratio: fraction of steps in which at least one UAV had LOS within range of
+            the true target.
+        visible: (steps, n_uavs) per-UAV truth visibility.
+        plan_step_s: (steps,) wall time of each planning step, s.
+        trace: the campaign trace columns (``TRACE_COLUMNS``), when asked for.
+        snapshot: the probability map at the middle step, when asked for (for figures).
+    """
+
+    visibility_ratio: float
+    visible: NDArray[np.bool_]
+    plan_step_s: NDArray[np.float64]
+    trace: dict[str, NDArray[np.float64]] | None = None
+    snapshot: ProbabilityMap | None = field(default=None, repr=False)
+
+    @property
+    def steps(self) -> int:
+        return int(self.visible.shape[0])
+
+
+def trace_columns(n_uavs: int) -> tuple[str, ...]:
+    """Trace CSV columns: t, target_x, target_y, per-UAV x/y/z/psi/visible, visible (any)."""
+    cols = ["t", "target_x", "target_y"]
+    for i in range(n_uavs):
+        cols += [f"uav{i}_x", f"uav{i}_y", f"uav{i}_z", f"uav{i}_psi", f"uav{i}_visible"]
+    return (*cols, "visible")
+
+
+TRACE_COLUMNS = trace_columns(2)
+
+
+def initial_uav_states(
+    target_xy: NDArray[np.float64], spec: ScenarioSpec, config: PlannerConfig,
+    rng: np.random.Generator,
+) -> list[VehicleState]:
+    """UAVs airborne 150-300 m from the target's start with random headings (section 6)."""
+    out = []
+    for i in range(spec.n_uavs):
+        d = rng.uniform(*spec.start_distance)
+        bearing = rng.uniform(0.0, 2.0 * math.pi)
+        psi = rng.uniform(0.0, 2.0 * math.pi)
+        z = config.uav.altitude(i)
+        out.append(VehicleState(x=float(target_xy[0] + d * math.sin(bearing)),
+                                y=float(target_xy[1] + d * math.cos(bearing)), z=z, psi=psi))
+    return out
+
+
+def run_scenario(
+    city: CityMap,
+    config: PlannerConfig,
+    spec: ScenarioSpec,
+    seed: np.random.SeedSequence,
+    *,
+    vehicle: VehicleParams | None = None,
+    visibility: VisibilityModel | None = None,
+    predictor: Predictor | None = None,
+    record_trace: bool = False,
+    snapshot_step: int | None = None,
+) -> ScenarioResult:
+    """Fly one scenario in lockstep at ΔT = ``config.dt``.
+
+    Common random numbers: the target's trajectory, the UAVs' initial states and the
+    detection noise come from streams spawned off ``seed`` that do not depend on the planner
+    or the information level, so the levels of one scenario face the same target.
+    """
+    target_ss, uav_ss, noise_ss, planner_ss, record_ss = seed.spawn(5)
+    vp = vehicle or VehicleParams(airspeed=config.uav.speed, loiter_radius=config.uav.r_min)
+    vis_model = visibility or VisibilityModel.for_map(city, sensor_range=config.sensor.range)
+    target = TargetSimulator(city, spec.behaviour, np.random.default_rng(target_ss),
+                             t0=0.0)
+    record = initial_behavioural_record(
+        city, spec.behaviour, np.random.default_rng(record_ss), n=spec.record_length
+    )
+    session = PlannerSession(city, config, seed=planner_ss, initial_record=record,
+                             visibility=vis_model, predictor=predictor)
+    t0 = target.state
+    session.cue(0.0, (t0.x, t0.y), (t0.vx, t0.vy), sigma=config.sensor.sigma)
+    uav_rng = np.random.default_rng(uav_ss)
+    vehicles = [FixedWing(s, vp) for s in initial_uav_states(np.array([t0.x, t0.y]), spec,
+                                                             config, uav_rng)]
+    noise = np.random.default_rng(noise_ss)
+    steps = round(spec.duration / config.dt)
+    n = spec.n_uavs
+    visible = np.zeros((steps, n), dtype=bool)
+    plan_s = np.zeros(steps)
+    trace = np.zeros((steps, len(trace_columns(n)))) if record_trace else None
+    snapshot: ProbabilityMap | None = None
+    sigma = config.sensor.sigma
+    for k in range(steps):
+        t = k * config.dt
+        ts = target.state
+        states = [v.state for v in vehicles]
+        uav_xyz = np.array([[s.x, s.y, s.z] for s in states])
+        seen = vis_model.visible(uav_xyz, np.broadcast_to([ts.x, ts.y], (n, 2)))
+        visible[k] = seen
+        # Noise is drawn for every UAV at every step, seen or not, to keep streams aligned.
+        eps = noise.normal(0.0, sigma, size=(n, 2))
+        detections = [
+            Detection(t=t, x=ts.x + eps[i, 0], y=ts.y + eps[i, 1], sigma=sigma, source=i)
+            for i in range(n) if seen[i]
+        ]
+        uavs = [UavState(uav_id=i, x=s.x, y=s.y, z=s.z, psi=s.psi, speed=vp.airspeed)
+                for i, s in enumerate(states)]
+        started = time.perf_counter()
+        plan = session.step(t, uavs, detections)
+        plan_s[k] = time.perf_counter() - started
+        if snapshot_step is not None and k == snapshot_step:
+            snapshot = plan.prediction
+        if trace is not None:
+            row = [t, ts.x, ts.y]
+            for i, s in enumerate(states):
+                row += [s.x, s.y, s.z, s.psi, float(seen[i])]
+            trace[k] = [*row, float(seen.any())]
+        for i, veh in enumerate(vehicles):
+            if plan.commands:  # without a track the vehicles hold their last bank command
+                veh.set_bank(plan.commands[i].bank_angle)
+            veh.advance(config.dt)
+        target.step(config.dt)
+    cols = trace_columns(n)
+    return ScenarioResult(
+        visibility_ratio=float(visible.any(axis=1).mean()) if steps else 0.0,
+        visible=visible,
+        plan_step_s=plan_s,
+        trace={c: trace[:, j] for j, c in enumerate(cols)} if trace is not None else None,
+        snapshot=snapshot,
+    )

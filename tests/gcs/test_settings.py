@@ -1,0 +1,76 @@
+"""Configuration files: the embedded defaults equal configs/paper.yaml; errors name the field."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs.settings import load_map, load_settings, read_map_file
+from planner.config import PlannerConfig
+from planner.errors import ConfigError, MapError
+from planner.manhattan import ManhattanSpec, generate_manhattan
+from planner.mapformat import map_to_json
+from sim_bridge.closed_loop import ScenarioSpec
+from sim_bridge.vehicle import VehicleParams
+
+ROOT = Path(__file__).parents[2]
+
+
+def test_paper_yaml_equals_embedded_defaults() -> None:
+    s = load_settings(ROOT / "configs/paper.yaml")
+    assert s.planner == PlannerConfig()
+    assert s.vehicle == VehicleParams()
+    assert s.scenario == ScenarioSpec()
+    d = load_settings(None)
+    assert d.planner == s.planner
+    a, b = load_map(s.map), load_map(d.map)
+    assert a.content_hash == b.content_hash
+    generated = generate_manhattan(ManhattanSpec(), np.random.default_rng(0))
+    assert a.content_hash == generated.content_hash
+
+
+@pytest.mark.parametrize(
+    ("text", "field"),
+    [
+        ("planner: {uav: {speed: -1}}", "uav.speed"),
+        ("planner: {prediction: {level: psychic}}", "planner.prediction.level"),
+        ("vehicle: {roll_tau: fast}", "vehicle.roll_tau"),
+        ("scenario: {n_uavs: 2.5}", "scenario.n_uavs"),
+        ("map: {manhattan: {blocks_x: ten}}", "map.manhattan.blocks_x"),
+        ("mapp: {}", "mapp"),
+        ("planner: [1, 2]", "planner"),
+        ("planner: {uav: {speed: 29", "not valid YAML"),
+    ],
+)
+def test_errors_name_file_and_field(tmp_path: Path, text: str, field: str) -> None:
+    f = tmp_path / "bad.yaml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load_settings(f)
+    assert str(f) in str(err.value)
+    assert field in str(err.value)
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_settings(tmp_path / "absent.yaml")
+
+
+def test_map_file_relative_to_config(tmp_path: Path) -> None:
+    city = generate_manhattan(ManhattanSpec(blocks_x=2, blocks_y=3), np.random.default_rng(4))
+    (tmp_path / "city.json").write_text(map_to_json(city))
+    (tmp_path / "c.yaml").write_text("map: {file: city.json}\n")
+    s = load_settings(tmp_path / "c.yaml")
+    assert load_map(s.map).content_hash == city.content_hash
+
+
+def test_bad_map_file_names_file_and_element(tmp_path: Path) -> None:
+    f = tmp_path / "broken.json"
+    f.write_text('{"origin": {"lat": 0, "lon": 0}, "cell_size": 10, "buildings": [], '
+                 '"roads": {"intersections": [{"id": 0, "x": 0, "y": 0}], '
+                 '"segments": [{"id": 0, "from": 0, "to": 7, "width": 20}]}}')
+    with pytest.raises(MapError) as err:
+        read_map_file(f)
+    assert str(f) in str(err.value) and "segments[0].to" in str(err.value)
