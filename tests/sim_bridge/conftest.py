@@ -69,7 +69,7 @@ class SimHarness:
         self.peer: Any = None
         self.received: list[Any] = []
         self.rejected = 0
-        self._args = dict(speed=speed, duration=duration, lockstep=config.lockstep,
+        self._args: dict[str, Any] = dict(speed=speed, duration=duration, lockstep=config.lockstep,
                           lockstep_timeout_s=2.0, mqtt=mqtt, truth_log=truth_log)
         self._signing = signing
         self._loop = asyncio.new_event_loop()
@@ -112,6 +112,7 @@ class SimHarness:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
         out.close()
+        await asyncio.sleep(0.01)  # let the transport finish closing its socket
 
     def start(self) -> SimHarness:
         self._thread.start()
@@ -143,6 +144,9 @@ class SimHarness:
                 self.rejected += 1
         self.received += got
         return got
+
+    def now_us(self) -> int:
+        return _wall_us()
 
     def send(self, msg: Any) -> None:
         deadline = time.monotonic() + WAIT_S

@@ -34,8 +34,8 @@ def test_lockstep_waits_for_every_guided_vehicle(harness: Make, tmp_path: Path) 
         for sysid in (1, 2):
             gpi = h.wait_for(h.of("GLOBAL_POSITION_INT", sysid))
             assert gpi.time_boot_ms == k * 1000
-            assert h.wait_for(lambda m, s=sysid: m.get_srcSystem() == s and m.get_type() in (
-                "ATTITUDE", "CAMERA_TRACKING_GEO_STATUS")).get_type() == "ATTITUDE"
+            nxt = h.wait_for(h.of("ATTITUDE", sysid))
+            assert nxt.time_boot_ms == k * 1000
             cam = h.wait_for(h.of("CAMERA_TRACKING_GEO_STATUS", sysid))
             assert cam.tracking_status in (M.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE,
                                            M.CAMERA_TRACKING_STATUS_FLAGS_IDLE)
@@ -99,26 +99,26 @@ def test_truth_matches_the_in_process_loop_for_the_same_commands(city: CityMap) 
     target = TargetSimulator(city, "traffic_rules", np.random.default_rng(target_ss), t0=0.0)
     t0 = target.state
     spec = ScenarioSpec(n_uavs=2)
-    vehicles = [FixedWing(st, s.vehicle) for st in initial_uav_states(
+    airframes = [FixedWing(st, s.vehicle) for st in initial_uav_states(
         np.array([t0.x, t0.y]), spec, cfg, np.random.default_rng(uav_ss))]
     vis = VisibilityModel.for_map(city, sensor_range=cfg.sensor.range)
     noise = np.random.default_rng(noise_ss)
     rows = []
     for k, pair in enumerate(banks):
         ts = target.state
-        xyz = np.array([[v.state.x, v.state.y, v.state.z] for v in vehicles])
+        xyz = np.array([[a.state.x, a.state.y, a.state.z] for a in airframes])
         seen = vis.visible(xyz, np.broadcast_to([ts.x, ts.y], (2, 2)))
         noise.normal(0.0, cfg.sensor.sigma, size=(2, 2))
         row = [k * cfg.dt, ts.x, ts.y]
-        for i, v in enumerate(vehicles):
-            row += [v.state.x, v.state.y, v.state.z, v.state.psi, float(seen[i])]
+        for i, a in enumerate(airframes):
+            row += [a.state.x, a.state.y, a.state.z, a.state.psi, float(seen[i])]
         rows.append([*row, float(seen.any())])
-        for v, b in zip(vehicles, pair, strict=True):
+        for a, b in zip(airframes, pair, strict=True):
             q1 = float(np.float32(math.sin(b / 2)))
             q0 = float(np.float32(math.cos(b / 2)))
             roll = math.atan2(2 * q0 * q1, 1 - 2 * q1 * q1)
-            v.set_bank(math.radians(int(np.float32(math.degrees(roll) * 100.0)) / 100.0))
-            v.advance(cfg.dt)
+            a.set_bank(math.radians(int(np.float32(math.degrees(roll) * 100.0)) / 100.0))
+            a.advance(cfg.dt)
         target.step(cfg.dt)
     assert sim.truth == rows
 
