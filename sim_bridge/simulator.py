@@ -74,6 +74,8 @@ class SimConfig:
         initial_mode: Plane mode number (or PX4 custom_mode) the vehicles start in; None is
             LOITER (PX4: Hold).
         target_id: the target id reported in detections.
+        cue: at t = 0, send the target's true state as FOLLOW_TARGET (from sysid 1), the
+            "initially detected by other means" of paper 3.1 that starts the daemon's track.
         camera: the camera model.
         rates: default telemetry rates.
     """
@@ -85,6 +87,7 @@ class SimConfig:
     lockstep: bool = False
     initial_mode: int | None = None
     target_id: int = 1
+    cue: bool = False
     camera: CameraParams = field(default_factory=CameraParams)
     rates: StreamRates = field(default_factory=StreamRates)
 
@@ -264,8 +267,13 @@ class Simulator:
         out: list[Outgoing] = []
         ms = self.step_time_ms
         origin = self.city.origin
+        if self.config.cue and self.k == 0:
+            out.append((0, _target_cue(origin, ts.x, ts.y, ts.vx, ts.vy, self.sigma, ms)))
         for i, v in enumerate(self.vehicles):
             if self.config.lockstep:
+                # Periodic messages due now (HEARTBEAT first) go before the step's state,
+                # so that a ground station discovers every vehicle within step 0.
+                out += [(i, m) for m in v.telemetry_due(self.t)]
                 out += [(i, m) for m in v.step_telemetry(self.t)]
             if self.faults.camera_off(i, self.t):
                 continue
@@ -323,6 +331,17 @@ def _camera_active(r: CameraReport) -> Any:
         dialect.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, round(r.lat * 1e7), round(r.lon * 1e7),
         r.alt, r.h_acc, r.v_acc, r.vel_n, r.vel_e, r.vel_d, r.vel_acc, r.dist, r.hdg,
         math.nan, 0)
+
+
+def _target_cue(origin: Any, x: float, y: float, vx: float, vy: float, sigma: float,
+                ms: int) -> Any:
+    """FOLLOW_TARGET with the target's true position (degE7) and NED velocity, σ² as cov."""
+    lat, lon, _ = origin.to_geodetic(x, y, 0.0)
+    pos_vel = 0b11  # est_capabilities: bit 0 position, bit 1 velocity
+    return dialect.MAVLink_follow_target_message(
+        ms, pos_vel, round(float(lat) * 1e7), round(float(lon) * 1e7), float(origin.alt_m),
+        [vy, vx, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0],
+        [sigma * sigma, sigma * sigma, 0.0], 0)
 
 
 def _camera_idle() -> Any:

@@ -69,6 +69,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="simulated seconds")
     p.add_argument("--initial-mode", type=int, metavar="MODE",
                    help="custom mode to start in (default LOITER; PX4 Hold)")
+    p.add_argument("--cue", action="store_true",
+                   help="send the target's true state at t=0 as FOLLOW_TARGET (the initial "
+                        "detection by other means that starts a ground station's track)")
     p.add_argument("--verbose", "-v", action="store_true")
     p.set_defaults(run=run)
 
@@ -115,7 +118,8 @@ def run(args: argparse.Namespace) -> int:
         signing = SigningConfig(key=read_key_file(args.signing_key))
     config = SimConfig(n_uavs=section.uavs, behaviour=section.behaviour, seed=section.seed,
                        autopilot=Autopilot(section.autopilot), lockstep=args.lockstep,
-                       initial_mode=section.initial_mode, camera=section.camera,
+                       initial_mode=section.initial_mode, cue=args.cue,
+                       camera=section.camera,
                        rates=section.rates)
     boot_unix_us = time.time_ns() // 1000
     sim = Simulator(city, settings.planner, settings.vehicle, settings.scenario, config,
