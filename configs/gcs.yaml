@@ -1,0 +1,39 @@
+# persense gcs: the ground-control daemon (docs/gcs.md).
+# The map, planner (dt, altitudes, R_min, sensor) and vehicle sections are those of
+# configs/paper.yaml, whose values are also the embedded defaults: the daemon plans on the
+# map the simulator flies in.
+
+gcs:
+  mavlink: [udpin:0.0.0.0:14550]   # where `persense sim` (and ArduPlane SITL) send by default
+  profile: auto                # auto (from HEARTBEAT.autopilot) | ardupilot | px4 | position
+  vehicles: [1, 2]             # expected sysids; the i-th flies at planner.uav.altitudes[i]
+  link_timeout: 3.0            # s without a message: out of planning (logged)
+  heartbeat_hz: 1.0            # the GCS HEARTBEAT
+  streams:                     # MAV_CMD_SET_MESSAGE_INTERVAL requests, Hz
+    GLOBAL_POSITION_INT: 4.0
+    ATTITUDE: 10.0
+    VFR_HUD: 2.0
+    SYSTEM_TIME: 1.0
+    HEARTBEAT: 1.0
+  step_grace: 0.25             # s (shell clock) a step waits for every vehicle's report
+  wait_for_camera: true        # a step also waits for each CAMERA_TRACKING_GEO_STATUS
+  setpoint_resend: 1.5         # s of vehicles' time; ArduPlane drops a forced roll after 3 s
+  px4_stream_hz: 10.0          # PX4 OFFBOARD setpoint stream (>= 5 Hz)
+  command_timeout: 1.0         # s per COMMAND_ACK wait
+  command_attempts: 3
+  detection_max_age: 5.0       # s behind the newest telemetry: an MQTT detection is stale
+  detection_sources: [mavlink, mqtt]
+  safe_mode: loiter            # on exit and pause
+  planner_seed: 0
+  tlog_dir: runs
+  tlog_max_bytes: 67108864     # 64 MiB per segment
+  mqtt:
+    host: null                 # e.g. 127.0.0.1; null: no broker
+    port: 1883
+    prefix: persense           # {prefix}/detections/{target}, {prefix}/cmd, {prefix}/status
+    target: "+"                # which target ids to subscribe to
+    status_hz: 1.0
+  geofence:
+    polygon: null              # [[x, y], ...] map frame, m; null: the map's extent + margin
+    margin: 1000.0             # m
+    min_altitude: 60.0         # m above home

@@ -1,0 +1,211 @@
+"""The MAVLink closed loop: ``persense sim`` and ``persense gcs`` as two processes over UDP.
+
+``persense demo``, the closed-loop tests, the latency benchmark and the docker compose file
+all start the two programs with the command lines built here (:func:`gcs_command`,
+:func:`sim_command`), so that what is tested is what is shipped. The daemon listens on a
+loopback port the OS picks and reports it in its ``--ready-file``; the simulator then sends
+to it, in lockstep: the clock advances when every GUIDED vehicle has answered the step.
+
+Visibility is measured from the simulator's truth log, never from what the daemon believed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import csv
+import json
+import os
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "ClosedLoopResult",
+    "ClosedLoopSpec",
+    "gcs_command",
+    "read_truth_log",
+    "run_closed_loop",
+    "sim_command",
+]
+
+GUIDED = 15
+"""ArduPlane GUIDED: the simulated UAVs start in it, so that the lockstep clock waits for the
+daemon from step 0 (vehicles in other modes do not hold it)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClosedLoopSpec:
+    """One closed-loop run.
+
+    Attributes:
+        seed: the scenario seed (target, UAV starts, noise; the daemon's planner seed and
+            behavioural record through ``--evaluation-seed``).
+        behaviour: the target's behaviour. n_uavs: vehicles. duration: simulated s.
+        config: a configuration file both programs read (None: embedded defaults).
+        faults: a simulator fault schedule (YAML), or None.
+        lockstep: lockstep clock, else real time at ``speed``.
+        extra_gcs, extra_sim: further command-line arguments.
+    """
+
+    seed: int = 1
+    behaviour: str = "traffic_rules"
+    n_uavs: int = 2
+    duration: float = 300.0
+    config: str | None = None
+    faults: str | None = None
+    lockstep: bool = True
+    speed: float = 1.0
+    extra_gcs: tuple[str, ...] = ()
+    extra_sim: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class ClosedLoopResult:
+    """What a run left behind.
+
+    Attributes:
+        visibility: fraction of truth-log steps in which some UAV saw the target.
+        steps: truth-log rows. wall_s: wall time from the daemon's start to the end.
+        tlog, truth_log, status: the files. sim_rc, gcs_rc: exit statuses.
+        final_status: the daemon's last status document.
+    """
+
+    visibility: float
+    steps: int
+    wall_s: float
+    tlog: Path
+    truth_log: Path
+    status: Path
+    sim_rc: int
+    gcs_rc: int
+    final_status: dict[str, Any] = field(repr=False)
+
+
+def _persense() -> list[str]:
+    return [sys.executable, "-m", "gcs.cli"]
+
+
+def gcs_command(
+    spec: ClosedLoopSpec, *, mavlink: str, tlog: Path | str, status: Path | str | None = None,
+    ready: Path | str | None = None, program: Sequence[str] | None = None,
+) -> list[str]:
+    """The daemon's command line for ``spec``."""
+    cmd = [*(program or _persense()), "gcs"]
+    if spec.config:
+        cmd += ["--config", spec.config]
+    cmd += ["--mavlink", mavlink, "--tlog", str(tlog),
+            "--vehicles", ",".join(str(i + 1) for i in range(spec.n_uavs)),
+            "--evaluation-seed", str(spec.seed), "--evaluation-behaviour", spec.behaviour]
+    if status is not None:
+        cmd += ["--status-file", str(status)]
+    if ready is not None:
+        cmd += ["--ready-file", str(ready)]
+    return [*cmd, *spec.extra_gcs]
+
+
+def sim_command(
+    spec: ClosedLoopSpec, *, mavlink: str, truth_log: Path | str,
+    program: Sequence[str] | None = None,
+) -> list[str]:
+    """The simulator's command line for ``spec``."""
+    cmd = [*(program or _persense()), "sim"]
+    if spec.config:
+        cmd += ["--config", spec.config]
+    cmd += ["--uavs", str(spec.n_uavs), "--behaviour", spec.behaviour, "--seed", str(spec.seed),
+            "--duration", f"{spec.duration:g}", "--mavlink", mavlink,
+            "--truth-log", str(truth_log), "--initial-mode", str(GUIDED), "--cue"]
+    cmd += ["--lockstep"] if spec.lockstep else ["--speed", f"{spec.speed:g}"]
+    if spec.faults:
+        cmd += ["--faults", spec.faults]
+    return [*cmd, *spec.extra_sim]
+
+
+def read_truth_log(path: Path | str) -> dict[str, NDArray[np.float64]]:
+    """The simulator's truth CSV as columns (``closed_loop.trace_columns``)."""
+    with Path(path).open(newline="", encoding="utf-8") as f:
+        rows = list(csv.reader(f))
+    header, body = rows[0], np.array(rows[1:], dtype=float).reshape(-1, len(rows[0]))
+    return {name: body[:, j] for j, name in enumerate(header)}
+
+
+async def _wait_for_file(path: Path, proc: asyncio.subprocess.Process, timeout: float) -> None:
+    async with asyncio.timeout(timeout):
+        while not path.exists():
+            if proc.returncode is not None:
+                raise RuntimeError(f"persense gcs exited ({proc.returncode}) before it was ready")
+            await asyncio.sleep(0.05)
+
+
+async def _stop(proc: asyncio.subprocess.Process, timeout: float) -> int:
+    if proc.returncode is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGTERM)
+        try:
+            async with asyncio.timeout(timeout):
+                await proc.wait()
+        except TimeoutError:
+            with contextlib.suppress(ProcessLookupError):
+                proc.kill()
+            await proc.wait()
+    assert proc.returncode is not None
+    return proc.returncode
+
+
+async def run_closed_loop(
+    spec: ClosedLoopSpec, out: Path, *, timeout_s: float = 900.0,
+    env: dict[str, str] | None = None,
+) -> ClosedLoopResult:
+    """Run the daemon, then the simulator against it, until the simulator's duration ends.
+
+    Both processes' stderr go to ``out/gcs.log`` and ``out/sim.log``. Both are always
+    stopped (SIGTERM, then SIGKILL) before this returns or raises.
+
+    Raises:
+        TimeoutError: the run took longer than ``timeout_s`` of wall clock.
+        RuntimeError: a process failed.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    tlog, truth, status, ready = (out / "gcs.tlog", out / "truth.csv", out / "status.json",
+                                  out / "ready.json")
+    for stale in (ready, status):
+        stale.unlink(missing_ok=True)
+    environment = {**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1"}
+    started = time.perf_counter()
+    with (out / "gcs.log").open("wb") as gcs_log, (out / "sim.log").open("wb") as sim_log:
+        gcs = await asyncio.create_subprocess_exec(
+            *gcs_command(spec, mavlink="udpin:127.0.0.1:0", tlog=tlog, status=status,
+                         ready=ready),
+            stdout=gcs_log, stderr=asyncio.subprocess.STDOUT, env=environment)
+        sim: asyncio.subprocess.Process | None = None
+        try:
+            await _wait_for_file(ready, gcs, 60.0)
+            port = json.loads(ready.read_text(encoding="utf-8"))["mavlink"][0][1]
+            sim = await asyncio.create_subprocess_exec(
+                *sim_command(spec, mavlink=f"udpout:127.0.0.1:{port}", truth_log=truth),
+                stdout=sim_log, stderr=asyncio.subprocess.STDOUT, env=environment)
+            async with asyncio.timeout(timeout_s):
+                sim_rc = await sim.wait()
+        finally:
+            if sim is not None:
+                sim_rc = await _stop(sim, 5.0)
+            gcs_rc = await _stop(gcs, 15.0)
+    wall = time.perf_counter() - started
+    if sim_rc != 0:
+        raise RuntimeError(f"persense sim failed ({sim_rc}); see {out / 'sim.log'}")
+    if gcs_rc != 0:
+        raise RuntimeError(f"persense gcs failed ({gcs_rc}); see {out / 'gcs.log'}")
+    trace = read_truth_log(truth)
+    visible = trace["visible"]
+    final = json.loads(status.read_text(encoding="utf-8")) if status.exists() else {}
+    return ClosedLoopResult(
+        visibility=float(visible.mean()) if len(visible) else 0.0, steps=len(visible),
+        wall_s=wall, tlog=tlog, truth_log=truth, status=status, sim_rc=sim_rc, gcs_rc=gcs_rc,
+        final_status=final)

@@ -1,0 +1,105 @@
+"""``persense gcs``: the ground-control daemon (docs/gcs.md).
+
+Signals: SIGTERM / SIGINT leave every UAV in LOITER and exit; SIGUSR1 pauses (the UAVs
+loiter where they are), SIGUSR2 resumes. The same controls, and the information level and
+planner, come over MQTT on ``{prefix}/cmd``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import datetime
+import json
+import logging
+import math
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from gcs.daemon import Evaluation, GcsDaemon
+from gcs.gcs_config import gcs_settings
+from gcs.settings import load_map, load_settings, read_map_file
+from planner.errors import ConfigError
+from sim_bridge.target import BEHAVIOURS
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("gcs", help="the ground-control daemon: MAVLink links, MQTT, guidance")
+    p.add_argument("--config", help="configuration file (e.g. configs/gcs.yaml)")
+    p.add_argument("--map", help="persense map JSON (default: the configured map)")
+    p.add_argument("--mavlink", action="append", metavar="URL",
+                   help="link URL (udpin:0.0.0.0:14550, udpout:H:P, tcp:H:P, /dev/ttyUSB0,57600)"
+                        "; repeat for more links; replaces gcs.mavlink")
+    p.add_argument("--profile", choices=("auto", "ardupilot", "px4", "position"))
+    p.add_argument("--vehicles", metavar="IDS", help="expected system ids, e.g. 1,2 "
+                                                     "(replaces gcs.vehicles)")
+    p.add_argument("--mqtt", metavar="HOST:PORT", help="broker (replaces gcs.mqtt host/port)")
+    p.add_argument("--tlog", metavar="FILE",
+                   help="telemetry log (default gcs.tlog_dir/gcs-<time>.tlog)")
+    p.add_argument("--status-file", metavar="FILE", help="also write the status JSON here")
+    p.add_argument("--ready-file", metavar="FILE",
+                   help="write the links' local addresses here (JSON) once they are open")
+    p.add_argument("--evaluation-seed", type=int, metavar="S",
+                   help="evaluation only: planner seed and behavioural record of scenario S")
+    p.add_argument("--evaluation-behaviour", choices=BEHAVIOURS, default="traffic_rules")
+    p.add_argument("--verbose", "-v", action="store_true")
+    p.set_defaults(run=run)
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit():
+        raise ConfigError("--mqtt", f"{text!r} is not HOST:PORT")
+    return host or "127.0.0.1", int(port)
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="persense gcs: %(message)s", stream=sys.stderr)
+    settings = load_settings(args.config)
+    gcs = gcs_settings(settings)
+    if args.mavlink:
+        gcs = dataclasses.replace(gcs, mavlink=tuple(args.mavlink))
+    if args.vehicles:
+        try:
+            ids = tuple(int(v) for v in args.vehicles.split(","))
+        except ValueError:
+            raise ConfigError("--vehicles", f"{args.vehicles!r} is not a list of ids") from None
+        gcs = dataclasses.replace(gcs, vehicles=ids)
+    if args.profile:
+        gcs = dataclasses.replace(gcs, profile=args.profile)
+    if args.mqtt:
+        host, port = _host_port(args.mqtt)
+        gcs = dataclasses.replace(gcs, mqtt=dataclasses.replace(gcs.mqtt, host=host, port=port))
+    city = read_map_file(args.map) if args.map else load_map(settings.map)
+    stamp = datetime.datetime.now().strftime("%Y%m%dT%H%M%S")
+    tlog = Path(args.tlog) if args.tlog else Path(gcs.tlog_dir) / f"gcs-{stamp}.tlog"
+    evaluation = None
+    if args.evaluation_seed is not None:
+        evaluation = Evaluation(seed=args.evaluation_seed, behaviour=args.evaluation_behaviour,
+                                record_length=settings.scenario.record_length)
+
+    async def main() -> int:
+        loop = asyncio.get_running_loop()
+        async with GcsDaemon(city, settings.planner, gcs, tlog_path=tlog,
+                             evaluation=evaluation, status_path=args.status_file,
+                             vehicle_bank_limit=math.radians(settings.vehicle.bank_limit_deg),
+                             ) as daemon:
+            loop.add_signal_handler(signal.SIGTERM, daemon.request_stop)
+            loop.add_signal_handler(signal.SIGINT, daemon.request_stop)
+            loop.add_signal_handler(signal.SIGUSR1, daemon.pause)
+            loop.add_signal_handler(signal.SIGUSR2, daemon.resume)
+            logging.info("tlog %s", tlog)
+            if args.ready_file:
+                addresses = [list(a)[:2] if a else None for a in daemon.local_addresses]
+                Path(args.ready_file).write_text(json.dumps({"mavlink": addresses}),
+                                                 encoding="utf-8")
+            await daemon.run()
+        return 0
+
+    return asyncio.run(main())

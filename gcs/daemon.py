@@ -1,0 +1,784 @@
+"""``persense gcs``: the asyncio ground-control daemon (the thin shell around the cores).
+
+One :class:`GcsDaemon` owns the MAVLink links (:class:`gcs.mavlink.MavlinkLink`, every
+packet to one tlog), the vehicle sessions (:class:`gcs.vehicles.Fleet`), one setpoint
+stream per vehicle (:class:`gcs.guidance_out.GuidanceOutput`), the safety envelope
+(:class:`gcs.safety.Geofence`), the planner (:class:`planner.session.PlannerSession`) and
+optionally an MQTT client (aiomqtt). Its loops run in one ``asyncio.TaskGroup`` with named
+tasks: a receiver per link, the GCS heartbeat, the watchdog (link loss, step grace, tlog
+flush), MQTT in, status out, and the commands awaiting their COMMAND_ACK.
+
+The guidance loop runs on the vehicles' clock: a step at T = k·ΔT is planned once every
+vehicle in planning has reported T (and, with ``wait_for_camera``, its camera frame of T), or
+``step_grace`` s of shell clock after the first report of T. Only this module reads clocks.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import json
+import logging
+import math
+import os
+import random
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+
+from planner.citymap import CityMap
+from planner.config import PlannerConfig
+from planner.errors import ConfigError, PlannerError
+from planner.session import PlannerSession, PlanStep
+from planner.tracking import Detection
+
+from .gcs_config import GcsSettings, geofence_for, vehicle_altitude
+from .guidance_out import (
+    CommandRequest,
+    GuidanceOutput,
+    Profile,
+    guidance_mode,
+    profile_for,
+    safe_mode,
+    set_mode_request,
+)
+from .mavlink import (
+    Backoff,
+    CommandFailed,
+    CommandInFlight,
+    CommandTimeout,
+    LinkClosed,
+    MavlinkLink,
+    MessageReceived,
+    RetryPolicy,
+    TlogWriter,
+    dialect,
+)
+from .resolution import TargetCue, ms_from_seconds, position_from_wire
+from .safety import Geofence
+from .vehicles import (
+    CameraReport,
+    CueReceived,
+    Fleet,
+    FleetEvent,
+    ModeChanged,
+    VehicleDiscovered,
+    VehicleLost,
+    VehicleReturned,
+    VehicleSession,
+)
+
+__all__ = ["Evaluation", "GcsDaemon", "OperatorCommandError", "detection_from_json"]
+
+logger = logging.getLogger("persense.gcs")
+M = dialect
+_EPS = 1e-6
+
+
+@dataclass(frozen=True, kw_only=True)
+class Evaluation:
+    """Evaluation-only inputs, so that a run can be compared with the in-process campaign.
+
+    The planner seed and the initial behavioural record are drawn from the streams of
+    ``sim_bridge.closed_loop.run_scenario`` for ``seed`` (``SeedSequence(seed).spawn(5)``:
+    index 3 the planner, 4 the record), as the simulator draws the target from index 0.
+    """
+
+    seed: int
+    behaviour: str
+    record_length: int = 10
+
+
+class OperatorCommandError(PlannerError, ValueError):
+    """An operator command (MQTT ``cmd`` payload) is malformed."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+    def __str__(self) -> str:
+        return f"operator command: {self.reason}"
+
+
+def detection_from_json(
+    payload: bytes | str, fleet: Fleet, *, max_age: float
+) -> Detection | None:
+    """An MQTT detection (docs/schemas/detection.schema.json) in the map frame, or None.
+
+    The time is Unix time on the vehicles' clock (``time_unix_us``, or ``t`` in s); it is
+    turned into time since boot with the source vehicle's SYSTEM_TIME epoch (any vehicle's
+    when the source is unknown). Staleness is judged against the newest telemetry time, not
+    the shell's clock, so it holds under ``--speed`` and in lockstep.
+
+    Raises:
+        ValueError: the payload is not a detection document.
+    """
+    doc = json.loads(payload)
+    if not isinstance(doc, dict):
+        raise ValueError("a detection is a JSON object")
+    try:
+        lat, lon = float(doc["lat"]), float(doc["lon"])
+        if "time_unix_us" in doc:
+            t_unix_us = int(doc["time_unix_us"])
+        else:
+            t_unix_us = round(float(doc["t"]) * 1e6)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"bad detection: {exc}") from None
+    source = doc.get("source") or {}
+    sysid = int(source.get("sysid", 0)) if isinstance(source, dict) else 0
+    vehicle = fleet.vehicles.get(sysid)
+    epochs = [v.boot_unix_us for v in fleet.vehicles.values() if v.boot_unix_us is not None]
+    epoch = vehicle.boot_unix_us if vehicle is not None and vehicle.boot_unix_us else (
+        epochs[0] if epochs else None)
+    if epoch is None:
+        return None  # no SYSTEM_TIME heard yet: the vehicles' clock is unknown
+    t = (t_unix_us - epoch) / 1e6
+    clock = fleet.clock_t()
+    if clock > -math.inf and t < clock - max_age:
+        return None
+    x, y, _ = position_from_wire(fleet.origin, round(lat * 1e7), round(lon * 1e7), 0)
+    vel = doc.get("velocity") or {}
+    vx = float(vel["east"]) if isinstance(vel, dict) and "east" in vel else None
+    vy = float(vel["north"]) if isinstance(vel, dict) and "north" in vel else None
+    sigma = float(doc.get("h_acc") or 3.0)
+    return Detection(t=t, x=x, y=y, sigma=sigma, vx=vx, vy=vy, source=sysid)
+
+
+@dataclass
+class _Counters:
+    steps: int = 0
+    steps_short: int = 0  # planned at the grace deadline without every report
+    detections_mavlink: int = 0
+    detections_mqtt: int = 0
+    detections_dropped: int = 0
+    replacements: int = 0
+    commands_ok: int = 0
+    commands_failed: int = 0
+    vehicles_lost: int = 0
+    vehicles_returned: int = 0
+    operator_commands: int = 0
+
+
+class GcsDaemon:
+    """The daemon; an async context manager. ``await daemon.run()`` until stopped.
+
+    Args:
+        city: the map (the simulator's).
+        planner: the planner configuration.
+        gcs: the ``gcs:`` section.
+        tlog_path: the run's telemetry log (first segment).
+        evaluation: evaluation-only inputs (planner seed and behavioural record).
+        status_path: also write each status document to this file (atomically).
+        vehicle_bank_limit: the UAVs' bank limit, rad (the envelope's turn back).
+    """
+
+    def __init__(
+        self,
+        city: CityMap,
+        planner: PlannerConfig,
+        gcs: GcsSettings,
+        *,
+        tlog_path: str | Path,
+        evaluation: Evaluation | None = None,
+        status_path: str | Path | None = None,
+        vehicle_bank_limit: float = math.radians(45.0),
+    ) -> None:
+        self.city = city
+        self.planner = planner
+        self.gcs = gcs
+        fence = geofence_for(gcs, city, planner)
+        self.fence = Geofence(fence.polygon, min_altitude=fence.min_altitude,
+                              bank_limit=vehicle_bank_limit)
+        self.fleet = Fleet(city.origin, link_timeout_s=gcs.link_timeout)
+        seed: Any = gcs.planner_seed
+        record: Sequence[Any] = ()
+        if evaluation is not None:
+            from sim_bridge.target import initial_behavioural_record
+
+            streams = np.random.SeedSequence(evaluation.seed).spawn(5)
+            seed = streams[3]
+            record = initial_behavioural_record(
+                city, evaluation.behaviour, np.random.default_rng(streams[4]),
+                n=evaluation.record_length)
+        self.session = PlannerSession(city, planner, seed=seed, initial_record=record)
+        self.tlog_path = Path(tlog_path)
+        self.status_path = Path(status_path) if status_path is not None else None
+        self.counters = _Counters()
+        self.latencies_ms: deque[float] = deque(maxlen=100_000)
+        self.paused = False
+        self._links: list[MavlinkLink] = []
+        self._vehicle_link: dict[int, MavlinkLink] = {}
+        self._outputs: dict[int, GuidanceOutput] = {}
+        self._order: list[int] = list(gcs.vehicles)  # sysids by altitude index
+        self._in_flight: set[tuple[int, int]] = set()
+        self._pending: list[Detection] = []
+        self._next_k: int | None = None
+        self._step_reached: float | None = None  # shell clock when the clock reached T
+        self._last_input: float = 0.0  # perf_counter of the newest input
+        self._last_plan: PlanStep | None = None
+        self._stop = asyncio.Event()
+        self._tlog: TlogWriter | None = None
+        self._group: asyncio.TaskGroup | None = None
+        self._mqtt: Any = None
+        self._policy = RetryPolicy(timeout_us=round(gcs.command_timeout * 1e6),
+                                   attempts=gcs.command_attempts)
+        self._rng = random.Random()
+        self._stack = contextlib.AsyncExitStack()
+        self._tasks: list[asyncio.Task[Any]] = []
+
+    # -- lifecycle -------------------------------------------------------------------------
+
+    async def __aenter__(self) -> GcsDaemon:
+        self.tlog_path.parent.mkdir(parents=True, exist_ok=True)
+        self._tlog = TlogWriter(self.tlog_path, max_bytes=self.gcs.tlog_max_bytes)
+        stack = self._stack
+        try:
+            for url in self.gcs.mavlink:
+                link = MavlinkLink(url, on_packet=self._tlog.on_packet,
+                                   command_policy=self._policy)
+                self._links.append(await stack.enter_async_context(link))
+        except BaseException:
+            await stack.aclose()
+            self._tlog.close()
+            raise
+        self._group = asyncio.TaskGroup()
+        await self._group.__aenter__()
+        for i, link in enumerate(self._links):
+            self._start(self._receive(link), f"mavlink rx {link.url}")
+            logger.info("link %d: %s (local %s)", i, link.url, link.local_address)
+        self._start(self._heartbeat(), "gcs heartbeat")
+        self._start(self._watchdog(), "watchdog")
+        self._start(self._status_loop(), "status")
+        if self.gcs.mqtt.host is not None:
+            self._start(self._mqtt_loop(), "mqtt")
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        try:
+            await self._leave_safe("exit")
+            self._write_status()
+        finally:
+            self._stop.set()
+            assert self._group is not None
+            for task in self._tasks:
+                task.cancel()  # receivers and MQTT wait on their sockets, not on _stop
+            try:
+                await self._group.__aexit__(None, None, None)
+            finally:
+                await self._stack.aclose()
+                if self._tlog is not None:
+                    self._tlog.close()
+
+    async def run(self) -> None:
+        """Run until :meth:`request_stop`."""
+        await self._stop.wait()
+
+    def request_stop(self) -> None:
+        logger.info("stopping")
+        self._stop.set()
+
+    @property
+    def local_addresses(self) -> list[Any]:
+        return [link.local_address for link in self._links]
+
+    # -- operator controls -----------------------------------------------------------------
+
+    def pause(self) -> None:
+        """Stop guiding; every UAV loiters where it is."""
+        if self.paused:
+            return
+        self.paused = True
+        logger.info("paused: UAVs to %s", self.gcs.safe_mode.upper())
+        self._spawn(self._leave_safe("pause"), "pause")
+
+    def resume(self) -> None:
+        if not self.paused:
+            return
+        self.paused = False
+        self._next_k = None
+        logger.info("resumed")
+        for v in self.fleet.live():
+            self._request_guidance_mode(v)
+
+    def operator(self, payload: bytes | str) -> None:
+        """Apply one operator command: ``{"cmd": "pause" | "resume" | "level" | "planner" |
+        "cue", ...}`` (docs/schemas/cmd.schema.json).
+
+        Raises:
+            OperatorCommandError: malformed or unknown command, or an invalid value.
+        """
+        try:
+            doc = json.loads(payload)
+        except ValueError as exc:
+            raise OperatorCommandError(f"not JSON: {exc}") from None
+        if not isinstance(doc, dict) or not isinstance(doc.get("cmd"), str):
+            raise OperatorCommandError('needs {"cmd": ...}')
+        self.counters.operator_commands += 1
+        try:
+            match doc["cmd"]:
+                case "pause":
+                    self.pause()
+                case "resume":
+                    self.resume()
+                case "level":
+                    self.session.set_level(str(doc["level"]))
+                    logger.info("information level: %s", doc["level"])
+                case "planner":
+                    self.session.set_planner(str(doc["planner"]))
+                    logger.info("planner: %s", doc["planner"])
+                case "cue":
+                    x, y, _ = position_from_wire(self.city.origin, round(float(doc["lat"]) * 1e7),
+                                                 round(float(doc["lon"]) * 1e7), 0)
+                    t = self.fleet.clock_t()
+                    self._cue(TargetCue(t=t if t > -math.inf else 0.0, x=x, y=y,
+                                        vx=float(doc.get("ve", 0.0)),
+                                        vy=float(doc.get("vn", 0.0)),
+                                        sigma=float(doc.get("sigma", 10.0))))
+                case other:
+                    raise OperatorCommandError(f"unknown cmd {other!r}")
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, OperatorCommandError):
+                raise
+            raise OperatorCommandError(f"{doc['cmd']}: {exc}") from None
+        except ConfigError as exc:
+            raise OperatorCommandError(str(exc)) from None
+
+    # -- receiving -------------------------------------------------------------------------
+
+    async def _receive(self, link: MavlinkLink) -> None:
+        loop = asyncio.get_running_loop()
+        with contextlib.suppress(LinkClosed):
+            while True:
+                event = await link.recv()
+                if not isinstance(event, MessageReceived):
+                    continue  # rejected: counted by the codec, in the status
+                msg = event.msg
+                self._last_input = time.perf_counter()
+                sysid = int(msg.get_srcSystem())
+                for fleet_event in self.fleet.receive(msg, now=loop.time()):
+                    self._vehicle_link.setdefault(sysid, link)
+                    self._on_fleet_event(fleet_event)
+                if sysid in self._vehicle_link and msg.get_type() in (
+                        "GLOBAL_POSITION_INT", "ATTITUDE"):
+                    self._vehicle_link[sysid] = link
+                    self._keepalive(sysid)
+                self._maybe_step(loop.time())
+
+    def _on_fleet_event(self, event: FleetEvent) -> None:
+        match event:
+            case VehicleDiscovered(system_id=sysid, autopilot=autopilot, custom_mode=mode):
+                v = self.fleet.vehicles[sysid]
+                if sysid not in self._order:
+                    self._order.append(sysid)
+                index = self._order.index(sysid)
+                altitude = vehicle_altitude(self.planner, index)
+                self.fence.check_altitude(altitude, f"vehicle {sysid}")
+                profile = profile_for(self.gcs.profile, autopilot)
+                self._outputs[sysid] = GuidanceOutput(
+                    system_id=sysid, component_id=v.component_id, profile=profile,
+                    origin=self.city.origin, altitude=altitude, r_min=self.planner.uav.r_min,
+                    resend_s=self.gcs.setpoint_resend, stream_hz=self.gcs.px4_stream_hz)
+                logger.info("vehicle %d discovered: autopilot %d, mode %d, profile %s, "
+                            "altitude %.0f m", sysid, autopilot, mode, profile, altitude)
+                self._spawn(self._request_streams(sysid), f"streams {sysid}")
+                if not self.paused:
+                    self._request_guidance_mode(v)
+                    self._request_altitude(sysid)
+            case VehicleLost(system_id=sysid, silent_s=silent):
+                self.counters.vehicles_lost += 1
+                logger.warning("vehicle %d lost: silent for %.1f s; out of planning",
+                               sysid, silent)
+            case VehicleReturned(system_id=sysid, lost_s=lost):
+                self.counters.vehicles_returned += 1
+                logger.warning("vehicle %d back after %.1f s; taken back into planning",
+                               sysid, lost)
+                v = self.fleet.vehicles[sysid]
+                if not self.paused:
+                    self._request_guidance_mode(v)
+            case ModeChanged(system_id=sysid, old=old, new=new):
+                logger.info("vehicle %d: mode %d -> %d", sysid, old, new)
+                out = self._outputs.get(sysid)
+                if out is not None and new == guidance_mode(out.profile):
+                    out.altitude_lost()
+                    if not self.paused:
+                        self._request_altitude(sysid)
+            case CameraReport(detection=det) if det is not None:
+                self.counters.detections_mavlink += 1
+                if "mavlink" in self.gcs.detection_sources:
+                    self._pending.append(det)
+            case CameraReport():
+                pass
+            case CueReceived(system_id=sysid, cue=cue):
+                if not self.session.tracker.initialised:
+                    logger.info("target cue from %d at t=%.1f: (%.1f, %.1f) m", sysid, cue.t,
+                                cue.x, cue.y)
+                    self._cue(cue)
+
+    def _cue(self, cue: TargetCue) -> None:
+        self.session.cue(cue.t, (cue.x, cue.y), (cue.vx, cue.vy), sigma=cue.sigma)
+
+    # -- the guidance loop -----------------------------------------------------------------
+
+    def _guided(self) -> list[VehicleSession]:
+        """Vehicles in planning: live and in their guidance mode (GUIDED, OFFBOARD)."""
+        out = []
+        for v in self.fleet.live():
+            g = self._outputs.get(v.system_id)
+            if g is not None and v.custom_mode == guidance_mode(g.profile):
+                out.append(v)
+        return out
+
+    def _maybe_step(self, now: float) -> None:
+        if self.paused:
+            return
+        clock = self.fleet.clock_t()
+        if clock == -math.inf:
+            return
+        dt = self.planner.dt
+        if self._next_k is None:
+            self._next_k = math.ceil(clock / dt - _EPS)
+        t_step = self._next_k * dt
+        if clock < t_step - _EPS:
+            return
+        if self._step_reached is None:
+            self._step_reached = now
+        # Every live vehicle in its guidance mode reports step T (a vehicle discovered in
+        # this very step may not have sent its state yet); planned are those that did.
+        guided = self._guided()
+        complete = bool(guided) and all(
+            v.has_state and v.state_t >= t_step - _EPS
+            and (not self.gcs.wait_for_camera or v.camera_t >= t_step - _EPS)
+            for v in guided)
+        planned = [v for v in guided if v.has_state]
+        expected = [s for s in self.gcs.vehicles if s not in self.fleet.vehicles]
+        if (not complete or expected) and now - self._step_reached < self.gcs.step_grace:
+            return
+        if not complete or expected:
+            self.counters.steps_short += 1
+        self._step(t_step, planned)
+        self._step_reached = None
+        self._next_k = max(self._next_k + 1, math.floor(clock / dt + _EPS))
+
+    def _step(self, t_step: float, planned: list[VehicleSession]) -> None:
+        ms = ms_from_seconds(t_step)
+        ready = [v for v in planned if v.state_t >= t_step - dt_tolerance(self.planner.dt)]
+        detections = [d for d in self._pending if d.t <= t_step + _EPS]
+        self._pending = [d for d in self._pending if d.t > t_step + _EPS]
+        if not ready:
+            return
+        uavs = [v.uav_state(default_speed=self.planner.uav.speed) for v in ready]
+        plan = self.session.step(t_step, uavs, detections)
+        self._last_plan = plan
+        self.counters.steps += 1
+        for i, v in enumerate(ready):
+            out = self._outputs[v.system_id]
+            if plan.commands:
+                cmd = plan.commands[i]
+                safe = self.fence.check_command(x=v.x, y=v.y, psi=v.psi, bank=cmd.bank_angle,
+                                                path=cmd.path)
+                if safe.replaced:
+                    self.counters.replacements += 1
+                    logger.warning("t=%.1f vehicle %d: command replaced: %s", t_step,
+                                   v.system_id, safe.reason)
+                messages, commands = out.plan(t_step, ms, bank=safe.bank,
+                                              position=(v.x, v.y), path=cmd.path)
+            else:
+                messages, commands = out.hold(t_step, ms), []
+            self._send(v.system_id, messages)
+            for request in commands:
+                self._command(v.system_id, request)
+        self.latencies_ms.append((time.perf_counter() - self._last_input) * 1e3)
+
+    def _keepalive(self, sysid: int) -> None:
+        out = self._outputs.get(sysid)
+        v = self.fleet.vehicles.get(sysid)
+        if out is None or v is None or self.paused or not v.live:
+            return
+        if out.profile is not Profile.PX4 and v.custom_mode != guidance_mode(out.profile):
+            return
+        self._send(sysid, out.keepalive(v.clock_t))
+        request = out.mode_request(v.clock_t, v.custom_mode)
+        if request is not None and out.profile is Profile.PX4:
+            self._command(sysid, request)
+
+    # -- sending ---------------------------------------------------------------------------
+
+    def _send(self, sysid: int, messages: list[Any]) -> None:
+        link = self._vehicle_link.get(sysid)
+        if link is None:
+            return
+        for msg in messages:
+            with contextlib.suppress(LinkClosed):
+                link.send(msg)
+
+    def _start(self, coro: Any, name: str) -> None:
+        assert self._group is not None
+        self._tasks.append(self._group.create_task(coro, name=name))
+
+    def _spawn(self, coro: Any, name: str) -> None:
+        if self._group is None or self._stop.is_set():
+            coro.close()
+            return
+        self._group.create_task(coro, name=name)
+
+    def _request_guidance_mode(self, v: VehicleSession) -> None:
+        out = self._outputs.get(v.system_id)
+        if out is None or out.profile is Profile.PX4:
+            return  # PX4: requested by the stream once it has run long enough
+        request = out.mode_request(v.clock_t, v.custom_mode)
+        if request is not None:
+            self._command(v.system_id, request)
+
+    def _request_altitude(self, sysid: int) -> None:
+        out = self._outputs[sysid]
+        v = self.fleet.vehicles[sysid]
+        if v.custom_mode != guidance_mode(out.profile):
+            return  # GUIDED_CHANGE_ALTITUDE is refused outside GUIDED; sent on entry
+        request = out.altitude_request()
+        if request is not None:
+            self._command(sysid, request)
+
+    def _command(self, sysid: int, request: CommandRequest) -> None:
+        key = (sysid, request.command)
+        if key in self._in_flight:
+            return
+        self._in_flight.add(key)
+        self._spawn(self._run_command(sysid, request), f"command {request.command} to {sysid}")
+
+    async def _run_command(self, sysid: int, request: CommandRequest,
+                           policy: RetryPolicy | None = None) -> bool:
+        link = self._vehicle_link.get(sysid)
+        v = self.fleet.vehicles.get(sysid)
+        key = (sysid, request.command)
+        try:
+            if link is None or v is None:
+                return False
+            if request.as_int:
+                await link.command_int(sysid, v.component_id, request.command,
+                                       frame=request.frame, params=request.params,
+                                       x=request.x, y=request.y, z=request.z, policy=policy)
+            else:
+                await link.command_long(sysid, v.component_id, request.command,
+                                        request.params, policy=policy)
+            self.counters.commands_ok += 1
+            return True
+        except (CommandFailed, CommandTimeout, CommandInFlight) as exc:
+            self.counters.commands_failed += 1
+            logger.warning("vehicle %d, %s: %s", sysid, request.reason or "command", exc)
+            if request.command == M.MAV_CMD_GUIDED_CHANGE_ALTITUDE:
+                out = self._outputs.get(sysid)
+                if out is not None:
+                    out.altitude_lost()
+            return False
+        except LinkClosed:
+            return False
+        finally:
+            self._in_flight.discard(key)
+
+    async def _request_streams(self, sysid: int) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for every stream we need (param2 interval, µs)."""
+        for field_ in dataclasses.fields(self.gcs.streams):
+            hz = float(getattr(self.gcs.streams, field_.name))
+            if hz <= 0:
+                continue
+            msg_id = int(getattr(M, f"MAVLINK_MSG_ID_{field_.name}"))
+            request = CommandRequest(int(M.MAV_CMD_SET_MESSAGE_INTERVAL),
+                                     (float(msg_id), 1e6 / hz), reason=f"{field_.name} stream")
+            await self._run_command(sysid, request)
+
+    async def _leave_safe(self, why: str) -> None:
+        """Every live vehicle in its guidance mode to the safe mode (LOITER), concurrently."""
+        policy = RetryPolicy(timeout_us=round(self.gcs.command_timeout * 1e6 / 2), attempts=2)
+        jobs = []
+        for v in self.fleet.live():
+            out = self._outputs.get(v.system_id)
+            if out is None:
+                continue
+            request = set_mode_request(out.profile, safe_mode(out.profile), why)
+            jobs.append(self._run_command(v.system_id, request, policy))
+        if jobs:
+            async with asyncio.timeout(self.gcs.command_timeout * 2 + 1.0):
+                results = await asyncio.gather(*jobs)
+            logger.info("%s: %d of %d UAVs left in %s", why, sum(results), len(results),
+                        self.gcs.safe_mode.upper())
+
+    # -- timers ----------------------------------------------------------------------------
+
+    async def _heartbeat(self) -> None:
+        """The GCS HEARTBEAT: MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, at ``heartbeat_hz``."""
+        while not self._stop.is_set():
+            msg = M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0,
+                                              M.MAV_STATE_ACTIVE, 3)
+            for link in self._links:
+                with contextlib.suppress(LinkClosed):
+                    link.send(msg)
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(1.0 / self.gcs.heartbeat_hz):
+                    await self._stop.wait()
+
+    async def _watchdog(self) -> None:
+        """Link loss, the step grace deadline and the tlog flush, every 50 ms."""
+        loop = asyncio.get_running_loop()
+        while not self._stop.is_set():
+            for event in self.fleet.check_links(now=loop.time()):
+                self._on_fleet_event(event)
+            self._maybe_step(loop.time())
+            if self._tlog is not None:
+                self._tlog.flush_if_due(time.time_ns() // 1000)
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(0.05):
+                    await self._stop.wait()
+
+    # -- status ----------------------------------------------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        """The status document (docs/schemas/status.schema.json)."""
+        plan = self._last_plan
+        track: dict[str, Any] | None = None
+        if plan is not None and plan.estimate is not None:
+            e = plan.estimate
+            lat, lon, _ = self.city.origin.to_geodetic(float(e.position[0]),
+                                                       float(e.position[1]), 0.0)
+            track = {"t": e.t, "x": float(e.position[0]), "y": float(e.position[1]),
+                     "vx": float(e.velocity[0]), "vy": float(e.velocity[1]),
+                     "lat": float(lat), "lon": float(lon), "sigma": e.position_sigma,
+                     "lost_for": e.lost_for}
+        uavs = []
+        for sysid, v in sorted(self.fleet.vehicles.items()):
+            out = self._outputs.get(sysid)
+            uavs.append({
+                "sysid": sysid, "live": v.live, "mode": v.custom_mode, "armed": v.armed,
+                "profile": str(out.profile) if out else None,
+                "altitude_cmd": out.altitude if out else None,
+                "x": _finite(v.x), "y": _finite(v.y), "z": _finite(v.z),
+                "heading_deg": _finite(math.degrees(v.psi)), "airspeed": v.airspeed,
+                "t": _finite(v.clock_t),
+            })
+        lat_ms = sorted(self.latencies_ms)
+        links = [link.stats for link in self._links]
+        tracker = self.session.tracker
+        return {
+            "time_unix": time.time(),
+            "vehicles_t": _finite(self.fleet.clock_t()),
+            "paused": self.paused,
+            "level": self.session.config.prediction.level,
+            "planner": self.session.config.guidance.planner,
+            "track": track,
+            "predicted_visibility": (plan.guidance.predicted_visibility
+                                     if plan is not None and plan.guidance is not None else None),
+            "uavs": uavs,
+            "latency_ms": {
+                "samples": len(lat_ms),
+                "median": float(np.median(lat_ms)) if lat_ms else None,
+                "p99": float(np.percentile(lat_ms, 99)) if lat_ms else None,
+            },
+            "counters": {
+                **dataclasses.asdict(self.counters),
+                "detections_accepted": tracker.accepted,
+                "detections_rejected": dict(tracker.rejected),
+                "packets_received": sum(s.codec.messages_received for s in links),
+                "packets_rejected": sum(s.codec.rejected_total for s in links),
+                "packets_sent": sum(s.codec.packets_sent for s in links),
+            },
+            "tlog": str(self.tlog_path),
+        }
+
+    def _write_status(self) -> None:
+        if self.status_path is None:
+            return
+        tmp = self.status_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.status()), encoding="utf-8")
+        os.replace(tmp, self.status_path)
+
+    async def _status_loop(self) -> None:
+        period = 1.0 / self.gcs.mqtt.status_hz
+        while not self._stop.is_set():
+            self._write_status()
+            if self._mqtt is not None:
+                with contextlib.suppress(Exception):
+                    await self._mqtt.publish(f"{self.gcs.mqtt.prefix}/status",
+                                             json.dumps(self.status()), qos=0, retain=True)
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(period):
+                    await self._stop.wait()
+
+    # -- MQTT ------------------------------------------------------------------------------
+
+    async def _mqtt_loop(self) -> None:
+        """Detections and operator commands in; reconnects with capped, jittered backoff."""
+        import aiomqtt
+
+        cfg = self.gcs.mqtt
+        assert cfg.host is not None
+        backoff = Backoff(initial_s=0.5, max_s=10.0)
+        attempt = 0
+        detections = f"{cfg.prefix}/detections/{cfg.target}"
+        commands = f"{cfg.prefix}/cmd"
+        while not self._stop.is_set():
+            try:
+                async with aiomqtt.Client(hostname=cfg.host, port=cfg.port,
+                                          identifier=cfg.client_id) as client:
+                    await client.subscribe(detections)
+                    await client.subscribe(commands)
+                    self._mqtt = client
+                    attempt = 0
+                    logger.info("MQTT %s:%d: %s and %s", cfg.host, cfg.port, detections,
+                                commands)
+                    async for message in client.messages:
+                        self._on_mqtt(str(message.topic), bytes(message.payload)
+                                      if isinstance(message.payload, bytes | bytearray)
+                                      else str(message.payload).encode())
+            except aiomqtt.MqttError as exc:
+                self._mqtt = None
+                delay = backoff.delay(attempt, self._rng)
+                attempt += 1
+                logger.warning("MQTT %s:%d: %s; retry in %.1f s", cfg.host, cfg.port, exc,
+                               delay)
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(delay):
+                        await self._stop.wait()
+        self._mqtt = None
+
+    def _on_mqtt(self, topic: str, payload: bytes) -> None:
+        self._last_input = time.perf_counter()
+        if topic == f"{self.gcs.mqtt.prefix}/cmd":
+            try:
+                self.operator(payload)
+            except OperatorCommandError as exc:
+                logger.warning("%s", exc)
+            return
+        if "mqtt" not in self.gcs.detection_sources:
+            return
+        try:
+            det = detection_from_json(payload, self.fleet, max_age=self.gcs.detection_max_age)
+        except ValueError as exc:
+            self.counters.detections_dropped += 1
+            logger.warning("detection on %s: %s", topic, exc)
+            return
+        if det is None:
+            self.counters.detections_dropped += 1
+            return
+        self.counters.detections_mqtt += 1
+        self._pending.append(det)
+        self._maybe_step(asyncio.get_running_loop().time())
+
+
+def dt_tolerance(dt: float) -> float:
+    """How stale a vehicle's state may be and still be planned with at a step, s."""
+    return dt
+
+
+def _finite(x: float) -> float | None:
+    return x if math.isfinite(x) else None

@@ -1,0 +1,179 @@
+"""The ``gcs:`` configuration section of ``persense gcs``, parsed and validated once.
+
+See docs/gcs.md for every field. The map, planner (ΔT, altitudes, R_min, sensor σ) and
+vehicle sections are the shared ones of :mod:`gcs.settings`: the daemon plans on the map the
+simulator flies in.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from planner.citymap import CityMap
+from planner.config import PlannerConfig, dataclass_from_mapping
+from planner.errors import ConfigError
+
+from .mavlink import parse_link_url
+from .safety import Geofence
+from .settings import Settings
+
+__all__ = [
+    "GcsSettings",
+    "GeofenceSettings",
+    "MqttSettings",
+    "StreamRequest",
+    "gcs_settings",
+    "geofence_for",
+    "vehicle_altitude",
+]
+
+
+@dataclass(frozen=True, kw_only=True)
+class StreamRequest:
+    """Telemetry rates requested with MAV_CMD_SET_MESSAGE_INTERVAL, Hz (0: leave as is)."""
+
+    GLOBAL_POSITION_INT: float = 4.0
+    ATTITUDE: float = 10.0
+    VFR_HUD: float = 2.0
+    SYSTEM_TIME: float = 1.0
+    HEARTBEAT: float = 1.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class MqttSettings:
+    """The broker (``host: null`` disables MQTT) and the topic layout under ``prefix``.
+
+    Topics: ``{prefix}/detections/{target}`` (in), ``{prefix}/cmd`` (in, never retained),
+    ``{prefix}/status`` (out, retained, ``status_hz``).
+    """
+
+    host: str | None = None
+    port: int = 1883
+    prefix: str = "persense"
+    target: str = "+"
+    status_hz: float = 1.0
+    client_id: str | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class GeofenceSettings:
+    """The operating area: ``polygon`` [[x, y], ...] in the map frame (m), or, when null,
+    the map's extent grown by ``margin`` m; and the minimum altitude above home, m."""
+
+    polygon: tuple[tuple[float, ...], ...] | None = None
+    margin: float = 1000.0
+    min_altitude: float = 60.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class GcsSettings:
+    """The ``gcs:`` section.
+
+    Attributes:
+        mavlink: link URLs (``udpin:0.0.0.0:14550``, ``udpout:H:P``, ``tcp:H:P``, serial).
+        profile: ``auto`` (from HEARTBEAT.autopilot), ``ardupilot``, ``px4`` or ``position``.
+        vehicles: system ids expected; the i-th flies at ``planner.uav.altitudes[i]``.
+            Unlisted vehicles are taken in as heard, after the listed ones.
+        link_timeout: silence that takes a vehicle out of planning, s (shell clock).
+        heartbeat_hz: the GCS HEARTBEAT rate.
+        streams: rates requested from each vehicle.
+        step_grace: once the vehicles' clock reaches a step, how long (shell clock, s) to
+            wait for every vehicle's report of that step before planning without it.
+        wait_for_camera: a step also waits for each vehicle's CAMERA_TRACKING_GEO_STATUS
+            (lockstep simulators and cameras that report IDLE every frame).
+        setpoint_resend: re-send the last setpoint after this much vehicles' time, s.
+        px4_stream_hz: PX4 OFFBOARD setpoint rate, Hz (>= 5).
+        command_timeout, command_attempts: COMMAND_ACK wait per attempt, s, and attempts.
+        detection_max_age: MQTT detections older than this (vehicles' clock) are dropped, s.
+        detection_sources: which detections go to the track estimator: CAMERA_TRACKING_GEO_STATUS
+            (``mavlink``) and the MQTT detections topic (``mqtt``). Listing one source only
+            keeps a camera that reports both ways from being fused twice.
+        safe_mode: what UAVs are left in on exit or pause (LOITER).
+        planner_seed: the planner session's seed.
+        tlog_dir: where the run's tlog goes (``--tlog`` overrides); tlog_max_bytes: segment
+            size.
+    """
+
+    mavlink: tuple[str, ...] = ("udpin:0.0.0.0:14550",)
+    profile: Literal["auto", "ardupilot", "px4", "position"] = "auto"
+    vehicles: tuple[int, ...] = ()
+    link_timeout: float = 3.0
+    heartbeat_hz: float = 1.0
+    streams: StreamRequest = field(default_factory=StreamRequest)
+    step_grace: float = 0.25
+    wait_for_camera: bool = True
+    setpoint_resend: float = 1.5
+    px4_stream_hz: float = 10.0
+    command_timeout: float = 1.0
+    command_attempts: int = 3
+    detection_max_age: float = 5.0
+    detection_sources: tuple[Literal["mavlink", "mqtt"], ...] = ("mavlink", "mqtt")
+    safe_mode: Literal["loiter"] = "loiter"
+    planner_seed: int = 0
+    tlog_dir: str = "runs"
+    tlog_max_bytes: int = 64 * 1024 * 1024
+    mqtt: MqttSettings = field(default_factory=MqttSettings)
+    geofence: GeofenceSettings = field(default_factory=GeofenceSettings)
+
+    def __post_init__(self) -> None:
+        if not self.mavlink:
+            raise ConfigError("gcs.mavlink", "needs at least one link URL")
+        for i, url in enumerate(self.mavlink):
+            try:
+                parse_link_url(url)
+            except ValueError as exc:
+                raise ConfigError(f"gcs.mavlink[{i}]", str(exc)) from None
+        for name in ("link_timeout", "heartbeat_hz", "step_grace", "setpoint_resend",
+                     "command_timeout", "detection_max_age"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"gcs.{name}", "must be a number > 0")
+        if self.setpoint_resend >= 3.0:
+            raise ConfigError("gcs.setpoint_resend", "must be < 3 s, ArduPlane's override "
+                                                     "timeout")
+        if self.px4_stream_hz < 5.0:
+            raise ConfigError("gcs.px4_stream_hz", "PX4 OFFBOARD needs >= 5 Hz")
+        if self.command_attempts < 1:
+            raise ConfigError("gcs.command_attempts", "must be >= 1")
+        if len(set(self.vehicles)) != len(self.vehicles) or not all(
+                1 <= s <= 255 for s in self.vehicles):
+            raise ConfigError("gcs.vehicles", "system ids must be distinct, 1..255")
+        if self.mqtt.status_hz <= 0:
+            raise ConfigError("gcs.mqtt.status_hz", "must be > 0")
+
+
+def gcs_settings(settings: Settings) -> GcsSettings:
+    """Parse the ``gcs:`` section of a loaded configuration; errors name file and field."""
+    try:
+        return dataclass_from_mapping(GcsSettings, settings.section("gcs"), "gcs")
+    except ConfigError as exc:
+        where = settings.path or "<defaults>"
+        raise ConfigError(f"{where}: {exc.field}", exc.reason) from None
+
+
+def vehicle_altitude(planner: PlannerConfig, index: int) -> float:
+    """Height of the ``index``-th vehicle, m: ``planner.uav.altitudes`` in turn, each
+    further cycle 10 m higher, so that no two vehicles share an altitude."""
+    alts = planner.uav.altitudes
+    return alts[index % len(alts)] + 10.0 * (index // len(alts))
+
+
+def geofence_for(gcs: GcsSettings, city: CityMap, planner: PlannerConfig) -> Geofence:
+    """The operating area of the settings (the map's extent plus margin when unset)."""
+    g = gcs.geofence
+    if g.polygon is not None:
+        poly = np.array([list(p) for p in g.polygon], dtype=float)
+        if poly.ndim != 2 or poly.shape[1] != 2:
+            raise ConfigError("gcs.geofence.polygon", "vertices are [x, y] pairs")
+    else:
+        x0, y0, x1, y1 = city.extent
+        m = g.margin
+        poly = np.array([[x0 - m, y0 - m], [x1 + m, y0 - m], [x1 + m, y1 + m], [x0 - m, y1 + m]])
+    fence = Geofence(poly, min_altitude=g.min_altitude)
+    for i in range(max(len(gcs.vehicles), len(planner.uav.altitudes))):
+        fence.check_altitude(vehicle_altitude(planner, i), f"planner.uav.altitudes[{i}]")
+    return fence
