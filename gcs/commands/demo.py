@@ -1,27 +1,45 @@
-"""``persense demo``: one closed-loop scenario on embedded defaults, printing its visibility."""
+"""``persense demo``: the main job, on embedded defaults.
+
+Starts ``persense gcs`` and ``persense sim`` as two processes talking MAVLink over loopback
+UDP, in lockstep (2 UAVs, a ``traffic_rules`` target, 300 s by default; detections come
+over MAVLink, so no broker is needed), and prints the visibility ratio measured from the
+simulator's truth log. The tlog, the truth log and a trajectory PNG go to ``--out DIR``
+(default ``runs/<timestamp>/``). ``--in-process`` runs the same scenario in one process
+without MAVLink (``sim_bridge.closed_loop.run_scenario``).
+"""
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import dataclasses
+import datetime
 import json
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from gcs.closed_loop_run import ClosedLoopSpec, read_truth_log, run_closed_loop
 from gcs.settings import load_map, load_settings
 from sim_bridge.closed_loop import run_scenario
 from sim_bridge.target import BEHAVIOURS
 
+__all__ = ["add_parser", "run"]
+
 
 def add_parser(sub: Any) -> None:
-    p = sub.add_parser("demo", help="run one closed-loop scenario and print its visibility ratio")
+    p = sub.add_parser("demo", help="the MAVLink closed loop (simulator + daemon) on defaults")
     p.add_argument("--config", help="configuration file (default: embedded paper defaults)")
     p.add_argument("--behaviour", default="traffic_rules", choices=BEHAVIOURS)
     p.add_argument("--duration", type=_positive, default=300.0, help="simulated seconds")
     p.add_argument("--uavs", type=int, default=2, choices=range(1, 17), metavar="N")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out", metavar="DIR", help="output folder (default runs/<timestamp>/)")
+    p.add_argument("--faults", metavar="FILE", help="simulator fault schedule (YAML)")
+    p.add_argument("--in-process", action="store_true",
+                   help="one process, no MAVLink (the campaign's closed loop)")
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     p.set_defaults(run=run)
 
@@ -37,6 +55,43 @@ def _positive(text: str) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.in_process:
+        return _run_in_process(args)
+    out = Path(args.out) if args.out else Path("runs") / datetime.datetime.now().strftime(
+        "%Y%m%dT%H%M%S")
+    spec = ClosedLoopSpec(seed=args.seed, behaviour=args.behaviour, n_uavs=args.uavs,
+                          duration=args.duration, config=args.config, faults=args.faults)
+    print(f"closed loop: persense sim + persense gcs over loopback UDP, lockstep; "
+          f"{args.behaviour}, {args.uavs} UAVs, {args.duration:g} s, seed {args.seed}; "
+          f"output {out}/", flush=True)
+    result = asyncio.run(run_closed_loop(spec, out))
+    settings = load_settings(args.config)
+    city = load_map(settings.map)
+    from sim_bridge.figures import plot_trajectory
+
+    png = out / "trajectory.png"
+    plot_trajectory(city, read_truth_log(result.truth_log), args.uavs, png,
+                    title=f"{args.behaviour}, seed {args.seed}: visibility "
+                          f"{result.visibility:.3f} (MAVLink closed loop)")
+    latency = result.final_status.get("latency_ms", {})
+    print(f"visibility ratio {result.visibility:.3f} over {result.steps} steps "
+          f"(wall {result.wall_s:.1f} s; step latency median "
+          f"{_ms(latency.get('median'))}, p99 {_ms(latency.get('p99'))})")
+    print(f"tlog {result.tlog}\ntruth log {result.truth_log}\ntrajectory {png}")
+    if args.json:
+        print(json.dumps({
+            "visibility": result.visibility, "steps": result.steps, "tlog": str(result.tlog),
+            "truth_log": str(result.truth_log), "trajectory": str(png),
+            "wall_s": result.wall_s, "latency_ms": latency, "behaviour": args.behaviour,
+            "seed": args.seed, "mode": "mavlink"}))
+    return 0
+
+
+def _ms(value: Any) -> str:
+    return f"{value:.1f} ms" if isinstance(value, int | float) else "n/a"
+
+
+def _run_in_process(args: argparse.Namespace) -> int:
     settings = load_settings(args.config)
     city = load_map(settings.map)
     spec = dataclasses.replace(settings.scenario, behaviour=args.behaviour,
@@ -47,11 +102,12 @@ def run(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - started
     ms = float(np.median(result.plan_step_s) * 1e3)
     print(f"behaviour {args.behaviour}, {args.uavs} UAVs, {result.steps} steps of "
-          f"{settings.planner.dt:g} s, level {settings.planner.prediction.level}")
+          f"{settings.planner.dt:g} s, level {settings.planner.prediction.level} (in process)")
     print(f"visibility ratio {result.visibility_ratio:.3f}  "
           f"(median planning step {ms:.2f} ms, wall {wall:.1f} s)")
     if args.json:
-        summary = {"visibility": result.visibility_ratio, "steps": result.steps,
-                   "plan_step_ms_median": ms, "wall_s": wall, "behaviour": args.behaviour}
-        print(json.dumps(summary))
+        print(json.dumps({"visibility": result.visibility_ratio, "steps": result.steps,
+                          "plan_step_ms_median": ms, "wall_s": wall,
+                          "behaviour": args.behaviour, "seed": args.seed,
+                          "mode": "in-process"}))
     return 0
