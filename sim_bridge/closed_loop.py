@@ -14,6 +14,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from gcs.resolution import (
+    TargetCue,
+    cue_at_wire_resolution,
+    detection_at_wire_resolution,
+    roll_quaternion,
+    uav_state_at_wire_resolution,
+)
 from planner.citymap import CityMap
 from planner.config import PlannerConfig
 from planner.kinematics import UavState
@@ -22,6 +29,7 @@ from planner.session import PlannerSession
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel
 
+from .mavlink_vehicle import _cd_from_rad, _euler_from_q
 from .target import TargetSimulator, initial_behavioural_record
 from .vehicle import FixedWing, VehicleParams, VehicleState
 
@@ -109,12 +117,20 @@ def run_scenario(
     predictor: Predictor | None = None,
     record_trace: bool = False,
     snapshot_step: int | None = None,
+    mavlink_resolution: bool = False,
 ) -> ScenarioResult:
     """Fly one scenario in lockstep at ΔT = ``config.dt``.
 
     Common random numbers: the target's trajectory, the UAVs' initial states and the
     detection noise come from streams spawned off ``seed`` that do not depend on the planner
     or the information level, so the levels of one scenario face the same target.
+
+    With ``mavlink_resolution``, every number crosses the MAVLink wire types as it does in
+    the closed loop of ``persense sim`` and ``persense gcs`` (gcs.resolution): the cue as
+    FOLLOW_TARGET, UAV states as GLOBAL_POSITION_INT / ATTITUDE / VFR_HUD, detections as
+    CAMERA_TRACKING_GEO_STATUS, and each bank as SET_ATTITUDE_TARGET's float32 quaternion
+    decoded into ArduPlane's integer centidegrees; UAV ids are system ids (i + 1). The same
+    seed then gives that closed loop's trajectory.
     """
     target_ss, uav_ss, noise_ss, planner_ss, record_ss = seed.spawn(5)
     vp = vehicle or VehicleParams(airspeed=config.uav.speed, loiter_radius=config.uav.r_min)
@@ -127,7 +143,12 @@ def run_scenario(
     session = PlannerSession(city, config, seed=planner_ss, initial_record=record,
                              visibility=vis_model, predictor=predictor)
     t0 = target.state
-    session.cue(0.0, (t0.x, t0.y), (t0.vx, t0.vy), sigma=config.sensor.sigma)
+    wire = _WireResolution(city) if mavlink_resolution else None
+    if wire is not None:
+        cue = wire.cue(t0.x, t0.y, t0.vx, t0.vy, config.sensor.sigma)
+        session.cue(cue.t, (cue.x, cue.y), (cue.vx, cue.vy), sigma=cue.sigma)
+    else:
+        session.cue(0.0, (t0.x, t0.y), (t0.vx, t0.vy), sigma=config.sensor.sigma)
     uav_rng = np.random.default_rng(uav_ss)
     vehicles = [FixedWing(s, vp) for s in initial_uav_states(np.array([t0.x, t0.y]), spec,
                                                              config, uav_rng)]
@@ -154,6 +175,9 @@ def run_scenario(
         ]
         uavs = [UavState(uav_id=i, x=s.x, y=s.y, z=s.z, psi=s.psi, speed=vp.airspeed)
                 for i, s in enumerate(states)]
+        if wire is not None:
+            detections = [wire.detection(d) for d in detections]
+            uavs = [wire.uav(u) for u in uavs]
         started = time.perf_counter()
         plan = session.step(t, uavs, detections)
         plan_s[k] = time.perf_counter() - started
@@ -166,7 +190,8 @@ def run_scenario(
             trace[k] = [*row, float(seen.any())]
         for i, veh in enumerate(vehicles):
             if plan.commands:  # without a track the vehicles hold their last bank command
-                veh.set_bank(plan.commands[i].bank_angle)
+                bank = plan.commands[i].bank_angle
+                veh.set_bank(wire.bank(bank) if wire is not None else bank)
             veh.advance(config.dt)
         target.step(config.dt)
     cols = trace_columns(n)
@@ -177,3 +202,31 @@ def run_scenario(
         trace={c: trace[:, j] for j, c in enumerate(cols)} if trace is not None else None,
         snapshot=snapshot,
     )
+
+
+class _WireResolution:
+    """``run_scenario(mavlink_resolution=True)``: the daemon's decoders (gcs.resolution) on
+    the simulator's encodings, and ArduPlane's decoding of the roll (as the simulator's
+    autopilot does it)."""
+
+    def __init__(self, city: CityMap) -> None:
+        self.origin = city.origin
+
+    def cue(self, x: float, y: float, vx: float, vy: float, sigma: float) -> TargetCue:
+        return cue_at_wire_resolution(self.origin, TargetCue(t=0.0, x=x, y=y, vx=vx, vy=vy,
+                                                             sigma=sigma))
+
+    def uav(self, u: UavState) -> UavState:
+        return uav_state_at_wire_resolution(self.origin, system_id=u.uav_id + 1, x=u.x, y=u.y,
+                                            z=u.z, psi=u.psi, speed=u.speed)
+
+    def detection(self, d: Detection) -> Detection:
+        return detection_at_wire_resolution(self.origin, t=d.t, x=d.x, y=d.y, sigma=d.sigma,
+                                            system_id=d.source + 1)
+
+    @staticmethod
+    def bank(phi: float) -> float:
+        # GCS_MAVLINK_Plane::handleMessage(SET_ATTITUDE_TARGET): roll from q, stored as
+        # int32 centidegrees; ModeGuided::update() flies nav_roll_cd.
+        roll_cd = _cd_from_rad(_euler_from_q(roll_quaternion(phi))[0])
+        return math.radians(roll_cd / 100.0)
