@@ -385,11 +385,22 @@ class _Visit:
 
     node: int
     entry_dir: int | None  # None: the track began here, arriving from an unknown road
-    approach_speed: float  # the highest speed on the approach
-    slowest_since: float  # the lowest speed since that highest one, up to now
+    approach_speed: float
     t_closest: float
     d_closest: float
-    speed_min: float  # the lowest speed in the intersection
+    speed_closest: float  # at the closest approach, interpolated along the step
+    near_speeds: list[float]  # of the samples within the intersection radius
+    stopped: bool  # a sample within the exit radius, from the final approach on, below V3
+
+
+def _weighted_median(values: Float, weights: Float) -> float:
+    """The value below which half the weight lies (unweighted when there is no weight)."""
+    if not float(weights.sum()) > 0.0:
+        weights = np.ones_like(values)
+    order = np.argsort(values, kind="stable")
+    cum = np.cumsum(weights[order])
+    k = min(int(np.searchsorted(cum, 0.5 * cum[-1])), len(values) - 1)
+    return float(values[order][k])
 
 
 class PassageDetector:
@@ -400,28 +411,41 @@ class PassageDetector:
     target crossing the radius between samples at 25 m/s is not missed). It leaves when a
     sample is beyond ``exit_radius`` and moving away faster than V3, or beyond twice that, or
     when the track reaches the next intersection. The hysteresis keeps a target stopped at
-    the stop line, its estimate jittering across the radius, from making passages. If neither
-    end of a step is near a node but the two ends lie on two roads meeting at one, the step
-    passed that intersection (a corner cut between samples).
+    the stop line, its estimate jittering across the radius, from making passages, and keeps
+    an estimate that overshoots a turn from reading as going straight. If neither end of a
+    step is near a node but the two ends lie on two roads meeting at one, the step passed
+    that intersection (a corner cut between samples).
 
     Entry and exit directions are the roads, among those the node has, nearest in bearing to
     where the track was before and after; legality is d_M of the exit. A step longer than
     ``max_gap`` seconds or than V_T,max allows restarts the detector without a passage.
+
+    Speeds are medians, because a track estimate's speed jitters (about 1.7 m/s, 1σ, for a
+    constant-velocity filter on 3 m detections at 1 Hz) and a highest or lowest sample would
+    read that jitter as braking:
+
+    - ``approach_speed``: the median over the last ``approach_length`` metres driven before
+      the step that reaches the intersection, weighted by distance driven (∫|v|dt), so that
+      neither the braking at its end nor a stop, nor the estimate's jitter about a stopped
+      target, sets the cruise speed;
+    - ``speed_at_node``: the median over the samples within the intersection radius, or the
+      speed at the closest approach (interpolated along the step) when the track crossed it
+      between samples;
+    - ``decelerated``: ``speed_at_node < (1 − deceleration_fraction) · approach_speed``, or
+      the target stopped (a speed below V3, paper 4.1.1) within ``exit_radius`` on its final
+      approach or in the intersection: a stop at the stop line is a deceleration whether or
+      not the estimate reaches the radius.
 
     Args:
         city: the map.
         params: ``intersection_radius``.
         target: ``v3`` (the speed below which a target counts as stopped) and ``v_max``.
         exit_radius: m (ours: twice the intersection radius, i.e. one Table 1 road width).
-        approach_length: the approach (cruise) speed is the highest speed over this distance
-            driven before the step that reaches the intersection, m (ours: 100, a Table 1
-            block: braking from 25 m/s at the 3 m/s² bound for a U-turn takes 100 m).
-            Distance driven is ∫|v|dt, so an estimate jittering about a stopped target adds
-            little to it.
-        deceleration_fraction: a passage is ``decelerated`` when, after the approach speed,
-            the speed fell below (1 − fraction) × approach speed before the track left the
-            intersection (ours: 0.1; a turn from v_max = 25 m/s down to V1 = 22 m/s needs
-            12 %, and a filtered speed estimate jitters far less than 10 % at 10-25 m/s).
+        approach_length: m driven (ours: 100, a Table 1 block: braking from 25 m/s at the
+            3 m/s² bound for a U-turn takes 100 m).
+        deceleration_fraction: ours: 0.1. A turn from v_max = 25 m/s down to V1 = 22 m/s is a
+            12 % drop; the median speeds' jitter still makes about one tracked straight
+            passage in eight at 24 m/s read as decelerated.
         max_gap: longest step between samples that is traced as one move, s (ours: the
             shortest segment's length over V_T,max, 4 s on Table 1's map: in that time the
             target can have passed at most one intersection, which the step then finds).
@@ -464,7 +488,9 @@ class PassageDetector:
         self._exit_unit: Float = vec / np.where(norm > 0, norm, np.nan)
         self._last: tuple[float, Float, float] | None = None  # t, position, speed
         self._visit: _Visit | None = None
-        self._recent: deque[tuple[float, float]] = deque()  # (track length so far, speed)
+        # The last approach_length metres (and one sample more): distance driven so far, m;
+        # speed, m/s; position (2,), m.
+        self._recent: deque[tuple[float, float, Float]] = deque()
         self._length = 0.0
         self._pending: deque[Passage] = deque()
 
@@ -501,7 +527,7 @@ class PassageDetector:
             return self._pop()
         self._step(t0, p0, speed0, t, p1, v1, speed1)
         self._length += 0.5 * (speed0 + speed1) * (t - t0)
-        self._remember(speed1)
+        self._remember(speed1, p1)
         self._last = (t, p1, speed1)
         return self._pop()
 
@@ -514,7 +540,7 @@ class PassageDetector:
         self._visit = None
         self._length = 0.0
         self._recent.clear()
-        self._remember(speed)
+        self._remember(speed, p)
         d = np.hypot(*(self._xy - p).T)
         n = int(np.argmin(d)) if len(d) else -1
         if n >= 0 and d[n] <= self._radius:
@@ -525,7 +551,9 @@ class PassageDetector:
                 back = self._road_towards(n, -v)
                 if float(self._exit_unit[n, back] @ (-v / speed)) >= math.sqrt(0.5):
                     entry = (back + 2) % 4
-            self._visit = _Visit(n, entry, speed, speed, t, float(d[n]), speed)
+            self._visit = _Visit(
+                n, entry, speed, t, float(d[n]), speed, [speed], speed < self._v3
+            )
         self._last = (t, p, speed)
 
     def _road_towards(self, node: int, direction: Float) -> int:
@@ -536,19 +564,31 @@ class PassageDetector:
             return cardinal_of(float(direction[0]), float(direction[1]))
         return int(np.nanargmax(cos))
 
-    def _remember(self, speed: float) -> None:
-        """Keep the speeds of the last ``approach_length`` metres driven (and one more)."""
-        self._recent.append((self._length, speed))
+    def _remember(self, speed: float, position: Float) -> None:
+        """Keep the samples of the last ``approach_length`` metres driven (and one more)."""
+        self._recent.append((self._length, speed, position))
         while len(self._recent) > 1 and self._recent[1][0] < self._length - self._approach_length:
             self._recent.popleft()
+        visit = self._visit
+        if visit is not None:
+            d = float(np.hypot(*(position - self._xy[visit.node])))
+            if d <= self._radius:
+                visit.near_speeds.append(speed)
+            visit.stopped |= d <= self._exit_radius and speed < self._v3
 
-    def _approach(self) -> tuple[float, float]:
-        """The highest speed over the last ``approach_length`` metres up to the last sample,
-        and the lowest speed since."""
+    def _enter(self, node: int, entry: int, t: float, d: float, speed: float) -> None:
+        """Open a visit: the approach speed, and whether the final approach stopped."""
         start = self._length - self._approach_length
-        speeds = [s for length, s in self._recent if length >= start]
-        k = int(np.argmax(speeds))
-        return speeds[k], min(speeds[k:])
+        window = [(length, s) for length, s, _ in self._recent if length >= start]
+        lengths = np.array([length for length, _ in window])
+        weights = np.diff(lengths, prepend=lengths[0])
+        approach = _weighted_median(np.array([s for _, s in window]), weights)
+        stopped = False
+        for _, s, p in reversed(self._recent):
+            if float(np.hypot(*(p - self._xy[node]))) > self._exit_radius:
+                break
+            stopped |= s < self._v3
+        self._visit = _Visit(node, entry, approach, t, d, speed, [], stopped)
 
     def _step(
         self, t0: float, p0: Float, speed0: float, t1: float, p1: Float, v1: Float, speed1: float
@@ -568,13 +608,14 @@ class PassageDetector:
             speed_n = speed0 + float(s[n]) * (speed1 - speed0)
             visit = self._visit
             if visit is not None and visit.node == node:
-                self._note(visit, t_n, float(dist[n]), speed_n)
+                if dist[n] < visit.d_closest:
+                    visit.t_closest, visit.d_closest = t_n, float(dist[n])
+                    visit.speed_closest = speed_n
                 continue
             if visit is not None:  # reached the next intersection before leaving this one
                 self._finish(visit, self._road_towards(visit.node, closest[n] - xy[visit.node]))
             entry = (self._road_towards(node, p0 - xy[node]) + 2) % 4
-            peak, slowest = self._approach()
-            self._visit = _Visit(node, entry, peak, slowest, t_n, float(dist[n]), speed_n)
+            self._enter(node, entry, t_n, float(dist[n]), speed_n)
         visit = self._visit
         if visit is None:
             return
@@ -595,16 +636,13 @@ class PassageDetector:
         shared = np.intersect1d(roads.seg_nodes[segs[0]], roads.seg_nodes[segs[1]])
         return np.asarray(shared[:1], dtype=np.int64)
 
-    @staticmethod
-    def _note(visit: _Visit, t: float, d: float, speed: float) -> None:
-        if d < visit.d_closest:
-            visit.t_closest, visit.d_closest = t, d
-        visit.speed_min = min(visit.speed_min, speed)
-
     def _finish(self, visit: _Visit, exit_dir: int) -> None:
         self._visit = None
         if visit.entry_dir is None:
             return
+        at_node = float(np.median(visit.near_speeds)) if visit.near_speeds else (
+            visit.speed_closest
+        )
         self._pending.append(
             Passage(
                 t=visit.t_closest,
@@ -613,9 +651,9 @@ class PassageDetector:
                 exit_dir=exit_dir,
                 manoeuvre=manoeuvre_of(visit.entry_dir, exit_dir),
                 approach_speed=visit.approach_speed,
-                speed_at_node=visit.speed_min,
-                decelerated=min(visit.slowest_since, visit.speed_min)
-                < (1.0 - self._decel_fraction) * visit.approach_speed,
+                speed_at_node=at_node,
+                decelerated=visit.stopped
+                or at_node < (1.0 - self._decel_fraction) * visit.approach_speed,
                 legal=bool(self._roads.allowed[visit.node, exit_dir]),
             )
         )

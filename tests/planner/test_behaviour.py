@@ -374,7 +374,10 @@ def test_turns_at_an_intersection(
     assert (turn.entry_dir, turn.exit_dir) == (E, exit_dir)
     assert turn.legal == MANHATTAN.roads.allowed[12, exit_dir]
     assert turn.decelerated
-    assert turn.approach_speed > TARGET.v1
+    # The median speed over the last 100 m driven; braking for a U-turn at 3 m/s² from 25 m/s
+    # takes all of them.
+    if manoeuvre != 1:
+        assert turn.approach_speed > TARGET.v1
     assert turn.speed_at_node == pytest.approx(v_node, abs=3.0)
     assert turn.t == pytest.approx(trip.node_times[1], abs=1.0)
 
@@ -407,10 +410,15 @@ def test_random_routes_are_read_back(data: st.DataObject) -> None:
     found = run(detector(), trip.samples)
     assert [(p.node, p.entry_dir, p.exit_dir, p.manoeuvre) for p in found] == [
         (n, a, b, m) for n, (a, b), m in zip(nodes, dirs, manoeuvres, strict=True)]
-    for p, t, m in zip(found, trip.node_times, manoeuvres, strict=True):
+    for k, (p, t, m) in enumerate(zip(found, trip.node_times, manoeuvres, strict=True)):
         assert p.t == pytest.approx(t, abs=1.0)
         assert p.legal == MANHATTAN.roads.allowed[p.node, p.exit_dir]
-        assert p.decelerated == (m != 0)
+        # Straights never read as decelerated; a manoeuvre does when the target had cruised
+        # into it (after two manoeuvres a block apart it never reaches a steady cruise).
+        if m == 0:
+            assert not p.decelerated
+        elif k == 0 or manoeuvres[k - 1] == 0:
+            assert p.decelerated
 
 
 def _interior(node: int) -> bool:
@@ -437,6 +445,27 @@ def test_tracked_estimate_through_turns() -> None:
                 if got is not None:
                     found.append((got.node, got.manoeuvre))
         assert found == expected, seed
+
+
+def test_tracked_straights_do_not_read_as_decelerated(table1_city: CityMap) -> None:
+    # 24 m/s along y = 500 through the nine intersections x = 100 .. 900, tracked from noisy
+    # detections: the estimate's speed jitters by ~1.7 m/s, which a highest-minus-lowest
+    # reading would take for braking at most of them.
+    found: list[Passage] = []
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        tracker = TrackEstimator()
+        det = PassageDetector(table1_city, params=PARAMS, target=TARGET)
+        for k in range(40):
+            z = np.array([30.0 + 24.0 * k, 500.0]) + rng.normal(0.0, 3.0, 2)
+            if tracker.update(Detection(t=float(k), x=float(z[0]), y=float(z[1]))).accepted:
+                tracker.predict_to(float(k))
+                got = det.update(float(k), tracker.position, tracker.velocity)
+                if got is not None:
+                    found.append(got)
+    assert [p.manoeuvre for p in found] == [0] * 27
+    assert sum(p.decelerated for p in found) <= 4
+    assert np.median([p.approach_speed for p in found]) == pytest.approx(24.0, abs=1.0)
 
 
 @pytest.mark.parametrize("short", [10.0, 15.0])
