@@ -51,12 +51,14 @@ class TrackParams:
         initial_speed_sigma: 1σ of the unknown initial velocity, m/s (ours: 10).
         gate: Mahalanobis² innovation gate (ours: χ²₂ 99.9 % = 13.8).
         reset_after_rejects: consecutive gated detections that re-initialise the track.
+        manoeuvre_scale: process-noise factor of the manoeuvre retry (ours: 25, i.e. ~15 m/s²).
     """
 
     accel_psd: float = 9.0
     initial_speed_sigma: float = 10.0
     gate: float = CHI2_2DOF_999
     reset_after_rejects: int = 3
+    manoeuvre_scale: float = 25.0
 
 
 @dataclass(frozen=True)
@@ -109,12 +111,12 @@ class TrackEstimator:
         self._last_detection_t = t
         self._rejects = 0
 
-    def _predicted(self, t: float) -> tuple[Float, Float]:
+    def _predicted(self, t: float, *, q_scale: float = 1.0) -> tuple[Float, Float]:
         assert self._x is not None and self._p is not None
         dt = max(0.0, t - self._t)
         f = np.eye(4)
         f[0, 2] = f[1, 3] = dt
-        q = self.params.accel_psd
+        q = self.params.accel_psd * q_scale
         q1 = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]) * q
         qm = np.zeros((4, 4))
         qm[np.ix_([0, 2], [0, 2])] = q1
@@ -137,13 +139,21 @@ class TrackEstimator:
         if det.t < self._t - 1e-9:
             self.rejected["stale"] += 1
             return TrackUpdate(False, "stale")
-        x, p = self._predicted(det.t)
         h = np.zeros((2, 4))
         h[0, 0] = h[1, 1] = 1.0
         r = np.eye(2) * max(det.sigma, 0.1) ** 2
-        innov = np.array([det.x, det.y]) - h @ x
-        s = h @ p @ h.T + r
-        d2 = float(innov @ np.linalg.solve(s, innov))
+        z = np.array([det.x, det.y])
+        # A car turning at an intersection accelerates far beyond the cruise process noise
+        # (v²/R_min^T is 20 m/s² at 15 m/s). A detection outside the gate is first retried
+        # as a manoeuvre, with the process noise raised by ``manoeuvre_scale``; only what
+        # fails that too is gated as an outlier.
+        for q_scale in (1.0, self.params.manoeuvre_scale):
+            x, p = self._predicted(det.t, q_scale=q_scale)
+            innov = z - h @ x
+            s = h @ p @ h.T + r
+            d2 = float(innov @ np.linalg.solve(s, innov))
+            if d2 <= self.params.gate:
+                break
         if d2 > self.params.gate:
             self._rejects += 1
             if self._rejects >= self.params.reset_after_rejects:
