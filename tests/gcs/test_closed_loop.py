@@ -1,0 +1,88 @@
+"""The MAVLink closed loop: ``persense sim`` and ``persense gcs`` as separate processes.
+
+Both run over real loopback UDP in lockstep; each test's processes are stopped by
+``run_closed_loop`` before it returns (SIGTERM, then SIGKILL), whatever happens.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from gcs.closed_loop_run import ClosedLoopResult, ClosedLoopSpec, read_truth_log, run_closed_loop
+from gcs.mavlink import read_tlog
+from gcs.settings import load_map, load_settings
+from sim_bridge.closed_loop import run_scenario, trace_columns
+
+SEED = 3
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory: pytest.TempPathFactory) -> ClosedLoopResult:
+    out = tmp_path_factory.mktemp("closed_loop")
+    spec = ClosedLoopSpec(seed=SEED, duration=60.0)
+    return asyncio.run(run_closed_loop(spec, out, timeout_s=120.0))
+
+
+def test_lockstep_closed_loop_equals_the_in_process_campaign(short_run: ClosedLoopResult) -> None:
+    s = load_settings(None)
+    city = load_map(s.map)
+    spec = dataclasses.replace(s.scenario, duration=60.0)
+    inproc = run_scenario(city, s.planner, spec, np.random.SeedSequence(SEED), vehicle=s.vehicle,
+                          record_trace=True, mavlink_resolution=True)
+    truth = read_truth_log(short_run.truth_log)
+    assert inproc.trace is not None and short_run.steps == inproc.steps == 60
+    # Same seed, map and target, the same planner session on the same wire-resolution
+    # inputs: the same trajectory, bit for bit, hence the same visibility ratio.
+    for column in trace_columns(2):
+        np.testing.assert_array_equal(truth[column], inproc.trace[column], err_msg=column)
+    assert short_run.visibility == inproc.visibility_ratio
+    status = short_run.final_status
+    assert status["counters"]["steps"] == 60 and status["counters"]["replacements"] == 0
+    assert status["latency_ms"]["samples"] == 60
+
+
+def test_tlog_holds_both_directions_and_mavutil_reads_it(short_run: ClosedLoopResult) -> None:
+    log = mavutil.mavlink_connection(str(short_run.tlog))
+    seen: dict[tuple[int, str], int] = {}
+    while (msg := log.recv_match()) is not None:
+        key = (msg.get_srcSystem(), msg.get_type())
+        seen[key] = seen.get(key, 0) + 1
+    assert seen[(1, "GLOBAL_POSITION_INT")] == 60 and seen[(2, "GLOBAL_POSITION_INT")] == 60
+    assert seen[(255, "SET_ATTITUDE_TARGET")] >= 120  # every step, both UAVs
+    assert seen[(255, "HEARTBEAT")] >= 1 and (1, "COMMAND_ACK") in seen
+    # Our own reader agrees on the setpoints' roll-only mask.
+    masks = {r.message.type_mask for r in read_tlog(short_run.tlog)
+             if r.message.get_type() == "SET_ATTITUDE_TARGET"}
+    assert masks == {0b11000110}
+
+
+def test_link_loss_and_return_of_one_uav_during_a_demo_length_run(tmp_path: Path) -> None:
+    config = tmp_path / "loss.yaml"
+    config.write_text("sim:\n  lockstep_timeout: 0.4\ngcs:\n  link_timeout: 1.0\n"
+                      "  step_grace: 0.1\n", encoding="utf-8")
+    faults = tmp_path / "faults.yaml"
+    faults.write_text("faults:\n  - {start: 100, duration: 12, uav: 0, fault: link_down}\n",
+                      encoding="utf-8")
+    spec = ClosedLoopSpec(seed=SEED, duration=300.0, config=str(config), faults=str(faults))
+    result = asyncio.run(run_closed_loop(spec, tmp_path / "out", timeout_s=240.0))
+    assert result.steps == 300
+    counters = result.final_status["counters"]
+    assert counters["vehicles_lost"] == 1 and counters["vehicles_returned"] == 1
+    log = (tmp_path / "out" / "gcs.log").read_text()
+    assert "vehicle 1 lost" in log and "vehicle 1 back" in log
+    to_uav1 = [r.message.time_boot_ms for r in read_tlog(result.tlog)
+               if r.message.get_type() == "SET_ATTITUDE_TARGET" and r.message.target_system == 1]
+    # Guided before the loss, none reaches it while the link is down, and guided again after.
+    assert min(to_uav1) == 0 and max(to_uav1) == 299_000
+    assert not [ms for ms in to_uav1 if 101_000 <= ms < 112_000]
+    assert len([ms for ms in to_uav1 if ms >= 113_000]) > 150
+    to_uav2 = {r.message.time_boot_ms for r in read_tlog(result.tlog)
+               if r.message.get_type() == "SET_ATTITUDE_TARGET" and r.message.target_system == 2}
+    assert set(range(0, 300_000, 1000)) <= to_uav2  # the other UAV was planned throughout
+    assert 0.0 < result.visibility <= 1.0

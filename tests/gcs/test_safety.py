@@ -1,0 +1,52 @@
+"""The safety envelope: geofence polygon and minimum altitude."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gcs.safety import Geofence
+from planner.errors import ConfigError
+
+SQUARE = np.array([[0.0, 0.0], [1000.0, 0.0], [1000.0, 1000.0], [0.0, 1000.0]])
+
+
+def test_contains_is_the_polygon_interior() -> None:
+    fence = Geofence(SQUARE)
+    inside = fence.contains(np.array([[500.0, 500.0], [-1.0, 500.0], [999.0, 1.0],
+                                      [500.0, 1000.5]]))
+    assert inside.tolist() == [True, False, True, False]
+    assert fence.centroid == pytest.approx((500.0, 500.0))
+
+
+def test_a_path_inside_is_kept() -> None:
+    fence = Geofence(SQUARE)
+    path = np.array([[500.0, 500.0 + 29 * k, 100.0] for k in range(10)])
+    assert fence.check_command(x=500.0, y=480.0, psi=0.0, bank=0.3, path=path).bank == 0.3
+
+
+def test_a_path_leaving_is_replaced_by_a_turn_back_inside() -> None:
+    fence = Geofence(SQUARE, bank_limit=math.radians(45.0))
+    path = np.array([[950.0 + 29 * k, 500.0, 100.0] for k in range(10)])  # flying east, out
+    safe = fence.check_command(x=950.0, y=500.0, psi=math.pi / 2, bank=0.0, path=path)
+    assert safe.replaced and "leaves" in safe.reason
+    # The centroid is to the west: from heading east, either turn is 180°; a left turn
+    # (negative bank) is chosen for an exactly opposite heading, as copysign of -π gives.
+    assert abs(safe.bank) == pytest.approx(math.radians(45.0))
+    north = fence.check_command(x=500.0, y=990.0, psi=math.radians(80.0), bank=0.0,
+                                path=np.array([[500.0 + 29 * k, 1001.0, 100.0] for k in range(3)]))
+    assert north.replaced and north.bank > 0  # centroid is to the right of 80°: turn right
+
+
+def test_minimum_altitude() -> None:
+    fence = Geofence(SQUARE, min_altitude=60.0)
+    fence.check_altitude(100.0, "x")
+    with pytest.raises(ConfigError, match="below"):
+        fence.check_altitude(50.0, "planner.uav.altitudes[0]")
+
+
+def test_degenerate_polygon_is_refused() -> None:
+    with pytest.raises(ConfigError):
+        Geofence(np.array([[0.0, 0.0], [1.0, 1.0]]))
