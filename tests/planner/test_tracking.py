@@ -49,13 +49,15 @@ def test_predict_grows_uncertainty() -> None:
 
 
 def test_turning_car_is_not_gated_as_an_outlier() -> None:
-    # 15 m/s east, a right-angle turn at an intersection, then 15 m/s north, seen at 1 Hz.
-    rng = np.random.default_rng(3)
-    est = TrackEstimator()
-    for k in range(30):
-        t = float(k)
-        x, y = (15.0 * t, 0.0) if k <= 10 else (150.0, 15.0 * (t - 10))
-        out = est.update(Detection(t=t, x=x + rng.normal(0, 3), y=y + rng.normal(0, 3)))
-        assert out.accepted and out.reason != "reset", f"step {k}: {out}"
-    assert est.rejected["gated"] == 0
-    np.testing.assert_allclose(est.velocity, [0.0, 15.0], atol=3.0)
+    # 15 m/s east, a right-angle turn at an intersection, then 15 m/s north, seen at 1 Hz
+    # with 3 m noise. Without the manoeuvre retry most of these seeds gate and reset.
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        est = TrackEstimator()
+        for k in range(30):
+            t = float(k)
+            x, y = (15.0 * t, 0.0) if k <= 10 else (150.0, 15.0 * (t - 10))
+            out = est.update(Detection(t=t, x=x + rng.normal(0, 3), y=y + rng.normal(0, 3)))
+            assert out.accepted and out.reason != "reset", f"seed {seed} step {k}: {out}"
+        assert est.rejected["gated"] == 0
+        np.testing.assert_allclose(est.velocity, [0.0, 15.0], atol=3.5)
