@@ -196,6 +196,7 @@ class PlannerSession:
                 params=self.config.prediction,
                 target=self.config.target,
                 velocity=fix.velocity,
+                position=fix.position,
                 acceleration=self._acceleration(),
             )
         prediction = self.predictor.predict(
