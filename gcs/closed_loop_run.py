@@ -98,7 +98,7 @@ def gcs_command(
     ready: Path | str | None = None, program: Sequence[str] | None = None,
 ) -> list[str]:
     """The daemon's command line for ``spec``."""
-    cmd = [*(program or _persense()), "gcs"]
+    cmd = [*(program if program is not None else _persense()), "gcs"]
     if spec.config:
         cmd += ["--config", spec.config]
     cmd += ["--mavlink", mavlink, "--tlog", str(tlog),
@@ -116,7 +116,7 @@ def sim_command(
     program: Sequence[str] | None = None,
 ) -> list[str]:
     """The simulator's command line for ``spec``."""
-    cmd = [*(program or _persense()), "sim"]
+    cmd = [*(program if program is not None else _persense()), "sim"]
     if spec.config:
         cmd += ["--config", spec.config]
     cmd += ["--uavs", str(spec.n_uavs), "--behaviour", spec.behaviour, "--seed", str(spec.seed),
