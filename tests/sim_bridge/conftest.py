@@ -10,9 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import shutil
 import socket
-import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -98,21 +96,25 @@ class SimHarness:
                         self.sim, self._signing)
         self.output = out
         await out.open()
-        ready = asyncio.Event()
-        task = asyncio.create_task(run_simulator(self.sim, [out], ready=ready, **self._args))
-        await ready.wait()
-        self._ready.set()
-        stop = asyncio.create_task(self._stop.wait())
-        await asyncio.wait({task, stop}, return_when=asyncio.FIRST_COMPLETED)
-        stop.cancel()
-        if task.done():
-            self.result = task.result()
-        else:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
-        out.close()
-        await asyncio.sleep(0.01)  # let the transport finish closing its socket
+        try:
+            ready = asyncio.Event()
+            task = asyncio.create_task(run_simulator(self.sim, [out], ready=ready, **self._args))
+            ready_wait = asyncio.create_task(ready.wait())
+            await asyncio.wait({task, ready_wait}, return_when=asyncio.FIRST_COMPLETED)
+            ready_wait.cancel()
+            self._ready.set()
+            stop = asyncio.create_task(self._stop.wait())
+            await asyncio.wait({task, stop}, return_when=asyncio.FIRST_COMPLETED)
+            stop.cancel()
+            if task.done():
+                self.result = task.result()
+            else:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+        finally:
+            out.close()
+            await asyncio.sleep(0.01)  # let the transport finish closing its socket
 
     def start(self) -> SimHarness:
         self._thread.start()
@@ -222,34 +224,6 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-@pytest.fixture
-def mosquitto(tmp_path: Path) -> Iterator[tuple[str, int]]:
-    """A real mosquitto broker on a free loopback port, with its own configuration."""
-    exe = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
-    if not Path(exe).exists():
-        pytest.skip("mosquitto is not installed")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    conf = tmp_path / "mosquitto.conf"
-    conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
-    proc = subprocess.Popen([exe, "-c", str(conf)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + WAIT_S
-        while True:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            assert proc.poll() is None, "mosquitto exited"
-            assert time.monotonic() < deadline, "mosquitto did not start"
-            time.sleep(0.05)
-        yield "127.0.0.1", port
-    finally:
-        proc.terminate()
-        proc.wait(WAIT_S)
 
 
 def angle_diff(a: float, b: float) -> float:
