@@ -49,6 +49,7 @@ from .guidance_out import (
     safe_mode,
     set_mode_request,
 )
+from .inputs import InputRejected, parse_detection, parse_operator_command
 from .mavlink import (
     Backoff,
     CommandFailed,
@@ -57,9 +58,13 @@ from .mavlink import (
     LinkClosed,
     MavlinkLink,
     MessageReceived,
+    PacketRejected,
     RetryPolicy,
+    SigningConfig,
+    SigningKeyError,
     TlogWriter,
     dialect,
+    read_key_file,
 )
 from .resolution import TargetCue, ms_from_seconds, position_from_wire
 from .safety import Geofence
@@ -71,11 +76,13 @@ from .vehicles import (
     ModeChanged,
     VehicleDiscovered,
     VehicleLost,
+    VehicleRebooted,
     VehicleReturned,
     VehicleSession,
 )
 
-__all__ = ["Evaluation", "GcsDaemon", "OperatorCommandError", "detection_from_json"]
+__all__ = ["Evaluation", "GcsDaemon", "OperatorCommandError", "detection_from_json",
+           "signing_config"]
 
 logger = logging.getLogger("persense.gcs")
 M = dialect
@@ -108,47 +115,82 @@ class OperatorCommandError(PlannerError, ValueError):
 
 
 def detection_from_json(
-    payload: bytes | str, fleet: Fleet, *, max_age: float
-) -> Detection | None:
-    """An MQTT detection (docs/schemas/detection.schema.json) in the map frame, or None.
+    payload: bytes | str, fleet: Fleet, *, max_age: float, max_future: float = 2.0,
+    fence: Geofence | None = None, max_bytes: int = 4096,
+) -> Detection:
+    """An MQTT detection (docs/schemas/detection.schema.json) in the map frame.
 
-    The time is Unix time on the vehicles' clock (``time_unix_us``, or ``t`` in s); it is
-    turned into time since boot with the source vehicle's SYSTEM_TIME epoch (any vehicle's
-    when the source is unknown). Staleness is judged against the newest telemetry time, not
-    the shell's clock, so it holds under ``--speed`` and in lockstep.
+    The payload is checked by :func:`gcs.inputs.parse_detection` (size, schema, finite
+    numbers, WGS-84 ranges). The time is Unix time on the vehicles' clock (``time_unix_us``);
+    it is turned into time since boot with the source vehicle's SYSTEM_TIME epoch (any
+    vehicle's when the source is unknown). Age and lead are judged against the newest
+    telemetry time, not the shell's clock, so they hold under ``--speed`` and in lockstep.
+
+    Args:
+        max_age: older than this behind the vehicles' clock is ``stale``, s.
+        max_future: further ahead of it than this is ``future``, s.
+        fence: the operating area; a detection outside it is ``outside_area``.
+        max_bytes: the payload size limit.
 
     Raises:
-        ValueError: the payload is not a detection document.
+        InputRejected: with the reason (one of ``gcs.inputs.REJECT_REASONS``).
     """
-    doc = json.loads(payload)
-    if not isinstance(doc, dict):
-        raise ValueError("a detection is a JSON object")
-    try:
-        lat, lon = float(doc["lat"]), float(doc["lon"])
-        if "time_unix_us" in doc:
-            t_unix_us = int(doc["time_unix_us"])
-        else:
-            t_unix_us = round(float(doc["t"]) * 1e6)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"bad detection: {exc}") from None
-    source = doc.get("source") or {}
-    sysid = int(source.get("sysid", 0)) if isinstance(source, dict) else 0
-    vehicle = fleet.vehicles.get(sysid)
+    doc = parse_detection(payload, max_bytes=max_bytes)
+    vehicle = fleet.vehicles.get(doc.sysid)
     epochs = [v.boot_unix_us for v in fleet.vehicles.values() if v.boot_unix_us is not None]
     epoch = vehicle.boot_unix_us if vehicle is not None and vehicle.boot_unix_us else (
         epochs[0] if epochs else None)
-    if epoch is None:
-        return None  # no SYSTEM_TIME heard yet: the vehicles' clock is unknown
-    t = (t_unix_us - epoch) / 1e6
     clock = fleet.clock_t()
-    if clock > -math.inf and t < clock - max_age:
+    if epoch is None or clock == -math.inf:
+        raise InputRejected("no_clock", "no SYSTEM_TIME and telemetry heard yet")
+    t = (doc.time_unix_us - epoch) / 1e6
+    if t < clock - max_age:
+        raise InputRejected("stale", f"t={t:.3f} s is over {max_age} s behind {clock:.3f} s")
+    if t > clock + max_future:
+        raise InputRejected("future", f"t={t:.3f} s is over {max_future} s ahead of "
+                                      f"{clock:.3f} s")
+    x, y, _ = position_from_wire(fleet.origin, round(doc.lat * 1e7), round(doc.lon * 1e7), 0)
+    if fence is not None and not fence.contains(np.array([[x, y]]))[0]:
+        raise InputRejected("outside_area", f"({x:.0f}, {y:.0f}) m is outside the "
+                                            "operating area")
+    vy, vx = doc.velocity if doc.velocity is not None else (None, None)
+    sigma = doc.h_acc if doc.h_acc is not None and doc.h_acc > 0 else 3.0
+    return Detection(t=t, x=x, y=y, sigma=sigma, vx=vx, vy=vy, source=doc.sysid)
+
+
+def signing_config(gcs: GcsSettings) -> SigningConfig | None:
+    """The links' signing configuration from ``gcs.signing`` (reads the key file).
+
+    Raises:
+        ConfigError: the key file cannot be read or holds no passphrase (names the field).
+    """
+    cfg = gcs.signing
+    if cfg.key_file is None:
         return None
-    x, y, _ = position_from_wire(fleet.origin, round(lat * 1e7), round(lon * 1e7), 0)
-    vel = doc.get("velocity") or {}
-    vx = float(vel["east"]) if isinstance(vel, dict) and "east" in vel else None
-    vy = float(vel["north"]) if isinstance(vel, dict) and "north" in vel else None
-    sigma = float(doc.get("h_acc") or 3.0)
-    return Detection(t=t, x=x, y=y, sigma=sigma, vx=vx, vy=vy, source=sysid)
+    try:
+        key = read_key_file(cfg.key_file)
+    except OSError as exc:
+        raise ConfigError("gcs.signing.key_file",
+                          f"cannot read {cfg.key_file}: {exc.strerror or exc}") from None
+    except (SigningKeyError, UnicodeDecodeError) as exc:
+        raise ConfigError("gcs.signing.key_file", str(exc)) from None
+    return SigningConfig(key=key, link_id=cfg.link_id, accept_unsigned=cfg.accept_unsigned,
+                         unsigned_message_ids=frozenset(cfg.unsigned_message_ids))
+
+
+class _RejectLog:
+    """Logs rejected input with its reason: the first few of each reason, then every
+    ``every``-th, so that a flood cannot fill the disk while every reason is still seen."""
+
+    def __init__(self, first: int = 10, every: int = 1000) -> None:
+        self.first, self.every = first, every
+        self.counts: dict[str, int] = {}
+
+    def __call__(self, what: str, reason: str, detail: str) -> None:
+        n = self.counts.get(reason, 0) + 1
+        self.counts[reason] = n
+        if n <= self.first or n % self.every == 0:
+            logger.warning("%s rejected (%s, #%d): %s", what, reason, n, detail)
 
 
 @dataclass
@@ -164,6 +206,11 @@ class _Counters:
     vehicles_lost: int = 0
     vehicles_returned: int = 0
     operator_commands: int = 0
+    operator_rejected: int = 0
+    clock_resets: int = 0
+    mqtt_connects: int = 0
+    mqtt_rejected: dict[str, int] = dataclasses.field(default_factory=dict)
+    camera_rejected: dict[str, int] = dataclasses.field(default_factory=dict)
 
 
 class GcsDaemon:
@@ -197,17 +244,9 @@ class GcsDaemon:
         self.fence = Geofence(fence.polygon, min_altitude=fence.min_altitude,
                               bank_limit=vehicle_bank_limit)
         self.fleet = Fleet(city.origin, link_timeout_s=gcs.link_timeout)
-        seed: Any = gcs.planner_seed
-        record: Sequence[Any] = ()
-        if evaluation is not None:
-            from sim_bridge.target import initial_behavioural_record
-
-            streams = np.random.SeedSequence(evaluation.seed).spawn(5)
-            seed = streams[3]
-            record = initial_behavioural_record(
-                city, evaluation.behaviour, np.random.default_rng(streams[4]),
-                n=evaluation.record_length)
-        self.session = PlannerSession(city, planner, seed=seed, initial_record=record)
+        self.signing = signing_config(gcs)
+        self.evaluation = evaluation
+        self.session = self._new_session()
         self.tlog_path = Path(tlog_path)
         self.status_path = Path(status_path) if status_path is not None else None
         self.counters = _Counters()
@@ -232,6 +271,22 @@ class GcsDaemon:
         self._rng = random.Random()
         self._stack = contextlib.AsyncExitStack()
         self._tasks: list[asyncio.Task[Any]] = []
+        self._reject_log = _RejectLog()
+        self._last_cue: TargetCue | None = None
+
+    def _new_session(self) -> PlannerSession:
+        """A planner session as configured (and, for evaluation, as the campaign seeds it)."""
+        seed: Any = self.gcs.planner_seed
+        record: Sequence[Any] = ()
+        if self.evaluation is not None:
+            from sim_bridge.target import initial_behavioural_record
+
+            streams = np.random.SeedSequence(self.evaluation.seed).spawn(5)
+            seed = streams[3]
+            record = initial_behavioural_record(
+                self.city, self.evaluation.behaviour, np.random.default_rng(streams[4]),
+                n=self.evaluation.record_length)
+        return PlannerSession(self.city, self.planner, seed=seed, initial_record=record)
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -242,7 +297,7 @@ class GcsDaemon:
         try:
             for url in self.gcs.mavlink:
                 link = MavlinkLink(url, on_packet=self._tlog.on_packet,
-                                   command_policy=self._policy)
+                                   command_policy=self._policy, signing=self.signing)
                 self._links.append(await stack.enter_async_context(link))
         except BaseException:
             await stack.aclose()
@@ -252,7 +307,8 @@ class GcsDaemon:
         await self._group.__aenter__()
         for i, link in enumerate(self._links):
             self._start(self._receive(link), f"mavlink rx {link.url}")
-            logger.info("link %d: %s (local %s)", i, link.url, link.local_address)
+            logger.info("link %d: %s (local %s), %s", i, link.url, link.local_address,
+                        "signed" if self.signing is not None else "unsigned")
         self._start(self._heartbeat(), "gcs heartbeat")
         self._start(self._watchdog(), "watchdog")
         self._start(self._status_loop(), "status")
@@ -320,38 +376,31 @@ class GcsDaemon:
             OperatorCommandError: malformed or unknown command, or an invalid value.
         """
         try:
-            doc = json.loads(payload)
-        except ValueError as exc:
-            raise OperatorCommandError(f"not JSON: {exc}") from None
-        if not isinstance(doc, dict) or not isinstance(doc.get("cmd"), str):
-            raise OperatorCommandError('needs {"cmd": ...}')
+            command = parse_operator_command(payload, max_bytes=self.gcs.mqtt.max_payload)
+        except InputRejected as exc:
+            raise OperatorCommandError(str(exc)) from None
         self.counters.operator_commands += 1
         try:
-            match doc["cmd"]:
+            match command.cmd:
                 case "pause":
                     self.pause()
                 case "resume":
                     self.resume()
                 case "level":
-                    self.session.set_level(str(doc["level"]))
-                    logger.info("information level: %s", doc["level"])
+                    self.session.set_level(str(command.value))
+                    logger.info("information level: %s", command.value)
                 case "planner":
-                    self.session.set_planner(str(doc["planner"]))
-                    logger.info("planner: %s", doc["planner"])
+                    self.session.set_planner(str(command.value))
+                    logger.info("planner: %s", command.value)
                 case "cue":
-                    x, y, _ = position_from_wire(self.city.origin, round(float(doc["lat"]) * 1e7),
-                                                 round(float(doc["lon"]) * 1e7), 0)
+                    x, y, _ = position_from_wire(self.city.origin, round(command.lat * 1e7),
+                                                 round(command.lon * 1e7), 0)
+                    if not self.fence.contains(np.array([[x, y]]))[0]:
+                        raise OperatorCommandError(
+                            f"cue: ({x:.0f}, {y:.0f}) m is outside the operating area")
                     t = self.fleet.clock_t()
                     self._cue(TargetCue(t=t if t > -math.inf else 0.0, x=x, y=y,
-                                        vx=float(doc.get("ve", 0.0)),
-                                        vy=float(doc.get("vn", 0.0)),
-                                        sigma=float(doc.get("sigma", 10.0))))
-                case other:
-                    raise OperatorCommandError(f"unknown cmd {other!r}")
-        except (KeyError, TypeError, ValueError) as exc:
-            if isinstance(exc, OperatorCommandError):
-                raise
-            raise OperatorCommandError(f"{doc['cmd']}: {exc}") from None
+                                        vx=command.ve, vy=command.vn, sigma=command.sigma))
         except ConfigError as exc:
             raise OperatorCommandError(str(exc)) from None
 
@@ -362,8 +411,12 @@ class GcsDaemon:
         with contextlib.suppress(LinkClosed):
             while True:
                 event = await link.recv()
+                if isinstance(event, PacketRejected):
+                    # Counted by the codec (status: packets_rejected_by_reason).
+                    self._reject_log("MAVLink packet", str(event.reason), event.detail)
+                    continue
                 if not isinstance(event, MessageReceived):
-                    continue  # rejected: counted by the codec, in the status
+                    continue
                 msg = event.msg
                 self._last_input = time.perf_counter()
                 sysid = int(msg.get_srcSystem())
@@ -379,23 +432,16 @@ class GcsDaemon:
     def _on_fleet_event(self, event: FleetEvent) -> None:
         match event:
             case VehicleDiscovered(system_id=sysid, autopilot=autopilot, custom_mode=mode):
-                v = self.fleet.vehicles[sysid]
-                if sysid not in self._order:
-                    self._order.append(sysid)
-                index = self._order.index(sysid)
-                altitude = vehicle_altitude(self.planner, index)
-                self.fence.check_altitude(altitude, f"vehicle {sysid}")
-                profile = profile_for(self.gcs.profile, autopilot)
-                self._outputs[sysid] = GuidanceOutput(
-                    system_id=sysid, component_id=v.component_id, profile=profile,
-                    origin=self.city.origin, altitude=altitude, r_min=self.planner.uav.r_min,
-                    resend_s=self.gcs.setpoint_resend, stream_hz=self.gcs.px4_stream_hz)
+                profile = self._set_up(sysid)
                 logger.info("vehicle %d discovered: autopilot %d, mode %d, profile %s, "
-                            "altitude %.0f m", sysid, autopilot, mode, profile, altitude)
-                self._spawn(self._request_streams(sysid), f"streams {sysid}")
-                if not self.paused:
-                    self._request_guidance_mode(v)
-                    self._request_altitude(sysid)
+                            "altitude %.0f m", sysid, autopilot, mode, profile,
+                            self._outputs[sysid].altitude)
+            case VehicleRebooted(system_id=sysid, old_t=old_t, new_t=new_t):
+                # A new boot: its streams, mode and GUIDED altitude are the autopilot's
+                # defaults again, and the setpoint stream starts on its new clock.
+                logger.warning("vehicle %d rebooted: clock %.1f s -> %.1f s", sysid, old_t,
+                               new_t)
+                self._set_up(sysid)
             case VehicleLost(system_id=sysid, silent_s=silent):
                 self.counters.vehicles_lost += 1
                 logger.warning("vehicle %d lost: silent for %.1f s; out of planning",
@@ -414,17 +460,61 @@ class GcsDaemon:
                     out.altitude_lost()
                     if not self.paused:
                         self._request_altitude(sysid)
-            case CameraReport(detection=det) if det is not None:
+            case CameraReport(system_id=sysid, detection=det) if det is not None:
+                if not self.fence.contains(np.array([[det.x, det.y]]))[0]:
+                    reasons = self.counters.camera_rejected
+                    reasons["outside_area"] = reasons.get("outside_area", 0) + 1
+                    self._reject_log("CAMERA_TRACKING_GEO_STATUS", "outside_area",
+                                     f"vehicle {sysid}: ({det.x:.0f}, {det.y:.0f}) m")
+                    return
                 self.counters.detections_mavlink += 1
                 if "mavlink" in self.gcs.detection_sources:
                     self._pending.append(det)
             case CameraReport():
                 pass
             case CueReceived(system_id=sysid, cue=cue):
+                if not self.fence.contains(np.array([[cue.x, cue.y]]))[0]:
+                    self._reject_log("FOLLOW_TARGET", "outside_area", f"from {sysid}")
+                    return
+                self._last_cue = cue
                 if not self.session.tracker.initialised:
                     logger.info("target cue from %d at t=%.1f: (%.1f, %.1f) m", sysid, cue.t,
                                 cue.x, cue.y)
                     self._cue(cue)
+
+    def _set_up(self, sysid: int) -> Profile:
+        """A (re)booted vehicle: its setpoint stream, telemetry rates, mode and altitude."""
+        v = self.fleet.vehicles[sysid]
+        if sysid not in self._order:
+            self._order.append(sysid)
+        altitude = vehicle_altitude(self.planner, self._order.index(sysid))
+        self.fence.check_altitude(altitude, f"vehicle {sysid}")
+        profile = profile_for(self.gcs.profile, v.autopilot)
+        self._outputs[sysid] = GuidanceOutput(
+            system_id=sysid, component_id=v.component_id, profile=profile,
+            origin=self.city.origin, altitude=altitude, r_min=self.planner.uav.r_min,
+            resend_s=self.gcs.setpoint_resend, stream_hz=self.gcs.px4_stream_hz)
+        self._spawn(self._request_streams(sysid), f"streams {sysid}")
+        if not self.paused:
+            self._request_guidance_mode(v)
+            self._request_altitude(sysid)
+        return profile
+
+    def _reset_clock(self, clock: float) -> None:
+        """The vehicles' clock went back (every vehicle rebooted, the simulator restarted):
+        the track and plan belong to the old time base, so planning starts afresh, with the
+        newest cue if it belongs to the new one."""
+        self.counters.clock_resets += 1
+        logger.warning("vehicles' clock went back to %.1f s: new planner session", clock)
+        self.session = self._new_session()
+        self._pending.clear()
+        self._next_k = None
+        self._step_reached = None
+        self._last_plan = None
+        cue = self._last_cue
+        if cue is not None and abs(cue.t - clock) <= self.gcs.detection_max_age:
+            logger.info("target cue at t=%.1f: (%.1f, %.1f) m", cue.t, cue.x, cue.y)
+            self._cue(cue)
 
     def _cue(self, cue: TargetCue) -> None:
         self.session.cue(cue.t, (cue.x, cue.y), (cue.vx, cue.vy), sigma=cue.sigma)
@@ -447,6 +537,8 @@ class GcsDaemon:
         if clock == -math.inf:
             return
         dt = self.planner.dt
+        if self._next_k is not None and clock < (self._next_k - 2) * dt - _EPS:
+            self._reset_clock(clock)
         if self._next_k is None:
             self._next_k = math.ceil(clock / dt - _EPS)
         t_step = self._next_k * dt
@@ -690,6 +782,7 @@ class GcsDaemon:
                 "detections_rejected": dict(tracker.rejected),
                 "packets_received": sum(s.codec.messages_received for s in links),
                 "packets_rejected": sum(s.codec.rejected_total for s in links),
+                "packets_rejected_by_reason": _by_reason(links),
                 "packets_sent": sum(s.codec.packets_sent for s in links),
             },
             "tlog": str(self.tlog_path),
@@ -716,26 +809,48 @@ class GcsDaemon:
 
     # -- MQTT ------------------------------------------------------------------------------
 
+    def _mqtt_client(self) -> Any:
+        """An aiomqtt client for ``gcs.mqtt``: username/password and TLS when configured."""
+        import aiomqtt
+
+        cfg = self.gcs.mqtt
+        assert cfg.host is not None
+        password = None
+        if cfg.password_file is not None:
+            try:
+                text = Path(cfg.password_file).read_text(encoding="utf-8")
+            except OSError as exc:
+                raise ConfigError("gcs.mqtt.password_file",
+                                  f"cannot read {cfg.password_file}: {exc.strerror}") from None
+            password = text.split("\n", 1)[0].removesuffix("\r")
+        tls = None
+        if cfg.tls_ca is not None:
+            tls = aiomqtt.TLSParameters(ca_certs=cfg.tls_ca, certfile=cfg.tls_cert,
+                                        keyfile=cfg.tls_key)
+        return aiomqtt.Client(hostname=cfg.host, port=cfg.port, identifier=cfg.client_id,
+                              username=cfg.username, password=password, tls_params=tls,
+                              keepalive=10)
+
     async def _mqtt_loop(self) -> None:
         """Detections and operator commands in; reconnects with capped, jittered backoff."""
         import aiomqtt
 
         cfg = self.gcs.mqtt
         assert cfg.host is not None
-        backoff = Backoff(initial_s=0.5, max_s=10.0)
+        backoff = Backoff(initial_s=cfg.reconnect_initial, max_s=cfg.reconnect_max)
         attempt = 0
         detections = f"{cfg.prefix}/detections/{cfg.target}"
         commands = f"{cfg.prefix}/cmd"
         while not self._stop.is_set():
             try:
-                async with aiomqtt.Client(hostname=cfg.host, port=cfg.port,
-                                          identifier=cfg.client_id) as client:
+                async with self._mqtt_client() as client:
                     await client.subscribe(detections)
                     await client.subscribe(commands)
                     self._mqtt = client
+                    self.counters.mqtt_connects += 1
                     attempt = 0
-                    logger.info("MQTT %s:%d: %s and %s", cfg.host, cfg.port, detections,
-                                commands)
+                    logger.info("MQTT %s:%d%s: %s and %s", cfg.host, cfg.port,
+                                " (TLS)" if cfg.tls_ca else "", detections, commands)
                     async for message in client.messages:
                         self._on_mqtt(str(message.topic), bytes(message.payload)
                                       if isinstance(message.payload, bytes | bytearray)
@@ -744,12 +859,17 @@ class GcsDaemon:
                 self._mqtt = None
                 delay = backoff.delay(attempt, self._rng)
                 attempt += 1
-                logger.warning("MQTT %s:%d: %s; retry in %.1f s", cfg.host, cfg.port, exc,
+                logger.warning("MQTT %s:%d: %s; retry in %.2f s", cfg.host, cfg.port, exc,
                                delay)
                 with contextlib.suppress(TimeoutError):
                     async with asyncio.timeout(delay):
                         await self._stop.wait()
         self._mqtt = None
+
+    def _mqtt_reject(self, what: str, exc: InputRejected) -> None:
+        reasons = self.counters.mqtt_rejected
+        reasons[exc.reason] = reasons.get(exc.reason, 0) + 1
+        self._reject_log(what, exc.reason, exc.detail)
 
     def _on_mqtt(self, topic: str, payload: bytes) -> None:
         self._last_input = time.perf_counter()
@@ -757,18 +877,18 @@ class GcsDaemon:
             try:
                 self.operator(payload)
             except OperatorCommandError as exc:
-                logger.warning("%s", exc)
+                self.counters.operator_rejected += 1
+                self._reject_log(f"operator command on {topic}", "operator", str(exc))
             return
         if "mqtt" not in self.gcs.detection_sources:
             return
         try:
-            det = detection_from_json(payload, self.fleet, max_age=self.gcs.detection_max_age)
-        except ValueError as exc:
+            det = detection_from_json(payload, self.fleet, max_age=self.gcs.detection_max_age,
+                                      max_future=self.gcs.detection_max_future,
+                                      fence=self.fence, max_bytes=self.gcs.mqtt.max_payload)
+        except InputRejected as exc:
             self.counters.detections_dropped += 1
-            logger.warning("detection on %s: %s", topic, exc)
-            return
-        if det is None:
-            self.counters.detections_dropped += 1
+            self._mqtt_reject(f"detection on {topic[:80]}", exc)
             return
         self.counters.detections_mqtt += 1
         self._pending.append(det)
@@ -778,6 +898,14 @@ class GcsDaemon:
 def dt_tolerance(dt: float) -> float:
     """How stale a vehicle's state may be and still be planned with at a step, s."""
     return dt
+
+
+def _by_reason(links: list[Any]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for stats in links:
+        for reason, n in stats.codec.rejected.items():
+            out[str(reason)] = out.get(str(reason), 0) + n
+    return out
 
 
 def _finite(x: float) -> float | None:

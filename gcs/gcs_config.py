@@ -25,6 +25,7 @@ __all__ = [
     "GcsSettings",
     "GeofenceSettings",
     "MqttSettings",
+    "SigningSettings",
     "StreamRequest",
     "gcs_settings",
     "geofence_for",
@@ -57,6 +58,34 @@ class MqttSettings:
     target: str = "+"
     status_hz: float = 1.0
     client_id: str | None = None
+    username: str | None = None
+    password_file: str | None = None
+    tls_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    max_payload: int = 4096
+    reconnect_initial: float = 0.5
+    reconnect_max: float = 10.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class SigningSettings:
+    """MAVLink 2 signing of every link (docs/security.md).
+
+    Attributes:
+        key_file: a file whose first line is the passphrase; the key is its SHA-256 (as
+            MAVProxy's ``signing setup`` and ``persense sim --signing-key``). None: unsigned.
+        accept_unsigned: also act on unsigned packets (wrongly signed and replayed ones are
+            refused regardless). Off by default: with a key, only signed packets count.
+        unsigned_message_ids: message ids accepted unsigned anyway (RADIO_STATUS = 109 for
+            SiK radios, which inject it unsigned).
+        link_id: the link id written into our signatures.
+    """
+
+    key_file: str | None = None
+    accept_unsigned: bool = False
+    unsigned_message_ids: tuple[int, ...] = ()
+    link_id: int = 0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -89,6 +118,8 @@ class GcsSettings:
         px4_stream_hz: PX4 OFFBOARD setpoint rate, Hz (>= 5).
         command_timeout, command_attempts: COMMAND_ACK wait per attempt, s, and attempts.
         detection_max_age: MQTT detections older than this (vehicles' clock) are dropped, s.
+        detection_max_future: MQTT detections further ahead of the vehicles' clock than this
+            are dropped, s.
         detection_sources: which detections go to the track estimator: CAMERA_TRACKING_GEO_STATUS
             (``mavlink``) and the MQTT detections topic (``mqtt``). Listing one source only
             keeps a camera that reports both ways from being fused twice.
@@ -111,6 +142,7 @@ class GcsSettings:
     command_timeout: float = 1.0
     command_attempts: int = 3
     detection_max_age: float = 5.0
+    detection_max_future: float = 2.0
     detection_sources: tuple[Literal["mavlink", "mqtt"], ...] = ("mavlink", "mqtt")
     safe_mode: Literal["loiter"] = "loiter"
     planner_seed: int = 0
@@ -118,6 +150,7 @@ class GcsSettings:
     tlog_max_bytes: int = 64 * 1024 * 1024
     mqtt: MqttSettings = field(default_factory=MqttSettings)
     geofence: GeofenceSettings = field(default_factory=GeofenceSettings)
+    signing: SigningSettings = field(default_factory=SigningSettings)
 
     def __post_init__(self) -> None:
         if not self.mavlink:
@@ -128,7 +161,7 @@ class GcsSettings:
             except ValueError as exc:
                 raise ConfigError(f"gcs.mavlink[{i}]", str(exc)) from None
         for name in ("link_timeout", "heartbeat_hz", "step_grace", "setpoint_resend",
-                     "command_timeout", "detection_max_age"):
+                     "command_timeout", "detection_max_age", "detection_max_future"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"gcs.{name}", "must be a number > 0")
@@ -142,8 +175,26 @@ class GcsSettings:
         if len(set(self.vehicles)) != len(self.vehicles) or not all(
                 1 <= s <= 255 for s in self.vehicles):
             raise ConfigError("gcs.vehicles", "system ids must be distinct, 1..255")
-        if self.mqtt.status_hz <= 0:
+        if not (math.isfinite(self.mqtt.status_hz) and self.mqtt.status_hz > 0):
             raise ConfigError("gcs.mqtt.status_hz", "must be > 0")
+        if not 1 <= self.mqtt.port <= 65535:
+            raise ConfigError("gcs.mqtt.port", "must be 1..65535")
+        if self.mqtt.max_payload < 64:
+            raise ConfigError("gcs.mqtt.max_payload", "must be >= 64 bytes")
+        if not (0 < self.mqtt.reconnect_initial <= self.mqtt.reconnect_max
+                and math.isfinite(self.mqtt.reconnect_max)):
+            raise ConfigError("gcs.mqtt.reconnect_initial",
+                              "needs 0 < reconnect_initial <= reconnect_max")
+        if self.mqtt.password_file is not None and self.mqtt.username is None:
+            raise ConfigError("gcs.mqtt.password_file", "needs gcs.mqtt.username")
+        if (self.mqtt.tls_cert is None) != (self.mqtt.tls_key is None):
+            raise ConfigError("gcs.mqtt.tls_cert", "tls_cert and tls_key go together")
+        if self.mqtt.tls_cert is not None and self.mqtt.tls_ca is None:
+            raise ConfigError("gcs.mqtt.tls_ca", "a client certificate needs tls_ca")
+        if not 0 <= self.signing.link_id <= 255:
+            raise ConfigError("gcs.signing.link_id", "must be 0..255")
+        if not all(0 <= i < 2**24 for i in self.signing.unsigned_message_ids):
+            raise ConfigError("gcs.signing.unsigned_message_ids", "message ids are 0..2^24-1")
 
 
 def gcs_settings(settings: Settings) -> GcsSettings:

@@ -39,6 +39,7 @@ __all__ = [
     "ModeChanged",
     "VehicleDiscovered",
     "VehicleLost",
+    "VehicleRebooted",
     "VehicleReturned",
     "VehicleSession",
 ]
@@ -130,6 +131,20 @@ class VehicleReturned:
 
 
 @dataclass(frozen=True, slots=True)
+class VehicleRebooted:
+    """The vehicle's clock went back by more than :data:`REBOOT_S`: a new boot (an
+    autopilot reset, a restarted simulator). Its times and boot epoch start afresh."""
+
+    system_id: int
+    old_t: float
+    new_t: float
+
+
+REBOOT_S = 1.0
+"""How far time_boot_ms may go back before it is a reboot rather than reordering, s."""
+
+
+@dataclass(frozen=True, slots=True)
 class ModeChanged:
     system_id: int
     old: int
@@ -154,7 +169,8 @@ class CueReceived:
 
 
 FleetEvent: TypeAlias = (
-    VehicleDiscovered | VehicleLost | VehicleReturned | ModeChanged | CameraReport | CueReceived
+    VehicleDiscovered | VehicleLost | VehicleReturned | VehicleRebooted | ModeChanged
+    | CameraReport | CueReceived
 )
 
 
@@ -202,28 +218,43 @@ class Fleet:
             v.armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
         if v is None:
             if name == "FOLLOW_TARGET":
-                return [*events, self._cue(sysid, msg)]
+                return [*events, *self._cue(sysid, msg)]
             return events  # a system not yet discovered by its HEARTBEAT
         events += self._returned(v, now)
         v.last_seen = now
         match name:
             case "GLOBAL_POSITION_INT":
+                if not _lat_lon_ok(msg.lat, msg.lon):
+                    return events  # not a WGS-84 position: never planned with
+                events += self._rebooted(v, seconds_from_ms(msg.time_boot_ms))
                 v.x, v.y, v.z = position_from_wire(self.origin, msg.lat, msg.lon,
                                                    msg.relative_alt)
                 v.position_t = seconds_from_ms(msg.time_boot_ms)
             case "ATTITUDE":
+                if not math.isfinite(msg.yaw):
+                    return events
+                events += self._rebooted(v, seconds_from_ms(msg.time_boot_ms))
                 v.psi = heading_from_attitude_yaw(msg.yaw)
                 v.attitude_t = seconds_from_ms(msg.time_boot_ms)
             case "VFR_HUD":
-                v.airspeed = float(msg.airspeed)
+                if math.isfinite(msg.airspeed) and 0.0 <= msg.airspeed < 1000.0:
+                    v.airspeed = float(msg.airspeed)
             case "SYSTEM_TIME":
                 if msg.time_unix_usec > 0:
                     v.boot_unix_us = int(msg.time_unix_usec) - int(msg.time_boot_ms) * 1000
             case "CAMERA_TRACKING_GEO_STATUS":
-                events.append(self._camera(v, msg))
+                events += self._camera(v, msg)
             case "FOLLOW_TARGET":
-                events.append(self._cue(sysid, msg))
+                events += self._cue(sysid, msg)
         return events
+
+    def _rebooted(self, v: VehicleSession, t: float) -> list[FleetEvent]:
+        old = v.clock_t
+        if old == -math.inf or t >= old - REBOOT_S:
+            return []
+        v.position_t = v.attitude_t = v.camera_t = -math.inf
+        v.boot_unix_us = None
+        return [VehicleRebooted(v.system_id, old, t)]
 
     def _returned(self, v: VehicleSession, now: float) -> list[FleetEvent]:
         if v.live:
@@ -231,29 +262,33 @@ class Fleet:
         v.live = True
         return [VehicleReturned(v.system_id, now - v.last_seen)]
 
-    def _camera(self, v: VehicleSession, msg: Any) -> CameraReport:
+    def _camera(self, v: VehicleSession, msg: Any) -> list[FleetEvent]:
         # CAMERA_TRACKING_GEO_STATUS has no timestamp: the frame belongs to the vehicle's
         # newest state report (the simulator sends it right after them, lockstep or not).
         t = v.clock_t if v.clock_t > -math.inf else 0.0
         v.camera_t = t
         if not msg.tracking_status & M.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE:
-            return CameraReport(v.system_id, t, None)
+            return [CameraReport(v.system_id, t, None)]
+        if not _lat_lon_ok(msg.lat, msg.lon):
+            return []  # an ACTIVE report without a WGS-84 position is no detection
         x, y, _ = position_from_wire(self.origin, msg.lat, msg.lon, 0)  # a ground target
         sigma = float(msg.h_acc) if math.isfinite(msg.h_acc) and msg.h_acc > 0 else 3.0
         vx = float(msg.vel_e) if math.isfinite(msg.vel_e) else None
         vy = float(msg.vel_n) if math.isfinite(msg.vel_n) else None
         det = Detection(t=t, x=x, y=y, sigma=sigma, vx=vx, vy=vy, source=v.system_id)
-        return CameraReport(v.system_id, t, det)
+        return [CameraReport(v.system_id, t, det)]
 
-    def _cue(self, sysid: int, msg: Any) -> CueReceived:
+    def _cue(self, sysid: int, msg: Any) -> list[FleetEvent]:
+        if not _lat_lon_ok(msg.lat, msg.lon):
+            return []
         x, y, _ = position_from_wire(self.origin, msg.lat, msg.lon, 0)
         vn, ve = (float(msg.vel[0]), float(msg.vel[1]))
-        if not msg.est_capabilities & 0b10:  # bit 1: velocity valid (FOLLOW_TARGET)
-            vn = ve = 0.0
+        if not msg.est_capabilities & 0b10 or not (math.isfinite(vn) and math.isfinite(ve)):
+            vn = ve = 0.0  # bit 1: velocity valid (FOLLOW_TARGET)
         cov = float(msg.position_cov[0])
         sigma = math.sqrt(cov) if math.isfinite(cov) and cov > 0 else 3.0
         t = seconds_from_ms(int(msg.timestamp))
-        return CueReceived(sysid, TargetCue(t=t, x=x, y=y, vx=ve, vy=vn, sigma=sigma))
+        return [CueReceived(sysid, TargetCue(t=t, x=x, y=y, vx=ve, vy=vn, sigma=sigma))]
 
     def check_links(self, *, now: float) -> list[FleetEvent]:
         """Vehicles silent for ``link_timeout_s`` leave planning (call from a timer)."""
@@ -267,3 +302,8 @@ class Fleet:
     def snapshot(self) -> dict[int, VehicleSession]:
         """Copies of the sessions (for status reports)."""
         return {k: replace(v) for k, v in self.vehicles.items()}
+
+
+def _lat_lon_ok(lat_e7: int, lon_e7: int) -> bool:
+    """A degE7 latitude/longitude pair within WGS-84's ranges."""
+    return abs(lat_e7) <= 900_000_000 and abs(lon_e7) <= 1_800_000_000

@@ -39,6 +39,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--vehicles", metavar="IDS", help="expected system ids, e.g. 1,2 "
                                                      "(replaces gcs.vehicles)")
     p.add_argument("--mqtt", metavar="HOST:PORT", help="broker (replaces gcs.mqtt host/port)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing passphrase file, first line (replaces "
+                        "gcs.signing.key_file); unsigned packets are then refused")
     p.add_argument("--tlog", metavar="FILE",
                    help="telemetry log (default gcs.tlog_dir/gcs-<time>.tlog)")
     p.add_argument("--status-file", metavar="FILE", help="also write the status JSON here")
@@ -76,6 +79,9 @@ def run(args: argparse.Namespace) -> int:
     if args.mqtt:
         host, port = _host_port(args.mqtt)
         gcs = dataclasses.replace(gcs, mqtt=dataclasses.replace(gcs.mqtt, host=host, port=port))
+    if args.signing_key:
+        gcs = dataclasses.replace(gcs, signing=dataclasses.replace(gcs.signing,
+                                                                   key_file=args.signing_key))
     city = read_map_file(args.map) if args.map else load_map(settings.map)
     stamp = datetime.datetime.now().strftime("%Y%m%dT%H%M%S")
     tlog = Path(args.tlog) if args.tlog else Path(gcs.tlog_dir) / f"gcs-{stamp}.tlog"

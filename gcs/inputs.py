@@ -1,0 +1,238 @@
+"""Validation of what arrives over MQTT: detections and operator commands. Pure.
+
+Every payload on ``{prefix}/detections/{target}`` and ``{prefix}/cmd`` comes from outside the
+daemon and is treated as hostile until it has passed, in order:
+
+1. a size limit (``too_large``), before it is parsed at all;
+2. UTF-8 JSON (``not_json``);
+3. the JSON Schema of its topic, docs/schemas/detection.schema.json or cmd.schema.json
+   (``schema``): required fields, types, integer ranges, no unknown fields;
+4. finite numbers (``not_finite``: NaN, ±Infinity and numbers too large for a float, which
+   Python's JSON reader accepts although JSON has none) and WGS-84 ranges (``out_of_range``).
+
+What needs the daemon's state -- the operating area, the vehicles' clock -- is judged by
+:func:`detection_in_map`: ``outside_area``, ``future``, ``stale`` and ``no_clock`` (no
+SYSTEM_TIME heard yet, so Unix time cannot be put on the vehicles' clock). Every failure is an
+:class:`InputRejected` whose ``reason`` is one of :data:`REJECT_REASONS`: the key it is
+counted under in the status.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from planner.errors import PlannerError
+
+__all__ = [
+    "REJECT_REASONS",
+    "DetectionDoc",
+    "InputRejected",
+    "OperatorCommand",
+    "parse_detection",
+    "parse_operator_command",
+]
+
+REJECT_REASONS = ("too_large", "not_json", "schema", "not_finite", "out_of_range",
+                  "outside_area", "future", "stale", "no_clock")
+"""Why an MQTT payload was refused (the keys of the status's ``mqtt_rejected``)."""
+
+LEVELS = ("none", "dynamics", "road", "all")
+
+_DETECTION_FIELDS = frozenset({"target_id", "time_unix_us", "time_boot_ms", "lat", "lon", "alt",
+                               "velocity", "h_acc", "vel_acc", "source"})
+_VELOCITY_FIELDS = frozenset({"north", "east", "down"})
+_SOURCE_FIELDS = frozenset({"sysid", "compid"})
+_COMMAND_FIELDS: dict[str, frozenset[str]] = {
+    "pause": frozenset({"cmd"}),
+    "resume": frozenset({"cmd"}),
+    "level": frozenset({"cmd", "level"}),
+    "planner": frozenset({"cmd", "planner"}),
+    "cue": frozenset({"cmd", "lat", "lon", "vn", "ve", "sigma"}),
+}
+_MAX_UINT64 = 2**64 - 1
+
+
+class InputRejected(PlannerError, ValueError):
+    """An MQTT payload that was refused; ``reason`` is one of :data:`REJECT_REASONS`."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(reason, detail)
+        self.reason = reason
+        self.detail = detail
+
+    def __str__(self) -> str:
+        return f"{self.reason}: {self.detail}"
+
+
+@dataclass(frozen=True, slots=True)
+class DetectionDoc:
+    """A detection that passed the schema, finite and range checks (wire units).
+
+    Attributes:
+        target_id: which target. time_unix_us: the camera frame, Unix µs (vehicles' clock).
+        lat, lon: WGS-84, degrees. velocity: (north, east), m/s, or None.
+        h_acc: 1σ per axis, m, or None. sysid: the source UAV.
+    """
+
+    target_id: int
+    time_unix_us: int
+    lat: float
+    lon: float
+    velocity: tuple[float, float] | None
+    h_acc: float | None
+    sysid: int
+
+
+@dataclass(frozen=True, slots=True)
+class OperatorCommand:
+    """An operator command that passed its schema (docs/schemas/cmd.schema.json).
+
+    ``value`` is the ``level`` or ``planner`` name; ``lat``/``lon`` (degrees), ``vn``/``ve``
+    (m/s) and ``sigma`` (m) belong to ``cue``.
+    """
+
+    cmd: Literal["pause", "resume", "level", "planner", "cue"]
+    value: str | None = None
+    lat: float = 0.0
+    lon: float = 0.0
+    vn: float = 0.0
+    ve: float = 0.0
+    sigma: float = 10.0
+
+
+def _load(payload: bytes | str, max_bytes: int) -> Any:
+    raw = payload.encode("utf-8", "surrogatepass") if isinstance(payload, str) else payload
+    if len(raw) > max_bytes:
+        raise InputRejected("too_large", f"{len(raw)} bytes > {max_bytes}")
+    try:
+        return json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise InputRejected("not_json", str(exc)[:120]) from None
+
+
+def _fields(doc: Any, allowed: frozenset[str], where: str) -> dict[str, Any]:
+    if not isinstance(doc, dict):
+        raise InputRejected("schema", f"{where} must be an object, not {type(doc).__name__}")
+    unknown = sorted(set(doc) - allowed)
+    if unknown:
+        raise InputRejected("schema", f"{where}: unknown field {unknown[0]!r}")
+    return doc
+
+
+def _integer(doc: dict[str, Any], key: str, lo: int, hi: int, *, required: bool = True,
+             ) -> int | None:
+    if key not in doc:
+        if required:
+            raise InputRejected("schema", f"{key} is required")
+        return None
+    value = doc[key]
+    # JSON Schema's "integer" also admits 1.0; bool is never one.
+    if isinstance(value, float) and math.isfinite(value) and value.is_integer():
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InputRejected("schema", f"{key} must be an integer")
+    if not lo <= value <= hi:
+        raise InputRejected("schema", f"{key} {value} outside [{lo}, {hi}]")
+    return value
+
+
+def _number(doc: dict[str, Any], key: str, *, required: bool = False) -> float | None:
+    if key not in doc:
+        if required:
+            raise InputRejected("schema", f"{key} is required")
+        return None
+    value = doc[key]
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InputRejected("schema", f"{key} must be a number")
+    try:
+        x = float(value)
+    except OverflowError:
+        raise InputRejected("not_finite", f"{key} does not fit a float") from None
+    if not math.isfinite(x):
+        raise InputRejected("not_finite", f"{key} is {value}")
+    return x
+
+
+def _lat_lon(doc: dict[str, Any]) -> tuple[float, float]:
+    lat = _number(doc, "lat", required=True)
+    lon = _number(doc, "lon", required=True)
+    assert lat is not None and lon is not None
+    if not -90.0 <= lat <= 90.0:
+        raise InputRejected("out_of_range", f"lat {lat} outside [-90, 90]")
+    if not -180.0 <= lon <= 180.0:
+        raise InputRejected("out_of_range", f"lon {lon} outside [-180, 180]")
+    return lat, lon
+
+
+def parse_detection(payload: bytes | str, *, max_bytes: int = 4096) -> DetectionDoc:
+    """Check one detection payload (docs/schemas/detection.schema.json).
+
+    Raises:
+        InputRejected: too large, not JSON, not the schema, not finite, or out of range.
+    """
+    doc = _fields(_load(payload, max_bytes), _DETECTION_FIELDS, "a detection")
+    target_id = _integer(doc, "target_id", 0, _MAX_UINT64)
+    time_unix_us = _integer(doc, "time_unix_us", 0, _MAX_UINT64)
+    _integer(doc, "time_boot_ms", 0, _MAX_UINT64, required=False)
+    lat, lon = _lat_lon(doc)
+    _number(doc, "alt")
+    for key in ("h_acc", "vel_acc"):
+        value = _number(doc, key)
+        if value is not None and value < 0:
+            raise InputRejected("schema", f"{key} {value} < 0")
+    h_acc = _number(doc, "h_acc")
+    velocity = None
+    if "velocity" in doc:
+        vel = _fields(doc["velocity"], _VELOCITY_FIELDS, "velocity")
+        north = _number(vel, "north", required=True)
+        east = _number(vel, "east", required=True)
+        _number(vel, "down")
+        assert north is not None and east is not None
+        velocity = (north, east)
+    if "source" not in doc:
+        raise InputRejected("schema", "source is required")
+    source = _fields(doc["source"], _SOURCE_FIELDS, "source")
+    sysid = _integer(source, "sysid", 1, 255)
+    _integer(source, "compid", 0, 255, required=False)
+    assert target_id is not None and time_unix_us is not None and sysid is not None
+    return DetectionDoc(target_id=target_id, time_unix_us=time_unix_us, lat=lat, lon=lon,
+                        velocity=velocity, h_acc=h_acc, sysid=sysid)
+
+
+def parse_operator_command(payload: bytes | str, *, max_bytes: int = 4096) -> OperatorCommand:
+    """Check one operator command (docs/schemas/cmd.schema.json).
+
+    Raises:
+        InputRejected: too large, not JSON, not the schema, not finite, or out of range.
+    """
+    doc = _load(payload, max_bytes)
+    if not isinstance(doc, dict) or not isinstance(doc.get("cmd"), str):
+        raise InputRejected("schema", 'an operator command is {"cmd": ...}')
+    cmd = doc["cmd"]
+    if cmd not in _COMMAND_FIELDS:
+        raise InputRejected("schema", f"unknown cmd {cmd[:40]!r}")
+    _fields(doc, _COMMAND_FIELDS[cmd], f"cmd {cmd}")
+    match cmd:
+        case "pause" | "resume":
+            return OperatorCommand(cmd)
+        case "level":
+            level = doc.get("level")
+            if level not in LEVELS:
+                raise InputRejected("schema", f"level must be one of {list(LEVELS)}")
+            return OperatorCommand("level", value=str(level))
+        case "planner":
+            name = doc.get("planner")
+            if not isinstance(name, str) or not name or len(name) > 64:
+                raise InputRejected("schema", "planner must be a name")
+            return OperatorCommand("planner", value=name)
+        case _:
+            lat, lon = _lat_lon(doc)
+            sigma = _number(doc, "sigma")
+            if sigma is not None and sigma <= 0:
+                raise InputRejected("schema", f"sigma {sigma} must be > 0")
+            return OperatorCommand("cue", lat=lat, lon=lon, vn=_number(doc, "vn") or 0.0,
+                                   ve=_number(doc, "ve") or 0.0,
+                                   sigma=sigma if sigma is not None else 10.0)
