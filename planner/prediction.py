@@ -62,6 +62,8 @@ _STOPPED_SPEED = 0.5
 # sample may cross in one resolution (a 25 m/s step crosses one 100 m block at most).
 _MAX_REDRAWS = 32
 _MAX_HOPS = 64
+# Manoeuvre tables kept per predictor (each a few tens of KiB).
+_MAX_CONTEXTS = 64
 
 
 class PredictionError(PlannerError, ValueError):
@@ -306,6 +308,9 @@ class Predictor:
         else:
             self._nearest_road_cell = np.full(cells.n_cells, -1, dtype=np.int64)
         self._nearest_road_cell.setflags(write=False)
+        # Manoeuvre tables per (level, speed class, patterns): a memo of pure functions of
+        # the map and the key, so predictions do not depend on what was predicted before.
+        self._contexts: dict[tuple[object, ...], _Context] = {}
 
     def predict(
         self,
@@ -424,7 +429,7 @@ class Predictor:
         # A sample spread behind the node it left is put at that node: which segment lies
         # behind is not known. One spread past the node ahead is resolved as a crossing.
         s = np.maximum(np.where(fwd, along, length - along), 0.0)
-        ctx = _Context(self, level, acc, speed)
+        ctx = self._context(level, acc, speed)
         ctx.cross_intersections(seg, fwd, s, rng)
         out = np.empty((k, n, 2))
         for step in range(extra + k):
@@ -434,6 +439,25 @@ class Predictor:
             if step >= extra:
                 out[step - extra] = roads.positions(seg, fwd, s, lateral)
         return out
+
+    def _context(self, level: str, acc: PatternAccuracies, speed: float) -> _Context:
+        """The manoeuvre tables of one (level, speed class, patterns), built on first use.
+
+        Speed enters the PMFs only through the indicators of Eq. 28, so one table serves
+        every speed in the same class; a pattern enters through its accuracy (and the
+        origin node or the slowing-down flag it uses).
+        """
+        v = max(speed, self.target.v3)  # as turn_pmf_dynamics clips it
+        key = (level, v <= self.target.v1, v <= self.target.v2,
+               tuple(float(getattr(acc, name)) for name in PATTERNS),
+               acc.origin_node, acc.slowing_down)
+        ctx = self._contexts.get(key)
+        if ctx is None:
+            ctx = _Context(self, level, acc, speed)
+            if len(self._contexts) >= _MAX_CONTEXTS:
+                self._contexts.pop(next(iter(self._contexts)))
+            self._contexts[key] = ctx
+        return ctx
 
     # --- Eq. 15 -----------------------------------------------------------------------------
 
@@ -456,6 +480,21 @@ class Predictor:
         for arr in (samples, out_cells, out_prob, out_xy):
             arr.setflags(write=False)
         return ProbabilityMap(samples, out_cells, out_prob, out_xy, level)
+
+
+def _election_bounds(pmf: Float) -> Float:
+    """(N, 3) the bounds TURN_ELECTION compares p_sel with, per PMF row (N, 4)."""
+    cdf = np.cumsum(pmf, axis=-1)
+    tail = np.cumsum(pmf[..., ::-1], axis=-1)[..., ::-1]
+    return np.ascontiguousarray(np.where(tail[..., 1:] > 0.0, cdf[..., :3], np.inf))
+
+
+def _elect(p_sel: Float, bounds: Float) -> Int:
+    """:func:`turn_election` given the bounds of each draw's PMF: (N,) and (N, 3)."""
+    x = (bounds[:, 0] <= p_sel).astype(np.int64)
+    x += bounds[:, 1] <= p_sel
+    x += bounds[:, 2] <= p_sel
+    return x
 
 
 class _Context:
@@ -482,6 +521,24 @@ class _Context:
             if level == "all" and float(getattr(acc, name)) > 0.0
             and (name != "shortest_path" or origin is not None)
         ]
+        # The PMFs of every directed segment (mid-block) and of every (node, arrival
+        # heading) (intersection), with their TURN_ELECTION bounds: the per-step work is
+        # then a look-up. Row of a directed segment: 2·seg + (0 forward, 1 backward); of an
+        # arrival: 4·node + heading.
+        roads = self.roads
+        n_seg, n_node = roads.seg_nodes.shape[0], roads.node_xy.shape[0]
+        seg_all = np.repeat(np.arange(n_seg, dtype=np.int64), 2)
+        fwd_all = np.tile(np.array([True, False]), n_seg)
+        self.mid_bounds = _election_bounds(self.midblock_pmf(seg_all, fwd_all))
+        node_all = np.repeat(np.arange(n_node, dtype=np.int64), 4)
+        heading_all = np.tile(np.arange(4, dtype=np.int64), n_node)
+        pmf, cards = self.intersection_pmf(node_all, heading_all)
+        self.int_bounds = _election_bounds(pmf)
+        self.int_exit = np.asarray(roads.exit_segment[node_all[:, None], cards])  # (4M, 4)
+        self.seg_length = roads.seg_length
+        # Per directed segment: the node it drives to and the arrival heading there.
+        self.to_node = np.asarray(roads.seg_nodes[:, ::-1]).reshape(-1)  # (2S,)
+        self.arrival = np.asarray(roads.arrive_card).reshape(-1)  # (2S,)
 
     # Mid-block (E_I = 0) ----------------------------------------------------------------------
 
@@ -529,12 +586,12 @@ class _Context:
     ) -> None:
         """Draw straight / U-turn for the samples away from both ends (in place)."""
         radius = self.params.intersection_radius
-        length = self.roads.seg_length[seg]
+        length = self.seg_length[seg]
         mid = np.flatnonzero((s > radius) & (length - s > radius))  # E_I = 0, Eq. 25
         if mid.size == 0:
             return
-        pmf = self.midblock_pmf(seg[mid], fwd[mid])
-        x = turn_election(rng.random(mid.size), pmf)  # Eq. 26, Alg. 1
+        row = 2 * seg[mid] + ~fwd[mid]
+        x = _elect(rng.random(mid.size), self.mid_bounds[row])  # Eq. 26, Alg. 1
         u = mid[x == U_TURN]
         fwd[u] = ~fwd[u]
         s[u] = length[u] - s[u]
@@ -581,15 +638,16 @@ class _Context:
         """Move every sample past the end of its segment onto the next one (in place)."""
         roads = self.roads
         for _ in range(_MAX_HOPS):
-            over = np.flatnonzero(s >= roads.seg_length[seg])
+            length = self.seg_length[seg]
+            over = np.flatnonzero(s >= length)
             if over.size == 0:
                 return
-            node = roads.to_node(seg[over], fwd[over])
-            heading = roads.heading_on_arrival(seg[over], fwd[over])
-            pmf, cards = self.intersection_pmf(node, heading)
-            x = turn_election(rng.random(over.size), pmf)  # Eq. 26, Alg. 1
-            new_seg = roads.exit_segment[node, cards[np.arange(over.size), x]]
-            s[over] -= roads.seg_length[seg[over]]  # carry the leftover distance
+            directed = 2 * seg[over] + ~fwd[over]
+            node = self.to_node[directed]
+            row = 4 * node + self.arrival[directed]
+            x = _elect(rng.random(over.size), self.int_bounds[row])  # Eq. 26, Alg. 1
+            new_seg = self.int_exit[row, x]
+            s[over] -= length[over]  # carry the leftover distance
             seg[over] = new_seg
             fwd[over] = roads.seg_nodes[new_seg, 0] == node
         # Still past the end after _MAX_HOPS crossings in one step (segments far shorter than
