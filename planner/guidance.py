@@ -125,12 +125,41 @@ def candidate_tables(
 
     # Eq. 53-54. The paper's Eq. 53 multiplies f by s_ij, which makes the penalty vanish as two
     # UAVs close in, so it would reward collisions; we use J³_i = Σ_m Σ_{j≠i} f(s_ij(m)).
-    diff = paths[:, :, None, None, :, :] - paths[None, None, :, :, :, :]  # (N,A,N,A,k*,3)
-    s = np.linalg.norm(diff, axis=-1)
-    pair = collision_penalty(s, params.d_min, params.delta_d).sum(axis=-1)
-    eye = np.eye(n, dtype=bool)[:, None, :, None]
-    pair = np.where(eye, 0.0, pair)
+    pair = _pair_penalty(paths, v[:, 0] * dt * k, params)
     return CandidateTables(rates, paths, vis, loss, control, tie, pair)
+
+
+# f of Eq. 54 is exactly 0.0 in double precision once (d − d0 − Δd/2) / (Δd/8) >= this
+# (tanh rounds to 1 from about 19.1 on).
+_PENALTY_ZERO = 20.0
+
+
+def _pair_penalty(paths: Float, reach: Float, params: GuidanceParams) -> Float:
+    """(N, A, N, A) Σ_m f(s_ij(m)) of Eq. 54 for paths (N, A, k*, 3), zero for i == j.
+
+    Each unordered pair of UAVs is evaluated once (s_ij = s_ji exactly) and a pair that
+    cannot come within f's reach over the horizon is skipped: both fly at most ``reach``
+    (N,) m from where they are, and beyond _PENALTY_ZERO f is exactly zero.
+    """
+    n, a = paths.shape[:2]
+    pair = np.zeros((n, a, n, a))
+    if n < 2:
+        return pair
+    iu, ju = np.triu_indices(n, 1)
+    start = paths[:, 0, 0, :]  # first step of any candidate; reach covers the rest
+    gap = np.linalg.norm(start[iu] - start[ju], axis=-1)
+    never = params.d_min + params.delta_d / 2.0 + _PENALTY_ZERO * params.delta_d / 8.0
+    close = gap - (reach[iu] + reach[ju]) * (1.0 + 1e-9) - 1e-6 <= never
+    iu, ju = iu[close], ju[close]
+    if iu.size == 0:
+        return pair
+    diff = paths[iu][:, :, None, :, :] - paths[ju][:, None, :, :, :]  # (M, A, A, k*, 3)
+    dist = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]
+                   + diff[..., 2] * diff[..., 2])
+    f = collision_penalty(dist, params.d_min, params.delta_d).sum(axis=-1)  # (M, A, A)
+    pair[iu, :, ju, :] = f
+    pair[ju, :, iu, :] = f.transpose(0, 2, 1)
+    return pair
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,13 +197,15 @@ def _unary(t: CandidateTables, params: GuidanceParams) -> Float:
 
 
 def _joint_cost(t: CandidateTables, params: GuidanceParams, choice: Sequence[int]) -> float:
+    """Σ_i unary(i, a_i) + Σ_i Σ_{j≠i} W3·pair(i, a_i, j, a_j), summed left to right."""
     unary = _unary(t, params)
-    total = float(sum(unary[i, a] for i, a in enumerate(choice)))
-    for i, a in enumerate(choice):
-        for j, b in enumerate(choice):
-            if i != j:
-                total += params.w3 * float(t.pair_penalty[i, a, j, b])
-    return total
+    c = np.asarray(choice, dtype=np.intp)
+    n = len(c)
+    i, j = np.nonzero(~np.eye(n, dtype=bool))  # (i, j) pairs in row-major order
+    terms = np.concatenate(
+        [[0.0], unary[np.arange(n), c], params.w3 * t.pair_penalty[i, c[i], j, c[j]]]
+    )
+    return float(np.add.accumulate(terms)[-1])  # sequential, as a Python loop adds
 
 
 def _exhaustive(t: CandidateTables, params: GuidanceParams) -> tuple[Int, int]:
@@ -206,13 +237,16 @@ def _coordinate_descent(
     unary = _unary(t, params)
     choice = start.copy()
     evaluated = 0
+    weight = 2.0 * params.w3
+    others = [np.array([j for j in range(n) if j != i], dtype=np.intp) for i in range(n)]
     for _ in range(max_sweeps):
         changed = False
         for i in range(n):
-            cost = unary[i].copy()
-            for j in range(n):
-                if j != i:
-                    cost += 2.0 * params.w3 * t.pair_penalty[i, :, j, choice[j]]
+            # unary + Σ_{j≠i} 2·W3·pair, added in j order (np.add.accumulate is sequential).
+            js = others[i]
+            terms = np.concatenate([unary[i][None, :], weight * t.pair_penalty[i, :, js,
+                                                                               choice[js]]])
+            cost = np.add.accumulate(terms, axis=0)[-1]
             evaluated += a
             best = int(np.argmin(cost))
             if cost[best] < cost[choice[i]] - 1e-12:
@@ -266,12 +300,10 @@ def plan_guidance(
     j1 = t.visibility_loss[idx, choice]
     j2 = t.control[idx, choice]
     tie = t.tie_break[idx, choice]
-    j3 = sum(
-        float(t.pair_penalty[i, choice[i], j, choice[j]])
-        for i in range(n)
-        for j in range(n)
-        if i != j
-    )
+    pi, pj = np.nonzero(~np.eye(n, dtype=bool))  # row-major, the order of a double loop
+    j3 = float(np.add.accumulate(
+        np.concatenate([[0.0], t.pair_penalty[pi, choice[pi], pj, choice[pj]]])
+    )[-1])
     vis = t.visible[idx, choice]  # (N, k*, P)
     seen = vis.any(axis=0)  # (k*, P)
     k = prediction.prob.shape[0]
