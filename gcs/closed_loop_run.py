@@ -19,7 +19,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -162,11 +162,16 @@ async def _stop(proc: asyncio.subprocess.Process, timeout: float) -> int:
 async def run_closed_loop(
     spec: ClosedLoopSpec, out: Path, *, timeout_s: float = 900.0,
     env: dict[str, str] | None = None,
+    during: Callable[[int], Awaitable[None]] | None = None,
 ) -> ClosedLoopResult:
     """Run the daemon, then the simulator against it, until the simulator's duration ends.
 
     Both processes' stderr go to ``out/gcs.log`` and ``out/sim.log``. Both are always
     stopped (SIGTERM, then SIGKILL) before this returns or raises.
+
+    Args:
+        during: awaited alongside the simulator once it has started, with the daemon's
+            UDP port (a third party on the link); the run waits for it to finish.
 
     Raises:
         TimeoutError: the run took longer than ``timeout_s`` of wall clock.
@@ -192,6 +197,8 @@ async def run_closed_loop(
                 *sim_command(spec, mavlink=f"udpout:127.0.0.1:{port}", truth_log=truth),
                 stdout=sim_log, stderr=asyncio.subprocess.STDOUT, env=environment)
             async with asyncio.timeout(timeout_s):
+                if during is not None:
+                    await during(port)
                 sim_rc = await sim.wait()
         finally:
             if sim is not None:

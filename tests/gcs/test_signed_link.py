@@ -1,0 +1,174 @@
+"""MAVLink 2 signing end to end: ``persense sim`` and ``persense gcs`` share a key, and a
+third process without it (tests/gcs/forger.py) forges commands to the vehicles and camera
+reports to the daemon during a lockstep run.
+
+Nothing forged may change anything: the simulator's truth must equal the in-process campaign
+bit for bit (as tests/gcs/test_closed_loop.py checks for an unforged run), and every forged
+packet must be counted as rejected, under the right reason, by the program it was sent to.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import functools
+import json
+import math
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from gcs.closed_loop_run import ClosedLoopResult, ClosedLoopSpec, read_truth_log, run_closed_loop
+from gcs.mavlink import MavlinkCodec, SigningConfig, dialect, key_from_passphrase, wall_clock_us
+from gcs.settings import load_map, load_settings
+from sim_bridge.closed_loop import run_scenario, trace_columns
+
+M = dialect
+SEED = 4
+DURATION = 120.0
+PASSPHRASE = "persense test signing passphrase"
+FORGER = Path(__file__).with_name("forger.py")
+REPEAT = 10
+REPLAY_AGE_US = 120_000_000  # a capture two minutes old
+
+
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _codecs(system_id: int, component_id: int) -> dict[str, tuple[MavlinkCodec, int]]:
+    """How the forger's frames are made: unsigned, with a wrong key, and a stale capture of
+    correctly signed traffic (the only way to hold a valid signature without the key)."""
+    return {
+        "unsigned": (MavlinkCodec(system_id=system_id, component_id=component_id), 0),
+        "bad_signature": (MavlinkCodec(system_id=system_id, component_id=component_id,
+                                       signing=SigningConfig(key_from_passphrase("guess"))), 0),
+        "replayed": (MavlinkCodec(system_id=system_id, component_id=component_id,
+                                  signing=SigningConfig(key_from_passphrase(PASSPHRASE))),
+                     REPLAY_AGE_US),
+    }
+
+
+def _vehicle_bound() -> list[tuple[str, bytes]]:
+    """As the ground station (255/190): vehicle 1 to RTL (DO_SET_MODE), and a 45° bank."""
+    rtl = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                         M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 11, 0, 0, 0, 0, 0)
+    phi = math.radians(45.0)
+    bank = M.MAVLink_set_attitude_target_message(
+        0, 1, 1, 0b11000110, [math.cos(phi / 2), math.sin(phi / 2), 0.0, 0.0], 0, 0, 0, 0)
+    now = wall_clock_us()
+    return [(reason, codec.encode(msg, now_us=now - age))
+            for reason, (codec, age) in _codecs(255, 190).items() for msg in (rtl, bank)]
+
+
+def _daemon_bound(lat: float, lon: float) -> list[tuple[str, bytes]]:
+    """As vehicle 1's camera (1/1): the target seen at (lat, lon); and a vehicle 7."""
+    report = M.MAVLink_camera_tracking_geo_status_message(
+        M.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, round(lat * 1e7), round(lon * 1e7), 10.0, 1.0,
+        1.0, 0.0, 0.0, 0.0, 0.5, 100.0, 0.0, math.nan, 0)
+    now = wall_clock_us()
+    frames = [(reason, codec.encode(report, now_us=now - age))
+              for reason, (codec, age) in _codecs(1, 1).items()]
+    intruder = M.MAVLink_heartbeat_message(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                           M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15, 4, 3)
+    frames += [(reason, codec.encode(intruder, now_us=now - age))
+               for reason, (codec, age) in _codecs(7, 1).items() if reason != "replayed"]
+    return frames
+
+
+@dataclasses.dataclass
+class ForgedRun:
+    result: ClosedLoopResult
+    sent_to_sim: dict[str, int]
+    sent_to_gcs: dict[str, int]
+    sim_log: str
+
+
+@pytest.fixture(scope="module")
+def forged_run(tmp_path_factory: pytest.TempPathFactory) -> ForgedRun:
+    out = tmp_path_factory.mktemp("signed")
+    key_file = out / "signing.key"
+    key_file.write_text(PASSPHRASE + "\n", encoding="utf-8")
+    sim_port = _free_udp_port()
+    spec = ClosedLoopSpec(seed=SEED, duration=DURATION,
+                          extra_gcs=("--signing-key", str(key_file)),
+                          extra_sim=("--signing-key", str(key_file),
+                                     "--mavlink", f"udpin:127.0.0.1:{sim_port}"))
+    origin = load_map(load_settings(None).map).origin
+    lat, lon, _ = origin.to_geodetic(300.0, -250.0, 0.0)  # inside the area, not the target
+    to_sim, to_gcs = _vehicle_bound(), _daemon_bound(float(lat), float(lon))
+    sent_to_sim = {r: REPEAT * sum(1 for q, _ in to_sim if q == r) for r, _ in to_sim}
+    sent_to_gcs = {r: REPEAT * sum(1 for q, _ in to_gcs if q == r) for r, _ in to_gcs}
+
+    async def forge(gcs_port: int) -> None:
+        sim_log = out / "sim.log"
+        async with asyncio.timeout(30.0):  # the simulator's udpin socket is open
+            while f"udpin:127.0.0.1:{sim_port} carries" not in (
+                    sim_log.read_text() if sim_log.exists() else ""):
+                await asyncio.sleep(0.02)
+        frames = ([["127.0.0.1", sim_port, f.hex()] for _, f in to_sim]
+                  + [["127.0.0.1", gcs_port, f.hex()] for _, f in to_gcs])
+        plan = out / "frames.json"
+        plan.write_text(json.dumps({"frames": frames, "repeat": REPEAT, "interval_s": 0.05}))
+        proc = await asyncio.create_subprocess_exec(sys.executable, str(FORGER), str(plan),
+                                                    stdout=asyncio.subprocess.PIPE)
+        stdout, _ = await proc.communicate()
+        assert proc.returncode == 0
+        sent = json.loads(stdout)["sent"]
+        assert sent == {f"127.0.0.1:{sim_port}": len(to_sim) * REPEAT,
+                        f"127.0.0.1:{gcs_port}": len(to_gcs) * REPEAT}
+
+    result = asyncio.run(run_closed_loop(spec, out, timeout_s=120.0, during=forge))
+    return ForgedRun(result, sent_to_sim, sent_to_gcs, (out / "sim.log").read_text())
+
+
+@functools.cache
+def _in_process_truth(duration: float) -> Any:
+    s = load_settings(None)
+    spec = dataclasses.replace(s.scenario, duration=duration)
+    run = run_scenario(load_map(s.map), s.planner, spec, np.random.SeedSequence(SEED),
+                       vehicle=s.vehicle, record_trace=True, mavlink_resolution=True)
+    assert run.trace is not None
+    return run.trace
+
+
+def test_forged_mode_and_attitude_commands_to_the_vehicles_change_nothing(
+        forged_run: ForgedRun) -> None:
+    # Every forged DO_SET_MODE and SET_ATTITUDE_TARGET was refused by the simulator...
+    rejected = re.search(r"(\d+) packets rejected", forged_run.sim_log)
+    assert rejected is not None
+    assert int(rejected.group(1)) == sum(forged_run.sent_to_sim.values()) == 60
+    # ... and the vehicles flew exactly as in the unforged in-process loop: no RTL, no bank
+    # other than the daemon's, no step answered by anyone else.
+    truth = read_truth_log(forged_run.result.truth_log)
+    inproc = _in_process_truth(DURATION)
+    for column in trace_columns(2):
+        np.testing.assert_array_equal(truth[column], inproc[column], err_msg=column)
+    assert "lockstep timeouts" in forged_run.sim_log
+    assert "; 0 lockstep timeouts" in forged_run.sim_log
+
+
+def test_forged_camera_reports_to_the_daemon_do_not_move_the_track(
+        forged_run: ForgedRun) -> None:
+    counters = forged_run.result.final_status["counters"]
+    assert counters["packets_rejected_by_reason"] == forged_run.sent_to_gcs
+    assert counters["packets_rejected"] == sum(forged_run.sent_to_gcs.values()) == 50
+    status = forged_run.result.final_status
+    assert [u["sysid"] for u in status["uavs"]] == [1, 2]  # no vehicle 7
+    # Exactly the genuine camera reports were taken: one per step per UAV that saw the target.
+    truth = read_truth_log(forged_run.result.truth_log)
+    genuine = int(truth["uav0_visible"].sum() + truth["uav1_visible"].sum())
+    assert counters["detections_mavlink"] == genuine > 0
+    # The track, and with it every plan, is the unforged one: the same trajectories.
+    inproc = _in_process_truth(DURATION)
+    for column in ("uav0_x", "uav0_y", "uav1_x", "uav1_y"):
+        np.testing.assert_array_equal(truth[column], inproc[column], err_msg=column)
+    assert counters["steps"] == int(DURATION) and counters["replacements"] == 0
