@@ -51,6 +51,18 @@ planner:
     delta_d: 40.0              # ours: Eq. 54 delta d
     tie_break: true            # ours: the documented fix; false is the strict paper
     tie_break_weight: 1.0      # ours
+    cooperative:               # ours, all of it: the planner "cooperative" (docs/cooperative.md)
+      segment_steps: [3, 9]    # two constant-rate segments, horizon 12 s
+      segment_fractions: [[-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0],
+                          [-1.0, -0.5, 0.0, 0.5, 1.0]]
+      discount: 1.0            # weight of horizon step m: discount^m
+      redundancy_weight: 0.3   # each UAV's own loss, beside the joint one
+      terminal_weight: 1.0     # distance of the lead point to the last predicted step
+      terminal_lead: 100.0     # m ahead of the final position along the final heading
+      terminal_radius: 100.0   # m counted as zero
+      control_weight: 0.02     # on (u / u_max)^2 per step
+      entry_grid: 20.0         # m, predicted cells merged into squares of this side
+      warm_start: true         # the previous plan moved on by one step
 
 vehicle:
   airspeed: 29.0               # paper: 29 m/s

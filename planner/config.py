@@ -19,6 +19,7 @@ from .errors import ConfigError
 __all__ = [
     "INFORMATION_LEVELS",
     "PLANNERS",
+    "CooperativeParams",
     "GuidanceParams",
     "PlannerConfig",
     "PredictionParams",
@@ -30,9 +31,9 @@ __all__ = [
 ]
 
 InformationLevel = Literal["none", "road", "dynamics", "all"]
-PlannerName = Literal["paper"]
+PlannerName = Literal["paper", "cooperative"]
 INFORMATION_LEVELS: tuple[str, ...] = ("none", "dynamics", "road", "all")
-PLANNERS: tuple[str, ...] = ("paper",)
+PLANNERS: tuple[str, ...] = ("paper", "cooperative")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -127,12 +128,62 @@ class PredictionParams:
     intersection_radius: float = 10.0
 
 
+_EQ49 = (-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CooperativeParams:
+    """The ``cooperative`` planner (planner.cooperative, docs/cooperative.md); all ours.
+
+    Attributes:
+        segment_steps: steps of each constant-rate segment of a command sequence; their sum
+            is the planning horizon H, which is also the prediction's (ours: 3 + 9 = 12).
+        segment_fractions: the heading rates each segment may hold, as fractions of ψ̇_max
+            (ours: Eq. 49's nine, then five).
+        discount: weight γ^m of horizon step m in the visibility loss (ours: 1, no discount).
+        redundancy_weight: weight λ of each UAV's own expected loss added to the joint one,
+            so that a UAV with nothing left to add still keeps the target in view as a
+            spare when the plan goes wrong (ours: 0.3).
+        terminal_weight: weight of the terminal value, each UAV's expected distance from
+            its lead point to the target's last predicted cell, per distance flown over the
+            horizon (ours: 1).
+        terminal_lead: the lead point sits this far ahead of a UAV's final position along
+            its final heading, m, so that heading towards the target counts (ours: 100,
+            R_min).
+        terminal_radius: distances up to this count as zero in the terminal value, m
+            (ours: 100).
+        control_weight: weight of ½Σ_m (u/u_max)² (ours: 0.02: a full turn over the whole
+            horizon costs an eighth of a step of lost sight).
+        entry_grid: the objective's spatial resolution, m: each step's predicted cells are
+            merged into squares of this side before line of sight is evaluated (ours: 20,
+            one road width; 0 keeps the 10 m cells).
+        warm_start: add the previous plan, moved on by one step, to each UAV's sequences.
+    """
+
+    segment_steps: tuple[int, ...] = (3, 9)
+    segment_fractions: tuple[tuple[float, ...], ...] = (_EQ49, (-1.0, -0.5, 0.0, 0.5, 1.0))
+    discount: float = 1.0
+    redundancy_weight: float = 0.3
+    terminal_weight: float = 1.0
+    terminal_lead: float = 100.0
+    terminal_radius: float = 100.0
+    control_weight: float = 0.02
+    entry_grid: float = 20.0
+    warm_start: bool = True
+
+    @property
+    def horizon(self) -> int:
+        """H, steps: the sum of the segments."""
+        return int(sum(self.segment_steps))
+
+
 @dataclass(frozen=True, kw_only=True)
 class GuidanceParams:
     """Discretised receding-horizon guidance Π2 (paper 5.2).
 
     Attributes:
-        planner: ``paper``: Eq. 47-54 plus the documented tie-break.
+        planner: ``paper``: Eq. 47-54 plus the documented tie-break; ``cooperative``: the
+            joint objective over command sequences of ``cooperative``.
         rate_fractions: the heading-rate set of Eq. 49 as fractions of ψ̇_max.
         w1, w2, w3: weights of visibility loss (Eq. 51), control effort (Eq. 52, normalised
             by u_max²) and collision penalty (Eq. 54) (ours: 1, 0.1, 10).
@@ -145,7 +196,7 @@ class GuidanceParams:
     """
 
     planner: PlannerName = "paper"
-    rate_fractions: tuple[float, ...] = (-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0)
+    rate_fractions: tuple[float, ...] = _EQ49
     w1: float = 1.0
     w2: float = 0.1
     w3: float = 10.0
@@ -153,6 +204,7 @@ class GuidanceParams:
     delta_d: float = 40.0
     tie_break: bool = True
     tie_break_weight: float = 1.0
+    cooperative: CooperativeParams = field(default_factory=CooperativeParams)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -236,6 +288,30 @@ def _validate(cfg: PlannerConfig) -> None:
             raise ConfigError(f"guidance.{name}", "must be a finite number >= 0")
     _positive("guidance.d_min", g.d_min)
     _positive("guidance.delta_d", g.delta_d)
+    _validate_cooperative(g.cooperative)
+
+
+def _validate_cooperative(c: CooperativeParams) -> None:
+    where = "guidance.cooperative"
+    if not c.segment_steps or len(c.segment_steps) != len(c.segment_fractions):
+        raise ConfigError(f"{where}.segment_steps",
+                          "needs one entry per segment_fractions entry, at least one")
+    for i, steps in enumerate(c.segment_steps):
+        if steps < 1:
+            raise ConfigError(f"{where}.segment_steps[{i}]", "must be >= 1")
+    for i, fractions in enumerate(c.segment_fractions):
+        if not fractions:
+            raise ConfigError(f"{where}.segment_fractions[{i}]", "needs at least one value")
+        for j, f in enumerate(fractions):
+            if not (math.isfinite(f) and -1.0 <= f <= 1.0):
+                raise ConfigError(f"{where}.segment_fractions[{i}][{j}]", "must be in [-1, 1]")
+    if not 0.0 < c.discount <= 1.0:
+        raise ConfigError(f"{where}.discount", "must be in (0, 1]")
+    for name in ("redundancy_weight", "terminal_weight", "terminal_lead", "terminal_radius",
+                 "control_weight", "entry_grid"):
+        v = getattr(c, name)
+        if not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"{where}.{name}", "must be a finite number >= 0")
 
 
 T = TypeVar("T")

@@ -19,6 +19,7 @@ from numpy.typing import ArrayLike
 from .behaviour import BehaviourHistory, PassageDetector, PassageLike, pattern_accuracies
 from .citymap import CityMap
 from .config import PlannerConfig
+from .cooperative import plan_cooperative
 from .guidance import GuidanceResult, plan_guidance
 from .kinematics import UavState
 from .patterns import PatternAccuracies
@@ -40,7 +41,7 @@ class UavCommand:
         psi_rate: heading rate ψ̇, rad/s (right turn positive), |ψ̇| ≤ ψ̇_max.
         lateral_accel: u = v·ψ̇ (Eq. 50), m/s², |u| ≤ u_max.
         bank_angle: the coordinated-turn bank φ = atan(v·ψ̇/g), rad.
-        path: (k*, 3) the planned path under this command, map frame, m.
+        path: (horizon, 3) the planned path under this command, map frame, m.
     """
 
     uav_id: int
@@ -119,6 +120,9 @@ class PlannerSession:
         self._last_fix: TargetEstimate | None = None
         self._speeds: list[tuple[float, float]] = []  # (t, speed) of fresh estimates
         self._previous_choice: list[int] | None = None
+        # The cooperative planner: its longer-horizon predictor and last sequences by uav_id.
+        self._coop_predictor: Predictor | None = None
+        self._coop_previous: dict[int, np.ndarray] = {}
 
     # Operator controls -------------------------------------------------------------------
     def set_level(self, level: str) -> None:
@@ -199,19 +203,22 @@ class PlannerSession:
                 position=fix.position,
                 acceleration=self._acceleration(),
             )
-        prediction = self.predictor.predict(
-            estimate, self.rng, accuracies=accuracies, level=self.config.prediction.level
-        )
-        result = plan_guidance(
-            uavs,
-            prediction,
-            self.visibility,
-            uav=self.config.uav,
-            params=self.config.guidance,
-            dt=self.config.dt,
-            previous=self._previous_choice,
-        )
-        self._previous_choice = [int(c) for c in result.choice]
+        if self.config.guidance.planner == "cooperative":
+            prediction, result = self._plan_cooperative(estimate, accuracies, uavs)
+        else:
+            prediction = self.predictor.predict(
+                estimate, self.rng, accuracies=accuracies, level=self.config.prediction.level
+            )
+            result = plan_guidance(
+                uavs,
+                prediction,
+                self.visibility,
+                uav=self.config.uav,
+                params=self.config.guidance,
+                dt=self.config.dt,
+                previous=self._previous_choice,
+            )
+            self._previous_choice = [int(c) for c in result.choice]
         commands = tuple(
             UavCommand(
                 uav_id=u.uav_id,
@@ -223,3 +230,36 @@ class PlannerSession:
             for i, (u, rate) in enumerate(zip(uavs, result.psi_rates, strict=True))
         )
         return PlanStep(t, commands, result, estimate, prediction, accuracies, tuple(updates))
+
+    # The cooperative planner ---------------------------------------------------------------
+    def _plan_cooperative(
+        self, estimate: TargetEstimate, accuracies: PatternAccuracies, uavs: Sequence[UavState]
+    ) -> tuple[ProbabilityMap, GuidanceResult]:
+        """planner.cooperative over a prediction as long as its command sequences."""
+        horizon = self.config.guidance.cooperative.horizon
+        predictor = self.predictor
+        if predictor.params.horizon != horizon:
+            if self._coop_predictor is None or self._coop_predictor.params.horizon != horizon:
+                self._coop_predictor = Predictor(
+                    self.city,
+                    params=dataclasses.replace(predictor.params, horizon=horizon),
+                    target=predictor.target,
+                    dt=predictor.dt,
+                )
+            predictor = self._coop_predictor
+        prediction = predictor.predict(
+            estimate, self.rng, accuracies=accuracies, level=self.config.prediction.level
+        )
+        plan = plan_cooperative(
+            uavs,
+            prediction,
+            self.visibility,
+            uav=self.config.uav,
+            params=self.config.guidance,
+            dt=self.config.dt,
+            previous=self._coop_previous,
+        )
+        self._coop_previous = {
+            u.uav_id: plan.fractions[i] for i, u in enumerate(uavs)
+        }
+        return prediction, plan.guidance

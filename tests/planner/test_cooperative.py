@@ -1,0 +1,268 @@
+"""The cooperative planner: the joint objective's known answer, limits, determinism, modes."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from numpy.typing import ArrayLike, NDArray
+
+from gcs.cli import main
+from gcs.settings import load_settings
+from planner._coop_sequences import prefix_divisors, sequence_paths, sequence_table
+from planner._coop_visibility import map_entries, visibility_matrix
+from planner.citymap import CityMap
+from planner.config import CooperativeParams, GuidanceParams, PlannerConfig, UavParams
+from planner.cooperative import plan_cooperative
+from planner.errors import ConfigError
+from planner.guidance import GuidanceResult, plan_guidance
+from planner.kinematics import UavState, step_uav
+from planner.session import PlannerSession
+from planner.tracking import Detection
+from planner.visibility import VisibilityModel
+
+UAV = UavParams()
+GUIDANCE = GuidanceParams(planner="cooperative")
+H = GUIDANCE.cooperative.horizon
+
+
+@dataclass(frozen=True, eq=False)
+class StaticMap:
+    """A hand-built probability map: the same cells and probabilities at every step."""
+
+    prob: NDArray[np.float64]
+    cell_xy: NDArray[np.float64]
+
+    @classmethod
+    def of(cls, steps: int, cells: list[tuple[float, float]], probs: list[float]) -> StaticMap:
+        return cls(np.tile(probs, (steps, 1)), np.tile(np.array(cells), (steps, 1, 1)))
+
+
+class HalfPlanes:
+    """A hand-made Eq. 45: a UAV sees exactly the targets on its own side of y = 0."""
+
+    def visible(self, uav_xyz: ArrayLike, target_xy: ArrayLike) -> NDArray[np.bool_]:
+        u, t = np.asarray(uav_xyz, dtype=float), np.asarray(target_xy, dtype=float)
+        return np.asarray((u[..., 1] > 0.0) == (t[..., 1] > 0.0))
+
+
+# Two branches, A north of y = 0 (P = 0.6) and B south of it (P = 0.4), far to the east.
+BRANCHES = [(1500.0, 200.0), (1500.0, -200.0)], [0.6, 0.4]
+# UAV 1 north of the line, UAV 2 south of it and 400 m behind (no collision penalty), both
+# flying east.
+SPLIT_UAVS = [UavState(uav_id=1, x=0.0, y=60.0, z=100.0, psi=math.pi / 2, speed=29.0),
+              UavState(uav_id=2, x=-400.0, y=-60.0, z=110.0, psi=math.pi / 2, speed=29.0)]
+
+
+def test_joint_objective_splits_the_uavs_where_the_paper_stacks_them() -> None:
+    # The paper's sum of individual losses (Eq. 51): UAV 2 sees B (miss 0.6 a step) unless
+    # it crosses to A's side, which a full left turn does in about 4 s (y = -60 + 100·(1 −
+    # cos 0.29t) > 0), after which it misses only 0.4: 4·0.6 + 3·0.4 = 3.6 < 7·0.6 = 4.2, so
+    # it joins UAV 1 on A. Jointly, the two sides already see every branch at every step
+    # (Σ P·Π(1 − V) = 0); stacking would leave B unwatched, 0.4 a step.
+    paper = plan_guidance(SPLIT_UAVS, StaticMap.of(7, *BRANCHES), HalfPlanes(), uav=UAV,
+                          params=GuidanceParams(), dt=1.0)
+    assert paper.paths[0, -1, 1] > 0.0 and paper.paths[1, -1, 1] > 0.0  # both on A's side
+
+    coop = plan_cooperative(SPLIT_UAVS, StaticMap.of(H, *BRANCHES), HalfPlanes(), uav=UAV,
+                            params=GUIDANCE, dt=1.0).guidance
+    assert np.all(coop.paths[0, :, 1] > 0.0)  # UAV 1 watches A all along
+    assert np.all(coop.paths[1, :, 1] < 0.0)  # UAV 2 watches B all along
+    assert coop.costs["visibility"] == 0.0
+    assert coop.predicted_visibility == pytest.approx(1.0)
+    # Each UAV's own expected loss over the horizon: Σ_m of the branch it does not see.
+    np.testing.assert_allclose(coop.visibility_loss, [0.4 * H, 0.6 * H])
+
+
+def test_joint_visibility_cost_is_sum_of_p_times_product_of_misses() -> None:
+    # One UAV on each side but both branches north: only UAV 1 can see them, and the joint
+    # loss of the chosen plan is Σ_m Σ_c P·Π_i (1 − V_i), recomputed here from the paths.
+    cells, probs = [(800.0, 150.0), (800.0, 400.0)], [0.7, 0.3]
+    plan = plan_cooperative(SPLIT_UAVS, StaticMap.of(H, cells, probs), HalfPlanes(), uav=UAV,
+                            params=GUIDANCE, dt=1.0).guidance
+    north = plan.paths[:, :, 1] > 0.0  # (N, H): the UAV sees both cells
+    expected = float(np.sum(np.prod(~north, axis=0)) * 1.0)  # P sums to 1 per step
+    assert plan.costs["visibility"] == pytest.approx(expected)
+    assert plan.cost == pytest.approx(sum(plan.costs.values()))
+
+
+def test_visibility_matrix_equals_direct_evaluation(table1_city: CityMap) -> None:
+    vis = VisibilityModel.for_map(table1_city, sensor_range=400.0)
+    coop = GUIDANCE.cooperative
+    base = sequence_table(coop.segment_steps, coop.segment_fractions)
+    warm = np.linspace(-1.0, 1.0, H)[None, :]
+    fractions = np.concatenate([base, warm])[None].repeat(2, axis=0)
+    uavs = [UavState(uav_id=0, x=420.0, y=380.0, z=100.0, psi=0.3, speed=29.0),
+            UavState(uav_id=1, x=610.0, y=505.0, z=110.0, psi=-2.0, speed=29.0)]
+    paths = sequence_paths(uavs, fractions * UAV.psi_rate_max, 1.0)
+    rng = np.random.default_rng(3)
+    cells = table1_city.cells.centres[rng.choice(table1_city.cells.road_cells, (H, 6))]
+    entries = map_entries(StaticMap(np.full((H, 6), 1 / 6), cells))
+    divisors = prefix_divisors(coop.segment_steps, [len(f) for f in coop.segment_fractions])
+    got = visibility_matrix(paths, divisors, len(base), entries, vis)
+    direct = vis.visible(paths[:, :, entries.step, :], entries.xy[None, None])
+    np.testing.assert_array_equal(got, direct.astype(float))
+
+
+def test_map_entries_grid_keeps_each_steps_mass_at_cell_centres(table1_city: CityMap) -> None:
+    rng = np.random.default_rng(4)
+    cells = table1_city.cells.centres[rng.choice(table1_city.cells.road_cells, (H, 9))]
+    prob = rng.dirichlet(np.ones(9), H)
+    entries = map_entries(StaticMap(prob, cells), grid=20.0)
+    per_step = np.bincount(entries.step, weights=entries.prob, minlength=H)
+    np.testing.assert_allclose(per_step, 1.0)
+    assert np.all(np.diff(entries.step) >= 0)
+    # Every entry sits at one of its step's cell centres.
+    for k in range(entries.prob.size):
+        assert np.min(np.abs(cells[entries.step[k]] - entries.xy[k]).sum(axis=1)) == 0.0
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    x=st.floats(-500, 1500), y=st.floats(-500, 1500), psi=st.floats(-4, 4),
+    previous=st.lists(st.floats(-1, 1), min_size=H, max_size=H),
+    seed=st.integers(0, 2**16),
+)
+def test_every_command_is_within_u_max(
+    x: float, y: float, psi: float, previous: list[float], seed: int
+) -> None:
+    rng = np.random.default_rng(seed)
+    uavs = [UavState(uav_id=0, x=x, y=y, z=100.0, psi=psi, speed=29.0),
+            UavState(uav_id=1, x=y, y=x, z=110.0, psi=-psi, speed=29.0)]
+    cells = rng.uniform(0.0, 1000.0, (H, 5, 2))
+    prob = rng.dirichlet(np.ones(5), H)
+    plan = plan_cooperative(uavs, StaticMap(prob, cells), HalfPlanes(), uav=UAV,
+                            params=GUIDANCE, dt=1.0,
+                            previous={0: np.asarray(previous), 1: -np.asarray(previous)})
+    assert np.all(np.abs(plan.guidance.psi_rates) <= UAV.psi_rate_max + 1e-12)
+    assert np.all(np.abs(plan.guidance.psi_rates * 29.0) <= UAV.u_max + 1e-9)
+    assert np.all(np.abs(plan.fractions) <= 1.0)
+
+
+def cooperative_config() -> PlannerConfig:
+    return PlannerConfig().with_planner("cooperative")
+
+
+def fly(
+    city: CityMap, config: PlannerConfig, steps: int, seed: int
+) -> tuple[list[list[float]], list[GuidanceResult]]:
+    """Closed loop over Eq. 10 chasing a target driving east along y = 500 at 8 m/s.
+
+    Returns each step's heading rates and guidance results.
+    """
+    session = PlannerSession(city, config, seed=seed)
+    vis = VisibilityModel.for_map(city, sensor_range=config.sensor.range)
+    uavs = [UavState(uav_id=1, x=300.0, y=300.0, z=100.0, psi=0.0, speed=29.0),
+            UavState(uav_id=2, x=-100.0, y=700.0, z=110.0, psi=2.0, speed=29.0)]
+    session.cue(0.0, (100.0, 500.0), (8.0, 0.0))
+    rng = np.random.default_rng(seed + 1)
+    rates, results = [], []
+    for k in range(steps):
+        x, y = 100.0 + 8.0 * k, 500.0
+        seen = vis.visible(np.array([[u.x, u.y, u.z] for u in uavs]),
+                           np.broadcast_to([x, y], (2, 2)))
+        dets = [Detection(t=float(k), x=x + rng.normal(0, 3), y=y + rng.normal(0, 3),
+                          source=u.uav_id) for u, s in zip(uavs, seen, strict=True) if s]
+        plan = session.step(float(k), uavs, dets)
+        assert plan.guidance is not None
+        rates.append([c.psi_rate for c in plan.commands])
+        results.append(plan.guidance)
+        for c in plan.commands:
+            assert abs(c.lateral_accel) <= config.uav.u_max + 1e-9
+        uavs = [UavState(uav_id=u.uav_id, x=float(nx), y=float(ny), z=u.z, psi=float(p),
+                         speed=u.speed)
+                for u, c in zip(uavs, plan.commands, strict=True)
+                for nx, ny, p in [step_uav(u.x, u.y, u.psi, u.speed, c.psi_rate, config.dt)]]
+    return rates, results
+
+
+def test_same_seed_same_commands_and_the_paper_s_result_type(table1_city: CityMap) -> None:
+    a, results = fly(table1_city, cooperative_config(), 25, seed=5)
+    b, _ = fly(table1_city, cooperative_config(), 25, seed=5)
+    assert a == b
+    for r in results:
+        assert type(r) is GuidanceResult
+        assert r.success
+        assert r.psi_rates.shape == (2,) and r.choice.shape == (2,)
+        assert r.paths.shape == (2, H, 3)
+        assert 0.0 <= r.predicted_visibility <= 1.0
+        assert set(r.costs) == {"visibility", "control", "collision", "redundancy", "terminal"}
+    # The UAVs find the target and the planner predicts keeping it.
+    assert results[-1].predicted_visibility > 0.5
+
+
+# The paper mode's Eq. 49 choices of this flight (session seed 5, 40 steps), recorded from the
+# planner before the cooperative mode existed: adding it must not change them.
+PAPER_CHOICES = [
+    [4, 8], [6, 5], [6, 8], [7, 7], [7, 8], [6, 8], [6, 7], [6, 8], [6, 7], [6, 8], [5, 8],
+    [4, 8], [4, 8], [4, 8], [4, 8], [4, 8], [8, 8], [8, 7], [8, 7], [8, 7], [8, 6], [8, 6],
+    [8, 4], [4, 4], [4, 4], [4, 6], [4, 5], [8, 4], [5, 4], [7, 4], [7, 4], [6, 4], [7, 4],
+    [6, 4], [7, 5], [6, 5], [7, 7], [7, 6], [5, 7], [6, 6],
+]
+
+
+def test_paper_mode_commands_are_unchanged(table1_city: CityMap) -> None:
+    _, results = fly(table1_city, PlannerConfig(), 40, seed=5)
+    assert [[int(c) for c in r.choice] for r in results] == PAPER_CHOICES
+    assert all(r.paths.shape == (2, 7, 3) for r in results)
+
+
+def test_set_planner_switches_a_running_session(table1_city: CityMap) -> None:
+    session = PlannerSession(table1_city, PlannerConfig(), seed=1)
+    session.cue(0.0, (100.0, 500.0), (8.0, 0.0))
+    uavs = [UavState(uav_id=1, x=300.0, y=400.0, z=100.0, psi=0.0, speed=29.0)]
+    assert session.step(0.0, uavs).guidance.paths.shape == (1, 7, 3)  # type: ignore[union-attr]
+    session.set_planner("cooperative")
+    plan = session.step(1.0, uavs)
+    assert plan.guidance is not None and plan.guidance.paths.shape == (1, H, 3)
+    assert plan.prediction is not None and plan.prediction.horizon == H
+
+
+def test_config_file_selects_the_cooperative_planner(tmp_path: Path) -> None:
+    path = tmp_path / "coop.yaml"
+    path.write_text("planner: {guidance: {planner: cooperative, "
+                    "cooperative: {segment_steps: [4, 4, 4], "
+                    "segment_fractions: [[-1, 0, 1], [-1, 0, 1], [0]]}}}\n")
+    cfg = load_settings(path).planner
+    assert cfg.guidance.planner == "cooperative"
+    assert cfg.guidance.cooperative == CooperativeParams(
+        segment_steps=(4, 4, 4), segment_fractions=((-1.0, 0.0, 1.0), (-1.0, 0.0, 1.0), (0.0,)))
+    assert cfg.guidance.cooperative.horizon == 12
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("planner: {guidance: {cooperative: {segment_steps: [3]}}}\n")
+    with pytest.raises(ConfigError, match="segment_steps"):
+        load_settings(bad)
+
+
+def test_campaign_cli_compares_both_planners(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    status = main(["campaign", "--planner", "paper,cooperative", "--scenarios", "1",
+                   "--behaviours", "random", "--levels", "all", "--duration", "8",
+                   "--workers", "1", "--out", str(tmp_path)])
+    assert status == 0
+    out = capsys.readouterr().out
+    assert "planner paper" in out and "planner cooperative" in out
+    table = (tmp_path / "table2.md").read_text()
+    assert "`paper`" in table and "`cooperative`" in table
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [({"discount": 0.0}, "guidance.cooperative.discount"),
+     ({"segment_steps": (3,)}, "guidance.cooperative.segment_steps"),
+     ({"segment_steps": (0, 9)}, "guidance.cooperative.segment_steps[0]"),
+     ({"segment_fractions": ((1.5,), (0.0,))}, "guidance.cooperative.segment_fractions[0][0]"),
+     ({"terminal_weight": -1.0}, "guidance.cooperative.terminal_weight")],
+)
+def test_cooperative_params_are_validated(change: dict[str, object], field: str) -> None:
+    coop = dataclasses.replace(CooperativeParams(), **change)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError) as info:
+        PlannerConfig(guidance=dataclasses.replace(GUIDANCE, cooperative=coop))
+    assert info.value.field == field
