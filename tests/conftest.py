@@ -1,12 +1,19 @@
-"""Fixtures shared by every test package: a real mosquitto broker."""
+"""Fixtures shared by every test package: a real mosquitto broker.
+
+``mosquitto`` is an anonymous broker on a free loopback port. ``broker`` makes brokers with
+password files, ACLs and TLS (a CA and certificates generated for the test with the
+``openssl`` CLI), which a test may stop and start again on the same port.
+"""
 
 from __future__ import annotations
 
+import os
 import shutil
 import socket
 import subprocess
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -14,33 +21,143 @@ import pytest
 BROKER_START_S = 10.0
 
 
-@pytest.fixture
-def mosquitto(tmp_path: Path) -> Iterator[tuple[str, int]]:
-    """A real mosquitto broker on a free loopback port, with its own configuration."""
-    exe = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
-    if not Path(exe).exists():
-        pytest.skip("mosquitto is not installed (make mosquitto installs it)")
+def _free_tcp_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    conf = tmp_path / "mosquitto.conf"
-    conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
-    proc = subprocess.Popen([exe, "-c", str(conf)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    try:
+        return int(s.getsockname()[1])
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """A self-signed CA and a server and a client certificate signed by it (PEM)."""
+
+    ca: Path
+    server_cert: Path
+    server_key: Path
+    client_cert: Path
+    client_key: Path
+
+
+def make_tls_files(directory: Path) -> TlsFiles:
+    """Generate a CA, a server certificate for 127.0.0.1 and a client certificate."""
+    openssl = shutil.which("openssl")
+    if openssl is None:
+        pytest.skip("openssl is not installed")
+    d = directory
+    d.mkdir(parents=True, exist_ok=True)
+
+    def run(*args: str) -> None:
+        subprocess.run([openssl, *args], check=True, capture_output=True, timeout=30)
+
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj",
+        "/CN=persense test CA", "-keyout", str(d / "ca.key"), "-out", str(d / "ca.crt"))
+    for name, subject in (("server", "/CN=127.0.0.1"), ("client", "/CN=persense-gcs")):
+        run("req", "-newkey", "rsa:2048", "-nodes", "-subj", subject,
+            "-keyout", str(d / f"{name}.key"), "-out", str(d / f"{name}.csr"))
+        ext = d / f"{name}.ext"
+        ext.write_text("subjectAltName=IP:127.0.0.1\n" if name == "server" else
+                       "extendedKeyUsage=clientAuth\n")
+        run("x509", "-req", "-in", str(d / f"{name}.csr"), "-CA", str(d / "ca.crt"),
+            "-CAkey", str(d / "ca.key"), "-CAcreateserial", "-days", "2",
+            "-extfile", str(ext), "-out", str(d / f"{name}.crt"))
+    return TlsFiles(d / "ca.crt", d / "server.crt", d / "server.key", d / "client.crt",
+                    d / "client.key")
+
+
+def write_password_file(path: Path, users: dict[str, str]) -> Path:
+    """A mosquitto password file (``mosquitto_passwd``'s PBKDF2-SHA512 hashes)."""
+    exe = shutil.which("mosquitto_passwd") or "/usr/bin/mosquitto_passwd"
+    if not Path(exe).exists():
+        pytest.skip("mosquitto_passwd is not installed")
+    path.write_text("")
+    for user, password in users.items():
+        subprocess.run([exe, "-b", str(path), user, password], check=True,
+                       capture_output=True, timeout=30)
+    return path
+
+
+class Broker:
+    """A mosquitto process with its own configuration file, stoppable and restartable.
+
+    Args:
+        directory: where the configuration lives.
+        passwords: username -> password; when given, anonymous clients are refused.
+        acl: the text of an ACL file (mosquitto's ``user`` / ``topic`` lines), or None.
+        tls: certificates; the listener then speaks TLS only.
+    """
+
+    def __init__(self, directory: Path, *, passwords: dict[str, str] | None = None,
+                 acl: str | None = None, tls: TlsFiles | None = None) -> None:
+        self.exe = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
+        if not Path(self.exe).exists():
+            pytest.skip("mosquitto is not installed (make mosquitto installs it)")
+        self.host = "127.0.0.1"
+        self.port = _free_tcp_port()
+        lines = [f"listener {self.port} {self.host}", "persistence false"]
+        if os.geteuid() == 0:
+            # Started as root, mosquitto drops to user "mosquitto", who cannot read the
+            # test's private temporary directory.
+            lines.append("user root")
+        if passwords is not None:
+            lines += ["allow_anonymous false",
+                      f"password_file {write_password_file(directory / 'passwd', passwords)}"]
+        else:
+            lines.append("allow_anonymous true")
+        if acl is not None:
+            (directory / "acl").write_text(acl)
+            lines.append(f"acl_file {directory / 'acl'}")
+        if tls is not None:
+            lines += [f"cafile {tls.ca}", f"certfile {tls.server_cert}",
+                      f"keyfile {tls.server_key}", "tls_version tlsv1.2"]
+        self.conf = directory / "mosquitto.conf"
+        self.conf.write_text("\n".join(lines) + "\n")
+        self.log = directory / "mosquitto.log"
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> Broker:
+        with self.log.open("ab") as log:
+            self.proc = subprocess.Popen([self.exe, "-c", str(self.conf), "-v"],
+                                         stdout=log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + BROKER_START_S
         while True:
             with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            assert proc.poll() is None, "mosquitto exited"
+                if s.connect_ex((self.host, self.port)) == 0:
+                    return self
+            assert self.proc.poll() is None, f"mosquitto exited; see {self.log}"
             assert time.monotonic() < deadline, "mosquitto did not start"
             time.sleep(0.05)
-        yield "127.0.0.1", port
-    finally:
-        proc.terminate()
+
+    def stop(self) -> None:
+        if self.proc is None:
+            return
+        self.proc.terminate()
         try:
-            proc.wait(timeout=5)
+            self.proc.wait(timeout=5)
         except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+            self.proc.kill()
+            self.proc.wait()
+        self.proc = None
+
+
+@pytest.fixture
+def broker(tmp_path: Path) -> Iterator[Callable[..., Broker]]:
+    """Make and start brokers (see :class:`Broker`); all are stopped after the test."""
+    made: list[Broker] = []
+
+    def make(**kwargs: object) -> Broker:
+        directory = tmp_path / f"broker{len(made)}"
+        directory.mkdir()
+        b = Broker(directory, **kwargs)  # type: ignore[arg-type]
+        made.append(b)
+        return b.start()
+
+    yield make
+    for b in made:
+        b.stop()
+
+
+@pytest.fixture
+def mosquitto(broker: Callable[..., Broker]) -> tuple[str, int]:
+    """A real anonymous mosquitto broker on a free loopback port."""
+    b = broker()
+    return b.host, b.port

@@ -1,0 +1,137 @@
+"""MQTT security with a real mosquitto: TLS, passwords, and ACLs on the daemon's topics.
+
+The broker listens with TLS only (a CA and certificates made for the test), refuses
+anonymous clients and holds an ACL: the daemon reads detections and commands and writes
+status; the vision pipeline writes detections only; operators write commands and read status.
+The daemon runs as its own process; what it received is read from its status file.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import signal
+import ssl
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import aiomqtt
+import pytest
+
+from tests.conftest import Broker, TlsFiles, make_tls_files
+
+WAIT_S = 20.0
+USERS = {"persense-gcs": "gcs-secret", "vision": "vision-secret", "operator": "op-secret"}
+ACL = """\
+user persense-gcs
+topic read persense/detections/#
+topic read persense/cmd
+topic write persense/status
+
+user vision
+topic write persense/detections/#
+
+user operator
+topic write persense/cmd
+topic read persense/status
+"""
+
+
+def _detection(i: int) -> str:
+    return json.dumps({"target_id": 1, "time_unix_us": 1_700_000_000_000_000 + i,
+                       "lat": 40.7, "lon": -74.0, "source": {"sysid": 1}})
+
+
+def _client(b: Broker, tls: TlsFiles | None, user: str | None = None,
+            password: str | None = None) -> aiomqtt.Client:
+    params = aiomqtt.TLSParameters(ca_certs=str(tls.ca)) if tls is not None else None
+    return aiomqtt.Client(hostname=b.host, port=b.port, username=user,
+                          password=password if password is not None else USERS.get(user or ""),
+                          tls_params=params, timeout=5.0)
+
+
+async def _status_until(path: Path, pred: Callable[[dict[str, Any]], bool]) -> dict[str, Any]:
+    async with asyncio.timeout(WAIT_S):
+        while True:
+            if path.exists():
+                with contextlib.suppress(ValueError):
+                    doc: dict[str, Any] = json.loads(path.read_text())
+                    if pred(doc):
+                        return doc
+            await asyncio.sleep(0.1)
+
+
+async def _refused(client: aiomqtt.Client) -> str:
+    with pytest.raises(aiomqtt.MqttError) as info:
+        async with client:
+            pass
+    return str(info.value)
+
+
+# paho leaves the TLS socket of a connection the broker refused to the garbage collector.
+@pytest.mark.filterwarnings(
+    "ignore:Exception ignored in. <ssl.SSLSocket:pytest.PytestUnraisableExceptionWarning")
+def test_tls_passwords_and_acls_keep_out_who_does_not_belong(
+        tmp_path: Path, broker: Callable[..., Broker]) -> None:
+    tls = make_tls_files(tmp_path / "tls")
+    b = broker(passwords=USERS, acl=ACL, tls=tls)
+    secret = tmp_path / "mqtt.pass"
+    secret.write_text(USERS["persense-gcs"] + "\n")
+    config = tmp_path / "gcs.yaml"
+    config.write_text(
+        "gcs:\n  mqtt:\n"
+        f"    host: {b.host}\n    port: {b.port}\n    username: persense-gcs\n"
+        f"    password_file: {secret}\n    tls_ca: {tls.ca}\n", encoding="utf-8")
+    status = tmp_path / "status.json"
+
+    async def main() -> None:
+        with (tmp_path / "gcs.log").open("wb") as log:
+            daemon = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "gcs.cli", "gcs", "--config", str(config),
+                "--mavlink", "udpin:127.0.0.1:0", "--tlog", str(tmp_path / "g.tlog"),
+                "--status-file", str(status), stderr=log,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        try:
+            await _status_until(status, lambda d: d["counters"]["mqtt_connects"] >= 1)
+            # No credentials, a wrong password, or no TLS: the broker does not let them in.
+            await _refused(_client(b, tls))
+            await _refused(_client(b, tls, "vision", "guess"))
+            await _refused(_client(b, None, "vision"))
+            # A certificate the CA did not sign is not trusted by the clients either.
+            with pytest.raises(aiomqtt.MqttError):
+                async with aiomqtt.Client(hostname=b.host, port=b.port, username="vision",
+                                          password=USERS["vision"], timeout=5.0,
+                                          tls_context=ssl.create_default_context()):
+                    pass
+            # The detection writer's detections arrive (and, with no vehicle heard yet, are
+            # refused by the daemon for want of a clock); its commands never do.
+            async with _client(b, tls, "vision") as vision:
+                for i in range(5):
+                    await vision.publish("persense/detections/1", _detection(i), qos=1)
+                for _ in range(3):
+                    await vision.publish("persense/cmd", json.dumps({"cmd": "pause"}), qos=1)
+            async with _client(b, tls, "operator") as operator:
+                await operator.publish("persense/detections/1", _detection(9), qos=1)
+                await operator.publish("persense/cmd", json.dumps({"cmd": "level",
+                                                                   "level": "road"}), qos=1)
+            doc = await _status_until(status, lambda d: d["level"] == "road")
+            counters = doc["counters"]
+            assert counters["mqtt_rejected"] == {"no_clock": 5}  # the operator's is not there
+            assert counters["detections_mqtt"] == 0
+            assert counters["operator_commands"] == 1 and not doc["paused"]
+        finally:
+            if daemon.returncode is None:
+                daemon.send_signal(signal.SIGTERM)
+            try:
+                async with asyncio.timeout(10.0):
+                    await daemon.wait()
+            except TimeoutError:
+                daemon.kill()
+                await daemon.wait()
+        assert daemon.returncode == 0
+
+    asyncio.run(main())
