@@ -16,6 +16,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from gcs.progress import ProgressBar, format_duration
 from gcs.settings import load_map, load_settings, read_map_file
 from planner.config import INFORMATION_LEVELS, PLANNERS, dataclass_from_mapping
@@ -85,8 +87,8 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--levels", type=_key_list(INFORMATION_LEVELS, "level"), metavar="A,B",
                    help=f"information levels (default all: {','.join(INFORMATION_LEVELS)})")
     p.add_argument("--planner", type=_key_list(PLANNERS, "planner"), metavar="NAME[,NAME]",
-                   help=f"planners, tables side by side (default paper; valid: "
-                        f"{','.join(PLANNERS)})")
+                   help=f"planner modes, tables side by side (default paper, the "
+                        f"paper's method; valid: {','.join(PLANNERS)})")
     p.add_argument("--map", metavar="FILE",
                    help="run every scenario on this persense map instead of generated cities")
     p.add_argument("--seed", type=_int_at_least(0), metavar="S",
@@ -169,6 +171,11 @@ def run(args: argparse.Namespace) -> int:
     print()
     print(f"wall time {format_duration(result.wall_s)} ({result.wall_s:.1f} s), median "
           f"planning step {summary['plan_step_ms_median']:.2f} ms")
+    if len(cs.planners) > 1:
+        for p in cs.planners:
+            steps = np.concatenate([o.plan_step_s for o in result.outcomes
+                                    if o.task.planner == p])
+            print(f"  planner {p}: median planning step {float(np.median(steps)) * 1e3:.2f} ms")
     traces = sum(1 for p in written if p.parent.name == "traces")
     print(f"wrote {len(written) - traces} files to {out}"
           + (f" and {traces} traces to {out / 'traces'}" if traces else ""))

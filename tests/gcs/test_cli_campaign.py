@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from gcs.cli import main
+from planner.config import PLANNERS
 from planner.manhattan import ManhattanSpec, generate_manhattan
 from planner.mapformat import map_from_json, map_to_json
 from sim_bridge.campaign_report import RUNS_COLUMNS, SUMMARY_KEYS
@@ -179,6 +180,31 @@ def test_a_dask_scheduler_gives_the_identical_table(small: Ran, run_cli: Run) ->
     assert ran.summary["std"] == small.summary["std"]
 
 
+def test_several_planners_run_on_common_numbers_and_print_side_by_side(
+    run_cli: Run
+) -> None:
+    if len(PLANNERS) < 2:
+        pytest.skip("one planner mode only")
+    names = ",".join(PLANNERS[:2])
+    ran = run_cli("--planner", names, "--behaviours", "traffic_rules", "--levels", "all",
+                  "--scenarios", "1", "--duration", "8", "--workers", "1", "--traces",
+                  name="planners")
+    assert ran.status == 0, ran.stderr
+    s = ran.summary
+    for key in ("table", "std", "delta_pct"):
+        assert list(s[key]) == list(PLANNERS[:2])
+    title = next(line for line in ran.stdout.splitlines() if line.startswith("planner "))
+    assert all(f"planner {p}:" in title for p in PLANNERS[:2])
+    traces = {p.name: p for p in (ran.out / "traces").iterdir()}
+    assert set(traces) == {f"{p}_traffic_rules_all_0.csv" for p in PLANNERS[:2]}
+    # Both planners face the same target.
+    target_x = []
+    for t in traces.values():
+        with t.open() as f:
+            target_x.append([r["target_x"] for r in csv.DictReader(f)])
+    assert target_x[0] == target_x[1]
+
+
 # --- maps and configuration -----------------------------------------------------------------
 
 def test_a_user_map_is_used_for_every_scenario_and_written_back(
@@ -226,7 +252,8 @@ def test_the_campaign_section_supplies_defaults(run_cli: Run, tmp_path: Path) ->
     (["--levels", "all,all"], "argument --levels: level 'all' given twice"),
     (["--levels", "most"], "argument --levels: unknown level 'most'; valid: none, dynamics, "
                            "road, all"),
-    (["--planner", "greedy"], "argument --planner: unknown planner 'greedy'; valid: paper"),
+    (["--planner", "greedy"],
+     f"argument --planner: unknown planner 'greedy'; valid: {', '.join(PLANNERS)}"),
     (["--scheduler", "http://127.0.0.1:8786"],
      "argument --scheduler: 'http://127.0.0.1:8786' is not of the form tcp://HOST:PORT"),
     (["--scheduler", "tcp://127.0.0.1"], "is not of the form tcp://HOST:PORT"),
