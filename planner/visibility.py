@@ -37,6 +37,7 @@ from itertools import pairwise
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ._shadow_table import ShadowGeometry, shadow_bounds
 from .citymap import CityMap
 from .errors import ConfigError
 
@@ -50,6 +51,14 @@ Bool = NDArray[np.bool_]
 # per-candidate arrays and the (candidates, pieces, edges) tables of step 3. 2**18 float64 is
 # 2 MiB per array; with every pair near every building the working set peaks near 20 MiB.
 _CHUNK_ELEMENTS = 2**18
+
+# Shadow tables (planner._shadow_table). A table built for altitude z0 serves UAVs within
+# _ALTITUDE_BAND m of it; at most _MAX_ALTITUDES tables, pairs at other altitudes go to the
+# exact kernel. _DECIDE_MARGIN keeps rounding of the bounds from deciding a pair.
+_ALTITUDE_BAND = 0.5
+_MAX_ALTITUDES = 32
+_DECIDE_MARGIN = 1e-7
+_NO_ROW, _EXACT_ONLY = -1, -2
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,6 +142,61 @@ def _footprints(city: CityMap) -> _Footprints:
     )
 
 
+class _ShadowStore:
+    """The shadow-table rows computed so far, per altitude (filled lazily, never changed).
+
+    A memo, not state: a row depends only on the map, R_C, the altitude and the cell, so
+    filling it on first use gives the same answers as building every row up front.
+
+    Attributes:
+        altitudes: (A,) the altitude z0 of each table, m.
+        row_of: (A, N_C) row of (table, cell) in ``lo``/``hi``, _NO_ROW or _EXACT_ONLY.
+        lo, hi: (rows, n_bins) the bounds of planner._shadow_table, m.
+    """
+
+    def __init__(self, n_cells: int, n_bins: int) -> None:
+        self.n_cells = n_cells
+        self.n_bins = n_bins
+        self.altitudes = np.zeros(0)
+        self.row_of = np.full((0, n_cells), _NO_ROW, dtype=np.int64)
+        self.lo = np.zeros((0, n_bins))
+        self.hi = np.zeros((0, n_bins))
+        self.n_rows = 0
+
+    def slots(self, z: Float, *, create: bool) -> Int:
+        """(n,) table of each altitude z (n,), m; -1 where there is none (and no room)."""
+        values, inverse = np.unique(z, return_inverse=True)
+        out = np.full(len(values), -1, dtype=np.intp)
+        for i, zv in enumerate(values.tolist()):
+            near = np.flatnonzero(np.abs(self.altitudes - zv) <= _ALTITUDE_BAND)
+            if near.size:
+                out[i] = near[0]
+            elif create and len(self.altitudes) < _MAX_ALTITUDES:
+                self.altitudes = np.append(self.altitudes, zv)
+                self.row_of = np.vstack(
+                    [self.row_of, np.full((1, self.n_cells), _NO_ROW, dtype=np.int64)]
+                )
+                out[i] = len(self.altitudes) - 1
+        return out[inverse.reshape(-1)].reshape(z.shape)
+
+    def add_rows(self, slot: int, cells: Int, lo: Float, hi: Float, exact_only: Bool) -> None:
+        keep = cells[~exact_only]
+        need = self.n_rows + keep.size
+        if need > len(self.lo):
+            cap = max(need, 2 * len(self.lo), 64)
+            grown_lo = np.zeros((cap, self.n_bins))
+            grown_hi = np.zeros((cap, self.n_bins))
+            grown_lo[: self.n_rows] = self.lo[: self.n_rows]
+            grown_hi[: self.n_rows] = self.hi[: self.n_rows]
+            self.lo, self.hi = grown_lo, grown_hi
+        rows = np.arange(self.n_rows, need)
+        self.lo[rows] = lo[~exact_only]
+        self.hi[rows] = hi[~exact_only]
+        self.row_of[slot, keep] = rows
+        self.row_of[slot, cells[exact_only]] = _EXACT_ONLY
+        self.n_rows = need
+
+
 def _check_pairs(uav: Float, target: Float) -> None:
     if not (np.all(np.isfinite(uav)) and np.all(np.isfinite(target))):
         raise ValueError("uav_xyz and target_xy must be finite")
@@ -154,27 +218,41 @@ class VisibilityModel:
 
     city: CityMap
     sensor_range: float  # R_C, m
+    shadow_bins: int = 256
     _footprints: _Footprints = field(init=False, repr=False)
+    _geometry: ShadowGeometry = field(init=False, repr=False)
+    _shadow: _ShadowStore = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         r = float(self.sensor_range)
         if not r > 0.0:  # also rejects NaN
             raise ConfigError("visibility.sensor_range", f"must be > 0 m, not {r!r}")
+        if self.shadow_bins < 0:
+            raise ConfigError("visibility.shadow_bins", f"must be >= 0, not {self.shadow_bins}")
         object.__setattr__(self, "sensor_range", r)
         object.__setattr__(self, "_footprints", _footprints(self.city))
+        object.__setattr__(self, "_geometry", ShadowGeometry.of(self.city))
+        object.__setattr__(
+            self, "_shadow", _ShadowStore(self.city.cells.n_cells, max(self.shadow_bins, 1))
+        )
 
     @classmethod
-    def for_map(cls, city: CityMap, *, sensor_range: float) -> VisibilityModel:
+    def for_map(
+        cls, city: CityMap, *, sensor_range: float, shadow_bins: int = 256
+    ) -> VisibilityModel:
         """The visibility model of ``city``: bounding boxes and edge arrays precomputed.
 
         Args:
             city: the map.
             sensor_range: R_C, m (Eq. 45).
+            shadow_bins: directions per turn of the shadow tables that answer pairs whose
+                target is a cell centre (docs/performance.md); 0 sends every pair to the
+                exact kernel. The answers are the same either way.
 
         Raises:
-            ConfigError: ``sensor_range`` is not > 0.
+            ConfigError: ``sensor_range`` is not > 0, or ``shadow_bins`` < 0.
         """
-        return cls(city, sensor_range)
+        return cls(city, sensor_range, shadow_bins)
 
     def visible(self, uav_xyz: ArrayLike, target_xy: ArrayLike) -> Bool:
         """V of Eq. 45 for every UAV/target combination, with numpy broadcasting.
@@ -199,7 +277,13 @@ class VisibilityModel:
         shape = np.broadcast_shapes(uav.shape[:-1], target.shape[:-1])
         flat_uav = np.broadcast_to(uav, (*shape, 3)).reshape(-1, 3)
         flat_target = np.broadcast_to(target, (*shape, 2)).reshape(-1, 2)
-        return self.visible_pairs(flat_uav, flat_target).reshape(shape)
+        _check_pairs(uav, target)
+        # Table keys on the arrays before broadcasting: guidance passes few distinct UAV
+        # points and cells, each met by many pairs.
+        slot, cell = self._table_keys(uav, target)
+        flat_slot = np.broadcast_to(slot, shape).reshape(-1)
+        flat_cell = np.broadcast_to(cell, shape).reshape(-1)
+        return self._visible_flat(flat_uav, flat_target, flat_slot, flat_cell).reshape(shape)
 
     def visible_pairs(self, uav_xyz: ArrayLike, target_xy: ArrayLike) -> Bool:
         """V of Eq. 45 for P (UAV, target) pairs: the flat vectorised kernel.
@@ -222,19 +306,93 @@ class VisibilityModel:
                 f"need uav_xyz (P, 3) and target_xy (P, 2), not {uav.shape} and {target.shape}"
             )
         _check_pairs(uav, target)
+        slot, cell = self._table_keys(uav, target)
+        return self._visible_flat(uav, target, slot, cell)
+
+    def _table_keys(self, uav: Float, target: Float) -> tuple[Int, Int]:
+        """The shadow table of each UAV point's altitude and the cell of each target point.
+
+        Returns:
+            ``(slot uav.shape[:-1], cell target.shape[:-1])``: -1 where the pair must go to
+            the exact kernel (tables off, no table for that altitude, or a target that is
+            not exactly a cell centre).
+        """
+        if self.shadow_bins == 0 or len(self._footprints.height) == 0:
+            return np.full(uav.shape[:-1], -1, dtype=np.intp), np.full(
+                target.shape[:-1], -1, dtype=np.intp
+            )
+        slot = self._shadow.slots(uav[..., 2], create=True)
+        grid = self.city.cells
+        cell = grid.cell_of(target)
+        centre = grid.centres[cell]
+        exact = (centre[..., 0] == target[..., 0]) & (centre[..., 1] == target[..., 1])
+        return slot, np.where(exact, cell, -1).astype(np.intp)
+
+    def _visible_flat(self, uav: Float, target: Float, slot: Int, cell: Int) -> Bool:
+        """Eq. 45 for (P,) pairs with their table keys (P,) each; inputs already checked."""
         w = uav[:, :2] - target  # (P, 2) target -> UAV, horizontal, m
         z = uav[:, 2]  # (P,) m
         slant = np.sqrt(w[:, 0] * w[:, 0] + w[:, 1] * w[:, 1] + z * z)  # |r|, m
         seen: Bool = slant < self.sensor_range  # Eq. 45, strict
-        todo = np.flatnonzero(seen)
         n_buildings = len(self._footprints.height)
         if n_buildings == 0:
             return seen
+        exact = seen.copy()
+        fast = np.flatnonzero(seen & (slot >= 0) & (cell >= 0))
+        if fast.size:
+            decided = self._shadow_decide(w[fast], slot[fast], cell[fast])
+            seen[fast[decided == 0]] = False
+            exact[fast[decided >= 0]] = False
+        todo = np.flatnonzero(exact)
         step = max(1, _CHUNK_ELEMENTS // n_buildings)
         for lo in range(0, todo.size, step):
             idx = todo[lo : lo + step]
             seen[idx[self._blocked(target[idx], w[idx], z[idx])]] = False
         return seen
+
+    def _shadow_decide(self, w: Float, slot: Int, cell: Int) -> NDArray[np.int8]:
+        """Look pairs in range up in the shadow tables: 1 seen, 0 hidden, -1 undecided.
+
+        Args:
+            w: (n, 2) target -> UAV, horizontal, m. slot, cell: (n,) table keys, all >= 0.
+        """
+        store = self._shadow
+        rows = store.row_of[slot, cell]
+        missing = np.flatnonzero(rows == _NO_ROW)
+        if missing.size:
+            self._fill(slot[missing], cell[missing])
+            rows = store.row_of[slot, cell]
+        decided = np.full(len(rows), -1, dtype=np.int8)
+        use = np.flatnonzero(rows >= 0)
+        if use.size == 0:
+            return decided
+        wx, wy = w[use, 0], w[use, 1]
+        rho = np.sqrt(wx * wx + wy * wy)
+        n_bins = store.n_bins
+        col = np.floor(np.arctan2(wy, wx) * (n_bins / (2.0 * math.pi))).astype(np.intp)
+        col %= n_bins
+        r = rows[use]
+        lo = store.lo[r, col]
+        hi = store.hi[r, col]
+        decided[use[rho <= lo * (1.0 - _DECIDE_MARGIN)]] = 1
+        decided[use[rho > hi * (1.0 + _DECIDE_MARGIN)]] = 0
+        return decided
+
+    def _fill(self, slot: Int, cell: Int) -> None:
+        """Compute the shadow-table rows of the (slot, cell) combinations given."""
+        store = self._shadow
+        keys = np.unique(slot.astype(np.int64) * store.n_cells + cell)
+        for sl in np.unique(keys // store.n_cells).tolist():
+            cells = keys[keys // store.n_cells == sl] % store.n_cells
+            z0 = float(store.altitudes[sl])
+            z_lo, z_hi = max(z0 - _ALTITUDE_BAND, 1e-9), z0 + _ALTITUDE_BAND
+            r = self.sensor_range
+            reach = math.sqrt(max(r * r - z_lo * z_lo, 0.0)) if math.isfinite(r) else math.inf
+            lo, hi, exact_only = shadow_bounds(
+                self._geometry, self.city.cells.centres[cells], z_lo=z_lo, z_hi=z_hi,
+                reach=reach, n_bins=store.n_bins,
+            )
+            store.add_rows(sl, cells, lo, hi, exact_only)
 
     def _blocked(self, target: Float, w: Float, z: Float) -> Bool:
         """(n,) whether some building meets the segment: target (n, 2), w (n, 2), z (n,)."""

@@ -389,3 +389,83 @@ def test_visible_pairs_wants_flat_matching_arrays(model: VisibilityModel) -> Non
 def test_invalid_sensor_range(sensor_range: float) -> None:
     with pytest.raises(ConfigError, match="sensor_range"):
         VisibilityModel.for_map(city_of(), sensor_range=sensor_range)
+
+
+# --- Shadow tables: the look-up must give the exact kernel's answer for every pair ---------
+
+
+def cell_centre_pairs(
+    city: CityMap, rng: np.random.Generator, n: int, altitudes: tuple[float, ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """UAVs within R_C of cell centres (all cells: road, free, near and inside buildings)."""
+    cells = rng.integers(city.cells.n_cells, size=n)
+    target = city.cells.centres[cells]
+    bearing = rng.uniform(0.0, 2.0 * math.pi, n)
+    dist = 400.0 * np.sqrt(rng.random(n))
+    uav_xy = target + dist[:, None] * np.c_[np.cos(bearing), np.sin(bearing)]
+    return np.c_[uav_xy, rng.choice(altitudes, n)], target
+
+
+@pytest.mark.parametrize("bins", [16, 256])
+def test_shadow_tables_agree_with_the_exact_kernel_on_table1_map(
+    table1_city: CityMap, bins: int
+) -> None:
+    uav, target = cell_centre_pairs(table1_city, np.random.default_rng(3), 60_000,
+                                    (100.0, 110.0, 60.0, 30.0))
+    exact = VisibilityModel.for_map(table1_city, sensor_range=400.0, shadow_bins=0)
+    tabled = VisibilityModel.for_map(table1_city, sensor_range=400.0, shadow_bins=bins)
+    expected = exact.visible_pairs(uav, target)
+    assert 0.2 < expected.mean() < 0.8
+    np.testing.assert_array_equal(tabled.visible_pairs(uav, target), expected)
+
+
+def test_shadow_tables_decide_most_road_cell_pairs(table1_city: CityMap) -> None:
+    # At the flight altitudes, over road cells, the look-up (not the exact kernel) decides
+    # the great majority of pairs in range.
+    rng = np.random.default_rng(6)
+    road = table1_city.cells.road_cells
+    cells = road[rng.integers(len(road), size=20_000)]
+    target = table1_city.cells.centres[cells]
+    bearing = rng.uniform(0.0, 2.0 * math.pi, len(cells))
+    dist = 380.0 * np.sqrt(rng.random(len(cells)))
+    uav = np.c_[target + dist[:, None] * np.c_[np.cos(bearing), np.sin(bearing)],
+                rng.choice([100.0, 110.0], len(cells))]
+    tabled = VisibilityModel.for_map(table1_city, sensor_range=400.0)
+    slot, cell = tabled._table_keys(uav, target)
+    decided = tabled._shadow_decide(uav[:, :2] - target, slot, cell)
+    assert np.mean(decided >= 0) > 0.9
+
+
+def test_shadow_tables_agree_with_the_exact_kernel_on_non_convex_map() -> None:
+    uav, target = cell_centre_pairs(NON_CONVEX, np.random.default_rng(4), 40_000,
+                                    (100.0, 40.0, 15.0))
+    exact = VisibilityModel.for_map(NON_CONVEX, sensor_range=400.0, shadow_bins=0)
+    tabled = VisibilityModel.for_map(NON_CONVEX, sensor_range=400.0, shadow_bins=64)
+    expected = exact.visible_pairs(uav, target)
+    assert 0.05 < expected.mean() < 0.95
+    np.testing.assert_array_equal(tabled.visible_pairs(uav, target), expected)
+
+
+def test_shadow_tables_at_shadow_edges_and_altitude_band(table1_city: CityMap) -> None:
+    # UAVs placed exactly on the rays through building corners, and at altitudes a little
+    # off the first one seen (one table serves a band of altitudes).
+    rng = np.random.default_rng(5)
+    road = table1_city.cells.centres[table1_city.cells.road_cells]
+    target = road[rng.integers(len(road), size=4000)]
+    corners = np.concatenate([b.footprint for b in table1_city.buildings])
+    corner = corners[rng.integers(len(corners), size=4000)]
+    scale = rng.uniform(0.5, 6.0, 4000)
+    uav_xy = target + scale[:, None] * (corner - target)
+    z = 100.0 + rng.choice([0.0, 0.3, -0.4, 10.0], 4000)
+    uav = np.c_[uav_xy, z]
+    exact = VisibilityModel.for_map(table1_city, sensor_range=400.0, shadow_bins=0)
+    tabled = VisibilityModel.for_map(table1_city, sensor_range=400.0)
+    np.testing.assert_array_equal(tabled.visible_pairs(uav, target),
+                                  exact.visible_pairs(uav, target))
+    np.testing.assert_array_equal(tabled.visible(uav[:, None, :], target[None, :50, :]),
+                                  exact.visible(uav[:, None, :], target[None, :50, :]))
+
+
+def test_negative_shadow_bins_is_rejected(table1_city: CityMap) -> None:
+    with pytest.raises(ConfigError, match="shadow_bins"):
+        VisibilityModel.for_map(table1_city, sensor_range=400.0, shadow_bins=-1)

@@ -1,0 +1,289 @@
+"""Per-cell shadow tables: Eq. 45 answered by a look-up for most pairs, exactly for the rest.
+
+Fix a ground point T (a cell centre) and a band of UAV altitudes [z_lo, z_hi]. Seen from T, a
+UAV at horizontal offset ρ·(cos θ, sin θ) and altitude z is hidden by a building b iff the 2-D
+sub-segment from T of length s_b·ρ, s_b = min(h_b / z, 1) (planner.visibility's reduction to
+2-D), meets the open footprint, that is iff s_b·ρ > a_b(θ), a_b(θ) being the distance from T to
+where the ray of direction θ first enters the footprint's interior (∞ if it never does). So
+the UAV sees T iff ρ ≤ ρ*(θ) = min_b a_b(θ) / s_b (and |r| < R_C).
+
+The table splits the directions into ``n_bins`` equal bins (widened by ``_WIDEN`` rad) and
+stores, per bin, a lower bound ``lo`` and an upper bound ``hi`` of ρ*(θ) over the bin, valid
+for every altitude of the band:
+
+* ``lo``: for every building near enough to matter, the smallest of a_b on the two rays
+  bounding the bin, |v − T| for each footprint vertex v in the bin and the distance to the
+  nearest point of each edge when that point is in the bin, divided by the largest s_b of the
+  band. Between two of these directions a_b is the distance along θ to one edge's line, a
+  convex function of θ whose minimum is at an end or at the nearest point, so this bounds
+  a_b from below over the whole bin, for any simple polygon.
+* ``hi``: for a convex footprint whose interior both bounding rays cross (then so does every
+  ray between them), the largest of a_b on the two rays and |v − T| for the vertices in the
+  bin, divided by the smallest s_b of the band; ∞ when no single convex footprint covers
+  the bin. a_b is then continuous and convex between vertices, so this bounds it from above.
+
+A pair with ρ ≤ lo is seen (range permitting), one with ρ > hi is hidden, and one in between
+(a shadow's edge crosses the bin) goes to the exact kernel: the look-up never changes an
+answer. Cells whose centre lies in or within ``_NEAR`` m of a building's bounding box are
+left to the exact kernel altogether: there the boundary conventions decide.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .citymap import CityMap
+
+__all__ = ["ShadowGeometry", "shadow_bounds"]
+
+Float = NDArray[np.float64]
+Int = NDArray[np.int64]
+Bool = NDArray[np.bool_]
+
+# Each bin is widened by this much on both sides, rad, so that a direction rounded into the
+# neighbouring bin is still covered (atan2 and the bin arithmetic err by ~1e-15 rad).
+_WIDEN = 1e-9
+# A cell centre this close to a bounding box (m) is decided by the exact kernel only.
+_NEAR = 1e-6
+# Entries (cell, building, bin) per vectorised pass: bounds the temporaries to a few MiB.
+_CHUNK = 2**15
+
+
+@dataclass(frozen=True, eq=False)
+class ShadowGeometry:
+    """Footprints padded to a common vertex count, for the table construction.
+
+    Attributes:
+        vertices: (B, K, 2) footprint vertices, the last one repeated as padding, m.
+        box: (B, 4) bounding box xmin, ymin, xmax, ymax, m.
+        height: (B,) m.
+        convex: (B,) the footprint is convex (only those bound ``hi``).
+        is_box: (B,) the footprint is an axis-aligned rectangle.
+    """
+
+    vertices: Float
+    box: Float
+    height: Float
+    convex: Bool
+    is_box: Bool
+
+    @staticmethod
+    def of(city: CityMap) -> ShadowGeometry:
+        fps = [np.asarray(b.footprint, dtype=float) for b in city.buildings]
+        k = max((len(fp) for fp in fps), default=3)
+        vertices = np.zeros((len(fps), k, 2))
+        for i, fp in enumerate(fps):
+            vertices[i, : len(fp)] = fp
+            vertices[i, len(fp) :] = fp[-1]
+        box = np.array(
+            [[*fp.min(axis=0), *fp.max(axis=0)] for fp in fps], dtype=float
+        ).reshape(-1, 4)
+        height = np.array([b.height for b in city.buildings], dtype=float)
+        convex = np.array([_is_convex(fp) for fp in fps], dtype=bool)
+        is_box = np.array(
+            [len(fp) == 4 and np.all(np.sum(fp == np.roll(fp, -1, axis=0), axis=1) == 1)
+             for fp in fps], dtype=bool,
+        )
+        return ShadowGeometry(vertices, box, height, convex, is_box)
+
+
+def _is_convex(fp: Float) -> bool:
+    """Whether the simple polygon (K, 2) is convex (collinear vertices allowed)."""
+    e = np.roll(fp, -1, axis=0) - fp
+    cross = e[:, 0] * np.roll(e[:, 1], -1) - e[:, 1] * np.roll(e[:, 0], -1)
+    return bool(np.all(cross >= 0.0) or np.all(cross <= 0.0))
+
+
+def _box_distance(points: Float, box: Float) -> Float:
+    """(C, B) distance from each point (C, 2) to each box (B, 4), 0 inside, m."""
+    dx = np.maximum(np.maximum(box[None, :, 0] - points[:, None, 0],
+                               points[:, None, 0] - box[None, :, 2]), 0.0)
+    dy = np.maximum(np.maximum(box[None, :, 1] - points[:, None, 1],
+                               points[:, None, 1] - box[None, :, 3]), 0.0)
+    return np.asarray(np.hypot(dx, dy))
+
+
+def shadow_bounds(
+    geometry: ShadowGeometry,
+    targets: Float,
+    *,
+    z_lo: float,
+    z_hi: float,
+    reach: float,
+    n_bins: int,
+) -> tuple[Float, Float, Bool]:
+    """The ``lo`` and ``hi`` bounds of ρ*(θ) per bin for ground points ``targets``.
+
+    Args:
+        geometry: the map's footprints.
+        targets: (C, 2) ground points, m (cell centres).
+        z_lo, z_hi: the altitude band the bounds hold for, m, 0 < z_lo <= z_hi.
+        reach: the largest horizontal UAV offset in range, m: sqrt(R_C² − z_lo²).
+        n_bins: directions per full turn; bin j covers θ in [j, j + 1]·2π/n_bins.
+
+    Returns:
+        ``(lo (C, n_bins), hi (C, n_bins), exact_only (C,))``, m; ``exact_only`` marks the
+        points too close to a building for the bounds (their rows are meaningless).
+    """
+    n_cells = len(targets)
+    lo = np.full((n_cells, n_bins), np.inf)
+    hi = np.full((n_cells, n_bins), np.inf)
+    n_b = len(geometry.height)
+    if n_b == 0 or n_cells == 0:
+        return lo, hi, np.zeros(n_cells, dtype=bool)
+    with np.errstate(divide="ignore"):
+        s_max = np.minimum(geometry.height / z_lo, 1.0)  # (B,) largest s_b of the band
+        s_min = np.minimum(geometry.height / z_hi, 1.0)  # (B,) smallest
+    dist = _box_distance(targets, geometry.box)  # (C, B)
+    exact_only = np.any(dist <= _NEAR, axis=1)
+    # A building farther than s_b·reach cannot block any UAV in range.
+    near = (dist < s_max[None, :] * reach * (1.0 + 1e-6) + _NEAR) & ~exact_only[:, None]
+    cell, bld = np.nonzero(near)  # entries, (E,)
+    if cell.size == 0:
+        return lo, hi, exact_only
+    t = targets[cell]  # (E, 2)
+    v = geometry.vertices[bld] - t[:, None, :]  # (E, K, 2) relative to T
+    box = geometry.box[bld]
+    centre = np.arctan2(0.5 * (box[:, 1] + box[:, 3]) - t[:, 1],
+                        0.5 * (box[:, 0] + box[:, 2]) - t[:, 0])  # (E,)
+    # T is outside the bounding box, which therefore spans less than π as seen from T:
+    # vertex directions relative to the centre's need no unwrapping beyond (−π, π].
+    rel = np.arctan2(v[..., 1], v[..., 0]) - centre[:, None]
+    rel = (rel + math.pi) % (2.0 * math.pi) - math.pi
+    v_ang = centre[:, None] + rel  # (E, K) unwrapped vertex directions
+    e = np.roll(v, -1, axis=1) - v  # (E, K, 2) edges
+    ee = np.sum(e * e, axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.clip(np.where(ee > 0.0, -np.sum(v * e, axis=-1) / ee, 0.0), 0.0, 1.0)
+    foot = v + u[..., None] * e  # (E, K, 2) nearest point of each edge to T
+    f_ang = centre[:, None] + (
+        (np.arctan2(foot[..., 1], foot[..., 0]) - centre[:, None] + math.pi) % (2.0 * math.pi)
+        - math.pi
+    )
+    v_dist = np.hypot(v[..., 0], v[..., 1])
+    f_dist = np.hypot(foot[..., 0], foot[..., 1])
+    width = 2.0 * math.pi / n_bins
+    j0 = np.floor((v_ang.min(axis=1) - 2 * _WIDEN) / width).astype(np.int64)
+    j1 = np.floor((v_ang.max(axis=1) + 2 * _WIDEN) / width).astype(np.int64)
+    count = j1 - j0 + 1  # bins each entry spans
+    # Boundary rays: entry i has rays j0..j1 + 1, row i·(its count + 1) + q being the ray
+    # at the low side of bin j0 + q; one per boundary (rounding of a direction, 1e-15 rad,
+    # moves no answer: vertices within 2·_WIDEN of a boundary count on both of its sides,
+    # and a ray that crosses a footprint by less than 1e-9 relative counts as missing it).
+    n_rays = count + 1
+    ray_start = np.cumsum(n_rays) - n_rays
+    ent = np.repeat(np.arange(len(cell)), n_rays)  # (R,) entry of each ray
+    q = np.arange(len(ent)) - ray_start[ent]
+    theta = (j0[ent] + q) * width
+    near = np.empty(len(ent))
+    first = np.empty(len(ent))
+    crosses = np.empty(len(ent), dtype=bool)
+    boxed = geometry.is_box[bld[ent]]
+    for sel, fn in ((np.flatnonzero(boxed), _ray_entry_box),
+                    (np.flatnonzero(~boxed), _ray_entry_polygon)):
+        if sel.size:
+            es = ent[sel]
+            near[sel], first[sel], crosses[sel] = fn(v[es], e[es], theta[sel])
+    # Per bin row: its two boundary rays.
+    row_ent = np.repeat(np.arange(len(cell)), count)  # (EB,)
+    low = np.arange(len(row_ent)) + row_ent  # the low ray of each row (one extra per entry)
+    high = low + 1
+    bin_start = np.cumsum(count) - count
+    b = bld[row_ent]
+    lo_c = np.minimum(near[low], near[high])
+    covers = crosses[low] & crosses[high] & geometry.convex[b] & (s_min[b] > 0.0)
+    hi_c = np.maximum(first[low], first[high])
+    # Vertices and nearest edge points: each counts in the bin(s) its direction lies in.
+    for ang, dist_k, into_hi in ((v_ang, v_dist, True), (f_ang, f_dist, False)):
+        for side in (-2 * _WIDEN, 2 * _WIDEN):
+            jb = np.floor((ang + side) / width).astype(np.int64) - j0[:, None]  # (E, K)
+            row = bin_start[:, None] + np.clip(jb, 0, count[:, None] - 1)
+            np.minimum.at(lo_c, row.ravel(), dist_k.ravel())
+            if into_hi:
+                np.maximum.at(hi_c, row.ravel(), dist_k.ravel())
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lo_c = lo_c / s_max[b]
+        hi_c = np.where(covers, hi_c / s_min[b], np.inf)
+    lo_c = np.where(np.isnan(lo_c), np.inf, lo_c)
+    # Reduce over the buildings of each cell: entries of equal rank within their cell have
+    # distinct cells, so each rank is one plain (duplicate-free) update.
+    first_of_cell = np.searchsorted(cell, cell, side="left")
+    rank = (np.arange(len(cell)) - first_of_cell)[row_ent]
+    row_cell = cell[row_ent]
+    col = (j0[row_ent] + np.arange(len(row_ent)) - bin_start[row_ent]) % n_bins
+    for r in range(int(rank.max()) + 1):
+        pick = np.flatnonzero(rank == r)
+        rc, cc = row_cell[pick], col[pick]
+        lo[rc, cc] = np.minimum(lo[rc, cc], lo_c[pick])
+        hi[rc, cc] = np.minimum(hi[rc, cc], hi_c[pick])
+    return lo, hi, exact_only
+
+
+def _ray_entry_box(v: Float, e: Float, theta: Float) -> tuple[Float, Float, Bool]:
+    """:func:`_ray_entry_polygon` for axis-aligned rectangles, by the slab method.
+
+    The ray meets the closed box on [enter, leave] when enter <= leave; its first boundary
+    point is then at ``enter`` (T is outside the box). A ray that misses by rounding is
+    covered by the vertex candidates of its bin, so no tolerance is needed here.
+    """
+    del e
+    x0, x1 = v[:, :, 0].min(axis=1), v[:, :, 0].max(axis=1)
+    y0, y1 = v[:, :, 1].min(axis=1), v[:, :, 1].max(axis=1)
+    dx, dy = np.cos(theta), np.sin(theta)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ax, bx = x0 / dx, x1 / dx
+        ay, by = y0 / dy, y1 / dy
+    # A ray parallel to an axis (d = 0 exactly) meets that slab everywhere or nowhere.
+    in_x = (x0 < 0.0) & (x1 > 0.0)
+    in_y = (y0 < 0.0) & (y1 > 0.0)
+    lo_x = np.where(dx == 0.0, np.where(in_x, -np.inf, np.inf), np.minimum(ax, bx))
+    hi_x = np.where(dx == 0.0, np.where(in_x, np.inf, -np.inf), np.maximum(ax, bx))
+    lo_y = np.where(dy == 0.0, np.where(in_y, -np.inf, np.inf), np.minimum(ay, by))
+    hi_y = np.where(dy == 0.0, np.where(in_y, np.inf, -np.inf), np.maximum(ay, by))
+    enter = np.maximum(np.maximum(lo_x, lo_y), 0.0)
+    leave = np.minimum(hi_x, hi_y)
+    meets = enter <= leave
+    near = np.where(meets, enter, np.inf)
+    crosses = meets & (leave - enter > 1e-9 * (1.0 + np.abs(leave)))
+    return near, near, crosses
+
+
+def _ray_entry_polygon(v: Float, e: Float, theta: Float) -> tuple[Float, Float, Bool]:
+    """Where rays from T first meet a footprint's boundary, and whether they cross it.
+
+    Args:
+        v: (n, K, 2) footprint vertices relative to T, m. e: (n, K, 2) the edges to the
+            next vertex, m.
+        theta: (n,) ray directions, rad.
+
+    Returns:
+        ``(near, first, crosses)``, each (n,): ``near`` the distance to the first boundary
+        point on the ray, counting points missed by rounding (∞ if none), a lower bound of
+        the entry a_b(θ) for any polygon; ``first`` the same without them, a_b(θ) itself
+        for a convex footprint the ray crosses; ``crosses`` whether the ray meets the
+        boundary at two points farther apart than rounding, which for a convex footprint
+        means that it crosses its interior.
+    """
+    dx, dy = np.cos(theta), np.sin(theta)
+    near = np.full(len(theta), np.inf)
+    first = np.full(len(theta), np.inf)
+    last = np.full(len(theta), -np.inf)
+    for k in range(v.shape[1]):
+        vx, vy, ex, ey = v[:, k, 0], v[:, k, 1], e[:, k, 0], e[:, k, 1]
+        denom = dx * ey - dy * ex  # d × e
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = (vx * ey - vy * ex) / denom  # (v × e) / (d × e), along the ray
+            s = (vx * dy - vy * dx) / denom  # (v × d) / (d × e), along the edge
+        # The lower bound takes edges the ray misses by rounding too; the crossing test only
+        # edges it meets. A parallel edge on the ray begins at a vertex, counted elsewhere.
+        hit = (denom != 0.0) & (r >= 0.0)
+        near = np.minimum(near, np.where(hit & (s >= -1e-12) & (s <= 1.0 + 1e-12), r, np.inf))
+        strict = hit & (s >= 0.0) & (s <= 1.0)
+        first = np.minimum(first, np.where(strict, r, np.inf))
+        last = np.maximum(last, np.where(strict, r, -np.inf))
+    crosses = np.isfinite(first) & (last - first > 1e-9 * (1.0 + last))
+    return near, first, crosses
