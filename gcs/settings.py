@@ -75,6 +75,9 @@ def load_settings(path: str | Path | None) -> Settings:
             text = Path(path).read_text(encoding="utf-8")
         except OSError as exc:
             raise ConfigError(where, f"cannot read: {exc.strerror or exc}") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(where, f"not UTF-8 text: {exc.reason} at byte {exc.start}"
+                              ) from None
         try:
             raw = yaml.safe_load(text) or {}
         except yaml.YAMLError as exc:
@@ -108,6 +111,8 @@ def read_map_file(path: str | Path) -> CityMap:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
         raise MapError(str(path), f"cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise MapError(str(path), f"not UTF-8 text: {exc.reason} at byte {exc.start}") from None
     try:
         return map_from_json(text)
     except MapError as exc:
