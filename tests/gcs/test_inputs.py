@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from gcs.daemon import detection_from_json
 from gcs.gcs_config import gcs_settings
-from gcs.inputs import REJECT_REASONS, InputRejected, parse_detection, parse_operator_command
+from gcs.inputs import REJECT_REASONS, InputRejected, parse_operator_command
 from gcs.mavlink import MavlinkCodec, MessageReceived, dialect
 from gcs.safety import Geofence
 from gcs.settings import load_settings, read_map_file
@@ -346,9 +346,8 @@ def test_config_errors_name_the_field(tmp_path: Path) -> None:
 
 @st.composite
 def mangled_maps(draw: st.DrawFn) -> bytes:
-    from planner.mapformat import map_to_json
-
     from gcs.settings import load_map
+    from planner.mapformat import map_to_json
 
     text = bytearray(map_to_json(load_map(load_settings(None).map)).encode())
     for _ in range(draw(st.integers(1, 3))):
