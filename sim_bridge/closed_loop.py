@@ -29,7 +29,7 @@ from planner.session import PlannerSession
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel
 
-from .mavlink_vehicle import _cd_from_rad, _euler_from_q
+from .mavlink_vehicle import roll_from_attitude_target
 from .target import TargetSimulator, initial_behavioural_record
 from .vehicle import FixedWing, VehicleParams, VehicleState
 
@@ -226,7 +226,4 @@ class _WireResolution:
 
     @staticmethod
     def bank(phi: float) -> float:
-        # GCS_MAVLINK_Plane::handleMessage(SET_ATTITUDE_TARGET): roll from q, stored as
-        # int32 centidegrees; ModeGuided::update() flies nav_roll_cd.
-        roll_cd = _cd_from_rad(_euler_from_q(roll_quaternion(phi))[0])
-        return math.radians(roll_cd / 100.0)
+        return roll_from_attitude_target(roll_quaternion(phi))

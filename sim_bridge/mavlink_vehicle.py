@@ -35,7 +35,10 @@ __all__ = [
     "Autopilot",
     "SimVehicle",
     "StreamRates",
+    "centidegrees",
+    "euler_from_quaternion",
     "px4_custom_mode",
+    "roll_from_attitude_target",
 ]
 
 M = dialect
@@ -143,8 +146,15 @@ def _f32(x: float) -> float:
     return float(struct.unpack("<f", struct.pack("<f", x))[0])
 
 
-def _euler_from_q(q: Any) -> tuple[float, float, float]:
-    """(roll, pitch, yaw), rad, from q = (w, x, y, z) as AP's Quaternion::to_euler."""
+def euler_from_quaternion(q: Any) -> tuple[float, float, float]:
+    """(roll, pitch, yaw), rad, from q = (w, x, y, z), as ArduPilot's Quaternion::to_euler.
+
+    Args:
+        q: SET_ATTITUDE_TARGET.q (four floats, w first).
+
+    Returns:
+        (roll, pitch, yaw), rad; pitch is clamped to ±π/2.
+    """
     w, x, y, z = (float(v) for v in q)
     roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
@@ -152,9 +162,33 @@ def _euler_from_q(q: Any) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
-def _cd_from_rad(angle: float) -> int:
-    """``degrees(a) * 100.0f`` stored in an int32 (C truncation toward zero)."""
+def centidegrees(angle: float) -> int:
+    """``degrees(a) * 100.0f`` stored in an int32 (C truncation toward zero), as Plane stores
+    ``guided_state.forced_rpy_cd``.
+
+    Args:
+        angle: rad.
+
+    Returns:
+        centidegrees, truncated toward zero.
+    """
     return int(_f32(math.degrees(angle) * 100.0))
+
+
+def roll_from_attitude_target(q: Any) -> float:
+    """The bank ArduPlane flies for a SET_ATTITUDE_TARGET whose type_mask selects the roll.
+
+    GCS_MAVLINK_Plane::handleMessage(SET_ATTITUDE_TARGET) stores
+    ``degrees(q.get_euler_roll()) * 100.0f`` in an int32; ModeGuided::update() flies that
+    ``nav_roll_cd`` (then constrained to ROLL_LIMIT_DEG by the airframe).
+
+    Args:
+        q: SET_ATTITUDE_TARGET.q (w, x, y, z), as carried on the wire (float32).
+
+    Returns:
+        roll, rad, at Plane's centidegree resolution.
+    """
+    return math.radians(centidegrees(euler_from_quaternion(q)[0]) / 100.0)
 
 
 @dataclass
@@ -686,7 +720,7 @@ class SimVehicle:
         if self.autopilot is Autopilot.PX4:
             self._px4_setpoint(msg, t)
             if not msg.type_mask & M.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
-                self.offboard.roll = _euler_from_q(msg.q)[0]
+                self.offboard.roll = euler_from_quaternion(msg.q)[0]
                 self.offboard.target_xy = None
             return
         if self.custom_mode != GUIDED:
@@ -694,13 +728,13 @@ class SimVehicle:
         self.last_setpoint_ms = int(msg.time_boot_ms)
         inv = (msg.type_mask ^ 0xFF) & 0xFF
         attitude_mask = inv & 0b10000111
-        roll, pitch, _yaw = _euler_from_q(msg.q)
+        roll, pitch, _yaw = euler_from_quaternion(msg.q)
         g = self.guided
         if attitude_mask & 0b10000001 or attitude_mask == 0b10000000:
-            g.forced_roll_cd = _cd_from_rad(roll)
+            g.forced_roll_cd = centidegrees(roll)
             g.roll_t = t
         if attitude_mask & 0b10000010 or attitude_mask == 0b10000000:
-            g.forced_pitch_cd = _cd_from_rad(pitch)
+            g.forced_pitch_cd = centidegrees(pitch)
             g.pitch_t = t
         # Forced yaw only feeds Plane's rudder; a coordinated-turn model has none.
         if inv & 0b01000000:
