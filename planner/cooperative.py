@@ -10,10 +10,17 @@ loss (Eq. 51) and holds one heading rate over the horizon (Eq. 49), this planner
 * searches piecewise-constant command sequences over a longer horizon (segments of
   ``CooperativeParams``, e.g. 3 s at one of Eq. 49's rates, then 9 s at one of five), plus
   the previous plan moved on by one step (a warm start);
-* adds a terminal value: the expected distance from the target's last predicted cell to the
-  nearest UAV's lead point (a point ahead of its final position along its final heading),
-  so that the plan ends where the target can be next, facing it;
+* adds a terminal value: each UAV's expected distance from its lead point (a point ahead of
+  its final position along its final heading) to the target's last predicted cells, so that
+  the plan ends where the target can be next, facing it;
+* adds each UAV's own expected loss with a small weight (redundancy): with the joint term
+  alone a UAV with nothing left to add drifts off, and is far away when the prediction
+  turns out wrong;
 * keeps Eq. 52 (control effort) and Eq. 54 (the collision penalty of planner.guidance).
+
+The predictor's branches are used through the joint term: samples that leave the next
+intersection by different exits are different cells, and a plan that covers two exits with
+two UAVs scores better than one that covers the likelier exit twice.
 
 Two UAVs are searched exhaustively (S² joint sequences); more by coordinate descent on the
 same joint objective. As in planner.guidance, only the first step is applied.

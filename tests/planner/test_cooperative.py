@@ -266,3 +266,19 @@ def test_cooperative_params_are_validated(change: dict[str, object], field: str)
     with pytest.raises(ConfigError) as info:
         PlannerConfig(guidance=dataclasses.replace(GUIDANCE, cooperative=coop))
     assert info.value.field == field
+
+
+def test_three_uavs_are_searched_by_coordinate_descent_on_the_joint_objective() -> None:
+    # A third UAV north of the line, far behind: every branch is already watched, so the
+    # joint loss stays 0 whatever it does, and UAV 2 still holds B.
+    uavs = [*SPLIT_UAVS,
+            UavState(uav_id=3, x=-900.0, y=80.0, z=120.0, psi=math.pi / 2, speed=29.0)]
+    plan = plan_cooperative(uavs, StaticMap.of(H, *BRANCHES), HalfPlanes(), uav=UAV,
+                            params=GUIDANCE, dt=1.0).guidance
+    assert plan.search == "coordinate"
+    assert plan.costs["visibility"] == 0.0
+    assert np.all(plan.paths[1, :, 1] < 0.0)
+    single = plan_cooperative(uavs[1:2], StaticMap.of(H, *BRANCHES), HalfPlanes(), uav=UAV,
+                              params=GUIDANCE, dt=1.0).guidance
+    # Alone, UAV 2 crosses to the likelier branch A before the horizon ends.
+    assert single.search == "exhaustive" and single.paths[0, -1, 1] > 0.0
