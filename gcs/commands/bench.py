@@ -1,0 +1,77 @@
+"""``persense bench``: planning-step times, the reference ratio and the campaign's wall time.
+
+Prints one line per figure (sim_bridge.bench has the method); ``--json`` adds a last line
+with every figure. ``--quick`` uses tiny sizes (seconds) and extrapolates the full Table 2
+campaign's wall time from a measured sample; without it the campaign is run in full.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from typing import Any
+
+from gcs.settings import load_settings
+from sim_bridge.bench import BenchSettings, run_bench
+from sim_bridge.campaign import Campaign, CampaignSettings, run_campaign
+
+__all__ = ["add_parser", "run"]
+
+_QUICK = BenchSettings(steps=12, warmup=4, uav_counts=(2, 16), horizons=(7,), blocks=(10,),
+                       reference_uavs=(2,), reference_steps=2)
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser(
+        "bench", help="time the planning step, compare with the reference implementation",
+        description="Median and p99 planning step for 2-16 UAVs, horizons 7/14/28 and maps "
+                    "of 10x10 and 40x40 blocks, split into prediction, visibility and the "
+                    "rest; the reference implementation's time on the same inputs; the wall "
+                    "time of the full Table 2 campaign.")
+    p.add_argument("--config", metavar="FILE",
+                   help="configuration file (default: embedded paper defaults)")
+    p.add_argument("--quick", action="store_true",
+                   help="tiny sizes; the campaign's wall time extrapolated from a sample")
+    p.add_argument("--steps", type=int, metavar="N",
+                   help=f"closed-loop steps per configuration (default {BenchSettings.steps})")
+    p.add_argument("--workers", type=int, metavar="K",
+                   help="campaign processes (default: every core)")
+    p.add_argument("--json", action="store_true", help="print every figure as a JSON last line")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    settings = load_settings(args.config)
+    bench = _QUICK if args.quick else BenchSettings()
+    if args.steps is not None:
+        bench = dataclasses.replace(bench, steps=args.steps, warmup=min(bench.warmup,
+                                                                        args.steps // 4))
+    workers = args.workers or os.cpu_count() or 1
+    cs = CampaignSettings()
+
+    full = Campaign(config=settings.planner, vehicle=settings.vehicle,
+                    scenario=settings.scenario, behaviours=cs.behaviours, levels=cs.levels,
+                    planners=("paper",), scenarios=cs.scenarios, seed=cs.seed)
+
+    def campaign_wall() -> tuple[float, str]:
+        if not args.quick:
+            started = time.perf_counter()
+            run_campaign(full, workers=workers)
+            return time.perf_counter() - started, f"measured, {workers} worker(s)"
+        # One scenario, its four levels on one map, at full length: per-run costs (map,
+        # tables) are then counted as in the campaign.
+        sample = dataclasses.replace(full, behaviours=full.behaviours[:1], scenarios=1)
+        result = run_campaign(sample, workers=1)
+        total = result.wall_s * full.n_runs / sample.n_runs / workers
+        return total, (f"extrapolated from {sample.n_runs} runs x {sample.steps} steps in one "
+                       f"process ({result.wall_s:.1f} s) to {full.n_runs} runs on {workers} "
+                       f"worker(s)")
+
+    figures = run_bench(bench, settings.planner, campaign_wall=campaign_wall,
+                        log=lambda line: print(line, flush=True))
+    if args.json:
+        print(json.dumps(figures))
+    return 0

@@ -1,0 +1,36 @@
+"""``persense bench --quick --json`` through the real command-line entry point.
+
+Timing is a benchmark's business: this checks the figures exist and that the fast path and
+the reference implementation agree, never how long anything took.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from gcs.cli import main
+
+KEYS = ("plan_step_ms_median_2uav", "plan_step_ms_p99_2uav", "plan_step_ms_median_16uav",
+        "campaign_full_wall_s", "reference_speedup")
+
+
+def test_quick_bench_reports_figures_and_agrees_with_the_reference(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["bench", "--quick", "--json", "--workers", "2"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    figures = json.loads(out[-1])
+    for key in KEYS:
+        assert isinstance(figures[key], float) and math.isfinite(figures[key]) \
+            and figures[key] > 0.0, key
+    assert figures["campaign_full_wall_how"].startswith("extrapolated")
+    assert figures["reference_steps"] >= 2
+    # Same generator state, same samples; same inputs, same commands.
+    assert figures["reference_same_samples"] is True
+    assert figures["reference_same_commands"] is True
+    assert {(c["uavs"], c["horizon"], c["blocks"]) for c in figures["configs"]} == {
+        (2, 7, 10), (16, 7, 10)}
+    assert any("speed-up" in line for line in out[:-1])
