@@ -16,7 +16,7 @@ from planner.errors import PlannerError
 
 __all__ = ["main"]
 
-COMMANDS = ("demo", "campaign", "sim", "gcs")
+COMMANDS = ("demo", "campaign", "sim", "gcs", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
