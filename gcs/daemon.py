@@ -69,6 +69,7 @@ from .mavlink import (
 from .resolution import TargetCue, ms_from_seconds, position_from_wire
 from .safety import Geofence
 from .vehicles import (
+    REBOOT_S,
     CameraReport,
     CueReceived,
     Fleet,
@@ -554,7 +555,10 @@ class GcsDaemon:
             and (not self.gcs.wait_for_camera or v.camera_t >= t_step - _EPS)
             for v in guided)
         planned = [v for v in guided if v.has_state]
-        expected = [s for s in self.gcs.vehicles if s not in self.fleet.vehicles]
+        # Awaited as well: vehicles not yet discovered, and, after a clock reset, those
+        # still on the old clock (lost when their simulator stopped, not yet heard again).
+        expected = [s for s in self.gcs.vehicles if s not in self.fleet.vehicles
+                    or self.fleet.vehicles[s].clock_t > clock + REBOOT_S]
         if (not complete or expected) and now - self._step_reached < self.gcs.step_grace:
             return
         if not complete or expected:

@@ -259,8 +259,17 @@ class Fleet:
     def _returned(self, v: VehicleSession, now: float) -> list[FleetEvent]:
         if v.live:
             return []
+        fleet_t = self.clock_t()
         v.live = True
-        return [VehicleReturned(v.system_id, now - v.last_seen)]
+        events: list[FleetEvent] = [VehicleReturned(v.system_id, now - v.last_seen)]
+        if v.clock_t > fleet_t + REBOOT_S > -math.inf:
+            # Back from a silence with a clock ahead of everyone else's: the others have
+            # rebooted meanwhile (a restarted simulator), so its times are of the old boot.
+            old = v.clock_t
+            v.position_t = v.attitude_t = v.camera_t = -math.inf
+            v.boot_unix_us = None
+            events.append(VehicleRebooted(v.system_id, old, fleet_t))
+        return events
 
     def _camera(self, v: VehicleSession, msg: Any) -> list[FleetEvent]:
         # CAMERA_TRACKING_GEO_STATUS has no timestamp: the frame belongs to the vehicle's
