@@ -105,7 +105,7 @@ class SimOutput(asyncio.DatagramProtocol):
                 continue  # rejected (bad CRC, unsigned, bad signature): counted by the codec
             if isinstance(self.url, UdpInUrl):
                 self.peers[addr] = None
-            replies = [(i, m) for i, m in self.sim.deliver(event.msg) if i in self.uavs]
+            replies = self.sim.deliver(event.msg, uavs=self.uavs)
             for i, reply in replies:
                 self._send(i, reply, addr)
             if self.on_message is not None:

@@ -21,6 +21,7 @@ seed, map, behaviour and commands.
 from __future__ import annotations
 
 import math
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -211,17 +212,22 @@ class Simulator:
 
     # -- messages in -------------------------------------------------------------------------
 
-    def deliver(self, msg: Any) -> list[Outgoing]:
+    def deliver(self, msg: Any, *, uavs: Collection[int] | None = None) -> list[Outgoing]:
         """A message from the ground: route by target_system, return the replies.
 
-        Messages with no target, or target 0, go to every vehicle. Faults (uplink down,
-        unresponsive) drop the message for that vehicle.
+        Args:
+            msg: the decoded message.
+            uavs: the vehicles that can hear it (those on the socket it came in on, as
+                separate SITL instances each hear only their own port); None: all.
+
+        Messages with no target, or target 0, go to every vehicle that hears them. Faults
+        (uplink down, unresponsive) drop the message for that vehicle.
         """
         target = int(getattr(msg, "target_system", 0) or 0)
         out: list[Outgoing] = []
         t = self.t
         for i, v in enumerate(self.vehicles):
-            if target not in (0, v.system_id):
+            if target not in (0, v.system_id) or (uavs is not None and i not in uavs):
                 continue
             if self.faults.link_down(i, LinkDirection.UPLINK, t):
                 self.stats.dropped_link += 1
