@@ -66,6 +66,9 @@ _PLANE_SETTABLE = frozenset({0, 1, 2, 3, 4, 5, 6, 7, 8, 10, 11, 12, 13, 15})
 (Plane::set_mode refuses Q modes without Q_ENABLE, THERMAL without SOAR_ENABLE, and
 AVOID_ADSB and INITIALISING are entered only by the vehicle itself)."""
 GUIDED, LOITER, RTL, AUTO, CIRCLE = 15, 12, 11, 10, 1
+_PLANE_GUIDED_FLAG = frozenset({AUTO, RTL, LOITER, 24, 14, GUIDED, CIRCLE, 13})
+"""GCS_MAVLINK_Plane::base_mode(): AUTO, RTL, LOITER, THERMAL, AVOID_ADSB, GUIDED, CIRCLE and
+TAKEOFF report MAV_MODE_FLAG_GUIDED_ENABLED."""
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -108,6 +111,24 @@ _STREAMABLE = {
 }
 _NAME_OF_ID = {v: k for k, v in _STREAMABLE.items()}
 _REQUESTABLE = {**_NAME_OF_ID, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: "AUTOPILOT_VERSION"}
+
+_LOCATION_COMMANDS = frozenset({
+    M.MAV_CMD_DO_SET_HOME, M.MAV_CMD_DO_SET_ROI, M.MAV_CMD_DO_SET_ROI_LOCATION,
+    M.MAV_CMD_DO_REPOSITION, M.MAV_CMD_EXTERNAL_POSITION_ESTIMATE})
+"""GCS_MAVLINK::command_long_stores_location(): param5/param6 are a latitude/longitude."""
+_COMMAND_LONG_FRAMES = {
+    M.MAV_CMD_DO_SET_ROI: M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    M.MAV_CMD_DO_SET_ROI_LOCATION: M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    M.MAV_CMD_DO_SET_HOME: M.MAV_FRAME_GLOBAL,
+}
+"""GCS_MAVLINK::mav_frame_for_command_long(): the frame assumed for a location."""
+_LOCATION_FRAMES = frozenset({
+    M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+    M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT})
+"""GCS_MAVLINK::mavlink_coordinate_frame_to_location_alt_frame(): frames with a Location."""
+LOCATION_ALT_MAX_M = 83000.0
+"""AP_Common/Location.h: the largest |altitude| a Location holds (int32 cm, margin)."""
 
 # REQUEST_DATA_STREAM groups (GCS_Common.cpp handle_request_data_stream / SRn_ parameters).
 _DATA_STREAMS: dict[int, tuple[str, ...]] = {
@@ -436,10 +457,10 @@ class SimVehicle:
             case "COMMAND_INT":
                 return [self._ack(msg, self._command_int(msg, t)), *self._after_command(msg)]
             case "SET_MODE":
-                # GCS_MAVLINK::handle_set_mode(): _set_mode_common(), then a COMMAND_ACK
-                # whose command is the SET_MODE message id (11).
-                result = self._set_mode(msg.base_mode, msg.custom_mode, 0, t)
-                return [self._ack_raw(M.MAVLINK_MSG_ID_SET_MODE, result, msg)]
+                # GCS_MAVLINK::handle_set_mode(): _set_mode_common(), result discarded. 4.5
+                # sends no COMMAND_ACK for the message (older releases acked it with
+                # command 11); the mode is seen in the next HEARTBEAT.
+                self._set_mode(msg.base_mode, msg.custom_mode, 0, t)
             case "SET_ATTITUDE_TARGET":
                 self._set_attitude_target(msg, t)
             case "SET_POSITION_TARGET_GLOBAL_INT":
@@ -474,31 +495,37 @@ class SimVehicle:
         return out
 
     def _ack(self, cmd: Any, result: int) -> Any:
-        return self._ack_raw(cmd.command, result, cmd)
-
-    def _ack_raw(self, command: int, result: int, msg: Any) -> Any:
         return M.MAVLink_command_ack_message(
-            command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+            cmd.command, result, 0, 0, cmd.get_srcSystem(), cmd.get_srcComponent())
 
     # -- commands --------------------------------------------------------------------------
 
     def _command_long(self, msg: Any, t: float) -> int:
         """COMMAND_LONG: run as COMMAND_INT, as GCS_MAVLINK::try_command_long_as_command_int.
 
-        Commands whose param5/param6 carry a location (command_long_stores_location:
-        DO_SET_HOME, DO_SET_ROI, DO_SET_ROI_LOCATION, DO_REPOSITION) have no COMMAND_LONG
-        form there and are answered UNSUPPORTED; every other one is converted with
-        frame GLOBAL, x = (int)param5, y = (int)param6, z = param7.
+        The frame is MAV_FRAME_GLOBAL_RELATIVE_ALT. A command whose param5/param6 carry a
+        location (command_long_stores_location) takes its frame from
+        mav_frame_for_command_long (DO_SET_HOME: GLOBAL; DO_SET_ROI, DO_SET_ROI_LOCATION:
+        GLOBAL_RELATIVE_ALT) and x, y = param5, param6 · 1e7; one with no frame there
+        (DO_REPOSITION, EXTERNAL_POSITION_ESTIMATE) is UNSUPPORTED. Other commands get
+        x = (int)param5, y = (int)param6 (NaN: 0), z = param7.
         """
-        if msg.command in (M.MAV_CMD_DO_SET_HOME, M.MAV_CMD_DO_SET_ROI,
-                           M.MAV_CMD_DO_SET_ROI_LOCATION, M.MAV_CMD_DO_REPOSITION):
-            return int(M.MAV_RESULT_UNSUPPORTED)
+        command = int(msg.command)
+        stores_location = command in _LOCATION_COMMANDS
+        frame = M.MAV_FRAME_GLOBAL_RELATIVE_ALT
+        if stores_location:
+            if command not in _COMMAND_LONG_FRAMES:
+                return int(M.MAV_RESULT_UNSUPPORTED)
+            frame = _COMMAND_LONG_FRAMES[command]
 
         def as_int(v: float) -> int:
-            return 0 if math.isnan(v) else int(v)
+            # convert_COMMAND_LONG_loc_param(): float to int32 truncates toward zero.
+            if math.isnan(v):
+                return 0
+            return int(v * 1e7) if stores_location else int(v)
 
         converted = M.MAVLink_command_int_message(
-            msg.target_system, msg.target_component, M.MAV_FRAME_GLOBAL, msg.command, 0, 0,
+            msg.target_system, msg.target_component, frame, command, 0, 0,
             msg.param1, msg.param2, msg.param3, msg.param4, as_int(msg.param5),
             as_int(msg.param6), msg.param7)
         converted._header = msg._header
@@ -513,6 +540,9 @@ class SimVehicle:
         if c == M.MAV_CMD_COMPONENT_ARM_DISARM:
             return self._arm_disarm(msg)
         if c in (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            if c == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES and msg.param1 != 1.0:
+                # handle_command_request_autopilot_capabilities(): param1 must be 1.
+                return int(M.MAV_RESULT_FAILED)
             msg_id = (int(M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
                       if c == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES else int(msg.param1))
             if msg_id not in _REQUESTABLE:
@@ -523,8 +553,11 @@ class SimVehicle:
         if c == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_message_interval(int(msg.param1), float(msg.param2), t)
         if c == M.MAV_CMD_GET_MESSAGE_INTERVAL:
+            # handle_command_get_message_interval(): an unknown id is answered with
+            # MESSAGE_INTERVAL(id, 0) "not available" and FAILED; a disabled one with -1.
             name = _NAME_OF_ID.get(int(msg.param1))
             if name is None:
+                self._queued.append(M.MAVLink_message_interval_message(int(msg.param1), 0))
                 return int(M.MAV_RESULT_FAILED)
             dt = self._streams.interval[name]
             us = -1 if math.isinf(dt) else round(dt * 1e6)
@@ -610,32 +643,36 @@ class SimVehicle:
     def _do_reposition(self, msg: Any, t: float) -> int:
         """GCS_MAVLINK_Plane::handle_command_int_do_reposition().
 
-        Bad lat/lon or an unsupported frame: DENIED. Accepted in GUIDED, or in any mode with
-        MAV_DO_REPOSITION_FLAGS_CHANGE_MODE in param2 (the vehicle then enters GUIDED);
-        otherwise FAILED. The vehicle flies to the point and loiters there, radius param3
-        when positive, counter-clockwise when param4 is non-zero.
+        DENIED, in this order: lat/lon out of range (check_latlng); no Location from the
+        command (location_from_command_t: a frame without one, z NaN or beyond
+        LOCATION_ALT_MAX_M); a location Location::sanitize() would change (lat = lon = 0,
+        or altitude 0 in a relative or terrain frame). Then accepted in GUIDED, or in any
+        mode with MAV_DO_REPOSITION_FLAGS_CHANGE_MODE in param2 (the vehicle enters
+        GUIDED); otherwise FAILED. The vehicle flies to the point and loiters there:
+        radius param3 when positive (set_radius_and_direction; otherwise the radius stays
+        as it was, WP_LOITER_RAD after entering GUIDED), counter-clockwise when param4 is
+        non-zero or WP_LOITER_RAD is negative (set_guided_WP).
         """
         if not (-900_000_000 <= msg.x <= 900_000_000 and -1_800_000_000 <= msg.y <= 1_800_000_000):
             return int(M.MAV_RESULT_DENIED)
-        frames = {M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                  M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT,
-                  M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT}
-        if msg.frame not in frames:
-            return int(M.MAV_RESULT_DENIED)  # location_from_command_t() failed
+        if (msg.frame not in _LOCATION_FRAMES or math.isnan(msg.z)
+                or abs(msg.z) > LOCATION_ALT_MAX_M):
+            return int(M.MAV_RESULT_DENIED)
+        relative = msg.frame not in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
+        if (msg.x == 0 and msg.y == 0) or (relative and int(msg.z * 100) == 0):
+            return int(M.MAV_RESULT_DENIED)
         change_mode = int(msg.param2) & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
         if not change_mode and self.custom_mode != GUIDED:
             return int(M.MAV_RESULT_FAILED)
         self._enter_mode(GUIDED, t)
         g = self.guided
         g.wp_xy = self._xy_of(msg.x, msg.y)
-        g.wp_ccw = not (math.isnan(msg.param4) or msg.param4 == 0.0)
-        # ModeGuided::set_radius_and_direction() when param3 > 0, else WP_LOITER_RAD.
-        g.wp_radius = float(msg.param3) if not math.isnan(msg.param3) and msg.param3 > 0 else None
-        # Location::sanitize(): an altitude of 0 with a relative frame is "keep current".
-        if msg.frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
-            g.alt = float(msg.z) - self.origin.alt_m
-        elif msg.z != 0.0:
-            g.alt = float(msg.z)
+        loiter_rad = float(self.params["WP_LOITER_RAD"].value)
+        g.wp_ccw = not (math.isnan(msg.param4) or msg.param4 == 0.0) or loiter_rad < 0
+        if not math.isnan(msg.param3) and msg.param3 > 0:
+            g.wp_radius = float(msg.param3)
+        # Relative and terrain frames are above home (the terrain is flat at home's height).
+        g.alt = float(msg.z) - (0.0 if relative else self.origin.alt_m)
         g.heading = None
         g.roll_t = g.pitch_t = None
         return int(M.MAV_RESULT_ACCEPTED)
@@ -678,18 +715,22 @@ class SimVehicle:
         return int(M.MAV_RESULT_ACCEPTED)
 
     def _set_message_interval(self, msg_id: int, interval_us: float, t: float) -> int:
-        """GCS_MAVLINK::handle_command_set_message_interval(): -1 off, 0 default, else µs."""
+        """GCS_MAVLINK::set_message_interval(): param2 as int32 µs; -1 off, 0 default.
+
+        A message id with no ap_message (here: one the simulator does not stream) is
+        DENIED. Other intervals below 1000 µs, negative ones included, become 1 ms (as fast
+        as the loop runs); above 60 s, 60 s.
+        """
         name = _NAME_OF_ID.get(msg_id)
         if name is None:
-            return int(M.MAV_RESULT_FAILED)
-        if interval_us == -1:
-            dt = math.inf
-        elif interval_us == 0:
-            dt = self._defaults[name]
-        elif interval_us < 0:
             return int(M.MAV_RESULT_DENIED)
+        us = int(interval_us) if math.isfinite(interval_us) else 0
+        if us == -1:
+            dt = math.inf
+        elif us == 0:
+            dt = self._defaults[name]
         else:
-            dt = interval_us * 1e-6
+            dt = min(max(us // 1000, 1), 60_000) * 1e-3
         self._set_interval(name, dt, t=t)
         return int(M.MAV_RESULT_ACCEPTED)
 
@@ -747,8 +788,9 @@ class SimVehicle:
 
         Only in GUIDED, and only the altitude: Plane ignores lat_int and lon_int. The
         altitude is used when ``type_mask & 0b1111111111111011`` is non-zero (Plane's test,
-        quirk included); frames GLOBAL(_INT) are above mean sea level, RELATIVE_ALT(_INT)
-        and TERRAIN_ALT(_INT) above home (the terrain here is flat at home's height).
+        quirk included); frames GLOBAL and GLOBAL_INT are above mean sea level,
+        GLOBAL_RELATIVE_ALT_INT and GLOBAL_TERRAIN_ALT_INT above home (the terrain here is
+        flat at home's height); Plane's switch has no case for the other frames.
         """
         if self.autopilot is Autopilot.PX4:
             self._px4_setpoint(msg, t)
@@ -763,11 +805,16 @@ class SimVehicle:
             return
         self.last_setpoint_ms = int(msg.time_boot_ms)
         if msg.type_mask & 0b1111111111111011:
-            alt = self._alt_of(msg)
-            if alt is not None:
-                self.guided.alt = alt
+            f = msg.coordinate_frame
+            if f in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
+                self.guided.alt = float(msg.alt) - self.origin.alt_m
+            elif f in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT):
+                self.guided.alt = float(msg.alt)
+            # Any other frame, GLOBAL_RELATIVE_ALT (3) and GLOBAL_TERRAIN_ALT (10) included:
+            # "Invalid coord frame in SET_POSTION_TARGET_GLOBAL_INT", nothing changes.
 
     def _alt_of(self, msg: Any) -> float | None:
+        """PX4: the setpoint's altitude above home, m (None: a frame without one)."""
         f = msg.coordinate_frame
         if f in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
             return float(msg.alt) - self.origin.alt_m
@@ -870,7 +917,8 @@ class SimVehicle:
                 base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
                 if self.armed:
                     base |= M.MAV_MODE_FLAG_SAFETY_ARMED
-                if self.autopilot is Autopilot.ARDUPILOT and self.custom_mode == GUIDED:
+                if self.autopilot is Autopilot.ARDUPILOT and self.custom_mode in _PLANE_GUIDED_FLAG:
+                    # GCS_MAVLINK_Plane::base_mode(): the navigating modes.
                     base |= M.MAV_MODE_FLAG_GUIDED_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
                 ap = (M.MAV_AUTOPILOT_PX4 if self.autopilot is Autopilot.PX4
                       else M.MAV_AUTOPILOT_ARDUPILOTMEGA)

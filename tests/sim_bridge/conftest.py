@@ -1,14 +1,17 @@
 """Fixtures for the simulator tests: the simulator on real loopback UDP, a GCS client, a broker.
 
-:class:`SimHarness` runs ``sim_bridge.sim_shell.run_simulator`` on its own event loop in a
-thread, with one ``udpout`` output aimed at the client's socket; the client is a plain
-blocking UDP socket with the project's codec, so every test talks MAVLink bytes.
+:class:`SimWorld` drives the sans-I/O world (``Simulator``) with bytes alone on its own
+clock, for the protocol's exact answers. :class:`SimHarness` runs
+``sim_bridge.sim_shell.run_simulator`` on its own event loop in a thread, with one
+``udpout`` output aimed at the client's socket; the client is a plain blocking UDP socket
+with the project's codec, so every test talks MAVLink bytes.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import math
 import socket
 import threading
@@ -204,6 +207,97 @@ class SimHarness:
         q = [math.cos(phi / 2), math.sin(phi / 2), 0.0, 0.0]
         self.send(M.MAVLink_set_attitude_target_message(
             time_boot_ms, sysid, 1, type_mask, q, 0.0, 0.0, 0.0, 0.5))
+
+
+class SimWorld:
+    """The simulator's sans-I/O world driven by bytes alone, on the simulated clock.
+
+    A GCS codec (sysid 255) encodes each request; the world's receiving codec decodes it
+    into :meth:`Simulator.deliver`; replies and telemetry are encoded by each vehicle's own
+    codec and decoded by the GCS codec. Time passes only in :meth:`run`.
+    """
+
+    def __init__(self, city: CityMap, config: SimConfig) -> None:
+        s = load_settings(None)
+        self.sim = Simulator(city, s.planner, s.vehicle, s.scenario, config)
+        self.gcs = MavlinkCodec(system_id=255, component_id=190)
+        self.rx = MavlinkCodec(system_id=255, component_id=0)
+        self.tx = [MavlinkCodec(system_id=v.system_id, component_id=v.component_id)
+                   for v in self.sim.vehicles]
+        self.received: list[Any] = []
+
+    def _to_gcs(self, out: list[tuple[int, Any]]) -> list[Any]:
+        got = []
+        for i, msg in out:
+            self.gcs.receive_datagram(self.tx[i].encode(msg, now_us=0), now_us=0)
+            got += [ev.msg for ev in self.gcs.events_received()
+                    if isinstance(ev, MessageReceived)]
+        self.received += got
+        return got
+
+    def send(self, msg: Any) -> list[Any]:
+        """Deliver one message now; return the decoded replies."""
+        self.rx.receive_datagram(self.gcs.encode(msg, now_us=0), now_us=0)
+        replies: list[tuple[int, Any]] = []
+        for ev in self.rx.events_received():
+            assert isinstance(ev, MessageReceived)
+            replies += self.sim.deliver(ev.msg)
+        return self._to_gcs(replies)
+
+    def command_long(self, command: int, *params: float, sysid: int = 1) -> int:
+        p = [*params, *[0.0] * (7 - len(params))]
+        return self._result(self.send(M.MAVLink_command_long_message(sysid, 1, command, 0, *p)),
+                            command)
+
+    def command_int(self, command: int, *, frame: int = M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                    params: tuple[float, ...] = (), x: int = 0, y: int = 0, z: float = 0.0,
+                    sysid: int = 1) -> int:
+        p = [*params, *[0.0] * (4 - len(params))]
+        return self._result(self.send(M.MAVLink_command_int_message(
+            sysid, 1, frame, command, 0, 0, *p, x, y, z)), command)
+
+    @staticmethod
+    def _result(replies: list[Any], command: int) -> int:
+        acks = [m for m in replies if m.get_type() == "COMMAND_ACK"]
+        assert len(acks) == 1 and acks[0].command == command
+        return int(acks[0].result)
+
+    def set_mode(self, mode: int, sysid: int = 1) -> int:
+        return self.command_long(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                 mode, sysid=sysid)
+
+    def attitude_target(self, q: list[float], *, type_mask: int, thrust: float = 0.5,
+                        sysid: int = 1) -> list[Any]:
+        return self.send(M.MAVLink_set_attitude_target_message(
+            self.sim.step_time_ms, sysid, 1, type_mask, q, 0.0, 0.0, 0.0, thrust))
+
+    def run(self, seconds: float) -> list[Any]:
+        """Advance ``seconds`` of simulated time; return the telemetry sent meanwhile."""
+        got = []
+        for _ in range(round(seconds * self.sim.physics_hz)):
+            got += self._to_gcs(self.sim.tick())
+        return got
+
+    @property
+    def t(self) -> float:
+        return self.sim.t
+
+    def of(self, name: str, sysid: int = 1) -> Callable[[Any], bool]:
+        return lambda m: m.get_type() == name and m.get_srcSystem() == sysid
+
+
+@pytest.fixture
+def world(city: CityMap) -> Callable[..., SimWorld]:
+    def make(config: SimConfig | None = None, *, home_alt: float | None = None) -> SimWorld:
+        """``home_alt``: move home (the map origin) to this height above mean sea level, m,
+        so that frames above home and above sea level differ."""
+        where = city
+        if home_alt is not None:
+            where = dataclasses.replace(
+                city, origin=dataclasses.replace(city.origin, alt_m=home_alt))
+        return SimWorld(where, config or SimConfig(n_uavs=1))
+
+    return make
 
 
 @pytest.fixture

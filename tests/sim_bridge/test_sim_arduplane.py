@@ -43,14 +43,17 @@ def test_streams_arrive_with_the_simulated_clock(harness: Make) -> None:
 
 
 @pytest.mark.parametrize("via", ["COMMAND_LONG", "SET_MODE"])
-def test_switch_to_guided_is_acknowledged_and_heard_in_heartbeat(harness: Make, via: str) -> None:
+def test_switch_to_guided_is_heard_in_heartbeat(harness: Make, via: str) -> None:
     h = harness()
     if via == "COMMAND_LONG":
         assert h.set_mode(GUIDED) == M.MAV_RESULT_ACCEPTED
     else:
         h.send(M.MAVLink_set_mode_message(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED))
-        # ArduPilot acks SET_MODE with command = the SET_MODE message id (11).
-        assert h._ack(11, 1) == M.MAV_RESULT_ACCEPTED
+        # ArduPlane 4.5 sends no COMMAND_ACK for SET_MODE: by the ACK of the command sent
+        # after it (same socket, same order), none for command 11 has come.
+        assert h.command_long(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == \
+            M.MAV_RESULT_ACCEPTED
+        assert not [m for m in h.received if m.get_type() == "COMMAND_ACK" and m.command == 11]
     hb = h.wait_mode(GUIDED)
     assert hb.base_mode & M.MAV_MODE_FLAG_GUIDED_ENABLED
     other = h.wait_for(h.of("HEARTBEAT", 2))
