@@ -37,3 +37,4 @@ gcs:
     polygon: null              # [[x, y], ...] map frame, m; null: the map's extent + margin
     margin: 1000.0             # m
     min_altitude: 60.0         # m above home
+    min_separation: 10.0       # m; each UAV flies its own altitude at least this far apart

@@ -91,11 +91,14 @@ class SigningSettings:
 @dataclass(frozen=True, kw_only=True)
 class GeofenceSettings:
     """The operating area: ``polygon`` [[x, y], ...] in the map frame (m), or, when null,
-    the map's extent grown by ``margin`` m; and the minimum altitude above home, m."""
+    the map's extent grown by ``margin`` m; the minimum altitude above home, m; and the
+    minimum separation between UAVs, m, kept by giving each its own altitude at least that
+    far from every other's (checked at start-up)."""
 
     polygon: tuple[tuple[float, ...], ...] | None = None
     margin: float = 1000.0
     min_altitude: float = 60.0
+    min_separation: float = 10.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -225,6 +228,17 @@ def geofence_for(gcs: GcsSettings, city: CityMap, planner: PlannerConfig) -> Geo
         m = g.margin
         poly = np.array([[x0 - m, y0 - m], [x1 + m, y0 - m], [x1 + m, y1 + m], [x0 - m, y1 + m]])
     fence = Geofence(poly, min_altitude=g.min_altitude)
-    for i in range(max(len(gcs.vehicles), len(planner.uav.altitudes))):
+    n = max(len(gcs.vehicles), len(planner.uav.altitudes))
+    for i in range(n):
         fence.check_altitude(vehicle_altitude(planner, i), f"planner.uav.altitudes[{i}]")
+    if not (math.isfinite(g.min_separation) and g.min_separation >= 0):
+        raise ConfigError("gcs.geofence.min_separation", "must be a number >= 0")
+    alts = [vehicle_altitude(planner, i) for i in range(max(n, 2))]
+    for i in range(len(alts)):
+        for j in range(i):
+            if abs(alts[i] - alts[j]) < g.min_separation:
+                raise ConfigError("planner.uav.altitudes",
+                                  f"vehicles {j} and {i} fly {abs(alts[i] - alts[j]):g} m apart"
+                                  f", less than gcs.geofence.min_separation "
+                                  f"{g.min_separation:g} m")
     return fence

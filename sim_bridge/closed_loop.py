@@ -21,6 +21,7 @@ from gcs.resolution import (
     roll_quaternion,
     uav_state_at_wire_resolution,
 )
+from gcs.safety import Geofence
 from planner.citymap import CityMap
 from planner.config import PlannerConfig
 from planner.kinematics import UavState
@@ -118,6 +119,7 @@ def run_scenario(
     record_trace: bool = False,
     snapshot_step: int | None = None,
     mavlink_resolution: bool = False,
+    envelope: Geofence | None = None,
 ) -> ScenarioResult:
     """Fly one scenario in lockstep at ΔT = ``config.dt``.
 
@@ -131,6 +133,9 @@ def run_scenario(
     CAMERA_TRACKING_GEO_STATUS, and each bank as SET_ATTITUDE_TARGET's float32 quaternion
     decoded into ArduPlane's integer centidegrees; UAV ids are system ids (i + 1). The same
     seed then gives that closed loop's trajectory.
+
+    With ``envelope``, every planned command passes ``Geofence.check_command`` as the
+    daemon passes it (``GcsDaemon._step``), and the replacement is what is flown.
     """
     target_ss, uav_ss, noise_ss, planner_ss, record_ss = seed.spawn(5)
     vp = vehicle or VehicleParams(airspeed=config.uav.speed, loiter_radius=config.uav.r_min)
@@ -191,6 +196,10 @@ def run_scenario(
         for i, veh in enumerate(vehicles):
             if plan.commands:  # without a track the vehicles hold their last bank command
                 bank = plan.commands[i].bank_angle
+                if envelope is not None:
+                    here = states[i]
+                    bank = envelope.check_command(x=here.x, y=here.y, psi=here.psi, bank=bank,
+                                                  path=plan.commands[i].path).bank
                 veh.set_bank(wire.bank(bank) if wire is not None else bank)
             veh.advance(config.dt)
         target.step(config.dt)
