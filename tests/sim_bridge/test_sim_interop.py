@@ -1,21 +1,26 @@
-"""Interop with clients written independently of this project: MAVSDK and pymavlink mavutil.
-
-Both talk to ``persense sim`` run as a separate process over loopback UDP.
+"""``persense sim`` as a separate process over loopback UDP: its sockets, and interop with
+clients written independently of this project (MAVSDK, pymavlink mavutil, MAVProxy).
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import socket
 import subprocess
 import sys
 import textwrap
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-from .conftest import free_udp_port
+from gcs.mavlink import MavlinkCodec, MessageReceived
+from gcs.mavlink import dialect as M
+
+from .conftest import WAIT_S, free_udp_port
 
 
 @contextlib.contextmanager
@@ -104,3 +109,78 @@ def test_mavutil_switches_a_vehicle_to_guided(tmp_path: Path) -> None:
         done = subprocess.run([sys.executable, str(client), str(port)], timeout=40,
                               capture_output=True, text=True)
     assert done.stdout.startswith("GUIDED"), done.stderr[-2000:]
+
+
+def _free_port_pair(step: int = 10) -> int:
+    """A port BASE with BASE and BASE + step both free on 127.0.0.1 (UDP)."""
+    for _ in range(50):
+        base = free_udp_port()
+        if base + step > 65535:
+            continue
+        with contextlib.ExitStack() as stack:
+            try:
+                for port in (base, base + step):
+                    s = stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
+                    s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return base
+    raise RuntimeError("no free UDP port pair")
+
+
+def test_port_per_vehicle_gives_each_vehicle_its_own_socket() -> None:
+    base = _free_port_pair()
+    codec = MavlinkCodec(system_id=255, component_id=190)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.2)
+    heard: list[tuple[int, Any]] = []  # (source port, message)
+
+    def send(port: int, msg: Any) -> None:
+        sock.sendto(codec.encode(msg, now_us=time.time_ns() // 1000), ("127.0.0.1", port))
+
+    def wait_for(pred: Callable[[int, Any], bool], timeout: float = WAIT_S) -> Any:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with contextlib.suppress(TimeoutError):
+                data, (_, port) = sock.recvfrom(65536)
+                codec.receive_datagram(data, now_us=time.time_ns() // 1000)
+                for ev in codec.events_received():
+                    if isinstance(ev, MessageReceived):
+                        heard.append((port, ev.msg))
+                        if pred(port, ev.msg):
+                            return ev.msg
+        raise AssertionError("timed out")
+
+    def command(port: int, sysid: int, cmd: int, *params: float) -> Any:
+        p = [*params, *[0.0] * (7 - len(params))]
+        send(port, M.MAVLink_command_long_message(sysid, 1, cmd, 0, *p))
+        return wait_for(lambda _, m: m.get_type() == "COMMAND_ACK" and m.command == cmd
+                        and m.get_srcSystem() == sysid)
+
+    guided = (M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15)
+    hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+    with sock, sim_process("--uavs", "2", "--mavlink", "udpin:127.0.0.1:0",
+                           "--port-per-vehicle", str(base), "--speed", "5"):
+        deadline = time.monotonic() + 20.0
+        while not {p for p, _ in heard} >= {base, base + 10}:  # udpin: heard once, then fed
+            assert time.monotonic() < deadline, "no telemetry from the simulator"
+            for port in (base, base + 10):
+                send(port, hb)
+            with contextlib.suppress(AssertionError):
+                wait_for(lambda _p, m: m.get_type() == "HEARTBEAT", timeout=0.5)
+        # A command for sysid 2 sent to sysid 1's port is not heard there (separate
+        # instances); the ACK of the next command on that same port proves it was read.
+        send(base, M.MAVLink_command_long_message(2, 1, guided[0], 0, *guided[1:], 0, 0, 0, 0, 0))
+        ack = command(base, 1, M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)
+        assert ack.result == M.MAV_RESULT_ACCEPTED
+        hb2 = wait_for(lambda p, m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 2)
+        assert hb2.custom_mode == 12
+        # On its own port, sysid 2 obeys, and the ACK comes back from that socket.
+        assert command(base + 10, 2, *guided).result == M.MAV_RESULT_ACCEPTED
+        wait_for(lambda p, m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 2
+                 and m.custom_mode == 15)
+    by_port = {p: {m.get_srcSystem() for q, m in heard if q == p} for p, _ in heard}
+    assert by_port == {base: {1}, base + 10: {2}}
+    assert not [m for p, m in heard if m.get_type() == "COMMAND_ACK" and m.get_srcSystem() == 2
+                and p != base + 10]
