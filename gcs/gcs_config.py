@@ -211,9 +211,11 @@ def gcs_settings(settings: Settings) -> GcsSettings:
 
 def vehicle_altitude(planner: PlannerConfig, index: int) -> float:
     """Height of the ``index``-th vehicle, m: ``planner.uav.altitudes`` in turn, each
-    further cycle 10 m higher, so that no two vehicles share an altitude."""
+    further cycle above the last (by the list's span plus 10 m), so that no two vehicles
+    share an altitude."""
     alts = planner.uav.altitudes
-    return alts[index % len(alts)] + 10.0 * (index // len(alts))
+    span = max(alts) - min(alts) + 10.0
+    return alts[index % len(alts)] + span * (index // len(alts))
 
 
 def geofence_for(gcs: GcsSettings, city: CityMap, planner: PlannerConfig) -> Geofence:

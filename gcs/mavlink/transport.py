@@ -18,6 +18,7 @@ import fcntl
 import logging
 import os
 import random
+import socket
 import termios
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine, Sequence
@@ -140,6 +141,18 @@ class _Port(Protocol):
 # -- UDP ----------------------------------------------------------------------------------
 
 
+UDP_RECEIVE_BUFFER = 4 * 1024 * 1024
+"""SO_RCVBUF asked for on UDP sockets, bytes (the kernel caps it at net.core.rmem_max): a
+burst of telemetry from many vehicles waits there while the event loop plans a step."""
+
+
+def _grow_receive_buffer(transport: asyncio.BaseTransport) -> None:
+    sock = transport.get_extra_info("socket")
+    if sock is not None:
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER)
+
+
 class _UdpInPort(asyncio.DatagramProtocol):
     """udpin: reply to each peer at the address it last sent from.
 
@@ -159,6 +172,7 @@ class _UdpInPort(asyncio.DatagramProtocol):
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         # Selector datagram transports do not subclass DatagramTransport, they implement it.
         self.transport = cast(asyncio.DatagramTransport, transport)
+        _grow_receive_buffer(transport)
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
         sources = self._link._feed(data, datagram=True)
@@ -208,6 +222,7 @@ class _UdpOutPort(asyncio.DatagramProtocol):
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         # Selector datagram transports do not subclass DatagramTransport, they implement it.
         self.transport = cast(asyncio.DatagramTransport, transport)
+        _grow_receive_buffer(transport)
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
         self._link._feed(data, datagram=True)
