@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import contextlib
 import json
+import re
+import selectors
 import socket
 import subprocess
 import sys
@@ -184,3 +186,43 @@ def test_port_per_vehicle_gives_each_vehicle_its_own_socket() -> None:
     assert by_port == {base: {1}, base + 10: {2}}
     assert not [m for p, m in heard if m.get_type() == "COMMAND_ACK" and m.get_srcSystem() == 2
                 and p != base + 10]
+
+
+def test_mavproxy_attaches_sees_mode_and_altitude_and_switches_to_guided(
+        tmp_path: Path) -> None:
+    pytest.importorskip("MAVProxy")
+    mavproxy = Path(sys.executable).parent / "mavproxy.py"
+    port = free_udp_port()
+    seen: list[str] = []
+    # MAVProxy interactive (stdin a pipe), so that a command can follow the discovery;
+    # cwd tmp_path takes its mav.tlog and mav.parm.
+    mavproxy_args = [str(mavproxy), "--master", f"udp:127.0.0.1:{port}", "--target-system", "2"]
+    with (sim_process("--uavs", "2", "--mavlink", f"udpout:127.0.0.1:{port}", "--speed", "2"),
+          subprocess.Popen(mavproxy_args, cwd=tmp_path, stdin=subprocess.PIPE,
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                           bufsize=1) as proc):
+        assert proc.stdin is not None and proc.stdout is not None
+        deadline = time.monotonic() + 20.0
+        try:
+            with selectors.DefaultSelector() as sel:
+                sel.register(proc.stdout, selectors.EVENT_READ)
+                while (time.monotonic() < deadline
+                       and not any("Mode GUIDED" in s for s in seen)):
+                    if not sel.select(0.2):
+                        continue
+                    line = proc.stdout.readline()
+                    if not line:
+                        break
+                    seen.append(line.strip())
+                    if line.startswith("Detected vehicle 2:1"):
+                        proc.stdin.write("mode GUIDED\n")
+                        proc.stdin.flush()
+        finally:
+            proc.kill()  # MAVProxy does not exit promptly on SIGTERM; nothing left to save
+    text = "\n".join(seen)
+    assert "Detected vehicle 2:1" in text, text[-2000:]
+    assert "Mode LOITER" in text  # Plane's mode 12, by MAVProxy's own ArduPlane mode map
+    lock = re.search(r"GPS lock at (\d+) meters", text)
+    assert lock and abs(int(lock.group(1)) - 110) <= 2  # sysid 2 flies at 110 m
+    assert "Got COMMAND_ACK: DO_SET_MODE: ACCEPTED" in text
+    assert "Mode GUIDED" in text
