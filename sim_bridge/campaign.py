@@ -168,6 +168,8 @@ class Campaign:
         behaviours, levels, planners: the grid's keys, in table order.
         scenarios: scenarios per behaviour.
         seed: S.
+        first: index of the first scenario; the campaign runs indices first .. first +
+            scenarios - 1, so that any one scenario can be rerun alone.
         manhattan: generator parameters of the per-scenario cities.
         city: the one map of every scenario, or None for a generated city per scenario.
         traces: record every run's trace (otherwise only the sample run's).
@@ -181,6 +183,7 @@ class Campaign:
     planners: tuple[str, ...]
     scenarios: int
     seed: int
+    first: int = 0
     manhattan: ManhattanSpec = field(default_factory=ManhattanSpec)
     city: CityMap | None = None
     traces: bool = False
@@ -191,6 +194,8 @@ class Campaign:
         select_keys(self.planners, PLANNERS, "planner")
         if self.scenarios < 1:
             raise ConfigError("campaign.scenarios", f"must be >= 1, not {self.scenarios}")
+        if self.first < 0:
+            raise ConfigError("--first", f"must be >= 0, not {self.first}")
         if self.steps < 1:
             raise ConfigError("scenario.duration", "is shorter than one time step")
 
@@ -206,16 +211,21 @@ class Campaign:
     @property
     def sample(self) -> RunTask:
         """The run the figures show: the first planner, a ``traffic_rules`` target if there is
-        one (the paper's Fig. 6), the richest level run, scenario 0."""
+        one (the paper's Fig. 6), the richest level run, the first scenario."""
         behaviour = "traffic_rules" if "traffic_rules" in self.behaviours else self.behaviours[0]
-        return RunTask(self.planners[0], behaviour, self.levels[-1], 0, True, True)
+        return RunTask(self.planners[0], behaviour, self.levels[-1], self.first, True, True)
+
+    @property
+    def indices(self) -> range:
+        """The scenario indices run for every behaviour."""
+        return range(self.first, self.first + self.scenarios)
 
     def tasks(self) -> list[RunTask]:
         """Every run, in table order: behaviour, scenario, planner, level."""
         sample = self.sample
         out = []
         for b in self.behaviours:
-            for i in range(self.scenarios):
+            for i in self.indices:
                 for p in self.planners:
                     for lv in self.levels:
                         is_sample = (p, b, lv, i) == (sample.planner, sample.behaviour,

@@ -271,7 +271,7 @@ def write_outputs(result: CampaignResult, out: Path, summary: dict[str, Any]) ->
             mdir = out / "maps"
             mdir.mkdir(exist_ok=True)
             for b in c.behaviours:
-                for i in range(c.scenarios):
+                for i in c.indices:
                     p = mdir / f"{b}_{i}.json"
                     p.write_text(map_to_json(c.map_for(b, i), indent=1) + "\n",
                                  encoding="utf-8")

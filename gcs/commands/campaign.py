@@ -86,6 +86,9 @@ def add_parser(sub: Any) -> None:
                    help=f"behaviour sets (default all: {','.join(BEHAVIOURS)})")
     p.add_argument("--levels", type=_key_list(INFORMATION_LEVELS, "level"), metavar="A,B",
                    help=f"information levels (default all: {','.join(INFORMATION_LEVELS)})")
+    p.add_argument("--first", type=_int_at_least(0), default=0, metavar="I",
+                   help="index of the first scenario (default 0): --first 17 --scenarios 1 "
+                        "reruns scenario 17 alone")
     p.add_argument("--planner", type=_key_list(PLANNERS, "planner"), metavar="NAME[,NAME]",
                    help=f"planner modes, tables side by side (default paper, the "
                         f"paper's method; valid: {','.join(PLANNERS)})")
@@ -153,13 +156,15 @@ def run(args: argparse.Namespace) -> int:
     campaign = Campaign(
         config=settings.planner, vehicle=settings.vehicle, scenario=scenario,
         behaviours=cs.behaviours, levels=cs.levels, planners=cs.planners,
-        scenarios=cs.scenarios, seed=cs.seed, manhattan=manhattan, city=city,
+        scenarios=cs.scenarios, seed=cs.seed, first=args.first, manhattan=manhattan,
+        city=city,
         traces=args.traces,
     )
     runner = (f"Dask scheduler {args.scheduler}" if args.scheduler
               else f"{args.workers or 'every core as'} worker(s)")
     print(f"campaign: {campaign.n_runs} runs ({len(cs.planners)} planner(s) x "
-          f"{len(cs.behaviours)} behaviour(s) x {cs.scenarios} scenario(s) x "
+          f"{len(cs.behaviours)} behaviour(s) x {cs.scenarios} scenario(s)"
+          f"{f' from index {args.first}' if args.first else ''} x "
           f"{len(cs.levels)} level(s)), {campaign.steps} steps each, seed {cs.seed}, "
           f"on {maps}, {runner}", flush=True)
     result = run_campaign(campaign, workers=args.workers, scheduler=args.scheduler,

@@ -165,6 +165,20 @@ def test_another_seed_gives_another_table(small: Ran, run_cli: Run) -> None:
                                               for b in ("random", "high_turn_ratio")}}
 
 
+def test_first_reruns_one_scenario_alone(small: Ran, run_cli: Run) -> None:
+    ran = run_cli(*SMALL, "--behaviours", "shortest_path", "--first", "1", "--scenarios", "1",
+                  "--workers", "1", name="first")
+    assert ran.status == 0, ran.stderr
+
+    def ratios(out: Path) -> dict[str, str]:
+        with (out / "runs.csv").open() as f:
+            return {r["level"]: r["visibility_ratio"] for r in csv.DictReader(f)
+                    if (r["behaviour"], r["scenario"]) == ("shortest_path", "1")}
+
+    assert ratios(ran.out) == ratios(small.out)
+    assert len(ratios(ran.out)) == 2
+
+
 @pytest.mark.timeout(180)
 def test_a_dask_scheduler_gives_the_identical_table(small: Ran, run_cli: Run) -> None:
     distributed = pytest.importorskip("distributed")
@@ -244,6 +258,7 @@ def test_the_campaign_section_supplies_defaults(run_cli: Run, tmp_path: Path) ->
     (["--scenarios", "two"], "argument --scenarios: 'two' is not an integer"),
     (["--workers", "0"], "argument --workers: must be >= 1, not 0"),
     (["--seed", "-1"], "argument --seed: must be >= 0"),
+    (["--first", "-2"], "argument --first: must be >= 0"),
     (["--duration", "0"], "argument --duration: must be a finite number > 0"),
     (["--duration", "0.2"], "argument --duration: 0.2 s is shorter than one time step"),
     (["--behaviours", "random,zigzag"],

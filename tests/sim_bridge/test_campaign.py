@@ -111,6 +111,14 @@ def test_tasks_cover_the_grid_in_table_order_with_one_sample() -> None:
     assert [t for t in tasks if t.trace] == samples
 
 
+def test_first_shifts_the_scenario_indices_and_the_sample() -> None:
+    c = _campaign(scenarios=2, first=3, levels=("all",))
+    assert [t.index for t in c.tasks()] == [3, 4]
+    assert c.sample.index == 3
+    with pytest.raises(ConfigError, match="--first"):
+        _campaign(first=-1)
+
+
 def test_campaign_rejects_a_run_shorter_than_one_step() -> None:
     with pytest.raises(ConfigError, match="scenario.duration"):
         _campaign(scenario=ScenarioSpec(duration=0.4))
