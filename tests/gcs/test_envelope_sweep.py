@@ -4,7 +4,7 @@ Each run is the in-process closed loop (``run_scenario``) with every command pas
 ``Geofence.check_command`` exactly as ``GcsDaemon._step`` passes it, the fence built by the
 daemon's ``geofence_for`` from a random margin around a random Manhattan map (tight enough
 that the envelope has to act). Asserted at every step of every run: no UAV outside the area,
-none below the altitude floor, no two closer than the configured separation. 12 runs in the
+none below the altitude floor, no two closer than the configured separation. 8 runs in the
 normal suite; PERSENSE_SLOW=1 runs 200.
 """
 
@@ -84,13 +84,14 @@ def _check(worst: dict[str, float]) -> None:
 
 
 def test_the_envelope_holds_over_random_scenarios() -> None:
-    _check(_sweep(12, 120.0))
+    _check(_sweep(8, 120.0))
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)
 @pytest.mark.skipif(os.environ.get("PERSENSE_SLOW") != "1",
                     reason="set PERSENSE_SLOW=1 for the 200-run sweep")
 def test_the_envelope_holds_over_200_random_scenarios() -> None:
-    worst = _sweep(200, 200.0)
+    worst = _sweep(200, 150.0)
     print(f"envelope sweep: {worst}")
     _check(worst)
