@@ -84,7 +84,8 @@ def test_a_valid_detection_lands_in_the_map_frame_on_the_vehicles_clock() -> Non
     det = detection_from_json(json.dumps(_doc()), _fleet(), max_age=5.0, fence=FENCE)
     assert det.t == pytest.approx(99.5)
     x, y, _ = ORIGIN.to_enu(40.701, -74.001, ORIGIN.alt_m)
-    assert (det.x, det.y) == (pytest.approx(float(x), abs=0.02), pytest.approx(float(y), abs=0.02))
+    assert det.x == pytest.approx(float(x), abs=0.02)
+    assert det.y == pytest.approx(float(y), abs=0.02)
     assert (det.vx, det.vy, det.sigma, det.source) == (2.0, 1.0, 3.0, 1)
     jsonschema.validate(_doc(), DETECTION_SCHEMA)
 
