@@ -242,13 +242,26 @@ def test_a_user_map_is_used_for_every_scenario_and_written_back(
 
 def test_the_campaign_section_supplies_defaults(run_cli: Run, tmp_path: Path) -> None:
     cfg = tmp_path / "c.yaml"
-    cfg.write_text("campaign:\n  scenarios: 1\n  behaviours: [shortest_path]\n"
-                   "  levels: [dynamics]\n  seed: 9\nscenario:\n  duration: 6\n")
-    ran = run_cli("--config", str(cfg), "--workers", "1", name="section")
+    cfg.write_text("campaign:\n  scenarios: 2\n  behaviours: [traffic_rules]\n"
+                   "  levels: [dynamics]\n  seed: 9\n  maps: shared\n"
+                   "scenario:\n  duration: 6\n"
+                   "map:\n  seed: 3\n  manhattan: {blocks_x: 4, blocks_y: 4}\n")
+    ran = run_cli("--config", str(cfg), "--workers", "1", "--traces", name="section")
     assert ran.status == 0, ran.stderr
     s = ran.summary
-    assert (s["runs"], s["steps"], s["seed"]) == (1, 6, 9)
-    assert list(s["table"]["paper"]) == ["shortest_path"]
+    assert (s["runs"], s["steps"], s["seed"]) == (2, 6, 9)
+    assert list(s["table"]["paper"]) == ["traffic_rules"]
+    # maps: shared puts both scenarios on the map section's city.
+    city = generate_manhattan(ManhattanSpec(blocks_x=4, blocks_y=4), np.random.default_rng(3))
+    assert map_from_json((ran.out / "map.json").read_text()).content_hash == city.content_hash
+
+
+def test_an_out_path_that_is_a_file_is_refused(tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "taken"
+    out.write_text("")
+    assert main(["campaign", "--scenarios", "1", "--out", str(out)]) == 2
+    assert f"argument --out: {out} exists and is not a directory" in capsys.readouterr().err
 
 
 # --- bad arguments --------------------------------------------------------------------------
