@@ -39,7 +39,7 @@ from planner.errors import ConfigError, PlannerError
 from planner.session import PlannerSession, PlanStep
 from planner.tracking import Detection
 
-from .gcs_config import GcsSettings, geofence_for, vehicle_altitude
+from .gcs_config import GcsSettings, envelope_for, vehicle_altitude
 from .guidance_out import (
     CommandRequest,
     GuidanceOutput,
@@ -241,9 +241,7 @@ class GcsDaemon:
         self.city = city
         self.planner = planner
         self.gcs = gcs
-        fence = geofence_for(gcs, city, planner)
-        self.fence = Geofence(fence.polygon, min_altitude=fence.min_altitude,
-                              bank_limit=vehicle_bank_limit)
+        self.fence = envelope_for(gcs, city, planner, bank_limit=vehicle_bank_limit)
         self.fleet = Fleet(city.origin, link_timeout_s=gcs.link_timeout)
         self.signing = signing_config(gcs)
         self.evaluation = evaluation

@@ -27,6 +27,7 @@ __all__ = [
     "MqttSettings",
     "SigningSettings",
     "StreamRequest",
+    "envelope_for",
     "gcs_settings",
     "geofence_for",
     "vehicle_altitude",
@@ -93,12 +94,14 @@ class GeofenceSettings:
     """The operating area: ``polygon`` [[x, y], ...] in the map frame (m), or, when null,
     the map's extent grown by ``margin`` m; the minimum altitude above home, m; and the
     minimum separation between UAVs, m, kept by giving each its own altitude at least that
-    far from every other's (checked at start-up)."""
+    far from every other's (checked at start-up); ``buffer``: how far inside the boundary a
+    planned path must stay, m (None: 2·``planner.uav.r_min``, room for the turn back)."""
 
     polygon: tuple[tuple[float, ...], ...] | None = None
     margin: float = 1000.0
     min_altitude: float = 60.0
     min_separation: float = 10.0
+    buffer: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -244,3 +247,16 @@ def geofence_for(gcs: GcsSettings, city: CityMap, planner: PlannerConfig) -> Geo
                                   f", less than gcs.geofence.min_separation "
                                   f"{g.min_separation:g} m")
     return fence
+
+
+def envelope_for(gcs: GcsSettings, city: CityMap, planner: PlannerConfig, *,
+                 bank_limit: float) -> Geofence:
+    """The safety envelope the daemon applies to every command (:func:`geofence_for`, with
+    the UAVs' bank limit, rad, for the turn back and the buffer for its room)."""
+    fence = geofence_for(gcs, city, planner)
+    g = gcs.geofence
+    buffer = 2.0 * planner.uav.r_min if g.buffer is None else g.buffer
+    if not (math.isfinite(buffer) and buffer >= 0):
+        raise ConfigError("gcs.geofence.buffer", "must be a number >= 0")
+    return Geofence(fence.polygon, min_altitude=fence.min_altitude, bank_limit=bank_limit,
+                    buffer=buffer)

@@ -36,11 +36,15 @@ class Geofence:
         polygon: (N, 2) vertices, map frame (x east, y north), m; N >= 3, any orientation.
         min_altitude: the lowest height above home a UAV may be commanded to, m.
         bank_limit: |φ| of the turn back inside, rad.
+        buffer: how far inside the boundary a planned path must stay, m. The turn back
+            needs room: a UAV flying straight out at the edge leaves the area by about its
+            turn radius (plus its roll-in) before it points inside again.
     """
 
     polygon: NDArray[np.float64]
     min_altitude: float = 60.0
     bank_limit: float = math.radians(45.0)
+    buffer: float = 0.0
 
     def __post_init__(self) -> None:
         poly = np.asarray(self.polygon, dtype=float)
@@ -72,6 +76,17 @@ class Geofence:
         inside = np.logical_and(straddles, x < x_cross).sum(axis=1) % 2 == 1
         return np.asarray(inside)
 
+    def boundary_distance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Distance from each point to the nearest edge, m. ``points``: (K, 2+)."""
+        pts = np.atleast_2d(np.asarray(points, dtype=float))[:, :2]
+        a = self.polygon
+        b = np.roll(a, -1, axis=0)
+        ab = b - a  # (E, 2)
+        ap = pts[:, None, :] - a[None, :, :]  # (K, E, 2)
+        u = np.clip((ap * ab).sum(axis=2) / (ab * ab).sum(axis=1), 0.0, 1.0)
+        nearest = a[None] + u[..., None] * ab[None]
+        return np.asarray(np.linalg.norm(pts[:, None, :] - nearest, axis=2).min(axis=1))
+
     def check_altitude(self, altitude: float, where: str) -> None:
         """Raise ConfigError when ``altitude`` is below the minimum."""
         if altitude < self.min_altitude:
@@ -94,6 +109,9 @@ class Geofence:
         pts = np.vstack([[x, y], np.asarray(path, dtype=float)[:, :2]]) if len(path) else \
             np.array([[x, y]])
         inside = self.contains(pts)
+        if self.buffer > 0:
+            # The UAV itself may be in the buffer (it is turning back); its path may not.
+            inside[1:] &= self.boundary_distance(pts[1:]) >= self.buffer
         if inside.all():
             return SafeCommand(bank)
         cx, cy = self.centroid

@@ -1,8 +1,8 @@
 """The safety envelope, proven over random scenarios, maps and target behaviours.
 
 Each run is the in-process closed loop (``run_scenario``) with every command passed through
-``Geofence.check_command`` exactly as ``GcsDaemon._step`` passes it, the fence built by the
-daemon's ``geofence_for`` from a random margin around a random Manhattan map (tight enough
+``Geofence.check_command`` exactly as ``GcsDaemon._step`` passes it, the envelope built by
+the daemon's ``envelope_for`` from a random margin around a random Manhattan map (tight enough
 that the envelope has to act). Asserted at every step of every run: no UAV outside the area,
 none below the altitude floor, no two closer than the configured separation. 8 runs in the
 normal suite; PERSENSE_SLOW=1 runs 200.
@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs.gcs_config import GcsSettings, GeofenceSettings, geofence_for
+from gcs.gcs_config import GcsSettings, GeofenceSettings, envelope_for
 from gcs.safety import Geofence, SafeCommand
 from gcs.settings import load_settings
 from planner.manhattan import ManhattanSpec, generate_manhattan
@@ -47,13 +47,16 @@ def _sweep(runs: int, duration: float) -> dict[str, float]:
         blocks = int(rng.integers(6, 11))
         city = generate_manhattan(ManhattanSpec(blocks_x=blocks, blocks_y=blocks),
                                   np.random.default_rng(int(rng.integers(1 << 31))))
-        # Wider than the UAVs start from the target (<= 300 m): every UAV starts inside.
-        margin = float(rng.uniform(310.0, 500.0))
+        # Wider than the UAVs start from the target (<= 300 m) plus the buffer (200 m):
+        # every UAV starts inside with room to turn back. A UAV starting 10 m from the edge
+        # heading out leaves by a few metres before any turn can bring it back.
+        margin = float(rng.uniform(510.0, 700.0))
         settings = GcsSettings(geofence=GeofenceSettings(margin=margin, min_altitude=60.0,
                                                          min_separation=10.0))
-        fence = geofence_for(settings, city, s.planner)
+        fence = envelope_for(settings, city, s.planner,
+                             bank_limit=math.radians(s.vehicle.bank_limit_deg))
         envelope = _CountingGeofence(fence.polygon, min_altitude=fence.min_altitude,
-                            bank_limit=math.radians(s.vehicle.bank_limit_deg))
+                                     bank_limit=fence.bank_limit, buffer=fence.buffer)
         behaviour = BEHAVIOURS[i % len(BEHAVIOURS)]
         spec = dataclasses.replace(s.scenario, duration=duration, behaviour=behaviour)
         seed = np.random.SeedSequence(int(rng.integers(1 << 31)))

@@ -50,3 +50,17 @@ def test_minimum_altitude() -> None:
 def test_degenerate_polygon_is_refused() -> None:
     with pytest.raises(ConfigError):
         Geofence(np.array([[0.0, 0.0], [1.0, 1.0]]))
+
+
+def test_a_path_inside_but_within_the_buffer_is_replaced() -> None:
+    fence = Geofence(SQUARE, buffer=100.0)
+    assert fence.boundary_distance(np.array([[500.0, 950.0], [20.0, 500.0]])).tolist() == \
+        pytest.approx([50.0, 20.0])
+    near_edge = np.array([[500.0, 880.0 + 5 * k, 100.0] for k in range(10)])  # to y = 925
+    assert fence.check_command(x=500.0, y=870.0, psi=0.0, bank=0.0, path=near_edge).replaced
+    clear = np.array([[500.0, 500.0 + 5 * k, 100.0] for k in range(10)])
+    # The UAV itself may be in the buffer (turning back); only its path is held to it.
+    assert not Geofence(SQUARE, buffer=100.0).check_command(
+        x=500.0, y=500.0, psi=0.0, bank=0.1, path=clear).replaced
+    assert not fence.check_command(x=500.0, y=960.0, psi=math.pi, bank=0.1,
+                                   path=np.array([[500.0, 800.0, 100.0]])).replaced
