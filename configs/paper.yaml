@@ -41,6 +41,7 @@ planner:
     gamma: 3                   # ours: infraction threshold of Eq. 33
     turn_ratio_threshold: 0.85 # paper: Eq. 38 applies from T_r = 0.85
     intersection_radius: 10.0  # ours: "at an intersection" within half a road width
+    shortest_path_min_legs: 0  # paper: Eq. 34 as written; N > 0 (ours) needs N legs of exact shortest route
   guidance:
     planner: paper
     rate_fractions: [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]  # paper: Eq. 49

@@ -42,6 +42,7 @@ __all__ = [
     "manoeuvre_of",
     "pattern_accuracies",
     "shortest_path_route",
+    "shortest_path_run",
     "traffic_rules_accuracy",
 ]
 
@@ -256,6 +257,42 @@ def shortest_path_route(
     return origin, cond
 
 
+def shortest_path_run(
+    passages: tuple[Passage, ...], road_distance: Float, node_xy: Float, *, tol: float = 1.0
+) -> tuple[int | None, int]:
+    """The current shortest-route run: its origin and how many legs it has.
+
+    A run is the longest suffix of the passages that, driven from its first node, is a
+    shortest legal route: the length driven (node to node, m) equals the directed road
+    distance from the origin to the node reached, within ``tol`` m. When a leg breaks that,
+    a new run starts at the leg's start.
+
+    This is stricter than Eq. 34 on purpose. Eq. 34 asks only that the distance from the
+    origin grew over the last step; with the origin moved at every failure it then holds for
+    about half the steps of a target that drives at random, and Eq. 35 turns that into an
+    accuracy of 1 that cuts every other exit to 5 %. A run of several legs that is exactly a
+    shortest route is evidence a random target rarely produces.
+
+    Returns:
+        (origin node or None without passages, legs in the current run).
+    """
+    if not passages:
+        return None, 0
+    origin = passages[0].node
+    driven = 0.0
+    legs = 0
+    for prev, cur in itertools.pairwise(passages):
+        leg = float(np.hypot(*(node_xy[cur.node] - node_xy[prev.node])))
+        if abs(road_distance[origin, cur.node] - (driven + leg)) <= tol:
+            driven += leg
+            legs += 1
+        elif abs(road_distance[prev.node, cur.node] - leg) <= tol:
+            origin, driven, legs = prev.node, leg, 1
+        else:
+            origin, driven, legs = cur.node, 0.0, 0
+    return origin, legs
+
+
 def decelerating_accuracy(passages: tuple[Passage, ...], *, v1: float) -> float:
     """Eq. 36-37 over the passages approached above V1.
 
@@ -333,7 +370,12 @@ def pattern_accuracies(
     restricted = np.any((roads.exit_segment >= 0) & ~roads.allowed, axis=1)
     traffic = traffic_rules_accuracy(passages, gamma=params.gamma, restricted=restricted)
 
-    origin, cond_sp = shortest_path_route(passages, roads.road_distance)
+    if params.shortest_path_min_legs > 0:
+        # Ours: Cond_SP needs a run of that many legs that is exactly a shortest route.
+        origin, legs = shortest_path_run(passages, roads.road_distance, roads.node_xy)
+        cond_sp = legs >= params.shortest_path_min_legs
+    else:  # the paper's Eq. 34 as written
+        origin, cond_sp = shortest_path_route(passages, roads.road_distance)
     if cond_sp and speed >= target.v3 and _driving_back(passages[-1], pos, v, city):
         cond_sp = False
     shortest = 1.0 if cond_sp else 0.0  # Eq. 35

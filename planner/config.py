@@ -116,6 +116,10 @@ class PredictionParams:
         turn_ratio_threshold: T_r that triggers the high-turning-ratio pattern (paper: 0.85).
         intersection_radius: a sample or a track is "at" an intersection within this
             distance of its centre, m (ours: half the road width, 10).
+        shortest_path_min_legs: when > 0, the shortest-path pattern is recognised only after
+            a run of this many legs that is exactly a shortest legal route; 0 (the default)
+            is Eq. 34 as written, which a randomly driving target satisfies about half the
+            time (see docs/behaviour.md for the measured trade-off).
     """
 
     level: InformationLevel = "all"
@@ -126,6 +130,7 @@ class PredictionParams:
     gamma: int = 3
     turn_ratio_threshold: float = 0.85
     intersection_radius: float = 10.0
+    shortest_path_min_legs: int = 0
 
 
 _EQ49 = (-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0)
@@ -274,6 +279,8 @@ def _validate(cfg: PlannerConfig) -> None:
     if not 0.0 <= p.turn_ratio_threshold <= 1.0:
         raise ConfigError("prediction.turn_ratio_threshold", "must be in [0, 1]")
     _positive("prediction.intersection_radius", p.intersection_radius)
+    if p.shortest_path_min_legs < 0:
+        raise ConfigError("prediction.shortest_path_min_legs", "must be >= 0")
     g = cfg.guidance
     if g.planner not in PLANNERS:
         raise ConfigError("guidance.planner", f"{g.planner!r} is not one of {PLANNERS}")

@@ -21,7 +21,7 @@ from planner.behaviour import (
     pattern_accuracies,
 )
 from planner.citymap import DIRECTION_VECTORS, CityMap, Intersection, Segment
-from planner.config import PredictionParams, TargetParams
+from planner.config import PlannerConfig, PredictionParams, TargetParams
 from planner.geodesy import GeodeticOrigin
 from planner.manhattan import ManhattanSpec, generate_manhattan
 from planner.patterns import PatternAccuracies
@@ -578,3 +578,25 @@ def test_detector_refuses_bad_samples() -> None:
         det.update(0.0, (135.0, 200.0), (15.0, 0.0))
     with pytest.raises(BehaviourError, match="finite"):
         det.update(1.0, (math.nan, 200.0), (15.0, 0.0))
+
+
+def test_shortest_path_run_needs_legs_of_exact_shortest_route() -> None:
+    strict = dataclasses.replace(PARAMS, shortest_path_min_legs=3)
+    # 0 -> 1 -> 2 -> 5: three legs, exactly the 300 m road distance from 0 to 5.
+    acc = accuracies(route([0, 1, 2, 5], [E, E, N, N]), velocity=(0.0, 20.0), params=strict)
+    assert (acc.shortest_path, acc.origin_node) == (1.0, 0)
+    # Two legs only: Eq. 34 as written already fires, the strict run does not yet.
+    two = route([0, 1, 2], [E, E, N])
+    assert accuracies(two, velocity=(0.0, 20.0), position=(200.0, 30.0)).shortest_path == 1.0
+    assert accuracies(two, velocity=(0.0, 20.0), position=(200.0, 30.0),
+                      params=strict).shortest_path == 0.0
+
+
+def test_shortest_path_run_restarts_on_a_detour() -> None:
+    strict = dataclasses.replace(PARAMS, shortest_path_min_legs=3)
+    # 0 -> 1 -> 2 -> 5 -> 4: 400 m driven to a node 200 m from 0, so the run restarts at 5.
+    acc = accuracies(route([0, 1, 2, 5, 4], [E, E, N, W, W]), velocity=(-20.0, 0.0),
+                     params=strict)
+    assert (acc.shortest_path, acc.origin_node) == (0.0, 5)
+    with pytest.raises(ValueError, match="shortest_path_min_legs"):
+        PlannerConfig().replace(prediction=dataclasses.replace(PARAMS, shortest_path_min_legs=-1))
