@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from gcs.commands._args import host_port
 from gcs.daemon import Evaluation, GcsDaemon
 from gcs.gcs_config import gcs_settings
 from gcs.settings import load_map, load_settings, read_map_file
@@ -54,12 +55,6 @@ def add_parser(sub: Any) -> None:
     p.set_defaults(run=run)
 
 
-def _host_port(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit():
-        raise ConfigError("--mqtt", f"{text!r} is not HOST:PORT")
-    return host or "127.0.0.1", int(port)
-
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
@@ -77,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     if args.profile:
         gcs = dataclasses.replace(gcs, profile=args.profile)
     if args.mqtt:
-        host, port = _host_port(args.mqtt)
+        host, port = host_port(args.mqtt)
         gcs = dataclasses.replace(gcs, mqtt=dataclasses.replace(gcs.mqtt, host=host, port=port))
     if args.signing_key:
         gcs = dataclasses.replace(gcs, signing=dataclasses.replace(gcs.signing,

@@ -15,6 +15,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from gcs.commands._args import host_port
 from gcs.mavlink import SigningConfig, UdpInUrl, UdpOutUrl, parse_link_url, read_key_file
 from gcs.settings import load_map, load_settings, read_map_file
 from planner.config import dataclass_from_mapping
@@ -76,12 +77,6 @@ def add_parser(sub: Any) -> None:
     p.set_defaults(run=run)
 
 
-def _host_port(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit():
-        raise ConfigError("--mqtt", f"{text!r} is not HOST:PORT")
-    return host or "127.0.0.1", int(port)
-
 
 def _outputs_spec(section: SimSection, args: argparse.Namespace) -> list[tuple[str, list[int]]]:
     urls = list(args.mavlink or section.mavlink)
@@ -125,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     sim = Simulator(city, settings.planner, settings.vehicle, settings.scenario, config,
                     faults=faults, boot_unix_us=boot_unix_us)
     spec = _outputs_spec(section, args)
-    mqtt = _host_port(args.mqtt) if args.mqtt else None
+    mqtt = host_port(args.mqtt) if args.mqtt else None
 
     async def main() -> int:
         outputs = [SimOutput(url, uavs, sim, signing) for url, uavs in spec]
