@@ -38,11 +38,15 @@ from numpy.typing import NDArray
 
 from .citymap import CityMap
 
-__all__ = ["ShadowGeometry", "shadow_bounds"]
+__all__ = ["SHADOW_TABLE_VERSION", "ShadowGeometry", "shadow_bounds"]
 
 Float = NDArray[np.float64]
 Int = NDArray[np.int64]
 Bool = NDArray[np.bool_]
+
+# The construction's version: rows kept outside the process (a disk cache) are valid only for
+# the version that built them. Raise it whenever a change to this module changes any row.
+SHADOW_TABLE_VERSION = 1
 
 # Each bin is widened by this much on both sides, rad, so that a direction rounded into the
 # neighbouring bin is still covered (atan2 and the bin arithmetic err by ~1e-15 rad).

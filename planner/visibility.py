@@ -37,11 +37,11 @@ from itertools import pairwise
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._shadow_table import ShadowGeometry, shadow_bounds
+from ._shadow_table import SHADOW_TABLE_VERSION, ShadowGeometry, shadow_bounds
 from .citymap import CityMap
 from .errors import ConfigError
 
-__all__ = ["VisibilityModel", "line_of_sight_reference"]
+__all__ = ["ShadowRows", "VisibilityModel", "line_of_sight_reference"]
 
 Float = NDArray[np.float64]
 Int = NDArray[np.intp]
@@ -142,6 +142,52 @@ def _footprints(city: CityMap) -> _Footprints:
     )
 
 
+@dataclass(frozen=True, eq=False)
+class ShadowRows:
+    """The shadow-table rows of one altitude, as plain arrays: what a cache outside the
+    planner keeps (docs/performance.md). A row is a pure function of the map, R_C, the bin
+    count, the table altitude and the cell, so rows computed elsewhere give the same answers.
+
+    Attributes:
+        altitude: the table's altitude z0, m; it serves UAVs within 0.5 m of it.
+        cells: (n,) int64 cell indices, ascending and distinct.
+        lo, hi: (n, n_bins) float64 bounds of planner._shadow_table, m (rows of
+            ``exact_only`` cells are meaningless, zero).
+        exact_only: (n,) bool, cells left to the exact kernel altogether.
+    """
+
+    altitude: float
+    cells: NDArray[np.int64]
+    lo: Float
+    hi: Float
+    exact_only: Bool
+
+    def check(self, *, n_cells: int, n_bins: int) -> None:
+        """Raise ValueError unless these rows fit a map of ``n_cells`` cells and tables of
+        ``n_bins`` bins: shapes, dtypes, cells ascending, distinct and in range, no NaN."""
+        n = len(self.cells)
+        z0 = float(self.altitude)
+        if not (math.isfinite(z0) and z0 > 0.0):
+            raise ValueError(f"the table altitude must be finite and > 0 m, not {z0!r}")
+        shapes_ok = (
+            self.cells.ndim == 1 and self.cells.dtype.kind in "iu"
+            and self.exact_only.shape == (n,) and self.exact_only.dtype == np.bool_
+            and self.lo.shape == (n, n_bins) and self.hi.shape == (n, n_bins)
+            and self.lo.dtype == np.float64 and self.hi.dtype == np.float64
+        )
+        if not shapes_ok:
+            raise ValueError(
+                f"rows for {n_bins} bins need cells (n,) int, lo and hi (n, {n_bins}) "
+                "float64 and exact_only (n,) bool"
+            )
+        cells = self.cells.astype(np.int64)
+        if n and (cells.min() < 0 or cells.max() >= n_cells or np.any(np.diff(cells) <= 0)):
+            raise ValueError(f"cells must be ascending, distinct and in 0..{n_cells - 1}")
+        keep = ~self.exact_only
+        if np.isnan(self.lo[keep]).any() or np.isnan(self.hi[keep]).any():
+            raise ValueError("shadow-table bounds must not be NaN")
+
+
 class _ShadowStore:
     """The shadow-table rows computed so far, per altitude (filled lazily, never changed).
 
@@ -195,6 +241,17 @@ class _ShadowStore:
         self.row_of[slot, keep] = rows
         self.row_of[slot, cells[exact_only]] = _EXACT_ONLY
         self.n_rows = need
+
+    def rows_of(self, slot: int) -> ShadowRows:
+        row = self.row_of[slot]
+        cells = np.flatnonzero(row != _NO_ROW).astype(np.int64)
+        r = row[cells]
+        exact_only = r == _EXACT_ONLY
+        lo = np.zeros((len(cells), self.n_bins))
+        hi = np.zeros((len(cells), self.n_bins))
+        lo[~exact_only] = self.lo[r[~exact_only]]
+        hi[~exact_only] = self.hi[r[~exact_only]]
+        return ShadowRows(float(self.altitudes[slot]), cells, lo, hi, exact_only)
 
 
 def _check_pairs(uav: Float, target: Float) -> None:
@@ -253,6 +310,53 @@ class VisibilityModel:
             ConfigError: ``sensor_range`` is not > 0, or ``shadow_bins`` < 0.
         """
         return cls(city, sensor_range, shadow_bins)
+
+    @property
+    def shadow_table_key(self) -> tuple[int, int, float]:
+        """What shadow-table rows depend on besides the map and the altitude:
+        ``(construction version, bins per turn, R_C)``; a cache keys rows by it."""
+        return (SHADOW_TABLE_VERSION, self.shadow_bins, self.sensor_range)
+
+    def shadow_rows(self) -> tuple[ShadowRows, ...]:
+        """Every shadow-table row computed (or added) so far, one entry per table altitude."""
+        if self.shadow_bins == 0:
+            return ()
+        return tuple(self._shadow.rows_of(s) for s in range(len(self._shadow.altitudes)))
+
+    def add_shadow_rows(self, rows: ShadowRows) -> int:
+        """Use precomputed shadow-table rows (from :meth:`shadow_rows` of a model of the same
+        map, R_C and ``shadow_bins``) instead of computing them on first use.
+
+        Rows of cells the table already has are skipped (they are equal). The answers of
+        :meth:`visible` do not change either way; only the rows' cost does.
+
+        Args:
+            rows: the rows of one altitude.
+
+        Returns:
+            The number of rows added.
+
+        Raises:
+            ValueError: tables off (``shadow_bins`` = 0), arrays of the wrong shapes or dtypes,
+                cells out of range or repeated, NaN bounds, or a table already serving this
+                altitude that was built for another one.
+        """
+        store = self._shadow
+        if self.shadow_bins == 0:
+            raise ValueError("this model has no shadow tables (shadow_bins=0)")
+        rows.check(n_cells=store.n_cells, n_bins=store.n_bins)
+        z0 = float(rows.altitude)
+        slot = int(store.slots(np.array([z0]), create=True)[0])
+        if slot < 0:
+            raise ValueError(f"no room for another table altitude ({_MAX_ALTITUDES} in use)")
+        if float(store.altitudes[slot]) != z0:
+            raise ValueError(
+                f"altitude {z0} m is served by the table built at {store.altitudes[slot]} m"
+            )
+        cells = rows.cells.astype(np.int64)
+        new = store.row_of[slot, cells] == _NO_ROW
+        store.add_rows(slot, cells[new], rows.lo[new], rows.hi[new], rows.exact_only[new])
+        return int(np.count_nonzero(new))
 
     def visible(self, uav_xyz: ArrayLike, target_xy: ArrayLike) -> Bool:
         """V of Eq. 45 for every UAV/target combination, with numpy broadcasting.

@@ -46,6 +46,7 @@ from planner.visibility import VisibilityModel
 from .closed_loop import ScenarioSpec, run_scenario
 from .target import BEHAVIOURS
 from .vehicle import VehicleParams
+from .visibility_cache import VisibilityCache
 
 __all__ = [
     "MAP_MODES",
@@ -173,6 +174,9 @@ class Campaign:
         manhattan: generator parameters of the per-scenario cities.
         city: the one map of every scenario, or None for a generated city per scenario.
         traces: record every run's trace (otherwise only the sample run's).
+        cache_dir: a directory for the visibility shadow-table rows shared across runs,
+            processes and campaigns (sim_bridge.visibility_cache), or None to keep them in
+            memory only. The results are the same either way.
     """
 
     config: PlannerConfig
@@ -187,6 +191,7 @@ class Campaign:
     manhattan: ManhattanSpec = field(default_factory=ManhattanSpec)
     city: CityMap | None = None
     traces: bool = False
+    cache_dir: str | None = None
 
     def __post_init__(self) -> None:
         select_keys(self.behaviours, BEHAVIOURS, "behaviour")
@@ -294,6 +299,7 @@ class _MapTables:
     city: CityMap
     visibility: VisibilityModel
     predictor: Predictor
+    cache: VisibilityCache | None
 
 
 _local = threading.local()
@@ -312,14 +318,20 @@ def _tables(campaign: Campaign, behaviour: str, index: int) -> _MapTables:
     cfg = campaign.config
     shared = campaign.city.content_hash if campaign.city is not None else None
     key = (campaign.map_key(behaviour, index), campaign.seed, repr(campaign.manhattan), shared,
-           cfg.sensor.range, repr(cfg.prediction), repr(cfg.target), cfg.dt)
+           cfg.sensor.range, repr(cfg.prediction), repr(cfg.target), cfg.dt, campaign.cache_dir)
     tables = cache.get(key)
     if tables is None:
         city = campaign.map_for(behaviour, index)
+        visibility = VisibilityModel.for_map(city, sensor_range=cfg.sensor.range)
+        disk = VisibilityCache(campaign.cache_dir) if campaign.cache_dir is not None else None
+        if disk is not None:
+            n_uavs = campaign.scenario.n_uavs
+            disk.load(visibility, [cfg.uav.altitude(i) for i in range(n_uavs)])
         tables = _MapTables(
             city=city,
-            visibility=VisibilityModel.for_map(city, sensor_range=cfg.sensor.range),
+            visibility=visibility,
             predictor=Predictor(city, params=cfg.prediction, target=cfg.target, dt=cfg.dt),
+            cache=disk,
         )
         cache[key] = tables
         while len(cache) > _CACHE_SIZE:
@@ -345,6 +357,8 @@ def execute_run(campaign: Campaign, task: RunTask) -> RunOutcome:
         snapshot_step=campaign.steps // 2 if task.snapshot else None,
     )
     wall = time.perf_counter() - started
+    if tables.cache is not None:
+        tables.cache.save(tables.visibility)
     per_uav = result.visible.mean(axis=0) if result.steps else np.zeros(spec.n_uavs)
     return RunOutcome(
         task=task,

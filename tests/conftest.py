@@ -21,6 +21,14 @@ import pytest
 BROKER_START_S = 10.0
 
 
+@pytest.fixture(autouse=True)
+def _private_cache_dir(monkeypatch: pytest.MonkeyPatch, tmp_path_factory: pytest.TempPathFactory
+                       ) -> None:
+    """Commands that keep a cache (``persense campaign``) write it under the test's tmp dir,
+    never the user's ``~/.cache``."""
+    monkeypatch.setenv("PERSENSE_CACHE", str(tmp_path_factory.mktemp("persense-cache")))
+
+
 def _free_tcp_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -26,6 +26,7 @@ from planner.manhattan import ManhattanSpec
 from sim_bridge.campaign import Campaign, CampaignSettings, run_campaign, select_keys
 from sim_bridge.campaign_report import format_tables, summarise, write_outputs
 from sim_bridge.target import BEHAVIOURS
+from sim_bridge.visibility_cache import default_cache_dir
 
 __all__ = ["add_parser", "run"]
 
@@ -108,6 +109,12 @@ def add_parser(sub: Any) -> None:
                    help="also write every run's trace CSV and the maps they ran on")
     p.add_argument("--json", action="store_true",
                    help="print summary.json's content as the last line of stdout")
+    cache = p.add_mutually_exclusive_group()
+    cache.add_argument("--cache", metavar="DIR",
+                       help="directory of the per-map visibility tables kept across runs "
+                            "(default: $PERSENSE_CACHE, else ~/.cache/persense)")
+    cache.add_argument("--no-cache", action="store_true",
+                       help="keep the visibility tables in memory only")
     p.set_defaults(run=run)
 
 
@@ -159,6 +166,7 @@ def run(args: argparse.Namespace) -> int:
         scenarios=cs.scenarios, seed=cs.seed, first=args.first, manhattan=manhattan,
         city=city,
         traces=args.traces,
+        cache_dir=None if args.no_cache else str(args.cache or default_cache_dir()),
     )
     runner = (f"Dask scheduler {args.scheduler}" if args.scheduler
               else f"{args.workers or 'every core as'} worker(s)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 
@@ -13,7 +14,7 @@ from hypothesis import strategies as st
 from planner.citymap import Building, CityMap, Intersection, Segment
 from planner.errors import ConfigError
 from planner.geodesy import GeodeticOrigin
-from planner.visibility import VisibilityModel, line_of_sight_reference
+from planner.visibility import ShadowRows, VisibilityModel, line_of_sight_reference
 
 ORIGIN = GeodeticOrigin(40.7484, -73.9857, 0.0)
 
@@ -469,3 +470,46 @@ def test_shadow_tables_at_shadow_edges_and_altitude_band(table1_city: CityMap) -
 def test_negative_shadow_bins_is_rejected(table1_city: CityMap) -> None:
     with pytest.raises(ConfigError, match="shadow_bins"):
         VisibilityModel.for_map(table1_city, sensor_range=400.0, shadow_bins=-1)
+
+
+def test_precomputed_shadow_rows_give_the_same_answers(table1_city: CityMap) -> None:
+    rng = np.random.default_rng(8)
+    cells = rng.choice(table1_city.cells.road_cells, size=300, replace=False)
+    target = table1_city.cells.centres[cells]
+    uav = np.column_stack([target + rng.uniform(-200, 200, size=(300, 2)), np.full(300, 100.0)])
+    source = VisibilityModel.for_map(table1_city, sensor_range=400.0)
+    expected = source.visible_pairs(uav, target)
+    (rows,) = source.shadow_rows()
+    assert rows.altitude == 100.0 and len(rows.cells) > 0
+    other = VisibilityModel.for_map(table1_city, sensor_range=400.0)
+    assert other.add_shadow_rows(rows) == len(rows.cells)
+    assert other.add_shadow_rows(rows) == 0  # already there
+    np.testing.assert_array_equal(other.visible_pairs(uav, target), expected)
+    assert len(other.shadow_rows()[0].cells) == len(rows.cells)  # nothing recomputed
+    np.testing.assert_array_equal(
+        expected,
+        VisibilityModel.for_map(table1_city, sensor_range=400.0, shadow_bins=0)
+        .visible_pairs(uav, target),
+    )
+
+
+def test_shadow_rows_that_do_not_fit_are_refused(table1_city: CityMap) -> None:
+    model = VisibilityModel.for_map(table1_city, sensor_range=400.0)
+    n = table1_city.cells.n_cells
+    good = ShadowRows(altitude=100.0, cells=np.array([3, 5]), lo=np.ones((2, 256)),
+                      hi=np.ones((2, 256)), exact_only=np.zeros(2, dtype=bool))
+    for bad, message in [
+        (dataclasses.replace(good, cells=np.array([5, 3])), "ascending"),
+        (dataclasses.replace(good, cells=np.array([3, n])), "ascending"),
+        (dataclasses.replace(good, lo=np.ones((2, 128))), "256 bins"),
+        (dataclasses.replace(good, hi=np.full((2, 256), np.nan)), "NaN"),
+        (dataclasses.replace(good, altitude=-1.0), "altitude"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            model.add_shadow_rows(bad)
+    assert model.add_shadow_rows(good) == 2
+    with pytest.raises(ValueError, match="served by the table built at 100.0"):
+        model.add_shadow_rows(dataclasses.replace(good, altitude=100.25))
+    off = VisibilityModel.for_map(table1_city, sensor_range=400.0, shadow_bins=0)
+    with pytest.raises(ValueError, match="shadow_bins=0"):
+        off.add_shadow_rows(good)
