@@ -38,6 +38,8 @@ from planner.config import PlannerConfig
 from planner.errors import ConfigError, PlannerError
 from planner.session import PlannerSession, PlanStep
 from planner.tracking import Detection
+from planner.visibility import VisibilityModel
+from sim_bridge.visibility_cache import VisibilityCache
 
 from .gcs_config import GcsSettings, envelope_for, vehicle_altitude
 from .guidance_out import (
@@ -225,6 +227,9 @@ class GcsDaemon:
         evaluation: evaluation-only inputs (planner seed and behavioural record).
         status_path: also write each status document to this file (atomically).
         vehicle_bank_limit: the UAVs' bank limit, rad (the envelope's turn back).
+        visibility_cache: where the map's visibility shadow-table rows are kept across
+            runs (sim_bridge.visibility_cache): loaded for the vehicles' altitudes at
+            start-up, saved on exit; None to keep them in memory only.
     """
 
     def __init__(
@@ -237,10 +242,20 @@ class GcsDaemon:
         evaluation: Evaluation | None = None,
         status_path: str | Path | None = None,
         vehicle_bank_limit: float = math.radians(45.0),
+        visibility_cache: VisibilityCache | None = None,
     ) -> None:
         self.city = city
         self.planner = planner
         self.gcs = gcs
+        # One model for every session of this daemon: its tables are a memo of the map.
+        self.visibility = VisibilityModel.for_map(city, sensor_range=planner.sensor.range)
+        self.visibility_cache = visibility_cache
+        if visibility_cache is not None:
+            loaded = visibility_cache.load(
+                self.visibility,
+                [vehicle_altitude(planner, i) for i in range(max(len(gcs.vehicles), 1))])
+            logger.info("visibility cache %s: %d table rows loaded",
+                        visibility_cache.directory, loaded)
         self.fence = envelope_for(gcs, city, planner, bank_limit=vehicle_bank_limit)
         self.fleet = Fleet(city.origin, link_timeout_s=gcs.link_timeout)
         self.signing = signing_config(gcs)
@@ -285,7 +300,8 @@ class GcsDaemon:
             record = initial_behavioural_record(
                 self.city, self.evaluation.behaviour, np.random.default_rng(streams[4]),
                 n=self.evaluation.record_length)
-        return PlannerSession(self.city, self.planner, seed=seed, initial_record=record)
+        return PlannerSession(self.city, self.planner, seed=seed, initial_record=record,
+                              visibility=self.visibility)
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -335,6 +351,8 @@ class GcsDaemon:
                 await self._stack.aclose()
                 if self._tlog is not None:
                     self._tlog.close()
+                if self.visibility_cache is not None:
+                    self.visibility_cache.save(self.visibility)
 
     async def run(self) -> None:
         """Run until :meth:`request_stop`."""

@@ -25,6 +25,7 @@ from gcs.gcs_config import gcs_settings
 from gcs.settings import load_map, load_settings, read_map_file
 from planner.errors import ConfigError
 from sim_bridge.target import BEHAVIOURS
+from sim_bridge.visibility_cache import VisibilityCache, default_cache_dir
 
 __all__ = ["add_parser", "run"]
 
@@ -51,6 +52,12 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--evaluation-seed", type=int, metavar="S",
                    help="evaluation only: planner seed and behavioural record of scenario S")
     p.add_argument("--evaluation-behaviour", choices=BEHAVIOURS, default="traffic_rules")
+    cache = p.add_mutually_exclusive_group()
+    cache.add_argument("--cache", metavar="DIR",
+                       help="directory of the per-map visibility tables kept across runs "
+                            "(default: $PERSENSE_CACHE, else ~/.cache/persense)")
+    cache.add_argument("--no-cache", action="store_true",
+                       help="keep the visibility tables in memory only")
     p.add_argument("--verbose", "-v", action="store_true")
     p.set_defaults(run=run)
 
@@ -80,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
     city = read_map_file(args.map) if args.map else load_map(settings.map)
     stamp = datetime.datetime.now().strftime("%Y%m%dT%H%M%S")
     tlog = Path(args.tlog) if args.tlog else Path(gcs.tlog_dir) / f"gcs-{stamp}.tlog"
+    visibility_cache = (None if args.no_cache
+                        else VisibilityCache(args.cache or default_cache_dir()))
     evaluation = None
     if args.evaluation_seed is not None:
         evaluation = Evaluation(seed=args.evaluation_seed, behaviour=args.evaluation_behaviour,
@@ -90,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         async with GcsDaemon(city, settings.planner, gcs, tlog_path=tlog,
                              evaluation=evaluation, status_path=args.status_file,
                              vehicle_bank_limit=math.radians(settings.vehicle.bank_limit_deg),
-                             ) as daemon:
+                             visibility_cache=visibility_cache) as daemon:
             loop.add_signal_handler(signal.SIGTERM, daemon.request_stop)
             loop.add_signal_handler(signal.SIGINT, daemon.request_stop)
             loop.add_signal_handler(signal.SIGUSR1, daemon.pause)

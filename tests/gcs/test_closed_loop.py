@@ -86,3 +86,20 @@ def test_link_loss_and_return_of_one_uav_during_a_demo_length_run(tmp_path: Path
                if r.message.get_type() == "SET_ATTITUDE_TARGET" and r.message.target_system == 2}
     assert set(range(0, 300_000, 1000)) <= to_uav2  # the other UAV was planned throughout
     assert 0.0 < result.visibility <= 1.0
+
+
+def test_the_daemon_keeps_its_visibility_tables_across_runs(tmp_path: Path) -> None:
+    cache = tmp_path / "cache"
+    spec = ClosedLoopSpec(seed=SEED, duration=20.0, extra_gcs=("--cache", str(cache)))
+    cold = asyncio.run(run_closed_loop(spec, tmp_path / "cold", timeout_s=120.0))
+    assert cold.gcs_rc == 0
+    assert len(list(cache.glob("shadow-*.npz"))) == 2  # one table per flight altitude
+    assert "visibility cache" in (tmp_path / "cold" / "gcs.log").read_text()
+    warm = asyncio.run(run_closed_loop(spec, tmp_path / "warm", timeout_s=120.0))
+    log = (tmp_path / "warm" / "gcs.log").read_text()
+    loaded = [line for line in log.splitlines() if "table rows loaded" in line]
+    assert loaded and " 0 table rows" not in loaded[0]
+    cold_truth, warm_truth = read_truth_log(cold.truth_log), read_truth_log(warm.truth_log)
+    assert cold_truth.keys() == warm_truth.keys()
+    for column, values in cold_truth.items():
+        np.testing.assert_array_equal(warm_truth[column], values, err_msg=column)
