@@ -8,6 +8,7 @@ applied; the caller re-plans every ΔT.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -99,8 +100,12 @@ def candidate_tables(
     paths = np.stack([px, py, np.broadcast_to(z[:, None, None], px.shape)], axis=-1)
 
     prob = prediction.prob  # (k*, P)
-    vis = visibility.visible(paths[:, :, :, None, :], prediction.cell_xy[None, None, :, :, :])
-    vis = vis & (prob[None, None] > 0.0)
+    # V only where P(c, m) > 0: the rest of each step's row is padding and counts as unseen.
+    live_m, live_p = np.nonzero(prob > 0.0)  # (L,) each
+    vis = np.zeros((n, len(rates), *prob.shape), dtype=bool)  # (N, A, k*, P)
+    vis[:, :, live_m, live_p] = visibility.visible(
+        paths[:, :, live_m, :], prediction.cell_xy[live_m, live_p][None, None, :, :]
+    )
     # Eq. 51: J¹_i = Σ_m Σ_c (1 − V(c, p_i(t + mΔT))) · P(c, m).
     loss = np.sum(prob[None, None]) - np.einsum("namp,mp->na", vis.astype(float), prob)
     loss = np.asarray(loss, dtype=float)
@@ -134,6 +139,15 @@ def candidate_tables(
 _PENALTY_ZERO = 20.0
 
 
+@functools.cache
+def _upper_pairs(n: int) -> tuple[Int, Int]:
+    """``np.triu_indices(n, 1)``, read-only, made once per UAV count."""
+    iu, ju = np.triu_indices(n, 1)
+    iu.setflags(write=False)
+    ju.setflags(write=False)
+    return iu, ju
+
+
 def _pair_penalty(paths: Float, reach: Float, params: GuidanceParams) -> Float:
     """(N, A, N, A) Σ_m f(s_ij(m)) of Eq. 54 for paths (N, A, k*, 3), zero for i == j.
 
@@ -145,7 +159,7 @@ def _pair_penalty(paths: Float, reach: Float, params: GuidanceParams) -> Float:
     pair = np.zeros((n, a, n, a))
     if n < 2:
         return pair
-    iu, ju = np.triu_indices(n, 1)
+    iu, ju = _upper_pairs(n)
     start = paths[:, 0, 0, :]  # first step of any candidate; reach covers the rest
     gap = np.linalg.norm(start[iu] - start[ju], axis=-1)
     never = params.d_min + params.delta_d / 2.0 + _PENALTY_ZERO * params.delta_d / 8.0

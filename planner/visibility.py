@@ -210,7 +210,15 @@ class _ShadowStore:
         self.n_rows = 0
 
     def slots(self, z: Float, *, create: bool) -> Int:
-        """(n,) table of each altitude z (n,), m; -1 where there is none (and no room)."""
+        """(n,) table of each altitude z (n,), m; -1 where there is none (and no room).
+
+        Each altitude takes the first table within _ALTITUDE_BAND of it; altitudes with none
+        create tables in ascending order, so a new table also serves the altitudes after it.
+        """
+        if len(self.altitudes):
+            known = np.abs(z[..., None] - self.altitudes) <= _ALTITUDE_BAND  # (*z, A)
+            if known.any(axis=-1).all():  # the usual case: every UAV at a known altitude
+                return np.asarray(np.argmax(known, axis=-1), dtype=np.intp)
         values, inverse = np.unique(z, return_inverse=True)
         out = np.full(len(values), -1, dtype=np.intp)
         for i, zv in enumerate(values.tolist()):
