@@ -10,6 +10,7 @@ rotated +90°), so a U-turn leaves the sample where it is.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -86,6 +87,13 @@ class RoadTables:
             arr.setflags(write=False)
         return tables
 
+    @cached_property
+    def seg_start_xy(self) -> Float:
+        """(S, 2) each segment's start node, m."""
+        start = self.node_xy[self.seg_nodes[:, 0]]
+        start.setflags(write=False)
+        return start
+
     def from_node(self, seg: Int, fwd: Bool) -> Int:
         """(N,) node each sample left: the start when driving forward, else the end."""
         return self.seg_nodes[seg, np.where(fwd, 0, 1)]
@@ -106,7 +114,7 @@ class RoadTables:
         """(N, 2) map-frame positions, m, of samples ``(seg, fwd, s)`` at lateral fraction
         ``lateral`` (N,) of the road width."""
         along = np.where(fwd, s, self.seg_length[seg] - s)  # m from the segment's start
-        start = self.node_xy[self.seg_nodes[seg, 0]]
+        start = self.seg_start_xy[seg]
         offset = lateral * self.seg_width[seg]
         return np.asarray(
             start + along[:, None] * self.seg_unit[seg] + offset[:, None] * self.seg_normal[seg]

@@ -224,13 +224,22 @@ class RoadNetwork:
             route.append(int(pred[route[-1]]))
         return route[::-1]
 
+    @cached_property
+    def _centrelines(self) -> tuple[Float, Float, Float]:
+        """(1, S, 2) segment starts, (1, S, 2) start -> end vectors, (1, S) their squared
+        lengths (at least 1e-12), m: the constant part of point_to_segment_distance."""
+        ends = self.node_xy[self.seg_nodes]  # (S, 2, 2)
+        a = ends[:, 0][None]
+        ab = (ends[:, 1] - ends[:, 0])[None]
+        denom = np.maximum(np.sum(ab * ab, axis=-1), 1e-12)
+        for arr in (a, ab, denom):
+            arr.setflags(write=False)
+        return a, ab, denom
+
     def point_to_segment_distance(self, points: Float) -> Float:
         """(P, S) distance from each point (P, 2) to each segment's centreline, m."""
-        ends = self.node_xy[self.seg_nodes]  # (S, 2, 2)
-        a = ends[:, 0][None]  # (1, S, 2)
-        ab = (ends[:, 1] - ends[:, 0])[None]
+        a, ab, denom = self._centrelines
         ap = points[:, None, :] - a
-        denom = np.maximum(np.sum(ab * ab, axis=-1), 1e-12)
         t = np.clip(np.sum(ap * ab, axis=-1) / denom, 0.0, 1.0)
         closest = a + t[..., None] * ab
         return np.asarray(np.linalg.norm(points[:, None, :] - closest, axis=-1), dtype=float)
