@@ -100,12 +100,10 @@ def candidate_tables(
     paths = np.stack([px, py, np.broadcast_to(z[:, None, None], px.shape)], axis=-1)
 
     prob = prediction.prob  # (k*, P)
-    # V only where P(c, m) > 0: the rest of each step's row is padding and counts as unseen.
-    live_m, live_p = np.nonzero(prob > 0.0)  # (L,) each
-    vis = np.zeros((n, len(rates), *prob.shape), dtype=bool)  # (N, A, k*, P)
-    vis[:, :, live_m, live_p] = visibility.visible(
-        paths[:, :, live_m, :], prediction.cell_xy[live_m, live_p][None, None, :, :]
-    )
+    # The UAV points keep their own axes (N, A, k*, 1): the table keys are then found for
+    # N·A·k* points rather than for every pair.
+    vis = visibility.visible(paths[:, :, :, None, :], prediction.cell_xy[None, None, :, :, :])
+    vis = vis & (prob[None, None] > 0.0)
     # Eq. 51: J¹_i = Σ_m Σ_c (1 − V(c, p_i(t + mΔT))) · P(c, m).
     loss = np.sum(prob[None, None]) - np.einsum("namp,mp->na", vis.astype(float), prob)
     loss = np.asarray(loss, dtype=float)
