@@ -304,6 +304,8 @@ class _MapTables:
 
 _local = threading.local()
 _CACHE_SIZE = 4
+# A map's tables on disk are rewritten after a run only when it added more than this fraction.
+_CACHE_MIN_GROWTH = 0.1
 
 
 def _tables(campaign: Campaign, behaviour: str, index: int) -> _MapTables:
@@ -358,7 +360,8 @@ def execute_run(campaign: Campaign, task: RunTask) -> RunOutcome:
     )
     wall = time.perf_counter() - started
     if tables.cache is not None:
-        tables.cache.save(tables.visibility)
+        # The first run on a map fills most of its rows; the levels after it add a few.
+        tables.cache.save(tables.visibility, min_growth=_CACHE_MIN_GROWTH)
     per_uav = result.visible.mean(axis=0) if result.steps else np.zeros(spec.n_uavs)
     return RunOutcome(
         task=task,

@@ -3,7 +3,7 @@
 A row depends only on the map, R_C, the bin count, the table's altitude and the cell
 (planner.visibility.ShadowRows), so rows filled by one run serve every later run, process and
 campaign on the same map. One file per (map ``content_hash``, table altitude, R_C, bins,
-construction version), an ``.npz`` whose members carry zip CRCs. Writes go to a temporary
+construction version), a compressed ``.npz`` whose members carry zip CRCs. Writes go to a temporary
 file in the same directory, renamed over the target: a reader sees the old file or the new
 one, never a half-written one. A file that cannot be read, fails its CRC or does not match
 its key is ignored with a log line; the rows are then computed as without a cache.
@@ -21,6 +21,7 @@ import os
 import tempfile
 import weakref
 import zipfile
+import zlib
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -101,9 +102,15 @@ class VisibilityCache:
             self._known.setdefault(model, {})[z] = len(rows.cells)
         return added
 
-    def save(self, model: VisibilityModel) -> int:
+    def save(self, model: VisibilityModel, *, min_growth: float = 0.0) -> int:
         """Write every table of ``model`` that has rows the cache does not, merged with what
         the file holds now (another process may have added rows since :meth:`load`).
+
+        Args:
+            model: the visibility model whose rows to keep.
+            min_growth: write a table only when its rows outnumber those last loaded or
+                written by more than this fraction (0: any new row), to skip rewriting a
+                large file for a few rows.
 
         Returns:
             The number of files written. An unwritable directory is logged, not raised.
@@ -112,7 +119,7 @@ class VisibilityCache:
         known = self._known.setdefault(model, {})
         for rows in model.shadow_rows():
             z = rows.altitude
-            if len(rows.cells) <= known.get(z, 0):
+            if len(rows.cells) <= known.get(z, 0) * (1.0 + min_growth):
                 continue
             merged = rows
             on_disk = self._read(model, z)
@@ -138,7 +145,7 @@ class VisibilityCache:
                 )
         except FileNotFoundError:
             return None
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
             log.warning("visibility cache: ignoring unreadable %s: %s", path, exc)
             return None
         if key != self.key(model, altitude) or rows.altitude != float(altitude):
@@ -157,7 +164,7 @@ class VisibilityCache:
         fd, tmp = tempfile.mkstemp(prefix=path.stem + ".", suffix=".tmp", dir=self.directory)
         try:
             with os.fdopen(fd, "wb") as f:
-                np.savez(
+                np.savez_compressed(
                     f, key=np.array(json.dumps(self.key(model, rows.altitude), sort_keys=True)),
                     altitude=np.array(rows.altitude), cells=rows.cells, lo=rows.lo, hi=rows.hi,
                     exact_only=rows.exact_only,

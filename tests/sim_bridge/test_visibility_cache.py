@@ -46,6 +46,9 @@ def test_second_load_hits_the_cache_and_sees_the_same(city: CityMap, tmp_path: P
     seen_first = _use(first)
     assert cache.save(first) == 2
     assert cache.save(first) == 0  # nothing new to write
+    first.visible_pairs(*_pairs(city, 100.0, seed=6))  # a few more rows at 100 m
+    assert cache.save(first, min_growth=10.0) == 0  # not enough to rewrite the file
+    assert cache.save(first) == 1
     assert sorted(p.suffix for p in tmp_path.iterdir()) == [".npz", ".npz"]  # no temp files
 
     second = VisibilityModel.for_map(city, sensor_range=R_C)
