@@ -449,6 +449,10 @@ class GcsDaemon:
     def _on_fleet_event(self, event: FleetEvent) -> None:
         match event:
             case VehicleDiscovered(system_id=sysid, autopilot=autopilot, custom_mode=mode):
+                # Greet a new vehicle at once: on a udpin link the periodic heartbeat had
+                # nowhere to go before the vehicle was first heard.
+                if (greet := self._vehicle_link.get(sysid)) is not None:
+                    self._send_heartbeat([greet])
                 profile = self._set_up(sysid)
                 logger.info("vehicle %d discovered: autopilot %d, mode %d, profile %s, "
                             "altitude %.0f m", sysid, autopilot, mode, profile,
@@ -731,14 +735,18 @@ class GcsDaemon:
     async def _heartbeat(self) -> None:
         """The GCS HEARTBEAT: MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, at ``heartbeat_hz``."""
         while not self._stop.is_set():
-            msg = M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0,
-                                              M.MAV_STATE_ACTIVE, 3)
-            for link in self._links:
-                with contextlib.suppress(LinkClosed):
-                    link.send(msg)
+            self._send_heartbeat(self._links)
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(1.0 / self.gcs.heartbeat_hz):
                     await self._stop.wait()
+
+    @staticmethod
+    def _send_heartbeat(links: list[MavlinkLink]) -> None:
+        msg = M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0,
+                                          M.MAV_STATE_ACTIVE, 3)
+        for link in links:
+            with contextlib.suppress(LinkClosed):
+                link.send(msg)
 
     async def _watchdog(self) -> None:
         """Link loss, the step grace deadline and the tlog flush, every 50 ms."""
