@@ -203,20 +203,20 @@ class PlannerSession:
                 position=fix.position,
                 acceleration=self._acceleration(),
             )
+        prediction = self._predictor().predict(
+            estimate, self.rng, accuracies=accuracies, level=self.config.prediction.level
+        )
         if self.config.guidance.planner == "cooperative":
-            prediction, result = self._plan_cooperative(estimate, accuracies, uavs)
-        else:
-            prediction = self.predictor.predict(
-                estimate, self.rng, accuracies=accuracies, level=self.config.prediction.level
+            plan = plan_cooperative(
+                uavs, prediction, self.visibility, uav=self.config.uav,
+                params=self.config.guidance, dt=self.config.dt, previous=self._coop_previous,
             )
+            self._coop_previous = {u.uav_id: plan.fractions[i] for i, u in enumerate(uavs)}
+            result = plan.guidance
+        else:
             result = plan_guidance(
-                uavs,
-                prediction,
-                self.visibility,
-                uav=self.config.uav,
-                params=self.config.guidance,
-                dt=self.config.dt,
-                previous=self._previous_choice,
+                uavs, prediction, self.visibility, uav=self.config.uav,
+                params=self.config.guidance, dt=self.config.dt, previous=self._previous_choice,
             )
             self._previous_choice = [int(c) for c in result.choice]
         commands = tuple(
@@ -231,35 +231,18 @@ class PlannerSession:
         )
         return PlanStep(t, commands, result, estimate, prediction, accuracies, tuple(updates))
 
-    # The cooperative planner ---------------------------------------------------------------
-    def _plan_cooperative(
-        self, estimate: TargetEstimate, accuracies: PatternAccuracies, uavs: Sequence[UavState]
-    ) -> tuple[ProbabilityMap, GuidanceResult]:
-        """planner.cooperative over a prediction as long as its command sequences."""
+    def _predictor(self) -> Predictor:
+        """The predictor for the planner mode: cooperative plans over its own, longer horizon."""
+        if self.config.guidance.planner != "cooperative":
+            return self.predictor
         horizon = self.config.guidance.cooperative.horizon
-        predictor = self.predictor
-        if predictor.params.horizon != horizon:
-            if self._coop_predictor is None or self._coop_predictor.params.horizon != horizon:
-                self._coop_predictor = Predictor(
-                    self.city,
-                    params=dataclasses.replace(predictor.params, horizon=horizon),
-                    target=predictor.target,
-                    dt=predictor.dt,
-                )
-            predictor = self._coop_predictor
-        prediction = predictor.predict(
-            estimate, self.rng, accuracies=accuracies, level=self.config.prediction.level
-        )
-        plan = plan_cooperative(
-            uavs,
-            prediction,
-            self.visibility,
-            uav=self.config.uav,
-            params=self.config.guidance,
-            dt=self.config.dt,
-            previous=self._coop_previous,
-        )
-        self._coop_previous = {
-            u.uav_id: plan.fractions[i] for i, u in enumerate(uavs)
-        }
-        return prediction, plan.guidance
+        if self.predictor.params.horizon == horizon:
+            return self.predictor
+        if self._coop_predictor is None or self._coop_predictor.params.horizon != horizon:
+            self._coop_predictor = Predictor(
+                self.city,
+                params=dataclasses.replace(self.predictor.params, horizon=horizon),
+                target=self.predictor.target,
+                dt=self.predictor.dt,
+            )
+        return self._coop_predictor
