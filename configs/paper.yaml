@@ -52,6 +52,7 @@ planner:
     delta_d: 40.0              # ours: Eq. 54 delta d
     tie_break: true            # ours: the documented fix; false is the strict paper
     tie_break_weight: 1.0      # ours
+    exhaustive_max_uavs: 3     # ours: exhaustive 9^N search up to 3 UAVs, coordinate descent beyond
     cooperative:               # ours, all of it: the planner "cooperative" (docs/cooperative.md)
       segment_steps: [3, 9]    # two constant-rate segments, horizon 12 s
       segment_fractions: [[-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0],

@@ -198,6 +198,9 @@ class GuidanceParams:
         tie_break_weight: its weight on the end-of-horizon distance to the last predicted
             step, divided by the distance flown over the horizon (ours: 1.0, so closing by a
             horizon's flight outweighs a full-rate turn's control effort).
+        exhaustive_max_uavs: up to this many UAVs the joint 9^N search of Π2 is exhaustive,
+            beyond it sequential best response (coordinate descent, docs/performance.md)
+            (ours: 3; 1 forces coordinate descent for every team, to compare the two).
     """
 
     planner: PlannerName = "paper"
@@ -209,6 +212,7 @@ class GuidanceParams:
     delta_d: float = 40.0
     tie_break: bool = True
     tie_break_weight: float = 1.0
+    exhaustive_max_uavs: int = 3
     cooperative: CooperativeParams = field(default_factory=CooperativeParams)
 
 
@@ -293,6 +297,9 @@ def _validate(cfg: PlannerConfig) -> None:
         v = getattr(g, name)
         if not (math.isfinite(v) and v >= 0):
             raise ConfigError(f"guidance.{name}", "must be a finite number >= 0")
+    if isinstance(g.exhaustive_max_uavs, bool) or g.exhaustive_max_uavs < 1:
+        raise ConfigError("guidance.exhaustive_max_uavs",
+                          f"must be an integer >= 1, not {g.exhaustive_max_uavs!r}")
     _positive("guidance.d_min", g.d_min)
     _positive("guidance.delta_d", g.delta_d)
     _validate_cooperative(g.cooperative)

@@ -217,6 +217,7 @@ class PlannerSession:
             result = plan_guidance(
                 uavs, prediction, self.visibility, uav=self.config.uav,
                 params=self.config.guidance, dt=self.config.dt, previous=self._previous_choice,
+                exhaustive_max_uavs=self.config.guidance.exhaustive_max_uavs,
             )
             self._previous_choice = [int(c) for c in result.choice]
         commands = tuple(

@@ -35,6 +35,8 @@ def test_parse_nested_values() -> None:
         ({"prediction": {"n_sim": 0}}, "prediction.n_sim"),
         ({"prediction": {"n_sim": 1.5}}, "prediction.n_sim"),
         ({"guidance": {"tie_break": "yes"}}, "guidance.tie_break"),
+        ({"guidance": {"exhaustive_max_uavs": 0}}, "guidance.exhaustive_max_uavs"),
+        ({"guidance": {"exhaustive_max_uavs": 2.5}}, "guidance.exhaustive_max_uavs"),
         ({"guidance": {"rate_fractions": [0, 2]}}, r"guidance.rate_fractions\[1\]"),
         ({"target": {"v1": 10.0}}, "target"),
         ({"uav": []}, "uav"),

@@ -117,3 +117,23 @@ def test_operator_can_switch_level(table1_city: CityMap) -> None:
     assert plan.prediction is not None and plan.prediction.level == "none"
     with pytest.raises(ValueError, match="prediction.level"):
         session.set_level("psychic")
+
+
+def test_exhaustive_max_uavs_selects_the_search() -> None:
+    """guidance.exhaustive_max_uavs reaches Π2: 1 forces coordinate descent for two UAVs."""
+    from planner.config import planner_config_from_mapping
+    from planner.manhattan import ManhattanSpec, generate_manhattan
+
+    city = generate_manhattan(ManhattanSpec(), np.random.default_rng(3))
+    start = city.roads.node_xy[city.roads.node_xy.shape[0] // 2]
+    uavs = [UavState(uav_id=i, x=float(start[0]) + 150.0 * (i + 1), y=float(start[1]),
+                     z=100.0 + 10.0 * i, psi=0.0, speed=29.0) for i in range(2)]
+    searches = []
+    for limit in (3, 1):
+        cfg = planner_config_from_mapping({"guidance": {"exhaustive_max_uavs": limit}})
+        session = PlannerSession(city, cfg, seed=5)
+        session.cue(0.0, start, (10.0, 0.0))
+        step = session.step(1.0, uavs)
+        assert step.guidance is not None
+        searches.append(step.guidance.search)
+    assert searches == ["exhaustive", "coordinate"]
