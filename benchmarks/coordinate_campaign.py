@@ -1,0 +1,125 @@
+"""Does coordinate descent lose visibility? The same campaign with both joint searches.
+
+Runs one campaign subset twice on the same seeds (so the same cities, targets, UAV starts
+and detection noise): once with the exhaustive 9^N search of Π2 that the campaign uses for
+2 UAVs, once with ``guidance.exhaustive_max_uavs = 1``, which forces sequential best
+response (coordinate descent, docs/performance.md). Prints, per behaviour and level, the
+mean visibility ratio of each and the paired difference (coordinate − exhaustive, mean ±
+sample standard deviation and ± standard error over the scenarios), and how many runs flew
+bit-identical trajectories (every trace column equal). A benchmark, not a test.
+
+    .venv/bin/python benchmarks/coordinate_campaign.py [--config configs/paper.yaml]
+        [--scenarios 4] [--behaviours a,b] [--levels a,b] [--seed 0] [--workers 2]
+        [--cache DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import tempfile
+import time
+
+import numpy as np
+
+from gcs.settings import load_settings
+from planner.config import INFORMATION_LEVELS, PlannerConfig, dataclass_from_mapping
+from planner.manhattan import ManhattanSpec
+from sim_bridge.campaign import Campaign, CampaignResult, RunOutcome, run_campaign, select_keys
+from sim_bridge.target import BEHAVIOURS
+
+_Key = tuple[str, str, int]  # behaviour, level, scenario index
+
+
+def _by_key(result: CampaignResult) -> dict[_Key, RunOutcome]:
+    return {(o.task.behaviour, o.task.level, o.task.index): o for o in result.outcomes}
+
+
+def _same_flight(a: RunOutcome, b: RunOutcome) -> bool:
+    assert a.trace is not None and b.trace is not None
+    return a.trace.keys() == b.trace.keys() and all(
+        np.array_equal(a.trace[c], b.trace[c]) for c in a.trace
+    )
+
+
+def _cell(diffs: list[float]) -> str:
+    d = np.asarray(diffs)
+    std = float(d.std(ddof=1)) if len(d) > 1 else 0.0
+    return f"{d.mean():+.3f} ± {std:.3f} (± {std / math.sqrt(len(d)):.3f})"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="configs/paper.yaml")
+    ap.add_argument("--scenarios", type=int, default=4)
+    ap.add_argument("--behaviours", default=",".join(BEHAVIOURS))
+    ap.add_argument("--levels", default=",".join(INFORMATION_LEVELS))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--cache", default=None,
+                    help="visibility cache directory (default: a temporary one, so that the "
+                         "second campaign reads the rows the first filled; same answers)")
+    args = ap.parse_args()
+    settings = load_settings(args.config)
+    behaviours = select_keys(args.behaviours.split(","), BEHAVIOURS, "behaviour")
+    levels = select_keys(args.levels.split(","), INFORMATION_LEVELS, "level")
+    exhaustive: PlannerConfig = settings.planner
+    coordinate = exhaustive.replace(
+        guidance=dataclasses.replace(exhaustive.guidance, exhaustive_max_uavs=1)
+    )
+    manhattan = dataclass_from_mapping(ManhattanSpec, settings.map.manhattan, "map.manhattan")
+
+    with tempfile.TemporaryDirectory(prefix="persense-coordinate-") as tmp:
+        cache = args.cache or tmp
+        results = {}
+        for name, config in (("exhaustive", exhaustive), ("coordinate", coordinate)):
+            campaign = Campaign(
+                config=config, vehicle=settings.vehicle, scenario=settings.scenario,
+                behaviours=behaviours, levels=levels, planners=("paper",),
+                scenarios=args.scenarios, seed=args.seed, manhattan=manhattan,
+                traces=True, cache_dir=cache,
+            )
+            started = time.perf_counter()
+            results[name] = _by_key(run_campaign(campaign, workers=args.workers))
+            print(f"{name}: {campaign.n_runs} runs, exhaustive_max_uavs "
+                  f"{config.guidance.exhaustive_max_uavs}, {settings.scenario.n_uavs} UAVs, "
+                  f"{time.perf_counter() - started:.1f} s", flush=True)
+
+    ex, co = results["exhaustive"], results["coordinate"]
+    print()
+    print(f"Paired difference coordinate − exhaustive of the visibility ratio, mean ± std "
+          f"(± standard error) over {args.scenarios} scenarios per behaviour, seed "
+          f"{args.seed}; identical: runs whose trajectories are bit-identical")
+    print()
+    print("| behaviour | level | exhaustive | coordinate | difference | identical |")
+    print("|---|---|---:|---:|---:|---:|")
+    all_diffs: dict[str, list[float]] = {lv: [] for lv in levels}
+    all_same: dict[str, int] = {lv: 0 for lv in levels}
+    for b in behaviours:
+        for lv in levels:
+            keys = [(b, lv, i) for i in range(args.scenarios)]
+            e = [ex[k].visibility_ratio for k in keys]
+            c = [co[k].visibility_ratio for k in keys]
+            same = sum(_same_flight(ex[k], co[k]) for k in keys)
+            diffs = [ci - ei for ci, ei in zip(c, e, strict=True)]
+            all_diffs[lv] += diffs
+            all_same[lv] += same
+            print(f"| {b} | {lv} | "
+                  f"{np.mean(e):.3f} | {np.mean(c):.3f} | {_cell(diffs)} | "
+                  f"{same}/{len(keys)} |")
+    for lv in levels:
+        n = len(all_diffs[lv])
+        e_mean = np.mean([ex[k].visibility_ratio for k in ex if k[1] == lv])
+        c_mean = np.mean([co[k].visibility_ratio for k in co if k[1] == lv])
+        print(f"| all behaviours | {lv} | {e_mean:.3f} | {c_mean:.3f} | "
+              f"{_cell(all_diffs[lv])} | {all_same[lv]}/{n} |")
+    every = [d for lv in levels for d in all_diffs[lv]]
+    print(f"| all behaviours | every level | "
+          f"{np.mean([o.visibility_ratio for o in ex.values()]):.3f} | "
+          f"{np.mean([o.visibility_ratio for o in co.values()]):.3f} | {_cell(every)} | "
+          f"{sum(all_same.values())}/{len(every)} |")
+
+
+if __name__ == "__main__":
+    main()
