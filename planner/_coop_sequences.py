@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from .kinematics import UavState
 
-__all__ = ["prefix_divisors", "sequence_paths", "sequence_table", "shifted_plan"]
+__all__ = ["sequence_paths", "sequence_table", "shifted_plan"]
 
 Float = NDArray[np.float64]
 Int = NDArray[np.int64]
@@ -39,21 +39,6 @@ def sequence_table(
         for combo in itertools.product(*segment_fractions)
     ]
     return np.asarray(rows, dtype=float).reshape(len(rows), int(sum(segment_steps)))
-
-
-def prefix_divisors(segment_steps: Sequence[int], segment_sizes: Sequence[int]) -> Int:
-    """Which sequences of :func:`sequence_table` are still together at each step.
-
-    At a step of segment j two sequences are at the same place iff they chose alike in
-    segments 0..j; in the table's lexicographic order that is iff s // d_m is equal, with
-    d_m = Π_{l>j} size_l.
-
-    Returns:
-        (H,) d_m of every step.
-    """
-    sizes = np.asarray(segment_sizes, dtype=np.int64)
-    later = np.concatenate([np.cumprod(sizes[::-1])[::-1][1:], [1]])  # Π_{l>j} size_l
-    return np.repeat(later, np.asarray(segment_steps)).astype(np.int64)
 
 
 def shifted_plan(previous: Float) -> Float:

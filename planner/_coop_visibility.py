@@ -1,24 +1,40 @@
 """Eq. 45 for the cooperative planner's candidate paths, on the map's non-zero cells only.
 
 The probability map pads every step to the widest one (planner.prediction.ProbabilityMap);
-here the K cells with P(c, m) > 0 are listed once, and each UAV position is evaluated only
-against the cells of its own step. Sequences that share their first segment share positions,
-so each distinct position of a step is evaluated once.
+here the K cells with P(c, m) > 0 are listed once, and every candidate position of step m is
+paired with the cells of step m only: N·S·K pairs, about 10 000 in a closed loop.
+
+Most of those pairs are decided by a look-up in the visibility model's per-cell shadow tables
+(planner._shadow_table, docs/performance.md): seen from a cell centre T, a UAV at horizontal
+offset ρ in direction bin j sees T when ρ ≤ lo_j and is hidden when ρ > hi_j, whatever its
+exact direction within the bin; the range test of Eq. 45 is exact arithmetic. Here that
+look-up is one vectorised pass over all pairs, with no per-pair bookkeeping; only the pairs
+it leaves undecided (a shadow's edge crosses their bin, a cell without a row yet, a cell
+next to a building, an altitude without a table) go to ``VisibilityModel.visible_pairs``,
+which answers them exactly and fills the missing rows. The look-up never changes an answer,
+so the matrix equals ``visibility.visible`` pair for pair (tests/planner/test_cooperative.py).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .guidance import PredictionLike, VisibilityFn
+from .visibility import VisibilityModel
 
 __all__ = ["MapEntries", "map_entries", "visibility_matrix"]
 
 Float = NDArray[np.float64]
 Int = NDArray[np.int64]
+
+# A pair is decided by the table only this far inside a bound (relative), so that rounding
+# of ρ or of the bounds never decides it: planner.visibility uses 1e-7 too; any margin at
+# least as large as the rounding keeps the answers exact.
+_MARGIN = 1e-7
 
 
 @dataclass(frozen=True, eq=False)
@@ -53,9 +69,14 @@ def map_entries(prediction: PredictionLike, grid: float = 0.0) -> MapEntries:
     step: Int = nonzero[0].astype(np.int64)
     xy: Float = prediction.cell_xy[nonzero]
     p: Float = prob[nonzero]
-    if grid > 0.0:
+    if grid > 0.0 and p.size:
         square = np.floor(xy / grid).astype(np.int64)
-        _, key = np.unique(np.column_stack([step, square]), axis=0, return_inverse=True)
+        # One integer per (step, square), increasing in the lexicographic order of the
+        # triple, so that the squares come out ordered by step, then x, then y.
+        square -= square.min(axis=0)
+        span = square.max(axis=0) + 1
+        flat = (step * span[0] + square[:, 0]) * span[1] + square[:, 1]
+        _, key = np.unique(flat, return_inverse=True)
         key = key.ravel()
         mass: Float = np.asarray(np.bincount(key, weights=p), dtype=float)
         # The most probable cell of each square (the first of equals): sort by square, then
@@ -68,49 +89,91 @@ def map_entries(prediction: PredictionLike, grid: float = 0.0) -> MapEntries:
     return MapEntries(step, xy, p, bounds)
 
 
-def visibility_matrix(
-    paths: Float, divisors: Int, n_table: int, entries: MapEntries, visibility: VisibilityFn
-) -> Float:
+def visibility_matrix(paths: Float, entries: MapEntries, visibility: VisibilityFn) -> Float:
     """V(c, p_i(t + m·ΔT)) of every sequence against every map entry of its step.
 
     Args:
-        paths: (N, S, H, 3) candidate positions, map frame, m.
-        divisors: (H,) d_m: sequences s, s' < ``n_table`` are at the same place at step m
-            iff s // d_m == s' // d_m (planner._coop_sequences.prefix_divisors).
-        n_table: S0, the sequences of the lexicographic table; those from S0 on are
-            evaluated on their own.
+        paths: (N, S, H, 3) candidate positions, map frame, m; each UAV's altitude is the
+            same along all its positions (the guidance holds altitude).
         entries: the map's non-zero entries.
-        visibility: an Eq. 45 model.
+        visibility: an Eq. 45 model; a planner.visibility.VisibilityModel is answered
+            through its shadow tables, any other one through ``visible``.
 
     Returns:
         (N, S, K) 1.0 where the UAV on that sequence sees that entry's cell at its step,
-        else 0.0. Each distinct position is evaluated once.
+        else 0.0.
     """
-    n, s, h, _ = paths.shape
+    n, s = paths.shape[:2]
     k = entries.prob.size
-    extra = np.arange(n_table, s)
-    uav_rows: list[Float] = []
-    cell_idx: list[Int] = []
-    scatter: list[tuple[int, Int, int, int, int, int]] = []  # (i, inverse, lo, hi, start, u)
-    offset = 0
-    for m in range(h):
-        lo, hi = int(entries.bounds[m]), int(entries.bounds[m + 1])
-        if hi == lo:
-            continue
-        d = int(divisors[m])
-        first = np.concatenate([np.arange(0, n_table, d), extra])
-        inverse = np.concatenate([np.arange(n_table) // d, len(first) - len(extra)
-                                  + np.arange(len(extra))])
-        cells = np.tile(np.arange(lo, hi), len(first))
-        for i in range(n):
-            uav_rows.append(np.repeat(paths[i, first, m], hi - lo, axis=0))
-            cell_idx.append(cells)
-            scatter.append((i, inverse, lo, hi, offset, len(first)))
-            offset += len(first) * (hi - lo)
-    out = np.zeros((n, s, k))
-    if offset == 0:
-        return out
-    seen = visibility.visible(np.concatenate(uav_rows), entries.xy[np.concatenate(cell_idx)])
-    for i, inverse, lo, hi, start, u in scatter:
-        out[i, :, lo:hi] = seen[start : start + u * (hi - lo)].reshape(u, hi - lo)[inverse]
-    return out
+    if k == 0 or n == 0:
+        return np.zeros((n, s, k))
+    uav = paths[:, :, entries.step, :]  # (N, S, K, 3)
+    if not isinstance(visibility, VisibilityModel):
+        return np.asarray(visibility.visible(uav, entries.xy), dtype=float)
+    seen = _shadow_visible(visibility, uav, entries.xy)
+    return seen.astype(float)
+
+
+def _shadow_visible(model: VisibilityModel, uav: Float, xy: Float) -> NDArray[np.bool_]:
+    """Eq. 45 for (N, S, K) UAV positions against (K,) cell centres, table first.
+
+    This reads planner.visibility's private shadow-table store (``_shadow``: the altitudes,
+    the (table, cell) -> row index and the ``lo``/``hi`` rows) without changing it; the
+    pairs it cannot decide, including those whose row is not there yet, are passed to the
+    public ``visible_pairs``, which fills rows as it always does.
+    """
+    n, s, k, _ = uav.shape
+    flat = np.ascontiguousarray(uav).reshape(-1, 3)  # (N·S·K, 3), pair index (i, s, k)
+    cell = np.broadcast_to(xy, (n, s, k, 2)).reshape(-1, 2)
+    wx = flat[:, 0] - cell[:, 0]  # target -> UAV, m
+    wy = flat[:, 1] - cell[:, 1]
+    z = flat[:, 2]
+    rho2 = wx * wx + wy * wy
+    in_range = np.sqrt(rho2 + z * z) < model.sensor_range  # Eq. 45, strict, as the model
+    decided = ~in_range  # out of range: hidden
+    seen = np.zeros(n * s * k, dtype=bool)
+    heights = uav[:, :, :, 2]
+    flat_z = bool(np.all(heights == heights[:, :1, :1]))  # one table altitude per UAV
+    rows = _table_rows(model, heights[:, 0, 0], xy) if flat_z else None
+    if rows is not None:
+        store = model._shadow
+        r = np.broadcast_to(rows[:, None, :], (n, s, k)).reshape(-1)
+        iu = np.flatnonzero(in_range & (r >= 0))
+        if iu.size:
+            ax, ay = wx[iu], wy[iu]
+            rho = np.sqrt(rho2[iu])
+            n_bins = int(store.n_bins)
+            col = np.floor(np.arctan2(ay, ax) * (n_bins / (2.0 * math.pi))).astype(np.intp)
+            col %= n_bins
+            ru = r[iu]
+            yes = rho <= store.lo[ru, col] * (1.0 - _MARGIN)
+            no = rho > store.hi[ru, col] * (1.0 + _MARGIN)
+            seen[iu[yes]] = True
+            decided[iu[yes | no]] = True
+    todo = np.flatnonzero(~decided)
+    if todo.size:
+        seen[todo] = model.visible_pairs(flat[todo], cell[todo])
+    return seen.reshape(n, s, k)
+
+
+def _table_rows(model: VisibilityModel, z: Float, xy: Float) -> Int | None:
+    """(N, K) the shadow-table row of each UAV altitude (N,) and cell centre (K, 2), or a
+    negative number where there is none (no table at that altitude, no row for that cell
+    yet, a cell left to the exact kernel, or a point that is not exactly a cell centre).
+
+    Reads planner.visibility's private ``_shadow`` store (see :func:`_shadow_visible`).
+    Returns None when the model has no tables (``shadow_bins`` = 0).
+    """
+    if model.shadow_bins == 0:
+        return None
+    store = model._shadow
+    slot = np.asarray(store.slots(np.asarray(z, dtype=float), create=False))  # -1: none
+    if not np.any(slot >= 0):
+        return np.full((len(z), len(xy)), -1, dtype=np.int64)
+    grid = model.city.cells
+    cell = grid.cell_of(xy)
+    centre = grid.centres[cell]
+    exact = (centre[:, 0] == xy[:, 0]) & (centre[:, 1] == xy[:, 1])
+    rows = np.asarray(store.row_of)[np.maximum(slot, 0)[:, None], cell[None, :]]
+    rows = np.where((slot >= 0)[:, None] & exact[None, :], rows, -1)
+    return np.asarray(rows, dtype=np.int64)

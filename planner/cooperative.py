@@ -28,13 +28,14 @@ same joint objective. As in planner.guidance, only the first step is applied.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ._coop_sequences import prefix_divisors, sequence_paths, sequence_table, shifted_plan
+from ._coop_sequences import sequence_paths, sequence_table, shifted_plan
 from ._coop_visibility import map_entries, visibility_matrix
 from .config import GuidanceParams, UavParams
 from .guidance import GuidanceResult, PredictionLike, VisibilityFn, collision_penalty
@@ -100,6 +101,16 @@ class CooperativeResult:
     fractions: Float
 
 
+@functools.lru_cache(maxsize=8)
+def _base_table(
+    segment_steps: tuple[int, ...], segment_fractions: tuple[tuple[float, ...], ...]
+) -> Float:
+    """planner._coop_sequences.sequence_table, made once per parameter set (read-only)."""
+    table = sequence_table(segment_steps, segment_fractions)
+    table.flags.writeable = False
+    return table
+
+
 def cooperative_tables(
     uavs: Sequence[UavState],
     prediction: PredictionLike,
@@ -128,9 +139,8 @@ def cooperative_tables(
         raise ValueError(f"the cooperative planner needs a {h}-step prediction, "
                          f"not {prediction.prob.shape[0]}")
     n = len(uavs)
-    base = sequence_table(coop.segment_steps, coop.segment_fractions)  # (S0, H)
+    base = _base_table(coop.segment_steps, coop.segment_fractions)  # (S0, H)
     tables = np.broadcast_to(base, (n, *base.shape))
-    divisors = prefix_divisors(coop.segment_steps, [len(f) for f in coop.segment_fractions])
     if coop.warm_start:
         warm = np.zeros((n, 1, h))  # straight on, for a UAV without a previous plan
         for i, u in enumerate(uavs):
@@ -143,7 +153,7 @@ def cooperative_tables(
     paths = sequence_paths(uavs, rates, dt)
 
     entries = map_entries(prediction, coop.entry_grid)
-    miss = 1.0 - visibility_matrix(paths, divisors, base.shape[0], entries, visibility)
+    miss = 1.0 - visibility_matrix(paths, entries, visibility)
     weight = entries.prob * coop.discount ** (entries.step + 1)
 
     # Terminal value: the lead point of each sequence against the last step's cells.
@@ -152,7 +162,9 @@ def cooperative_tables(
     lead = paths[:, :, -1, :2] + coop.terminal_lead * np.stack(
         [np.sin(psi_end), np.cos(psi_end)], axis=-1)
     last = slice(int(entries.bounds[h - 1]), int(entries.bounds[h]))
-    d = np.linalg.norm(lead[:, :, None, :] - entries.xy[None, None, last], axis=-1)
+    dx = lead[:, :, None, 0] - entries.xy[None, None, last, 0]
+    dy = lead[:, :, None, 1] - entries.xy[None, None, last, 1]
+    d = np.sqrt(dx * dx + dy * dy)
     flown = np.maximum(v * h * dt, 1e-9)[:, :, None]
     terminal = (coop.terminal_weight * entries.prob[None, None, last]
                 * np.maximum(d - coop.terminal_radius, 0.0) / flown).sum(axis=-1)
@@ -164,12 +176,19 @@ def cooperative_tables(
     # Eq. 54 as in planner.guidance: J³ = Σ_m Σ_{j≠i} f(s_ij(m)).
     pair = np.zeros((n, fractions.shape[1], n, fractions.shape[1]))
     reach = float(np.max(v)) * h * dt
+    # tanh(x) rounds to exactly 1.0 for x >= 20, so f(d) = 0.0 from d0 + Δd/2 + 20·Δd/8 on.
+    far = params.d_min + params.delta_d / 2.0 + 20.0 * params.delta_d / 8.0
     for i in range(n):
         for j in range(i + 1, n):
             gap = float(np.linalg.norm(uavs[i].position - uavs[j].position))
             if gap > 2.0 * reach + params.d_min + 4.0 * params.delta_d:
                 continue  # f < 1e-15 along every pair of sequences
-            s = np.linalg.norm(paths[i][:, None] - paths[j][None, :], axis=-1)  # (S, S, H)
+            gx = paths[i, :, None, :, 0] - paths[j, None, :, :, 0]  # (S, S, H)
+            gy = paths[i, :, None, :, 1] - paths[j, None, :, :, 1]
+            gz = paths[i, :, None, :, 2] - paths[j, None, :, :, 2]
+            s = np.sqrt(gx * gx + gy * gy + gz * gz)
+            if float(s.min()) >= far:
+                continue  # f is exactly 0.0 in double precision along every pair
             f = collision_penalty(s, params.d_min, params.delta_d).sum(axis=-1)
             pair[i, :, j, :] = 2.0 * params.w3 * f
             pair[j, :, i, :] = 2.0 * params.w3 * f.T

@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from gcs.cli import main
 from gcs.settings import load_settings
-from planner._coop_sequences import prefix_divisors, sequence_paths, sequence_table
+from planner._coop_sequences import sequence_paths, sequence_table
 from planner._coop_visibility import map_entries, visibility_matrix
 from planner.citymap import CityMap
 from planner.config import CooperativeParams, GuidanceParams, PlannerConfig, UavParams
@@ -92,21 +92,38 @@ def test_joint_visibility_cost_is_sum_of_p_times_product_of_misses() -> None:
     assert plan.cost == pytest.approx(sum(plan.costs.values()))
 
 
-def test_visibility_matrix_equals_direct_evaluation(table1_city: CityMap) -> None:
+def test_visibility_matrix_equals_the_exact_kernel(table1_city: CityMap) -> None:
+    # The shadow-table look-up of planner._coop_visibility never changes an answer: on a
+    # fresh model (no rows yet: everything goes to the exact kernel, which fills them), then
+    # again (most pairs answered from the rows), and with a UAV at an altitude without a
+    # table, against the exact kernel alone (shadow_bins = 0). Cells: road, off-road, next
+    # to buildings, and points that are not cell centres.
     vis = VisibilityModel.for_map(table1_city, sensor_range=400.0)
+    exact = VisibilityModel.for_map(table1_city, sensor_range=400.0, shadow_bins=0)
     coop = GUIDANCE.cooperative
     base = sequence_table(coop.segment_steps, coop.segment_fractions)
     warm = np.linspace(-1.0, 1.0, H)[None, :]
-    fractions = np.concatenate([base, warm])[None].repeat(2, axis=0)
+    fractions = np.concatenate([base, warm])[None].repeat(3, axis=0)
     uavs = [UavState(uav_id=0, x=420.0, y=380.0, z=100.0, psi=0.3, speed=29.0),
-            UavState(uav_id=1, x=610.0, y=505.0, z=110.0, psi=-2.0, speed=29.0)]
+            UavState(uav_id=1, x=610.0, y=505.0, z=110.0, psi=-2.0, speed=29.0),
+            UavState(uav_id=2, x=500.0, y=450.0, z=100.0, psi=1.0, speed=29.0)]
     paths = sequence_paths(uavs, fractions * UAV.psi_rate_max, 1.0)
     rng = np.random.default_rng(3)
-    cells = table1_city.cells.centres[rng.choice(table1_city.cells.road_cells, (H, 6))]
-    entries = map_entries(StaticMap(np.full((H, 6), 1 / 6), cells))
-    divisors = prefix_divisors(coop.segment_steps, [len(f) for f in coop.segment_fractions])
-    got = visibility_matrix(paths, divisors, len(base), entries, vis)
-    direct = vis.visible(paths[:, :, entries.step, :], entries.xy[None, None])
+    grid = table1_city.cells
+    road = grid.centres[rng.choice(grid.road_cells, (H, 10))]
+    anywhere = grid.centres[rng.integers(0, grid.n_cells, (H, 10))]
+    off_centre = road[:, :3] + rng.uniform(-4.0, 4.0, (H, 3, 2))
+    cells = np.concatenate([road, anywhere, off_centre], axis=1)
+    entries = map_entries(StaticMap(np.full((H, 23), 1 / 23), cells))
+    direct = exact.visible(paths[:, :, entries.step, :], entries.xy[None, None])
+    for _ in range(2):
+        got = visibility_matrix(paths, entries, vis)
+        np.testing.assert_array_equal(got, direct.astype(float))
+    assert 0.05 < direct.mean() < 0.95
+    higher = paths.copy()
+    higher[2, :, :, 2] = 123.4  # no table at this altitude yet
+    got = visibility_matrix(higher, entries, vis)
+    direct = exact.visible(higher[:, :, entries.step, :], entries.xy[None, None])
     np.testing.assert_array_equal(got, direct.astype(float))
 
 
