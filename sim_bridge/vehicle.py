@@ -128,16 +128,27 @@ class FixedWing:
         tz = s.target_z if s.target_z is not None else z
         alpha = 1.0 - math.exp(-h / p.roll_tau)
         lim = p.bank_limit
+        # The loop is the simulator's hot path (50 Hz per UAV): constants and functions are
+        # bound to locals, and every expression keeps its operands and their order, so the
+        # floats are those of the plain formulas (the MAVLink simulator flies this model).
+        cmd, v = self.bank_command, p.airspeed
+        climb = p.climb_rate * h
+        two_pi = 2 * math.pi
+        tan, sin, cos = math.tan, math.sin, math.cos
         for _ in range(n):
-            phi += (self.bank_command - phi) * alpha
-            phi = max(-lim, min(lim, phi))
-            psi_rate = GRAVITY * math.tan(phi) / p.airspeed
+            phi += (cmd - phi) * alpha
+            if phi > lim:  # |φ| <= bank limit
+                phi = lim
+            elif phi < -lim:
+                phi = -lim
+            psi_rate = GRAVITY * tan(phi) / v
             # Mid-point heading over the step keeps the arc accurate at 50 Hz.
             mid = psi + 0.5 * psi_rate * h
-            x += p.airspeed * math.sin(mid) * h
-            y += p.airspeed * math.cos(mid) * h
-            psi = (psi + psi_rate * h) % (2 * math.pi)
-            dz = tz - z
-            z += max(-p.climb_rate * h, min(p.climb_rate * h, dz))
+            x += v * sin(mid) * h
+            y += v * cos(mid) * h
+            psi = (psi + psi_rate * h) % two_pi
+            if z != tz:  # bounded climb rate; at the target altitude dz = 0 changes nothing
+                dz = tz - z
+                z += -climb if dz < -climb else (climb if dz > climb else dz)
         self.state = VehicleState(x=x, y=y, z=z, psi=psi, phi=phi, target_z=tz)
         return self.state
