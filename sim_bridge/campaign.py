@@ -294,18 +294,42 @@ class CampaignResult:
         raise KeyError(task)
 
 
-@dataclass(frozen=True, eq=False)
 class _MapTables:
-    city: CityMap
-    visibility: VisibilityModel
-    predictor: Predictor
-    cache: VisibilityCache | None
+    """A map and its precomputed tables, shared by every run on the map in one worker."""
+
+    def __init__(self, city: CityMap, visibility: VisibilityModel, predictor: Predictor,
+                 cache: VisibilityCache | None) -> None:
+        self.city = city
+        self.visibility = visibility
+        self.predictor = predictor
+        self.cache = cache
+        self._exact: VisibilityModel | None = None
+
+    def visibility_for(self, level: str) -> VisibilityModel:
+        """The visibility model a run at ``level`` uses; every one gives the same answers.
+
+        Level ``none`` spreads its prediction over a disc (Eq. 16-20) that covers most of the
+        cells near the target, buildings included, and asks Eq. 45 for a different set of
+        them at every step: filling their shadow-table rows (about 5,000 per flight altitude
+        on a Table 1 city, most used a few times) costs more than the exact kernel spends on
+        them, so that level evaluates V with the exact kernel. The tables and the exact
+        kernel answer identically (docs/performance.md), so this changes no trajectory.
+        """
+        if level not in _EXACT_KERNEL_LEVELS:
+            return self.visibility
+        if self._exact is None:
+            self._exact = VisibilityModel.for_map(
+                self.city, sensor_range=self.visibility.sensor_range, shadow_bins=0
+            )
+        return self._exact
 
 
 _local = threading.local()
 _CACHE_SIZE = 4
 # A map's tables on disk are rewritten after a run only when it added more than this fraction.
 _CACHE_MIN_GROWTH = 0.1
+# Levels whose runs use the exact visibility kernel instead of the shadow tables (above).
+_EXACT_KERNEL_LEVELS: tuple[str, ...] = ("none",)
 
 
 def _tables(campaign: Campaign, behaviour: str, index: int) -> _MapTables:
@@ -330,10 +354,9 @@ def _tables(campaign: Campaign, behaviour: str, index: int) -> _MapTables:
             n_uavs = campaign.scenario.n_uavs
             disk.load(visibility, [cfg.uav.altitude(i) for i in range(n_uavs)])
         tables = _MapTables(
-            city=city,
-            visibility=visibility,
-            predictor=Predictor(city, params=cfg.prediction, target=cfg.target, dt=cfg.dt),
-            cache=disk,
+            city, visibility,
+            Predictor(city, params=cfg.prediction, target=cfg.target, dt=cfg.dt),
+            disk,
         )
         cache[key] = tables
         while len(cache) > _CACHE_SIZE:
@@ -353,7 +376,7 @@ def execute_run(campaign: Campaign, task: RunTask) -> RunOutcome:
     result = run_scenario(
         tables.city, config, spec, seed,
         vehicle=campaign.vehicle,
-        visibility=tables.visibility,
+        visibility=tables.visibility_for(task.level),
         predictor=tables.predictor,
         record_trace=task.trace,
         snapshot_step=campaign.steps // 2 if task.snapshot else None,
@@ -384,9 +407,9 @@ def _init_pool_worker(campaign: Campaign) -> None:
     _worker_campaign = campaign
 
 
-def _pool_run(i: int, task: RunTask) -> tuple[int, RunOutcome]:
+def _pool_run(batch: list[tuple[int, RunTask]]) -> list[tuple[int, RunOutcome]]:
     assert _worker_campaign is not None, "pool worker started without its campaign"
-    return i, execute_run(_worker_campaign, task)
+    return [(i, execute_run(_worker_campaign, task)) for i, task in batch]
 
 
 def _dask_run(campaign: Campaign, i: int, task: RunTask) -> tuple[int, RunOutcome]:
@@ -398,21 +421,40 @@ def _serial(campaign: Campaign, tasks: list[RunTask]) -> Iterator[tuple[int, Run
         yield i, execute_run(campaign, task)
 
 
+def _batches(
+    campaign: Campaign, tasks: list[RunTask], workers: int
+) -> list[list[tuple[int, RunTask]]]:
+    """The pool's units of work: every run on one map, while there are enough maps.
+
+    A map's first run builds its tables and fills most of its shadow-table rows, the runs
+    after it reuse them; runs of one map sent to different workers would build and fill
+    them once per worker. With fewer maps than workers the runs go one by one, so that every
+    worker has work. Order within a batch is table order (level ``none`` first).
+    """
+    groups: dict[tuple[str, int, int], list[tuple[int, RunTask]]] = {}
+    for i, task in enumerate(tasks):
+        groups.setdefault(campaign.map_key(task.behaviour, task.index), []).append((i, task))
+    if len(groups) < workers:
+        return [[item] for item in enumerate(tasks)]
+    return list(groups.values())
+
+
 def _pool(
     campaign: Campaign, tasks: list[RunTask], workers: int
 ) -> Iterator[tuple[int, RunOutcome]]:
+    batches = _batches(campaign, tasks, workers)
     # spawn: workers start clean (no inherited threads or locks) on every platform.
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx,
+    with ProcessPoolExecutor(max_workers=min(workers, len(batches)), mp_context=ctx,
                              initializer=_init_pool_worker, initargs=(campaign,)) as pool:
-        pending: set[Future[tuple[int, RunOutcome]]] = {
-            pool.submit(_pool_run, i, t) for i, t in enumerate(tasks)
+        pending: set[Future[list[tuple[int, RunOutcome]]]] = {
+            pool.submit(_pool_run, batch) for batch in batches
         }
         try:
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
-                    yield fut.result()
+                    yield from fut.result()
         finally:
             for fut in pending:
                 fut.cancel()
