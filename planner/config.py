@@ -163,6 +163,13 @@ class CooperativeParams:
             merged into squares of this side before line of sight is evaluated (ours: 20,
             one road width; 0 keeps the 10 m cells).
         warm_start: add the previous plan, moved on by one step, to each UAV's sequences.
+        joint_terminal_weight: weight of the joint terminal value, the expected distance from
+            the target's last predicted cell to the *nearest* UAV's lead point (beyond
+            ``terminal_radius``, per distance flown), so that the UAVs end the horizon spread
+            over the branches the target can take next (ours: 0, off).
+        tempering: the visibility loss weighs each entry by P(c, m)^τ, renormalised per step;
+            τ < 1 gives unlikely branches more weight, a hedge against a prediction that is
+            too sure (ours: 1, the probability map as it is).
     """
 
     segment_steps: tuple[int, ...] = (3, 9)
@@ -175,6 +182,8 @@ class CooperativeParams:
     control_weight: float = 0.02
     entry_grid: float = 20.0
     warm_start: bool = True
+    joint_terminal_weight: float = 0.0
+    tempering: float = 1.0
 
     @property
     def horizon(self) -> int:
@@ -321,8 +330,10 @@ def _validate_cooperative(c: CooperativeParams) -> None:
                 raise ConfigError(f"{where}.segment_fractions[{i}][{j}]", "must be in [-1, 1]")
     if not 0.0 < c.discount <= 1.0:
         raise ConfigError(f"{where}.discount", "must be in (0, 1]")
+    if not (math.isfinite(c.tempering) and 0.0 < c.tempering <= 1.0):
+        raise ConfigError(f"{where}.tempering", "must be in (0, 1]")
     for name in ("redundancy_weight", "terminal_weight", "terminal_lead", "terminal_radius",
-                 "control_weight", "entry_grid"):
+                 "control_weight", "entry_grid", "joint_terminal_weight"):
         v = getattr(c, name)
         if not (math.isfinite(v) and v >= 0):
             raise ConfigError(f"{where}.{name}", "must be a finite number >= 0")

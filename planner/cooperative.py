@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._coop_sequences import sequence_paths, sequence_table, shifted_plan
-from ._coop_visibility import map_entries, visibility_matrix
+from ._coop_visibility import MapEntries, map_entries, visibility_matrix
 from .config import GuidanceParams, UavParams
 from .guidance import GuidanceResult, PredictionLike, VisibilityFn, collision_penalty
 from .kinematics import UavState
@@ -67,6 +67,10 @@ class CooperativeTables:
             this horizon), times the redundancy weight λ.
         pair: (N, S, N, S) Σ_m f(s_ij(m)) (Eq. 54) times 2·W3 for i ≠ j (both UAVs pay, as
             in the paper's Σ_i Σ_{j≠i}); zero for i == j.
+        lead: (N, S, K_T) max(0, ‖lead − c‖ − r_T) / (v·H·ΔT) of each sequence's lead point
+            against each of the last step's K_T entries.
+        lead_weight: (K_T,) W_J·P(c, H): the joint terminal value of an assignment is
+            Σ_c lead_weight_c·min_i lead_i(c), the distance to the nearest UAV's lead point.
     """
 
     fractions: Float
@@ -79,6 +83,8 @@ class CooperativeTables:
     control: Float
     redundancy: Float
     pair: Float
+    lead: Float
+    lead_weight: Float
 
     @property
     def unary(self) -> Float:
@@ -154,7 +160,7 @@ def cooperative_tables(
 
     entries = map_entries(prediction, coop.entry_grid)
     miss = 1.0 - visibility_matrix(paths, entries, visibility)
-    weight = entries.prob * coop.discount ** (entries.step + 1)
+    weight = _tempered(entries, coop.tempering) * coop.discount ** (entries.step + 1)
 
     # Terminal value: the lead point of each sequence against the last step's cells.
     v = np.array([u.speed for u in uavs])[:, None]
@@ -166,8 +172,11 @@ def cooperative_tables(
     dy = lead[:, :, None, 1] - entries.xy[None, None, last, 1]
     d = np.sqrt(dx * dx + dy * dy)
     flown = np.maximum(v * h * dt, 1e-9)[:, :, None]
+    beyond = np.maximum(d - coop.terminal_radius, 0.0)
     terminal = (coop.terminal_weight * entries.prob[None, None, last]
-                * np.maximum(d - coop.terminal_radius, 0.0) / flown).sum(axis=-1)
+                * beyond / flown).sum(axis=-1)
+    lead_cost = beyond / flown  # (N, S, K_T)
+    lead_weight = coop.joint_terminal_weight * entries.prob[last]
 
     # Eq. 52 with u = v·ψ̇ (Eq. 50), normalised by u_max², per step of the sequence.
     frac = rates * v[:, :, None] / uav.u_max
@@ -183,18 +192,50 @@ def cooperative_tables(
             gap = float(np.linalg.norm(uavs[i].position - uavs[j].position))
             if gap > 2.0 * reach + params.d_min + 4.0 * params.delta_d:
                 continue  # f < 1e-15 along every pair of sequences
-            gx = paths[i, :, None, :, 0] - paths[j, None, :, :, 0]  # (S, S, H)
-            gy = paths[i, :, None, :, 1] - paths[j, None, :, :, 1]
-            gz = paths[i, :, None, :, 2] - paths[j, None, :, :, 2]
+            # Steps at which the two UAVs' position boxes (over all sequences) come within
+            # `far`: at the others every f is exactly 0.0 and is left so.
+            pi, pj = paths[i], paths[j]
+            box_gap = np.maximum(np.maximum(pj[..., :2].min(axis=0) - pi[..., :2].max(axis=0),
+                                            pi[..., :2].min(axis=0) - pj[..., :2].max(axis=0)),
+                                 0.0)  # (H, 2)
+            close = np.flatnonzero(np.hypot(box_gap[:, 0], box_gap[:, 1]) < far)
+            if close.size == 0:
+                continue
+            gx = pi[:, None, close, 0] - pj[None, :, close, 0]  # (S, S, H')
+            gy = pi[:, None, close, 1] - pj[None, :, close, 1]
+            gz = pi[:, None, close, 2] - pj[None, :, close, 2]
             s = np.sqrt(gx * gx + gy * gy + gz * gz)
             if float(s.min()) >= far:
-                continue  # f is exactly 0.0 in double precision along every pair
-            f = collision_penalty(s, params.d_min, params.delta_d).sum(axis=-1)
+                continue
+            per_step = np.zeros((*s.shape[:2], h))
+            per_step[:, :, close] = collision_penalty(s, params.d_min, params.delta_d)
+            f = per_step.sum(axis=-1)
             pair[i, :, j, :] = 2.0 * params.w3 * f
             pair[j, :, i, :] = 2.0 * params.w3 * f.T
     redundancy = coop.redundancy_weight * (miss @ weight)
     return CooperativeTables(fractions, paths, miss, weight, entries.prob, h, terminal,
-                             control, redundancy, pair)
+                             control, redundancy, pair, lead_cost, lead_weight)
+
+
+def _tempered(entries: MapEntries, tau: float) -> Float:
+    """(K,) P(c, m)^τ, renormalised so that each step keeps its mass (τ = 1: P itself)."""
+    if tau == 1.0:
+        return entries.prob
+    powered = entries.prob**tau
+    steps = len(entries.bounds) - 1
+    step_mass = np.bincount(entries.step, weights=entries.prob, minlength=steps)
+    step_powered = np.bincount(entries.step, weights=powered, minlength=steps)
+    # Every step listed has an entry with P > 0, so step_powered > 0 where it is indexed.
+    scale = step_mass[entries.step] / step_powered[entries.step]
+    return np.asarray(powered * scale)
+
+
+def _joint_lead(t: CooperativeTables, choice: Sequence[int]) -> float:
+    """The joint terminal value of one assignment: Σ_c W_J·P(c, H)·min_i lead_i(c)."""
+    if not np.any(t.lead_weight):
+        return 0.0
+    nearest = np.min([t.lead[i, a] for i, a in enumerate(choice)], axis=0)
+    return float(nearest @ t.lead_weight)
 
 
 def _total(t: CooperativeTables, choice: Sequence[int]) -> float:
@@ -203,6 +244,7 @@ def _total(t: CooperativeTables, choice: Sequence[int]) -> float:
     miss = np.prod([t.miss[i, a] for i, a in zip(idx, choice, strict=True)], axis=0)
     total = float(miss @ t.weight)
     total += sum(float(t.unary[i, a]) for i, a in zip(idx, choice, strict=True))
+    total += _joint_lead(t, choice)
     for i, a in zip(idx, choice, strict=True):
         for j, b in zip(idx, choice, strict=True):
             if i < j:
@@ -217,6 +259,9 @@ def _best_response(t: CooperativeTables, choice: Int, i: int) -> Float:
     miss_others = np.prod([t.miss[j, choice[j]] for j in others], axis=0)  # (K,)
     cost = t.miss[i] @ (t.weight * miss_others)
     cost = cost + t.unary[i]
+    if np.any(t.lead_weight):
+        nearest = np.min([t.lead[j, choice[j]] for j in others], axis=0)  # (K_T,)
+        cost = cost + np.minimum(t.lead[i], nearest) @ t.lead_weight
     for j in others:
         cost = cost + t.pair[i, :, j, choice[j]]
     return np.asarray(cost)
@@ -226,17 +271,19 @@ def _search(t: CooperativeTables) -> tuple[Int, int, str]:
     """Minimise the joint objective: exhaustive up to two UAVs, else coordinate descent."""
     n, s = t.control.shape
     if n == 1:
-        cost = t.miss[0] @ t.weight + t.unary[0]
+        cost = t.miss[0] @ t.weight + t.unary[0] + t.lead[0] @ t.lead_weight
         return np.array([int(np.argmin(cost))], dtype=np.int64), s, "exhaustive"
     if n == 2:
         # (S, S): Σ_k w_k·miss_0·miss_1. einsum, not BLAS: on a loaded machine OpenBLAS's
         # threads wait on each other for milliseconds over a table this small.
         joint = np.einsum("ak,bk->ab", t.miss[0] * t.weight, t.miss[1])
         joint += t.unary[0][:, None] + t.unary[1][None, :] + t.pair[0, :, 1, :]
+        if np.any(t.lead_weight):  # (S, S, K_T) → (S, S): the nearest lead point per cell
+            joint += np.minimum(t.lead[0][:, None, :], t.lead[1][None, :, :]) @ t.lead_weight
         a, b = np.unravel_index(int(np.argmin(joint)), joint.shape)
         return np.array([a, b], dtype=np.int64), int(joint.size), "exhaustive"
     # Start from each UAV's own best, then best responses.
-    own = np.einsum("nsk,k->ns", t.miss, t.weight) + t.unary
+    own = np.einsum("nsk,k->ns", t.miss, t.weight) + t.unary + t.lead @ t.lead_weight
     choice = np.argmin(own, axis=1).astype(np.int64)
     if t.fractions.shape[1] > 1:  # the warm start, when it is cheaper jointly
         warm = np.full(n, s - 1, dtype=np.int64)
@@ -293,7 +340,7 @@ def plan_cooperative(
     idx = np.arange(n)
     chosen_miss = t.miss[idx, choice]  # (N, K)
     none_sees = np.prod(chosen_miss, axis=0)
-    terminal = float(t.terminal[idx, choice].sum())
+    terminal = float(t.terminal[idx, choice].sum()) + _joint_lead(t, choice.tolist())
     collision = sum(float(t.pair[i, choice[i], j, choice[j]])
                     for i in range(n) for j in range(i + 1, n))
     costs = {

@@ -19,7 +19,7 @@ from planner._coop_sequences import sequence_paths, sequence_table
 from planner._coop_visibility import map_entries, visibility_matrix
 from planner.citymap import CityMap
 from planner.config import CooperativeParams, GuidanceParams, PlannerConfig, UavParams
-from planner.cooperative import plan_cooperative
+from planner.cooperative import cooperative_tables, plan_cooperative
 from planner.errors import ConfigError
 from planner.guidance import GuidanceResult, plan_guidance
 from planner.kinematics import UavState, step_uav
@@ -90,6 +90,60 @@ def test_joint_visibility_cost_is_sum_of_p_times_product_of_misses() -> None:
     expected = float(np.sum(np.prod(~north, axis=0)) * 1.0)  # P sums to 1 per step
     assert plan.costs["visibility"] == pytest.approx(expected)
     assert plan.cost == pytest.approx(sum(plan.costs.values()))
+
+
+class Blind:
+    """A hand-made Eq. 45 under which nothing is ever seen."""
+
+    def visible(self, uav_xyz: ArrayLike, target_xy: ArrayLike) -> NDArray[np.bool_]:
+        shape = np.broadcast_shapes(np.shape(uav_xyz)[:-1], np.shape(target_xy)[:-1])
+        return np.zeros(shape, dtype=bool)
+
+
+def test_joint_terminal_value_sends_the_uavs_to_different_branches() -> None:
+    # Nothing is visible within the horizon; the target ends at A (north-east, P = 0.6) or
+    # B (south-east, 0.4). Each UAV's own terminal value draws both towards A; the joint
+    # one (distance to the nearest lead point) sends one UAV to each branch.
+    uavs = [UavState(uav_id=1, x=0.0, y=60.0, z=100.0, psi=math.pi / 2, speed=29.0),
+            UavState(uav_id=2, x=0.0, y=-60.0, z=110.0, psi=math.pi / 2, speed=29.0)]
+    branches = StaticMap.of(H, [(700.0, 500.0), (700.0, -500.0)], [0.6, 0.4])
+
+    def final_y(joint: float, own: float) -> NDArray[np.float64]:
+        coop = dataclasses.replace(GUIDANCE.cooperative, joint_terminal_weight=joint,
+                                   terminal_weight=own)
+        plan = plan_cooperative(uavs, branches, Blind(), uav=UAV, dt=1.0,
+                                params=dataclasses.replace(GUIDANCE, cooperative=coop))
+        return np.asarray(plan.guidance.paths[:, -1, 1])
+
+    own = final_y(0.0, 1.0)
+    assert own[1] > uavs[1].y  # UAV 2 turns north, towards the likelier A
+    joint = final_y(1.0, 0.0)
+    assert joint[0] > 150.0 and joint[1] < -150.0  # one UAV per branch
+    # Three UAVs: coordinate descent on the same joint terminal value spreads them too.
+    three = [*uavs, UavState(uav_id=3, x=-300.0, y=0.0, z=120.0, psi=math.pi / 2,
+                             speed=29.0)]
+    coop = dataclasses.replace(GUIDANCE.cooperative, joint_terminal_weight=1.0,
+                               terminal_weight=0.0)
+    plan = plan_cooperative(three, branches, Blind(), uav=UAV, dt=1.0,
+                            params=dataclasses.replace(GUIDANCE, cooperative=coop)).guidance
+    assert plan.search == "coordinate"
+    ends = plan.paths[:, -1, 1]
+    assert ends.max() > 150.0 and ends.min() < -150.0
+
+
+def test_tempering_flattens_each_step_and_keeps_its_mass() -> None:
+    probs = [0.9, 0.09, 0.01]
+    cells = [(100.0, 100.0), (200.0, 100.0), (300.0, 100.0)]
+    weights = []
+    for tau in (1.0, 0.5):
+        coop = dataclasses.replace(GUIDANCE.cooperative, tempering=tau)
+        t = cooperative_tables(SPLIT_UAVS, StaticMap.of(H, cells, probs), HalfPlanes(),
+                               uav=UAV, params=dataclasses.replace(GUIDANCE, cooperative=coop),
+                               dt=1.0)
+        weights.append(t.weight.reshape(H, 3))
+    np.testing.assert_array_equal(weights[0], np.tile(probs, (H, 1)))
+    np.testing.assert_allclose(weights[1].sum(axis=1), 1.0)
+    np.testing.assert_allclose(weights[1][0], np.sqrt(probs) / np.sqrt(probs).sum())
 
 
 def test_visibility_matrix_equals_the_exact_kernel(table1_city: CityMap) -> None:
@@ -276,7 +330,10 @@ def test_campaign_cli_compares_both_planners(
      ({"segment_steps": (3,)}, "guidance.cooperative.segment_steps"),
      ({"segment_steps": (0, 9)}, "guidance.cooperative.segment_steps[0]"),
      ({"segment_fractions": ((1.5,), (0.0,))}, "guidance.cooperative.segment_fractions[0][0]"),
-     ({"terminal_weight": -1.0}, "guidance.cooperative.terminal_weight")],
+     ({"terminal_weight": -1.0}, "guidance.cooperative.terminal_weight"),
+     ({"joint_terminal_weight": -1.0}, "guidance.cooperative.joint_terminal_weight"),
+     ({"tempering": 0.0}, "guidance.cooperative.tempering"),
+     ({"tempering": 1.5}, "guidance.cooperative.tempering")],
 )
 def test_cooperative_params_are_validated(change: dict[str, object], field: str) -> None:
     coop = dataclasses.replace(CooperativeParams(), **change)  # type: ignore[arg-type]
