@@ -42,6 +42,13 @@ planner:
     turn_ratio_threshold: 0.85 # paper: Eq. 38 applies from T_r = 0.85
     intersection_radius: 10.0  # ours: "at an intersection" within half a road width
     shortest_path_min_legs: 0  # paper: Eq. 34 as written; N > 0 (ours) needs N legs of exact shortest route
+    cooperative:               # ours, all of it: the cooperative planner's prediction (docs/prediction.md)
+      braking: true            # Eq. 27 at the slowest arrival speed braking at accel_max reaches
+      traffic_rules_weight: 1.0    # A_i multipliers; 1 is the paper's refinement
+      shortest_path_weight: 0.0    # off: Eq. 34 fires on half the steps of any target
+      decelerating_weight: 1.0
+      high_turn_ratio_weight: 1.0
+      decelerating_ahead: false  # true: the decelerating pattern speaks of the next node only
   guidance:
     planner: paper
     rate_fractions: [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]  # paper: Eq. 49

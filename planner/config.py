@@ -20,6 +20,7 @@ __all__ = [
     "INFORMATION_LEVELS",
     "PLANNERS",
     "CooperativeParams",
+    "CooperativePredictionParams",
     "GuidanceParams",
     "PlannerConfig",
     "PredictionParams",
@@ -101,6 +102,40 @@ class SensorParams:
 
 
 @dataclass(frozen=True, kw_only=True)
+class CooperativePredictionParams:
+    """The prediction of the ``cooperative`` planner mode (docs/prediction.md); all ours.
+
+    The ``paper`` mode never uses these: its prediction is section 4's.
+
+    Attributes:
+        braking: Eq. 27 at the slowest speed a sample can reach at the next intersection by
+            braking at ``TargetParams.accel_max`` (v² − 2·a·d, d the road ahead), instead of
+            at its speed now, so a fast target far enough from the node may still turn; a
+            sample that turns (U-turns) above V1 (V2) is set back by the braking and
+            re-acceleration it costs.
+        traffic_rules_weight, shortest_path_weight, decelerating_weight,
+            high_turn_ratio_weight: each pattern's accuracy A_i (Eq. 32) is multiplied by
+            its weight before it refines the PMF (1 as the paper; 0 switches it off).
+            Ours: 1, except the shortest-path pattern, 0: Eq. 34 holds on about half the
+            steps of targets that do not follow shortest routes, and then cuts every other
+            exit to 5 % (docs/behaviour.md).
+        decelerating_ahead: with ``braking``, the decelerating pattern (Eq. 36-37) refines
+            only the next intersection's PMF, and "not slowing, so straight on" only while
+            the target would already have to be braking to turn there (within
+            (v² − V1²)/(2·a_max) + v·Δt of it); a target that brakes late says nothing
+            earlier, and nothing about the intersections after the next. Ours: off; it
+            measured no better on the closed loop (docs/prediction.md).
+    """
+
+    braking: bool = True
+    traffic_rules_weight: float = 1.0
+    shortest_path_weight: float = 0.0
+    decelerating_weight: float = 1.0
+    high_turn_ratio_weight: float = 1.0
+    decelerating_ahead: bool = False
+
+
+@dataclass(frozen=True, kw_only=True)
 class PredictionParams:
     """Monte Carlo prediction of future target positions (paper 4).
 
@@ -120,6 +155,8 @@ class PredictionParams:
             a run of this many legs that is exactly a shortest legal route; 0 (the default)
             is Eq. 34 as written, which a randomly driving target satisfies about half the
             time (see docs/behaviour.md for the measured trade-off).
+        cooperative: the ``cooperative`` planner mode's prediction (ours; the ``paper``
+            mode ignores it).
     """
 
     level: InformationLevel = "all"
@@ -131,6 +168,9 @@ class PredictionParams:
     turn_ratio_threshold: float = 0.85
     intersection_radius: float = 10.0
     shortest_path_min_legs: int = 0
+    cooperative: CooperativePredictionParams = field(
+        default_factory=CooperativePredictionParams
+    )
 
 
 _EQ49 = (-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0)
@@ -294,6 +334,7 @@ def _validate(cfg: PlannerConfig) -> None:
     _positive("prediction.intersection_radius", p.intersection_radius)
     if p.shortest_path_min_legs < 0:
         raise ConfigError("prediction.shortest_path_min_legs", "must be >= 0")
+    _validate_cooperative_prediction(p.cooperative)
     g = cfg.guidance
     if g.planner not in PLANNERS:
         raise ConfigError("guidance.planner", f"{g.planner!r} is not one of {PLANNERS}")
@@ -312,6 +353,14 @@ def _validate(cfg: PlannerConfig) -> None:
     _positive("guidance.d_min", g.d_min)
     _positive("guidance.delta_d", g.delta_d)
     _validate_cooperative(g.cooperative)
+
+
+def _validate_cooperative_prediction(c: CooperativePredictionParams) -> None:
+    for name in ("traffic_rules_weight", "shortest_path_weight", "decelerating_weight",
+                 "high_turn_ratio_weight"):
+        v = getattr(c, name)
+        if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+            raise ConfigError(f"prediction.cooperative.{name}", f"must be in [0, 1], not {v!r}")
 
 
 def _validate_cooperative(c: CooperativeParams) -> None:

@@ -21,6 +21,7 @@ What each information level uses (docs/prediction.md has the full account):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -31,7 +32,12 @@ from scipy.spatial import cKDTree
 from ._free_space import FreeSpace
 from ._road_samples import RoadTables, snap_to_road
 from .citymap import DIRECTION_VECTORS, CityMap, cardinal_of
-from .config import INFORMATION_LEVELS, PredictionParams, TargetParams
+from .config import (
+    INFORMATION_LEVELS,
+    CooperativePredictionParams,
+    PredictionParams,
+    TargetParams,
+)
 from .errors import PlannerError
 from .patterns import PATTERNS, PatternAccuracies
 
@@ -281,13 +287,16 @@ class Predictor:
     """
 
     def __init__(
-        self, city: CityMap, *, params: PredictionParams, target: TargetParams, dt: float
+        self, city: CityMap, *, params: PredictionParams, target: TargetParams, dt: float,
+        cooperative: CooperativePredictionParams | None = None,
     ) -> None:
         """Args:
             city: the map.
             params: N_sim, k*, level, mid-block U-turn rate, K, intersection radius.
-            target: V1, V2, V3 and v_T,max.
+            target: V1, V2, V3, v_T,max (and accel_max, for ``cooperative.braking``).
             dt: Δt, s, > 0.
+            cooperative: the cooperative planner mode's refinements of the model
+                (docs/prediction.md); None: section 4's model, as the paper mode uses it.
 
         Raises:
             PredictionError: ``dt`` not a positive finite number.
@@ -298,6 +307,7 @@ class Predictor:
         self.params = params
         self.target = target
         self.dt = float(dt)
+        self.cooperative = cooperative
         self._roads = RoadTables.of(city.roads)
         self._free = FreeSpace.of(city.buildings, city.extent)
         cells = city.cells
@@ -344,6 +354,16 @@ class Predictor:
             a = float(getattr(acc, name))
             if not 0.0 <= a <= 1.0:
                 raise PredictionError(f"accuracies.{name}", f"must be in [0, 1], not {a}")
+        coop = self.cooperative
+        if coop is not None and lv == "all":
+            # Ours (cooperative mode): each pattern's A_i scaled by its configured weight.
+            acc = dataclasses.replace(
+                acc,
+                traffic_rules=acc.traffic_rules * coop.traffic_rules_weight,
+                shortest_path=acc.shortest_path * coop.shortest_path_weight,
+                decelerating=acc.decelerating * coop.decelerating_weight,
+                high_turn_ratio=acc.high_turn_ratio * coop.high_turn_ratio_weight,
+            )
         if lv == "none":
             samples = self._sample_disk(estimate, rng)
             cells = self.city.cells.cell_of(samples)  # closest cell, any cell (Eq. 15)
@@ -430,14 +450,18 @@ class Predictor:
         # behind is not known. One spread past the node ahead is resolved as a crossing.
         s = np.maximum(np.where(fwd, along, length - along), 0.0)
         ctx = self._context(level, acc, speed)
-        ctx.cross_intersections(seg, fwd, s, rng)
+        # With braking (cooperative mode): where on its segment each sample could begin to
+        # brake for the node ahead, m (its place now; 0 after each crossing).
+        brake_from = s.copy() if ctx.braking else None
+        ctx.cross_intersections(seg, fwd, s, rng, brake_from)
         out = np.empty((k, n, 2))
         for step in range(extra + k):
-            ctx.midblock_manoeuvre(seg, fwd, s, rng)
+            ctx.midblock_manoeuvre(seg, fwd, s, rng, brake_from)
             s += speed * self.dt  # Eq. 12
-            ctx.cross_intersections(seg, fwd, s, rng)
+            ctx.cross_intersections(seg, fwd, s, rng, brake_from)
             if step >= extra:
-                out[step - extra] = roads.positions(seg, fwd, s, lateral)
+                # s < 0 only while braking (cooperative mode) holds a sample at its node.
+                out[step - extra] = roads.positions(seg, fwd, np.maximum(s, 0.0), lateral)
         return out
 
     def _context(self, level: str, acc: PatternAccuracies, speed: float) -> _Context:
@@ -448,12 +472,16 @@ class Predictor:
         origin node or the slowing-down flag it uses).
         """
         v = max(speed, self.target.v3)  # as turn_pmf_dynamics clips it
+        coop = self.cooperative
+        braking = coop is not None and coop.braking and level in ("dynamics", "all")
+        ahead = braking and coop is not None and coop.decelerating_ahead
         key = (level, v <= self.target.v1, v <= self.target.v2,
                tuple(float(getattr(acc, name)) for name in PATTERNS),
-               acc.origin_node, acc.slowing_down)
+               acc.origin_node, acc.slowing_down, braking, ahead,
+               speed if braking else None)
         ctx = self._contexts.get(key)
         if ctx is None:
-            ctx = _Context(self, level, acc, speed)
+            ctx = _Context(self, level, acc, speed, braking=braking, decelerating_ahead=ahead)
             if len(self._contexts) >= _MAX_CONTEXTS:
                 self._contexts.pop(next(iter(self._contexts)))
             self._contexts[key] = ctx
@@ -501,9 +529,12 @@ class _Context:
     """The manoeuvre PMFs of one prediction (level, speed, pattern accuracies fixed)."""
 
     def __init__(
-        self, predictor: Predictor, level: str, acc: PatternAccuracies, speed: float
+        self, predictor: Predictor, level: str, acc: PatternAccuracies, speed: float, *,
+        braking: bool = False, decelerating_ahead: bool = False,
     ) -> None:
         self.roads = predictor._roads
+        self.braking = braking
+        self.dt = predictor.dt
         self.params = predictor.params
         self.target = predictor.target
         self.level = level
@@ -535,6 +566,30 @@ class _Context:
         pmf, cards = self.intersection_pmf(node_all, heading_all)
         self.int_bounds = _election_bounds(pmf)
         self.int_exit = np.asarray(roads.exit_segment[node_all[:, None], cards])  # (4M, 4)
+        if braking:
+            # Ours (cooperative mode): the tables of the slower arrival-speed classes the
+            # sample can brake into, by Eq. 28's indicators: [0, V2], (V2, V1], above V1.
+            t = self.target
+            speeds = (t.v2, t.v1, max(speed, t.v1))
+            self.class_bounds = np.stack([
+                _election_bounds(self.intersection_pmf(node_all, heading_all, speed=v)[0])
+                for v in speeds
+            ])  # (3, 4M, 3)
+            # decelerating_ahead: the tables of the later intersections, without the
+            # decelerating pattern; the next one keeps class_bounds.
+            self.ahead_distance = np.inf
+            self.later_bounds = self.class_bounds
+            if decelerating_ahead and any(name == "decelerating" for name, _ in self.patterns):
+                v = max(speed, t.v3)
+                if not acc.slowing_down:
+                    # Not slowing says "straight on" only within braking distance (+ one step).
+                    self.ahead_distance = max(v * v - t.v1 * t.v1, 0.0) / (2 * t.accel_max) + (
+                        v * self.dt)
+                self.later_bounds = np.stack([
+                    _election_bounds(self.intersection_pmf(
+                        node_all, heading_all, speed=v, skip="decelerating")[0])
+                    for v in speeds
+                ])
         self.seg_length = roads.seg_length
         # Per directed segment: the node it drives to and the arrival heading there.
         self.to_node = np.asarray(roads.seg_nodes[:, ::-1]).reshape(-1)  # (2S,)
@@ -582,7 +637,8 @@ class _Context:
         return pmf
 
     def midblock_manoeuvre(
-        self, seg: Int, fwd: Bool, s: Float, rng: np.random.Generator
+        self, seg: Int, fwd: Bool, s: Float, rng: np.random.Generator,
+        brake_from: Float | None = None,
     ) -> None:
         """Draw straight / U-turn for the samples away from both ends (in place)."""
         radius = self.params.intersection_radius
@@ -595,11 +651,16 @@ class _Context:
         u = mid[x == U_TURN]
         fwd[u] = ~fwd[u]
         s[u] = length[u] - s[u]
+        if brake_from is not None:  # the node ahead is now behind: brake from here
+            brake_from[u] = np.where(brake_from[u] < 0.0, -s[u] - 1.0, s[u])
 
     # At an intersection (E_I = 1) -------------------------------------------------------------
 
-    def intersection_pmf(self, node: Int, heading: Int) -> tuple[Float, Int]:
-        """PMF over the manoeuvres of samples reaching ``node`` (N,) with ``heading`` (N,).
+    def intersection_pmf(
+        self, node: Int, heading: Int, *, speed: float | None = None, skip: str | None = None
+    ) -> tuple[Float, Int]:
+        """PMF over the manoeuvres of samples reaching ``node`` (N,) with ``heading`` (N,)
+        (at ``speed``, m/s; default the context's).
 
         Returns:
             ``(pmf (N, 4), exit cardinal (N, 4))``: a manoeuvre whose exit does not exist has
@@ -613,13 +674,16 @@ class _Context:
         if self.level == "road":
             base = turn_pmf_road(True)  # Eq. 24, E_I = 1
         else:
-            base = turn_pmf_dynamics(self.speed, True, self.target)  # Eq. 27, E_I = 1
+            v = self.speed if speed is None else speed
+            base = turn_pmf_dynamics(v, True, self.target)  # Eq. 27, E_I = 1
         pmf = base[None, :] * exists
         total = pmf.sum(axis=1)
         none_left = total <= 0.0
         pmf[none_left] = exists[none_left]
         pmf /= pmf.sum(axis=1, keepdims=True)
         for name, a in self.patterns:
+            if name == skip:
+                continue
             if name == "traffic_rules":
                 allowed = roads.allowed[node[:, None], cards]  # d_M of the intersection
             elif name == "shortest_path":
@@ -633,9 +697,17 @@ class _Context:
         return pmf, cards
 
     def cross_intersections(
-        self, seg: Int, fwd: Bool, s: Float, rng: np.random.Generator
+        self, seg: Int, fwd: Bool, s: Float, rng: np.random.Generator,
+        brake_from: Float | None = None,
     ) -> None:
-        """Move every sample past the end of its segment onto the next one (in place)."""
+        """Move every sample past the end of its segment onto the next one (in place).
+
+        With ``brake_from`` (N,) (braking, cooperative mode), each sample's PMF is Eq. 27 at
+        the slowest speed it can reach at the node, braking at a_max from ``brake_from``
+        on its segment: v_arr² = max(0, v² − 2·a_max·(length − brake_from)); a sample that
+        turns faster than V1 (U-turns faster than V2) loses (v − cap)²/a_max metres to the
+        braking and re-acceleration.
+        """
         roads = self.roads
         for _ in range(_MAX_HOPS):
             length = self.seg_length[seg]
@@ -645,15 +717,49 @@ class _Context:
             directed = 2 * seg[over] + ~fwd[over]
             node = self.to_node[directed]
             row = 4 * node + self.arrival[directed]
-            x = _elect(rng.random(over.size), self.int_bounds[row])  # Eq. 26, Alg. 1
+            if brake_from is None:
+                bounds = self.int_bounds[row]
+            else:
+                # m of road to brake in; brake_from < 0 marks a sample past its first node
+                # (it brakes from -brake_from - 1).
+                start = np.where(brake_from[over] < 0.0, -brake_from[over] - 1.0,
+                                 brake_from[over])
+                ahead = length[over] - start
+                cls = self._arrival_class(ahead)
+                # decelerating_ahead: the pattern speaks of the next node, within its range.
+                nxt = (brake_from[over] >= 0.0) & (ahead <= self.ahead_distance)
+                bounds = np.where(nxt[:, None], self.class_bounds[cls, row],
+                                  self.later_bounds[cls, row])
+            x = _elect(rng.random(over.size), bounds)  # Eq. 26, Alg. 1
             new_seg = self.int_exit[row, x]
             s[over] -= length[over]  # carry the leftover distance
+            if brake_from is not None:
+                # The lag may exceed the leftover: the sample then waits at the node (s < 0
+                # is drawn at the node) until it has made up for it.
+                s[over] -= self._manoeuvre_lag(x)
+                brake_from[over] = -1.0  # brakes from the node (0), past its first node
             seg[over] = new_seg
             fwd[over] = roads.seg_nodes[new_seg, 0] == node
         # Still past the end after _MAX_HOPS crossings in one step (segments far shorter than
         # a step): wait at the node.
         length = roads.seg_length[seg]
         s[:] = np.minimum(s, np.nextafter(length, 0.0))
+
+    def _arrival_class(self, distance: Float) -> Int:
+        """(N,) Eq. 28's class of the slowest arrival speed after braking over ``distance``
+        (N,) m at a_max: 0 at most V2, 1 at most V1, 2 above (ours, cooperative mode)."""
+        t = self.target
+        v = max(self.speed, t.v3)
+        v_arr = np.sqrt(np.maximum(v * v - 2.0 * t.accel_max * np.maximum(distance, 0.0), 0.0))
+        return np.asarray((v_arr > t.v2).astype(np.int64) + (v_arr > t.v1), dtype=np.int64)
+
+    def _manoeuvre_lag(self, x: Int) -> Float:
+        """(N,) m lost by braking from v to the manoeuvre's cap (V1 turns, V2 U-turns) at
+        a_max and re-accelerating: (v − cap)²/a_max (ours, cooperative mode)."""
+        t = self.target
+        v = max(self.speed, t.v3)
+        cap = np.select([x == U_TURN, (x == RIGHT) | (x == LEFT)], [t.v2, t.v1], np.inf)
+        return np.asarray(np.maximum(v - cap, 0.0) ** 2 / t.accel_max)
 
     def _turn_pattern_mask(self, name: str) -> Bool:
         """(4,) allowed manoeuvres of the patterns that do not depend on the road."""

@@ -120,6 +120,9 @@ class PlannerSession:
         self._last_fix: TargetEstimate | None = None
         self._speeds: list[tuple[float, float]] = []  # (t, speed) of fresh estimates
         self._previous_choice: list[int] | None = None
+        # Pattern accuracies of the last fix: they depend only on the record, the fix and
+        # the speeds before it, so they are measured once per fresh fix (and per params).
+        self._accuracies: tuple[tuple[object, ...], PatternAccuracies] | None = None
         # The cooperative planner: its longer-horizon predictor and last sequences by uav_id.
         self._coop_predictor: Predictor | None = None
         self._coop_previous: dict[int, np.ndarray] = {}
@@ -187,25 +190,9 @@ class PlannerSession:
             passage = self._detector.update(t, self.tracker.position, self.tracker.velocity)
             if passage is not None:
                 self.history = self.history.with_passage(passage)
-        accuracies = PatternAccuracies()
         if self._last_fix is None:
-            return PlanStep(t, (), None, None, None, accuracies, tuple(updates))
-
-        fix = self._last_fix
-        estimate = dataclasses.replace(fix, lost_for=max(0.0, t - fix.t))
-        if self.config.prediction.level == "all":
-            accuracies = pattern_accuracies(
-                self.history,
-                city=self.city,
-                params=self.config.prediction,
-                target=self.config.target,
-                velocity=fix.velocity,
-                position=fix.position,
-                acceleration=self._acceleration(),
-            )
-        prediction = self._predictor().predict(
-            estimate, self.rng, accuracies=accuracies, level=self.config.prediction.level
-        )
+            return PlanStep(t, (), None, None, None, PatternAccuracies(), tuple(updates))
+        estimate, accuracies, prediction = self._predict(t)
         if self.config.guidance.planner == "cooperative":
             plan = plan_cooperative(
                 uavs, prediction, self.visibility, uav=self.config.uav,
@@ -232,18 +219,51 @@ class PlannerSession:
         )
         return PlanStep(t, commands, result, estimate, prediction, accuracies, tuple(updates))
 
+    def _predict(self, t: float) -> tuple[TargetEstimate, PatternAccuracies, ProbabilityMap]:
+        """The estimate at ``t`` (the last fix, lost for the time since), the recognised
+        patterns and the probability map the planner mode plans on."""
+        fix = self._last_fix
+        assert fix is not None
+        estimate = dataclasses.replace(fix, lost_for=max(0.0, t - fix.t))
+        accuracies = PatternAccuracies()
+        if self.config.prediction.level == "all":
+            accuracies = self._pattern_accuracies(fix)
+        prediction = self._predictor().predict(
+            estimate, self.rng, accuracies=accuracies, level=self.config.prediction.level
+        )
+        return estimate, accuracies, prediction
+
+    def _pattern_accuracies(self, fix: TargetEstimate) -> PatternAccuracies:
+        """Eq. 33-38 for the record and the last fix, measured once per fix."""
+        key = (fix, self.history, self.config.prediction, self.config.target)
+        cached = self._accuracies
+        if cached is not None and all(a is b for a, b in zip(cached[0], key, strict=True)):
+            return cached[1]
+        accuracies = pattern_accuracies(
+            self.history,
+            city=self.city,
+            params=self.config.prediction,
+            target=self.config.target,
+            velocity=fix.velocity,
+            position=fix.position,
+            acceleration=self._acceleration(),
+        )
+        self._accuracies = (key, accuracies)
+        return accuracies
+
     def _predictor(self) -> Predictor:
-        """The predictor for the planner mode: cooperative plans over its own, longer horizon."""
+        """The predictor for the planner mode: cooperative plans over its own, longer horizon,
+        with its refinements of the model (``prediction.cooperative``)."""
         if self.config.guidance.planner != "cooperative":
             return self.predictor
-        horizon = self.config.guidance.cooperative.horizon
-        if self.predictor.params.horizon == horizon:
-            return self.predictor
-        if self._coop_predictor is None or self._coop_predictor.params.horizon != horizon:
-            self._coop_predictor = Predictor(
-                self.city,
-                params=dataclasses.replace(self.predictor.params, horizon=horizon),
-                target=self.predictor.target,
-                dt=self.predictor.dt,
+        params = dataclasses.replace(
+            self.predictor.params, horizon=self.config.guidance.cooperative.horizon
+        )
+        refinements = self.config.prediction.cooperative
+        coop = self._coop_predictor
+        if coop is None or coop.params != params or coop.cooperative != refinements:
+            coop = self._coop_predictor = Predictor(
+                self.city, params=params, target=self.predictor.target,
+                dt=self.predictor.dt, cooperative=refinements,
             )
-        return self._coop_predictor
+        return coop

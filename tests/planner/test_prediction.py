@@ -12,7 +12,14 @@ from hypothesis import strategies as st
 
 from planner._free_space import FreeSpace
 from planner.citymap import DIRECTION_VECTORS, CityMap, Intersection, Segment
-from planner.config import INFORMATION_LEVELS, PredictionParams, TargetParams
+from planner.config import (
+    INFORMATION_LEVELS,
+    CooperativePredictionParams,
+    PlannerConfig,
+    PredictionParams,
+    TargetParams,
+)
+from planner.errors import ConfigError
 from planner.geodesy import GeodeticOrigin
 from planner.mapformat import point_in_polygon
 from planner.patterns import PatternAccuracies
@@ -446,6 +453,128 @@ def test_patterns_only_act_at_level_all() -> None:
     np.testing.assert_array_equal(a.samples, b.samples)
     c = pred.predict(THROUGH_CENTRE, np.random.default_rng(14), level="all", accuracies=acc)
     assert not np.array_equal(a.samples, c.samples)
+
+
+# --- The cooperative mode's refinements (ours) ------------------------------------------------
+
+
+def _braking_predictor(city: CityMap, **coop: Any) -> Predictor:
+    return Predictor(city, params=PredictionParams(n_sim=6000, midblock_uturn_prob=0.0),
+                     target=TARGET, dt=1.0, cooperative=CooperativePredictionParams(**coop))
+
+
+def _along(samples: np.ndarray) -> dict[str, np.ndarray]:
+    """Distance from the plus's centre of the samples on each arm (beyond 20 m), m."""
+    x, y = samples[:, 0], samples[:, 1]
+    return {"N": y[y > 20.0], "S": -y[y < -20.0], "E": x[x > 20.0], "W": -x[x < -20.0]}
+
+
+@pytest.mark.parametrize(
+    ("distance", "expected"),
+    [
+        # 24 m/s, 10 m before the node: v_arr² = 576 − 2·3·10 = 516, 22.7 m/s > V1: straight.
+        (10.0, {"N": 1.0, "E": 0.0, "W": 0.0, "S": 0.0}),
+        # 20 m: v_arr² = 456, 21.4 m/s in (V2, V1]: straight, right, left 1/3 each (Eq. 27).
+        (20.0, {"N": THIRD, "E": THIRD, "W": THIRD, "S": 0.0}),
+        # 50 m: v_arr² = 276, 16.6 m/s <= V2: all four 1/4.
+        (50.0, {"N": 0.25, "E": 0.25, "W": 0.25, "S": 0.25}),
+    ],
+)
+def test_braking_evaluates_eq27_at_the_slowest_reachable_arrival_speed(
+    distance: float, expected: dict[str, float]
+) -> None:
+    pred = _braking_predictor(PLUS_TWO_WAY)
+    m = pred.predict(_estimate(0.0, -distance, 0.0, 24.0), np.random.default_rng(21),
+                     level="dynamics")
+    frac = _arm_fractions(m.samples[-1])
+    for arm, p in expected.items():
+        assert abs(frac[arm] - p) < 0.03, (arm, frac)
+    # Without braking (the paper's model) 24 m/s > V1 goes straight on from anywhere.
+    paper = _predictor(PLUS_TWO_WAY, n_sim=500, midblock_uturn_prob=0.0)
+    m = paper.predict(_estimate(0.0, -distance, 0.0, 24.0), np.random.default_rng(21),
+                      level="dynamics")
+    assert _arm_fractions(m.samples[-1])["N"] == 1.0
+
+
+def test_braking_sets_turning_samples_back_by_the_speed_they_shed() -> None:
+    # 24 m/s, 50 m before the centre; after 4 s, 46 m past it. A turn brakes to V1 = 22 and
+    # back: (24 − 22)²/3 = 4/3 m lost; a U-turn to V2 = 18: (24 − 18)²/3 = 12 m lost.
+    pred = _braking_predictor(PLUS_TWO_WAY)
+    m = pred.predict(_estimate(0.0, -50.0, 0.0, 24.0), np.random.default_rng(22),
+                     level="dynamics")
+    along = _along(m.samples[3])
+    np.testing.assert_allclose(along["N"], 46.0)
+    np.testing.assert_allclose(along["E"], 46.0 - 4.0 / 3.0)
+    np.testing.assert_allclose(along["W"], 46.0 - 4.0 / 3.0)
+    np.testing.assert_allclose(along["S"], 46.0 - 12.0)
+
+
+# Two pluses 100 m apart on a north-south road: A at (0, 0), B at (0, 100).
+TWO_PLUSES = _city(
+    [(0.0, 0.0), (0.0, 100.0), (0.0, -200.0), (200.0, 0.0), (-200.0, 0.0), (0.0, 300.0),
+     (200.0, 100.0), (-200.0, 100.0)],
+    [(0, 1, False), (2, 0, False), (3, 0, False), (4, 0, False), (1, 5, False), (1, 6, False),
+     (1, 7, False)],
+)
+
+
+def test_braking_gives_the_next_node_the_whole_block_to_brake_in() -> None:
+    # 24 m/s, 10 m before A: straight on through A (as above V1). B is 100 m further: braking
+    # there from 24 m/s would stop (576 − 2·3·100 < 0), so all four manoeuvres, 1/4 each. After
+    # 7 s, 168 m driven: 58 m past B, a turn 4/3 m less, a U-turn 12 m less (46 m south of B).
+    pred = _braking_predictor(TWO_PLUSES)
+    m = pred.predict(_estimate(0.0, -10.0, 0.0, 24.0), np.random.default_rng(23),
+                     level="dynamics")
+    x, y = m.samples[-1, :, 0], m.samples[-1, :, 1]
+    north, south = np.isclose(y, 158.0), np.isclose(y, 54.0)
+    east, west = np.isclose(x, 58.0 - 4.0 / 3.0), np.isclose(x, -(58.0 - 4.0 / 3.0))
+    assert np.all(north | south | east | west)
+    for arm in (north, south, east, west):
+        assert abs(float(np.mean(arm)) - 0.25) < 0.03
+
+
+def test_cooperative_pattern_weights_scale_the_accuracies() -> None:
+    acc = PatternAccuracies(high_turn_ratio=1.0)
+    off = _braking_predictor(PLUS_TWO_WAY, braking=False, high_turn_ratio_weight=0.0)
+    plain = _predictor(PLUS_TWO_WAY, n_sim=6000, midblock_uturn_prob=0.0)
+    a = off.predict(THROUGH_CENTRE, np.random.default_rng(24), level="all", accuracies=acc)
+    b = plain.predict(THROUGH_CENTRE, np.random.default_rng(24), level="all")
+    np.testing.assert_array_equal(a.samples, b.samples)
+    # Weight 1 without braking is the paper's model, bit for bit.
+    same = _braking_predictor(PLUS_TWO_WAY, braking=False)
+    c = same.predict(THROUGH_CENTRE, np.random.default_rng(24), level="all", accuracies=acc)
+    d = plain.predict(THROUGH_CENTRE, np.random.default_rng(24), level="all", accuracies=acc)
+    np.testing.assert_array_equal(c.samples, d.samples)
+
+
+@pytest.mark.parametrize(
+    ("distance", "straight"),
+    [
+        # 24 m/s: braking distance to V1 (576 − 484)/6 = 15.3 m, + 24 m for one step = 39.3 m.
+        # 30 m before the node (v_arr² = 396, 19.9 m/s: S, R, L 1/3 each before the pattern):
+        # "not slowing, so straight" applies: [1/3, 0, 1/3·0.05, 1/3·0.05] / 0.3667.
+        (30.0, (1.0 / 3.0) / (1.0 / 3.0 + 2.0 / 3.0 * 0.05)),
+        # 45 m before (v_arr² = 306, 17.5 m/s: all four 1/4): beyond its range, no refinement.
+        (45.0, 0.25),
+    ],
+)
+def test_decelerating_ahead_speaks_only_within_braking_distance(
+    distance: float, straight: float
+) -> None:
+    pred = _braking_predictor(PLUS_TWO_WAY, decelerating_ahead=True)
+    acc = PatternAccuracies(decelerating=1.0, slowing_down=False)
+    m = pred.predict(_estimate(0.0, -distance, 0.0, 24.0), np.random.default_rng(25),
+                     level="all", accuracies=acc)
+    assert abs(_arm_fractions(m.samples[-1])["N"] - straight) < 0.03
+
+
+@pytest.mark.parametrize("name", ["traffic_rules_weight", "shortest_path_weight",
+                                  "decelerating_weight", "high_turn_ratio_weight"])
+def test_cooperative_prediction_weights_are_validated(name: str) -> None:
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ConfigError, match=f"prediction.cooperative.{name}"):
+            PlannerConfig(prediction=PredictionParams(
+                cooperative=CooperativePredictionParams(**{name: bad})))
 
 
 # --- The Table 1 city: maps and invariants -------------------------------------------------------

@@ -137,3 +137,30 @@ def test_exhaustive_max_uavs_selects_the_search() -> None:
         assert step.guidance is not None
         searches.append(step.guidance.search)
     assert searches == ["exhaustive", "coordinate"]
+
+
+def test_patterns_are_measured_at_each_fix_and_kept_while_lost(table1_city: CityMap) -> None:
+    session = PlannerSession(table1_city, PlannerConfig(), seed=3)
+    session.cue(0.0, (100.0, 500.0), (8.0, 0.0))
+    uavs = two_uavs()
+    first = session.step(0.0, uavs, [Detection(t=0.0, x=100.0, y=500.0, source=1)])
+    lost = session.step(1.0, uavs)
+    assert lost.accuracies is first.accuracies  # no new fix: the same measurement
+    fresh = session.step(2.0, uavs, [Detection(t=2.0, x=116.0, y=500.0, source=1)])
+    assert fresh.accuracies is not first.accuracies
+    session.set_level("road")  # no patterns below level all
+    assert session.step(3.0, uavs).accuracies.origin_node is None
+
+
+def test_cooperative_mode_predicts_with_its_refinements(table1_city: CityMap) -> None:
+    config = PlannerConfig().with_planner("cooperative")
+    session = PlannerSession(table1_city, config, seed=4)
+    session.cue(0.0, (100.0, 500.0), (24.0, 0.0))
+    plan = session.step(0.0, two_uavs())
+    assert plan.prediction is not None
+    assert plan.prediction.horizon == config.guidance.cooperative.horizon
+    coop = session._predictor()
+    assert coop.cooperative == config.prediction.cooperative
+    assert session.predictor.cooperative is None  # the paper mode's is section 4's
+    session.set_planner("paper")
+    assert session._predictor() is session.predictor
