@@ -97,7 +97,10 @@ def candidate_tables(
     v = np.array([u.speed for u in uavs])[:, None]
     z = np.array([u.z for u in uavs])
     px, py, _ = propagate_uav(x0, y0, psi0, v, rates[None, :], dt, k)  # (N, A, k*)
-    paths = np.stack([px, py, np.broadcast_to(z[:, None, None], px.shape)], axis=-1)
+    paths = np.empty((*px.shape, 3))
+    paths[..., 0] = px
+    paths[..., 1] = py
+    paths[..., 2] = z[:, None, None]
 
     prob = prediction.prob  # (k*, P)
     # The UAV points keep their own axes (N, A, k*, 1): the table keys are then found for
@@ -117,8 +120,8 @@ def candidate_tables(
     # only, add the expected end-of-horizon distance to the last predicted step, divided by
     # the distance flown over the horizon, so that turning back towards the target wins.
     tie = np.zeros((n, len(rates)))
-    if params.tie_break:
-        sees_any = np.asarray(vis.any(axis=(1, 2, 3)))  # (N,)
+    sees_any = np.asarray(vis.reshape(n, -1).any(axis=1)) if n else np.zeros(0, dtype=bool)
+    if params.tie_break and not sees_any.all():
         end = paths[:, :, -1, :2]  # (N, A, 2)
         cells = prediction.cell_xy[-1]  # (P, 2)
         d = np.linalg.norm(end[:, :, None, :] - cells[None, None], axis=-1)  # (N, A, P)
@@ -128,7 +131,7 @@ def candidate_tables(
 
     # Eq. 53-54. The paper's Eq. 53 multiplies f by s_ij, which makes the penalty vanish as two
     # UAVs close in, so it would reward collisions; we use J³_i = Σ_m Σ_{j≠i} f(s_ij(m)).
-    pair = _pair_penalty(paths, v[:, 0] * dt * k, params)
+    pair = _pair_penalty(px, py, z, v[:, 0] * dt * k, params)
     return CandidateTables(rates, paths, vis, loss, control, tie, pair)
 
 
@@ -146,28 +149,32 @@ def _upper_pairs(n: int) -> tuple[Int, Int]:
     return iu, ju
 
 
-def _pair_penalty(paths: Float, reach: Float, params: GuidanceParams) -> Float:
-    """(N, A, N, A) Σ_m f(s_ij(m)) of Eq. 54 for paths (N, A, k*, 3), zero for i == j.
+def _pair_penalty(px: Float, py: Float, z: Float, reach: Float, params: GuidanceParams) -> Float:
+    """(N, A, N, A) Σ_m f(s_ij(m)) of Eq. 54 for paths px, py (N, A, k*) at altitudes z (N,),
+    zero for i == j.
 
     Each unordered pair of UAVs is evaluated once (s_ij = s_ji exactly) and a pair that
     cannot come within f's reach over the horizon is skipped: both fly at most ``reach``
     (N,) m from where they are, and beyond _PENALTY_ZERO f is exactly zero.
     """
-    n, a = paths.shape[:2]
+    n, a = px.shape[:2]
     pair = np.zeros((n, a, n, a))
     if n < 2:
         return pair
     iu, ju = _upper_pairs(n)
-    start = paths[:, 0, 0, :]  # first step of any candidate; reach covers the rest
+    # First step of any candidate (reach covers the rest), as (N, 3) positions.
+    start = np.stack([px[:, 0, 0], py[:, 0, 0], z], axis=-1)
     gap = np.linalg.norm(start[iu] - start[ju], axis=-1)
     never = params.d_min + params.delta_d / 2.0 + _PENALTY_ZERO * params.delta_d / 8.0
     close = gap - (reach[iu] + reach[ju]) * (1.0 + 1e-9) - 1e-6 <= never
     iu, ju = iu[close], ju[close]
     if iu.size == 0:
         return pair
-    diff = paths[iu][:, :, None, :, :] - paths[ju][:, None, :, :, :]  # (M, A, A, k*, 3)
-    dist = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]
-                   + diff[..., 2] * diff[..., 2])
+    # s_ij(m) over (M, A, A, k*): the same terms as for 3-D path differences.
+    dx = px[iu][:, :, None, :] - px[ju][:, None, :, :]
+    dy = py[iu][:, :, None, :] - py[ju][:, None, :, :]
+    dz = (z[iu] - z[ju])[:, None, None, None]
+    dist = np.sqrt(dx * dx + dy * dy + dz * dz)
     f = collision_penalty(dist, params.d_min, params.delta_d).sum(axis=-1)  # (M, A, A)
     pair[iu, :, ju, :] = f
     pair[ju, :, iu, :] = f.transpose(0, 2, 1)

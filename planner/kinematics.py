@@ -87,18 +87,18 @@ def propagate_uav(
     All inputs broadcast to a common shape S. Returns (x, y, ψ), each (*S, steps): the states
     at k+1 .. k+steps (the horizon's positions p_i(t + m·ΔT), m = 1..k*).
     """
-    xs, ys, ps, v, r = np.broadcast_arrays(
-        np.asarray(x, dtype=float),
-        np.asarray(y, dtype=float),
-        np.asarray(psi, dtype=float),
-        np.asarray(speed, dtype=float),
-        np.asarray(psi_rate, dtype=float),
-    )
+    xs, ys, ps, v, r = (np.asarray(a, dtype=float) for a in (x, y, psi, speed, psi_rate))
+    shape = (*np.broadcast_shapes(xs.shape, ys.shape, ps.shape, v.shape, r.shape), steps)
+    # Each operand keeps its own shape: broadcasting gives every element the same
+    # operations, in the same order, as on the broadcast arrays.
     m = np.arange(steps, dtype=float)  # heading used during step m is ψ_k + m·ψ̇·ΔT
-    headings = ps[..., None] + r[..., None] * m * dt
+    rate = r[..., None]
+    headings = ps[..., None] + rate * m * dt
     out_x = xs[..., None] + np.cumsum(v[..., None] * np.sin(headings) * dt, axis=-1)
     out_y = ys[..., None] + np.cumsum(v[..., None] * np.cos(headings) * dt, axis=-1)
-    out_psi = headings + r[..., None] * dt
+    out_psi = headings + rate * dt
+    if out_x.shape != shape or out_y.shape != shape or out_psi.shape != shape:
+        out_x, out_y, out_psi = (np.broadcast_to(a, shape).copy() for a in (out_x, out_y, out_psi))
     return out_x, out_y, out_psi
 
 

@@ -59,6 +59,7 @@ _ALTITUDE_BAND = 0.5
 _MAX_ALTITUDES = 32
 _DECIDE_MARGIN = 1e-7
 _NO_ROW, _EXACT_ONLY = -1, -2
+_NO_KEY = -(2**40)  # a key term that makes the whole key negative
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,6 +88,7 @@ class _Footprints:
         group: (B,) index into ``groups`` of the other footprints, -1 for rectangles.
         row: (B,) row of the building within its group, -1 for rectangles.
         groups: the non-rectangular footprints, one group per vertex count.
+        all_boxes: every footprint is an axis-aligned rectangle (no ``groups``).
     """
 
     box: Float
@@ -97,6 +99,7 @@ class _Footprints:
     group: Int
     row: Int
     groups: tuple[_PolygonGroup, ...]
+    all_boxes: bool
 
 
 def _is_axis_aligned_rectangle(fp: Float) -> bool:
@@ -138,7 +141,8 @@ def _footprints(city: CityMap) -> _Footprints:
     for a in arrays:
         a.setflags(write=False)
     return _Footprints(
-        box, cull_box, height, float(height.max(initial=0.0)), is_box, group, row, tuple(groups)
+        box, cull_box, height, float(height.max(initial=0.0)), is_box, group, row, tuple(groups),
+        bool(is_box.all()),
     )
 
 
@@ -197,7 +201,11 @@ class _ShadowStore:
     Attributes:
         altitudes: (A,) the altitude z0 of each table, m.
         row_of: (A, N_C) row of (table, cell) in ``lo``/``hi``, _NO_ROW or _EXACT_ONLY.
-        lo, hi: (rows, n_bins) the bounds of planner._shadow_table, m.
+        lo, hi: (rows, n_bins) the bounds of planner._shadow_table, m. Row 0 is a filler
+            that decides nothing (lo = −∞, hi = ∞); the rows of cells start at 1.
+        base: (1 + A·N_C,) for key 1 + table·N_C + cell, the offset of the row's first bin
+            in the flattened ``lo``/``hi``: 0 (the filler) for _EXACT_ONLY and for key 0,
+            the key of pairs without a table; −n_bins for rows not computed yet.
     """
 
     def __init__(self, n_cells: int, n_bins: int) -> None:
@@ -205,8 +213,9 @@ class _ShadowStore:
         self.n_bins = n_bins
         self.altitudes = np.zeros(0)
         self.row_of = np.full((0, n_cells), _NO_ROW, dtype=np.int64)
-        self.lo = np.zeros((0, n_bins))
-        self.hi = np.zeros((0, n_bins))
+        self.lo = np.full((1, n_bins), -np.inf)
+        self.hi = np.full((1, n_bins), np.inf)
+        self.base = np.zeros(1, dtype=np.int64)
         self.n_rows = 0
 
     def slots(self, z: Float, *, create: bool) -> Int:
@@ -230,25 +239,31 @@ class _ShadowStore:
                 self.row_of = np.vstack(
                     [self.row_of, np.full((1, self.n_cells), _NO_ROW, dtype=np.int64)]
                 )
+                self.base = np.concatenate(
+                    [self.base, np.full(self.n_cells, -self.n_bins, dtype=np.int64)]
+                )
                 out[i] = len(self.altitudes) - 1
         return out[inverse.reshape(-1)].reshape(z.shape)
 
     def add_rows(self, slot: int, cells: Int, lo: Float, hi: Float, exact_only: Bool) -> None:
         keep = cells[~exact_only]
-        need = self.n_rows + keep.size
+        need = 1 + self.n_rows + keep.size  # with the filler row 0
         if need > len(self.lo):
             cap = max(need, 2 * len(self.lo), 64)
             grown_lo = np.zeros((cap, self.n_bins))
             grown_hi = np.zeros((cap, self.n_bins))
-            grown_lo[: self.n_rows] = self.lo[: self.n_rows]
-            grown_hi[: self.n_rows] = self.hi[: self.n_rows]
+            grown_lo[: 1 + self.n_rows] = self.lo[: 1 + self.n_rows]
+            grown_hi[: 1 + self.n_rows] = self.hi[: 1 + self.n_rows]
             self.lo, self.hi = grown_lo, grown_hi
-        rows = np.arange(self.n_rows, need)
+        rows = np.arange(1 + self.n_rows, need)
         self.lo[rows] = lo[~exact_only]
         self.hi[rows] = hi[~exact_only]
         self.row_of[slot, keep] = rows
         self.row_of[slot, cells[exact_only]] = _EXACT_ONLY
-        self.n_rows = need
+        key = 1 + slot * self.n_cells
+        self.base[key + keep] = rows * self.n_bins
+        self.base[key + cells[exact_only]] = 0
+        self.n_rows = need - 1
 
     def rows_of(self, slot: int) -> ShadowRows:
         row = self.row_of[slot]
@@ -387,15 +402,10 @@ class VisibilityModel:
         if target.ndim < 1 or target.shape[-1] != 2:
             raise ValueError(f"target_xy must have shape (..., 2), not {target.shape}")
         shape = np.broadcast_shapes(uav.shape[:-1], target.shape[:-1])
-        flat_uav = np.broadcast_to(uav, (*shape, 3)).reshape(-1, 3)
-        flat_target = np.broadcast_to(target, (*shape, 2)).reshape(-1, 2)
         _check_pairs(uav, target)
-        # Table keys on the arrays before broadcasting: guidance passes few distinct UAV
-        # points and cells, each met by many pairs.
-        slot, cell = self._table_keys(uav, target)
-        flat_slot = np.broadcast_to(slot, shape).reshape(-1)
-        flat_cell = np.broadcast_to(cell, shape).reshape(-1)
-        return self._visible_flat(flat_uav, flat_target, flat_slot, flat_cell).reshape(shape)
+        if not shape:  # one pair
+            return self._visible(uav[None], target[None], (1,)).reshape(())
+        return self._visible(uav, target, shape)
 
     def visible_pairs(self, uav_xyz: ArrayLike, target_xy: ArrayLike) -> Bool:
         """V of Eq. 45 for P (UAV, target) pairs: the flat vectorised kernel.
@@ -418,77 +428,94 @@ class VisibilityModel:
                 f"need uav_xyz (P, 3) and target_xy (P, 2), not {uav.shape} and {target.shape}"
             )
         _check_pairs(uav, target)
-        slot, cell = self._table_keys(uav, target)
-        return self._visible_flat(uav, target, slot, cell)
+        return self._visible(uav, target, (len(uav),))
 
-    def _table_keys(self, uav: Float, target: Float) -> tuple[Int, Int]:
-        """The shadow table of each UAV point's altitude and the cell of each target point.
+    def _visible(self, uav: Float, target: Float, shape: tuple[int, ...]) -> Bool:
+        """Eq. 45 for the pairs of uav (..., 3) and target (..., 2), whose batch shapes
+        broadcast to ``shape``; inputs already checked.
 
-        Returns:
-            ``(slot uav.shape[:-1], cell target.shape[:-1])``: -1 where the pair must go to
-            the exact kernel (tables off, no table for that altitude, or a target that is
-            not exactly a cell centre).
+        The arrays of the pairs are formed by broadcasting: guidance passes few distinct UAV
+        points and cells, each met by many pairs, and their table keys are found before.
         """
-        if self.shadow_bins == 0 or len(self._footprints.height) == 0:
-            return np.full(uav.shape[:-1], -1, dtype=np.intp), np.full(
-                target.shape[:-1], -1, dtype=np.intp
-            )
+        wx = uav[..., 0] - target[..., 0]  # (shape) target -> UAV, horizontal, m
+        wy = uav[..., 1] - target[..., 1]
+        z = uav[..., 2]
+        h2 = wx * wx + wy * wy
+        # |r| < R_C (Eq. 45). C order whatever the inputs' strides: the exact kernel's answers
+        # are written back through a flat view.
+        seen: Bool = np.ascontiguousarray(np.sqrt(h2 + z * z) < self.sensor_range)
+        if len(self._footprints.height) == 0:
+            return seen
+        key = self._table_keys(uav, target)
+        exact = seen
+        if key is not None:
+            hidden, decided = self._shadow_decide(wx, wy, h2, key, seen)
+            exact = seen & ~decided
+            seen &= ~hidden
+        todo = np.flatnonzero(exact)
+        if todo.size:
+            # The UAV point and the target of each pair left, from their own batches.
+            at = np.unravel_index(todo, shape)
+            u = _pick(uav, at)  # (n, 3)
+            t = _pick(target, at)  # (n, 2)
+            w = u[:, :2] - t
+            flat = seen.reshape(-1)
+            step = max(1, _CHUNK_ELEMENTS // len(self._footprints.height))
+            for lo in range(0, todo.size, step):
+                part = slice(lo, lo + step)
+                idx = todo[part]
+                flat[idx[self._blocked(t[part], w[part], u[part, 2])]] = False
+        return seen
+
+    def _table_keys(self, uav: Float, target: Float) -> NDArray[np.int64] | None:
+        """The key of each pair's shadow-table row: 1 + table·N_C + cell, broadcast over the
+        UAV points' and targets' batches; 0 where the pair must go to the exact kernel (no
+        table for that altitude, or a target that is not exactly a cell centre): any
+        negative number, which the look-up clips to 0. None when the tables are off.
+        """
+        if self.shadow_bins == 0:
+            return None
         slot = self._shadow.slots(uav[..., 2], create=True)
         grid = self.city.cells
         cell = grid.cell_of(target)
         centre = grid.centres[cell]
         exact = (centre[..., 0] == target[..., 0]) & (centre[..., 1] == target[..., 1])
-        return slot, np.where(exact, cell, -1).astype(np.intp)
+        table = np.where(slot >= 0, slot * grid.n_cells + 1, _NO_KEY)
+        return np.asarray(table + np.where(exact, cell, _NO_KEY))
 
-    def _visible_flat(self, uav: Float, target: Float, slot: Int, cell: Int) -> Bool:
-        """Eq. 45 for (P,) pairs with their table keys (P,) each; inputs already checked."""
-        w = uav[:, :2] - target  # (P, 2) target -> UAV, horizontal, m
-        z = uav[:, 2]  # (P,) m
-        slant = np.sqrt(w[:, 0] * w[:, 0] + w[:, 1] * w[:, 1] + z * z)  # |r|, m
-        seen: Bool = slant < self.sensor_range  # Eq. 45, strict
-        n_buildings = len(self._footprints.height)
-        if n_buildings == 0:
-            return seen
-        exact = seen.copy()
-        fast = np.flatnonzero(seen & (slot >= 0) & (cell >= 0))
-        if fast.size:
-            decided = self._shadow_decide(w[fast], slot[fast], cell[fast])
-            seen[fast[decided == 0]] = False
-            exact[fast[decided >= 0]] = False
-        todo = np.flatnonzero(exact)
-        step = max(1, _CHUNK_ELEMENTS // n_buildings)
-        for lo in range(0, todo.size, step):
-            idx = todo[lo : lo + step]
-            seen[idx[self._blocked(target[idx], w[idx], z[idx])]] = False
-        return seen
-
-    def _shadow_decide(self, w: Float, slot: Int, cell: Int) -> NDArray[np.int8]:
-        """Look pairs in range up in the shadow tables: 1 seen, 0 hidden, -1 undecided.
+    def _shadow_decide(
+        self, wx: Float, wy: Float, h2: Float, key: NDArray[np.int64], seen: Bool
+    ) -> tuple[Bool, Bool]:
+        """Look the pairs up in the shadow tables, filling the rows the pairs in range need.
 
         Args:
-            w: (n, 2) target -> UAV, horizontal, m. slot, cell: (n,) table keys, all >= 0.
+            wx, wy: (shape) target -> UAV, m; h2 = wx² + wy². key: (shape) of
+                :meth:`_table_keys`. seen: (shape) the pairs in range.
+
+        Returns:
+            ``(hidden, decided)``, (shape) each: the look-up shows the pair hidden; it
+            decides the pair (seen or hidden). Pairs without a row are never decided.
         """
         store = self._shadow
-        rows = store.row_of[slot, cell]
-        missing = np.flatnonzero(rows == _NO_ROW)
-        if missing.size:
-            self._fill(slot[missing], cell[missing])
-            rows = store.row_of[slot, cell]
-        decided = np.full(len(rows), -1, dtype=np.int8)
-        use = np.flatnonzero(rows >= 0)
-        if use.size == 0:
-            return decided
-        wx, wy = w[use, 0], w[use, 1]
-        rho = np.sqrt(wx * wx + wy * wy)
+        base = np.take(store.base, key, mode="clip")
+        missing = seen & (base < 0)
+        if missing.any():
+            k = key[missing] - 1
+            self._fill(k // store.n_cells, k % store.n_cells)
+            base = np.take(store.base, key, mode="clip")
         n_bins = store.n_bins
         col = np.floor(np.arctan2(wy, wx) * (n_bins / (2.0 * math.pi))).astype(np.intp)
-        col %= n_bins
-        r = rows[use]
-        lo = store.lo[r, col]
-        hi = store.hi[r, col]
-        decided[use[rho <= lo * (1.0 - _DECIDE_MARGIN)]] = 1
-        decided[use[rho > hi * (1.0 + _DECIDE_MARGIN)]] = 0
-        return decided
+        if n_bins & (n_bins - 1) == 0:
+            col &= n_bins - 1  # = col % n_bins for a power of two, negative col included
+        else:
+            col %= n_bins
+        at = base + col  # in the filler row 0 where base is 0; clipped to it where < 0
+        lo = np.take(store.lo.reshape(-1), at, mode="clip")
+        hi = np.take(store.hi.reshape(-1), at, mode="clip")
+        rho = np.sqrt(h2)
+        hidden = rho > hi * (1.0 + _DECIDE_MARGIN)
+        decided = hidden | (rho <= lo * (1.0 - _DECIDE_MARGIN))
+        return hidden, decided
 
     def _fill(self, slot: Int, cell: Int) -> None:
         """Compute the shadow-table rows of the (slot, cell) combinations given."""
@@ -523,9 +550,10 @@ class VisibilityModel:
         o, d = target[pair], w[pair]
         # Step 2: exact for rectangles, a necessary condition for the other footprints.
         hit = _meets_open_box(o, d, fp.box[bld], tau_h)
-        rest = np.flatnonzero(hit & ~fp.is_box[bld])
-        if rest.size:
-            hit[rest] = self._meets_polygons(o[rest], d[rest], bld[rest], tau_h[rest])
+        if not fp.all_boxes:
+            rest = np.flatnonzero(hit & ~fp.is_box[bld])
+            if rest.size:
+                hit[rest] = self._meets_polygons(o[rest], d[rest], bld[rest], tau_h[rest])
         blocked = np.zeros(len(z), dtype=bool)
         blocked[pair[hit]] = True
         return blocked
@@ -548,31 +576,37 @@ class VisibilityModel:
         return out
 
 
-def _slab(o: Float, d: Float, a: Float, b: Float) -> tuple[Float, Float]:
-    """Open τ-interval on which a < o + τ·d < b; (C,) each. Empty means lo >= hi."""
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        ta = (a - o) / d
-        tb = (b - o) / d
-    lo = np.minimum(ta, tb)
-    hi = np.maximum(ta, tb)
-    flat = d == 0.0
-    if np.any(flat):
-        inside = (a < o) & (o < b)
-        lo = np.where(flat, np.where(inside, -np.inf, np.inf), lo)
-        hi = np.where(flat, np.where(inside, np.inf, -np.inf), hi)
-    return lo, hi
+def _pick(a: Float, at: tuple[Int, ...]) -> Float:
+    """(n, D) the rows of ``a`` (..., D) that numpy broadcasting pairs with the multi-indices
+    ``at`` (n,) each of the broadcast batch shape (leading axes added, length-1 axes repeated)."""
+    batch = a.shape[:-1]
+    lead = len(at) - len(batch)
+    index = tuple(0 if m == 1 else i for i, m in zip(at[lead:], batch, strict=True))
+    if any(m != 1 for m in batch):  # an index array: advanced indexing gives (n, D)
+        return np.asarray(a[index])
+    return np.broadcast_to(a[index], (len(at[0]), a.shape[-1]))
 
 
 def _meets_open_box(o: Float, d: Float, box: Float, tau_h: Float) -> Bool:
     """Whether o + τ·d, τ in [0, tau_h], meets the open box (C, 4); o, d (C, 2), tau_h (C,).
 
-    The open τ-intervals of the two axes and the closed [0, tau_h] intersect iff the largest
+    The slab method, both axes at once: per axis the open τ-interval on which
+    box_lo < o + τ·d < box_hi; they and the closed [0, tau_h] intersect iff the largest
     lower end is below the smallest upper end (tau_h > 0 always).
     """
-    lo_x, hi_x = _slab(o[:, 0], d[:, 0], box[:, 0], box[:, 2])
-    lo_y, hi_y = _slab(o[:, 1], d[:, 1], box[:, 1], box[:, 3])
-    enter = np.maximum(np.maximum(lo_x, lo_y), 0.0)
-    leave = np.minimum(np.minimum(hi_x, hi_y), tau_h)
+    a, b = box[:, :2], box[:, 2:]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        ta = (a - o) / d
+        tb = (b - o) / d
+    lo = np.minimum(ta, tb)
+    hi = np.maximum(ta, tb)
+    flat = d == 0.0  # parallel to that axis: inside the slab everywhere or nowhere
+    if flat.any():
+        inside = (a < o) & (o < b)
+        lo = np.where(flat, np.where(inside, -np.inf, np.inf), lo)
+        hi = np.where(flat, np.where(inside, np.inf, -np.inf), hi)
+    enter = np.maximum(np.maximum(lo[:, 0], lo[:, 1]), 0.0)
+    leave = np.minimum(np.minimum(hi[:, 0], hi[:, 1]), tau_h)
     return np.asarray(enter < leave)
 
 

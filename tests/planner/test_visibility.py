@@ -432,9 +432,41 @@ def test_shadow_tables_decide_most_road_cell_pairs(table1_city: CityMap) -> None
     uav = np.c_[target + dist[:, None] * np.c_[np.cos(bearing), np.sin(bearing)],
                 rng.choice([100.0, 110.0], len(cells))]
     tabled = VisibilityModel.for_map(table1_city, sensor_range=400.0)
-    slot, cell = tabled._table_keys(uav, target)
-    decided = tabled._shadow_decide(uav[:, :2] - target, slot, cell)
-    assert np.mean(decided >= 0) > 0.9
+    key = tabled._table_keys(uav, target)
+    assert key is not None
+    w = uav[:, :2] - target
+    h2 = w[:, 0] * w[:, 0] + w[:, 1] * w[:, 1]
+    in_range = np.sqrt(h2 + uav[:, 2] * uav[:, 2]) < 400.0
+    _, decided = tabled._shadow_decide(w[:, 0], w[:, 1], h2, key, in_range)
+    assert in_range.mean() > 0.99
+    assert np.mean(decided[in_range]) > 0.9
+
+
+@pytest.mark.parametrize("bins", [0, 256])
+def test_visible_on_strided_batches_equals_the_flat_pairs(
+    table1_city: CityMap, bins: int
+) -> None:
+    # Batches in any memory layout (a fancy-indexed middle axis, a transposed array,
+    # broadcast views) give the answers of the same pairs flattened, table look-up and exact
+    # kernel alike: UAV points (4, 6, 5) at both flight altitudes over cell centres (5, 9).
+    rng = np.random.default_rng(8)
+    grid = table1_city.cells
+    road = grid.centres[rng.choice(grid.road_cells, (5, 9))]
+    uav = np.concatenate([road[:, :4].transpose(1, 0, 2)[:, None] + rng.uniform(
+        -250.0, 250.0, (4, 6, 5, 2)), np.full((4, 6, 5, 1), 100.0)], axis=-1)
+    uav[1::2, ..., 2] = 110.0
+    strided = uav[:, :, [4, 0, 3, 1, 2], :][:, :, [1, 3, 4, 2, 0], :]  # same values, strides
+    assert not strided[..., None, :].flags.c_contiguous
+    model = VisibilityModel.for_map(table1_city, sensor_range=400.0, shadow_bins=bins)
+    for u, cells in ((strided[..., None, :], road), (np.asfortranarray(uav)[..., None, :],
+                                                     np.asfortranarray(road))):
+        got = model.visible(u, cells[None, None])  # (4, 6, 5, 9)
+        flat = model.visible_pairs(
+            np.broadcast_to(u, (4, 6, 5, 9, 3)).reshape(-1, 3),
+            np.broadcast_to(cells, (4, 6, 5, 9, 2)).reshape(-1, 2),
+        )
+        assert 0.1 < flat.mean() < 0.9
+        np.testing.assert_array_equal(got.ravel(), flat)
 
 
 def test_shadow_tables_agree_with_the_exact_kernel_on_non_convex_map() -> None:
