@@ -294,42 +294,23 @@ class CampaignResult:
         raise KeyError(task)
 
 
+@dataclass(frozen=True, eq=False)
 class _MapTables:
-    """A map and its precomputed tables, shared by every run on the map in one worker."""
-
-    def __init__(self, city: CityMap, visibility: VisibilityModel, predictor: Predictor,
-                 cache: VisibilityCache | None) -> None:
-        self.city = city
-        self.visibility = visibility
-        self.predictor = predictor
-        self.cache = cache
-        self._exact: VisibilityModel | None = None
-
-    def visibility_for(self, level: str) -> VisibilityModel:
-        """The visibility model a run at ``level`` uses; every one gives the same answers.
-
-        Level ``none`` spreads its prediction over a disc (Eq. 16-20) that covers most of the
-        cells near the target, buildings included, and asks Eq. 45 for a different set of
-        them at every step: filling their shadow-table rows (about 5,000 per flight altitude
-        on a Table 1 city, most used a few times) costs more than the exact kernel spends on
-        them, so that level evaluates V with the exact kernel. The tables and the exact
-        kernel answer identically (docs/performance.md), so this changes no trajectory.
-        """
-        if level not in _EXACT_KERNEL_LEVELS:
-            return self.visibility
-        if self._exact is None:
-            self._exact = VisibilityModel.for_map(
-                self.city, sensor_range=self.visibility.sensor_range, shadow_bins=0
-            )
-        return self._exact
+    city: CityMap
+    visibility: VisibilityModel
+    predictor: Predictor
+    cache: VisibilityCache | None
 
 
 _local = threading.local()
 _CACHE_SIZE = 4
 # A map's tables on disk are rewritten after a run only when it added more than this fraction.
 _CACHE_MIN_GROWTH = 0.1
-# Levels whose runs use the exact visibility kernel instead of the shadow tables (above).
-_EXACT_KERNEL_LEVELS: tuple[str, ...] = ("none",)
+# Every level uses the shadow tables. Level none asks V for about 5,000 cells per flight
+# altitude on a Table 1 city (its disc of Eq. 16-20 covers buildings too); evaluating them with
+# the exact kernel instead (shadow_bins=0, the same answers) was measured: it saves the none
+# run's row filling but the informed levels then fill their own rows, and the four levels of a
+# map cost as much or more (CPU time 22.8 s and 24.0 s against 20.6 s and 22.5 s for 16 runs).
 
 
 def _tables(campaign: Campaign, behaviour: str, index: int) -> _MapTables:
@@ -354,9 +335,10 @@ def _tables(campaign: Campaign, behaviour: str, index: int) -> _MapTables:
             n_uavs = campaign.scenario.n_uavs
             disk.load(visibility, [cfg.uav.altitude(i) for i in range(n_uavs)])
         tables = _MapTables(
-            city, visibility,
-            Predictor(city, params=cfg.prediction, target=cfg.target, dt=cfg.dt),
-            disk,
+            city=city,
+            visibility=visibility,
+            predictor=Predictor(city, params=cfg.prediction, target=cfg.target, dt=cfg.dt),
+            cache=disk,
         )
         cache[key] = tables
         while len(cache) > _CACHE_SIZE:
@@ -376,7 +358,7 @@ def execute_run(campaign: Campaign, task: RunTask) -> RunOutcome:
     result = run_scenario(
         tables.city, config, spec, seed,
         vehicle=campaign.vehicle,
-        visibility=tables.visibility_for(task.level),
+        visibility=tables.visibility,
         predictor=tables.predictor,
         record_trace=task.trace,
         snapshot_step=campaign.steps // 2 if task.snapshot else None,

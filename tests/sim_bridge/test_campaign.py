@@ -10,7 +10,6 @@ import pytest
 from planner.config import INFORMATION_LEVELS, PlannerConfig, dataclass_from_mapping
 from planner.errors import ConfigError
 from planner.manhattan import ManhattanSpec, generate_manhattan
-from planner.visibility import VisibilityModel
 from sim_bridge.campaign import (
     Campaign,
     CampaignResult,
@@ -163,21 +162,6 @@ def test_progress_reports_every_run() -> None:
     run_campaign(_campaign(levels=("none", "all"), scenario=ScenarioSpec(duration=5.0)),
                  workers=1, progress=lambda d, n: calls.append((d, n)))
     assert calls == [(0, 2), (1, 2), (2, 2)]
-
-
-def test_level_none_flies_the_same_run_with_the_exact_kernel() -> None:
-    # The campaign evaluates V at level none with the exact kernel, not the shadow tables.
-    c = _campaign(levels=("none",), traces=True)
-    out = execute_run(c, RunTask("paper", "traffic_rules", "none", 0, trace=True))
-    b = BEHAVIOURS.index("traffic_rules")
-    city = c.map_for("traffic_rules", 0)
-    tables = VisibilityModel.for_map(city, sensor_range=c.config.sensor.range, shadow_bins=256)
-    direct = run_scenario(city, c.config.with_level("none"), c.scenario, run_seed(3, b, 0),
-                          visibility=tables, record_trace=True)
-    assert tables.shadow_rows() and len(tables.shadow_rows()[0].cells) > 0  # tables were used
-    assert out.trace is not None and direct.trace is not None
-    for col, values in direct.trace.items():
-        np.testing.assert_array_equal(out.trace[col], values)
 
 
 def test_a_pool_sends_each_map_s_runs_to_one_worker_with_the_serial_outcomes() -> None:
