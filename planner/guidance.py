@@ -90,12 +90,11 @@ def candidate_tables(
     """Evaluate every candidate of every UAV against the probability map."""
     n = len(uavs)
     k = prediction.prob.shape[0]
-    rates = np.asarray(params.rate_fractions, dtype=float) * uav.psi_rate_max  # Eq. 49
-    x0 = np.array([u.x for u in uavs])[:, None]
-    y0 = np.array([u.y for u in uavs])[:, None]
-    psi0 = np.array([u.psi for u in uavs])[:, None]
-    v = np.array([u.speed for u in uavs])[:, None]
-    z = np.array([u.z for u in uavs])
+    rates = _rates(tuple(params.rate_fractions), uav.psi_rate_max)  # Eq. 49
+    state = np.array([(u.x, u.y, u.psi, u.speed, u.z) for u in uavs], dtype=float)
+    state = state.reshape(n, 5)
+    x0, y0, psi0, v = state[:, 0:1], state[:, 1:2], state[:, 2:3], state[:, 3:4]  # (N, 1)
+    z = state[:, 4]
     px, py, _ = propagate_uav(x0, y0, psi0, v, rates[None, :], dt, k)  # (N, A, k*)
     paths = np.empty((*px.shape, 3))
     paths[..., 0] = px
@@ -108,7 +107,7 @@ def candidate_tables(
     vis = visibility.visible(paths[:, :, :, None, :], prediction.cell_xy[None, None, :, :, :])
     vis = vis & (prob[None, None] > 0.0)
     # Eq. 51: J¹_i = Σ_m Σ_c (1 − V(c, p_i(t + mΔT))) · P(c, m).
-    loss = np.sum(prob[None, None]) - np.einsum("namp,mp->na", vis.astype(float), prob)
+    loss = prob.sum() - np.einsum("namp,mp->na", vis.astype(float), prob)
     loss = np.asarray(loss, dtype=float)
     # Eq. 52 with u = v·ψ̇ (Eq. 50), normalised by u_max² so W2 is dimensionless:
     # J²_i = ½ Σ_m (u / u_max)², the command being held over the horizon.
@@ -131,13 +130,30 @@ def candidate_tables(
 
     # Eq. 53-54. The paper's Eq. 53 multiplies f by s_ij, which makes the penalty vanish as two
     # UAVs close in, so it would reward collisions; we use J³_i = Σ_m Σ_{j≠i} f(s_ij(m)).
-    pair = _pair_penalty(px, py, z, v[:, 0] * dt * k, params)
+    pair = _pair_penalty(paths, v[:, 0] * dt * k, params)
     return CandidateTables(rates, paths, vis, loss, control, tie, pair)
 
 
 # f of Eq. 54 is exactly 0.0 in double precision once (d − d0 − Δd/2) / (Δd/8) >= this
 # (tanh rounds to 1 from about 19.1 on).
 _PENALTY_ZERO = 20.0
+
+
+@functools.cache
+def _rates(fractions: tuple[float, ...], psi_rate_max: float) -> Float:
+    """The heading-rate candidates of Eq. 49, rad/s, read-only, made once per setting."""
+    rates = np.asarray(fractions, dtype=float) * psi_rate_max
+    rates.setflags(write=False)
+    return rates
+
+
+@functools.cache
+def _ordered_pairs(n: int) -> tuple[Int, Int]:
+    """Every (i, j), i != j, in row-major order (the order of a double loop), read-only."""
+    i, j = np.nonzero(~np.eye(n, dtype=bool))
+    i.setflags(write=False)
+    j.setflags(write=False)
+    return i, j
 
 
 @functools.cache
@@ -149,35 +165,39 @@ def _upper_pairs(n: int) -> tuple[Int, Int]:
     return iu, ju
 
 
-def _pair_penalty(px: Float, py: Float, z: Float, reach: Float, params: GuidanceParams) -> Float:
-    """(N, A, N, A) Σ_m f(s_ij(m)) of Eq. 54 for paths px, py (N, A, k*) at altitudes z (N,),
-    zero for i == j.
+def _pair_penalty(paths: Float, reach: Float, params: GuidanceParams) -> Float:
+    """(N, A, N, A) Σ_m f(s_ij(m)) of Eq. 54 for paths (N, A, k*, 3), zero for i == j.
 
     Each unordered pair of UAVs is evaluated once (s_ij = s_ji exactly) and a pair that
     cannot come within f's reach over the horizon is skipped: both fly at most ``reach``
     (N,) m from where they are, and beyond _PENALTY_ZERO f is exactly zero.
     """
-    n, a = px.shape[:2]
+    n, a = paths.shape[:2]
     pair = np.zeros((n, a, n, a))
     if n < 2:
         return pair
     iu, ju = _upper_pairs(n)
-    # First step of any candidate (reach covers the rest), as (N, 3) positions.
-    start = np.stack([px[:, 0, 0], py[:, 0, 0], z], axis=-1)
-    gap = np.linalg.norm(start[iu] - start[ju], axis=-1)
+    start = paths[:, 0, 0, :]  # first step of any candidate; reach covers the rest
+    gap = start[iu] - start[ju]
+    gap = np.sqrt(np.add.reduce(gap * gap, axis=-1))  # np.linalg.norm(gap, axis=-1)
     never = params.d_min + params.delta_d / 2.0 + _PENALTY_ZERO * params.delta_d / 8.0
     close = gap - (reach[iu] + reach[ju]) * (1.0 + 1e-9) - 1e-6 <= never
-    iu, ju = iu[close], ju[close]
-    if iu.size == 0:
+    if not close.any():
         return pair
-    # s_ij(m) over (M, A, A, k*): the same terms as for 3-D path differences.
-    dx = px[iu][:, :, None, :] - px[ju][:, None, :, :]
-    dy = py[iu][:, :, None, :] - py[ju][:, None, :, :]
-    dz = (z[iu] - z[ju])[:, None, None, None]
-    dist = np.sqrt(dx * dx + dy * dy + dz * dz)
-    f = collision_penalty(dist, params.d_min, params.delta_d).sum(axis=-1)  # (M, A, A)
-    pair[iu, :, ju, :] = f
-    pair[ju, :, iu, :] = f.transpose(0, 2, 1)
+    if close.size == 1:  # two UAVs: plain slices instead of gathers, the same arithmetic
+        diff = paths[0][:, None, :, :] - paths[1][None, :, :, :]  # (A, A, k*, 3)
+    else:
+        iu, ju = iu[close], ju[close]
+        diff = paths[iu][:, :, None, :, :] - paths[ju][:, None, :, :, :]  # (M, A, A, k*, 3)
+    dist = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]
+                   + diff[..., 2] * diff[..., 2])
+    f = collision_penalty(dist, params.d_min, params.delta_d).sum(axis=-1)  # ([M,] A, A)
+    if close.size == 1:
+        pair[0, :, 1, :] = f
+        pair[1, :, 0, :] = f.T
+    else:
+        pair[iu, :, ju, :] = f
+        pair[ju, :, iu, :] = f.transpose(0, 2, 1)
     return pair
 
 
@@ -220,7 +240,7 @@ def _joint_cost(t: CandidateTables, params: GuidanceParams, choice: Sequence[int
     unary = _unary(t, params)
     c = np.asarray(choice, dtype=np.intp)
     n = len(c)
-    i, j = np.nonzero(~np.eye(n, dtype=bool))  # (i, j) pairs in row-major order
+    i, j = _ordered_pairs(n)  # (i, j) pairs in row-major order
     terms = np.concatenate(
         [[0.0], unary[np.arange(n), c], params.w3 * t.pair_penalty[i, c[i], j, c[j]]]
     )
@@ -319,14 +339,14 @@ def plan_guidance(
     j1 = t.visibility_loss[idx, choice]
     j2 = t.control[idx, choice]
     tie = t.tie_break[idx, choice]
-    pi, pj = np.nonzero(~np.eye(n, dtype=bool))  # row-major, the order of a double loop
-    j3 = float(np.add.accumulate(
-        np.concatenate([[0.0], t.pair_penalty[pi, choice[pi], pj, choice[pj]]])
-    )[-1])
+    pi, pj = _ordered_pairs(n)
+    j3 = 0.0
+    for term in t.pair_penalty[pi, choice[pi], pj, choice[pj]].tolist():
+        j3 += term  # in the order of a double loop over (i, j)
     vis = t.visible[idx, choice]  # (N, k*, P)
     seen = vis.any(axis=0)  # (k*, P)
     k = prediction.prob.shape[0]
-    predicted_visibility = float(np.sum(seen * prediction.prob) / max(k, 1))
+    predicted_visibility = float((seen * prediction.prob).sum() / max(k, 1))
     costs = {
         "visibility": params.w1 * float(j1.sum()),
         "control": params.w2 * float(j2.sum()),

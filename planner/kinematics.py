@@ -88,7 +88,6 @@ def propagate_uav(
     at k+1 .. k+steps (the horizon's positions p_i(t + m·ΔT), m = 1..k*).
     """
     xs, ys, ps, v, r = (np.asarray(a, dtype=float) for a in (x, y, psi, speed, psi_rate))
-    shape = (*np.broadcast_shapes(xs.shape, ys.shape, ps.shape, v.shape, r.shape), steps)
     # Each operand keeps its own shape: broadcasting gives every element the same
     # operations, in the same order, as on the broadcast arrays.
     m = np.arange(steps, dtype=float)  # heading used during step m is ψ_k + m·ψ̇·ΔT
@@ -97,7 +96,8 @@ def propagate_uav(
     out_x = xs[..., None] + np.cumsum(v[..., None] * np.sin(headings) * dt, axis=-1)
     out_y = ys[..., None] + np.cumsum(v[..., None] * np.cos(headings) * dt, axis=-1)
     out_psi = headings + rate * dt
-    if out_x.shape != shape or out_y.shape != shape or out_psi.shape != shape:
+    if not out_x.shape == out_y.shape == out_psi.shape:  # together they meet every input
+        shape = np.broadcast_shapes(out_x.shape, out_y.shape, out_psi.shape)
         out_x, out_y, out_psi = (np.broadcast_to(a, shape).copy() for a in (out_x, out_y, out_psi))
     return out_x, out_y, out_psi
 

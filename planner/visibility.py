@@ -60,6 +60,7 @@ _MAX_ALTITUDES = 32
 _DECIDE_MARGIN = 1e-7
 _NO_ROW, _EXACT_ONLY = -1, -2
 _NO_KEY = -(2**40)  # a key term that makes the whole key negative
+_MEMO_SIZE = 16  # altitude arrays whose table keys are remembered
 
 
 @dataclass(frozen=True, eq=False)
@@ -217,6 +218,7 @@ class _ShadowStore:
         self.hi = np.full((1, n_bins), np.inf)
         self.base = np.zeros(1, dtype=np.int64)
         self.n_rows = 0
+        self._terms: dict[tuple[tuple[int, ...], bytes], NDArray[np.int64]] = {}
 
     def slots(self, z: Float, *, create: bool) -> Int:
         """(n,) table of each altitude z (n,), m; -1 where there is none (and no room).
@@ -244,6 +246,27 @@ class _ShadowStore:
                 )
                 out[i] = len(self.altitudes) - 1
         return out[inverse.reshape(-1)].reshape(z.shape)
+
+    def key_terms(self, z: Float) -> NDArray[np.int64]:
+        """1 + table·N_C for the table of each altitude z (any shape, created if need be),
+        _NO_KEY where there is none: the table's part of a row key.
+
+        Remembered for altitude arrays whose every altitude has a table: tables are only
+        ever added after the others, so the first one within _ALTITUDE_BAND of such an
+        altitude stays the same (guidance asks for the same UAV altitudes every step).
+        """
+        memo = (z.shape, z.tobytes())
+        terms = self._terms.get(memo)
+        if terms is not None:
+            return terms
+        slot = self.slots(z, create=True)
+        terms = np.where(slot >= 0, slot * self.n_cells + 1, _NO_KEY)
+        if np.all(slot >= 0):
+            if len(self._terms) >= _MEMO_SIZE:
+                del self._terms[next(iter(self._terms))]  # the oldest
+            terms.setflags(write=False)
+            self._terms[memo] = terms
+        return terms
 
     def add_rows(self, slot: int, cells: Int, lo: Float, hi: Float, exact_only: Bool) -> None:
         keep = cells[~exact_only]
@@ -278,9 +301,12 @@ class _ShadowStore:
 
 
 def _check_pairs(uav: Float, target: Float) -> None:
-    if not (np.all(np.isfinite(uav)) and np.all(np.isfinite(target))):
+    # A finite sum has only finite terms: that cheap test first, the exact one when it fails
+    # (finite terms may still overflow the sum).
+    finite = math.isfinite(uav.sum()) and math.isfinite(target.sum())
+    if not (finite or (np.isfinite(uav).all() and np.isfinite(target).all())):
         raise ValueError("uav_xyz and target_xy must be finite")
-    if np.any(uav[..., 2] <= 0.0):
+    if uav.size and uav[..., 2].min() <= 0.0:
         raise ValueError("every UAV altitude uav_xyz[..., 2] must be > 0 m (above the ground)")
 
 
@@ -475,13 +501,17 @@ class VisibilityModel:
         """
         if self.shadow_bins == 0:
             return None
-        slot = self._shadow.slots(uav[..., 2], create=True)
         grid = self.city.cells
-        cell = grid.cell_of(target)
-        centre = grid.centres[cell]
-        exact = (centre[..., 0] == target[..., 0]) & (centre[..., 1] == target[..., 1])
-        table = np.where(slot >= 0, slot * grid.n_cells + 1, _NO_KEY)
-        return np.asarray(table + np.where(exact, cell, _NO_KEY))
+        # planner.citymap.CellGrid.cell_of and .centres, both axes at once: the same
+        # operations, so the same cell and the same centre.
+        origin = np.array([grid.x0, grid.y0])
+        ixy = np.floor((target - origin) / grid.size)
+        np.maximum(ixy, 0.0, out=ixy)
+        np.minimum(ixy, [grid.nx - 1, grid.ny - 1], out=ixy)
+        on_centre = origin + (ixy + 0.5) * grid.size == target
+        cell = ixy[..., 1] * grid.nx + ixy[..., 0]
+        cell_key = np.where(on_centre[..., 0] & on_centre[..., 1], cell, float(_NO_KEY))
+        return np.asarray(self._shadow.key_terms(uav[..., 2]) + cell_key.astype(np.int64))
 
     def _shadow_decide(
         self, wx: Float, wy: Float, h2: Float, key: NDArray[np.int64], seen: Bool
