@@ -170,7 +170,9 @@ def run_scenario(
         ts = target.state
         states = [v.state for v in vehicles]
         uav_xyz = np.array([[s.x, s.y, s.z] for s in states])
-        seen = vis_model.visible(uav_xyz, np.broadcast_to([ts.x, ts.y], (n, 2)))
+        # The flat kernel of Eq. 45 on the n (UAV, target) pairs: visible()'s answers
+        # without its broadcasting.
+        seen = vis_model.visible_pairs(uav_xyz, np.array([[ts.x, ts.y]] * n))
         visible[k] = seen
         # Noise is drawn for every UAV at every step, seen or not, to keep streams aligned.
         eps = noise.normal(0.0, sigma, size=(n, 2))

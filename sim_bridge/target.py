@@ -693,16 +693,25 @@ class TargetSimulator:
         self._pieces = pieces
         self._k += 1
         keep = self._odo - self.dynamics.approach_window
-        while len(self._samples) > 2 and self._samples[1][0] < keep:
-            self._samples.popleft()
+        samples = self._samples
+        while len(samples) > 2 and samples[1][0] < keep:
+            samples.popleft()
 
     def _choose_accel(self, rem: float) -> float:
         """The acceleration for the next ``rem`` seconds: towards the cruise speed, and no
         faster than every constraint ahead allows (max braking always satisfies them)."""
+        # The hot path of the target (every substep): min()/max() are written as the
+        # comparisons the builtins make (the first argument kept on ties), the same floats.
         dyn = self.dynamics
         v, s, dec = self._v, self._s, dyn.decel_max
-        a = min((self._v_des - v) / rem, dyn.accel_max, (dyn.v_max - v) / rem)
-        a = max(a, -dec)
+        a = (self._v_des - v) / rem  # min(towards cruise, accel_max, towards v_max)
+        if dyn.accel_max < a:
+            a = dyn.accel_max
+        top = (dyn.v_max - v) / rem
+        if top < a:
+            a = top
+        if -dec > a:
+            a = -dec
         # Constraint (point, cap): after rem at acceleration a, v'² <= cap² + 2·dec·(d - Δs);
         # that is alpha·a² + beta·a + gamma <= 0 and holds at a = -dec.
         alpha = rem * rem
@@ -710,9 +719,14 @@ class TargetSimulator:
         for point, cap in self._constraint_list():
             gamma = v * v - cap * cap - 2.0 * dec * (point - s) + 2.0 * dec * v * rem
             if (alpha * a + beta) * a + gamma > 0.0:
-                disc = max(beta * beta - 4.0 * alpha * gamma, 0.0)
-                a = min(a, -2.0 * gamma / (beta + math.sqrt(disc)))  # the upper root
-        a = max(a, -dec)
+                disc = beta * beta - 4.0 * alpha * gamma
+                if disc < 0.0:
+                    disc = 0.0
+                root = -2.0 * gamma / (beta + math.sqrt(disc))  # the upper root
+                if root < a:
+                    a = root
+        if -dec > a:
+            a = -dec
         if v + a * rem < 0.0:
             a = -dec  # it comes to rest within rem: brake fully, the safe side
         return a
@@ -720,11 +734,11 @@ class TargetSimulator:
     def _piece(self, t: float, rem: float, pieces: list[_Piece]) -> float:
         """Drive at constant acceleration until the next event or ``rem``; return the time."""
         dyn, legs = self.dynamics, self._legs
-        if self._decision_pending() and (
-            legs.length[self._leg] - self._s <= dyn.decision_distance + 1e-9
-        ):
+        pending = self._decision_pending()
+        if pending and legs.length[self._leg] - self._s <= dyn.decision_distance + 1e-9:
             self._decide()
-        a = self._choose_accel(rem)
+            pending = self._decision_pending()
+        a = self._choose_accel(rem)  # changes neither the plan nor a planned U-turn
         v, s = self._v, self._s
         if v <= 0.0 and a <= 0.0:
             pieces.append((t, rem, self._leg, s, 0.0, 0.0, self._odo))
@@ -736,7 +750,7 @@ class TargetSimulator:
         point, kind = (
             (self._uturn_at, _UTURN_POINT) if self._uturn_at is not None else (length, _NODE)
         )
-        if self._decision_pending() and length - dyn.decision_distance > s:
+        if pending and length - dyn.decision_distance > s:
             point, kind = min((point, kind), (length - dyn.decision_distance, _DECIDE))
         tau, event = rem, 0
         if a < 0.0 and v + a * rem <= 0.0:
@@ -758,7 +772,8 @@ class TargetSimulator:
             ds = point - s
         self._s = s + ds
         self._odo += ds
-        self._v = 0.0 if event == _REST else max(v + a * tau, 0.0)
+        v_end = v + a * tau
+        self._v = 0.0 if event == _REST else (v_end if v_end >= 0.0 else 0.0)  # max(., 0.0)
         self._samples.append((self._odo, self._v))
         t_event = t + tau
         if event == _NODE:
