@@ -225,24 +225,29 @@ class RoadNetwork:
         return route[::-1]
 
     @cached_property
-    def _centrelines(self) -> tuple[Float, Float, Float]:
-        """(1, S, 2) segment starts, (1, S, 2) start -> end vectors, (1, S) their squared
-        lengths (at least 1e-12), m: the constant part of point_to_segment_distance."""
+    def _centrelines(self) -> tuple[Float, Float, Float, Float, Float]:
+        """(S,) segment start x and y, start -> end vector x and y, and its squared length
+        (at least 1e-12), m: the constant part of point_to_segment_distance."""
         ends = self.node_xy[self.seg_nodes]  # (S, 2, 2)
-        a = ends[:, 0][None]
-        ab = (ends[:, 1] - ends[:, 0])[None]
+        a = ends[:, 0]
+        ab = ends[:, 1] - ends[:, 0]
         denom = np.maximum(np.sum(ab * ab, axis=-1), 1e-12)
-        for arr in (a, ab, denom):
+        out = (a[:, 0].copy(), a[:, 1].copy(), ab[:, 0].copy(), ab[:, 1].copy(), denom)
+        for arr in out:
             arr.setflags(write=False)
-        return a, ab, denom
+        return out
 
     def point_to_segment_distance(self, points: Float) -> Float:
         """(P, S) distance from each point (P, 2) to each segment's centreline, m."""
-        a, ab, denom = self._centrelines
-        ap = points[:, None, :] - a
-        t = np.clip(np.sum(ap * ab, axis=-1) / denom, 0.0, 1.0)
-        closest = a + t[..., None] * ab
-        return np.asarray(np.linalg.norm(points[:, None, :] - closest, axis=-1), dtype=float)
+        ax, ay, abx, aby, denom = self._centrelines
+        px, py = points[:, 0:1], points[:, 1:2]  # (P, 1)
+        # The nearest point a + t·ab, t = clip((p − a)·ab / |ab|², 0, 1), coordinate by
+        # coordinate (a sum of two products, as np.sum over the pair).
+        t = ((px - ax) * abx + (py - ay) * aby) / denom
+        t = np.minimum(np.maximum(t, 0.0), 1.0)
+        dx = px - (ax + t * abx)
+        dy = py - (ay + t * aby)
+        return np.asarray(np.sqrt(dx * dx + dy * dy), dtype=float)
 
 
 def check_road_ids(
@@ -309,8 +314,11 @@ class CellGrid:
 
     def cell_of(self, points: Float) -> Int:
         """Index of the closest cell centre for each point (P, 2); points off the grid clip."""
-        ix = np.clip(np.floor((points[..., 0] - self.x0) / self.size), 0, self.nx - 1)
-        iy = np.clip(np.floor((points[..., 1] - self.y0) / self.size), 0, self.ny - 1)
+        # np.minimum(np.maximum(.)) is np.clip without its dispatch overhead.
+        ix = np.floor((points[..., 0] - self.x0) / self.size)
+        iy = np.floor((points[..., 1] - self.y0) / self.size)
+        ix = np.minimum(np.maximum(ix, 0), self.nx - 1)
+        iy = np.minimum(np.maximum(iy, 0), self.ny - 1)
         return np.asarray(iy * self.nx + ix, dtype=np.int64)
 
 

@@ -20,6 +20,10 @@ Float = NDArray[np.float64]
 # χ² with 2 degrees of freedom, 99.9 %: the default innovation gate.
 CHI2_2DOF_999 = 13.815510557964274
 
+# The measurement matrix: the position of the state [x, y, vx, vy].
+_H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+_H.setflags(write=False)
+
 
 @dataclass(frozen=True, kw_only=True)
 class Detection:
@@ -114,13 +118,13 @@ class TrackEstimator:
     def _predicted(self, t: float, *, q_scale: float = 1.0) -> tuple[Float, Float]:
         assert self._x is not None and self._p is not None
         dt = max(0.0, t - self._t)
-        f = np.eye(4)
-        f[0, 2] = f[1, 3] = dt
+        f = np.array([[1.0, 0.0, dt, 0.0], [0.0, 1.0, 0.0, dt],
+                      [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
         q = self.params.accel_psd * q_scale
-        q1 = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]) * q
-        qm = np.zeros((4, 4))
-        qm[np.ix_([0, 2], [0, 2])] = q1
-        qm[np.ix_([1, 3], [1, 3])] = q1
+        # White-acceleration noise per axis, [[dt³/3, dt²/2], [dt²/2, dt]]·q, on (x, vx)
+        # and on (y, vy).
+        a, b, c = dt**3 / 3 * q, dt**2 / 2 * q, dt * q
+        qm = np.array([[a, 0.0, b, 0.0], [0.0, a, 0.0, b], [b, 0.0, c, 0.0], [0.0, b, 0.0, c]])
         return f @ self._x, f @ self._p @ f.T + qm
 
     def predict_to(self, t: float) -> None:
@@ -139,8 +143,7 @@ class TrackEstimator:
         if det.t < self._t - 1e-9:
             self.rejected["stale"] += 1
             return TrackUpdate(False, "stale")
-        h = np.zeros((2, 4))
-        h[0, 0] = h[1, 1] = 1.0
+        h = _H
         r = np.eye(2) * max(det.sigma, 0.1) ** 2
         z = np.array([det.x, det.y])
         # A car turning at an intersection accelerates far beyond the cruise process noise
