@@ -387,6 +387,9 @@ def pattern_accuracies(
         decel = 0.0
 
     turn_ratio = high_turn_ratio_accuracy(passages, threshold=params.turn_ratio_threshold)
+    counts = [0, 0, 0, 0]
+    for p in passages:
+        counts[p.manoeuvre] += 1
     return PatternAccuracies(
         traffic_rules=traffic,
         shortest_path=shortest,
@@ -394,6 +397,7 @@ def pattern_accuracies(
         high_turn_ratio=turn_ratio,
         slowing_down=slowing_down,
         origin_node=origin,
+        manoeuvre_counts=(counts[0], counts[1], counts[2], counts[3]),
     )
 
 

@@ -125,6 +125,18 @@ class CooperativePredictionParams:
             (v² − V1²)/(2·a_max) + v·Δt of it); a target that brakes late says nothing
             earlier, and nothing about the intersections after the next. Ours: off; it
             measured no better on the closed loop (docs/prediction.md).
+        speed_sigma: at the dynamics and all levels each sample drives at its own constant
+            speed, the estimate's plus N(0, speed_sigma²), clipped to [V3, v_T,max], m/s
+            (0: every sample at the estimate's speed, as section 4).
+        record_prior: at level all, each manoeuvre's probability at an intersection is
+            multiplied by 4·(n_x + 1)/(n + 4), its Laplace-smoothed frequency among the n
+            passages of the record, before the patterns refine the PMF (renormalised).
+        midblock_uturn_prob: the per-step mid-block U-turn probability of this mode's
+            prediction (None: ``prediction.midblock_uturn_prob``); over the 12-step horizon
+            0.02 per step turns a fifth of the samples round.
+        negative_information: while the target is lost, the road samples that a UAV would
+            have seen at a lost step (Eq. 45 from where it was) are replaced by copies of
+            the others: no detection came, so the target was not there.
     """
 
     braking: bool = True
@@ -133,6 +145,10 @@ class CooperativePredictionParams:
     decelerating_weight: float = 1.0
     high_turn_ratio_weight: float = 1.0
     decelerating_ahead: bool = False
+    speed_sigma: float = 0.0
+    record_prior: bool = False
+    midblock_uturn_prob: float | None = None
+    negative_information: bool = False
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -361,6 +377,13 @@ def _validate_cooperative_prediction(c: CooperativePredictionParams) -> None:
         v = getattr(c, name)
         if not (math.isfinite(v) and 0.0 <= v <= 1.0):
             raise ConfigError(f"prediction.cooperative.{name}", f"must be in [0, 1], not {v!r}")
+    u = c.midblock_uturn_prob
+    if u is not None and not (math.isfinite(u) and 0.0 <= u <= 1.0):
+        raise ConfigError("prediction.cooperative.midblock_uturn_prob",
+                          f"must be in [0, 1] or null, not {u!r}")
+    if not (math.isfinite(c.speed_sigma) and c.speed_sigma >= 0.0):
+        raise ConfigError("prediction.cooperative.speed_sigma",
+                          f"must be a finite number >= 0, not {c.speed_sigma!r}")
 
 
 def _validate_cooperative(c: CooperativeParams) -> None:

@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -41,8 +43,12 @@ from .config import (
 from .errors import PlannerError
 from .patterns import PATTERNS, PatternAccuracies
 
+if TYPE_CHECKING:
+    from .visibility import VisibilityModel
+
 __all__ = [
     "MANOEUVRE_CARDINAL_SHIFT",
+    "NegativeInformation",
     "PredictionError",
     "Predictor",
     "ProbabilityMap",
@@ -116,6 +122,20 @@ class TargetEstimate:
                 raise PredictionError(f"estimate.{name}", f"must be finite and >= 0, not {v}")
         if not math.isfinite(self.t):
             raise PredictionError("estimate.t", f"must be finite, not {self.t}")
+
+
+@dataclass(frozen=True, eq=False)
+class NegativeInformation:
+    """Where the UAVs looked while the target was lost, and did not see it (ours).
+
+    Attributes:
+        visibility: the Eq. 45 model the detections come from.
+        uav_xyz: one entry per lost step j = 1..round(lost_for/Δt): the (U, 3) UAV positions,
+            map frame, m, at the estimate's time + j·Δt, or None where unknown.
+    """
+
+    visibility: VisibilityModel
+    uav_xyz: Sequence[Float | None]
 
 
 @dataclass(frozen=True, eq=False)
@@ -329,6 +349,7 @@ class Predictor:
         *,
         accuracies: PatternAccuracies | None = None,
         level: str | None = None,
+        negative: NegativeInformation | None = None,
     ) -> ProbabilityMap:
         """The probability map of the next k* steps.
 
@@ -338,6 +359,10 @@ class Predictor:
             rng: every random draw comes from it.
             accuracies: the recognised patterns (used at level ``all`` only; None: none).
             level: information level; default ``params.level``.
+            negative: while the target is lost, where the UAVs looked without seeing it
+                (road levels only; ours, the cooperative mode): after each lost step, the
+                samples any UAV would have seen then are replaced by copies of the others
+                (unless every sample would have been seen).
 
         Returns:
             The map; same ``rng`` state, same map, bit for bit.
@@ -370,7 +395,7 @@ class Predictor:
         else:
             if self._roads.seg_nodes.shape[0] == 0 or self._nearest_road_cell[0] < 0:
                 raise PredictionError("level", f"{lv!r} needs a map with roads")
-            samples = self._propagate(estimate, rng, lv, acc)
+            samples = self._propagate(estimate, rng, lv, acc, negative)
             # Closest road cell (section 4): the cell holding the sample, moved to the
             # nearest road cell when the sample sits at the road's very edge.
             cells = self._nearest_road_cell[self.city.cells.cell_of(samples)]
@@ -415,7 +440,7 @@ class Predictor:
 
     def _propagate(
         self, estimate: TargetEstimate, rng: np.random.Generator, level: str,
-        acc: PatternAccuracies,
+        acc: PatternAccuracies, negative: NegativeInformation | None = None,
     ) -> Float:
         """(k*, N_sim, 2) sample positions propagated along the road graph (Alg. 3, Eq. 12).
 
@@ -453,15 +478,36 @@ class Predictor:
         # With braking (cooperative mode): where on its segment each sample could begin to
         # brake for the node ahead, m (its place now; 0 after each crossing).
         brake_from = s.copy() if ctx.braking else None
-        ctx.cross_intersections(seg, fwd, s, rng, brake_from)
+        coop = self.cooperative
+        if coop is not None and coop.speed_sigma > 0.0 and level != "road":
+            # Ours (cooperative mode): each sample keeps its own speed, spread about the
+            # estimate's (the target changes speed; the estimate's jitters).
+            draw = speed + coop.speed_sigma * rng.standard_normal(n)
+            speeds = np.clip(draw, self.target.v3, max(self.target.v_max, speed))
+        else:
+            speeds = np.full(n, speed)
+        ctx.cross_intersections(seg, fwd, s, rng, brake_from, speeds)
         out = np.empty((k, n, 2))
         for step in range(extra + k):
             ctx.midblock_manoeuvre(seg, fwd, s, rng, brake_from)
-            s += speed * self.dt  # Eq. 12
-            ctx.cross_intersections(seg, fwd, s, rng, brake_from)
+            s += speeds * self.dt  # Eq. 12
+            ctx.cross_intersections(seg, fwd, s, rng, brake_from, speeds)
             if step >= extra:
                 # s < 0 only while braking (cooperative mode) holds a sample at its node.
                 out[step - extra] = roads.positions(seg, fwd, np.maximum(s, 0.0), lateral)
+            elif negative is not None and step < len(negative.uav_xyz):
+                xyz = negative.uav_xyz[step]
+                if xyz is not None:
+                    pos = roads.positions(seg, fwd, np.maximum(s, 0.0), lateral)
+                    seen = negative.visibility.visible(xyz[:, None, :], pos[None]).any(axis=0)
+                    n_seen = int(seen.sum())
+                    if 0 < n_seen < n:
+                        # Not detected, so not where a UAV could see it: resample the rest.
+                        src = rng.choice(np.flatnonzero(~seen), size=n_seen)
+                        dst = np.flatnonzero(seen)
+                        for arr in (seg, fwd, s, lateral, speeds, brake_from):
+                            if arr is not None:
+                                arr[dst] = arr[src]
         return out
 
     def _context(self, level: str, acc: PatternAccuracies, speed: float) -> _Context:
@@ -475,13 +521,15 @@ class Predictor:
         coop = self.cooperative
         braking = coop is not None and coop.braking and level in ("dynamics", "all")
         ahead = braking and coop is not None and coop.decelerating_ahead
+        prior = (acc.manoeuvre_counts if coop is not None and coop.record_prior
+                 and level == "all" else None)
         key = (level, v <= self.target.v1, v <= self.target.v2,
                tuple(float(getattr(acc, name)) for name in PATTERNS),
-               acc.origin_node, acc.slowing_down, braking, ahead,
-               speed if braking else None)
+               acc.origin_node, acc.slowing_down, braking, ahead, prior)
         ctx = self._contexts.get(key)
         if ctx is None:
-            ctx = _Context(self, level, acc, speed, braking=braking, decelerating_ahead=ahead)
+            ctx = _Context(self, level, acc, speed, braking=braking, decelerating_ahead=ahead,
+                           record_prior=prior)
             if len(self._contexts) >= _MAX_CONTEXTS:
                 self._contexts.pop(next(iter(self._contexts)))
             self._contexts[key] = ctx
@@ -531,9 +579,15 @@ class _Context:
     def __init__(
         self, predictor: Predictor, level: str, acc: PatternAccuracies, speed: float, *,
         braking: bool = False, decelerating_ahead: bool = False,
+        record_prior: tuple[int, int, int, int] | None = None,
     ) -> None:
         self.roads = predictor._roads
         self.braking = braking
+        # Ours (cooperative mode): the record's Laplace-smoothed manoeuvre frequencies, x 4.
+        self.prior: Float | None = None
+        if record_prior is not None:
+            counts = np.asarray(record_prior, dtype=float)
+            self.prior = 4.0 * (counts + 1.0) / (counts.sum() + 4.0)
         self.dt = predictor.dt
         self.params = predictor.params
         self.target = predictor.target
@@ -570,21 +624,18 @@ class _Context:
             # Ours (cooperative mode): the tables of the slower arrival-speed classes the
             # sample can brake into, by Eq. 28's indicators: [0, V2], (V2, V1], above V1.
             t = self.target
-            speeds = (t.v2, t.v1, max(speed, t.v1))
+            speeds = (t.v2, t.v1, t.v1 + 1.0)  # Eq. 27 depends on v only through Eq. 28
             self.class_bounds = np.stack([
                 _election_bounds(self.intersection_pmf(node_all, heading_all, speed=v)[0])
                 for v in speeds
             ])  # (3, 4M, 3)
             # decelerating_ahead: the tables of the later intersections, without the
             # decelerating pattern; the next one keeps class_bounds.
-            self.ahead_distance = np.inf
+            self.ahead_limited = False
             self.later_bounds = self.class_bounds
             if decelerating_ahead and any(name == "decelerating" for name, _ in self.patterns):
-                v = max(speed, t.v3)
-                if not acc.slowing_down:
-                    # Not slowing says "straight on" only within braking distance (+ one step).
-                    self.ahead_distance = max(v * v - t.v1 * t.v1, 0.0) / (2 * t.accel_max) + (
-                        v * self.dt)
+                # Not slowing says "straight on" only within braking distance (+ one step).
+                self.ahead_limited = not acc.slowing_down
                 self.later_bounds = np.stack([
                     _election_bounds(self.intersection_pmf(
                         node_all, heading_all, speed=v, skip="decelerating")[0])
@@ -677,6 +728,8 @@ class _Context:
             v = self.speed if speed is None else speed
             base = turn_pmf_dynamics(v, True, self.target)  # Eq. 27, E_I = 1
         pmf = base[None, :] * exists
+        if self.prior is not None:
+            pmf = pmf * self.prior[None, :]
         total = pmf.sum(axis=1)
         none_left = total <= 0.0
         pmf[none_left] = exists[none_left]
@@ -698,7 +751,7 @@ class _Context:
 
     def cross_intersections(
         self, seg: Int, fwd: Bool, s: Float, rng: np.random.Generator,
-        brake_from: Float | None = None,
+        brake_from: Float | None = None, speeds: Float | None = None,
     ) -> None:
         """Move every sample past the end of its segment onto the next one (in place).
 
@@ -706,9 +759,12 @@ class _Context:
         the slowest speed it can reach at the node, braking at a_max from ``brake_from``
         on its segment: v_arr² = max(0, v² − 2·a_max·(length − brake_from)); a sample that
         turns faster than V1 (U-turns faster than V2) loses (v − cap)²/a_max metres to the
-        braking and re-acceleration.
+        braking and re-acceleration. ``speeds`` (N,) m/s: each sample's (default the
+        context's).
         """
         roads = self.roads
+        v_all = speeds if speeds is not None or brake_from is None else np.full(
+            seg.size, self.speed)
         for _ in range(_MAX_HOPS):
             length = self.seg_length[seg]
             over = np.flatnonzero(s >= length)
@@ -725,9 +781,13 @@ class _Context:
                 start = np.where(brake_from[over] < 0.0, -brake_from[over] - 1.0,
                                  brake_from[over])
                 ahead = length[over] - start
-                cls = self._arrival_class(ahead)
+                assert v_all is not None
+                v = np.maximum(v_all[over], self.target.v3)
+                cls = self._arrival_class(ahead, v)
                 # decelerating_ahead: the pattern speaks of the next node, within its range.
-                nxt = (brake_from[over] >= 0.0) & (ahead <= self.ahead_distance)
+                nxt = brake_from[over] >= 0.0
+                if self.ahead_limited:
+                    nxt &= ahead <= self._braking_distance(v) + v * self.dt
                 bounds = np.where(nxt[:, None], self.class_bounds[cls, row],
                                   self.later_bounds[cls, row])
             x = _elect(rng.random(over.size), bounds)  # Eq. 26, Alg. 1
@@ -736,7 +796,7 @@ class _Context:
             if brake_from is not None:
                 # The lag may exceed the leftover: the sample then waits at the node (s < 0
                 # is drawn at the node) until it has made up for it.
-                s[over] -= self._manoeuvre_lag(x)
+                s[over] -= self._manoeuvre_lag(x, v)
                 brake_from[over] = -1.0  # brakes from the node (0), past its first node
             seg[over] = new_seg
             fwd[over] = roads.seg_nodes[new_seg, 0] == node
@@ -745,20 +805,24 @@ class _Context:
         length = roads.seg_length[seg]
         s[:] = np.minimum(s, np.nextafter(length, 0.0))
 
-    def _arrival_class(self, distance: Float) -> Int:
-        """(N,) Eq. 28's class of the slowest arrival speed after braking over ``distance``
-        (N,) m at a_max: 0 at most V2, 1 at most V1, 2 above (ours, cooperative mode)."""
+    def _braking_distance(self, v: Float) -> Float:
+        """(N,) m to brake from ``v`` (N,) m/s to V1 at a_max (ours, cooperative mode)."""
         t = self.target
-        v = max(self.speed, t.v3)
+        return np.asarray(np.maximum(v * v - t.v1 * t.v1, 0.0) / (2.0 * t.accel_max))
+
+    def _arrival_class(self, distance: Float, v: Float) -> Int:
+        """(N,) Eq. 28's class of the slowest arrival speed after braking from ``v`` (N,)
+        m/s over ``distance`` (N,) m at a_max: 0 at most V2, 1 at most V1, 2 above (ours,
+        cooperative mode)."""
+        t = self.target
         v_arr = np.sqrt(np.maximum(v * v - 2.0 * t.accel_max * np.maximum(distance, 0.0), 0.0))
         return np.asarray((v_arr > t.v2).astype(np.int64) + (v_arr > t.v1), dtype=np.int64)
 
-    def _manoeuvre_lag(self, x: Int) -> Float:
-        """(N,) m lost by braking from v to the manoeuvre's cap (V1 turns, V2 U-turns) at
-        a_max and re-accelerating: (v − cap)²/a_max (ours, cooperative mode)."""
+    def _manoeuvre_lag(self, x: Int, v: Float) -> Float:
+        """(N,) m lost by braking from ``v`` (N,) m/s to the manoeuvre's cap (V1 turns, V2
+        U-turns) at a_max and re-accelerating: (v − cap)²/a_max (ours, cooperative mode)."""
         t = self.target
-        v = max(self.speed, t.v3)
-        cap = np.select([x == U_TURN, (x == RIGHT) | (x == LEFT)], [t.v2, t.v1], np.inf)
+        cap = np.array([np.inf, t.v2, t.v1, t.v1])[x]  # by manoeuvre: straight, U, R, L
         return np.asarray(np.maximum(v - cap, 0.0) ** 2 / t.accel_max)
 
     def _turn_pattern_mask(self, name: str) -> Bool:

@@ -23,7 +23,7 @@ from .cooperative import plan_cooperative
 from .guidance import GuidanceResult, plan_guidance
 from .kinematics import UavState
 from .patterns import PatternAccuracies
-from .prediction import Predictor, ProbabilityMap, TargetEstimate
+from .prediction import NegativeInformation, Predictor, ProbabilityMap, TargetEstimate
 from .tracking import Detection, TrackEstimator, TrackParams, TrackUpdate
 from .visibility import VisibilityModel
 
@@ -126,6 +126,9 @@ class PlannerSession:
         # The cooperative planner: its longer-horizon predictor and last sequences by uav_id.
         self._coop_predictor: Predictor | None = None
         self._coop_previous: dict[int, np.ndarray] = {}
+        # (t, (U, 3) UAV positions) of the steps since the last fix: where the UAVs looked
+        # without seeing the target (the cooperative mode's negative information).
+        self._looked: list[tuple[float, np.ndarray]] = []
 
     # Operator controls -------------------------------------------------------------------
     def set_level(self, level: str) -> None:
@@ -190,6 +193,11 @@ class PlannerSession:
             passage = self._detector.update(t, self.tracker.position, self.tracker.velocity)
             if passage is not None:
                 self.history = self.history.with_passage(passage)
+        if fresh:
+            self._looked.clear()
+        elif uavs and not detections:  # a rejected detection is no evidence of absence
+            self._looked.append((t, np.array([[u.x, u.y, u.z] for u in uavs], dtype=float)))
+            del self._looked[:-64]
         if self._last_fix is None:
             return PlanStep(t, (), None, None, None, PatternAccuracies(), tuple(updates))
         estimate, accuracies, prediction = self._predict(t)
@@ -228,8 +236,19 @@ class PlannerSession:
         accuracies = PatternAccuracies()
         if self.config.prediction.level == "all":
             accuracies = self._pattern_accuracies(fix)
+        negative = None
+        if (self.config.guidance.planner == "cooperative"
+                and self.config.prediction.cooperative.negative_information
+                and estimate.lost_for > 0.0 and self._looked):
+            dt = self.config.dt
+            looked = {round((lt - fix.t) / dt): xyz for lt, xyz in self._looked if lt > fix.t}
+            steps = round(estimate.lost_for / dt)
+            negative = NegativeInformation(
+                self.visibility, [looked.get(j) for j in range(1, steps + 1)]
+            )
         prediction = self._predictor().predict(
-            estimate, self.rng, accuracies=accuracies, level=self.config.prediction.level
+            estimate, self.rng, accuracies=accuracies, level=self.config.prediction.level,
+            negative=negative,
         )
         return estimate, accuracies, prediction
 
@@ -256,10 +275,13 @@ class PlannerSession:
         with its refinements of the model (``prediction.cooperative``)."""
         if self.config.guidance.planner != "cooperative":
             return self.predictor
-        params = dataclasses.replace(
-            self.predictor.params, horizon=self.config.guidance.cooperative.horizon
-        )
         refinements = self.config.prediction.cooperative
+        uturn = refinements.midblock_uturn_prob
+        params = dataclasses.replace(
+            self.predictor.params, horizon=self.config.guidance.cooperative.horizon,
+            midblock_uturn_prob=self.predictor.params.midblock_uturn_prob if uturn is None
+            else uturn,
+        )
         coop = self._coop_predictor
         if coop is None or coop.params != params or coop.cooperative != refinements:
             coop = self._coop_predictor = Predictor(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import numpy as np
@@ -25,6 +26,7 @@ from planner.mapformat import point_in_polygon
 from planner.patterns import PatternAccuracies
 from planner.prediction import (
     MANOEUVRE_CARDINAL_SHIFT,
+    NegativeInformation,
     PredictionError,
     Predictor,
     ProbabilityMap,
@@ -35,6 +37,7 @@ from planner.prediction import (
     turn_pmf_road,
     velocity_update,
 )
+from planner.visibility import VisibilityModel
 
 TARGET = TargetParams()  # V1 = 22, V2 = 18, V3 = 4, v_max = 25 m/s
 ORIGIN = GeodeticOrigin(40.0, -74.0)
@@ -568,10 +571,73 @@ def test_decelerating_ahead_speaks_only_within_braking_distance(
     assert abs(_arm_fractions(m.samples[-1])["N"] - straight) < 0.03
 
 
+def test_speed_sigma_gives_each_sample_its_own_speed() -> None:
+    # 10 m/s east from x = 100 with speed_sigma = 2 m/s: after 5 s, x = 100 + 5·v_j with v_j
+    # ~ N(10, 2²) (V3 = 4 m/s is 3σ below): mean 150 m, std 10 m. The road level keeps
+    # the estimate's speed.
+    pred = Predictor(STRAIGHT, params=PredictionParams(n_sim=4000, midblock_uturn_prob=0.0),
+                     target=TARGET, dt=1.0,
+                     cooperative=CooperativePredictionParams(speed_sigma=2.0))
+    m = pred.predict(_estimate(100.0, 0.0, 10.0, 0.0), np.random.default_rng(26),
+                     level="dynamics")
+    x = m.samples[4, :, 0]
+    assert abs(float(np.mean(x)) - 150.0) < 0.6
+    assert abs(float(np.std(x)) - 10.0) < 0.6
+    assert float(np.min(m.samples[0, :, 0])) >= 100.0 + TARGET.v3 - 1e-9  # clipped at V3
+    m = pred.predict(_estimate(100.0, 0.0, 10.0, 0.0), np.random.default_rng(26), level="road")
+    np.testing.assert_allclose(m.samples[4, :, 0], 150.0)
+
+
+def test_record_prior_weighs_manoeuvres_by_their_frequency_in_the_record() -> None:
+    # 10 m/s through the plus (Eq. 27: 1/4 each). A record of 6 straight, 0 U-turns, 2 right,
+    # 0 left: weights 4·(7, 1, 3, 1)/12, so straight 7/12, U-turn 1/12, right 3/12, left 1/12.
+    pred = Predictor(PLUS_TWO_WAY, params=PredictionParams(n_sim=6000, midblock_uturn_prob=0.0),
+                     target=TARGET, dt=1.0,
+                     cooperative=CooperativePredictionParams(record_prior=True))
+    acc = PatternAccuracies(manoeuvre_counts=(6, 0, 2, 0))
+    m = pred.predict(THROUGH_CENTRE, np.random.default_rng(27), level="all", accuracies=acc)
+    frac = _arm_fractions(m.samples[-1])
+    for arm, p in {"N": 7 / 12, "S": 1 / 12, "E": 3 / 12, "W": 1 / 12}.items():
+        assert abs(frac[arm] - p) < 0.03, (arm, frac)
+    # Below level all the record is not used.
+    m = pred.predict(THROUGH_CENTRE, np.random.default_rng(27), level="dynamics",
+                     accuracies=acc)
+    assert abs(_arm_fractions(m.samples[-1])["N"] - 0.25) < 0.03
+
+
+def test_cooperative_midblock_uturn_prob_is_validated() -> None:
+    assert CooperativePredictionParams().midblock_uturn_prob is None
+    with pytest.raises(ConfigError, match="prediction.cooperative.midblock_uturn_prob"):
+        PlannerConfig(prediction=PredictionParams(
+            cooperative=CooperativePredictionParams(midblock_uturn_prob=1.5)))
+
+
+def test_negative_information_removes_samples_a_uav_would_have_seen() -> None:
+    # Lost 1 s ago at x = 100 m, 10 m/s east, along-road spread 20 m. At the lost step a UAV
+    # 100 m above x = 0 with R_C = sqrt(100² + 100²) saw the road up to x = 100 m and saw no
+    # target: every sample was then beyond x = sqrt(100² − 10²) (it may be 10 m off the
+    # centreline), and 10·m m farther m steps later.
+    pred = _predictor(STRAIGHT, n_sim=2000, midblock_uturn_prob=0.0)
+    est = _estimate(100.0, 0.0, 10.0, 0.0, position_sigma=20.0, lost_for=1.0)
+    vis = VisibilityModel.for_map(STRAIGHT, sensor_range=math.hypot(100.0, 100.0))
+    looked = NegativeInformation(vis, [np.array([[0.0, 0.0, 100.0]])])
+    m = pred.predict(est, np.random.default_rng(28), level="road", negative=looked)
+    for step in range(m.horizon):
+        assert float(np.min(m.samples[step, :, 0])) > math.sqrt(99e2) + 10.0 * (step + 1)
+    plain = pred.predict(est, np.random.default_rng(28), level="road")
+    assert float(np.min(plain.samples[0, :, 0])) < 100.0
+    # A UAV that would have seen every sample says nothing: the map is the plain one.
+    everywhere = NegativeInformation(VisibilityModel.for_map(STRAIGHT, sensor_range=5000.0),
+                                     [np.array([[500.0, 0.0, 100.0]])])
+    m = pred.predict(est, np.random.default_rng(28), level="road", negative=everywhere)
+    np.testing.assert_array_equal(m.samples, plain.samples)
+
+
 @pytest.mark.parametrize("name", ["traffic_rules_weight", "shortest_path_weight",
-                                  "decelerating_weight", "high_turn_ratio_weight"])
+                                  "decelerating_weight", "high_turn_ratio_weight",
+                                  "speed_sigma"])
 def test_cooperative_prediction_weights_are_validated(name: str) -> None:
-    for bad in (-0.1, 1.5, float("nan")):
+    for bad in (-0.1, float("nan")) + ((1.5,) if name != "speed_sigma" else ()):
         with pytest.raises(ConfigError, match=f"prediction.cooperative.{name}"):
             PlannerConfig(prediction=PredictionParams(
                 cooperative=CooperativePredictionParams(**{name: bad})))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -164,3 +165,14 @@ def test_cooperative_mode_predicts_with_its_refinements(table1_city: CityMap) ->
     assert session.predictor.cooperative is None  # the paper mode's is section 4's
     session.set_planner("paper")
     assert session._predictor() is session.predictor
+
+
+def test_cooperative_mode_may_set_its_own_midblock_uturn_rate(table1_city: CityMap) -> None:
+    config = PlannerConfig().with_planner("cooperative")
+    default = PlannerSession(table1_city, config, seed=4)._predictor()
+    assert default.params.midblock_uturn_prob == config.prediction.midblock_uturn_prob
+    coop = dataclasses.replace(config.prediction.cooperative, midblock_uturn_prob=0.005)
+    own = config.replace(prediction=dataclasses.replace(config.prediction, cooperative=coop))
+    session = PlannerSession(table1_city, own, seed=4)
+    assert session._predictor().params.midblock_uturn_prob == 0.005
+    assert session.predictor.params.midblock_uturn_prob == 0.02
