@@ -30,6 +30,7 @@ left to the exact kernel altogether: there the boundary conventions decide.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -159,10 +160,14 @@ def shadow_bounds(
     rel = np.arctan2(v[..., 1], v[..., 0]) - centre[:, None]
     rel = (rel + math.pi) % (2.0 * math.pi) - math.pi
     v_ang = centre[:, None] + rel  # (E, K) unwrapped vertex directions
-    e = np.roll(v, -1, axis=1) - v  # (E, K, 2) edges
-    ee = np.sum(e * e, axis=-1)
+    e = np.empty_like(v)  # (E, K, 2) edges, np.roll(v, -1, axis=1) - v
+    np.subtract(v[:, 1:], v[:, :-1], out=e[:, :-1])
+    np.subtract(v[:, 0], v[:, -1], out=e[:, -1])
+    vx, vy, ex, ey = v[..., 0], v[..., 1], e[..., 0], e[..., 1]
+    ee = ex * ex + ey * ey  # the sums over the last axis, written out
     with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.clip(np.where(ee > 0.0, -np.sum(v * e, axis=-1) / ee, 0.0), 0.0, 1.0)
+        u = np.where(ee > 0.0, -(vx * ex + vy * ey) / ee, 0.0)
+    u = np.minimum(np.maximum(u, 0.0), 1.0)
     foot = v + u[..., None] * e  # (E, K, 2) nearest point of each edge to T
     f_ang = centre[:, None] + (
         (np.arctan2(foot[..., 1], foot[..., 0]) - centre[:, None] + math.pi) % (2.0 * math.pi)
@@ -171,8 +176,9 @@ def shadow_bounds(
     v_dist = np.hypot(v[..., 0], v[..., 1])
     f_dist = np.hypot(foot[..., 0], foot[..., 1])
     width = 2.0 * math.pi / n_bins
-    j0 = np.floor((v_ang.min(axis=1) - 2 * _WIDEN) / width).astype(np.int64)
-    j1 = np.floor((v_ang.max(axis=1) + 2 * _WIDEN) / width).astype(np.int64)
+    cols = [v_ang[:, k] for k in range(v_ang.shape[1])]  # min/max column by column
+    j0 = np.floor((functools.reduce(np.minimum, cols) - 2 * _WIDEN) / width).astype(np.int64)
+    j1 = np.floor((functools.reduce(np.maximum, cols) + 2 * _WIDEN) / width).astype(np.int64)
     count = j1 - j0 + 1  # bins each entry spans
     # Boundary rays: entry i has rays j0..j1 + 1, row i·(its count + 1) + q being the ray
     # at the low side of bin j0 + q; one per boundary (rounding of a direction, 1e-15 rad,
@@ -186,12 +192,20 @@ def shadow_bounds(
     near = np.empty(len(ent))
     first = np.empty(len(ent))
     crosses = np.empty(len(ent), dtype=bool)
-    boxed = geometry.is_box[bld[ent]]
-    for sel, fn in ((np.flatnonzero(boxed), _ray_entry_box),
-                    (np.flatnonzero(~boxed), _ray_entry_polygon)):
+    boxed = geometry.is_box[bld]
+    if boxed.all():
+        x0, x1, y0, y1 = (side[ent] for side in _box_sides(box, t))
+        near[:], first[:], crosses[:] = _ray_entry_box(x0, x1, y0, y1, theta)
+    else:
+        ray_boxed = boxed[ent]
+        sel = np.flatnonzero(ray_boxed)
         if sel.size:
             es = ent[sel]
-            near[sel], first[sel], crosses[sel] = fn(v[es], e[es], theta[sel])
+            x0, x1, y0, y1 = (side[es] for side in _box_sides(box, t))
+            near[sel], first[sel], crosses[sel] = _ray_entry_box(x0, x1, y0, y1, theta[sel])
+        sel = np.flatnonzero(~ray_boxed)
+        es = ent[sel]
+        near[sel], first[sel], crosses[sel] = _ray_entry_polygon(v[es], e[es], theta[sel])
     # Per bin row: its two boundary rays.
     row_ent = np.repeat(np.arange(len(cell)), count)  # (EB,)
     low = np.arange(len(row_ent)) + row_ent  # the low ray of each row (one extra per entry)
@@ -205,7 +219,7 @@ def shadow_bounds(
     for ang, dist_k, into_hi in ((v_ang, v_dist, True), (f_ang, f_dist, False)):
         for side in (-2 * _WIDEN, 2 * _WIDEN):
             jb = np.floor((ang + side) / width).astype(np.int64) - j0[:, None]  # (E, K)
-            row = bin_start[:, None] + np.clip(jb, 0, count[:, None] - 1)
+            row = bin_start[:, None] + np.minimum(np.maximum(jb, 0), count[:, None] - 1)
             np.minimum.at(lo_c, row.ravel(), dist_k.ravel())
             if into_hi:
                 np.maximum.at(hi_c, row.ravel(), dist_k.ravel())
@@ -213,30 +227,35 @@ def shadow_bounds(
         lo_c = lo_c / s_max[b]
         hi_c = np.where(covers, hi_c / s_min[b], np.inf)
     lo_c = np.where(np.isnan(lo_c), np.inf, lo_c)
-    # Reduce over the buildings of each cell: entries of equal rank within their cell have
-    # distinct cells, so each rank is one plain (duplicate-free) update.
-    first_of_cell = np.searchsorted(cell, cell, side="left")
-    rank = (np.arange(len(cell)) - first_of_cell)[row_ent]
-    row_cell = cell[row_ent]
+    # Reduce over the buildings of each cell (a minimum: the order does not matter).
     col = (j0[row_ent] + np.arange(len(row_ent)) - bin_start[row_ent]) % n_bins
-    for r in range(int(rank.max()) + 1):
-        pick = np.flatnonzero(rank == r)
-        rc, cc = row_cell[pick], col[pick]
-        lo[rc, cc] = np.minimum(lo[rc, cc], lo_c[pick])
-        hi[rc, cc] = np.minimum(hi[rc, cc], hi_c[pick])
+    at = cell[row_ent] * n_bins + col
+    np.minimum.at(lo.reshape(-1), at, lo_c)
+    np.minimum.at(hi.reshape(-1), at, hi_c)
     return lo, hi, exact_only
 
 
-def _ray_entry_box(v: Float, e: Float, theta: Float) -> tuple[Float, Float, Bool]:
+def _box_sides(box: Float, t: Float) -> tuple[Float, Float, Float, Float]:
+    """(E,) each: x0, x1, y0, y1 of the boxes (E, 4) relative to the points t (E, 2).
+
+    Rounding is monotonic, so these are the extreme vertex coordinates of the footprint
+    relative to t, bit for bit: min_k (v_k − t) = (min_k v_k) − t.
+    """
+    return (box[:, 0] - t[:, 0], box[:, 2] - t[:, 0], box[:, 1] - t[:, 1], box[:, 3] - t[:, 1])
+
+
+def _ray_entry_box(
+    x0: Float, x1: Float, y0: Float, y1: Float, theta: Float
+) -> tuple[Float, Float, Bool]:
     """:func:`_ray_entry_polygon` for axis-aligned rectangles, by the slab method.
+
+    Args:
+        x0, x1, y0, y1: (n,) the rectangle relative to T, m. theta: (n,) ray directions.
 
     The ray meets the closed box on [enter, leave] when enter <= leave; its first boundary
     point is then at ``enter`` (T is outside the box). A ray that misses by rounding is
     covered by the vertex candidates of its bin, so no tolerance is needed here.
     """
-    del e
-    x0, x1 = v[:, :, 0].min(axis=1), v[:, :, 0].max(axis=1)
-    y0, y1 = v[:, :, 1].min(axis=1), v[:, :, 1].max(axis=1)
     dx, dy = np.cos(theta), np.sin(theta)
     with np.errstate(divide="ignore", invalid="ignore"):
         ax, bx = x0 / dx, x1 / dx
