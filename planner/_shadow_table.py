@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,7 +40,7 @@ from numpy.typing import NDArray
 
 from .citymap import CityMap
 
-__all__ = ["SHADOW_TABLE_VERSION", "ShadowGeometry", "shadow_bounds"]
+__all__ = ["SHADOW_TABLE_VERSION", "Band", "ShadowGeometry", "shadow_bounds", "shadow_bounds_bands"]
 
 Float = NDArray[np.float64]
 Int = NDArray[np.int64]
@@ -112,6 +113,22 @@ def _box_distance(points: Float, box: Float) -> Float:
     return np.asarray(np.hypot(dx, dy))
 
 
+@dataclass(frozen=True)
+class Band:
+    """One table's altitude band for :func:`shadow_bounds_bands`.
+
+    Attributes:
+        z_lo, z_hi: the altitudes the bounds hold for, m, 0 < z_lo <= z_hi.
+        reach: the largest horizontal UAV offset in range, m: sqrt(R_C² − z_lo²).
+        wanted: (C,) bool, the ground points whose rows this band needs.
+    """
+
+    z_lo: float
+    z_hi: float
+    reach: float
+    wanted: Bool
+
+
 def shadow_bounds(
     geometry: ShadowGeometry,
     targets: Float,
@@ -134,22 +151,43 @@ def shadow_bounds(
         ``(lo (C, n_bins), hi (C, n_bins), exact_only (C,))``, m; ``exact_only`` marks the
         points too close to a building for the bounds (their rows are meaningless).
     """
+    band = Band(z_lo, z_hi, reach, np.ones(len(targets), dtype=bool))
+    return shadow_bounds_bands(geometry, targets, [band], n_bins=n_bins)[0]
+
+
+def shadow_bounds_bands(
+    geometry: ShadowGeometry, targets: Float, bands: Sequence[Band], *, n_bins: int
+) -> list[tuple[Float, Float, Bool]]:
+    """:func:`shadow_bounds` of several altitude bands at once, each for its wanted points.
+
+    The rays, their entries into the footprints and the vertex terms do not depend on the
+    altitude; they are found once per (point, building) that some band needs, and only the
+    division by s_b and the choice of buildings are made per band. Every row is therefore
+    the one :func:`shadow_bounds` gives for that band alone, bit for bit.
+
+    Returns:
+        Per band, ``(lo, hi, exact_only)`` of its wanted points, in ascending order.
+    """
     n_cells = len(targets)
-    lo = np.full((n_cells, n_bins), np.inf)
-    hi = np.full((n_cells, n_bins), np.inf)
+    out = [(np.full((int(np.count_nonzero(bd.wanted)), n_bins), np.inf),
+            np.full((int(np.count_nonzero(bd.wanted)), n_bins), np.inf)) for bd in bands]
     n_b = len(geometry.height)
     if n_b == 0 or n_cells == 0:
-        return lo, hi, np.zeros(n_cells, dtype=bool)
-    with np.errstate(divide="ignore"):
-        s_max = np.minimum(geometry.height / z_lo, 1.0)  # (B,) largest s_b of the band
-        s_min = np.minimum(geometry.height / z_hi, 1.0)  # (B,) smallest
+        return [(lo, hi, np.zeros(len(lo), dtype=bool)) for lo, hi in out]
+    s_max, s_min, near_of = [], [], []
     dist = _box_distance(targets, geometry.box)  # (C, B)
     exact_only = np.any(dist <= _NEAR, axis=1)
-    # A building farther than s_b·reach cannot block any UAV in range.
-    near = (dist < s_max[None, :] * reach * (1.0 + 1e-6) + _NEAR) & ~exact_only[:, None]
+    for bd in bands:
+        with np.errstate(divide="ignore"):
+            s_max.append(np.minimum(geometry.height / bd.z_lo, 1.0))  # (B,) largest s_b
+            s_min.append(np.minimum(geometry.height / bd.z_hi, 1.0))  # (B,) smallest
+        # A building farther than s_b·reach cannot block any UAV in range.
+        near_of.append((dist < s_max[-1][None, :] * bd.reach * (1.0 + 1e-6) + _NEAR)
+                       & ~exact_only[:, None] & bd.wanted[:, None])
+    near = functools.reduce(np.logical_or, near_of)
     cell, bld = np.nonzero(near)  # entries, (E,)
     if cell.size == 0:
-        return lo, hi, exact_only
+        return [(lo, hi, exact_only[bd.wanted]) for (lo, hi), bd in zip(out, bands, strict=True)]
     t = targets[cell]  # (E, 2)
     v = geometry.vertices[bld] - t[:, None, :]  # (E, K, 2) relative to T
     box = geometry.box[bld]
@@ -213,7 +251,7 @@ def shadow_bounds(
     bin_start = np.cumsum(count) - count
     b = bld[row_ent]
     lo_c = np.minimum(near[low], near[high])
-    covers = crosses[low] & crosses[high] & geometry.convex[b] & (s_min[b] > 0.0)
+    crossed = crosses[low] & crosses[high] & geometry.convex[b]
     hi_c = np.maximum(first[low], first[high])
     # Vertices and nearest edge points: each counts in the bin(s) its direction lies in.
     for ang, dist_k, into_hi in ((v_ang, v_dist, True), (f_ang, f_dist, False)):
@@ -223,16 +261,23 @@ def shadow_bounds(
             np.minimum.at(lo_c, row.ravel(), dist_k.ravel())
             if into_hi:
                 np.maximum.at(hi_c, row.ravel(), dist_k.ravel())
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lo_c = lo_c / s_max[b]
-        hi_c = np.where(covers, hi_c / s_min[b], np.inf)
-    lo_c = np.where(np.isnan(lo_c), np.inf, lo_c)
-    # Reduce over the buildings of each cell (a minimum: the order does not matter).
     col = (j0[row_ent] + np.arange(len(row_ent)) - bin_start[row_ent]) % n_bins
-    at = cell[row_ent] * n_bins + col
-    np.minimum.at(lo.reshape(-1), at, lo_c)
-    np.minimum.at(hi.reshape(-1), at, hi_c)
-    return lo, hi, exact_only
+    row_cell = cell[row_ent]
+    results = []
+    for bd, (lo, hi), smax, smin, nb in zip(bands, out, s_max, s_min, near_of, strict=True):
+        use = np.flatnonzero(nb[row_cell, b])  # the rows of this band's buildings
+        bu = b[use]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lo_b = lo_c[use] / smax[bu]
+            hi_b = np.where(crossed[use] & (smin[bu] > 0.0), hi_c[use] / smin[bu], np.inf)
+        lo_b = np.where(np.isnan(lo_b), np.inf, lo_b)
+        # Reduce over the buildings of each point (a minimum: the order does not matter).
+        slot = np.cumsum(bd.wanted) - 1  # row of each wanted point in this band's arrays
+        at = slot[row_cell[use]] * n_bins + col[use]
+        np.minimum.at(lo.reshape(-1), at, lo_b)
+        np.minimum.at(hi.reshape(-1), at, hi_b)
+        results.append((lo, hi, exact_only[bd.wanted]))
+    return results
 
 
 def _box_sides(box: Float, t: Float) -> tuple[Float, Float, Float, Float]:

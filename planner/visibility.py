@@ -37,7 +37,7 @@ from itertools import pairwise
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._shadow_table import SHADOW_TABLE_VERSION, ShadowGeometry, shadow_bounds
+from ._shadow_table import SHADOW_TABLE_VERSION, Band, ShadowGeometry, shadow_bounds_bands
 from .citymap import CityMap
 from .errors import ConfigError
 
@@ -548,20 +548,29 @@ class VisibilityModel:
         return hidden, decided
 
     def _fill(self, slot: Int, cell: Int) -> None:
-        """Compute the shadow-table rows of the (slot, cell) combinations given."""
+        """Compute the shadow-table rows of the (slot, cell) combinations given.
+
+        The tables' rows are built in one pass over the cells any of them needs
+        (planner._shadow_table.shadow_bounds_bands), each table getting its own cells only.
+        """
         store = self._shadow
         keys = np.unique(slot.astype(np.int64) * store.n_cells + cell)
-        for sl in np.unique(keys // store.n_cells).tolist():
-            cells = keys[keys // store.n_cells == sl] % store.n_cells
+        slots = keys // store.n_cells
+        cells = np.unique(keys % store.n_cells)
+        todo = np.unique(slots).tolist()
+        r = self.sensor_range
+        bands = []
+        for sl in todo:
             z0 = float(store.altitudes[sl])
             z_lo, z_hi = max(z0 - _ALTITUDE_BAND, 1e-9), z0 + _ALTITUDE_BAND
-            r = self.sensor_range
             reach = math.sqrt(max(r * r - z_lo * z_lo, 0.0)) if math.isfinite(r) else math.inf
-            lo, hi, exact_only = shadow_bounds(
-                self._geometry, self.city.cells.centres[cells], z_lo=z_lo, z_hi=z_hi,
-                reach=reach, n_bins=store.n_bins,
-            )
-            store.add_rows(sl, cells, lo, hi, exact_only)
+            wanted = np.isin(cells, keys[slots == sl] % store.n_cells)
+            bands.append(Band(z_lo, z_hi, reach, wanted))
+        rows = shadow_bounds_bands(
+            self._geometry, self.city.cells.centres[cells], bands, n_bins=store.n_bins
+        )
+        for sl, band, (lo, hi, exact_only) in zip(todo, bands, rows, strict=True):
+            store.add_rows(sl, cells[band.wanted], lo, hi, exact_only)
 
     def _blocked(self, target: Float, w: Float, z: Float) -> Bool:
         """(n,) whether some building meets the segment: target (n, 2), w (n, 2), z (n,)."""
