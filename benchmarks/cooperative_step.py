@@ -1,11 +1,13 @@
 """Planning-step time of the ``paper`` and ``cooperative`` planners on one scenario.
 
-Runs the same closed-loop scenario (Table 1 city, 2 UAVs) with each planner and prints the
-median and p90 of the full step and the run's visibility; then times the cooperative step's
-parts (the H-step prediction, the candidate tables, the joint search) on one fixed state.
-A benchmark, not a test: compare figures measured in one run on a quiet machine.
+Runs the same closed-loop scenario (Table 1 city, 2 UAVs) with each planner, alternating
+them ``--repeats`` times so that both see the same machine load, and prints the median and
+p90 of the full step over all repetitions and the run's visibility; then times the
+cooperative step's parts (the H-step prediction, line of sight of the candidate paths, the
+candidate tables as a whole, the whole guidance) on one fixed state. A benchmark, not a
+test: compare figures measured in one run.
 
-    .venv/bin/python benchmarks/cooperative_step.py [--steps 300] [--level all]
+    .venv/bin/python benchmarks/cooperative_step.py [--steps 300] [--level all] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -15,13 +17,16 @@ import dataclasses
 import time
 
 import numpy as np
+from numpy.typing import NDArray
 
+from planner._coop_visibility import map_entries, visibility_matrix
 from planner.config import PlannerConfig
 from planner.cooperative import cooperative_tables, plan_cooperative
 from planner.kinematics import UavState
 from planner.manhattan import ManhattanSpec, generate_manhattan
 from planner.prediction import Predictor
 from planner.session import PlannerSession
+from planner.visibility import VisibilityModel
 from sim_bridge.closed_loop import ScenarioSpec, run_scenario
 
 
@@ -31,15 +36,26 @@ def main() -> None:
     ap.add_argument("--level", default="all")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--behaviour", default="traffic_rules")
+    ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     city = generate_manhattan(ManhattanSpec(), np.random.default_rng(0))
     spec = ScenarioSpec(behaviour=args.behaviour, duration=float(args.steps))
-    for planner in ("paper", "cooperative"):
-        config = PlannerConfig().with_level(args.level).with_planner(planner)
-        result = run_scenario(city, config, spec, np.random.SeedSequence(args.seed))
-        ms = result.plan_step_s * 1e3
+    # One visibility model for every run, as a campaign shares one per map: its shadow rows
+    # are filled on the first run, so the later ones time the steady state.
+    vis = VisibilityModel.for_map(city, sensor_range=PlannerConfig().sensor.range)
+    steps: dict[str, list[NDArray[np.float64]]] = {"paper": [], "cooperative": []}
+    ratio: dict[str, float] = {}
+    for _ in range(max(args.repeats, 1)):
+        for planner in steps:
+            config = PlannerConfig().with_level(args.level).with_planner(planner)
+            result = run_scenario(city, config, spec, np.random.SeedSequence(args.seed),
+                                  visibility=vis)
+            steps[planner].append(result.plan_step_s * 1e3)
+            ratio[planner] = result.visibility_ratio
+    for planner, runs in steps.items():
+        ms = np.concatenate(runs[1:] or runs)  # the first run also fills the shadow rows
         print(f"{planner:12s} full step median {np.median(ms):7.2f} ms  "
-              f"p90 {np.percentile(ms, 90):7.2f} ms  visibility {result.visibility_ratio:.3f}")
+              f"p90 {np.percentile(ms, 90):7.2f} ms  visibility {ratio[planner]:.3f}")
 
     config = PlannerConfig().with_level(args.level).with_planner("cooperative")
     session = PlannerSession(city, config, seed=0)
@@ -51,21 +67,28 @@ def main() -> None:
     h = config.guidance.cooperative.horizon
     predictor = Predictor(city, params=dataclasses.replace(config.prediction, horizon=h),
                           target=config.target, dt=config.dt)
-    parts: dict[str, list[float]] = {"prediction": [], "tables": [], "whole guidance": []}
+    parts: dict[str, list[float]] = {"prediction": [], "line of sight": [], "tables": [],
+                                     "whole guidance": []}
     for _ in range(50):
         t0 = time.perf_counter()
         pred = predictor.predict(plan.estimate, session.rng, accuracies=plan.accuracies)
         t1 = time.perf_counter()
-        cooperative_tables(uavs, pred, session.visibility, uav=config.uav,
-                           params=config.guidance, dt=config.dt)
+        tables = cooperative_tables(uavs, pred, session.visibility, uav=config.uav,
+                                    params=config.guidance, dt=config.dt)
         t2 = time.perf_counter()
         plan_cooperative(uavs, pred, session.visibility, uav=config.uav,
                          params=config.guidance, dt=config.dt)
         t3 = time.perf_counter()
+        entries = map_entries(pred, config.guidance.cooperative.entry_grid)
+        t4 = time.perf_counter()
+        visibility_matrix(tables.paths, entries, session.visibility)
+        t5 = time.perf_counter()
         parts["prediction"].append((t1 - t0) * 1e3)
+        parts["line of sight"].append((t5 - t4) * 1e3)
         parts["tables"].append((t2 - t1) * 1e3)
         parts["whole guidance"].append((t3 - t2) * 1e3)
-    print(f"cooperative parts (H = {h}, one fixed state, 50 repetitions):")
+    print(f"cooperative parts (H = {h}, one fixed state, {entries.prob.size} map entries, "
+          "50 repetitions):")
     for name, values in parts.items():
         print(f"  {name:15s} median {np.median(values):7.2f} ms")
 

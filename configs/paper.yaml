@@ -76,6 +76,8 @@ planner:
       control_weight: 0.02     # on (u / u_max)^2 per step
       entry_grid: 20.0         # m, predicted cells merged into squares of this side
       warm_start: true         # the previous plan moved on by one step
+      joint_terminal_weight: 1.0  # distance from the last predicted cells to the nearest lead point
+      tempering: 1.0           # entry weights P^tempering per step; 1: the map as it is
 
 vehicle:
   airspeed: 29.0               # paper: 29 m/s

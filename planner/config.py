@@ -222,7 +222,7 @@ class CooperativeParams:
         joint_terminal_weight: weight of the joint terminal value, the expected distance from
             the target's last predicted cell to the *nearest* UAV's lead point (beyond
             ``terminal_radius``, per distance flown), so that the UAVs end the horizon spread
-            over the branches the target can take next (ours: 0, off).
+            over the branches the target can take next (ours: 1).
         tempering: the visibility loss weighs each entry by P(c, m)^τ, renormalised per step;
             τ < 1 gives unlikely branches more weight, a hedge against a prediction that is
             too sure (ours: 1, the probability map as it is).
@@ -238,7 +238,7 @@ class CooperativeParams:
     control_weight: float = 0.02
     entry_grid: float = 20.0
     warm_start: bool = True
-    joint_terminal_weight: float = 0.0
+    joint_terminal_weight: float = 1.0
     tempering: float = 1.0
 
     @property

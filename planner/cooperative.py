@@ -13,6 +13,9 @@ loss (Eq. 51) and holds one heading rate over the horizon (Eq. 49), this planner
 * adds a terminal value: each UAV's expected distance from its lead point (a point ahead of
   its final position along its final heading) to the target's last predicted cells, so that
   the plan ends where the target can be next, facing it;
+* adds a joint terminal value: the expected distance from the target's last predicted
+  cells to the *nearest* UAV's lead point, Σ_c P(c, H)·min_i L_i(c), so that the UAVs end
+  the horizon spread over the branches the target can take next;
 * adds each UAV's own expected loss with a small weight (redundancy): with the joint term
   alone a UAV with nothing left to add drifts off, and is far away when the prediction
   turns out wrong;
