@@ -476,7 +476,8 @@ class Predictor:
         s = np.maximum(np.where(fwd, along, length - along), 0.0)
         ctx = self._context(level, acc, speed)
         # With braking (cooperative mode): where on its segment each sample could begin to
-        # brake for the node ahead, m (its place now; 0 after each crossing).
+        # brake for the node ahead, m: its place now; once past its first node, −1 − that
+        # place (the node itself after a crossing), so the next node can be told apart.
         brake_from = s.copy() if ctx.braking else None
         coop = self.cooperative
         if coop is not None and coop.speed_sigma > 0.0 and level != "road":
