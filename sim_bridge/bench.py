@@ -124,10 +124,12 @@ class _TimedPredictor(Predictor):
     def predict(
         self, estimate: TargetEstimate, rng: np.random.Generator, *,
         accuracies: PatternAccuracies | None = None, level: str | None = None,
+        **options: Any,
     ) -> ProbabilityMap:
+        # options: the predictor's other keywords (the cooperative mode's), passed through.
         state = dict(rng.bit_generator.state) if self.record else {}
         started = time.perf_counter()
-        out = super().predict(estimate, rng, accuracies=accuracies, level=level)
+        out = super().predict(estimate, rng, accuracies=accuracies, level=level, **options)
         self.log.append(time.perf_counter() - started)
         if self.record:
             self.calls.append((estimate, state, accuracies or PatternAccuracies(),
