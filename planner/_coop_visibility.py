@@ -107,53 +107,60 @@ def visibility_matrix(paths: Float, entries: MapEntries, visibility: VisibilityF
     k = entries.prob.size
     if k == 0 or n == 0:
         return np.zeros((n, s, k))
-    uav = paths[:, :, entries.step, :]  # (N, S, K, 3)
     if not isinstance(visibility, VisibilityModel):
+        uav = paths[:, :, entries.step, :]  # (N, S, K, 3)
         return np.asarray(visibility.visible(uav, entries.xy), dtype=float)
-    seen = _shadow_visible(visibility, uav, entries.xy)
-    return seen.astype(float)
+    return _shadow_visible(visibility, paths, entries).astype(float)
 
 
-def _shadow_visible(model: VisibilityModel, uav: Float, xy: Float) -> NDArray[np.bool_]:
-    """Eq. 45 for (N, S, K) UAV positions against (K,) cell centres, table first.
+def _shadow_visible(model: VisibilityModel, paths: Float, entries: MapEntries
+                    ) -> NDArray[np.bool_]:
+    """Eq. 45 for (N, S, K) pairs (the position of each sequence at each entry's step, the
+    entry's cell centre), table first.
 
     This reads planner.visibility's private shadow-table store (``_shadow``: the altitudes,
     the (table, cell) -> row index and the ``lo``/``hi`` rows) without changing it; the
     pairs it cannot decide, including those whose row is not there yet, are passed to the
     public ``visible_pairs``, which fills rows as it always does.
     """
-    n, s, k, _ = uav.shape
-    flat = np.ascontiguousarray(uav).reshape(-1, 3)  # (N·S·K, 3), pair index (i, s, k)
-    cell = np.broadcast_to(xy, (n, s, k, 2)).reshape(-1, 2)
-    wx = flat[:, 0] - cell[:, 0]  # target -> UAV, m
-    wy = flat[:, 1] - cell[:, 1]
-    z = flat[:, 2]
+    n, s = paths.shape[:2]
+    xy = entries.xy
+    k = len(xy)
+    # (N, S, K), C-contiguous, so that every array below is too and ravel() is a view.
+    ux = np.ascontiguousarray(paths[:, :, :, 0][:, :, entries.step])
+    uy = np.ascontiguousarray(paths[:, :, :, 1][:, :, entries.step])
+    heights = paths[:, :, :, 2]
+    z = heights[:, 0, 0]  # (N,)
+    wx = ux - xy[:, 0]  # target -> UAV, m
+    wy = uy - xy[:, 1]
     rho2 = wx * wx + wy * wy
-    in_range = np.sqrt(rho2 + z * z) < model.sensor_range  # Eq. 45, strict, as the model
+    zz = (z * z)[:, None, None]
+    in_range = np.sqrt(rho2 + zz) < model.sensor_range  # Eq. 45, strict, as the model
     decided = ~in_range  # out of range: hidden
-    seen = np.zeros(n * s * k, dtype=bool)
-    heights = uav[:, :, :, 2]
+    seen = np.zeros((n, s, k), dtype=bool)
+    assert decided.flags.c_contiguous and seen.flags.c_contiguous
     flat_z = bool(np.all(heights == heights[:, :1, :1]))  # one table altitude per UAV
-    rows = _table_rows(model, heights[:, 0, 0], xy) if flat_z else None
+    rows = _table_rows(model, z, xy) if flat_z else None
     if rows is not None:
         store = model._shadow
-        r = np.broadcast_to(rows[:, None, :], (n, s, k)).reshape(-1)
-        iu = np.flatnonzero(in_range & (r >= 0))
+        iu = np.flatnonzero(in_range & (rows[:, None, :] >= 0))
         if iu.size:
-            ax, ay = wx[iu], wy[iu]
-            rho = np.sqrt(rho2[iu])
+            ax, ay = wx.ravel()[iu], wy.ravel()[iu]
+            rho = np.sqrt(rho2.ravel()[iu])
             n_bins = int(store.n_bins)
             col = np.floor(np.arctan2(ay, ax) * (n_bins / (2.0 * math.pi))).astype(np.intp)
             col %= n_bins
-            ru = r[iu]
+            ru = rows[iu // (s * k), iu % k]
             yes = rho <= store.lo[ru, col] * (1.0 - _MARGIN)
             no = rho > store.hi[ru, col] * (1.0 + _MARGIN)
-            seen[iu[yes]] = True
-            decided[iu[yes | no]] = True
+            seen.ravel()[iu[yes]] = True
+            decided.ravel()[iu[yes | no]] = True
     todo = np.flatnonzero(~decided)
     if todo.size:
-        seen[todo] = model.visible_pairs(flat[todo], cell[todo])
-    return seen.reshape(n, s, k)
+        uav = np.column_stack([ux.ravel()[todo], uy.ravel()[todo],
+                               heights.reshape(n, -1)[todo // (s * k), 0]])
+        seen.ravel()[todo] = model.visible_pairs(uav, xy[todo % k])
+    return seen
 
 
 def _table_rows(model: VisibilityModel, z: Float, xy: Float) -> Int | None:

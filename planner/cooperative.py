@@ -206,7 +206,7 @@ def cooperative_tables(
                 continue
             gx = pi[:, None, close, 0] - pj[None, :, close, 0]  # (S, S, H')
             gy = pi[:, None, close, 1] - pj[None, :, close, 1]
-            gz = pi[:, None, close, 2] - pj[None, :, close, 2]
+            gz = float(uavs[i].z) - float(uavs[j].z)  # altitudes are held along every path
             s = np.sqrt(gx * gx + gy * gy + gz * gz)
             if float(s.min()) >= far:
                 continue
