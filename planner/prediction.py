@@ -785,12 +785,15 @@ class _Context:
                 assert v_all is not None
                 v = np.maximum(v_all[over], self.target.v3)
                 cls = self._arrival_class(ahead, v)
-                # decelerating_ahead: the pattern speaks of the next node, within its range.
-                nxt = brake_from[over] >= 0.0
-                if self.ahead_limited:
-                    nxt &= ahead <= self._braking_distance(v) + v * self.dt
-                bounds = np.where(nxt[:, None], self.class_bounds[cls, row],
-                                  self.later_bounds[cls, row])
+                if self.later_bounds is self.class_bounds:
+                    bounds = self.class_bounds[cls, row]
+                else:
+                    # decelerating_ahead: the pattern speaks of the next node, in its range.
+                    nxt = brake_from[over] >= 0.0
+                    if self.ahead_limited:
+                        nxt &= ahead <= self._braking_distance(v) + v * self.dt
+                    bounds = np.where(nxt[:, None], self.class_bounds[cls, row],
+                                      self.later_bounds[cls, row])
             x = _elect(rng.random(over.size), bounds)  # Eq. 26, Alg. 1
             new_seg = self.int_exit[row, x]
             s[over] -= length[over]  # carry the leftover distance
