@@ -263,7 +263,7 @@ class _ShadowStore:
         terms = np.where(slot >= 0, slot * self.n_cells + 1, _NO_KEY)
         if np.all(slot >= 0):
             if len(self._terms) >= _MEMO_SIZE:
-                del self._terms[next(iter(self._terms))]  # the oldest
+                self._terms.clear()
             terms.setflags(write=False)
             self._terms[memo] = terms
         return terms
