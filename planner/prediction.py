@@ -487,29 +487,71 @@ class Predictor:
             speeds = np.clip(draw, self.target.v3, max(self.target.v_max, speed))
         else:
             speeds = np.full(n, speed)
-        ctx.cross_intersections(seg, fwd, s, rng, brake_from, speeds)
-        out = np.empty((k, n, 2))
-        for step in range(extra + k):
-            ctx.midblock_manoeuvre(seg, fwd, s, rng, brake_from)
-            s += speeds * self.dt  # Eq. 12
-            ctx.cross_intersections(seg, fwd, s, rng, brake_from, speeds)
-            if step >= extra:
-                # s < 0 only while braking (cooperative mode) holds a sample at its node.
-                out[step - extra] = roads.positions(seg, fwd, np.maximum(s, 0.0), lateral)
-            elif negative is not None and step < len(negative.uav_xyz):
-                xyz = negative.uav_xyz[step]
-                if xyz is not None:
-                    pos = roads.positions(seg, fwd, np.maximum(s, 0.0), lateral)
-                    seen = negative.visibility.visible(xyz[:, None, :], pos[None]).any(axis=0)
-                    n_seen = int(seen.sum())
-                    if 0 < n_seen < n:
-                        # Not detected, so not where a UAV could see it: resample the rest.
-                        src = rng.choice(np.flatnonzero(~seen), size=n_seen)
-                        dst = np.flatnonzero(seen)
-                        for arr in (seg, fwd, s, lateral, speeds, brake_from):
-                            if arr is not None:
+        # The state of each kept step; the positions of all of them are computed at the end,
+        # in one pass (the same element-wise arithmetic as step by step).
+        kept_seg = np.empty((k, n), dtype=np.int64)
+        kept_fwd = np.empty((k, n), dtype=bool)
+        kept_s = np.empty((k, n))
+        if brake_from is None:
+            # Without braking a sample is (directed segment, s): d = 2·seg + (0 forward,
+            # 1 backward), the row of the context's directed tables.
+            d = 2 * seg + ~fwd
+            ds = speeds * self.dt  # Eq. 12, m per step
+            ctx.cross_directed(d, s, rng)
+            for step in range(extra + k):
+                ctx.midblock_directed(d, s, rng)
+                s += ds  # Eq. 12
+                ctx.cross_directed(d, s, rng)
+                if step >= extra:
+                    kept_seg[step - extra] = d
+                    kept_s[step - extra] = s
+                elif negative is not None and step < len(negative.uav_xyz):
+                    xyz = negative.uav_xyz[step]
+                    if xyz is not None:
+                        pos = roads.positions(d >> 1, (d & 1) == 0, np.maximum(s, 0.0), lateral)
+                        dst, src = self._unseen_copies(negative, xyz, pos, rng)
+                        if dst is not None:
+                            for arr in (d, s, lateral, speeds):
                                 arr[dst] = arr[src]
-        return out
+                            ds = speeds * self.dt
+            kept_fwd = (kept_seg & 1) == 0
+            kept_seg >>= 1
+        else:
+            ctx.cross_intersections(seg, fwd, s, rng, brake_from, speeds)
+            for step in range(extra + k):
+                ctx.midblock_manoeuvre(seg, fwd, s, rng, brake_from)
+                s += speeds * self.dt  # Eq. 12
+                ctx.cross_intersections(seg, fwd, s, rng, brake_from, speeds)
+                if step >= extra:
+                    kept_seg[step - extra] = seg
+                    kept_fwd[step - extra] = fwd
+                    kept_s[step - extra] = s
+                elif negative is not None and step < len(negative.uav_xyz):
+                    xyz = negative.uav_xyz[step]
+                    if xyz is not None:
+                        pos = roads.positions(seg, fwd, np.maximum(s, 0.0), lateral)
+                        dst, src = self._unseen_copies(negative, xyz, pos, rng)
+                        if dst is not None:
+                            for arr in (seg, fwd, s, lateral, speeds, brake_from):
+                                arr[dst] = arr[src]
+        # s < 0 only while braking (cooperative mode) holds a sample at its node.
+        out = roads.positions(kept_seg.reshape(-1), kept_fwd.reshape(-1),
+                              np.maximum(kept_s.reshape(-1), 0.0), np.tile(lateral, k))
+        return out.reshape(k, n, 2)
+
+    @staticmethod
+    def _unseen_copies(
+        negative: NegativeInformation, xyz: Float, pos: Float, rng: np.random.Generator
+    ) -> tuple[Int | None, Int | None]:
+        """Not detected, so not where a UAV could see it: the samples a UAV at ``xyz`` would
+        have seen (``dst``) and the unseen ones drawn to replace them (``src``); (None, None)
+        when no sample, or every sample, would have been seen."""
+        seen = negative.visibility.visible(xyz[:, None, :], pos[None]).any(axis=0)
+        n_seen = int(seen.sum())
+        if not 0 < n_seen < seen.size:
+            return None, None
+        src = rng.choice(np.flatnonzero(~seen), size=n_seen)
+        return np.flatnonzero(seen), np.asarray(src, dtype=np.int64)
 
     def _context(self, level: str, acc: PatternAccuracies, speed: float) -> _Context:
         """The manoeuvre tables of one (level, speed class, patterns), built on first use.
@@ -646,6 +688,18 @@ class _Context:
         # Per directed segment: the node it drives to and the arrival heading there.
         self.to_node = np.asarray(roads.seg_nodes[:, ::-1]).reshape(-1)  # (2S,)
         self.arrival = np.asarray(roads.arrive_card).reshape(-1)  # (2S,)
+        # The directed tables of the propagation without braking: per directed segment its
+        # length and its row of int_bounds; per (arrival row, manoeuvre) the directed segment
+        # it leaves by (-1: no exit, never elected); the mid-block bounds of straight and
+        # U-turn (the bounds ascend, so x = U-turn is b_straight <= p < b_uturn).
+        self.d_length = np.repeat(roads.seg_length, 2)  # (2S,)
+        self.d_row = 4 * self.to_node + self.arrival  # (2S,)
+        exit_seg = self.int_exit
+        leaves_end = roads.seg_nodes[np.maximum(exit_seg, 0), 0] != node_all[:, None]
+        self.int_exit_d = np.where(exit_seg >= 0, 2 * exit_seg + leaves_end, -1)  # (4M, 4)
+        self.mid_b0 = np.ascontiguousarray(self.mid_bounds[:, 0])
+        self.mid_b1 = np.ascontiguousarray(self.mid_bounds[:, 1])
+        self.int_b = [np.ascontiguousarray(self.int_bounds[:, j]) for j in range(3)]
 
     # Mid-block (E_I = 0) ----------------------------------------------------------------------
 
@@ -705,6 +759,20 @@ class _Context:
         s[u] = length[u] - s[u]
         if brake_from is not None:  # the node ahead is now behind: brake from here
             brake_from[u] = np.where(brake_from[u] < 0.0, -s[u] - 1.0, s[u])
+
+    def midblock_directed(self, d: Int, s: Float, rng: np.random.Generator) -> None:
+        """:meth:`midblock_manoeuvre` without braking, on directed segments ``d`` (N,)
+        (2·seg + 0 forward, 1 backward), in place: the same draws, the same results."""
+        radius = self.params.intersection_radius
+        length = self.d_length[d]
+        mid = np.flatnonzero((s > radius) & (length - s > radius))  # E_I = 0, Eq. 25
+        if mid.size == 0:
+            return
+        row = d[mid]
+        p = rng.random(mid.size)  # Eq. 26
+        u = mid[(self.mid_b0[row] <= p) & (p < self.mid_b1[row])]  # Alg. 1: x = U-turn
+        d[u] ^= 1
+        s[u] = length[u] - s[u]
 
     # At an intersection (E_I = 1) -------------------------------------------------------------
 
@@ -808,6 +876,32 @@ class _Context:
         # a step): wait at the node.
         length = roads.seg_length[seg]
         s[:] = np.minimum(s, np.nextafter(length, 0.0))
+
+    def cross_directed(self, d: Int, s: Float, rng: np.random.Generator) -> None:
+        """:meth:`cross_intersections` without braking, on directed segments ``d`` (N,), in
+        place: the same draws, the same results. A sample crosses again only if it crossed
+        this round, so each round looks at the previous round's crossers alone (in the same
+        ascending order as the whole array)."""
+        length = self.d_length[d]
+        over = np.flatnonzero(s >= length)
+        b0, b1, b2 = self.int_b
+        for _ in range(_MAX_HOPS):
+            if over.size == 0:
+                return
+            row = self.d_row[d[over]]
+            p = rng.random(over.size)  # Eq. 26
+            x = (b0[row] <= p).astype(np.int64)  # Alg. 1, as _elect
+            x += b1[row] <= p
+            x += b2[row] <= p
+            s[over] -= length[over]  # carry the leftover distance
+            new_d = self.int_exit_d[row, x]
+            d[over] = new_d
+            length_over = self.d_length[new_d]
+            length[over] = length_over
+            over = over[s[over] >= length_over]
+        if over.size:
+            # Still past the end after _MAX_HOPS crossings in one step: wait at the node.
+            s[:] = np.minimum(s, np.nextafter(self.d_length[d], 0.0))
 
     def _braking_distance(self, v: Float) -> Float:
         """(N,) m to brake from ``v`` (N,) m/s to V1 at a_max (ours, cooperative mode)."""
