@@ -114,11 +114,19 @@ class RoadTables:
         """(N, 2) map-frame positions, m, of samples ``(seg, fwd, s)`` at lateral fraction
         ``lateral`` (N,) of the road width."""
         along = np.where(fwd, s, self.seg_length[seg] - s)  # m from the segment's start
-        start = self.seg_start_xy[seg]
         offset = lateral * self.seg_width[seg]
-        return np.asarray(
-            start + along[:, None] * self.seg_unit[seg] + offset[:, None] * self.seg_normal[seg]
-        )
+        # start + along·unit + offset·normal, coordinate by coordinate (1-D look-ups).
+        sx, sy, ux, uy, nx, ny = self._components
+        out = np.empty((seg.shape[0], 2))
+        out[:, 0] = sx[seg] + along * ux[seg] + offset * nx[seg]
+        out[:, 1] = sy[seg] + along * uy[seg] + offset * ny[seg]
+        return out
+
+    @cached_property
+    def _components(self) -> tuple[Float, ...]:
+        """(S,) x and y of each segment's start node, unit vector and normal."""
+        parts = (self.seg_start_xy, self.seg_unit, self.seg_normal)
+        return tuple(np.ascontiguousarray(a[:, j]) for a in parts for j in (0, 1))
 
 
 @dataclass(frozen=True)
@@ -163,7 +171,9 @@ def snap_to_road(
     speed = float(np.hypot(velocity[0], velocity[1]))
     align = np.abs(tables.seg_unit @ velocity) / speed if speed > 0.0 else np.zeros_like(dist)
     score = np.where(candidate, align, -np.inf)
-    seg = int(np.lexsort((dist, -score))[0])
+    # The best aligned; among equals the nearer, then the first (a lexsort by (-score, dist)).
+    best = np.flatnonzero(score == score.max())
+    seg = int(best[np.argmin(dist[best])])
     a = tables.node_xy[tables.seg_nodes[seg, 0]]
     length = float(tables.seg_length[seg])
     s_start = float(np.clip((position - a) @ tables.seg_unit[seg], 0.0, length))

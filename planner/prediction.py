@@ -583,19 +583,20 @@ class Predictor:
     def _probability_map(self, samples: Float, cells: Int, level: str) -> ProbabilityMap:
         """Count samples per cell per step: P(c, m) = N_rep(c, m) / N_sim (Eq. 15)."""
         k, n = cells.shape
-        n_cells = self.city.cells.n_cells
-        keys = (np.arange(k, dtype=np.int64)[:, None] * n_cells + cells).ravel()
-        unique, counts = np.unique(keys, return_counts=True)  # sorted by step, then cell
-        step, cell = unique // n_cells, unique % n_cells
-        per_step = np.bincount(step, minlength=k)
-        width = int(per_step.max())
-        col = np.arange(unique.size) - np.searchsorted(step, step)  # rank within its step
+        ordered = np.sort(cells, axis=1)  # each step's cells, ascending
+        first = np.ones((k, n), dtype=bool)  # a cell's first sample in its step
+        np.not_equal(ordered[:, 1:], ordered[:, :-1], out=first[:, 1:])
+        rank = np.cumsum(first, axis=1) - 1  # of each distinct cell within its step
+        width = int(rank[:, -1].max()) + 1
+        at = np.flatnonzero(first)  # flat index of each (step, cell)'s first sample
+        counts = np.diff(np.append(at, k * n))  # N_rep(c, m): every step starts a new run
+        step = at // n
         out_cells = np.full((k, width), -1, dtype=np.int64)
         out_prob = np.zeros((k, width))
-        out_cells[step, col] = cell
+        col = rank.reshape(-1)[at]
+        out_cells[step, col] = ordered.reshape(-1)[at]
         out_prob[step, col] = counts / n
-        first = out_cells[:, :1]
-        out_xy = self.city.cells.centres[np.where(out_cells >= 0, out_cells, first)]
+        out_xy = self.city.cells.centres[np.where(out_cells >= 0, out_cells, out_cells[:, :1])]
         for arr in (samples, out_cells, out_prob, out_xy):
             arr.setflags(write=False)
         return ProbabilityMap(samples, out_cells, out_prob, out_xy, level)
