@@ -487,56 +487,36 @@ class Predictor:
             speeds = np.clip(draw, self.target.v3, max(self.target.v_max, speed))
         else:
             speeds = np.full(n, speed)
-        # The state of each kept step; the positions of all of them are computed at the end,
-        # in one pass (the same element-wise arithmetic as step by step).
-        kept_seg = np.empty((k, n), dtype=np.int64)
-        kept_fwd = np.empty((k, n), dtype=bool)
+        # A sample is (directed segment, s): d = 2·seg + (0 forward, 1 backward), the row of
+        # the context's directed tables. The state of each kept step is stored; the positions
+        # of all of them are computed at the end, in one pass.
+        d = 2 * seg + ~fwd
+        kept_d = np.empty((k, n), dtype=np.int64)
         kept_s = np.empty((k, n))
-        if brake_from is None:
-            # Without braking a sample is (directed segment, s): d = 2·seg + (0 forward,
-            # 1 backward), the row of the context's directed tables.
-            d = 2 * seg + ~fwd
-            ds = speeds * self.dt  # Eq. 12, m per step
-            ctx.cross_directed(d, s, rng)
-            for step in range(extra + k):
-                ctx.midblock_directed(d, s, rng)
-                s += ds  # Eq. 12
-                ctx.cross_directed(d, s, rng)
-                if step >= extra:
-                    kept_seg[step - extra] = d
-                    kept_s[step - extra] = s
-                elif negative is not None and step < len(negative.uav_xyz):
-                    xyz = negative.uav_xyz[step]
-                    if xyz is not None:
-                        pos = roads.positions(d >> 1, (d & 1) == 0, np.maximum(s, 0.0), lateral)
-                        dst, src = self._unseen_copies(negative, xyz, pos, rng)
-                        if dst is not None:
-                            for arr in (d, s, lateral, speeds):
+        ds = speeds * self.dt  # Eq. 12, m per step
+        ctx.cross_intersections(d, s, rng, brake_from, speeds)
+        for step in range(extra + k):
+            ctx.midblock_manoeuvre(d, s, rng, brake_from)
+            s += ds  # Eq. 12
+            ctx.cross_intersections(d, s, rng, brake_from, speeds)
+            if step >= extra:
+                kept_d[step - extra] = d
+                kept_s[step - extra] = s
+            elif negative is not None and step < len(negative.uav_xyz):
+                xyz = negative.uav_xyz[step]
+                if xyz is not None:
+                    pos = roads.positions(d >> 1, (d & 1) == 0, np.maximum(s, 0.0), lateral)
+                    dst, src = self._unseen_copies(negative, xyz, pos, rng)
+                    if dst is not None:
+                        for arr in (d, s, lateral, speeds, brake_from):
+                            if arr is not None:
                                 arr[dst] = arr[src]
-                            ds = speeds * self.dt
-            kept_fwd = (kept_seg & 1) == 0
-            kept_seg >>= 1
-        else:
-            ctx.cross_intersections(seg, fwd, s, rng, brake_from, speeds)
-            for step in range(extra + k):
-                ctx.midblock_manoeuvre(seg, fwd, s, rng, brake_from)
-                s += speeds * self.dt  # Eq. 12
-                ctx.cross_intersections(seg, fwd, s, rng, brake_from, speeds)
-                if step >= extra:
-                    kept_seg[step - extra] = seg
-                    kept_fwd[step - extra] = fwd
-                    kept_s[step - extra] = s
-                elif negative is not None and step < len(negative.uav_xyz):
-                    xyz = negative.uav_xyz[step]
-                    if xyz is not None:
-                        pos = roads.positions(seg, fwd, np.maximum(s, 0.0), lateral)
-                        dst, src = self._unseen_copies(negative, xyz, pos, rng)
-                        if dst is not None:
-                            for arr in (seg, fwd, s, lateral, speeds, brake_from):
-                                arr[dst] = arr[src]
+                        ds = speeds * self.dt
+        kept_seg = (kept_d >> 1).reshape(-1)
+        kept_fwd = ((kept_d & 1) == 0).reshape(-1)
         # s < 0 only while braking (cooperative mode) holds a sample at its node.
-        out = roads.positions(kept_seg.reshape(-1), kept_fwd.reshape(-1),
-                              np.maximum(kept_s.reshape(-1), 0.0), np.tile(lateral, k))
+        out = roads.positions(kept_seg, kept_fwd, np.maximum(kept_s.reshape(-1), 0.0),
+                              lateral[None, :].repeat(k, axis=0).reshape(-1))
         return out.reshape(k, n, 2)
 
     @staticmethod
@@ -701,6 +681,9 @@ class _Context:
         self.mid_b0 = np.ascontiguousarray(self.mid_bounds[:, 0])
         self.mid_b1 = np.ascontiguousarray(self.mid_bounds[:, 1])
         self.int_b = [np.ascontiguousarray(self.int_bounds[:, j]) for j in range(3)]
+        t = self.target
+        # The speed cap of each manoeuvre (straight, U, R, L) for the braking lag.
+        self.manoeuvre_cap = np.array([np.inf, t.v2, t.v1, t.v1])
 
     # Mid-block (E_I = 0) ----------------------------------------------------------------------
 
@@ -744,29 +727,16 @@ class _Context:
         return pmf
 
     def midblock_manoeuvre(
-        self, seg: Int, fwd: Bool, s: Float, rng: np.random.Generator,
-        brake_from: Float | None = None,
+        self, d: Int, s: Float, rng: np.random.Generator, brake_from: Float | None = None,
     ) -> None:
-        """Draw straight / U-turn for the samples away from both ends (in place)."""
-        radius = self.params.intersection_radius
-        length = self.seg_length[seg]
-        mid = np.flatnonzero((s > radius) & (length - s > radius))  # E_I = 0, Eq. 25
-        if mid.size == 0:
-            return
-        row = 2 * seg[mid] + ~fwd[mid]
-        x = _elect(rng.random(mid.size), self.mid_bounds[row])  # Eq. 26, Alg. 1
-        u = mid[x == U_TURN]
-        fwd[u] = ~fwd[u]
-        s[u] = length[u] - s[u]
-        if brake_from is not None:  # the node ahead is now behind: brake from here
-            brake_from[u] = np.where(brake_from[u] < 0.0, -s[u] - 1.0, s[u])
+        """Draw straight / U-turn for the samples away from both ends (in place).
 
-    def midblock_directed(self, d: Int, s: Float, rng: np.random.Generator) -> None:
-        """:meth:`midblock_manoeuvre` without braking, on directed segments ``d`` (N,)
-        (2·seg + 0 forward, 1 backward), in place: the same draws, the same results."""
+        ``d`` (N,): each sample's directed segment, 2·seg + (0 forward, 1 backward); ``s``
+        (N,) m driven from the node it left.
+        """
         radius = self.params.intersection_radius
         length = self.d_length[d]
-        mid = np.flatnonzero((s > radius) & (length - s > radius))  # E_I = 0, Eq. 25
+        mid = ((s > radius) & (length - s > radius)).nonzero()[0]  # E_I = 0, Eq. 25
         if mid.size == 0:
             return
         row = d[mid]
@@ -774,6 +744,8 @@ class _Context:
         u = mid[(self.mid_b0[row] <= p) & (p < self.mid_b1[row])]  # Alg. 1: x = U-turn
         d[u] ^= 1
         s[u] = length[u] - s[u]
+        if brake_from is not None:  # the node ahead is now behind: brake from here
+            brake_from[u] = np.where(brake_from[u] < 0.0, -s[u] - 1.0, s[u])
 
     # At an intersection (E_I = 1) -------------------------------------------------------------
 
@@ -820,37 +792,42 @@ class _Context:
         return pmf, cards
 
     def cross_intersections(
-        self, seg: Int, fwd: Bool, s: Float, rng: np.random.Generator,
+        self, d: Int, s: Float, rng: np.random.Generator,
         brake_from: Float | None = None, speeds: Float | None = None,
     ) -> None:
         """Move every sample past the end of its segment onto the next one (in place).
 
+        ``d`` (N,) directed segments and ``s`` (N,) m as in :meth:`midblock_manoeuvre`.
         With ``brake_from`` (N,) (braking, cooperative mode), each sample's PMF is Eq. 27 at
         the slowest speed it can reach at the node, braking at a_max from ``brake_from``
         on its segment: v_arr² = max(0, v² − 2·a_max·(length − brake_from)); a sample that
         turns faster than V1 (U-turns faster than V2) loses (v − cap)²/a_max metres to the
         braking and re-acceleration. ``speeds`` (N,) m/s: each sample's (default the
-        context's).
+        context's). A sample crosses again only if it crossed in the round before, so each
+        round looks at the previous round's crossers alone, in ascending order.
         """
-        roads = self.roads
         v_all = speeds if speeds is not None or brake_from is None else np.full(
-            seg.size, self.speed)
+            d.size, self.speed)
+        length = self.d_length[d]
+        over = (s >= length).nonzero()[0]
+        b0, b1, b2 = self.int_b
         for _ in range(_MAX_HOPS):
-            length = self.seg_length[seg]
-            over = np.flatnonzero(s >= length)
             if over.size == 0:
                 return
-            directed = 2 * seg[over] + ~fwd[over]
-            node = self.to_node[directed]
-            row = 4 * node + self.arrival[directed]
+            row = self.d_row[d[over]]
+            length_over = length[over]
             if brake_from is None:
-                bounds = self.int_bounds[row]
+                p = rng.random(over.size)  # Eq. 26
+                x = (b0[row] <= p).astype(np.int64)  # Alg. 1, as _elect
+                x += b1[row] <= p
+                x += b2[row] <= p
+                s_over = s[over] - length_over  # carry the leftover distance
             else:
                 # m of road to brake in; brake_from < 0 marks a sample past its first node
                 # (it brakes from -brake_from - 1).
-                start = np.where(brake_from[over] < 0.0, -brake_from[over] - 1.0,
-                                 brake_from[over])
-                ahead = length[over] - start
+                from_over = brake_from[over]
+                start = np.where(from_over < 0.0, -from_over - 1.0, from_over)
+                ahead = length_over - start
                 assert v_all is not None
                 v = np.maximum(v_all[over], self.target.v3)
                 cls = self._arrival_class(ahead, v)
@@ -858,50 +835,26 @@ class _Context:
                     bounds = self.class_bounds[cls, row]
                 else:
                     # decelerating_ahead: the pattern speaks of the next node, in its range.
-                    nxt = brake_from[over] >= 0.0
+                    nxt = from_over >= 0.0
                     if self.ahead_limited:
                         nxt &= ahead <= self._braking_distance(v) + v * self.dt
                     bounds = np.where(nxt[:, None], self.class_bounds[cls, row],
                                       self.later_bounds[cls, row])
-            x = _elect(rng.random(over.size), bounds)  # Eq. 26, Alg. 1
-            new_seg = self.int_exit[row, x]
-            s[over] -= length[over]  # carry the leftover distance
-            if brake_from is not None:
+                x = _elect(rng.random(over.size), bounds)  # Eq. 26, Alg. 1
+                s_over = s[over] - length_over  # carry the leftover distance
                 # The lag may exceed the leftover: the sample then waits at the node (s < 0
                 # is drawn at the node) until it has made up for it.
-                s[over] -= self._manoeuvre_lag(x, v)
+                s_over -= self._manoeuvre_lag(x, v)
                 brake_from[over] = -1.0  # brakes from the node (0), past its first node
-            seg[over] = new_seg
-            fwd[over] = roads.seg_nodes[new_seg, 0] == node
-        # Still past the end after _MAX_HOPS crossings in one step (segments far shorter than
-        # a step): wait at the node.
-        length = roads.seg_length[seg]
-        s[:] = np.minimum(s, np.nextafter(length, 0.0))
-
-    def cross_directed(self, d: Int, s: Float, rng: np.random.Generator) -> None:
-        """:meth:`cross_intersections` without braking, on directed segments ``d`` (N,), in
-        place: the same draws, the same results. A sample crosses again only if it crossed
-        this round, so each round looks at the previous round's crossers alone (in the same
-        ascending order as the whole array)."""
-        length = self.d_length[d]
-        over = np.flatnonzero(s >= length)
-        b0, b1, b2 = self.int_b
-        for _ in range(_MAX_HOPS):
-            if over.size == 0:
-                return
-            row = self.d_row[d[over]]
-            p = rng.random(over.size)  # Eq. 26
-            x = (b0[row] <= p).astype(np.int64)  # Alg. 1, as _elect
-            x += b1[row] <= p
-            x += b2[row] <= p
-            s[over] -= length[over]  # carry the leftover distance
+            s[over] = s_over
             new_d = self.int_exit_d[row, x]
             d[over] = new_d
             length_over = self.d_length[new_d]
             length[over] = length_over
-            over = over[s[over] >= length_over]
+            over = over[s_over >= length_over]
         if over.size:
-            # Still past the end after _MAX_HOPS crossings in one step: wait at the node.
+            # Still past the end after _MAX_HOPS crossings in one step (segments far shorter
+            # than a step): wait at the node.
             s[:] = np.minimum(s, np.nextafter(self.d_length[d], 0.0))
 
     def _braking_distance(self, v: Float) -> Float:
@@ -921,7 +874,7 @@ class _Context:
         """(N,) m lost by braking from ``v`` (N,) m/s to the manoeuvre's cap (V1 turns, V2
         U-turns) at a_max and re-accelerating: (v − cap)²/a_max (ours, cooperative mode)."""
         t = self.target
-        cap = np.array([np.inf, t.v2, t.v1, t.v1])[x]  # by manoeuvre: straight, U, R, L
+        cap = self.manoeuvre_cap[x]
         return np.asarray(np.maximum(v - cap, 0.0) ** 2 / t.accel_max)
 
     def _turn_pattern_mask(self, name: str) -> Bool:
