@@ -341,6 +341,11 @@ class Predictor:
         # Manoeuvre tables per (level, speed class, patterns): a memo of pure functions of
         # the map and the key, so predictions do not depend on what was predicted before.
         self._contexts: dict[tuple[object, ...], _Context] = {}
+        # The parts of a context that no pattern accuracy changes: the index tables of every
+        # directed segment and (node, arrival heading), built on first use, and the PMFs
+        # before any pattern refines them, per (level, speed class, prior).
+        self._full: _FullTables | None = None
+        self._base_pmfs: dict[tuple[object, ...], Float] = {}
 
     def predict(
         self,
@@ -533,6 +538,12 @@ class Predictor:
         src = rng.choice(np.flatnonzero(~seen), size=n_seen)
         return np.flatnonzero(seen), np.asarray(src, dtype=np.int64)
 
+    def _full_tables(self) -> _FullTables:
+        """The index tables of every directed segment and arrival, built once."""
+        if self._full is None:
+            self._full = _FullTables.of(self._roads)
+        return self._full
+
     def _context(self, level: str, acc: PatternAccuracies, speed: float) -> _Context:
         """The manoeuvre tables of one (level, speed class, patterns), built on first use.
 
@@ -580,6 +591,59 @@ class Predictor:
         for arr in (samples, out_cells, out_prob, out_xy):
             arr.setflags(write=False)
         return ProbabilityMap(samples, out_cells, out_prob, out_xy, level)
+
+
+@dataclass(frozen=True, eq=False)
+class _FullTables:
+    """Index tables of every directed segment (row 2·seg + 0 forward, 1 backward) and of
+    every arrival (row 4·node + heading), for the manoeuvre tables of the contexts."""
+
+    seg_all: Int
+    fwd_all: Bool
+    mid_to_node: Int
+    mid_from_node: Int
+    mid_legal: Bool  # driving the directed segment is legal
+    mid_legal_back: Bool  # driving it the other way is legal
+    node_all: Int
+    heading_all: Int
+    cards: Int  # (4M, 4) exit cardinal of each manoeuvre
+    exists: Bool  # (4M, 4) that exit exists
+    allowed: Bool  # (4M, 4) traffic rules allow it (d_M)
+    exit_node: Int  # (4M, 4) the node it leads to
+    int_exit: Int  # (4M, 4) the segment it leaves by
+    int_exit_d: Int  # (4M, 4) the directed segment it leaves by (-1: none, never elected)
+    d_length: Float  # (2S,) m
+    d_row: Int  # (2S,) arrival row at the node the directed segment drives to
+
+    @staticmethod
+    def of(roads: RoadTables) -> _FullTables:
+        n_seg, n_node = roads.seg_nodes.shape[0], roads.node_xy.shape[0]
+        seg_all = np.repeat(np.arange(n_seg, dtype=np.int64), 2)
+        fwd_all = np.tile(np.array([True, False]), n_seg)
+        node_all = np.repeat(np.arange(n_node, dtype=np.int64), 4)
+        heading_all = np.tile(np.arange(4, dtype=np.int64), n_node)
+        cards = (heading_all[:, None] + MANOEUVRE_CARDINAL_SHIFT[None, :]) % 4
+        int_exit = np.asarray(roads.exit_segment[node_all[:, None], cards])
+        leaves_end = roads.seg_nodes[np.maximum(int_exit, 0), 0] != node_all[:, None]
+        to_node = np.asarray(roads.seg_nodes[:, ::-1]).reshape(-1)
+        arrival = np.asarray(roads.arrive_card).reshape(-1)
+        tables = _FullTables(
+            seg_all=seg_all, fwd_all=fwd_all,
+            mid_to_node=roads.to_node(seg_all, fwd_all),
+            mid_from_node=roads.from_node(seg_all, fwd_all),
+            mid_legal=roads.legal(seg_all, fwd_all),
+            mid_legal_back=roads.legal(seg_all, ~fwd_all),
+            node_all=node_all, heading_all=heading_all, cards=cards, exists=int_exit >= 0,
+            allowed=roads.allowed[node_all[:, None], cards],
+            exit_node=roads.exit_node[node_all[:, None], cards],
+            int_exit=int_exit,
+            int_exit_d=np.where(int_exit >= 0, 2 * int_exit + leaves_end, -1),
+            d_length=np.repeat(roads.seg_length, 2),
+            d_row=4 * to_node + arrival,
+        )
+        for field in dataclasses.fields(tables):
+            getattr(tables, field.name).setflags(write=False)
+        return tables
 
 
 def _election_bounds(pmf: Float) -> Float:
@@ -635,15 +699,14 @@ class _Context:
         # then a look-up. Row of a directed segment: 2·seg + (0 forward, 1 backward); of an
         # arrival: 4·node + heading.
         roads = self.roads
-        n_seg, n_node = roads.seg_nodes.shape[0], roads.node_xy.shape[0]
-        seg_all = np.repeat(np.arange(n_seg, dtype=np.int64), 2)
-        fwd_all = np.tile(np.array([True, False]), n_seg)
-        self.mid_bounds = _election_bounds(self.midblock_pmf(seg_all, fwd_all))
-        node_all = np.repeat(np.arange(n_node, dtype=np.int64), 4)
-        heading_all = np.tile(np.arange(4, dtype=np.int64), n_node)
-        pmf, cards = self.intersection_pmf(node_all, heading_all)
+        full = predictor._full_tables()
+        self._full = full
+        self._base_pmfs = predictor._base_pmfs
+        self.mid_bounds = _election_bounds(self.midblock_pmf(full.seg_all, full.fwd_all))
+        node_all, heading_all = full.node_all, full.heading_all
+        pmf, _ = self.intersection_pmf(node_all, heading_all)
         self.int_bounds = _election_bounds(pmf)
-        self.int_exit = np.asarray(roads.exit_segment[node_all[:, None], cards])  # (4M, 4)
+        self.int_exit = full.int_exit  # (4M, 4)
         if braking:
             # Ours (cooperative mode): the tables of the slower arrival-speed classes the
             # sample can brake into, by Eq. 28's indicators: [0, V2], (V2, V1], above V1.
@@ -666,18 +729,11 @@ class _Context:
                     for v in speeds
                 ])
         self.seg_length = roads.seg_length
-        # Per directed segment: the node it drives to and the arrival heading there.
-        self.to_node = np.asarray(roads.seg_nodes[:, ::-1]).reshape(-1)  # (2S,)
-        self.arrival = np.asarray(roads.arrive_card).reshape(-1)  # (2S,)
-        # The directed tables of the propagation without braking: per directed segment its
-        # length and its row of int_bounds; per (arrival row, manoeuvre) the directed segment
-        # it leaves by (-1: no exit, never elected); the mid-block bounds of straight and
-        # U-turn (the bounds ascend, so x = U-turn is b_straight <= p < b_uturn).
-        self.d_length = np.repeat(roads.seg_length, 2)  # (2S,)
-        self.d_row = 4 * self.to_node + self.arrival  # (2S,)
-        exit_seg = self.int_exit
-        leaves_end = roads.seg_nodes[np.maximum(exit_seg, 0), 0] != node_all[:, None]
-        self.int_exit_d = np.where(exit_seg >= 0, 2 * exit_seg + leaves_end, -1)  # (4M, 4)
+        self.d_length = full.d_length
+        self.d_row = full.d_row
+        self.int_exit_d = full.int_exit_d
+        # The mid-block bounds of straight and U-turn (the bounds ascend, so x = U-turn is
+        # b_straight <= p < b_uturn).
         self.mid_b0 = np.ascontiguousarray(self.mid_bounds[:, 0])
         self.mid_b1 = np.ascontiguousarray(self.mid_bounds[:, 1])
         self.int_b = [np.ascontiguousarray(self.int_bounds[:, j]) for j in range(3)]
@@ -695,26 +751,42 @@ class _Context:
         equation allows is drawn with probability ``midblock_uturn_prob`` per step instead,
         and straight on takes the rest. Turns have no mass mid-block.
         """
-        if self.level == "road":
-            literal = turn_pmf_road(False)  # Eq. 24, E_I = 0
-        else:
-            literal = turn_pmf_dynamics(self.speed, False, self.target)  # Eq. 27, E_I = 0
-        p_u = self.params.midblock_uturn_prob if literal[U_TURN] > 0.0 else 0.0
-        pmf = np.zeros((seg.size, 4))
-        pmf[:, STRAIGHT] = 1.0 - p_u
-        pmf[:, U_TURN] = p_u
+        full = self._full
+        whole = full is not None and seg is full.seg_all and fwd is full.fwd_all
+        key = ("mid", *self._speed_class(self.speed))
+        pmf = self._base_pmfs.get(key) if whole else None
+        if pmf is None or pmf.shape[0] != seg.size:
+            if self.level == "road":
+                literal = turn_pmf_road(False)  # Eq. 24, E_I = 0
+            else:
+                literal = turn_pmf_dynamics(self.speed, False, self.target)  # Eq. 27, E_I = 0
+            p_u = self.params.midblock_uturn_prob if literal[U_TURN] > 0.0 else 0.0
+            pmf = np.zeros((seg.size, 4))
+            pmf[:, STRAIGHT] = 1.0 - p_u
+            pmf[:, U_TURN] = p_u
+            if whole:
+                self._remember(key, pmf)
         if not self.patterns:
             return pmf
         roads = self.roads
-        to_node = roads.to_node(seg, fwd)
-        from_node = roads.from_node(seg, fwd)
+        if whole:
+            assert full is not None
+            to_node, from_node = full.mid_to_node, full.mid_from_node
+        else:
+            to_node = roads.to_node(seg, fwd)
+            from_node = roads.from_node(seg, fwd)
         for name, a in self.patterns:
             allowed = np.zeros((seg.size, 4), dtype=bool)
             if name == "traffic_rules":
                 # Straight on if driving the legal way, U-turn if the reverse is legal: no
                 # U-turn on a one-way segment driven the right way.
-                allowed[:, STRAIGHT] = roads.legal(seg, fwd)
-                allowed[:, U_TURN] = roads.legal(seg, ~fwd)
+                if whole:
+                    assert full is not None
+                    allowed[:, STRAIGHT] = full.mid_legal
+                    allowed[:, U_TURN] = full.mid_legal_back
+                else:
+                    allowed[:, STRAIGHT] = roads.legal(seg, fwd)
+                    allowed[:, U_TURN] = roads.legal(seg, ~fwd)
             elif name == "shortest_path":
                 # The move whose next node is farther (by road) from p_T(0) than the other end.
                 d = self.origin_distance
@@ -761,30 +833,44 @@ class _Context:
             left), before any pattern refines the PMF.
         """
         roads = self.roads
-        cards = (heading[:, None] + MANOEUVRE_CARDINAL_SHIFT[None, :]) % 4  # (N, 4)
-        exits = roads.exit_segment[node[:, None], cards]
-        exists = exits >= 0
-        if self.level == "road":
-            base = turn_pmf_road(True)  # Eq. 24, E_I = 1
+        full = self._full
+        whole = full is not None and node is full.node_all and heading is full.heading_all
+        v = self.speed if speed is None else speed
+        if whole:
+            assert full is not None
+            cards, exists = full.cards, full.exists
         else:
-            v = self.speed if speed is None else speed
-            base = turn_pmf_dynamics(v, True, self.target)  # Eq. 27, E_I = 1
-        pmf = base[None, :] * exists
-        if self.prior is not None:
-            pmf = pmf * self.prior[None, :]
-        total = pmf.sum(axis=1)
-        none_left = total <= 0.0
-        pmf[none_left] = exists[none_left]
-        pmf /= pmf.sum(axis=1, keepdims=True)
+            cards = (heading[:, None] + MANOEUVRE_CARDINAL_SHIFT[None, :]) % 4  # (N, 4)
+            exists = roads.exit_segment[node[:, None], cards] >= 0
+        prior = None if self.prior is None else tuple(self.prior.tolist())
+        key = ("int", *self._speed_class(v), prior)
+        pmf = self._base_pmfs.get(key) if whole else None
+        if pmf is None:
+            if self.level == "road":
+                base = turn_pmf_road(True)  # Eq. 24, E_I = 1
+            else:
+                base = turn_pmf_dynamics(v, True, self.target)  # Eq. 27, E_I = 1
+            pmf = base[None, :] * exists
+            if self.prior is not None:
+                pmf = pmf * self.prior[None, :]
+            total = pmf.sum(axis=1)
+            none_left = total <= 0.0
+            pmf[none_left] = exists[none_left]
+            pmf /= pmf.sum(axis=1, keepdims=True)
+            if whole:
+                self._remember(key, pmf)
         for name, a in self.patterns:
             if name == skip:
                 continue
             if name == "traffic_rules":
-                allowed = roads.allowed[node[:, None], cards]  # d_M of the intersection
+                # d_M of the intersection
+                allowed = (full.allowed if whole and full is not None
+                           else roads.allowed[node[:, None], cards])
             elif name == "shortest_path":
                 d = self.origin_distance
                 assert d is not None
-                nxt = roads.exit_node[node[:, None], cards]
+                nxt = (full.exit_node if whole and full is not None
+                       else roads.exit_node[node[:, None], cards])
                 allowed = exists & (d[np.maximum(nxt, 0)] > d[node][:, None])
             else:
                 allowed = np.broadcast_to(self._turn_pattern_mask(name), pmf.shape)
@@ -876,6 +962,21 @@ class _Context:
         t = self.target
         cap = self.manoeuvre_cap[x]
         return np.asarray(np.maximum(v - cap, 0.0) ** 2 / t.accel_max)
+
+    def _speed_class(self, v: float) -> tuple[object, ...]:
+        """What of the level and speed ``v`` (m/s) the PMFs before patterns depend on: Eq. 27
+        only through Eq. 28's indicators (v clipped at V3, as turn_pmf_dynamics does)."""
+        if self.level == "road":
+            return ("road",)
+        w = max(v, self.target.v3)
+        return (self.level, w <= self.target.v1, w <= self.target.v2)
+
+    def _remember(self, key: tuple[object, ...], pmf: Float) -> None:
+        """Keep a PMF table before patterns (read-only; refine_pmf returns new arrays)."""
+        pmf.setflags(write=False)
+        if len(self._base_pmfs) >= _MAX_CONTEXTS:
+            self._base_pmfs.pop(next(iter(self._base_pmfs)))
+        self._base_pmfs[key] = pmf
 
     def _turn_pattern_mask(self, name: str) -> Bool:
         """(4,) allowed manoeuvres of the patterns that do not depend on the road."""
