@@ -499,11 +499,12 @@ class Predictor:
         kept_d = np.empty((k, n), dtype=np.int64)
         kept_s = np.empty((k, n))
         ds = speeds * self.dt  # Eq. 12, m per step
-        ctx.cross_intersections(d, s, rng, brake_from, speeds)
+        seg_len = ctx.d_length[d]  # (N,) m, of each sample's segment
+        ctx.cross_intersections(d, s, seg_len, rng, brake_from, speeds)
         for step in range(extra + k):
-            ctx.midblock_manoeuvre(d, s, rng, brake_from)
+            ctx.midblock_manoeuvre(d, s, seg_len, rng, brake_from)
             s += ds  # Eq. 12
-            ctx.cross_intersections(d, s, rng, brake_from, speeds)
+            ctx.cross_intersections(d, s, seg_len, rng, brake_from, speeds)
             if step >= extra:
                 kept_d[step - extra] = d
                 kept_s[step - extra] = s
@@ -513,7 +514,7 @@ class Predictor:
                     pos = roads.positions(d >> 1, (d & 1) == 0, np.maximum(s, 0.0), lateral)
                     dst, src = self._unseen_copies(negative, xyz, pos, rng)
                     if dst is not None:
-                        for arr in (d, s, lateral, speeds, brake_from):
+                        for arr in (d, s, seg_len, lateral, speeds, brake_from):
                             if arr is not None:
                                 arr[dst] = arr[src]
                         ds = speeds * self.dt
@@ -698,7 +699,6 @@ class _Context:
         # heading) (intersection), with their TURN_ELECTION bounds: the per-step work is
         # then a look-up. Row of a directed segment: 2·seg + (0 forward, 1 backward); of an
         # arrival: 4·node + heading.
-        roads = self.roads
         full = predictor._full_tables()
         self._full = full
         self._base_pmfs = predictor._base_pmfs
@@ -706,7 +706,6 @@ class _Context:
         node_all, heading_all = full.node_all, full.heading_all
         pmf, _ = self.intersection_pmf(node_all, heading_all)
         self.int_bounds = _election_bounds(pmf)
-        self.int_exit = full.int_exit  # (4M, 4)
         if braking:
             # Ours (cooperative mode): the tables of the slower arrival-speed classes the
             # sample can brake into, by Eq. 28's indicators: [0, V2], (V2, V1], above V1.
@@ -728,7 +727,6 @@ class _Context:
                         node_all, heading_all, speed=v, skip="decelerating")[0])
                     for v in speeds
                 ])
-        self.seg_length = roads.seg_length
         self.d_length = full.d_length
         self.d_row = full.d_row
         self.int_exit_d = full.int_exit_d
@@ -799,15 +797,16 @@ class _Context:
         return pmf
 
     def midblock_manoeuvre(
-        self, d: Int, s: Float, rng: np.random.Generator, brake_from: Float | None = None,
+        self, d: Int, s: Float, length: Float, rng: np.random.Generator,
+        brake_from: Float | None = None,
     ) -> None:
         """Draw straight / U-turn for the samples away from both ends (in place).
 
         ``d`` (N,): each sample's directed segment, 2·seg + (0 forward, 1 backward); ``s``
-        (N,) m driven from the node it left.
+        (N,) m driven from the node it left; ``length`` (N,) m, its segment's length
+        (``d_length[d]``, which a U-turn keeps).
         """
         radius = self.params.intersection_radius
-        length = self.d_length[d]
         mid = ((s > radius) & (length - s > radius)).nonzero()[0]  # E_I = 0, Eq. 25
         if mid.size == 0:
             return
@@ -878,12 +877,13 @@ class _Context:
         return pmf, cards
 
     def cross_intersections(
-        self, d: Int, s: Float, rng: np.random.Generator,
+        self, d: Int, s: Float, length: Float, rng: np.random.Generator,
         brake_from: Float | None = None, speeds: Float | None = None,
     ) -> None:
         """Move every sample past the end of its segment onto the next one (in place).
 
-        ``d`` (N,) directed segments and ``s`` (N,) m as in :meth:`midblock_manoeuvre`.
+        ``d`` (N,) directed segments, ``s`` (N,) m and ``length`` (N,) m as in
+        :meth:`midblock_manoeuvre` (``length`` is kept up to date).
         With ``brake_from`` (N,) (braking, cooperative mode), each sample's PMF is Eq. 27 at
         the slowest speed it can reach at the node, braking at a_max from ``brake_from``
         on its segment: v_arr² = max(0, v² − 2·a_max·(length − brake_from)); a sample that
@@ -894,7 +894,6 @@ class _Context:
         """
         v_all = speeds if speeds is not None or brake_from is None else np.full(
             d.size, self.speed)
-        length = self.d_length[d]
         over = (s >= length).nonzero()[0]
         b0, b1, b2 = self.int_b
         for _ in range(_MAX_HOPS):
@@ -941,7 +940,7 @@ class _Context:
         if over.size:
             # Still past the end after _MAX_HOPS crossings in one step (segments far shorter
             # than a step): wait at the node.
-            s[:] = np.minimum(s, np.nextafter(self.d_length[d], 0.0))
+            s[:] = np.minimum(s, np.nextafter(length, 0.0))
 
     def _braking_distance(self, v: Float) -> Float:
         """(N,) m to brake from ``v`` (N,) m/s to V1 at a_max (ours, cooperative mode)."""
