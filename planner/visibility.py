@@ -61,6 +61,9 @@ _DECIDE_MARGIN = 1e-7
 _NO_ROW, _EXACT_ONLY = -1, -2
 _NO_KEY = -(2**40)  # a key term that makes the whole key negative
 _MEMO_SIZE = 16  # altitude arrays whose table keys are remembered
+# visible_pairs batches of at most this many pairs whose targets are not cell centres skip
+# the broadcasting and the table look-up (VisibilityModel._visible_few).
+_FEW_PAIRS = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -454,7 +457,45 @@ class VisibilityModel:
                 f"need uav_xyz (P, 3) and target_xy (P, 2), not {uav.shape} and {target.shape}"
             )
         _check_pairs(uav, target)
+        if len(uav) <= _FEW_PAIRS:
+            seen = self._visible_few(uav, target)
+            if seen is not None:
+                return seen
         return self._visible(uav, target, (len(uav),))
+
+    def _visible_few(self, uav: Float, target: Float) -> Bool | None:
+        """Eq. 45 for a handful of flat pairs none of whose targets is a cell centre (the
+        true target's check each step): the exact kernel on the pairs in range, without the
+        broadcasting and the table look-up, which decides nothing for such targets. None when
+        some target is a cell centre (then :meth:`_visible` looks the tables up).
+
+        The answers are :meth:`_visible`'s bit for bit: the same range test, the same
+        arrays into the same kernel, and a target that is not a cell centre reads the
+        tables' filler row, which decides nothing. The tables are created for new altitudes
+        as :meth:`_visible` creates them, so the store holds the same tables either way.
+        """
+        if self.shadow_bins != 0:
+            if np.any(self._cell_keys(target) >= 0):
+                return None
+            store = self._shadow
+            altitudes = store.altitudes.tolist()
+            z_all = uav[:, 2]
+            if any(
+                all(abs(zv - a) > _ALTITUDE_BAND for a in altitudes) for zv in z_all.tolist()
+            ):
+                store.slots(z_all, create=True)
+        wx = uav[:, 0] - target[:, 0]
+        wy = uav[:, 1] - target[:, 1]
+        z = uav[:, 2]
+        seen: Bool = np.sqrt(wx * wx + wy * wy + z * z) < self.sensor_range
+        if len(self._footprints.height) == 0:
+            return seen
+        todo = np.flatnonzero(seen)
+        if todo.size:
+            u = uav[todo]
+            t = target[todo]
+            seen[todo[self._blocked(t, u[:, :2] - t, u[:, 2])]] = False
+        return seen
 
     def _visible(self, uav: Float, target: Float, shape: tuple[int, ...]) -> Bool:
         """Eq. 45 for the pairs of uav (..., 3) and target (..., 2), whose batch shapes
@@ -501,6 +542,12 @@ class VisibilityModel:
         """
         if self.shadow_bins == 0:
             return None
+        cell_key = self._cell_keys(target)
+        return np.asarray(self._shadow.key_terms(uav[..., 2]) + cell_key.astype(np.int64))
+
+    def _cell_keys(self, target: Float) -> Float:
+        """(...) the cell of each target (..., 2) as a float, _NO_KEY where the target is not
+        exactly that cell's centre: the cell's part of a row key."""
         grid = self.city.cells
         # planner.citymap.CellGrid.cell_of and .centres, both axes at once: the same
         # operations, so the same cell and the same centre.
@@ -510,8 +557,7 @@ class VisibilityModel:
         np.minimum(ixy, [grid.nx - 1, grid.ny - 1], out=ixy)
         on_centre = origin + (ixy + 0.5) * grid.size == target
         cell = ixy[..., 1] * grid.nx + ixy[..., 0]
-        cell_key = np.where(on_centre[..., 0] & on_centre[..., 1], cell, float(_NO_KEY))
-        return np.asarray(self._shadow.key_terms(uav[..., 2]) + cell_key.astype(np.int64))
+        return np.asarray(np.where(on_centre[..., 0] & on_centre[..., 1], cell, float(_NO_KEY)))
 
     def _shadow_decide(
         self, wx: Float, wy: Float, h2: Float, key: NDArray[np.int64], seen: Bool

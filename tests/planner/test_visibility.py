@@ -329,6 +329,58 @@ def test_large_batch_equals_small_batches(table1_city: CityMap) -> None:
     assert_kernel_matches_reference(model, uav[sample], target[sample])
 
 
+def test_few_pairs_path_equals_the_broadcast_path_at_exact_ties(table1_city: CityMap) -> None:
+    # visible_pairs answers a handful of pairs off cell centres without the table look-up;
+    # visible() on the same (P,) arrays takes the broadcast path with it. Targets and UAVs on
+    # footprint vertices, mid-edges, a 10 m grid and cell centres; altitudes at simple
+    # multiples of roof heights and near the tables' band edges.
+    for city in (table1_city, city_of(*(b for b in NON_CONVEX.buildings
+                                          if len(b.footprint) != 10))):
+        rng = np.random.default_rng(12)
+        special = np.concatenate(
+            [np.r_[b.footprint, (b.footprint + np.roll(b.footprint, -1, axis=0)) / 2]
+             for b in city.buildings]
+        )
+        centres = city.cells.centres
+        n = 4000
+        lo, hi = special.min(axis=0) - 50.0, special.max(axis=0) + 50.0
+
+        def points(rng: np.random.Generator = rng, special: np.ndarray = special,
+                   lo: np.ndarray = lo, hi: np.ndarray = hi,
+                   centres: np.ndarray = centres, n: int = n) -> np.ndarray:
+            grid = np.round(rng.uniform(lo, hi, (n, 2)) / 10.0) * 10.0
+            pick = rng.random((n, 1))
+            out = np.where(pick < 0.5, special[rng.integers(len(special), size=n)], grid)
+            return np.where(pick > 0.9, centres[rng.integers(len(centres), size=n)], out)
+
+        roofs = np.array([b.height for b in city.buildings])
+        z = roofs[rng.integers(len(roofs), size=n)] * rng.choice([0.5, 1.0, 1.25, 2.0, 4.0], n)
+        z = np.where(rng.random(n) < 0.3, rng.choice([99.5, 100.0, 100.5, 110.0], n), z)
+        target = points()
+        near = target + np.round(rng.uniform(-250.0, 250.0, (n, 2)) / 10.0) * 10.0
+        uav = np.c_[np.where(rng.random((n, 1)) < 0.5, points(), near), z]
+        few = VisibilityModel.for_map(city, sensor_range=400.0)
+        broadcast = VisibilityModel.for_map(city, sensor_range=400.0)
+        exact = VisibilityModel.for_map(city, sensor_range=400.0, shadow_bins=0)
+        got, want = [], []
+        at = 0
+        while at < n:
+            p = int(rng.integers(1, 17))
+            u, t = uav[at : at + p], target[at : at + p]
+            got.append(few.visible_pairs(u, t))
+            want.append(broadcast.visible(u, t))
+            at += p
+        np.testing.assert_array_equal(np.concatenate(got), np.concatenate(want))
+        np.testing.assert_array_equal(np.concatenate(got), exact.visible_pairs(uav, target))
+        assert 0.1 < np.concatenate(got).mean() < 0.9
+        # The same tables, created at the same altitudes, with the same rows.
+        mine, theirs = few.shadow_rows(), broadcast.shadow_rows()
+        assert [r.altitude for r in mine] == [r.altitude for r in theirs]
+        for a, b in zip(mine, theirs, strict=True):
+            np.testing.assert_array_equal(a.cells, b.cells)
+            np.testing.assert_array_equal(a.lo, b.lo)
+
+
 # --- shapes and errors ---------------------------------------------------------------------
 
 
