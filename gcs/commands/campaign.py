@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import re
 import sys
 from collections.abc import Callable, Sequence
@@ -26,7 +27,6 @@ from planner.manhattan import ManhattanSpec
 from sim_bridge.campaign import Campaign, CampaignSettings, run_campaign, select_keys
 from sim_bridge.campaign_report import format_tables, summarise, write_outputs
 from sim_bridge.target import BEHAVIOURS
-from sim_bridge.visibility_cache import default_cache_dir
 
 __all__ = ["add_parser", "run"]
 
@@ -111,16 +111,34 @@ def add_parser(sub: Any) -> None:
                    help="print summary.json's content as the last line of stdout")
     cache = p.add_mutually_exclusive_group()
     cache.add_argument("--cache", metavar="DIR",
-                       help="directory of the per-map visibility tables kept across runs "
-                            "(default: $PERSENSE_CACHE, else ~/.cache/persense)")
+                       help="keep the per-map visibility tables in this directory across "
+                            "runs (default: $PERSENSE_CACHE when set, else memory only: on "
+                            "generated cities filling the rows costs no more than reading "
+                            "them, docs/performance.md)")
     cache.add_argument("--no-cache", action="store_true",
-                       help="keep the visibility tables in memory only")
+                       help="keep the visibility tables in memory only, even with "
+                            "$PERSENSE_CACHE set")
     p.set_defaults(run=run)
 
 
 def _error(argument: str, message: str) -> int:
     print(f"persense campaign: argument {argument}: {message}", file=sys.stderr)
     return 2
+
+
+def _cache_dir(args: argparse.Namespace) -> str | None:
+    """The campaign's disk cache: ``--cache``, else ``$PERSENSE_CACHE``, else none.
+
+    Unlike the daemon's, a campaign's cache is opt-in: a full Table 2 campaign on 100 generated
+    cities took 150.5 s without it, 198.5 s writing it and 149.6 s reading it back (2 workers),
+    because each city's rows are filled about as fast as they are read and decompressed.
+    """
+    if args.no_cache:
+        return None
+    if args.cache:
+        return str(args.cache)
+    env = os.environ.get("PERSENSE_CACHE")
+    return env if env else None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -166,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
         scenarios=cs.scenarios, seed=cs.seed, first=args.first, manhattan=manhattan,
         city=city,
         traces=args.traces,
-        cache_dir=None if args.no_cache else str(args.cache or default_cache_dir()),
+        cache_dir=_cache_dir(args),
     )
     runner = (f"Dask scheduler {args.scheduler}" if args.scheduler
               else f"{args.workers or 'every core as'} worker(s)")

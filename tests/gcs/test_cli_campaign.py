@@ -256,6 +256,26 @@ def test_the_campaign_section_supplies_defaults(run_cli: Run, tmp_path: Path) ->
     assert map_from_json((ran.out / "map.json").read_text()).content_hash == city.content_hash
 
 
+def test_the_disk_cache_is_opt_in(run_cli: Run, tmp_path: Path,
+                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """No --cache and no $PERSENSE_CACHE: nothing is written (not even under ~/.cache);
+    --cache DIR writes the tables there; --no-cache wins over $PERSENSE_CACHE."""
+    monkeypatch.delenv("PERSENSE_CACHE", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    few = ["--scenarios", "1", "--behaviours", "traffic_rules", "--levels", "all",
+           "--duration", "5", "--workers", "1"]
+    assert run_cli(*few, name="nocache").status == 0
+    assert not (tmp_path / "home").exists() and not (tmp_path / "xdg").exists()
+    assert run_cli(*few, "--cache", str(tmp_path / "dir"), name="withcache").status == 0
+    assert list((tmp_path / "dir").glob("*.npz"))
+    monkeypatch.setenv("PERSENSE_CACHE", str(tmp_path / "env"))
+    assert run_cli(*few, "--no-cache", name="envnocache").status == 0
+    assert not (tmp_path / "env").exists()
+    assert run_cli(*few, name="envcache").status == 0
+    assert list((tmp_path / "env").glob("*.npz"))
+
+
 def test_an_out_path_that_is_a_file_is_refused(tmp_path: Path,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "taken"
