@@ -176,7 +176,11 @@ def snap_to_road(
     seg = int(best[np.argmin(dist[best])])
     a = tables.node_xy[tables.seg_nodes[seg, 0]]
     length = float(tables.seg_length[seg])
-    s_start = float(np.clip((position - a) @ tables.seg_unit[seg], 0.0, length))
+    # np.clip(., 0, length) on one float, written out (the same comparisons, so the same
+    # value, without the array call).
+    along = float((position - a) @ tables.seg_unit[seg])
+    along = along if along > 0.0 else 0.0
+    s_start = along if along < length else length
     projected = float(velocity @ tables.seg_unit[seg])  # m/s along start -> end
     direction = 0 if abs(projected) < stopped_speed else (1 if projected > 0 else -1)
     return RoadSnap(seg, s_start, direction)

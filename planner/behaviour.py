@@ -37,10 +37,12 @@ __all__ = [
     "Passage",
     "PassageDetector",
     "PassageLike",
+    "RecordMeasures",
     "decelerating_accuracy",
     "high_turn_ratio_accuracy",
     "manoeuvre_of",
     "pattern_accuracies",
+    "record_measures",
     "shortest_path_route",
     "shortest_path_run",
     "traffic_rules_accuracy",
@@ -323,6 +325,61 @@ def high_turn_ratio_accuracy(passages: tuple[Passage, ...], *, threshold: float)
     return min(1.0, max(0.0, 5.0 / 3.0 * ratio - 2.0 / 3.0))
 
 
+@dataclass(frozen=True)
+class RecordMeasures:
+    """What of the pattern accuracies depends on the record alone (Eq. 33-38), measured once
+    per record and reused for every fix until a passage is added.
+
+    Attributes:
+        traffic_rules: A of Eq. 33.
+        origin_node: the shortest-path route's origin (None without passages).
+        cond_sp: Cond_SP of the record (Eq. 34), before the check of the fix.
+        decelerating: Eq. 36-37, before the precondition on the fix's speed.
+        high_turn_ratio: A of Eq. 38.
+        manoeuvre_counts: passages per manoeuvre (straight, U-turn, right, left).
+    """
+
+    traffic_rules: float
+    origin_node: int | None
+    cond_sp: bool
+    decelerating: float
+    high_turn_ratio: float
+    manoeuvre_counts: tuple[int, int, int, int]
+
+
+def record_measures(
+    history: BehaviourHistory, *, city: CityMap, params: PredictionParams, target: TargetParams
+) -> RecordMeasures:
+    """The record's part of :func:`pattern_accuracies` (see there).
+
+    Raises:
+        BehaviourError: a passage's node is not a node of ``city``.
+    """
+    passages = history.passages
+    roads = city.roads
+    n_nodes = len(roads.intersections)
+    for i, p in enumerate(passages):
+        if p.node >= n_nodes:
+            raise BehaviourError(f"passages[{i}].node", f"{p.node} is not one of {n_nodes} nodes")
+    restricted = np.any((roads.exit_segment >= 0) & ~roads.allowed, axis=1)
+    traffic = traffic_rules_accuracy(passages, gamma=params.gamma, restricted=restricted)
+    if params.shortest_path_min_legs > 0:
+        # Ours: Cond_SP needs a run of that many legs that is exactly a shortest route.
+        origin, legs = shortest_path_run(passages, roads.road_distance, roads.node_xy)
+        cond_sp = legs >= params.shortest_path_min_legs
+    else:  # the paper's Eq. 34 as written
+        origin, cond_sp = shortest_path_route(passages, roads.road_distance)
+    decel = decelerating_accuracy(passages, v1=target.v1)
+    turn_ratio = high_turn_ratio_accuracy(passages, threshold=params.turn_ratio_threshold)
+    counts = [0, 0, 0, 0]
+    for p in passages:
+        counts[p.manoeuvre] += 1
+    return RecordMeasures(
+        traffic_rules=traffic, origin_node=origin, cond_sp=cond_sp, decelerating=decel,
+        high_turn_ratio=turn_ratio, manoeuvre_counts=(counts[0], counts[1], counts[2], counts[3]),
+    )
+
+
 def pattern_accuracies(
     history: BehaviourHistory,
     *,
@@ -333,6 +390,7 @@ def pattern_accuracies(
     acceleration: float,
     position: ArrayLike | None = None,
     slowing_accel: float = 0.5,
+    record: RecordMeasures | None = None,
 ) -> PatternAccuracies:
     """The accuracy A_i of each behavioural pattern (Eq. 32) for the record so far.
 
@@ -349,6 +407,8 @@ def pattern_accuracies(
         slowing_accel: the target is slowing down when ``acceleration < -slowing_accel``,
             m/s² (ours: 0.5; half the ~0.9 m/s² that brings v_max = 25 down to V1 = 22 over
             the 80 m between two Table 1 intersections).
+        record: :func:`record_measures` of the same history, city, params and target, when
+            already known (measured here when None).
 
     Returns:
         The accuracies, ``slowing_down`` and the shortest-path route's ``origin_node``.
@@ -356,48 +416,33 @@ def pattern_accuracies(
     Raises:
         BehaviourError: a passage's node is not a node of ``city``.
     """
+    if record is None:
+        record = record_measures(history, city=city, params=params, target=target)
     passages = history.passages
-    roads = city.roads
-    n_nodes = len(roads.intersections)
-    for i, p in enumerate(passages):
-        if p.node >= n_nodes:
-            raise BehaviourError(f"passages[{i}].node", f"{p.node} is not one of {n_nodes} nodes")
     pos = None if position is None else np.asarray(position, dtype=float).reshape(2)
     v = np.asarray(velocity, dtype=float).reshape(2)
     speed = float(np.hypot(v[0], v[1]))
     slowing_down = bool(acceleration < -slowing_accel)
 
-    restricted = np.any((roads.exit_segment >= 0) & ~roads.allowed, axis=1)
-    traffic = traffic_rules_accuracy(passages, gamma=params.gamma, restricted=restricted)
-
-    if params.shortest_path_min_legs > 0:
-        # Ours: Cond_SP needs a run of that many legs that is exactly a shortest route.
-        origin, legs = shortest_path_run(passages, roads.road_distance, roads.node_xy)
-        cond_sp = legs >= params.shortest_path_min_legs
-    else:  # the paper's Eq. 34 as written
-        origin, cond_sp = shortest_path_route(passages, roads.road_distance)
+    cond_sp = record.cond_sp
     if cond_sp and speed >= target.v3 and _driving_back(passages[-1], pos, v, city):
         cond_sp = False
     shortest = 1.0 if cond_sp else 0.0  # Eq. 35
 
     # Section 4.1.2's precondition holds now only while the target drives faster than V1 or
     # is braking (at or below V1, not braking, it can turn without decelerating).
-    decel = decelerating_accuracy(passages, v1=target.v1)
+    decel = record.decelerating
     if not (speed > target.v1 or slowing_down):
         decel = 0.0
 
-    turn_ratio = high_turn_ratio_accuracy(passages, threshold=params.turn_ratio_threshold)
-    counts = [0, 0, 0, 0]
-    for p in passages:
-        counts[p.manoeuvre] += 1
     return PatternAccuracies(
-        traffic_rules=traffic,
+        traffic_rules=record.traffic_rules,
         shortest_path=shortest,
         decelerating=decel,
-        high_turn_ratio=turn_ratio,
+        high_turn_ratio=record.high_turn_ratio,
         slowing_down=slowing_down,
-        origin_node=origin,
-        manoeuvre_counts=(counts[0], counts[1], counts[2], counts[3]),
+        origin_node=record.origin_node,
+        manoeuvre_counts=record.manoeuvre_counts,
     )
 
 
@@ -558,7 +603,8 @@ class PassageDetector:
         """
         p1 = np.asarray(position, dtype=float).reshape(2)
         v1 = np.asarray(velocity, dtype=float).reshape(2)
-        if not (math.isfinite(t) and np.all(np.isfinite(p1)) and np.all(np.isfinite(v1))):
+        if not (math.isfinite(t) and math.isfinite(p1[0]) and math.isfinite(p1[1])
+                and math.isfinite(v1[0]) and math.isfinite(v1[1])):
             raise BehaviourError("track sample", f"t, position, velocity must be finite at t={t}")
         speed1 = float(np.hypot(v1[0], v1[1]))
         if self._last is None:
@@ -642,13 +688,15 @@ class PassageDetector:
         xy = self._xy
         ab = p1 - p0
         denom = float(ab @ ab)
-        s = np.clip(((xy - p0) @ ab) / denom, 0.0, 1.0) if denom > 0 else np.zeros(len(xy))
+        # np.clip(., 0, 1) without its dispatch (the same values, up to the sign of a zero).
+        s = (np.minimum(np.maximum(((xy - p0) @ ab) / denom, 0.0), 1.0) if denom > 0
+             else np.zeros(len(xy)))
         closest = p0 + s[:, None] * ab
         dist = np.hypot(*(xy - closest).T)
         touched = np.flatnonzero(dist <= self._radius)
         if len(touched) == 0 and self._visit is None:
             touched = self._corner_cut(p0, p1)
-        for n in touched[np.argsort(s[touched], kind="stable")]:
+        for n in touched[np.argsort(s[touched], kind="stable")] if len(touched) else ():
             node = int(n)
             t_n = t0 + float(s[n]) * (t1 - t0)
             speed_n = speed0 + float(s[n]) * (speed1 - speed0)

@@ -16,7 +16,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .behaviour import BehaviourHistory, PassageDetector, PassageLike, pattern_accuracies
+from .behaviour import (
+    BehaviourHistory,
+    PassageDetector,
+    PassageLike,
+    RecordMeasures,
+    pattern_accuracies,
+    record_measures,
+)
 from .citymap import CityMap
 from .config import PlannerConfig
 from .cooperative import plan_cooperative
@@ -123,6 +130,9 @@ class PlannerSession:
         # Pattern accuracies of the last fix: they depend only on the record, the fix and
         # the speeds before it, so they are measured once per fresh fix (and per params).
         self._accuracies: tuple[tuple[object, ...], PatternAccuracies] | None = None
+        # The record's part of them changes only with a passage (and the params): measured
+        # once per record.
+        self._record: tuple[tuple[object, ...], RecordMeasures] | None = None
         # The cooperative planner: its longer-horizon predictor and last sequences by uav_id.
         self._coop_predictor: Predictor | None = None
         self._coop_previous: dict[int, np.ndarray] = {}
@@ -161,11 +171,21 @@ class PlannerSession:
         """Along-track acceleration from the recent fresh estimates, m/s²."""
         if len(self._speeds) < 3:
             return 0.0
-        ts = np.array([s[0] for s in self._speeds[-4:]])
-        vs = np.array([s[1] for s in self._speeds[-4:]])
-        if ts[-1] - ts[0] <= 0:
+        recent = self._speeds[-4:]
+        t0 = recent[0][0]
+        if recent[-1][0] - t0 <= 0:
             return 0.0
-        return float(np.polyfit(ts - ts[0], vs, 1)[0])
+        # The least-squares slope of speed over time in closed form (the degree-1 fit over
+        # at most 4 points). It may differ from np.polyfit's in the last bits; it is only
+        # compared with a threshold (behaviour.pattern_accuracies: slowing down below
+        # -slowing_accel), and the patterns measured with it are the same.
+        xs = [t - t0 for t, _ in recent]
+        vs = [v for _, v in recent]
+        x_mean = sum(xs) / len(xs)
+        v_mean = sum(vs) / len(vs)
+        sxx = sum((x - x_mean) * (x - x_mean) for x in xs)
+        sxy = sum((x - x_mean) * (v - v_mean) for x, v in zip(xs, vs, strict=True))
+        return sxy / sxx
 
     def step(
         self, t: float, uavs: Sequence[UavState], detections: Sequence[Detection] = ()
@@ -232,7 +252,9 @@ class PlannerSession:
         patterns and the probability map the planner mode plans on."""
         fix = self._last_fix
         assert fix is not None
-        estimate = dataclasses.replace(fix, lost_for=max(0.0, t - fix.t))
+        lost_for = max(0.0, t - fix.t)
+        # A fresh fix is the estimate itself (lost_for 0): no copy to validate again.
+        estimate = fix if lost_for == fix.lost_for else dataclasses.replace(fix, lost_for=lost_for)
         accuracies = PatternAccuracies()
         if self.config.prediction.level == "all":
             accuracies = self._pattern_accuracies(fix)
@@ -258,6 +280,14 @@ class PlannerSession:
         cached = self._accuracies
         if cached is not None and all(a is b for a, b in zip(cached[0], key, strict=True)):
             return cached[1]
+        record_key = key[1:]
+        known = self._record
+        if known is not None and all(a is b for a, b in zip(known[0], record_key, strict=True)):
+            record = known[1]
+        else:
+            record = record_measures(self.history, city=self.city,
+                                     params=self.config.prediction, target=self.config.target)
+            self._record = (record_key, record)
         accuracies = pattern_accuracies(
             self.history,
             city=self.city,
@@ -266,6 +296,7 @@ class PlannerSession:
             velocity=fix.velocity,
             position=fix.position,
             acceleration=self._acceleration(),
+            record=record,
         )
         self._accuracies = (key, accuracies)
         return accuracies

@@ -23,6 +23,10 @@ CHI2_2DOF_999 = 13.815510557964274
 # The measurement matrix: the position of the state [x, y, vx, vy].
 _H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
 _H.setflags(write=False)
+_I2 = np.eye(2)
+_I2.setflags(write=False)
+_I4 = np.eye(4)
+_I4.setflags(write=False)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -144,7 +148,7 @@ class TrackEstimator:
             self.rejected["stale"] += 1
             return TrackUpdate(False, "stale")
         h = _H
-        r = np.eye(2) * max(det.sigma, 0.1) ** 2
+        r = _I2 * max(det.sigma, 0.1) ** 2
         z = np.array([det.x, det.y])
         # A car turning at an intersection accelerates far beyond the cruise process noise
         # (v²/R_min^T is 20 m/s² at 15 m/s). A detection outside the gate is first retried
@@ -167,7 +171,7 @@ class TrackEstimator:
             return TrackUpdate(False, "gated", d2)
         k = p @ h.T @ np.linalg.inv(s)
         self._x = x + k @ innov
-        self._p = (np.eye(4) - k @ h) @ p
+        self._p = (_I4 - k @ h) @ p
         self._p = (self._p + self._p.T) / 2.0
         self._t = det.t
         self._last_detection_t = det.t

@@ -19,6 +19,7 @@ from planner.behaviour import (
     PassageDetector,
     manoeuvre_of,
     pattern_accuracies,
+    record_measures,
 )
 from planner.citymap import DIRECTION_VECTORS, CityMap, Intersection, Segment
 from planner.config import PlannerConfig, PredictionParams, TargetParams
@@ -236,6 +237,22 @@ def test_seeded_record_is_recognised_from_the_start() -> None:
     # with_passage returns a new record and leaves the old one as it was.
     longer = seeded.with_passage(passage(8, N, N, t=-16))
     assert len(longer.passages) == 4 and len(seeded.passages) == 3
+
+
+def test_record_measures_reused_give_the_same_accuracies() -> None:
+    record = BehaviourHistory((passage(0, E, E, t=0), passage(1, E, E, t=4, legal=False),
+                               passage(2, E, N, t=8), passage(5, N, N, t=13)))
+    measures = record_measures(record, city=GRID3, params=PARAMS, target=TARGET)
+    fixes = [((200.0, 130.0), (0.0, 20.0), 0.0), ((200.0, 180.0), (0.0, -10.0), -2.0),
+             ((50.0, 200.0), (25.0, 0.0), -0.6), ((210.0, 150.0), (0.0, 3.0), 1.0)]
+    seen = set()
+    for position, velocity, acceleration in fixes:
+        kwargs = dict(city=GRID3, params=PARAMS, target=TARGET, position=position,
+                      velocity=velocity, acceleration=acceleration)
+        fresh = pattern_accuracies(record, **kwargs)  # type: ignore[arg-type]
+        assert pattern_accuracies(record, record=measures, **kwargs) == fresh  # type: ignore[arg-type]
+        seen.add((fresh.shortest_path, fresh.decelerating > 0.0, fresh.slowing_down))
+    assert len(seen) >= 3  # the fixes change the per-fix parts
 
 
 def test_bad_records_are_refused() -> None:
