@@ -166,7 +166,7 @@ def snap_to_road(
     Args:
         position: (2,) m, map frame. velocity: (2,) m/s.
     """
-    dist = roads.point_to_segment_distance(position[None, :])[0]  # (S,) m
+    dist = roads.distances_from(float(position[0]), float(position[1]))  # (S,) m
     candidate = dist <= dist.min() + radius
     speed = float(np.hypot(velocity[0], velocity[1]))
     align = np.abs(tables.seg_unit @ velocity) / speed if speed > 0.0 else np.zeros_like(dist)

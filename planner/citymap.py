@@ -249,6 +249,17 @@ class RoadNetwork:
         dy = py - (ay + t * aby)
         return np.asarray(np.sqrt(dx * dx + dy * dy), dtype=float)
 
+    def distances_from(self, x: float, y: float) -> Float:
+        """(S,) distance from the point (x, y), m, to each segment's centreline: row 0 of
+        :meth:`point_to_segment_distance` for that point (the same operations on (S,)
+        arrays)."""
+        ax, ay, abx, aby, denom = self._centrelines
+        t = ((x - ax) * abx + (y - ay) * aby) / denom
+        t = np.minimum(np.maximum(t, 0.0), 1.0)
+        dx = x - (ax + t * abx)
+        dy = y - (ay + t * aby)
+        return np.asarray(np.sqrt(dx * dx + dy * dy), dtype=float)
+
 
 def check_road_ids(
     intersections: tuple[Intersection, ...], segments: tuple[Segment, ...]

@@ -112,7 +112,7 @@ class TargetEstimate:
     def __post_init__(self) -> None:
         for name in ("position", "velocity"):
             arr = np.array(getattr(self, name), dtype=float)
-            if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+            if arr.shape != (2,) or not (math.isfinite(arr[0]) and math.isfinite(arr[1])):
                 raise PredictionError(f"estimate.{name}", f"must be 2 finite numbers, not {arr}")
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)

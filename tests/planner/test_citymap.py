@@ -182,3 +182,13 @@ def test_generated_map_matches_the_published_schema(table1_city: CityMap) -> Non
     bad["buildings"][0]["height"] = -1
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(bad, schema)
+
+
+def test_distances_from_one_point_is_the_batch_row_bit_for_bit(table1_city: CityMap) -> None:
+    roads = table1_city.roads
+    rng = np.random.default_rng(4)
+    lo, hi = roads.node_xy.min(axis=0) - 30.0, roads.node_xy.max(axis=0) + 30.0
+    points = np.concatenate([rng.uniform(lo, hi, (200, 2)), roads.node_xy[:5]])
+    batch = roads.point_to_segment_distance(points)
+    for p, row in zip(points, batch, strict=True):
+        assert roads.distances_from(float(p[0]), float(p[1])).tobytes() == row.tobytes()
