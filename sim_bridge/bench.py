@@ -154,14 +154,25 @@ class _Recorded:
 def _closed_loop(
     city: CityMap, config: PlannerConfig, n_uavs: int, steps: int, warmup: int, seed: int,
     *, record: int = 0, visibility: VisibilityModel | None = None,
-) -> tuple[StepTimes, list[_Recorded], VisibilityModel, Predictor]:
-    """Fly ``steps`` steps; time the last ``steps - warmup``; record the first ``record``."""
+    tables: tuple[_TimedVisibility, _TimedPredictor] | None = None,
+) -> tuple[StepTimes, list[_Recorded], _TimedVisibility, _TimedPredictor]:
+    """Fly ``steps`` steps; time the last ``steps - warmup``; record the first ``record``.
+
+    ``tables``: the visibility model and predictor of an earlier loop to fly with again (their
+    rows and manoeuvre tables already filled), instead of fresh ones.
+    """
     ss = np.random.SeedSequence(seed)
     target_ss, uav_ss, session_ss, record_ss = ss.spawn(4)
-    vis = _TimedVisibility(city, config.sensor.range)
-    if visibility is not None:
-        vis = _TimedVisibility(city, visibility.sensor_range, visibility.shadow_bins)
-    pred = _TimedPredictor(city, params=config.prediction, target=config.target, dt=config.dt)
+    if tables is not None:
+        vis, pred = tables
+        vis.log.clear()
+        pred.log.clear()
+    else:
+        vis = _TimedVisibility(city, config.sensor.range)
+        if visibility is not None:
+            vis = _TimedVisibility(city, visibility.sensor_range, visibility.shadow_bins)
+        pred = _TimedPredictor(city, params=config.prediction, target=config.target,
+                               dt=config.dt)
     target = TargetSimulator(city, "traffic_rules", np.random.default_rng(target_ss), t0=0.0)
     history = initial_behavioural_record(city, "traffic_rules",
                                          np.random.default_rng(record_ss), n=10)
@@ -430,8 +441,8 @@ def run_bench(
     configs += [(b, settings.uav_counts[0], base_h) for b in settings.blocks[1:]]
     for blocks, n, horizon in configs:
         cfg = config.replace(prediction=dataclasses.replace(config.prediction, horizon=horizon))
-        times, *_ = _closed_loop(cities[blocks], cfg, n, settings.steps, settings.warmup,
-                                 settings.seed)
+        times, _, vis, pred = _closed_loop(cities[blocks], cfg, n, settings.steps,
+                                           settings.warmup, settings.seed)
         row = {"blocks": blocks, "uavs": n, "horizon": horizon, **times.summary()}
         out["configs"].append(row)
         log(f"{blocks:>2}x{blocks:<2} blocks  {n:>2} UAVs  t* {horizon:>2}  step median "
@@ -441,14 +452,26 @@ def run_bench(
         if blocks == base_blocks and horizon == base_h:
             out[f"plan_step_ms_median_{n}uav"] = row["total_median_ms"]
             out[f"plan_step_ms_p99_{n}uav"] = row["total_p99_ms"]
+            # The same flight again on the filled tables: the steady state of a daemon on
+            # its map (or one started from the disk cache), without first-use row fills.
+            warm, *_ = _closed_loop(cities[blocks], cfg, n, settings.steps, settings.warmup,
+                                    settings.seed, tables=(vis, pred))
+            w = warm.summary()
+            out[f"plan_step_ms_median_{n}uav_warm"] = w["total_median_ms"]
+            out[f"plan_step_ms_p99_{n}uav_warm"] = w["total_p99_ms"]
+            log(f"{'':15s}{n:>2} UAVs  t* {horizon:>2}  warm tables: step median "
+                f"{w['total_median_ms']:6.2f} ms  p99 {w['total_p99_ms']:6.2f}  | prediction "
+                f"{w['prediction_median_ms']:5.2f}  visibility {w['visibility_median_ms']:5.2f}"
+                f"  rest {w['rest_median_ms']:5.2f}")
 
     # Visibility options, on the guidance's own batches: shadow tables vs the exact kernel.
     city = cities[base_blocks]
     n_vis = settings.uav_counts[-1]
     for bins, name in ((256, "shadow_table"), (0, "exact_kernel")):
-        vis = VisibilityModel.for_map(city, sensor_range=config.sensor.range, shadow_bins=bins)
+        option = VisibilityModel.for_map(city, sensor_range=config.sensor.range,
+                                         shadow_bins=bins)
         times, *_ = _closed_loop(city, config, n_vis, settings.steps, settings.warmup,
-                                 settings.seed, visibility=vis)
+                                 settings.seed, visibility=option)
         out[f"visibility_ms_median_{n_vis}uav_{name}"] = float(np.median(times.visibility))
         log(f"visibility, {n_vis} UAVs, {name:12s}: median "
             f"{np.median(times.visibility):6.2f} ms per step")

@@ -14,6 +14,7 @@ import pytest
 from gcs.cli import main
 
 KEYS = ("plan_step_ms_median_2uav", "plan_step_ms_p99_2uav", "plan_step_ms_median_16uav",
+        "plan_step_ms_median_2uav_warm", "plan_step_ms_median_16uav_warm",
         "campaign_full_wall_s", "reference_speedup")
 
 
