@@ -17,7 +17,6 @@ so the matrix equals ``visibility.visible`` pair for pair (tests/planner/test_co
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,12 +29,6 @@ __all__ = ["MapEntries", "map_entries", "visibility_matrix"]
 
 Float = NDArray[np.float64]
 Int = NDArray[np.int64]
-
-# A pair is decided by the table only this far inside a bound (relative), so that rounding
-# of ρ or of the bounds never decides it: planner.visibility uses 1e-7 too; any margin at
-# least as large as the rounding keeps the answers exact.
-_MARGIN = 1e-7
-
 
 @dataclass(frozen=True, eq=False)
 class MapEntries:
@@ -118,10 +111,9 @@ def _shadow_visible(model: VisibilityModel, paths: Float, entries: MapEntries
     """Eq. 45 for (N, S, K) pairs (the position of each sequence at each entry's step, the
     entry's cell centre), table first.
 
-    This reads planner.visibility's private shadow-table store (``_shadow``: the altitudes,
-    the (table, cell) -> row index and the ``lo``/``hi`` rows) without changing it; the
-    pairs it cannot decide, including those whose row is not there yet, are passed to the
-    public ``visible_pairs``, which fills rows as it always does.
+    The look-up is the model's own (``table_rows``, ``decide_by_table``); the pairs it
+    cannot decide, including those whose row is not there yet, are passed to
+    ``visible_pairs``, which fills rows as it always does.
     """
     n, s = paths.shape[:2]
     xy = entries.xy
@@ -140,19 +132,13 @@ def _shadow_visible(model: VisibilityModel, paths: Float, entries: MapEntries
     seen = np.zeros((n, s, k), dtype=bool)
     assert decided.flags.c_contiguous and seen.flags.c_contiguous
     flat_z = bool(np.all(heights == heights[:, :1, :1]))  # one table altitude per UAV
-    rows = _table_rows(model, z, xy) if flat_z else None
+    rows = model.table_rows(z, xy) if flat_z else None
     if rows is not None:
-        store = model._shadow
         iu = np.flatnonzero(in_range & (rows[:, None, :] >= 0))
         if iu.size:
-            ax, ay = wx.ravel()[iu], wy.ravel()[iu]
-            rho = np.sqrt(rho2.ravel()[iu])
-            n_bins = int(store.n_bins)
-            col = np.floor(np.arctan2(ay, ax) * (n_bins / (2.0 * math.pi))).astype(np.intp)
-            col %= n_bins
             ru = rows[iu // (s * k), iu % k]
-            yes = rho <= store.lo[ru, col] * (1.0 - _MARGIN)
-            no = rho > store.hi[ru, col] * (1.0 + _MARGIN)
+            yes, no = model.decide_by_table(ru, wx.ravel()[iu], wy.ravel()[iu],
+                                            np.sqrt(rho2.ravel()[iu]))
             seen.ravel()[iu[yes]] = True
             decided.ravel()[iu[yes | no]] = True
     todo = np.flatnonzero(~decided)
@@ -161,26 +147,3 @@ def _shadow_visible(model: VisibilityModel, paths: Float, entries: MapEntries
                                heights.reshape(n, -1)[todo // (s * k), 0]])
         seen.ravel()[todo] = model.visible_pairs(uav, xy[todo % k])
     return seen
-
-
-def _table_rows(model: VisibilityModel, z: Float, xy: Float) -> Int | None:
-    """(N, K) the shadow-table row of each UAV altitude (N,) and cell centre (K, 2), or a
-    negative number where there is none (no table at that altitude, no row for that cell
-    yet, a cell left to the exact kernel, or a point that is not exactly a cell centre).
-
-    Reads planner.visibility's private ``_shadow`` store (see :func:`_shadow_visible`).
-    Returns None when the model has no tables (``shadow_bins`` = 0).
-    """
-    if model.shadow_bins == 0:
-        return None
-    store = model._shadow
-    slot = np.asarray(store.slots(np.asarray(z, dtype=float), create=False))  # -1: none
-    if not np.any(slot >= 0):
-        return np.full((len(z), len(xy)), -1, dtype=np.int64)
-    grid = model.city.cells
-    cell = grid.cell_of(xy)
-    centre = grid.centres[cell]
-    exact = (centre[:, 0] == xy[:, 0]) & (centre[:, 1] == xy[:, 1])
-    rows = np.asarray(store.row_of)[np.maximum(slot, 0)[:, None], cell[None, :]]
-    rows = np.where((slot >= 0)[:, None] & exact[None, :], rows, -1)
-    return np.asarray(rows, dtype=np.int64)

@@ -436,6 +436,48 @@ class VisibilityModel:
             return self._visible(uav[None], target[None], (1,)).reshape(())
         return self._visible(uav, target, shape)
 
+    def table_rows(self, z: Float, xy: Float) -> NDArray[np.int64] | None:
+        """(N, K) the shadow-table row of each UAV altitude z (N,) and cell centre xy (K, 2),
+        or a negative number where there is none (no table at that altitude, no row for that
+        cell yet, a cell left to the exact kernel, or a point that is not exactly a cell
+        centre). Nothing is filled. None when the model has no tables (``shadow_bins`` = 0).
+
+        With :meth:`decide_by_table`, this lets a caller that pairs many positions with few
+        cells (the cooperative planner) decide most pairs in one pass and send the rest to
+        :meth:`visible_pairs`, with the same answers.
+        """
+        if self.shadow_bins == 0:
+            return None
+        store = self._shadow
+        slot = np.asarray(store.slots(np.asarray(z, dtype=float), create=False))  # -1: none
+        if not np.any(slot >= 0):
+            return np.full((len(z), len(xy)), -1, dtype=np.int64)
+        grid = self.city.cells
+        cell = grid.cell_of(xy)
+        centre = grid.centres[cell]
+        exact = (centre[:, 0] == xy[:, 0]) & (centre[:, 1] == xy[:, 1])
+        rows = np.asarray(store.row_of)[np.maximum(slot, 0)[:, None], cell[None, :]]
+        rows = np.where((slot >= 0)[:, None] & exact[None, :], rows, -1)
+        return np.asarray(rows, dtype=np.int64)
+
+    def decide_by_table(
+        self, rows: NDArray[np.int64], wx: Float, wy: Float, rho: Float
+    ) -> tuple[Bool, Bool]:
+        """Look pairs up in the shadow-table rows of :meth:`table_rows` (all >= 0).
+
+        Args:
+            rows: (n,) each pair's row. wx, wy: (n,) target -> UAV, m; rho = hypot(wx, wy).
+
+        Returns:
+            ``(seen, hidden)``, (n,) each: the bounds show the pair seen / hidden; a pair with
+            neither must go to :meth:`visible_pairs`. Pairs out of range are the caller's.
+        """
+        store = self._shadow
+        col = _direction_bin(wx, wy, store.n_bins)
+        seen = rho <= store.lo[rows, col] * (1.0 - _DECIDE_MARGIN)
+        hidden = rho > store.hi[rows, col] * (1.0 + _DECIDE_MARGIN)
+        return seen, hidden
+
     def visible_pairs(self, uav_xyz: ArrayLike, target_xy: ArrayLike) -> Bool:
         """V of Eq. 45 for P (UAV, target) pairs: the flat vectorised kernel.
 
@@ -579,12 +621,7 @@ class VisibilityModel:
             k = key[missing] - 1
             self._fill(k // store.n_cells, k % store.n_cells)
             base = np.take(store.base, key, mode="clip")
-        n_bins = store.n_bins
-        col = np.floor(np.arctan2(wy, wx) * (n_bins / (2.0 * math.pi))).astype(np.intp)
-        if n_bins & (n_bins - 1) == 0:
-            col &= n_bins - 1  # = col % n_bins for a power of two, negative col included
-        else:
-            col %= n_bins
+        col = _direction_bin(wx, wy, store.n_bins)
         at = base + col  # in the filler row 0 where base is 0; clipped to it where < 0
         lo = np.take(store.lo.reshape(-1), at, mode="clip")
         hi = np.take(store.hi.reshape(-1), at, mode="clip")
@@ -659,6 +696,16 @@ class VisibilityModel:
                     o[part], d[part], tau_h[part], grp.start[rows], grp.end[rows]
                 )
         return out
+
+
+def _direction_bin(wx: Float, wy: Float, n_bins: int) -> NDArray[np.intp]:
+    """The shadow-table bin of the direction (wx, wy), target -> UAV: one of n_bins."""
+    col = np.floor(np.arctan2(wy, wx) * (n_bins / (2.0 * math.pi))).astype(np.intp)
+    if n_bins & (n_bins - 1) == 0:
+        col &= n_bins - 1  # = col % n_bins for a power of two, negative col included
+    else:
+        col %= n_bins
+    return col
 
 
 def _pick(a: Float, at: tuple[Int, ...]) -> Float:
