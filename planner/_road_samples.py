@@ -167,12 +167,14 @@ def snap_to_road(
         position: (2,) m, map frame. velocity: (2,) m/s.
     """
     dist = roads.distances_from(float(position[0]), float(position[1]))  # (S,) m
-    candidate = dist <= dist.min() + radius
+    candidate = (dist <= dist.min() + radius).nonzero()[0]  # ascending, never empty
     speed = float(np.hypot(velocity[0], velocity[1]))
-    align = np.abs(tables.seg_unit @ velocity) / speed if speed > 0.0 else np.zeros_like(dist)
-    score = np.where(candidate, align, -np.inf)
     # The best aligned; among equals the nearer, then the first (a lexsort by (-score, dist)).
-    best = np.flatnonzero(score == score.max())
+    if speed > 0.0:
+        align = (np.abs(tables.seg_unit @ velocity) / speed)[candidate]
+        best = candidate[align == align.max()]
+    else:  # nothing to align with: every candidate ties
+        best = candidate
     seg = int(best[np.argmin(dist[best])])
     a = tables.node_xy[tables.seg_nodes[seg, 0]]
     length = float(tables.seg_length[seg])

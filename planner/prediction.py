@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -76,6 +77,8 @@ _MAX_REDRAWS = 32
 _MAX_HOPS = 64
 # Manoeuvre tables kept per predictor (each a few tens of KiB).
 _MAX_CONTEXTS = 64
+# The A_i of a PatternAccuracies in PATTERNS order, as one tuple (a context's key).
+_pattern_values = operator.attrgetter(*PATTERNS)
 
 
 class PredictionError(PlannerError, ValueError):
@@ -502,9 +505,12 @@ class Predictor:
         seg_len = ctx.d_length[d]  # (N,) m, of each sample's segment
         ctx.cross_intersections(d, s, seg_len, rng, brake_from, speeds)
         for step in range(extra + k):
-            ctx.midblock_manoeuvre(d, s, seg_len, rng, brake_from)
-            s += ds  # Eq. 12
-            ctx.cross_intersections(d, s, seg_len, rng, brake_from, speeds)
+            if brake_from is None:
+                ctx.drive_step(d, s, seg_len, ds, rng)
+            else:
+                ctx.midblock_manoeuvre(d, s, seg_len, rng, brake_from)
+                s += ds  # Eq. 12
+                ctx.cross_intersections(d, s, seg_len, rng, brake_from, speeds)
             if step >= extra:
                 kept_d[step - extra] = d
                 kept_s[step - extra] = s
@@ -558,8 +564,7 @@ class Predictor:
         ahead = braking and coop is not None and coop.decelerating_ahead
         prior = (acc.manoeuvre_counts if coop is not None and coop.record_prior
                  and level == "all" else None)
-        key = (level, v <= self.target.v1, v <= self.target.v2,
-               tuple(float(getattr(acc, name)) for name in PATTERNS),
+        key = (level, v <= self.target.v1, v <= self.target.v2, _pattern_values(acc),
                acc.origin_node, acc.slowing_down, braking, ahead, prior)
         ctx = self._contexts.get(key)
         if ctx is None:
@@ -581,7 +586,10 @@ class Predictor:
         rank = np.cumsum(first, axis=1) - 1  # of each distinct cell within its step
         width = int(rank[:, -1].max()) + 1
         at = np.flatnonzero(first)  # flat index of each (step, cell)'s first sample
-        counts = np.diff(np.append(at, k * n))  # N_rep(c, m): every step starts a new run
+        ends = np.empty_like(at)  # where each run ends: the next run's start, or the end
+        ends[:-1] = at[1:]
+        ends[-1] = k * n
+        counts = ends - at  # N_rep(c, m): every step starts a new run
         step = at // n
         out_cells = np.full((k, width), -1, dtype=np.int64)
         out_prob = np.zeros((k, width))
@@ -735,6 +743,16 @@ class _Context:
         self.mid_b0 = np.ascontiguousarray(self.mid_bounds[:, 0])
         self.mid_b1 = np.ascontiguousarray(self.mid_bounds[:, 1])
         self.int_b = [np.ascontiguousarray(self.int_bounds[:, j]) for j in range(3)]
+        # Without patterns that depend on the road (levels road and dynamics, and the
+        # patterns decelerating and high_turn_ratio) every directed segment has the same
+        # mid-block bounds: a draw is then compared with two numbers instead of gathered ones.
+        b0, b1 = self.mid_b0, self.mid_b1
+        self.mid_uniform: tuple[float, float] | None = None
+        if b0.size and bool(np.all(b0 == b0[0])) and bool(np.all(b1 == b1[0])):
+            self.mid_uniform = (float(b0[0]), float(b1[0]))
+        # int_exit_d flattened: the exit of manoeuvre x at arrival row r is entry 4·r + x.
+        self.int_exit_flat = np.ascontiguousarray(self.int_exit_d).reshape(-1)
+        self.radius = self.params.intersection_radius
         t = self.target
         # The speed cap of each manoeuvre (straight, U, R, L) for the braking lag.
         self.manoeuvre_cap = np.array([np.inf, t.v2, t.v1, t.v1])
@@ -795,6 +813,60 @@ class _Context:
                 allowed[:] = self._turn_pattern_mask(name)
             pmf = refine_pmf(pmf, allowed, a, self.params.k_reduction)
         return pmf
+
+    def drive_step(self, d: Int, s: Float, length: Float, ds: Float,
+                   rng: np.random.Generator) -> None:
+        """One horizon step without braking (in place): :meth:`midblock_manoeuvre`, then
+        every sample drives ``ds`` (N,) m (Eq. 12), then :meth:`cross_intersections`.
+
+        The same draws, comparisons and arithmetic as those three calls, in one: fewer
+        array calls per step (a step is about thirty of them on 100 samples, each costing
+        more than its arithmetic). The draw of each mid-block sample decides a U-turn
+        exactly as Alg. 1 does (x = U-turn iff F_X(0) <= p_sel < F_X(1)); with bounds
+        common to every segment they are compared as two numbers, and p_sel < 1 always
+        holds for F_X(1) >= 1.
+        """
+        radius = self.radius
+        mid = ((s > radius) & (length - s > radius)).nonzero()[0]  # E_I = 0, Eq. 25
+        if mid.size:
+            p = rng.random(mid.size)  # Eq. 26
+            uniform = self.mid_uniform
+            if uniform is None:
+                row = d[mid]
+                u = mid[(self.mid_b0[row] <= p) & (p < self.mid_b1[row])]  # Alg. 1: U-turn
+            elif uniform[1] >= 1.0:
+                u = mid[uniform[0] <= p]
+            else:
+                u = mid[(uniform[0] <= p) & (p < uniform[1])]
+            if u.size:
+                d[u] ^= 1
+                s[u] = length[u] - s[u]
+        s += ds  # Eq. 12
+        over = (s >= length).nonzero()[0]
+        if over.size == 0:
+            return
+        b0, b1, b2 = self.int_b
+        d_row, d_length, exit_flat = self.d_row, self.d_length, self.int_exit_flat
+        for _ in range(_MAX_HOPS):
+            row = d_row[d[over]]
+            p = rng.random(over.size)  # Eq. 26
+            # Alg. 1, as _elect, on the flat index of (row, x).
+            flat = row << 2
+            flat += b0[row] <= p
+            flat += b1[row] <= p
+            flat += b2[row] <= p
+            length_over = length[over]
+            s_over = s[over] - length_over  # carry the leftover distance
+            s[over] = s_over
+            new_d = exit_flat[flat]
+            d[over] = new_d
+            length_over = d_length[new_d]
+            length[over] = length_over
+            over = over[s_over >= length_over]
+            if over.size == 0:
+                return
+        # Still past the end after _MAX_HOPS crossings in one step: wait at the node.
+        s[:] = np.minimum(s, np.nextafter(length, 0.0))
 
     def midblock_manoeuvre(
         self, d: Int, s: Float, length: Float, rng: np.random.Generator,

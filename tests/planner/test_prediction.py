@@ -793,6 +793,45 @@ def test_deterministic_given_the_rng_state(table1_predictor: Predictor, level: s
     assert not np.array_equal(a.samples, c.samples)
 
 
+@pytest.mark.parametrize(("level", "acc"), [
+    ("road", PatternAccuracies()),
+    ("dynamics", PatternAccuracies()),
+    ("all", PatternAccuracies(decelerating=0.7, high_turn_ratio=0.9, slowing_down=True)),
+    ("all", PatternAccuracies(traffic_rules=0.9, shortest_path=1.0, origin_node=5)),
+])
+def test_drive_step_is_the_three_step_phases_bit_for_bit(
+    table1_predictor: Predictor, level: str, acc: PatternAccuracies
+) -> None:
+    # The fused step (mid-block draw, drive, crossings) against the three calls it stands
+    # for, from the same states and generator: the same states and the same draws after it.
+    pred = table1_predictor
+    for speed in (5.0, 12.0, 19.0, 24.0):  # the Eq. 28 classes and a pattern-free context
+        ctx = pred._context(level, acc, speed)
+        if level == "all" and acc.traffic_rules and speed <= TARGET.v2:
+            assert ctx.mid_uniform is None  # the gathered bounds are exercised too
+        full = pred._full_tables()
+        rng = np.random.default_rng(int(speed))
+        n = 400
+        d = rng.integers(0, full.d_length.size, n)
+        d = d[full.d_length[d] > 0.0]
+        length = np.asarray(full.d_length[d], dtype=float)
+        s = rng.uniform(0.0, 1.0, d.size) * length
+        ds = np.full(d.size, speed)
+        states = [(d.copy(), s.copy(), length.copy()), (d.copy(), s.copy(), length.copy())]
+        gens = [np.random.default_rng(7), np.random.default_rng(7)]
+        for _ in range(12):
+            d1, s1, l1 = states[0]
+            ctx.drive_step(d1, s1, l1, ds, gens[0])
+            d2, s2, l2 = states[1]
+            ctx.midblock_manoeuvre(d2, s2, l2, gens[1])
+            s2 += ds
+            ctx.cross_intersections(d2, s2, l2, gens[1])
+            for a, b in zip(states[0], states[1], strict=True):
+                assert np.array_equal(a, b)
+            assert gens[0].bit_generator.state == gens[1].bit_generator.state
+        assert not np.array_equal(states[0][0], d)  # samples did turn and cross
+
+
 def test_default_level_comes_from_params(table1_city: CityMap) -> None:
     pred = Predictor(table1_city, params=PredictionParams(level="road"), target=TARGET, dt=1.0)
     m = pred.predict(_estimate(500.0, 430.0, 0.0, 10.0), np.random.default_rng(0))
