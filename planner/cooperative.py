@@ -59,9 +59,11 @@ class CooperativeTables:
     Attributes:
         fractions: (N, S, H) heading rate of every step, as a fraction of ψ̇_max.
         paths: (N, S, H, 3) positions p_i(t + m·ΔT), m = 1..H, map frame, m.
-        miss: (N, S, K) 1 − V over the map's K non-zero entries (planner._coop_visibility).
-        weight: (K,) γ^m·P(c, m) of each entry.
-        prob: (K,) P(c, m) of each entry.
+        miss: (N, S, K) 1 − V over the map's K non-zero entries (planner._coop_visibility),
+            then over the terminal views' entries (the last step's, seen from points ahead
+            of each final position; ``CooperativeParams.terminal_views``).
+        weight: (K,) γ^m·P(c, m) of each entry; W_V·P(c, H) of a terminal view's.
+        prob: (K,) P(c, m) of each entry; 0 for a terminal view's.
         steps: H.
         terminal: (N, S) W_T·Σ_c P(c, H)·max(0, ‖lead − c‖ − r_T) / (v·H·ΔT), the
             terminal value of each sequence's lead point.
@@ -162,15 +164,36 @@ def cooperative_tables(
     paths = sequence_paths(uavs, rates, dt)
 
     entries = map_entries(prediction, coop.entry_grid)
-    miss = 1.0 - visibility_matrix(paths, entries, visibility)
     weight = _tempered(entries, coop.tempering) * coop.discount ** (entries.step + 1)
+    last = slice(int(entries.bounds[h - 1]), int(entries.bounds[h]))
+    psi_end = np.array([u.psi for u in uavs])[:, None] + np.sum(rates, axis=-1) * dt  # (N, S)
+    ahead = np.stack([np.sin(psi_end), np.cos(psi_end)], axis=-1)  # (N, S, 2) final heading
+    views = coop.terminal_views if coop.terminal_view_weight > 0.0 else ()
+    if views:
+        # Terminal views: the last step's cells once more from points ahead of each final
+        # position (at its altitude), as extra steps H, H+1, ... of the paths and extra
+        # entries of the map, weighted W_V·P(c, H); they report no probability of their own.
+        points = paths[:, :, -1:, :].repeat(len(views), axis=2)  # (N, S, V, 3)
+        points[..., :2] += np.asarray(views)[None, None, :, None] * ahead[:, :, None, :]
+        k_t = last.stop - last.start
+        seen = visibility_matrix(
+            np.concatenate([paths, points], axis=2),
+            MapEntries(np.concatenate([entries.step, np.repeat(h + np.arange(len(views)), k_t)]),
+                       np.concatenate([entries.xy, np.tile(entries.xy[last], (len(views), 1))]),
+                       np.concatenate([entries.prob, np.zeros(k_t * len(views))]),
+                       entries.bounds),
+            visibility)
+        miss = 1.0 - seen
+        weight = np.concatenate(
+            [weight, np.tile(coop.terminal_view_weight * entries.prob[last], len(views))])
+        prob = np.concatenate([entries.prob, np.zeros(k_t * len(views))])
+    else:
+        miss = 1.0 - visibility_matrix(paths, entries, visibility)
+        prob = entries.prob
 
     # Terminal value: the lead point of each sequence against the last step's cells.
     v = np.array([u.speed for u in uavs])[:, None]
-    psi_end = np.array([u.psi for u in uavs])[:, None] + np.sum(rates, axis=-1) * dt  # (N, S)
-    lead = paths[:, :, -1, :2] + coop.terminal_lead * np.stack(
-        [np.sin(psi_end), np.cos(psi_end)], axis=-1)
-    last = slice(int(entries.bounds[h - 1]), int(entries.bounds[h]))
+    lead = paths[:, :, -1, :2] + coop.terminal_lead * ahead
     dx = lead[:, :, None, 0] - entries.xy[None, None, last, 0]
     dy = lead[:, :, None, 1] - entries.xy[None, None, last, 1]
     d = np.sqrt(dx * dx + dy * dy)
@@ -216,7 +239,7 @@ def cooperative_tables(
             pair[i, :, j, :] = 2.0 * params.w3 * f
             pair[j, :, i, :] = 2.0 * params.w3 * f.T
     redundancy = coop.redundancy_weight * (miss @ weight)
-    return CooperativeTables(fractions, paths, miss, weight, entries.prob, h, terminal,
+    return CooperativeTables(fractions, paths, miss, weight, prob, h, terminal,
                              control, redundancy, pair, lead_cost, lead_weight)
 
 
