@@ -226,24 +226,26 @@ def shadow_bounds_bands(
     ray_start = np.cumsum(n_rays) - n_rays
     ent = np.repeat(np.arange(len(cell)), n_rays)  # (R,) entry of each ray
     q = np.arange(len(ent)) - ray_start[ent]
-    theta = (j0[ent] + q) * width
-    near = np.empty(len(ent))
-    first = np.empty(len(ent))
-    crosses = np.empty(len(ent), dtype=bool)
+    dx, dy = _ray_directions(j0[ent] + q, n_bins)  # (R,) each, cos and sin of the rays
     boxed = geometry.is_box[bld]
     if boxed.all():
         x0, x1, y0, y1 = (side[ent] for side in _box_sides(box, t))
-        near[:], first[:], crosses[:] = _ray_entry_box(x0, x1, y0, y1, theta)
+        near, first, crosses = _ray_entry_box(x0, x1, y0, y1, dx, dy)
     else:
+        near = np.empty(len(ent))
+        first = np.empty(len(ent))
+        crosses = np.empty(len(ent), dtype=bool)
         ray_boxed = boxed[ent]
         sel = np.flatnonzero(ray_boxed)
         if sel.size:
             es = ent[sel]
             x0, x1, y0, y1 = (side[es] for side in _box_sides(box, t))
-            near[sel], first[sel], crosses[sel] = _ray_entry_box(x0, x1, y0, y1, theta[sel])
+            near[sel], first[sel], crosses[sel] = _ray_entry_box(
+                x0, x1, y0, y1, dx[sel], dy[sel]
+            )
         sel = np.flatnonzero(~ray_boxed)
         es = ent[sel]
-        near[sel], first[sel], crosses[sel] = _ray_entry_polygon(v[es], e[es], theta[sel])
+        near[sel], first[sel], crosses[sel] = _ray_entry_polygon(v[es], e[es], dx[sel], dy[sel])
     # Per bin row: its two boundary rays.
     row_ent = np.repeat(np.arange(len(cell)), count)  # (EB,)
     low = np.arange(len(row_ent)) + row_ent  # the low ray of each row (one extra per entry)
@@ -262,18 +264,25 @@ def shadow_bounds_bands(
             if into_hi:
                 np.maximum.at(hi_c, row.ravel(), dist_k.ravel())
     col = (j0[row_ent] + np.arange(len(row_ent)) - bin_start[row_ent]) % n_bins
-    row_cell = cell[row_ent]
     results = []
     for bd, (lo, hi), smax, smin, nb in zip(bands, out, s_max, s_min, near_of, strict=True):
-        use = np.flatnonzero(nb[row_cell, b])  # the rows of this band's buildings
-        bu = b[use]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lo_b = lo_c[use] / smax[bu]
-            hi_b = np.where(crossed[use] & (smin[bu] > 0.0), hi_c[use] / smin[bu], np.inf)
-        lo_b = np.where(np.isnan(lo_b), np.inf, lo_b)
-        # Reduce over the buildings of each point (a minimum: the order does not matter).
         slot = np.cumsum(bd.wanted) - 1  # row of each wanted point in this band's arrays
-        at = slot[row_cell[use]] * n_bins + col[use]
+        ent_at = slot[cell] * n_bins  # (E,) where each entry's point starts in lo and hi
+        mine = nb[cell, bld]  # (E,) the entries of this band's buildings
+        if mine.all():  # every row counts: the same arrays, without the gathers
+            bu, lo_u, hi_u, cr_u = b, lo_c, hi_c, crossed
+            at = ent_at[row_ent] + col
+        else:
+            use = np.flatnonzero(mine[row_ent])  # the rows of this band's buildings
+            bu, lo_u, hi_u, cr_u = b[use], lo_c[use], hi_c[use], crossed[use]
+            at = ent_at[row_ent[use]] + col[use]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lo_b = lo_u / smax[bu]
+            hi_b = np.where(cr_u & (smin[bu] > 0.0), hi_u / smin[bu], np.inf)
+        undefined = np.isnan(lo_b)
+        if undefined.any():
+            lo_b[undefined] = np.inf
+        # Reduce over the buildings of each point (a minimum: the order does not matter).
         np.minimum.at(lo.reshape(-1), at, lo_b)
         np.minimum.at(hi.reshape(-1), at, hi_b)
         results.append((lo, hi, exact_only[bd.wanted]))
@@ -289,44 +298,72 @@ def _box_sides(box: Float, t: Float) -> tuple[Float, Float, Float, Float]:
     return (box[:, 0] - t[:, 0], box[:, 2] - t[:, 0], box[:, 1] - t[:, 1], box[:, 3] - t[:, 1])
 
 
+@functools.lru_cache(maxsize=8)
+def _direction_table(n_bins: int) -> tuple[int, Float, Float]:
+    """``(offset, cos, sin)``: cos and sin of the ray directions j·2π/n_bins for
+    j = −offset .. 2·n_bins + 3 (the unwrapped directions of the bin boundaries), entry
+    j + offset. The same float products as ``j * width``, hence the same values."""
+    offset = n_bins + 4
+    theta = np.arange(-offset, 2 * n_bins + 4) * (2.0 * math.pi / n_bins)
+    cos, sin = np.cos(theta), np.sin(theta)
+    cos.setflags(write=False)
+    sin.setflags(write=False)
+    return offset, cos, sin
+
+
+def _ray_directions(j: Int, n_bins: int) -> tuple[Float, Float]:
+    """(n,) each: cos and sin of the ray directions j·2π/n_bins, j (n,) int, from
+    :func:`_direction_table` (computed directly for j outside it, which does not occur)."""
+    offset, cos, sin = _direction_table(n_bins)
+    if j.size and (int(j.min()) < -offset or int(j.max()) >= len(cos) - offset):
+        theta = j * (2.0 * math.pi / n_bins)
+        return np.cos(theta), np.sin(theta)
+    return cos[j + offset], sin[j + offset]
+
+
 def _ray_entry_box(
-    x0: Float, x1: Float, y0: Float, y1: Float, theta: Float
+    x0: Float, x1: Float, y0: Float, y1: Float, dx: Float, dy: Float
 ) -> tuple[Float, Float, Bool]:
     """:func:`_ray_entry_polygon` for axis-aligned rectangles, by the slab method.
 
     Args:
-        x0, x1, y0, y1: (n,) the rectangle relative to T, m. theta: (n,) ray directions.
+        x0, x1, y0, y1: (n,) the rectangle relative to T, m. dx, dy: (n,) cos and sin of
+            the ray directions.
 
     The ray meets the closed box on [enter, leave] when enter <= leave; its first boundary
     point is then at ``enter`` (T is outside the box). A ray that misses by rounding is
     covered by the vertex candidates of its bin, so no tolerance is needed here.
     """
-    dx, dy = np.cos(theta), np.sin(theta)
     with np.errstate(divide="ignore", invalid="ignore"):
         ax, bx = x0 / dx, x1 / dx
         ay, by = y0 / dy, y1 / dy
+    lo_x, hi_x = np.minimum(ax, bx), np.maximum(ax, bx)
+    lo_y, hi_y = np.minimum(ay, by), np.maximum(ay, by)
     # A ray parallel to an axis (d = 0 exactly) meets that slab everywhere or nowhere.
-    in_x = (x0 < 0.0) & (x1 > 0.0)
-    in_y = (y0 < 0.0) & (y1 > 0.0)
-    lo_x = np.where(dx == 0.0, np.where(in_x, -np.inf, np.inf), np.minimum(ax, bx))
-    hi_x = np.where(dx == 0.0, np.where(in_x, np.inf, -np.inf), np.maximum(ax, bx))
-    lo_y = np.where(dy == 0.0, np.where(in_y, -np.inf, np.inf), np.minimum(ay, by))
-    hi_y = np.where(dy == 0.0, np.where(in_y, np.inf, -np.inf), np.maximum(ay, by))
-    enter = np.maximum(np.maximum(lo_x, lo_y), 0.0)
-    leave = np.minimum(hi_x, hi_y)
+    for d, s0, s1, lo_s, hi_s in ((dx, x0, x1, lo_x, hi_x), (dy, y0, y1, lo_y, hi_y)):
+        par = np.flatnonzero(d == 0.0)
+        if par.size:
+            inside = (s0[par] < 0.0) & (s1[par] > 0.0)
+            lo_s[par] = np.where(inside, -np.inf, np.inf)
+            hi_s[par] = np.where(inside, np.inf, -np.inf)
+    enter = np.maximum(lo_x, lo_y, out=lo_x)
+    np.maximum(enter, 0.0, out=enter)
+    leave = np.minimum(hi_x, hi_y, out=hi_x)
     meets = enter <= leave
     near = np.where(meets, enter, np.inf)
     crosses = meets & (leave - enter > 1e-9 * (1.0 + np.abs(leave)))
     return near, near, crosses
 
 
-def _ray_entry_polygon(v: Float, e: Float, theta: Float) -> tuple[Float, Float, Bool]:
+def _ray_entry_polygon(
+    v: Float, e: Float, dx: Float, dy: Float
+) -> tuple[Float, Float, Bool]:
     """Where rays from T first meet a footprint's boundary, and whether they cross it.
 
     Args:
         v: (n, K, 2) footprint vertices relative to T, m. e: (n, K, 2) the edges to the
             next vertex, m.
-        theta: (n,) ray directions, rad.
+        dx, dy: (n,) cos and sin of the ray directions.
 
     Returns:
         ``(near, first, crosses)``, each (n,): ``near`` the distance to the first boundary
@@ -336,10 +373,9 @@ def _ray_entry_polygon(v: Float, e: Float, theta: Float) -> tuple[Float, Float, 
         boundary at two points farther apart than rounding, which for a convex footprint
         means that it crosses its interior.
     """
-    dx, dy = np.cos(theta), np.sin(theta)
-    near = np.full(len(theta), np.inf)
-    first = np.full(len(theta), np.inf)
-    last = np.full(len(theta), -np.inf)
+    near = np.full(len(dx), np.inf)
+    first = np.full(len(dx), np.inf)
+    last = np.full(len(dx), -np.inf)
     for k in range(v.shape[1]):
         vx, vy, ex, ey = v[:, k, 0], v[:, k, 1], e[:, k, 0], e[:, k, 1]
         denom = dx * ey - dy * ex  # d × e

@@ -61,6 +61,12 @@ _DECIDE_MARGIN = 1e-7
 _NO_ROW, _EXACT_ONLY = -1, -2
 _NO_KEY = -(2**40)  # a key term that makes the whole key negative
 _MEMO_SIZE = 16  # altitude arrays whose table keys are remembered
+# The row store is grown at once to every row its tables can ever hold (one per cell and
+# table) when that takes at most this many bytes per bound array, else by doubling: a grown
+# array is zeros the system maps on first touch, so the reserve costs only what is filled,
+# and the rows are not copied again each time the store doubles (level none fills about
+# 9,000 rows a map in a few hundred calls).
+_RESERVE_BYTES = 64 * 2**20
 # visible_pairs batches of at most this many pairs whose targets are not cell centres skip
 # the broadcasting and the table look-up (VisibilityModel._visible_few).
 _FEW_PAIRS = 16
@@ -275,7 +281,10 @@ class _ShadowStore:
         keep = cells[~exact_only]
         need = 1 + self.n_rows + keep.size  # with the filler row 0
         if need > len(self.lo):
+            full = 1 + len(self.altitudes) * self.n_cells  # every (table, cell) a row
             cap = max(need, 2 * len(self.lo), 64)
+            if full * self.n_bins * 8 <= _RESERVE_BYTES:
+                cap = max(need, full)
             grown_lo = np.zeros((cap, self.n_bins))
             grown_hi = np.zeros((cap, self.n_bins))
             grown_lo[: 1 + self.n_rows] = self.lo[: 1 + self.n_rows]

@@ -597,3 +597,58 @@ def test_shadow_rows_that_do_not_fit_are_refused(table1_city: CityMap) -> None:
     off = VisibilityModel.for_map(table1_city, sensor_range=400.0, shadow_bins=0)
     with pytest.raises(ValueError, match="shadow_bins=0"):
         off.add_shadow_rows(good)
+
+
+@pytest.mark.parametrize("which", ["table1", "non_convex"])
+def test_shadow_rows_do_not_depend_on_how_they_are_filled(
+    table1_city: CityMap, which: str
+) -> None:
+    """Rows filled in small shuffled batches, for tables made one after the other (on the
+    non-convex map every cell, so the row store grows past its reserve), are the rows of one
+    batch for all tables, byte for byte; the cells are of every kind (road, free, next to
+    and inside buildings)."""
+    rng = np.random.default_rng(9)
+    if which == "table1":
+        city, bins = table1_city, 256
+        cells = rng.choice(city.cells.n_cells, size=240, replace=False)
+    else:
+        city, bins = NON_CONVEX, 32
+        cells = np.arange(city.cells.n_cells)
+    centres = city.cells.centres[cells]
+    x0, y0, x1, y1 = city.extent
+    middle = [(x0 + x1) / 2, (y0 + y1) / 2]
+    altitudes = (100.0, 110.0, 57.25)
+    one = VisibilityModel.for_map(city, sensor_range=2000.0, shadow_bins=bins)
+    uav = np.array([[*middle, z] for z in altitudes])
+    one.visible(uav[:, None, :], centres[None, :, :])
+    parts = VisibilityModel.for_map(city, sensor_range=2000.0, shadow_bins=bins)
+    for z in altitudes:
+        order = rng.permutation(len(cells))
+        for chunk in np.array_split(order, 12):
+            parts.visible(np.array([*middle, z]), centres[chunk])
+    by_altitude = {r.altitude: r for r in parts.shadow_rows()}
+    assert sorted(by_altitude) == sorted(altitudes)
+    for a in one.shadow_rows():
+        b = by_altitude[a.altitude]
+        assert len(a.cells) == len(cells)
+        for name in ("cells", "lo", "hi", "exact_only"):
+            assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
+
+
+@pytest.mark.parametrize("n_bins", [16, 100, 256])
+def test_shadow_ray_directions_are_those_of_each_ray_alone(n_bins: int) -> None:
+    """The per-bin-count table of ray directions gives the bits np.cos and np.sin give for
+    each direction j·2π/n_bins computed on its own, so rows do not depend on it."""
+    from planner._shadow_table import _ray_directions
+
+    j = np.arange(-n_bins - 4, 2 * n_bins + 4)
+    dx, dy = _ray_directions(j, n_bins)
+    width = 2.0 * math.pi / n_bins
+    for k in range(len(j)):
+        theta = np.array([j[k]]) * width
+        assert dx[k].tobytes() == np.cos(theta)[0].tobytes()
+        assert dy[k].tobytes() == np.sin(theta)[0].tobytes()
+    far = np.array([-3 * n_bins, 5 * n_bins])  # outside the table: computed directly
+    fx, fy = _ray_directions(far, n_bins)
+    np.testing.assert_array_equal(fx, np.cos(far * width))
+    np.testing.assert_array_equal(fy, np.sin(far * width))
