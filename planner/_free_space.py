@@ -188,8 +188,11 @@ class FreeSpace:
 
     def contains(self, points: Float) -> Bool:
         """(P,) whether each point (P, 2), m, is inside the map extent and in no building."""
+        return self.contains_xy(points[:, 0], points[:, 1])
+
+    def contains_xy(self, x: Float, y: Float) -> Bool:
+        """:meth:`contains` for the points (x, y), (P,) each, m."""
         x0, y0, x1, y1 = self.extent
-        x, y = points[:, 0], points[:, 1]
         in_map = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
         return np.asarray(in_map & ~self._in_building_raster(x, y, in_map))
 

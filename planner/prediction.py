@@ -427,13 +427,18 @@ class Predictor:
         steps = np.arange(1, k + 1, dtype=float)
         radius = self.target.v_max * (steps * self.dt + estimate.lost_for)  # (k,) m, Eq. 17
         centre = estimate.position
+        cx, cy = centre[0], centre[1]
         flat = np.empty((k * n, 2))
         todo = np.arange(k * n)
+        radius_of = np.repeat(radius, n)  # (k*·N_sim,) the radius of each draw's step
         for _ in range(_MAX_REDRAWS):
-            r = radius[todo // n] * np.sqrt(rng.random(todo.size))  # r² ~ U(0, r_ftp²), Eq. 19
+            r = radius_of[todo] * np.sqrt(rng.random(todo.size))  # r² ~ U(0, r_ftp²), Eq. 19
             theta = rng.uniform(0.0, 2.0 * np.pi, todo.size)  # Eq. 20
-            flat[todo] = centre + r[:, None] * np.stack([np.cos(theta), np.sin(theta)], axis=1)
-            todo = todo[~self._free.contains(flat[todo])]
+            x = cx + r * np.cos(theta)
+            y = cy + r * np.sin(theta)
+            flat[todo, 0] = x
+            flat[todo, 1] = y
+            todo = todo[~self._free.contains_xy(x, y)]
             if todo.size == 0:
                 break
         if todo.size:
