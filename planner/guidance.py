@@ -123,7 +123,10 @@ def candidate_tables(
     if params.tie_break and not sees_any.all():
         end = paths[:, :, -1, :2]  # (N, A, 2)
         cells = prediction.cell_xy[-1]  # (P, 2)
-        d = np.linalg.norm(end[:, :, None, :] - cells[None, None], axis=-1)  # (N, A, P)
+        # np.linalg.norm(., axis=-1) over (x, y), written out: the same two squares and sum.
+        dx = end[:, :, None, 0] - cells[None, None, :, 0]
+        dy = end[:, :, None, 1] - cells[None, None, :, 1]
+        d = np.sqrt(dx * dx + dy * dy)  # (N, A, P)
         expected = np.einsum("nap,p->na", d, prob[-1])
         flown = np.maximum(v * k * dt, 1e-9)
         tie = np.where(sees_any[:, None], 0.0, params.tie_break_weight * expected / flown)
@@ -264,7 +267,11 @@ def _exhaustive(t: CandidateTables, params: GuidanceParams) -> tuple[Int, int]:
         if i > j:
             block = block.T
         total = total + params.w3 * block.reshape(shape)
-    best = np.unravel_index(int(np.argmin(total)), total.shape)
+    # np.unravel_index of the first minimum, written out (row-major digits base A).
+    flat = int(np.argmin(total))
+    best = [0] * n
+    for i in range(n - 1, -1, -1):
+        flat, best[i] = divmod(flat, a)
     return np.asarray(best, dtype=np.int64), int(total.size)
 
 

@@ -43,7 +43,7 @@ from planner.manhattan import ManhattanSpec, generate_manhattan
 from planner.prediction import Predictor, ProbabilityMap
 from planner.visibility import VisibilityModel
 
-from .closed_loop import ScenarioSpec, run_scenario
+from .closed_loop import ScenarioSpec, TargetTruth, run_scenario, simulate_target
 from .target import BEHAVIOURS
 from .vehicle import VehicleParams
 from .visibility_cache import VisibilityCache
@@ -300,10 +300,14 @@ class _MapTables:
     visibility: VisibilityModel
     predictor: Predictor
     cache: VisibilityCache | None
+    # The targets of the scenarios on this map, driven once and shared by their runs (every
+    # level and planner of a scenario faces the same target): the latest _TRUTHS_PER_MAP.
+    truths: OrderedDict[tuple[object, ...], TargetTruth] = field(default_factory=OrderedDict)
 
 
 _local = threading.local()
 _CACHE_SIZE = 4
+_TRUTHS_PER_MAP = 4
 # A map's tables on disk are rewritten after a run only when it added more than this fraction.
 _CACHE_MIN_GROWTH = 0.1
 # Every level uses the shadow tables. Level none asks V for about 5,000 cells per flight
@@ -348,6 +352,21 @@ def _tables(campaign: Campaign, behaviour: str, index: int) -> _MapTables:
     return tables
 
 
+def _truth(tables: _MapTables, campaign: Campaign, spec: ScenarioSpec, index: int
+           ) -> TargetTruth:
+    """The target of scenario (spec.behaviour, index) on the map of ``tables``, driven on
+    first use (run_scenario checks that it fits the run)."""
+    key = (campaign.seed, spec.behaviour, index, repr(spec), campaign.config.dt)
+    truth = tables.truths.get(key)
+    if truth is None:
+        seed = run_seed(campaign.seed, BEHAVIOURS.index(spec.behaviour), index)
+        truth = simulate_target(tables.city, spec, seed, campaign.config.dt)
+        tables.truths[key] = truth
+        while len(tables.truths) > _TRUTHS_PER_MAP:
+            tables.truths.popitem(last=False)
+    return truth
+
+
 def execute_run(campaign: Campaign, task: RunTask) -> RunOutcome:
     """Run one cell of the grid (what every worker calls)."""
     tables = _tables(campaign, task.behaviour, task.index)
@@ -355,6 +374,7 @@ def execute_run(campaign: Campaign, task: RunTask) -> RunOutcome:
     spec = dataclasses.replace(campaign.scenario, behaviour=task.behaviour)
     seed = run_seed(campaign.seed, BEHAVIOURS.index(task.behaviour), task.index)
     started = time.perf_counter()
+    truth = _truth(tables, campaign, spec, task.index)
     result = run_scenario(
         tables.city, config, spec, seed,
         vehicle=campaign.vehicle,
@@ -362,6 +382,7 @@ def execute_run(campaign: Campaign, task: RunTask) -> RunOutcome:
         predictor=tables.predictor,
         record_trace=task.trace,
         snapshot_step=campaign.steps // 2 if task.snapshot else None,
+        truth=truth,
     )
     wall = time.perf_counter() - started
     if tables.cache is not None:

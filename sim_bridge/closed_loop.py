@@ -31,10 +31,23 @@ from planner.tracking import Detection
 from planner.visibility import VisibilityModel
 
 from .mavlink_vehicle import roll_from_attitude_target
-from .target import TargetSimulator, initial_behavioural_record
+from .target import (
+    IntersectionPassage,
+    TargetSimulator,
+    TargetState,
+    initial_behavioural_record,
+)
 from .vehicle import FixedWing, VehicleParams, VehicleState
 
-__all__ = ["TRACE_COLUMNS", "ScenarioResult", "ScenarioSpec", "run_scenario", "trace_columns"]
+__all__ = [
+    "TRACE_COLUMNS",
+    "ScenarioResult",
+    "ScenarioSpec",
+    "TargetTruth",
+    "run_scenario",
+    "simulate_target",
+    "trace_columns",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -91,6 +104,64 @@ def trace_columns(n_uavs: int) -> tuple[str, ...]:
 TRACE_COLUMNS = trace_columns(2)
 
 
+@dataclass(frozen=True, eq=False)
+class TargetTruth:
+    """The true target of one scenario, driven in advance.
+
+    The target ignores the UAVs, so what it drives depends only on the city, the behaviour,
+    its two seed streams, ΔT and the run's length: every information level and planner of a
+    scenario faces the same one (the campaign's common random numbers), and a campaign
+    drives it once per scenario instead of once per run.
+
+    Attributes:
+        city: the map it drives on (``run_scenario`` requires the same object).
+        key: (behaviour, steps, ΔT, record length, the target and record streams' entropy
+            and spawn keys); ``run_scenario`` checks it against its own.
+        states: the state at t = k·ΔT for k = 0..steps (the last one is never observed).
+        record: the initial behavioural record (section 6).
+    """
+
+    city: CityMap
+    key: tuple[object, ...]
+    states: tuple[TargetState, ...]
+    record: tuple[IntersectionPassage, ...]
+
+
+def _truth_key(spec: ScenarioSpec, steps: int, dt: float, target_ss: np.random.SeedSequence,
+               record_ss: np.random.SeedSequence) -> tuple[object, ...]:
+    return (spec.behaviour, steps, dt, spec.record_length, target_ss.entropy,
+            target_ss.spawn_key, record_ss.entropy, record_ss.spawn_key)
+
+
+def simulate_target(
+    city: CityMap, spec: ScenarioSpec, seed: np.random.SeedSequence, dt: float
+) -> TargetTruth:
+    """Drive the target of ``run_scenario(city, ..., spec, seed)`` with ΔT = ``dt`` in advance.
+
+    ``seed`` is not consumed: its streams are those ``run_scenario`` spawns from a fresh
+    sequence of the same entropy and spawn key.
+    """
+    fresh = np.random.SeedSequence(seed.entropy, spawn_key=seed.spawn_key,
+                                   pool_size=seed.pool_size)
+    target_ss, _, _, _, record_ss = fresh.spawn(5)
+    return _drive_target(city, spec, target_ss, record_ss, dt, round(spec.duration / dt))
+
+
+def _drive_target(
+    city: CityMap, spec: ScenarioSpec, target_ss: np.random.SeedSequence,
+    record_ss: np.random.SeedSequence, dt: float, steps: int,
+) -> TargetTruth:
+    target = TargetSimulator(city, spec.behaviour, np.random.default_rng(target_ss), t0=0.0)
+    record = initial_behavioural_record(
+        city, spec.behaviour, np.random.default_rng(record_ss), n=spec.record_length
+    )
+    states = [target.state]
+    for _ in range(steps):
+        states.append(target.step(dt))
+    return TargetTruth(city, _truth_key(spec, steps, dt, target_ss, record_ss), tuple(states),
+                       tuple(record))
+
+
 def initial_uav_states(
     target_xy: NDArray[np.float64], spec: ScenarioSpec, config: PlannerConfig,
     rng: np.random.Generator,
@@ -120,6 +191,7 @@ def run_scenario(
     snapshot_step: int | None = None,
     mavlink_resolution: bool = False,
     envelope: Geofence | None = None,
+    truth: TargetTruth | None = None,
 ) -> ScenarioResult:
     """Fly one scenario in lockstep at ΔT = ``config.dt``.
 
@@ -136,18 +208,27 @@ def run_scenario(
 
     With ``envelope``, every planned command passes ``Geofence.check_command`` as the
     daemon passes it (``GcsDaemon._step``), and the replacement is what is flown.
+
+    ``truth``: the target of this scenario already driven (:func:`simulate_target` of the
+    same city, spec, seed and ΔT), shared by the runs of one scenario; the outcome is the
+    same as without it.
+
+    Raises:
+        ValueError: ``truth`` belongs to another city, scenario, seed or ΔT.
     """
     target_ss, uav_ss, noise_ss, planner_ss, record_ss = seed.spawn(5)
     vp = vehicle or VehicleParams(airspeed=config.uav.speed, loiter_radius=config.uav.r_min)
     vis_model = visibility or VisibilityModel.for_map(city, sensor_range=config.sensor.range)
-    target = TargetSimulator(city, spec.behaviour, np.random.default_rng(target_ss),
-                             t0=0.0)
-    record = initial_behavioural_record(
-        city, spec.behaviour, np.random.default_rng(record_ss), n=spec.record_length
-    )
-    session = PlannerSession(city, config, seed=planner_ss, initial_record=record,
+    steps = round(spec.duration / config.dt)
+    if truth is None:
+        truth = _drive_target(city, spec, target_ss, record_ss, config.dt, steps)
+    elif truth.city is not city or truth.key != _truth_key(spec, steps, config.dt, target_ss,
+                                                           record_ss):
+        raise ValueError("truth: driven for another city, scenario, seed or time step")
+    truth_states = truth.states
+    session = PlannerSession(city, config, seed=planner_ss, initial_record=truth.record,
                              visibility=vis_model, predictor=predictor)
-    t0 = target.state
+    t0 = truth_states[0]
     wire = _WireResolution(city) if mavlink_resolution else None
     if wire is not None:
         cue = wire.cue(t0.x, t0.y, t0.vx, t0.vy, config.sensor.sigma)
@@ -158,7 +239,6 @@ def run_scenario(
     vehicles = [FixedWing(s, vp) for s in initial_uav_states(np.array([t0.x, t0.y]), spec,
                                                              config, uav_rng)]
     noise = np.random.default_rng(noise_ss)
-    steps = round(spec.duration / config.dt)
     n = spec.n_uavs
     visible = np.zeros((steps, n), dtype=bool)
     plan_s = np.zeros(steps)
@@ -167,7 +247,7 @@ def run_scenario(
     sigma = config.sensor.sigma
     for k in range(steps):
         t = k * config.dt
-        ts = target.state
+        ts = truth_states[k]
         states = [v.state for v in vehicles]
         uav_xyz = np.array([[s.x, s.y, s.z] for s in states])
         # The flat kernel of Eq. 45 on the n (UAV, target) pairs: visible()'s answers
@@ -204,7 +284,6 @@ def run_scenario(
                                                   path=plan.commands[i].path).bank
                 veh.set_bank(wire.bank(bank) if wire is not None else bank)
             veh.advance(config.dt)
-        target.step(config.dt)
     cols = trace_columns(n)
     return ScenarioResult(
         visibility_ratio=float(visible.any(axis=1).mean()) if steps else 0.0,

@@ -24,7 +24,7 @@ from sim_bridge.campaign import (
     select_keys,
 )
 from sim_bridge.campaign_report import SUMMARY_KEYS, format_tables, summarise, table_markdown
-from sim_bridge.closed_loop import ScenarioSpec, run_scenario, trace_columns
+from sim_bridge.closed_loop import ScenarioSpec, run_scenario, simulate_target, trace_columns
 from sim_bridge.target import BEHAVIOURS
 from sim_bridge.vehicle import VehicleParams
 
@@ -136,6 +136,32 @@ def test_a_run_reproduces_on_its_own_from_its_seed() -> None:
                           np.random.SeedSequence([3, b, 0]))
     assert out.visibility_ratio == direct.visibility_ratio
     assert out.uav_visibility == tuple(direct.visible.mean(axis=0))
+
+
+def test_a_target_driven_in_advance_flies_the_same_run() -> None:
+    b = BEHAVIOURS.index("random")
+    city = generate_manhattan(ManhattanSpec(), np.random.default_rng(map_seed(3, b, 0)))
+    spec = ScenarioSpec(behaviour="random", duration=30.0)
+    config = PlannerConfig().with_level("all")
+    truth = simulate_target(city, spec, np.random.SeedSequence([3, b, 0]), config.dt)
+    runs = [run_scenario(city, config, spec, np.random.SeedSequence([3, b, 0]),
+                         record_trace=True, truth=given) for given in (None, truth, truth)]
+    assert runs[0].trace is not None and runs[0].visible.any()
+    for other in runs[1:]:
+        assert other.trace is not None
+        for col, values in runs[0].trace.items():
+            assert np.array_equal(other.trace[col], values), col
+        assert np.array_equal(other.visible, runs[0].visible)
+    # A target driven for another seed, behaviour, length or city is refused.
+    for seed, s, c in ((np.random.SeedSequence([3, b, 1]), spec, city),
+                       (np.random.SeedSequence([3, b, 0]),
+                        dataclasses.replace(spec, behaviour="traffic_rules"), city),
+                       (np.random.SeedSequence([3, b, 0]),
+                        dataclasses.replace(spec, duration=20.0), city),
+                       (np.random.SeedSequence([3, b, 0]), spec,
+                        generate_manhattan(ManhattanSpec(), np.random.default_rng(1)))):
+        with pytest.raises(ValueError, match="truth"):
+            run_scenario(c, config, s, seed, truth=truth)
 
 
 def test_levels_of_one_scenario_face_the_same_target_and_uav_starts() -> None:
