@@ -276,9 +276,10 @@ def shadow_bounds_bands(
             use = np.flatnonzero(mine[row_ent])  # the rows of this band's buildings
             bu, lo_u, hi_u, cr_u = b[use], lo_c[use], hi_c[use], crossed[use]
             at = ent_at[row_ent[use]] + col[use]
+        sm = smin[bu]
         with np.errstate(divide="ignore", invalid="ignore"):
             lo_b = lo_u / smax[bu]
-            hi_b = np.where(cr_u & (smin[bu] > 0.0), hi_u / smin[bu], np.inf)
+            hi_b = np.where(cr_u & (sm > 0.0), hi_u / sm, np.inf)
         undefined = np.isnan(lo_b)
         if undefined.any():
             lo_b[undefined] = np.inf
@@ -351,7 +352,12 @@ def _ray_entry_box(
     leave = np.minimum(hi_x, hi_y, out=hi_x)
     meets = enter <= leave
     near = np.where(meets, enter, np.inf)
-    crosses = meets & (leave - enter > 1e-9 * (1.0 + np.abs(leave)))
+    # meets & (leave − enter > 1e-9·(1 + |leave|)), the same operations in place.
+    tol = np.abs(leave)
+    tol += 1.0
+    tol *= 1e-9
+    np.subtract(leave, enter, out=leave)
+    crosses = meets & (leave > tol)
     return near, near, crosses
 
 
