@@ -832,10 +832,14 @@ class _Context:
         holds for F_X(1) >= 1.
         """
         radius = self.radius
-        mid = ((s > radius) & (length - s > radius)).nonzero()[0]  # E_I = 0, Eq. 25
-        if mid.size:
+        uniform = self.mid_uniform
+        if uniform is not None and uniform[0] == math.inf:
+            # No U-turn has mass anywhere (above V2, Eq. 28): the draws are still made.
+            count = int(np.count_nonzero((s > radius) & (length - s > radius)))
+            if count:
+                rng.random(count)  # Eq. 26
+        elif (mid := ((s > radius) & (length - s > radius)).nonzero()[0]).size:  # Eq. 25
             p = rng.random(mid.size)  # Eq. 26
-            uniform = self.mid_uniform
             if uniform is None:
                 row = d[mid]
                 u = mid[(self.mid_b0[row] <= p) & (p < self.mid_b1[row])]  # Alg. 1: U-turn
