@@ -48,7 +48,7 @@ planner:
       shortest_path_weight: 0.0    # off: Eq. 34 fires on half the steps of any target
       decelerating_weight: 1.0
       high_turn_ratio_weight: 1.0
-      decelerating_ahead: false  # true: the decelerating pattern speaks of the next node only
+      decelerating_ahead: true  # the decelerating pattern speaks of the next node only
       speed_sigma: 0.0         # m/s; > 0: each sample drives at its own speed
       record_prior: false      # true: manoeuvres weighted by their frequency in the record
       midblock_uturn_prob: null  # null: as prediction.midblock_uturn_prob

@@ -123,8 +123,10 @@ class CooperativePredictionParams:
             only the next intersection's PMF, and "not slowing, so straight on" only while
             the target would already have to be braking to turn there (within
             (v² − V1²)/(2·a_max) + v·Δt of it); a target that brakes late says nothing
-            earlier, and nothing about the intersections after the next. Ours: off; it
-            measured no better on the closed loop (docs/prediction.md).
+            earlier, and nothing about the intersections after the next. Ours: on; on
+            140 paired closed-loop runs it raised the level-all visibility of the
+            decelerating target by 0.028, random 0.028, high turning ratio 0.021, and
+            cost the shortest-path target 0.029 (docs/cooperative.md).
         speed_sigma: at the dynamics and all levels each sample drives at its own constant
             speed, the estimate's plus N(0, speed_sigma²), clipped to [V3, v_T,max], m/s
             (0: every sample at the estimate's speed, as section 4).
@@ -144,7 +146,7 @@ class CooperativePredictionParams:
     shortest_path_weight: float = 0.0
     decelerating_weight: float = 1.0
     high_turn_ratio_weight: float = 1.0
-    decelerating_ahead: bool = False
+    decelerating_ahead: bool = True
     speed_sigma: float = 0.0
     record_prior: bool = False
     midblock_uturn_prob: float | None = None
