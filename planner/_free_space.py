@@ -48,6 +48,7 @@ class FreeSpace:
         raster: (raster_ny * raster_nx,) int8 class of each raster cell (_FREE, _BUILT,
             _RECT, _MIXED), row-major from (xmin, ymin).
         raster_owner: (raster_ny * raster_nx,) the building of each _RECT cell, else -1.
+        raster_mixed: some raster cell is _MIXED.
     """
 
     extent: tuple[float, float, float, float]
@@ -62,6 +63,7 @@ class FreeSpace:
     raster_ny: int
     raster: NDArray[np.int8]
     raster_owner: Int
+    raster_mixed: bool
 
     @staticmethod
     def of(buildings: tuple[Building, ...], extent: tuple[float, float, float, float]) -> FreeSpace:
@@ -103,7 +105,7 @@ class FreeSpace:
         for a in (padded, all_bbox, table, raster, owner):
             a.setflags(write=False)
         return FreeSpace(extent, tuple(groups), padded, all_bbox, nx, ny, table,
-                         step, rnx, rny, raster, owner)
+                         step, rnx, rny, raster, owner, bool(np.any(raster == _MIXED)))
 
     def in_building(self, points: Float) -> Bool:
         """(P,) whether each point (P, 2), m, lies inside a footprint (even-odd rule)."""
@@ -116,17 +118,21 @@ class FreeSpace:
             inside[off] = self._in_building_all(points[off])
         return inside
 
-    def _in_building_raster(self, x: Float, y: Float, on_grid: Bool) -> Bool:
-        """:meth:`_in_building_on_grid` from the raster: the class of each point's raster
-        cell answers it, and only points in mixed cells get the exact test."""
+    def _raster_cells(self, x: Float, y: Float) -> tuple[Int, NDArray[np.int8]]:
+        """The raster cell (n,) of each point (x, y), (n,) m, and its class (n,)."""
         step = self.raster_step
         x0, y0 = self.extent[0], self.extent[1]
         # fmin/fmax keep points off the extent (even far or non-finite ones) on the raster;
-        # their answer is discarded below.
+        # the callers discard their answer.
         ix = np.fmax(np.fmin((x - x0) / step, self.raster_nx - 1), 0.0).astype(np.int64)
         iy = np.fmax(np.fmin((y - y0) / step, self.raster_ny - 1), 0.0).astype(np.int64)
         cell = iy * self.raster_nx + ix
-        cls = self.raster[cell]
+        return cell, self.raster[cell]
+
+    def _in_building_raster(self, x: Float, y: Float, on_grid: Bool) -> Bool:
+        """:meth:`_in_building_on_grid` from the raster: the class of each point's raster
+        cell answers it, and only points in mixed cells get the exact test."""
+        cell, cls = self._raster_cells(x, y)
         inside: Bool = (cls == _BUILT) & on_grid
         edge = np.flatnonzero((cls == _RECT) & on_grid)
         if edge.size:
@@ -191,10 +197,23 @@ class FreeSpace:
         return self.contains_xy(points[:, 0], points[:, 1])
 
     def contains_xy(self, x: Float, y: Float) -> Bool:
-        """:meth:`contains` for the points (x, y), (P,) each, m."""
+        """:meth:`contains` for the points (x, y), (P,) each, m: :meth:`_in_building_raster`
+        negated, written for the free points (the disk sampler's test, many times a step)."""
         x0, y0, x1, y1 = self.extent
         in_map = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
-        return np.asarray(in_map & ~self._in_building_raster(x, y, in_map))
+        cell, cls = self._raster_cells(x, y)
+        free: Bool = (cls == _FREE) & in_map
+        edge = np.flatnonzero((cls == _RECT) & in_map)
+        if edge.size:
+            box = self.bbox[self.raster_owner[cell[edge]]]
+            xe, ye = x[edge], y[edge]
+            free[edge] = ((xe < box[:, 0]) | (xe >= box[:, 2])
+                          | (ye < box[:, 1]) | (ye >= box[:, 3]))
+        if self.raster_mixed:
+            mixed = np.flatnonzero((cls == _MIXED) & in_map)
+            if mixed.size:
+                free[mixed] = ~self._in_building_exact(x[mixed], y[mixed])
+        return free
 
 
 def _classify(
