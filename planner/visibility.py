@@ -312,6 +312,29 @@ class _ShadowStore:
         return ShadowRows(float(self.altitudes[slot]), cells, lo, hi, exact_only)
 
 
+def _buried_cells(city: CityMap, fp: _Footprints) -> Bool:
+    """(1 + N_C,) entry 1 + c: the centre of cell c lies strictly inside an axis-aligned
+    rectangular footprint (entry 0, for targets that are not cell centres, is False).
+
+    The centres are compared as planner.citymap.CellGrid.centres computes them, the same
+    values VisibilityModel._cell_keys matches targets against.
+    """
+    grid = city.cells
+    inside = np.zeros((grid.ny, grid.nx), dtype=bool)
+    centres = grid.centres
+    xs, ys = centres[: grid.nx, 0], centres[:: grid.nx, 1]  # ascending
+    for (bx0, by0, bx1, by1), rect in zip(fp.box.tolist(), fp.is_box.tolist(), strict=True):
+        if not rect:
+            continue
+        cols = np.flatnonzero((xs > bx0) & (xs < bx1))
+        rows = np.flatnonzero((ys > by0) & (ys < by1))
+        if cols.size and rows.size:
+            inside[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1] = True
+    out = np.concatenate([[False], inside.reshape(-1)])
+    out.setflags(write=False)
+    return out
+
+
 def _check_pairs(uav: Float, target: Float) -> None:
     # A finite sum has only finite terms: that cheap test first, the exact one when it fails
     # (finite terms may still overflow the sum).
@@ -340,6 +363,7 @@ class VisibilityModel:
     _footprints: _Footprints = field(init=False, repr=False)
     _geometry: ShadowGeometry = field(init=False, repr=False)
     _shadow: _ShadowStore = field(init=False, repr=False)
+    _buried: Bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         r = float(self.sensor_range)
@@ -353,6 +377,7 @@ class VisibilityModel:
         object.__setattr__(
             self, "_shadow", _ShadowStore(self.city.cells.n_cells, max(self.shadow_bins, 1))
         )
+        object.__setattr__(self, "_buried", _buried_cells(self.city, self._footprints))
 
     @classmethod
     def for_map(
@@ -564,12 +589,20 @@ class VisibilityModel:
         seen: Bool = np.ascontiguousarray(np.sqrt(h2 + z * z) < self.sensor_range)
         if len(self._footprints.height) == 0:
             return seen
-        key = self._table_keys(uav, target)
         exact = seen
-        if key is not None:
+        if self.shadow_bins != 0:
+            cell_key = self._cell_keys(target)
+            key = self._row_keys(z, cell_key)
             hidden, decided = self._shadow_decide(wx, wy, h2, key, seen)
             exact = seen & ~decided
             seen &= ~hidden
+            # A target strictly inside a footprint is seen from nowhere (docs/visibility.md):
+            # for a cell centre inside a rectangle the kernel's slab test finds the segment's
+            # start inside the open box, whatever the UAV, so it is not asked.
+            buried = np.take(self._buried, cell_key.astype(np.int64) + 1, mode="clip")
+            if buried.any():
+                exact = exact & ~buried
+                seen &= ~buried
         todo = np.flatnonzero(exact)
         if todo.size:
             # The UAV point and the target of each pair left, from their own batches.
@@ -593,8 +626,11 @@ class VisibilityModel:
         """
         if self.shadow_bins == 0:
             return None
-        cell_key = self._cell_keys(target)
-        return np.asarray(self._shadow.key_terms(uav[..., 2]) + cell_key.astype(np.int64))
+        return self._row_keys(uav[..., 2], self._cell_keys(target))
+
+    def _row_keys(self, z: Float, cell_key: Float) -> NDArray[np.int64]:
+        """:meth:`_table_keys` from the UAV altitudes and the targets' :meth:`_cell_keys`."""
+        return np.asarray(self._shadow.key_terms(z) + cell_key.astype(np.int64))
 
     def _cell_keys(self, target: Float) -> Float:
         """(...) the cell of each target (..., 2) as a float, _NO_KEY where the target is not

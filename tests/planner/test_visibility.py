@@ -652,3 +652,43 @@ def test_shadow_ray_directions_are_those_of_each_ray_alone(n_bins: int) -> None:
     fx, fy = _ray_directions(far, n_bins)
     np.testing.assert_array_equal(fx, np.cos(far * width))
     np.testing.assert_array_equal(fy, np.sin(far * width))
+
+
+def test_cell_centres_inside_rectangles_are_hidden_from_everywhere() -> None:
+    """Targets at cell centres strictly inside a rectangular footprint are answered without
+    the kernel (docs/performance.md, level none); the answers are the kernel's and the
+    reference's, for UAVs overhead, inside the building, above its roof, beside it and far
+    off; centres exactly on a wall and inside other footprints still take the kernel."""
+    # Cells of 10 m from (−300, −300): centres at 5 + 10·k − 300; the rectangle's west wall
+    # runs through the centres x = 405 − 300 + 300 = 405, its interior holds 415 ... 445.
+    city = city_of(
+        prism([(405, 0), (450, 0), (450, 100), (405, 100)], 70.0),
+        prism([(100, 100), (200, 100), (150, 180)], 40.0),  # a triangle: kernel
+    )
+    tabled = VisibilityModel.for_map(city, sensor_range=400.0)
+    exact = VisibilityModel.for_map(city, sensor_range=400.0, shadow_bins=0)
+    centres = city.cells.centres
+    x, y = centres[:, 0], centres[:, 1]
+    near = (x > 380) & (x < 470) & (y > -20) & (y < 120) | (
+        (x > 90) & (x < 210) & (y > 90) & (y < 190)
+    )
+    targets = centres[near]
+    assert np.any((targets[:, 0] == 405.0) & (targets[:, 1] > 0) & (targets[:, 1] < 100))
+    rng = np.random.default_rng(10)
+    uav = np.concatenate([
+        np.column_stack([targets[rng.integers(len(targets), size=20)], np.full(20, 90.0)]),
+        [[425.0, 55.0, 30.0], [425.0, 55.0, 70.0], [425.0, 55.0, 71.0], [430.0, 150.0, 100.0],
+         [300.0, 50.0, 20.0], [150.0, 140.0, 10.0], [150.0, 140.0, 100.0]],
+        np.column_stack([rng.uniform(0, 600, (30, 2)), rng.uniform(5, 150, 30)]),
+    ])
+    got = tabled.visible(uav[:, None, :], targets[None, :, :])
+    np.testing.assert_array_equal(got, exact.visible(uav[:, None, :], targets[None, :, :]))
+    buried = (targets[:, 0] > 405) & (targets[:, 0] < 450) & (targets[:, 1] > 0) & (
+        targets[:, 1] < 100
+    )
+    assert buried.any() and not got[:, buried].any()
+    for i in range(0, len(uav), 5):
+        for j in range(0, len(targets), 3):
+            slant = math.dist(uav[i], (*targets[j], 0.0))
+            expected = line_of_sight_reference(city, uav[i], targets[j]) and slant < 400.0
+            assert got[i, j] == expected, (uav[i].tolist(), targets[j].tolist())
