@@ -124,9 +124,8 @@ class CooperativePredictionParams:
             the target would already have to be braking to turn there (within
             (v² − V1²)/(2·a_max) + v·Δt of it); a target that brakes late says nothing
             earlier, and nothing about the intersections after the next. Ours: on; on
-            140 paired closed-loop runs it raised the level-all visibility of the
-            decelerating target by 0.028, random 0.028, high turning ratio 0.021, and
-            cost the shortest-path target 0.029 (docs/cooperative.md).
+            220 paired closed-loop runs at level all it raised the visibility by 0.013
+            (decelerating target 0.028; docs/cooperative.md).
         speed_sigma: at the dynamics and all levels each sample drives at its own constant
             speed, the estimate's plus N(0, speed_sigma²), clipped to [V3, v_T,max], m/s
             (0: every sample at the estimate's speed, as section 4).

@@ -145,13 +145,15 @@ def test_terminal_view_keeps_a_uav_heading_where_it_will_see() -> None:
     # within the horizon. The target's cell lies south-east; the terminal value alone turns
     # the UAV towards it, so that 100 m ahead of its end it is still west of x = 400. With a
     # terminal view 100 m ahead (weight 1), the plan ends heading so that this point sees the
-    # cell: the visibility loss is then H (every step missed), not H + 1.
+    # cell: the visibility loss is then H (every step missed), not H + 1. (H = 3 s + 9 s
+    # here, whatever the default.)
+    h = 12
     uavs = [UavState(uav_id=1, x=0.0, y=0.0, z=100.0, psi=math.pi / 2, speed=29.0)]
-    cell = StaticMap.of(H, [(300.0, -400.0)], [1.0])
+    cell = StaticMap.of(h, [(300.0, -400.0)], [1.0])
 
     def plan(views: tuple[float, ...], weight: float) -> tuple[GuidanceResult, float]:
-        coop = dataclasses.replace(GUIDANCE.cooperative, terminal_views=views,
-                                   terminal_view_weight=weight)
+        coop = dataclasses.replace(GUIDANCE.cooperative, segment_steps=(3, h - 3),
+                                   terminal_views=views, terminal_view_weight=weight)
         result = plan_cooperative(uavs, cell, EastOf(), uav=UAV, dt=1.0,
                                   params=dataclasses.replace(GUIDANCE, cooperative=coop))
         g = result.guidance
@@ -159,11 +161,11 @@ def test_terminal_view_keeps_a_uav_heading_where_it_will_see() -> None:
         return g, float(g.paths[0, -1, 0] + 100.0 * math.sin(psi_end))
 
     without, ahead_x = plan((), 0.0)
-    assert ahead_x < 400.0 and without.costs["visibility"] == pytest.approx(H)
+    assert ahead_x < 400.0 and without.costs["visibility"] == pytest.approx(h)
     with_view, ahead_x = plan((100.0,), 1.0)
-    assert ahead_x > 400.0 and with_view.costs["visibility"] == pytest.approx(H)
+    assert ahead_x > 400.0 and with_view.costs["visibility"] == pytest.approx(h)
     # A view reports no probability of its own: each UAV's expected loss is over the horizon.
-    np.testing.assert_allclose(with_view.visibility_loss, [float(H)])
+    np.testing.assert_allclose(with_view.visibility_loss, [float(h)])
     assert with_view.predicted_visibility == 0.0
 
 
