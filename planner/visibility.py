@@ -589,28 +589,36 @@ class VisibilityModel:
         seen: Bool = np.ascontiguousarray(np.sqrt(h2 + z * z) < self.sensor_range)
         if len(self._footprints.height) == 0:
             return seen
-        exact = seen
+        flat = seen.reshape(-1)  # a view: seen is C-contiguous
+        todo = np.flatnonzero(flat)  # the pairs in range, ascending
         if self.shadow_bins != 0:
+            # The keys create the tables of new altitudes, whether or not a pair is in range.
             cell_key = self._cell_keys(target)
-            key = self._row_keys(z, cell_key)
-            hidden, decided = self._shadow_decide(wx, wy, h2, key, seen)
-            exact = seen & ~decided
-            seen &= ~hidden
-            # A target strictly inside a footprint is seen from nowhere (docs/visibility.md):
-            # for a cell centre inside a rectangle the kernel's slab test finds the segment's
-            # start inside the open box, whatever the UAV, so it is not asked.
-            buried = np.take(self._buried, cell_key.astype(np.int64) + 1, mode="clip")
-            if buried.any():
-                exact = exact & ~buried
-                seen &= ~buried
-        todo = np.flatnonzero(exact)
+            keys = self._row_keys(z, cell_key)
+            if todo.size:
+                # Only the pairs in range are looked up: an out-of-range pair is unseen whatever
+                # the tables say (guidance asks many cells beyond R_C of a candidate point).
+                key = np.take(keys, todo)
+                hidden, decided = self._shadow_decide(
+                    np.take(wx, todo), np.take(wy, todo), np.take(h2, todo), key,
+                    np.ones(todo.size, dtype=bool),
+                )
+                # A target strictly inside a footprint is seen from nowhere (docs/visibility.md):
+                # for a cell centre inside a rectangle the kernel's slab test finds the segment's
+                # start inside the open box, whatever the UAV, so it is not asked.
+                buried = np.take(self._buried, cell_key.astype(np.int64) + 1, mode="clip")
+                if buried.any():
+                    buried = np.broadcast_to(buried, shape).reshape(-1)[todo]
+                    hidden |= buried
+                    decided |= buried
+                flat[todo[hidden]] = False
+                todo = todo[~decided]
         if todo.size:
             # The UAV point and the target of each pair left, from their own batches.
             at = np.unravel_index(todo, shape)
             u = _pick(uav, at)  # (n, 3)
             t = _pick(target, at)  # (n, 2)
             w = u[:, :2] - t
-            flat = seen.reshape(-1)
             step = max(1, _CHUNK_ELEMENTS // len(self._footprints.height))
             for lo in range(0, todo.size, step):
                 part = slice(lo, lo + step)
