@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -60,6 +61,17 @@ class ManhattanSpec:
                 raise ConfigError(f"map.{name}", f"must be in [0, 1], not {v!r}")
 
 
+def _strongly_connected(n_nodes: int, ends: NDArray[np.int64], fwd: NDArray[np.bool_],
+                        bwd: NDArray[np.bool_]) -> bool:
+    """Whether the directed road graph (segment k drives start -> end where fwd[k], end ->
+    start where bwd[k]) is strongly connected."""
+    rows = np.concatenate([ends[fwd, 0], ends[bwd, 1]])
+    cols = np.concatenate([ends[fwd, 1], ends[bwd, 0]])
+    graph = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_nodes, n_nodes))
+    n, _ = connected_components(graph, directed=True, connection="strong")
+    return bool(n == 1)
+
+
 def generate_manhattan(spec: ManhattanSpec, rng: np.random.Generator) -> CityMap:
     """Generate a Manhattan grid city.
 
@@ -106,13 +118,37 @@ def generate_manhattan(spec: ManhattanSpec, rng: np.random.Generator) -> CityMap
     ends_arr = np.array(ends, dtype=np.int64)
     fwd = np.ones(len(ends), dtype=bool)  # start -> end drivable
     bwd = np.ones(len(ends), dtype=bool)  # end -> start drivable
+    if not _strongly_connected(n_nodes, ends_arr, fwd, bwd):
+        raise ConfigError("map", "the two-way grid is not strongly connected")
+    # Arcs leaving each node: (segment, node it leads to, True if it is start -> end).
+    out: list[list[tuple[int, int, bool]]] = [[] for _ in range(n_nodes)]
+    for k, (a, b) in enumerate(ends):
+        out[a].append((k, b, True))
+        out[b].append((k, a, False))
 
-    def strongly_connected() -> bool:
-        rows = np.concatenate([ends_arr[fwd, 0], ends_arr[bwd, 1]])
-        cols = np.concatenate([ends_arr[fwd, 1], ends_arr[bwd, 0]])
-        graph = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_nodes, n_nodes))
-        n, _ = connected_components(graph, directed=True, connection="strong")
-        return bool(n == 1)
+    def still_connected(k: int, forward: bool) -> bool:
+        """Whether the graph, strongly connected, stays so once segment k drives only
+        ``forward`` (start -> end) or only backward: removing the arc u -> v of a strongly
+        connected graph keeps it so iff u still reaches v (every path through the arc then
+        has a detour, and the converse is the definition). The same answers as a
+        strong-components count of the whole graph, at a fraction of its cost."""
+        a, b = ends[k]
+        u, v = (b, a) if forward else (a, b)  # the arc that goes
+        seen = [False] * n_nodes
+        seen[u] = True
+        stack = [u]
+        while stack:
+            node = stack.pop()
+            for seg, nxt, along in out[node]:
+                if seen[nxt] or not (fwd[seg] if along else bwd[seg]):
+                    continue
+                if seg == k and nxt == v:
+                    continue  # the removed arc itself
+                if nxt == v:
+                    return True
+                seen[nxt] = True
+                stack.append(nxt)
+        return False
 
     target = round(spec.oneway_fraction * len(ends))
     count = 0
@@ -121,12 +157,10 @@ def generate_manhattan(spec: ManhattanSpec, rng: np.random.Generator) -> CityMap
             break
         forward_first = bool(rng.random() < 0.5)
         for forward in (forward_first, not forward_first):
-            fwd[k], bwd[k] = forward, not forward
-            if strongly_connected():
+            if still_connected(int(k), forward):
+                fwd[k], bwd[k] = forward, not forward
                 count += 1
                 break
-        else:
-            fwd[k] = bwd[k] = True
     oneway = ~(fwd & bwd)
     direction = [ends[k] if fwd[k] else ends[k][::-1] for k in range(len(ends))]
     segments = tuple(

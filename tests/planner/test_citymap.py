@@ -192,3 +192,58 @@ def test_distances_from_one_point_is_the_batch_row_bit_for_bit(table1_city: City
     batch = roads.point_to_segment_distance(points)
     for p, row in zip(points, batch, strict=True):
         assert roads.distances_from(float(p[0]), float(p[1])).tobytes() == row.tobytes()
+
+
+def _reference_oneway(spec: ManhattanSpec, seed: int) -> list[tuple[int, int, bool]]:
+    """The one-way assignment as a strong-components count of the whole graph after every
+    flip (the plain form of the generator's rule): (from, to, oneway) per segment."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    rng = np.random.default_rng(seed)
+    nx, ny = spec.blocks_x, spec.blocks_y
+    ends = [(j * (nx + 1) + i, j * (nx + 1) + i + 1) for j in range(ny + 1) for i in range(nx)]
+    ends += [(j * (nx + 1) + i, (j + 1) * (nx + 1) + i) for j in range(ny) for i in range(nx + 1)]
+    rng.choice(nx * ny, size=round(spec.building_density * nx * ny), replace=False)
+    n_nodes = (nx + 1) * (ny + 1)
+    arr = np.array(ends)
+    fwd = np.ones(len(ends), dtype=bool)
+    bwd = np.ones(len(ends), dtype=bool)
+
+    def connected() -> bool:
+        rows = np.concatenate([arr[fwd, 0], arr[bwd, 1]])
+        cols = np.concatenate([arr[fwd, 1], arr[bwd, 0]])
+        g = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_nodes, n_nodes))
+        return bool(connected_components(g, directed=True, connection="strong")[0] == 1)
+
+    count = 0
+    for k in rng.permutation(len(ends)):
+        if count >= round(spec.oneway_fraction * len(ends)):
+            break
+        first = bool(rng.random() < 0.5)
+        for forward in (first, not first):
+            fwd[k], bwd[k] = forward, not forward
+            if connected():
+                count += 1
+                break
+        else:
+            fwd[k] = bwd[k] = True
+    return [(*(ends[k] if fwd[k] else ends[k][::-1]), not (fwd[k] and bwd[k]))
+            for k in range(len(ends))]
+
+
+@pytest.mark.parametrize(("spec", "seeds"), [
+    (ManhattanSpec(), range(6)),
+    (ManhattanSpec(blocks_x=3, blocks_y=5, oneway_fraction=1.0), range(10)),
+    (ManhattanSpec(blocks_x=1, blocks_y=1, oneway_fraction=1.0), range(4)),
+    (ManhattanSpec(blocks_x=7, blocks_y=2, oneway_fraction=0.6), range(10)),
+])
+def test_oneway_by_reachability_equals_strong_components(spec: ManhattanSpec,
+                                                         seeds: range) -> None:
+    # The generator tests one arc's removal by a reachability search; the answers, and so
+    # the streets, must be those of counting the strong components after every flip.
+    for seed in seeds:
+        city = generate_manhattan(spec, np.random.default_rng(seed))
+        got = [(s.start, s.end, s.oneway) for s in city.roads.segments]
+        assert got == _reference_oneway(spec, seed)
+        assert city.roads.is_strongly_connected()
