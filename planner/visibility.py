@@ -31,6 +31,7 @@ The vectorised kernel, per chunk of pairs:
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from itertools import pairwise
 
@@ -70,6 +71,12 @@ _RESERVE_BYTES = 64 * 2**20
 # visible_pairs batches of at most this many pairs whose targets are not cell centres skip
 # the broadcasting and the table look-up (VisibilityModel._visible_few).
 _FEW_PAIRS = 16
+# _visible_few decides in Python floats when every coordinate is below this magnitude (no
+# difference, product or quotient of the slab test can then overflow to inf/inf = NaN, where
+# numpy and Python would part ways), and the buildings of its candidate grid's buckets, about
+# _FEW_BUCKETS per side of the map's extent.
+_FEW_LIMIT = 1e100
+_FEW_BUCKETS = 32
 
 
 @dataclass(frozen=True, eq=False)
@@ -312,6 +319,91 @@ class _ShadowStore:
         return ShadowRows(float(self.altitudes[slot]), cells, lo, hi, exact_only)
 
 
+@dataclass(frozen=True, eq=False)
+class _FewIndex:
+    """The buildings as Python floats, and a uniform grid of buckets listing the buildings
+    whose ``cull_box`` meets each bucket: the candidates of :meth:`VisibilityModel._visible_few`.
+
+    A bucket's index along an axis is ``floor((v − origin) / size)`` clipped to the grid, a
+    non-decreasing function of v, so a cull box and a query interval that overlap share a
+    bucket: the buckets give a superset of the buildings the cull keeps, and the cull's own
+    comparisons then keep exactly those.
+
+    Attributes:
+        cull: per building the ``cull_box`` (xmin, ymin, xmax, ymax), m.
+        box: per building the footprint's bounding box, m.
+        height: per building, m.
+        is_box: per building, the footprint is its own bounding box.
+        x0, y0, size: the grid's lower-left corner and bucket side, m. nx, ny: buckets.
+        buckets: (ny·nx) building indices per bucket, row-major.
+    """
+
+    cull: tuple[tuple[float, float, float, float], ...]
+    box: tuple[tuple[float, float, float, float], ...]
+    height: tuple[float, ...]
+    is_box: tuple[bool, ...]
+    x0: float
+    y0: float
+    size: float
+    nx: int
+    ny: int
+    buckets: tuple[tuple[int, ...], ...]
+
+    def bucket(self, v: float, origin: float, n: int) -> int:
+        return min(max(math.floor((v - origin) / self.size), 0), n - 1)
+
+
+def _few_index(fp: _Footprints) -> _FewIndex:
+    cull = [(a, b, c, d) for a, b, c, d in fp.cull_box.tolist()]
+    if cull:
+        x0, y0 = float(fp.cull_box[:, 0].min()), float(fp.cull_box[:, 1].min())
+        extent = max(float(fp.cull_box[:, 2].max()) - x0, float(fp.cull_box[:, 3].max()) - y0)
+    else:
+        x0 = y0 = extent = 0.0
+    size = max(extent / _FEW_BUCKETS, 1e-6 * max(1.0, abs(x0), abs(y0)))
+    nx = ny = _FEW_BUCKETS + 1
+    members: list[list[int]] = [[] for _ in range(nx * ny)]
+    index = _FewIndex(
+        tuple(cull), tuple((a, b, c, d) for a, b, c, d in fp.box.tolist()),
+        tuple(fp.height.tolist()), tuple(fp.is_box.tolist()), x0, y0, size, nx, ny, (),
+    )
+    for i, (bx0, by0, bx1, by1) in enumerate(cull):
+        for iy in range(index.bucket(by0, y0, ny), index.bucket(by1, y0, ny) + 1):
+            for ix in range(index.bucket(bx0, x0, nx), index.bucket(bx1, x0, nx) + 1):
+                members[iy * nx + ix].append(i)
+    return _FewIndex(
+        index.cull, index.box, index.height, index.is_box, x0, y0, size, nx, ny,
+        tuple(tuple(m) for m in members),
+    )
+
+
+def _few_meets_box(
+    ox: float, oy: float, dx: float, dy: float, box: tuple[float, float, float, float],
+    tau_h: float,
+) -> bool:
+    """:func:`_meets_open_box` for one candidate in Python floats, the same operations.
+
+    Without NaN (the caller's _FEW_LIMIT) numpy's minimum/maximum are Python's min/max up to
+    the sign of a zero, which no comparison below sees.
+    """
+    ax, ay, bx, by = box
+    if dx != 0.0:
+        ta, tb = (ax - ox) / dx, (bx - ox) / dx
+        lo_x, hi_x = min(ta, tb), max(ta, tb)
+    elif ax < ox < bx:
+        lo_x, hi_x = -math.inf, math.inf
+    else:
+        lo_x, hi_x = math.inf, -math.inf
+    if dy != 0.0:
+        ta, tb = (ay - oy) / dy, (by - oy) / dy
+        lo_y, hi_y = min(ta, tb), max(ta, tb)
+    elif ay < oy < by:
+        lo_y, hi_y = -math.inf, math.inf
+    else:
+        lo_y, hi_y = math.inf, -math.inf
+    return max(max(lo_x, lo_y), 0.0) < min(min(hi_x, hi_y), tau_h)
+
+
 def _buried_cells(city: CityMap, fp: _Footprints) -> Bool:
     """(1 + N_C,) entry 1 + c: the centre of cell c lies strictly inside an axis-aligned
     rectangular footprint (entry 0, for targets that are not cell centres, is False).
@@ -364,6 +456,7 @@ class VisibilityModel:
     _geometry: ShadowGeometry = field(init=False, repr=False)
     _shadow: _ShadowStore = field(init=False, repr=False)
     _buried: Bool = field(init=False, repr=False)
+    _few: _FewIndex = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         r = float(self.sensor_range)
@@ -378,6 +471,7 @@ class VisibilityModel:
             self, "_shadow", _ShadowStore(self.city.cells.n_cells, max(self.shadow_bins, 1))
         )
         object.__setattr__(self, "_buried", _buried_cells(self.city, self._footprints))
+        object.__setattr__(self, "_few", _few_index(self._footprints))
 
     @classmethod
     def for_map(
@@ -541,37 +635,80 @@ class VisibilityModel:
 
     def _visible_few(self, uav: Float, target: Float) -> Bool | None:
         """Eq. 45 for a handful of flat pairs none of whose targets is a cell centre (the
-        true target's check each step): the exact kernel on the pairs in range, without the
-        broadcasting and the table look-up, which decides nothing for such targets. None when
-        some target is a cell centre (then :meth:`_visible` looks the tables up).
+        true target's check each step), in Python floats. None when some target is a cell
+        centre (then :meth:`_visible` looks the tables up) or some coordinate reaches
+        _FEW_LIMIT.
 
-        The answers are :meth:`_visible`'s bit for bit: the same range test, the same
-        arrays into the same kernel, and a target that is not a cell centre reads the
-        tables' filler row, which decides nothing. The tables are created for new altitudes
-        as :meth:`_visible` creates them, so the store holds the same tables either way.
+        The answers are :meth:`_visible`'s bit for bit: the same range test, cull and slab
+        test as the kernel, operation for operation in IEEE double arithmetic (the
+        candidates come from the buckets of :class:`_FewIndex`, the same set), the polygon
+        test by the kernel itself; a target that is not a cell centre reads the tables'
+        filler row, which decides nothing. The tables are created for new altitudes as
+        :meth:`_visible` creates them, so the store holds the same tables either way.
         """
+        pairs = [(*u, *t) for u, t in zip(uav.tolist(), target.tolist(), strict=True)]
+        if any(abs(v) >= _FEW_LIMIT for p in pairs for v in p):
+            return None
         if self.shadow_bins != 0:
-            if np.any(self._cell_keys(target) >= 0):
-                return None
+            grid = self.city.cells
+            gx, gy, size = float(grid.x0), float(grid.y0), float(grid.size)
+            mx, my = float(grid.nx - 1), float(grid.ny - 1)
+            for _, _, _, tx, ty in pairs:  # _cell_keys: exactly a cell's centre?
+                ix = min(max(float(math.floor((tx - gx) / size)), 0.0), mx)
+                iy = min(max(float(math.floor((ty - gy) / size)), 0.0), my)
+                if gx + (ix + 0.5) * size == tx and gy + (iy + 0.5) * size == ty:
+                    return None
             store = self._shadow
             altitudes = store.altitudes.tolist()
-            z_all = uav[:, 2]
             if any(
-                all(abs(zv - a) > _ALTITUDE_BAND for a in altitudes) for zv in z_all.tolist()
+                all(abs(p[2] - a) > _ALTITUDE_BAND for a in altitudes) for p in pairs
             ):
-                store.slots(z_all, create=True)
-        wx = uav[:, 0] - target[:, 0]
-        wy = uav[:, 1] - target[:, 1]
-        z = uav[:, 2]
-        seen: Bool = np.sqrt(wx * wx + wy * wy + z * z) < self.sensor_range
-        if len(self._footprints.height) == 0:
-            return seen
-        todo = np.flatnonzero(seen)
-        if todo.size:
-            u = uav[todo]
-            t = target[todo]
-            seen[todo[self._blocked(t, u[:, :2] - t, u[:, 2])]] = False
-        return seen
+                store.slots(uav[:, 2], create=True)
+        r = self.sensor_range
+        few = self._few
+        seen = []
+        for ux, uy, z, tx, ty in pairs:
+            wx, wy = ux - tx, uy - ty
+            ok = math.sqrt(wx * wx + wy * wy + z * z) < r
+            if ok and few.cull:
+                ok = not self._few_blocked(tx, ty, wx, wy, z)
+            seen.append(ok)
+        return np.array(seen, dtype=bool)
+
+    def _few_blocked(self, tx: float, ty: float, wx: float, wy: float, z: float) -> bool:
+        """:meth:`_blocked` for one pair in Python floats (step 3 by the kernel itself)."""
+        fp = self._footprints
+        few = self._few
+        # Step 1: the sub-segment P([0, max h / z]) and the cull of its bounding box.
+        tau_any = min(fp.max_height / z, 1.0)
+        fx, fy = tx + tau_any * wx, ty + tau_any * wy
+        x_lo, x_hi = min(tx, fx), max(tx, fx)
+        y_lo, y_hi = min(ty, fy), max(ty, fy)
+        bx0, bx1 = few.bucket(x_lo, few.x0, few.nx), few.bucket(x_hi, few.x0, few.nx)
+        by0, by1 = few.bucket(y_lo, few.y0, few.ny), few.bucket(y_hi, few.y0, few.ny)
+        if bx0 == bx1 and by0 == by1:
+            candidates: Iterable[int] = few.buckets[by0 * few.nx + bx0]
+        else:
+            candidates = {
+                i
+                for iy in range(by0, by1 + 1)
+                for b in few.buckets[iy * few.nx + bx0 : iy * few.nx + bx1 + 1]
+                for i in b
+            }
+        for i in candidates:
+            cx0, cy0, cx1, cy1 = few.cull[i]
+            if not (cx1 >= x_lo and cx0 <= x_hi and cy1 >= y_lo and cy0 <= y_hi):
+                continue
+            tau_h = min(few.height[i] / z, 1.0)  # blocking reach, Eq. 45
+            # Step 2, exact for rectangles; step 3 for the other footprints.
+            if not _few_meets_box(tx, ty, wx, wy, few.box[i], tau_h):
+                continue
+            if few.is_box[i] or self._meets_polygons(
+                np.array([[tx, ty]]), np.array([[wx, wy]]), np.array([i], dtype=np.intp),
+                np.array([tau_h]),
+            )[0]:
+                return True
+        return False
 
     def _visible(self, uav: Float, target: Float, shape: tuple[int, ...]) -> Bool:
         """Eq. 45 for the pairs of uav (..., 3) and target (..., 2), whose batch shapes

@@ -381,6 +381,51 @@ def test_few_pairs_path_equals_the_broadcast_path_at_exact_ties(table1_city: Cit
             np.testing.assert_array_equal(a.lo, b.lo)
 
 
+
+@pytest.mark.parametrize("which", ["table1", "non_convex", "one_box", "pentagon"])
+def test_few_pairs_path_equals_the_kernel_off_the_map_and_at_bucket_edges(
+    table1_city: CityMap, which: str
+) -> None:
+    # The few-pairs path takes its candidates from a grid of buckets over the buildings'
+    # extent: pairs far off it, on bucket edges and with huge coordinates (answered by the
+    # kernel instead) must get the kernel's answers. Batches of more than 16 pairs take the
+    # kernel, so the whole batch at once is the reference.
+    city = {
+        "table1": table1_city,
+        "non_convex": NON_CONVEX,
+        "one_box": city_of(rectangle(10.0, 20.0, 70.0, 50.0, 40.0, shape="box")),
+        "pentagon": city_of(rectangle(10.0, 20.0, 70.0, 50.0, 40.0, shape="pentagon")),
+    }[which]
+    model = VisibilityModel.for_map(city, sensor_range=5000.0)
+    few = model._few
+    rng = np.random.default_rng(7)
+    n = 3000
+    lo = np.array([few.x0, few.y0]) - 1500.0
+    span = few.size * few.nx + 3000.0
+    edges = np.array([few.x0, few.y0]) + few.size * rng.integers(-2, few.nx + 3, (n, 2))
+    corners = np.concatenate([b.footprint for b in city.buildings])
+    target = np.where(rng.random((n, 1)) < 0.3, edges, lo + span * rng.random((n, 2)))
+    target = np.where(rng.random((n, 1)) < 0.2, corners[rng.integers(len(corners), size=n)],
+                      target)
+    near = target + rng.uniform(-300.0, 300.0, (n, 2))
+    uav_xy = np.where(rng.random((n, 1)) < 0.3, edges[rng.permutation(n)], near)
+    uav = np.c_[uav_xy, rng.choice([20.0, 40.0, 80.0, 100.0, 400.0], n)]
+    uav[:5, :2] = [[1e101, 0.0], [0.0, -1e101], [3e100, 3e100], [0.0, 0.0], [1e99, 1.0]]
+    want = model.visible_pairs(uav, target)
+    got = []
+    at = 0
+    while at < n:
+        p = int(rng.integers(1, 17))
+        got.append(model.visible_pairs(uav[at : at + p], target[at : at + p]))
+        at += p
+    np.testing.assert_array_equal(np.concatenate(got), want)
+    assert 0.05 < want.mean() < 0.95
+    assert not want[:3].any()  # out of range
+    for i in range(5, n, 97):  # and the reference (no range test), one ray at a time
+        in_range = math.dist(uav[i], (*target[i], 0.0)) < 5000.0
+        assert want[i] == (in_range and line_of_sight_reference(city, uav[i], target[i]))
+
+
 # --- shapes and errors ---------------------------------------------------------------------
 
 
