@@ -53,6 +53,7 @@ planner:
       record_prior: false      # true: manoeuvres weighted by their frequency in the record
       midblock_uturn_prob: null  # null: as prediction.midblock_uturn_prob
       negative_information: false  # true: while lost, drop samples a UAV would have seen
+      road_heading: false      # true: start from the latest detections' segment and direction
   guidance:
     planner: paper
     rate_fractions: [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]  # paper: Eq. 49

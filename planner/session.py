@@ -31,7 +31,13 @@ from .guidance import GuidanceResult, plan_guidance
 from .kinematics import UavState
 from .patterns import PatternAccuracies
 from .prediction import NegativeInformation, Predictor, ProbabilityMap, TargetEstimate
-from .tracking import Detection, TrackEstimator, TrackParams, TrackUpdate
+from .tracking import (
+    Detection,
+    TrackEstimator,
+    TrackParams,
+    TrackUpdate,
+    road_constrained_state,
+)
 from .visibility import VisibilityModel
 
 __all__ = ["GRAVITY", "PlanStep", "PlannerSession", "UavCommand"]
@@ -139,6 +145,9 @@ class PlannerSession:
         # (t, (U, 3) UAV positions) of the steps since the last fix: where the UAVs looked
         # without seeing the target (the cooperative mode's negative information).
         self._looked: list[tuple[float, np.ndarray]] = []
+        # (t, x, y) of the accepted detections of the current track, the last few seconds:
+        # the cooperative mode's road-constrained estimate (prediction.cooperative.road_heading).
+        self._fixes: list[tuple[float, float, float]] = []
 
     # Operator controls -------------------------------------------------------------------
     def set_level(self, level: str) -> None:
@@ -157,10 +166,21 @@ class PlannerSession:
         """Start the track from a cue "by other means" (paper 3.1: initially detected)."""
         self.tracker.initialise(t, position, velocity, position_sigma=sigma,
                                 velocity_sigma=max(sigma, 1.0))
+        self._fixes.clear()
         self._fix(t)
 
     def _fix(self, t: float) -> None:
         pos, vel = self.tracker.position, self.tracker.velocity
+        if (self.config.guidance.planner == "cooperative"
+                and self.config.prediction.cooperative.road_heading):
+            roads = self.city.roads
+            nodes = roads.seg_nodes
+            state = road_constrained_state(
+                np.array(self._fixes, dtype=float).reshape(-1, 3), pos, vel,
+                roads.node_xy[nodes[:, 0]], roads.node_xy[nodes[:, 1]],
+            )
+            if state is not None:
+                pos, vel = state
         self._last_fix = TargetEstimate(
             t=t, position=pos, velocity=vel, position_sigma=self.tracker.position_sigma
         )
@@ -207,6 +227,12 @@ class PlannerSession:
             u = self.tracker.update(det)
             updates.append(u)
             fresh = fresh or u.accepted
+            if u.accepted:
+                if u.reason in ("initialised", "reset"):
+                    self._fixes.clear()
+                self._fixes.append((det.t, det.x, det.y))
+        if fresh:
+            del self._fixes[: max(0, len(self._fixes) - 16)]
         if fresh:
             self.tracker.predict_to(t)
             self._fix(t)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.tracking import Detection, TrackEstimator
+from planner.tracking import Detection, TrackEstimator, road_constrained_state
 
 
 def test_converges_on_constant_velocity_target() -> None:
@@ -61,3 +61,55 @@ def test_turning_car_is_not_gated_as_an_outlier() -> None:
             assert out.accepted and out.reason != "reset", f"seed {seed} step {k}: {out}"
         assert est.rejected["gated"] == 0
         np.testing.assert_allclose(est.velocity, [0.0, 15.0], atol=3.5)
+
+
+def _turn_detections() -> list[Detection]:
+    """North at 12 m/s up x = 100 to the node (100, 0), then east along y = 0: the last
+    detection (t = 9) is 8 m along the east arm."""
+    dets = [Detection(t=float(k), x=100.0, y=-100.0 + 12.0 * k) for k in range(9)]
+    return [*dets, Detection(t=9.0, x=108.0, y=0.0)]
+
+
+# The four arms of the node (100, 0): south, north, west, east.
+_SEG_START = np.array([[100.0, -100.0], [100.0, 0.0], [0.0, 0.0], [100.0, 0.0]])
+_SEG_END = np.array([[100.0, 0.0], [100.0, 100.0], [100.0, 0.0], [200.0, 0.0]])
+
+
+def test_road_constrained_state_follows_the_turn_the_filter_lags() -> None:
+    est = TrackEstimator()
+    dets = _turn_detections()
+    for det in dets:
+        est.update(det)
+    # The filter still has the target mostly northbound, after it turned east (within
+    # the gate, so no manoeuvre retry).
+    assert est.velocity[1] > est.velocity[0] > 0.0
+    fixes = np.array([[d.t, d.x, d.y] for d in dets])
+    state = road_constrained_state(fixes, est.position, est.velocity, _SEG_START, _SEG_END)
+    assert state is not None
+    position, velocity = state
+    speed = float(np.hypot(*est.velocity))
+    np.testing.assert_allclose(velocity, [speed, 0.0], atol=1e-9)  # east, the filter's speed
+    assert position[1] == 0.0 and 101.0 <= position[0] <= 125.0  # on the east arm
+
+
+def test_road_constrained_state_keeps_an_agreeing_filter_and_needs_travel() -> None:
+    est = TrackEstimator()
+    dets = _turn_detections()[:4]  # northbound, mid-block on the south arm
+    for det in dets:
+        est.update(det)
+    fixes = np.array([[d.t, d.x, d.y] for d in dets])
+    # The filter agrees with the detections: its estimate is kept as it is.
+    assert road_constrained_state(fixes, est.position, est.velocity,
+                                  _SEG_START, _SEG_END) is None
+    # A filter still heading the other way (a U-turn it has not followed yet) is turned.
+    state = road_constrained_state(fixes, est.position, -est.velocity, _SEG_START, _SEG_END)
+    assert state is not None
+    np.testing.assert_allclose(state[0], [100.0, est.position[1]])  # the filter's place
+    assert state[1][0] == 0.0 and state[1][1] == pytest.approx(float(np.hypot(*est.velocity)))
+    # A target that has not moved 8 m within the window: the detections cannot tell.
+    still = np.array([[0.0, 100.0, -50.0], [1.0, 100.0, -48.0], [2.0, 101.0, -47.0]])
+    assert road_constrained_state(still, est.position, est.velocity,
+                                  _SEG_START, _SEG_END) is None
+    old = np.array([[0.0, 100.0, -90.0], [5.0, 100.0, -47.0]])  # 43 m, but 5 s back
+    assert road_constrained_state(old, est.position, est.velocity,
+                                  _SEG_START, _SEG_END) is None
