@@ -56,6 +56,7 @@ __all__ = [
     "ProgressFn",
     "RunOutcome",
     "RunTask",
+    "TailFn",
     "execute_run",
     "map_seed",
     "run_campaign",
@@ -66,6 +67,7 @@ __all__ = [
 MapMode = Literal["per_scenario", "shared"]
 MAP_MODES: tuple[str, ...] = ("per_scenario", "shared")
 ProgressFn = Callable[[int, int], None]
+TailFn = Callable[[tuple["RunOutcome", ...]], None]
 
 # run_scenario spawns five streams off the run's seed sequence; the map takes the sixth.
 _MAP_CHILD = 5
@@ -443,12 +445,17 @@ def _batches(
 
 
 def _pool(
-    campaign: Campaign, tasks: list[RunTask], workers: int
+    campaign: Campaign, tasks: list[RunTask], workers: int,
+    on_idle: Callable[[], None] | None = None,
 ) -> Iterator[tuple[int, RunOutcome]]:
+    """The runs on a local process pool, as they finish; ``on_idle`` is called once, after
+    the outcomes received so far were yielded, when fewer units of work are left than
+    workers (from then on a core idles until the end)."""
     batches = _batches(campaign, tasks, workers)
+    n_procs = min(workers, len(batches))
     # spawn: workers start clean (no inherited threads or locks) on every platform.
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(batches)), mp_context=ctx,
+    with ProcessPoolExecutor(max_workers=n_procs, mp_context=ctx,
                              initializer=_init_pool_worker, initargs=(campaign,)) as pool:
         pending: set[Future[list[tuple[int, RunOutcome]]]] = {
             pool.submit(_pool_run, batch) for batch in batches
@@ -458,6 +465,9 @@ def _pool(
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
                     yield from fut.result()
+                if on_idle is not None and len(pending) < n_procs:
+                    on_idle()
+                    on_idle = None
         finally:
             for fut in pending:
                 fut.cancel()
@@ -505,6 +515,7 @@ def run_campaign(
     workers: int | None = None,
     scheduler: str | None = None,
     progress: ProgressFn | None = None,
+    tail: TailFn | None = None,
 ) -> CampaignResult:
     """Run the whole grid.
 
@@ -514,6 +525,10 @@ def run_campaign(
         scheduler: a Dask scheduler address (``tcp://host:port``); overrides ``workers``.
             Its workers need persense importable.
         progress: called with (runs done, runs in all) at the start and after every run.
+        tail: with a local pool of several workers, called once in this thread with the
+            outcomes received so far (in no particular order) when fewer units of work are
+            left than workers: a core is free from then on, for work of the caller's own
+            (the command draws the sample run's figures there). Not called otherwise.
 
     Returns:
         The outcomes in :meth:`Campaign.tasks` order, whatever order they finished in.
@@ -533,7 +548,8 @@ def run_campaign(
     elif n_workers == 1:
         stream = _serial(campaign, tasks)
     else:
-        stream = _pool(campaign, tasks, n_workers)
+        stream = _pool(campaign, tasks, n_workers, None if tail is None else (
+            lambda: tail(tuple(o for o in outcomes if o is not None))))
     outcomes: list[RunOutcome | None] = [None] * len(tasks)
     for done, (i, outcome) in enumerate(stream, start=1):
         outcomes[i] = outcome

@@ -10,6 +10,7 @@ import csv
 import importlib.metadata
 import json
 import math
+import threading
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -19,19 +20,21 @@ from numpy.typing import NDArray
 
 from planner.mapformat import map_to_json
 
-from .campaign import CampaignResult
+from .campaign import Campaign, CampaignResult, RunOutcome
 from .closed_loop import trace_columns
 
 __all__ = [
     "BEHAVIOUR_LABELS",
     "LEVEL_LABELS",
     "SUMMARY_KEYS",
+    "SampleFigures",
     "format_tables",
     "persense_version",
     "summarise",
     "table_markdown",
     "write_outputs",
     "write_runs_csv",
+    "write_sample_figures",
     "write_trace_csv",
 ]
 
@@ -229,15 +232,83 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
-def write_outputs(result: CampaignResult, out: Path, summary: dict[str, Any]) -> list[Path]:
+def write_sample_figures(campaign: Campaign, sample: RunOutcome, out: Path) -> list[Path]:
+    """Fig. 6 (the sample run's trajectories) and Fig. 5 (its mid-run probability map, when
+    recorded) into ``out`` (created); returns the paths written."""
+    from .figures import plot_probability_map, plot_trajectory
+
+    out.mkdir(parents=True, exist_ok=True)
+    city = campaign.map_for(sample.task.behaviour, sample.task.index)
+    assert sample.trace is not None
+    written = []
+    p = out / "fig6_trajectory.png"
+    plot_trajectory(city, sample.trace, campaign.scenario.n_uavs, p,
+                    title=f"{BEHAVIOUR_LABELS[sample.task.behaviour]}, level "
+                          f"{sample.task.level}, scenario {sample.task.index}: "
+                          f"visibility {sample.visibility_ratio:.2f}")
+    written.append(p)
+    if sample.snapshot is not None:
+        p = out / "fig5_probability_map.png"
+        plot_probability_map(city, sample.snapshot, sample.trace, campaign.steps // 2,
+                             campaign.scenario.n_uavs, p)
+        written.append(p)
+    return written
+
+
+class SampleFigures:
+    """The sample run's figures drawn in a background thread while the campaign ends.
+
+    ``start`` is :func:`sim_bridge.campaign.run_campaign`'s ``tail``: when a core has no
+    more runs and the sample run is done, its figures (about a second of matplotlib) are
+    drawn on that core instead of after the last run. ``join`` waits for them.
+    """
+
+    def __init__(self, campaign: Campaign, out: Path) -> None:
+        self.campaign = campaign
+        self.out = out
+        self._thread: threading.Thread | None = None
+        self._written: list[Path] | None = None
+        self._error: BaseException | None = None
+
+    def start(self, outcomes: tuple[RunOutcome, ...]) -> None:
+        sample = next((o for o in outcomes if o.task == self.campaign.sample), None)
+        if sample is None or self._thread is not None:
+            return
+
+        def draw() -> None:
+            try:
+                self._written = write_sample_figures(self.campaign, sample, self.out)
+            except BaseException as exc:  # re-raised by join, in the caller's thread
+                self._error = exc
+
+        self._thread = threading.Thread(target=draw, name="sample-figures", daemon=True)
+        self._thread.start()
+
+    def join(self) -> list[Path] | None:
+        """The paths written, or None when drawing never started.
+
+        Raises:
+            BaseException: whatever drawing raised.
+        """
+        if self._thread is None:
+            return None
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._written
+
+
+def write_outputs(result: CampaignResult, out: Path, summary: dict[str, Any], *,
+                  sample_figures: list[Path] | None = None) -> list[Path]:
     """Write every file of a campaign into ``out`` (created); returns the paths written.
 
     Traces (when the campaign recorded them) go to ``traces/{behaviour}_{level}_{index}.csv``
     (a planner prefix is added with several planners), and the maps they ran on to
     ``map.json`` (one map for every scenario) or ``maps/{behaviour}_{index}.json`` (one city
-    per scenario).
+    per scenario). ``sample_figures``: the paths of :func:`write_sample_figures` when it
+    already ran (:class:`SampleFigures`), else they are drawn here.
     """
-    from .figures import plot_probability_map, plot_trajectory, plot_visibility_bars
+    from .figures import plot_visibility_bars
 
     c = result.campaign
     out.mkdir(parents=True, exist_ok=True)
@@ -277,21 +348,10 @@ def write_outputs(result: CampaignResult, out: Path, summary: dict[str, Any]) ->
                                  encoding="utf-8")
                     written.append(p)
 
-    sample = result.outcome(c.sample)
-    city = c.map_for(sample.task.behaviour, sample.task.index)
     p = out / "fig7_visibility.png"
     plot_visibility_bars(summary, p)
     written.append(p)
-    assert sample.trace is not None
-    p = out / "fig6_trajectory.png"
-    plot_trajectory(city, sample.trace, c.scenario.n_uavs, p,
-                    title=f"{BEHAVIOUR_LABELS[sample.task.behaviour]}, level "
-                          f"{sample.task.level}, scenario {sample.task.index}: "
-                          f"visibility {sample.visibility_ratio:.2f}")
-    written.append(p)
-    if sample.snapshot is not None:
-        p = out / "fig5_probability_map.png"
-        plot_probability_map(city, sample.snapshot, sample.trace, c.steps // 2,
-                             c.scenario.n_uavs, p)
-        written.append(p)
+    if sample_figures is None:
+        sample_figures = write_sample_figures(c, result.outcome(c.sample), out)
+    written += sample_figures
     return written

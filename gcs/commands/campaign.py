@@ -25,7 +25,7 @@ from planner.config import INFORMATION_LEVELS, PLANNERS, dataclass_from_mapping
 from planner.errors import ConfigError, MapError
 from planner.manhattan import ManhattanSpec
 from sim_bridge.campaign import Campaign, CampaignSettings, run_campaign, select_keys
-from sim_bridge.campaign_report import format_tables, summarise, write_outputs
+from sim_bridge.campaign_report import SampleFigures, format_tables, summarise, write_outputs
 from sim_bridge.target import BEHAVIOURS
 
 __all__ = ["add_parser", "run"]
@@ -193,10 +193,12 @@ def run(args: argparse.Namespace) -> int:
           f"{f' from index {args.first}' if args.first else ''} x "
           f"{len(cs.levels)} level(s)), {campaign.steps} steps each, seed {cs.seed}, "
           f"on {maps}, {runner}", flush=True)
+    # The sample run's figures are drawn on the first core the pool leaves idle.
+    figures = SampleFigures(campaign, out)
     result = run_campaign(campaign, workers=args.workers, scheduler=args.scheduler,
-                          progress=ProgressBar(sys.stderr))
+                          progress=ProgressBar(sys.stderr), tail=figures.start)
     summary = summarise(result)
-    written = write_outputs(result, out, summary)
+    written = write_outputs(result, out, summary, sample_figures=figures.join())
     print()
     print(format_tables(summary))
     print()

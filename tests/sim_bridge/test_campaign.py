@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,7 +24,14 @@ from sim_bridge.campaign import (
     run_seed,
     select_keys,
 )
-from sim_bridge.campaign_report import SUMMARY_KEYS, format_tables, summarise, table_markdown
+from sim_bridge.campaign_report import (
+    SUMMARY_KEYS,
+    SampleFigures,
+    format_tables,
+    summarise,
+    table_markdown,
+    write_outputs,
+)
 from sim_bridge.closed_loop import ScenarioSpec, run_scenario, simulate_target, trace_columns
 from sim_bridge.target import BEHAVIOURS
 from sim_bridge.vehicle import VehicleParams
@@ -190,7 +198,8 @@ def test_progress_reports_every_run() -> None:
     assert calls == [(0, 2), (1, 2), (2, 2)]
 
 
-def test_a_pool_sends_each_map_s_runs_to_one_worker_with_the_serial_outcomes() -> None:
+def test_a_pool_sends_each_map_s_runs_to_one_worker_with_the_serial_outcomes(
+        tmp_path: Path) -> None:
     c = _campaign(behaviours=("random", "traffic_rules"), levels=("none", "all"), traces=True,
                   scenario=ScenarioSpec(duration=10.0))
     tasks = c.tasks()
@@ -199,12 +208,32 @@ def test_a_pool_sends_each_map_s_runs_to_one_worker_with_the_serial_outcomes() -
     assert all(len({(t.behaviour, t.index) for _, t in batch}) == 1 for batch in batches)
     # Fewer maps than workers: one run at a time, so that every worker has work.
     assert [len(batch) for batch in _batches(c, tasks, 3)] == [1, 1, 1, 1]
-    serial, pool = run_campaign(c, workers=1), run_campaign(c, workers=2)
+    tails: list[tuple[RunOutcome, ...]] = []
+    serial = run_campaign(c, workers=1, tail=tails.append)
+    assert tails == []  # in-process: no core is left idle
+    pool = run_campaign(c, workers=2, tail=tails.append)
     for a, p in zip(serial.outcomes, pool.outcomes, strict=True):
         assert a.task == p.task and a.visibility_ratio == p.visibility_ratio
         assert a.trace is not None and p.trace is not None
         for col in a.trace:
             np.testing.assert_array_equal(a.trace[col], p.trace[col])
+    # Called once, when a map's runs were done and a worker had nothing left (both maps'
+    # when they finished together).
+    assert len(tails) == 1
+    maps = {(o.task.behaviour, o.task.index) for o in tails[0]}
+    assert len(tails[0]) == 2 * len(maps) and len(maps) in (1, 2)
+
+    # The sample's figures drawn in the background are those write_outputs draws itself.
+    figures = SampleFigures(c, tmp_path / "a")
+    assert figures.join() is None
+    figures.start(pool.outcomes)
+    summary = summarise(pool, version="test")
+    early = write_outputs(pool, tmp_path / "a", summary, sample_figures=figures.join())
+    plain = write_outputs(pool, tmp_path / "b", summary)
+    assert [p.relative_to(tmp_path / "a") for p in early] == [
+        p.relative_to(tmp_path / "b") for p in plain]
+    assert {"fig5_probability_map.png", "fig6_trajectory.png"} <= {p.name for p in early}
+    assert all(p.stat().st_size > 0 for p in early)
 
 
 def test_workers_below_one_are_refused() -> None:
