@@ -71,6 +71,10 @@ _RESERVE_BYTES = 64 * 2**20
 # visible_pairs batches of at most this many pairs whose targets are not cell centres skip
 # the broadcasting and the table look-up (VisibilityModel._visible_few).
 _FEW_PAIRS = 16
+# Pairs left to the exact kernel by the tables are decided one at a time in Python floats
+# (VisibilityModel._few_blocked) when there are at most this many: about 4 µs a pair against
+# the kernel's 25-30 µs for a handful.
+_FEW_EXACT = 6
 # _visible_few decides in Python floats when every coordinate is below this magnitude (no
 # difference, product or quotient of the slab test can then overflow to inf/inf = NaN, where
 # numpy and Python would part ways), and the buildings of its candidate grid's buckets, about
@@ -427,6 +431,17 @@ def _buried_cells(city: CityMap, fp: _Footprints) -> Bool:
     return out
 
 
+def _range_bound(r: float) -> float:
+    """The least double x with sqrt(x) >= r: for every double d >= 0, sqrt(d) < r iff
+    d < _range_bound(r), the square root being correctly rounded and so non-decreasing."""
+    x = r * r
+    while x > 0.0 and math.sqrt(x) >= r:
+        x = math.nextafter(x, 0.0)
+    while math.sqrt(x) < r:
+        x = math.nextafter(x, math.inf)
+    return x
+
+
 def _check_pairs(uav: Float, target: Float) -> None:
     # A finite sum has only finite terms: that cheap test first, the exact one when it fails
     # (finite terms may still overflow the sum).
@@ -457,6 +472,9 @@ class VisibilityModel:
     _shadow: _ShadowStore = field(init=False, repr=False)
     _buried: Bool = field(init=False, repr=False)
     _few: _FewIndex = field(init=False, repr=False)
+    _range_bound: float = field(init=False, repr=False)
+    _cell_origin: Float = field(init=False, repr=False)
+    _cell_last: Float = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         r = float(self.sensor_range)
@@ -472,6 +490,10 @@ class VisibilityModel:
         )
         object.__setattr__(self, "_buried", _buried_cells(self.city, self._footprints))
         object.__setattr__(self, "_few", _few_index(self._footprints))
+        object.__setattr__(self, "_range_bound", _range_bound(r))
+        grid = self.city.cells
+        object.__setattr__(self, "_cell_origin", np.array([grid.x0, grid.y0], dtype=float))
+        object.__setattr__(self, "_cell_last", np.array([grid.nx - 1, grid.ny - 1], dtype=float))
 
     @classmethod
     def for_map(
@@ -675,6 +697,15 @@ class VisibilityModel:
             seen.append(ok)
         return np.array(seen, dtype=bool)
 
+    @staticmethod
+    def _few_fits(uav: Float, target: Float) -> bool:
+        """Whether every coordinate of the (n, 3) UAVs and (n, 2) targets is below _FEW_LIMIT
+        in magnitude, so that :meth:`_few_blocked` may decide them."""
+        return bool(
+            np.abs(uav).max(initial=0.0) < _FEW_LIMIT
+            and np.abs(target).max(initial=0.0) < _FEW_LIMIT
+        )
+
     def _few_blocked(self, tx: float, ty: float, wx: float, wy: float, z: float) -> bool:
         """:meth:`_blocked` for one pair in Python floats (step 3 by the kernel itself)."""
         fp = self._footprints
@@ -720,10 +751,13 @@ class VisibilityModel:
         wx = uav[..., 0] - target[..., 0]  # (shape) target -> UAV, horizontal, m
         wy = uav[..., 1] - target[..., 1]
         z = uav[..., 2]
-        h2 = wx * wx + wy * wy
-        # |r| < R_C (Eq. 45). C order whatever the inputs' strides: the exact kernel's answers
-        # are written back through a flat view.
-        seen: Bool = np.ascontiguousarray(np.sqrt(h2 + z * z) < self.sensor_range)
+        h2 = wx * wx
+        r2 = wy * wy
+        h2 += r2  # wx² + wy²
+        np.add(h2, z * z, out=r2)  # |r|², rounded as before the square root
+        # |r| < R_C (Eq. 45) as |r|² < _range_bound, the same booleans. C order whatever the
+        # inputs' strides: the exact kernel's answers are written back through a flat view.
+        seen: Bool = np.ascontiguousarray(r2 < self._range_bound)
         if len(self._footprints.height) == 0:
             return seen
         flat = seen.reshape(-1)  # a view: seen is C-contiguous
@@ -756,6 +790,16 @@ class VisibilityModel:
             u = _pick(uav, at)  # (n, 3)
             t = _pick(target, at)  # (n, 2)
             w = u[:, :2] - t
+            if todo.size <= _FEW_EXACT and self._few_fits(u, t):
+                # A handful left (the usual case off level none): one pair at a time in Python
+                # floats, the kernel's answers (_few_blocked) without its fixed cost.
+                for i, tx, ty, wx_i, wy_i, z_i in zip(
+                    todo.tolist(), t[:, 0].tolist(), t[:, 1].tolist(), w[:, 0].tolist(),
+                    w[:, 1].tolist(), u[:, 2].tolist(), strict=True,
+                ):
+                    if self._few_blocked(tx, ty, wx_i, wy_i, z_i):
+                        flat[i] = False
+                return seen
             step = max(1, _CHUNK_ELEMENTS // len(self._footprints.height))
             for lo in range(0, todo.size, step):
                 part = slice(lo, lo + step)
@@ -781,14 +825,19 @@ class VisibilityModel:
         """(...) the cell of each target (..., 2) as a float, _NO_KEY where the target is not
         exactly that cell's centre: the cell's part of a row key."""
         grid = self.city.cells
+        origin, last = self._cell_origin, self._cell_last
         # planner.citymap.CellGrid.cell_of and .centres, both axes at once: the same
-        # operations, so the same cell and the same centre.
-        origin = np.array([grid.x0, grid.y0])
-        ixy = np.floor((target - origin) / grid.size)
-        np.maximum(ixy, 0.0, out=ixy)
-        np.minimum(ixy, [grid.nx - 1, grid.ny - 1], out=ixy)
-        on_centre = origin + (ixy + 0.5) * grid.size == target
-        cell = ixy[..., 1] * grid.nx + ixy[..., 0]
+        # operations, so the same cell and the same centre (in place, clip = max then min).
+        ixy = target - origin
+        ixy /= grid.size
+        np.floor(ixy, out=ixy)
+        np.clip(ixy, 0.0, last, out=ixy)
+        centre = ixy + 0.5
+        centre *= grid.size
+        centre += origin
+        on_centre = centre == target
+        cell = ixy[..., 1] * grid.nx
+        cell += ixy[..., 0]
         return np.asarray(np.where(on_centre[..., 0] & on_centre[..., 1], cell, float(_NO_KEY)))
 
     def _shadow_decide(

@@ -89,6 +89,22 @@ def test_range_cut_off_is_strict() -> None:
     assert got.tolist() == [True, False, False]
 
 
+
+@pytest.mark.parametrize("sensor_range", [150.0, 673.2655185893088, 500.0, 100.0 * math.sqrt(2)])
+def test_range_test_rounds_like_the_square_root(sensor_range: float) -> None:
+    # The broadcast path compares |r|² with a bound instead of |r| with R_C: the same
+    # booleans as sqrt(wx² + wy² + z²) < R_C, also a few ulps either side of R_C (the first
+    # two ranges have a bound one ulp below R_C², the others R_C² itself).
+    model = VisibilityModel.for_map(city_of(), sensor_range=sensor_range)
+    z = 0.6 * sensor_range
+    xs = [math.sqrt(sensor_range**2 - z * z)]
+    for _ in range(40):
+        xs = [math.nextafter(xs[0], 0.0), *xs, math.nextafter(xs[-1], math.inf)]
+    got = model.visible(np.array([[0.0, 0.0, z]]), np.c_[xs, np.zeros(len(xs))])
+    want = [math.sqrt((-x) * (-x) + 0.0 + z * z) < sensor_range for x in xs]
+    assert got.tolist() == want
+    assert 0 < sum(want) < len(want)
+
 def test_wall_between_uav_and_target(los: LineOfSight, shape: str) -> None:
     city = city_of(rectangle(40, -50, 60, 50, 50.0, shape=shape))
     # From (0, 0, z_u) to (100, 0) the ray leaves the far wall x = 60 at t = 0.6, at height
