@@ -138,13 +138,15 @@ class CooperativePredictionParams:
         negative_information: while the target is lost, the road samples that a UAV would
             have seen at a lost step (Eq. 45 from where it was) are replaced by copies of
             the others: no detection came, so the target was not there.
-        road_heading: the estimate the prediction starts from is constrained to the road:
-            the segment of the latest detection, the direction on it from the last
-            detections (the most recent one at least 8 m back, within 3 s), the filter's
-            speed along it (:func:`planner.tracking.road_constrained_state`). It refines
-            the initial state of Alg. 3, which docs/cooperative.md ("Where the misses come
-            from") finds lagging through turns: the filter's velocity still points down
-            the old street after the target turned.
+        road_heading: the estimate the prediction starts from is constrained to the road
+            once the filter lags: the segment of the latest detection (when it is more than
+            10 m from both of its nodes), the direction on it from the least-squares slope
+            of the last 3 s of detections on it, the filter's speed along it; a filter
+            velocity within 30° of that is kept
+            (:func:`planner.tracking.road_constrained_state`). It refines Alg. 3's initial
+            state, which
+            docs/cooperative.md ("Where the misses come from") finds lagging through turns:
+            the filter's velocity still points down the old street after the target turned.
     """
 
     braking: bool = True

@@ -204,9 +204,9 @@ def road_constrained_state(
     seg_end: Float,
     *,
     window: float = 3.0,
+    node_radius: float = 10.0,
+    corridor: float = 12.0,
     min_travel: float = 8.0,
-    margin: float = 6.0,
-    min_alignment: float = 0.5,
     agree: float = 0.866,
 ) -> tuple[Float, Float] | None:
     """The road-constrained state of a target the filter lags behind (cooperative mode).
@@ -214,69 +214,68 @@ def road_constrained_state(
     Ours, no equation of the paper: the constant-velocity filter's velocity keeps pointing
     along the old street for seconds after a turn, and the prediction (Alg. 3) snaps the
     estimate to the segment best aligned with that velocity (docs/cooperative.md, "Where the
-    misses come from"). Here the segment is the one of the latest detection, the direction
-    of travel on it the displacement from the most recent earlier detection at least
-    ``min_travel`` away (within ``window``), and the speed the filter's.
+    misses come from"). Here the segment is the one of the latest detection, once it is
+    mid-block (farther than ``node_radius`` from both ends: in an intersection the arms
+    cannot be told apart); the direction on it is the sign of the least-squares slope of
+    the along-segment place of the recent detections on it (lateral noise left out); the
+    speed is the filter's.
 
     Args:
         fixes: (n, 3) the accepted detections (t, x, y), oldest first.
         position, velocity: (2,) the filter's estimate, m and m/s.
         seg_start, seg_end: (S, 2) the road segments' end points, m.
         window: s, how far back a detection may set the direction.
-        min_travel: m, the least displacement that sets it (3 m detections).
-        margin: m, segments this much farther than the nearest one to the latest detection
-            are candidates too, told apart by the direction (at an intersection).
-        min_alignment: |cos| of the displacement on the chosen segment below which the
-            direction is left to the filter.
+        node_radius: m, the latest detection must lie this far from both ends of its segment.
+        corridor: m, a detection this close to the segment's centreline counts as on it
+            (half the road width plus the detection noise).
+        min_travel: m, the least travel the fitted slope must give over the detections' span.
         agree: a filter velocity within acos(agree) (30°) of the direction found is kept
             as it is: only a lagging estimate is replaced.
 
     Returns:
         (position, velocity): the place on the segment's centreline (the filter's, when it
         already lies on that segment, else the latest detection's) and the filter's speed
-        along the segment; None when the detections cannot tell (too few, too little travel,
-        across the segment) or the filter already agrees with them.
+        along the segment; None when the detections cannot tell (too few or too close in
+        time, too little travel, at an intersection) or the filter already agrees.
     """
     fixes = np.asarray(fixes, dtype=float)
     if fixes.ndim != 2 or fixes.shape[0] < 2:
-        return None
-    t_last, last = float(fixes[-1, 0]), fixes[-1, 1:3]
-    heading: Float | None = None
-    for k in range(fixes.shape[0] - 2, -1, -1):  # the most recent first: the shortest memory
-        if t_last - float(fixes[k, 0]) > window:
-            break
-        d = last - fixes[k, 1:3]
-        travel = float(np.hypot(d[0], d[1]))
-        if travel >= min_travel:
-            heading = d / travel
-            break
-    if heading is None:
         return None
     ab = seg_end - seg_start  # (S, 2)
     length = np.hypot(ab[:, 0], ab[:, 1])
     unit = ab / np.maximum(length, 1e-9)[:, None]
 
     def distances(p: Float) -> tuple[Float, Float]:
-        along = np.einsum("ij,ij->i", p[None, :] - seg_start, unit)
-        foot = seg_start + np.clip(along, 0.0, length)[:, None] * unit
-        return np.hypot(*(p[None, :] - foot).T), along
+        """(S,) distance to each centreline and (S,) unclipped place along it, m."""
+        along_s = np.einsum("ij,ij->i", p[None, :] - seg_start, unit)
+        foot = seg_start + np.clip(along_s, 0.0, length)[:, None] * unit
+        return np.hypot(*(p[None, :] - foot).T), along_s
 
-    dist, along_last = distances(last)
-    candidate = (dist <= dist.min() + margin).nonzero()[0]
-    align = np.abs(unit[candidate] @ heading)
-    best = candidate[align == align.max()]
-    seg = int(best[np.argmin(dist[best])])
-    cos = float(unit[seg] @ heading)
-    if abs(cos) < min_alignment:
+    dist_last, along_last = distances(fixes[-1, 1:3])
+    seg = int(np.argmin(dist_last))
+    if not node_radius <= along_last[seg] <= length[seg] - node_radius:
+        return None
+    recent = fixes[fixes[:, 0] >= fixes[-1, 0] - window]
+    rel = recent[:, 1:3] - seg_start[seg]
+    lateral = np.abs(rel @ np.array([-unit[seg, 1], unit[seg, 0]]))
+    on = recent[lateral <= corridor]
+    if on.shape[0] < 2:
+        return None
+    ts = on[:, 0] - on[:, 0].mean()
+    span = float(ts.max() - ts.min())
+    sxx = float(ts @ ts)
+    if span <= 0.0 or sxx <= 0.0:
+        return None
+    slope = float(ts @ ((on[:, 1:3] - seg_start[seg]) @ unit[seg])) / sxx  # m/s along
+    if abs(slope) * span < min_travel:
         return None
     speed = float(np.hypot(velocity[0], velocity[1]))
-    new_velocity = math.copysign(speed, cos) * unit[seg]
+    new_velocity = math.copysign(speed, slope) * unit[seg]
     if speed > 0.0 and float(new_velocity @ velocity) >= agree * speed * speed:
         return None
     dist_filter, along_filter = distances(np.asarray(position, dtype=float))
-    on_segment = dist_filter[seg] <= dist_filter.min() + 1e-9 and along_filter[seg] >= 0.0
-    s = float(along_filter[seg] if on_segment and along_filter[seg] <= length[seg]
-              else along_last[seg])
-    # Kept 1 m inside the segment: at its very end the arm across the node would tie with it.
-    s = min(max(s, 1.0), max(float(length[seg]) - 1.0, 1.0))
-    return seg_start[seg] + s * unit[seg], new_velocity
+    on_segment = (int(np.argmin(dist_filter)) == seg
+                  and 0.0 <= along_filter[seg] <= length[seg])
+    s_on = float(along_filter[seg] if on_segment else along_last[seg])
+    s_on = min(max(s_on, 0.0), float(length[seg]))
+    return seg_start[seg] + s_on * unit[seg], new_velocity

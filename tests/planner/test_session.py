@@ -181,11 +181,11 @@ def test_cooperative_mode_may_set_its_own_midblock_uturn_rate(table1_city: CityM
 def test_cooperative_road_heading_predicts_down_the_street_turned_into(
     table1_city: CityMap,
 ) -> None:
-    # North at 12 m/s up x = 500 through the node (500, 500), then east along y = 500 (both
-    # two-way); at t = 9 the target is 8 m along the east arm, the filter's velocity still
+    # North at 16 m/s up x = 500 through the node (500, 500), then east along y = 500 (both
+    # two-way); at t = 7 the target is 12 m along the east arm, the filter's velocity still
     # mostly northbound.
     def at(t: float) -> tuple[float, float]:
-        d = 12.0 * t - 100.0
+        d = 16.0 * t - 100.0
         return (500.0, 500.0 + d) if d <= 0.0 else (500.0 + d, 500.0)
 
     config = PlannerConfig().with_planner("cooperative")
@@ -194,7 +194,7 @@ def test_cooperative_road_heading_predicts_down_the_street_turned_into(
     for name, cfg in (("off", config), ("on", config.replace(
             prediction=dataclasses.replace(config.prediction, cooperative=on)))):
         session = PlannerSession(table1_city, cfg, seed=4)
-        for k in range(10):
+        for k in range(8):
             x, y = at(float(k))
             plan = session.step(float(k), two_uavs(), [Detection(t=float(k), x=x, y=y)])
         assert plan.estimate is not None and plan.prediction is not None

@@ -64,10 +64,10 @@ def test_turning_car_is_not_gated_as_an_outlier() -> None:
 
 
 def _turn_detections() -> list[Detection]:
-    """North at 12 m/s up x = 100 to the node (100, 0), then east along y = 0: the last
-    detection (t = 9) is 8 m along the east arm."""
-    dets = [Detection(t=float(k), x=100.0, y=-100.0 + 12.0 * k) for k in range(9)]
-    return [*dets, Detection(t=9.0, x=108.0, y=0.0)]
+    """North at 16 m/s up x = 100 to the node (100, 0), then east along y = 0: the last
+    detection (t = 7) is 12 m along the east arm, just out of the intersection."""
+    dets = [Detection(t=float(k), x=100.0, y=-100.0 + 16.0 * k) for k in range(7)]
+    return [*dets, Detection(t=7.0, x=112.0, y=0.0)]
 
 
 # The four arms of the node (100, 0): south, north, west, east.
@@ -112,4 +112,8 @@ def test_road_constrained_state_keeps_an_agreeing_filter_and_needs_travel() -> N
                                   _SEG_START, _SEG_END) is None
     old = np.array([[0.0, 100.0, -90.0], [5.0, 100.0, -47.0]])  # 43 m, but 5 s back
     assert road_constrained_state(old, est.position, est.velocity,
+                                  _SEG_START, _SEG_END) is None
+    # Still in the intersection (5 m from the node): the arms cannot be told apart.
+    box = np.array([[d.t, d.x, d.y] for d in _turn_detections()[:7]] + [[7.0, 105.0, 0.0]])
+    assert road_constrained_state(box, est.position, -est.velocity,
                                   _SEG_START, _SEG_END) is None
