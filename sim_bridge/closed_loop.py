@@ -245,6 +245,14 @@ def run_scenario(
     trace = np.zeros((steps, len(trace_columns(n)))) if record_trace else None
     snapshot: ProbabilityMap | None = None
     sigma = config.sensor.sigma
+    # The true target once per UAV at every step, (steps, n, 2): the targets of each step's
+    # pairs, as a view.
+    target_pairs = np.repeat(
+        np.array([[s.x, s.y] for s in truth_states[:steps]]).reshape(steps, 1, 2), n, axis=1)
+    # Noise is drawn for every UAV at every step, seen or not, to keep streams aligned; all
+    # at once, which is the same stream as one (n, 2) draw per step (the Generator fills an
+    # array element by element from the bit stream).
+    eps_all = noise.normal(0.0, sigma, size=(steps, n, 2))
     for k in range(steps):
         t = k * config.dt
         ts = truth_states[k]
@@ -252,13 +260,12 @@ def run_scenario(
         uav_xyz = np.array([[s.x, s.y, s.z] for s in states])
         # The flat kernel of Eq. 45 on the n (UAV, target) pairs: visible()'s answers
         # without its broadcasting.
-        seen = vis_model.visible_pairs(uav_xyz, np.array([[ts.x, ts.y]] * n))
+        seen = vis_model.visible_pairs(uav_xyz, target_pairs[k])
         visible[k] = seen
-        # Noise is drawn for every UAV at every step, seen or not, to keep streams aligned.
-        eps = noise.normal(0.0, sigma, size=(n, 2))
+        eps = eps_all[k]
         detections = [
             Detection(t=t, x=ts.x + eps[i, 0], y=ts.y + eps[i, 1], sigma=sigma, source=i)
-            for i in range(n) if seen[i]
+            for i, s in enumerate(seen.tolist()) if s
         ]
         uavs = [UavState(uav_id=i, x=s.x, y=s.y, z=s.z, psi=s.psi, speed=vp.airspeed)
                 for i, s in enumerate(states)]
