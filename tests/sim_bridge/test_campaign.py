@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +20,7 @@ from sim_bridge.campaign import (
     RunOutcome,
     RunTask,
     _batches,
+    _start_method,
     execute_run,
     map_seed,
     run_campaign,
@@ -234,6 +237,19 @@ def test_a_pool_sends_each_map_s_runs_to_one_worker_with_the_serial_outcomes(
         p.relative_to(tmp_path / "b") for p in plain]
     assert {"fig5_probability_map.png", "fig6_trajectory.png"} <= {p.name for p in early}
     assert all(p.stat().st_size > 0 for p in early)
+
+
+def test_workers_are_forked_only_without_other_threads() -> None:
+    release = threading.Event()
+    helper = threading.Thread(target=release.wait, args=(10.0,))
+    helper.start()
+    try:
+        assert _start_method() == "spawn"  # a fork would copy the helper's locks
+    finally:
+        release.set()
+        helper.join()
+    if sys.platform == "linux" and threading.active_count() == 1:
+        assert _start_method() == "fork"
 
 
 def test_workers_below_one_are_refused() -> None:
