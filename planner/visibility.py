@@ -391,21 +391,19 @@ def _few_meets_box(
     the sign of a zero, which no comparison below sees.
     """
     ax, ay, bx, by = box
-    if dx != 0.0:
-        ta, tb = (ax - ox) / dx, (bx - ox) / dx
-        lo_x, hi_x = min(ta, tb), max(ta, tb)
-    elif ax < ox < bx:
-        lo_x, hi_x = -math.inf, math.inf
-    else:
-        lo_x, hi_x = math.inf, -math.inf
-    if dy != 0.0:
-        ta, tb = (ay - oy) / dy, (by - oy) / dy
-        lo_y, hi_y = min(ta, tb), max(ta, tb)
-    elif ay < oy < by:
-        lo_y, hi_y = -math.inf, math.inf
-    else:
-        lo_y, hi_y = math.inf, -math.inf
+    lo_x, hi_x = _slab_1d(ox, dx, ax, bx)
+    lo_y, hi_y = _slab_1d(oy, dy, ay, by)
     return max(max(lo_x, lo_y), 0.0) < min(min(hi_x, hi_y), tau_h)
+
+
+def _slab_1d(o: float, d: float, a: float, b: float) -> tuple[float, float]:
+    """The ray o + t·d's parameter interval inside the open slab a < x < b, one axis."""
+    if d != 0.0:
+        ta, tb = (a - o) / d, (b - o) / d
+        return min(ta, tb), max(ta, tb)
+    if a < o < b:
+        return -math.inf, math.inf
+    return math.inf, -math.inf
 
 
 def _buried_cells(city: CityMap, fp: _Footprints) -> Bool:
