@@ -54,6 +54,8 @@ planner:
       midblock_uturn_prob: null  # null: as prediction.midblock_uturn_prob
       negative_information: false  # true: while lost, drop samples a UAV would have seen
       road_heading: false      # true: start from the latest detections' segment and direction
+      road_hedge: 0.0          # eps > 0 at level all: plan on (1 - eps)*P_all + eps*P_road
+      n_sim: null              # null: as prediction.n_sim
   guidance:
     planner: paper
     rate_fractions: [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]  # paper: Eq. 49

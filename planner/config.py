@@ -147,6 +147,11 @@ class CooperativePredictionParams:
             state, which
             docs/cooperative.md ("Where the misses come from") finds lagging through turns:
             the filter's velocity still points down the old street after the target turned.
+        road_hedge: at level all, the map the planner plans on is (1 − ε)·P_all + ε·P_road,
+            ε = ``road_hedge``: the behaviour-informed map mixed with the uninformed
+            road-level one (Alg. 3 with Eq. 24-25 only), a hedge against a misrecognised
+            behaviour or an over-sure pattern (0: the level-all map alone, as section 4).
+        n_sim: N_sim of this mode's predictor (None: ``prediction.n_sim``).
     """
 
     braking: bool = True
@@ -160,6 +165,8 @@ class CooperativePredictionParams:
     midblock_uturn_prob: float | None = None
     negative_information: bool = False
     road_heading: bool = False
+    road_hedge: float = 0.0
+    n_sim: int | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -403,6 +410,11 @@ def _validate_cooperative_prediction(c: CooperativePredictionParams) -> None:
     if not (math.isfinite(c.speed_sigma) and c.speed_sigma >= 0.0):
         raise ConfigError("prediction.cooperative.speed_sigma",
                           f"must be a finite number >= 0, not {c.speed_sigma!r}")
+    if c.n_sim is not None and c.n_sim < 1:
+        raise ConfigError("prediction.cooperative.n_sim", f"must be >= 1 or null, not {c.n_sim!r}")
+    if not (math.isfinite(c.road_hedge) and 0.0 <= c.road_hedge < 1.0):
+        raise ConfigError("prediction.cooperative.road_hedge",
+                          f"must be in [0, 1), not {c.road_hedge!r}")
 
 
 def _validate_cooperative(c: CooperativeParams) -> None:
