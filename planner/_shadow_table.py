@@ -26,6 +26,14 @@ A pair with ρ ≤ lo is seen (range permitting), one with ρ > hi is hidden, an
 (a shadow's edge crosses the bin) goes to the exact kernel: the look-up never changes an
 answer. Cells whose centre lies in or within ``_NEAR`` m of a building's bounding box are
 left to the exact kernel altogether: there the boundary conventions decide.
+
+Cost: a row is filled per (point, building near enough, bin the footprint spans), about 200
+a point on a Table 1 city, each with its two boundary rays. Per-entry values are spread over
+rays and rows by np.repeat, the two rays of every bin are paired by one minimum (maximum) over
+adjacent rays, a band's rows are all reduced (those of another band's buildings with divisor
+0, hence ∞), the slab test's rays parallel to an axis are found per entry, and a vertex's
+second side is reduced only where it falls in another bin. Each of these gives the same
+floating-point operations on the same values, so the rows are unchanged bit for bit.
 """
 
 from __future__ import annotations
@@ -225,12 +233,22 @@ def shadow_bounds_bands(
     n_rays = count + 1
     ray_start = np.cumsum(n_rays) - n_rays
     ent = np.repeat(np.arange(len(cell)), n_rays)  # (R,) entry of each ray
-    q = np.arange(len(ent)) - ray_start[ent]
-    dx, dy = _ray_directions(j0[ent] + q, n_bins)  # (R,) each, cos and sin of the rays
+    # Per-entry values are spread over an entry's rays (or rows) by np.repeat, the same
+    # values as gathering them by ``ent`` (or ``row_ent``) in fewer memory passes.
+    # Ray q of entry i has direction j0 + q: its table entry is j0 + q + offset.
+    offset, cos_t, sin_t = _direction_table(n_bins)
+    j = np.repeat(j0 - ray_start + offset, n_rays)
+    j += np.arange(len(ent))
+    if int(j0.min()) >= -offset and int(j1.max()) + 1 < len(cos_t) - offset:
+        dx, dy = cos_t[j], sin_t[j]  # (R,) each, cos and sin of the rays
+    else:
+        dx, dy = _ray_directions(j - offset, n_bins)
     boxed = geometry.is_box[bld]
     if boxed.all():
-        x0, x1, y0, y1 = (side[ent] for side in _box_sides(box, t))
-        near, first, crosses = _ray_entry_box(x0, x1, y0, y1, dx, dy)
+        x0, x1, y0, y1 = (np.repeat(side, n_rays) for side in _box_sides(box, t))
+        near, first, crosses = _ray_entry_box(
+            x0, x1, y0, y1, dx, dy, _parallel_rays(j0, j1, ray_start, n_bins)
+        )
     else:
         near = np.empty(len(ent))
         first = np.empty(len(ent))
@@ -246,40 +264,58 @@ def shadow_bounds_bands(
         sel = np.flatnonzero(~ray_boxed)
         es = ent[sel]
         near[sel], first[sel], crosses[sel] = _ray_entry_polygon(v[es], e[es], dx[sel], dy[sel])
-    # Per bin row: its two boundary rays.
+    # Per bin row: its two boundary rays, rays r and r + 1 of the same entry. The pairwise
+    # minimum, maximum and conjunction are taken over every adjacent pair of rays at once
+    # (the pairs that straddle two entries are left out by the gather).
     row_ent = np.repeat(np.arange(len(cell)), count)  # (EB,)
     low = np.arange(len(row_ent)) + row_ent  # the low ray of each row (one extra per entry)
-    high = low + 1
     bin_start = np.cumsum(count) - count
-    b = bld[row_ent]
-    lo_c = np.minimum(near[low], near[high])
-    crossed = crosses[low] & crosses[high] & geometry.convex[b]
-    hi_c = np.maximum(first[low], first[high])
+    lo_c = np.minimum(near[:-1], near[1:])[low]
+    crossed = (crosses[:-1] & crosses[1:])[low]
+    if not geometry.convex.all():
+        crossed &= np.repeat(geometry.convex[bld], count)
+    # hi_c > 0 where crossed (T is outside the box): ∞ elsewhere makes hi_c / s_b ∞ for
+    # every s_b >= 0, the ∞ the bound is where no convex footprint covers the bin.
+    hi_c = np.where(crossed, np.maximum(first[:-1], first[1:])[low], np.inf)
     # Vertices and nearest edge points: each counts in the bin(s) its direction lies in.
+    # A direction's two sides fall in different bins only within 2·_WIDEN of a boundary;
+    # elsewhere the second side's row is the first's, where the minimum (maximum) has
+    # nothing left to do, so only the directions whose rows differ are reduced again.
     for ang, dist_k, into_hi in ((v_ang, v_dist, True), (f_ang, f_dist, False)):
+        rows = []
         for side in (-2 * _WIDEN, 2 * _WIDEN):
             jb = np.floor((ang + side) / width).astype(np.int64) - j0[:, None]  # (E, K)
-            row = bin_start[:, None] + np.minimum(np.maximum(jb, 0), count[:, None] - 1)
-            np.minimum.at(lo_c, row.ravel(), dist_k.ravel())
+            rows.append(bin_start[:, None] + np.minimum(np.maximum(jb, 0), count[:, None] - 1))
+        row, dist_r = rows[0].ravel(), dist_k.ravel()
+        np.minimum.at(lo_c, row, dist_r)
+        if into_hi:
+            np.maximum.at(hi_c, row, dist_r)
+        other = np.flatnonzero(rows[1].ravel() != row)
+        if other.size:
+            row, dist_r = rows[1].ravel()[other], dist_r[other]
+            np.minimum.at(lo_c, row, dist_r)
             if into_hi:
-                np.maximum.at(hi_c, row.ravel(), dist_k.ravel())
-    col = (j0[row_ent] + np.arange(len(row_ent)) - bin_start[row_ent]) % n_bins
+                np.maximum.at(hi_c, row, dist_r)
+    col = np.repeat(j0 - bin_start, count) + np.arange(len(row_ent))  # the same integers
+    col %= n_bins
     results = []
     for bd, (lo, hi), smax, smin, nb in zip(bands, out, s_max, s_min, near_of, strict=True):
+        if len(lo) == 0:
+            results.append((lo, hi, exact_only[bd.wanted]))
+            continue
         slot = np.cumsum(bd.wanted) - 1  # row of each wanted point in this band's arrays
-        ent_at = slot[cell] * n_bins  # (E,) where each entry's point starts in lo and hi
         mine = nb[cell, bld]  # (E,) the entries of this band's buildings
-        if mine.all():  # every row counts: the same arrays, without the gathers
-            bu, lo_u, hi_u, cr_u = b, lo_c, hi_c, crossed
-            at = ent_at[row_ent] + col
-        else:
-            use = np.flatnonzero(mine[row_ent])  # the rows of this band's buildings
-            bu, lo_u, hi_u, cr_u = b[use], lo_c[use], hi_c[use], crossed[use]
-            at = ent_at[row_ent[use]] + col[use]
-        sm = smin[bu]
+        # Every row is reduced; an entry not of this band gets divisors 0 (its lo_c > 0, T
+        # being outside the box, gives lo = ∞; sm = 0 gives hi = ∞) and row 0 of the arrays,
+        # so that its rows leave every minimum as it is.
+        ent_at = np.where(mine, slot[cell], 0) * n_bins  # (E,) the entry's row start
+        sx = np.repeat(np.where(mine, smax[bld], 0.0), count)  # (EB,) each row's largest s_b
+        sm = np.repeat(np.where(mine, smin[bld], 0.0), count)  # and its smallest
+        at = np.repeat(ent_at, count)
+        at += col
         with np.errstate(divide="ignore", invalid="ignore"):
-            lo_b = lo_u / smax[bu]
-            hi_b = np.where(cr_u & (sm > 0.0), hi_u / sm, np.inf)
+            lo_b = lo_c / sx
+            hi_b = hi_c / sm  # ∞ where sm = 0 (hi_c > 0) or hi_c = ∞, as for no crossing
         undefined = np.isnan(lo_b)
         if undefined.any():
             lo_b[undefined] = np.inf
@@ -322,14 +358,43 @@ def _ray_directions(j: Int, n_bins: int) -> tuple[Float, Float]:
     return cos[j + offset], sin[j + offset]
 
 
+@functools.lru_cache(maxsize=8)
+def _zero_directions(n_bins: int) -> tuple[Int, Int]:
+    """The j of :func:`_direction_table` whose cos, and those whose sin, is exactly 0
+    (for the bin counts in use only sin at j = 0)."""
+    offset, cos, sin = _direction_table(n_bins)
+    return np.flatnonzero(cos == 0.0) - offset, np.flatnonzero(sin == 0.0) - offset
+
+
+def _parallel_rays(
+    j0: Int, j1: Int, ray_start: Int, n_bins: int
+) -> tuple[Int, Int] | None:
+    """The rays (indices into the rays j0..j1 + 1 of each entry, entry i's first at
+    ``ray_start[i]``) whose cos, and those whose sin, is exactly 0: found per entry from
+    :func:`_zero_directions` rather than by scanning every ray. None when some ray lies
+    outside the direction table (its directions are then computed directly)."""
+    offset, cos, _ = _direction_table(n_bins)
+    if j0.size and (int(j0.min()) < -offset or int(j1.max()) + 1 >= len(cos) - offset):
+        return None
+    found = []
+    for zeros in _zero_directions(n_bins):
+        at = [ray_start[i] + (z - j0[i])
+              for z in zeros.tolist() for i in [np.flatnonzero((j0 <= z) & (z <= j1 + 1))]]
+        found.append(np.concatenate(at) if at else np.zeros(0, dtype=np.int64))
+    return found[0], found[1]
+
+
 def _ray_entry_box(
-    x0: Float, x1: Float, y0: Float, y1: Float, dx: Float, dy: Float
+    x0: Float, x1: Float, y0: Float, y1: Float, dx: Float, dy: Float,
+    parallel: tuple[Int, Int] | None = None,
 ) -> tuple[Float, Float, Bool]:
     """:func:`_ray_entry_polygon` for axis-aligned rectangles, by the slab method.
 
     Args:
         x0, x1, y0, y1: (n,) the rectangle relative to T, m. dx, dy: (n,) cos and sin of
             the ray directions.
+        parallel: the rays with dx = 0, and those with dy = 0, exactly, when the caller
+            knows them (:func:`_parallel_rays`); found by a scan otherwise.
 
     The ray meets the closed box on [enter, leave] when enter <= leave; its first boundary
     point is then at ``enter`` (T is outside the box). A ray that misses by rounding is
@@ -341,8 +406,10 @@ def _ray_entry_box(
     lo_x, hi_x = np.minimum(ax, bx), np.maximum(ax, bx)
     lo_y, hi_y = np.minimum(ay, by), np.maximum(ay, by)
     # A ray parallel to an axis (d = 0 exactly) meets that slab everywhere or nowhere.
-    for d, s0, s1, lo_s, hi_s in ((dx, x0, x1, lo_x, hi_x), (dy, y0, y1, lo_y, hi_y)):
-        par = np.flatnonzero(d == 0.0)
+    for axis, (d, s0, s1, lo_s, hi_s) in enumerate(
+        ((dx, x0, x1, lo_x, hi_x), (dy, y0, y1, lo_y, hi_y))
+    ):
+        par = np.flatnonzero(d == 0.0) if parallel is None else parallel[axis]
         if par.size:
             inside = (s0[par] < 0.0) & (s1[par] > 0.0)
             lo_s[par] = np.where(inside, -np.inf, np.inf)

@@ -715,6 +715,28 @@ def test_shadow_ray_directions_are_those_of_each_ray_alone(n_bins: int) -> None:
     np.testing.assert_array_equal(fy, np.sin(far * width))
 
 
+@pytest.mark.parametrize("n_bins", [16, 100, 256])
+def test_shadow_parallel_rays_are_those_a_scan_finds(n_bins: int) -> None:
+    """The rays exactly parallel to an axis, found per entry from the direction table, are
+    those a scan of every ray's cos and sin finds (the slab test's special case), and a
+    ray outside the table leaves them to the scan."""
+    from planner._shadow_table import _parallel_rays, _ray_directions
+
+    rng = np.random.default_rng(n_bins)
+    j0 = rng.integers(-n_bins - 4, 2 * n_bins, 300)
+    j1 = np.minimum(j0 + rng.integers(0, n_bins // 2 + 1, 300), 2 * n_bins + 2)
+    n_rays = j1 - j0 + 2
+    ray_start = np.cumsum(n_rays) - n_rays
+    j = np.repeat(j0 - ray_start, n_rays) + np.arange(int(n_rays.sum()))
+    dx, dy = _ray_directions(j, n_bins)
+    found = _parallel_rays(j0, j1, ray_start, n_bins)
+    assert found is not None
+    assert np.flatnonzero(dy == 0.0).size > 0  # the rays through j = 0 occur
+    for d, par in zip((dx, dy), found, strict=True):
+        np.testing.assert_array_equal(np.sort(par), np.flatnonzero(d == 0.0))
+    assert _parallel_rays(j0, j1 + 2 * n_bins, ray_start, n_bins) is None
+
+
 def test_cell_centres_inside_rectangles_are_hidden_from_everywhere() -> None:
     """Targets at cell centres strictly inside a rectangular footprint are answered without
     the kernel (docs/performance.md, level none); the answers are the kernel's and the
