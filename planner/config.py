@@ -151,7 +151,11 @@ class CooperativePredictionParams:
             ε = ``road_hedge``: the behaviour-informed map mixed with the uninformed
             road-level one (Alg. 3 with Eq. 24-25 only), a hedge against a misrecognised
             behaviour or an over-sure pattern (0: the level-all map alone, as section 4).
-        n_sim: N_sim of this mode's predictor (None: ``prediction.n_sim``).
+            Ours: 0; ε = 0.2 and 0.35 measured −0.005 ± 0.005 and +0.002 ± 0.004 over 200
+            paired closed-loop runs at level all, for about 1.3 ms more per step
+            (docs/cooperative.md).
+        n_sim: N_sim of this mode's predictor (None: ``prediction.n_sim``). Ours: None;
+            200 measured −0.009 ± 0.004 over the same 200 paired runs.
     """
 
     braking: bool = True
