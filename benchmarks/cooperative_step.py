@@ -8,6 +8,10 @@ candidate tables as a whole, the whole guidance) on one fixed state. A benchmark
 test: compare figures measured in one run.
 
     .venv/bin/python benchmarks/cooperative_step.py [--steps 300] [--level all] [--repeats 3]
+        [--config configs/paper.yaml]
+
+With ``--config`` the planner parameters come from that file's ``planner:`` section (as the
+daemon and the campaign read it), so a variant's step time is measured on its own settings.
 """
 
 from __future__ import annotations
@@ -19,9 +23,11 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
+from gcs.settings import load_settings
 from planner._coop_visibility import map_entries, visibility_matrix
 from planner.config import PlannerConfig
 from planner.cooperative import cooperative_tables, plan_cooperative
+from planner.errors import ConfigError
 from planner.kinematics import UavState
 from planner.manhattan import ManhattanSpec, generate_manhattan
 from planner.prediction import Predictor
@@ -37,17 +43,24 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--behaviour", default="traffic_rules")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--config", metavar="FILE",
+                    help="configuration file whose planner section is timed "
+                         "(default: embedded paper defaults)")
     args = ap.parse_args()
+    try:
+        base = load_settings(args.config).planner if args.config else PlannerConfig()
+    except ConfigError as exc:
+        ap.error(str(exc))
     city = generate_manhattan(ManhattanSpec(), np.random.default_rng(0))
     spec = ScenarioSpec(behaviour=args.behaviour, duration=float(args.steps))
     # One visibility model for every run, as a campaign shares one per map: its shadow rows
     # are filled on the first run, so the later ones time the steady state.
-    vis = VisibilityModel.for_map(city, sensor_range=PlannerConfig().sensor.range)
+    vis = VisibilityModel.for_map(city, sensor_range=base.sensor.range)
     steps: dict[str, list[NDArray[np.float64]]] = {"paper": [], "cooperative": []}
     ratio: dict[str, float] = {}
     for _ in range(max(args.repeats, 1)):
         for planner in steps:
-            config = PlannerConfig().with_level(args.level).with_planner(planner)
+            config = base.with_level(args.level).with_planner(planner)
             result = run_scenario(city, config, spec, np.random.SeedSequence(args.seed),
                                   visibility=vis)
             steps[planner].append(result.plan_step_s * 1e3)
@@ -57,7 +70,7 @@ def main() -> None:
         print(f"{planner:12s} full step median {np.median(ms):7.2f} ms  "
               f"p90 {np.percentile(ms, 90):7.2f} ms  visibility {ratio[planner]:.3f}")
 
-    config = PlannerConfig().with_level(args.level).with_planner("cooperative")
+    config = base.with_level(args.level).with_planner("cooperative")
     session = PlannerSession(city, config, seed=0)
     session.cue(0.0, (500.0, 500.0), (10.0, 0.0))
     uavs = [UavState(uav_id=i, x=500.0 + 200 * i, y=300.0, z=100.0 + 10 * i, psi=0.0,
