@@ -612,9 +612,15 @@ class GcsDaemon:
                                               position=(v.x, v.y), path=cmd.path)
             else:
                 messages, commands = out.hold(t_step, ms), []
-            self._send(v.system_id, messages)
             for request in commands:
                 self._command(v.system_id, request)
+            if commands:
+                # A lockstep simulator advances on the step's setpoint, so it must come after
+                # the step's command (DO_REPOSITION), whose task sends it when it first runs:
+                # tasks start in the order they were created (loop.call_soon is FIFO).
+                self._spawn(self._send_soon(v.system_id, messages), f"setpoint {v.system_id}")
+            else:
+                self._send(v.system_id, messages)
         self.latencies_ms.append((time.perf_counter() - self._last_input) * 1e3)
 
     def _keepalive(self, sysid: int) -> None:
@@ -638,6 +644,9 @@ class GcsDaemon:
         for msg in messages:
             with contextlib.suppress(LinkClosed):
                 link.send(msg)
+
+    async def _send_soon(self, sysid: int, messages: list[Any]) -> None:
+        self._send(sysid, messages)
 
     def _start(self, coro: Any, name: str) -> None:
         assert self._group is not None
@@ -843,21 +852,8 @@ class GcsDaemon:
 
         cfg = self.gcs.mqtt
         assert cfg.host is not None
-        password = None
-        if cfg.password_file is not None:
-            try:
-                text = Path(cfg.password_file).read_text(encoding="utf-8")
-            except OSError as exc:
-                raise ConfigError("gcs.mqtt.password_file",
-                                  f"cannot read {cfg.password_file}: {exc.strerror}") from None
-            password = text.split("\n", 1)[0].removesuffix("\r")
-        tls = None
-        if cfg.tls_ca is not None:
-            tls = aiomqtt.TLSParameters(ca_certs=cfg.tls_ca, certfile=cfg.tls_cert,
-                                        keyfile=cfg.tls_key)
-        return aiomqtt.Client(hostname=cfg.host, port=cfg.port, identifier=cfg.client_id,
-                              username=cfg.username, password=password, tls_params=tls,
-                              keepalive=10)
+        return aiomqtt.Client(hostname=cfg.host, port=cfg.port, keepalive=10,
+                              **cfg.credentials.client_options())
 
     async def _mqtt_loop(self) -> None:
         """Detections and operator commands in; reconnects with capped, jittered backoff."""

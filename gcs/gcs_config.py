@@ -18,6 +18,7 @@ from planner.config import PlannerConfig, dataclass_from_mapping
 from planner.errors import ConfigError
 
 from .mavlink import parse_link_url
+from .mqtt_client import BrokerCredentials
 from .safety import Geofence
 from .settings import Settings
 
@@ -67,6 +68,14 @@ class MqttSettings:
     max_payload: int = 4096
     reconnect_initial: float = 0.5
     reconnect_max: float = 10.0
+
+    @property
+    def credentials(self) -> BrokerCredentials:
+        """The client identity and TLS fields, checked (:class:`BrokerCredentials`)."""
+        return BrokerCredentials(where="gcs.mqtt", client_id=self.client_id,
+                                 username=self.username, password_file=self.password_file,
+                                 tls_ca=self.tls_ca, tls_cert=self.tls_cert,
+                                 tls_key=self.tls_key)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -191,12 +200,7 @@ class GcsSettings:
                 and math.isfinite(self.mqtt.reconnect_max)):
             raise ConfigError("gcs.mqtt.reconnect_initial",
                               "needs 0 < reconnect_initial <= reconnect_max")
-        if self.mqtt.password_file is not None and self.mqtt.username is None:
-            raise ConfigError("gcs.mqtt.password_file", "needs gcs.mqtt.username")
-        if (self.mqtt.tls_cert is None) != (self.mqtt.tls_key is None):
-            raise ConfigError("gcs.mqtt.tls_cert", "tls_cert and tls_key go together")
-        if self.mqtt.tls_cert is not None and self.mqtt.tls_ca is None:
-            raise ConfigError("gcs.mqtt.tls_ca", "a client certificate needs tls_ca")
+        _ = self.mqtt.credentials  # checks the username, password and TLS fields
         if not 0 <= self.signing.link_id <= 255:
             raise ConfigError("gcs.signing.link_id", "must be 0..255")
         if not all(0 <= i < 2**24 for i in self.signing.unsigned_message_ids):

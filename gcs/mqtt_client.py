@@ -1,0 +1,91 @@
+"""A broker's credentials, checked once and turned into aiomqtt client options.
+
+The daemon (``gcs.mqtt``) and the simulator's detection publisher (``sim.mqtt``) connect to
+the same kind of broker: a username with a password read from a file, and TLS with a CA and
+optionally a client certificate (docs/security.md). Both check and build them here, so a
+misconfiguration gets the same error, naming the field, from either.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from planner.errors import ConfigError
+
+__all__ = ["BrokerCredentials", "read_password"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class BrokerCredentials:
+    """Who a client is to the broker, and how it trusts it.
+
+    Attributes:
+        where: the configuration path of these fields (``gcs.mqtt``, ``sim.mqtt``): the
+            prefix of every error.
+        client_id: the MQTT client identifier; None lets the client library choose.
+        username: sent in CONNECT; None connects anonymously.
+        password_file: a file whose first line is the password (needs ``username``).
+        tls_ca: CA certificate (PEM) the broker's certificate must chain to; None: no TLS.
+        tls_cert, tls_key: a client certificate and its key, for brokers that require one
+            (both or neither; they need ``tls_ca``).
+    """
+
+    where: str
+    client_id: str | None = None
+    username: str | None = None
+    password_file: str | None = None
+    tls_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.username is not None and not self.username:
+            raise ConfigError(f"{self.where}.username", "must not be empty")
+        if self.password_file is not None and self.username is None:
+            raise ConfigError(f"{self.where}.password_file", f"needs {self.where}.username")
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ConfigError(f"{self.where}.tls_cert", "tls_cert and tls_key go together")
+        if self.tls_cert is not None and self.tls_ca is None:
+            raise ConfigError(f"{self.where}.tls_ca", "a client certificate needs tls_ca")
+
+    def client_options(self) -> dict[str, Any]:
+        """Keyword arguments of ``aiomqtt.Client`` (besides host and port): the identifier,
+        the username and the password read now, and the TLS parameters.
+
+        Raises:
+            ConfigError: the password file cannot be read, or a TLS file does not exist.
+        """
+        import aiomqtt
+
+        for name in ("tls_ca", "tls_cert", "tls_key"):
+            path = getattr(self, name)
+            if path is not None and not Path(path).is_file():
+                raise ConfigError(f"{self.where}.{name}", f"{path} is not a readable file")
+        tls = None
+        if self.tls_ca is not None:
+            tls = aiomqtt.TLSParameters(ca_certs=self.tls_ca, certfile=self.tls_cert,
+                                        keyfile=self.tls_key)
+        return {
+            "identifier": self.client_id,
+            "username": self.username,
+            "password": read_password(self.password_file, f"{self.where}.password_file"),
+            "tls_params": tls,
+        }
+
+
+def read_password(path: str | None, field: str) -> str | None:
+    """The first line of the file ``path`` without its line ending, or None without a file.
+
+    Raises:
+        ConfigError: naming ``field``, when the file cannot be read.
+    """
+    if path is None:
+        return None
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) else "not UTF-8 text"
+        raise ConfigError(field, f"cannot read {path}: {reason}") from None
+    return text.split("\n", 1)[0].removesuffix("\r")
