@@ -1,6 +1,7 @@
 # docker/compose.yaml: the demo's wiring in real time, detections over MQTT (docs/gcs.md).
 sim:
-  mqtt_topic: persense/detections/1   # the daemon's {prefix}/detections/{target}
+  mqtt:
+    topic: persense/detections/{target_id}   # the daemon's {prefix}/detections/{target}
 gcs:
   detection_sources: [mqtt]    # the camera's MAVLink reports are not fused twice
   wait_for_camera: false       # real time: the camera reports sightings only

@@ -11,7 +11,20 @@ sim:
   speed: 1.0                   # simulated seconds per wall second (real-time mode)
   duration: 3600.0             # simulated seconds
   lockstep_timeout: 2.0        # wall seconds a lockstep step waits for the setpoints
-  mqtt_topic: persense/detections
+  mqtt:                        # detections as JSON (docs/simulator.md); --mqtt HOST:PORT
+    host: null                 # null: not published
+    port: 1883
+    topic: persense/detections/{target_id}   # the daemon's {prefix}/detections/{target}
+    qos: 0
+    client_id: null
+    username: null             # docs/security.md: the vision pipeline's account
+    password_file: null        # first line is the password
+    tls_ca: null               # CA certificate: connect with TLS
+    tls_cert: null             # client certificate and key, when the broker asks for one
+    tls_key: null
+    queue: 1000                # detections kept while the broker is away
+    reconnect_initial: 0.5     # s, doubling up to reconnect_max, jittered
+    reconnect_max: 10.0
   camera:
     rate_hz: null              # null: one frame per planner dt (the campaign's rate)
     sigma: null                # null: planner.sensor.sigma (m, 1 sigma per axis)

@@ -1,5 +1,9 @@
 """asyncio shell of ``persense sim``: UDP sockets, the clocks, the truth log and MQTT.
 
+Detections go to the broker through :class:`DetectionPublisher`, which queues them while the
+broker is away and reconnects with capped, jittered backoff, so the flight never waits for
+MQTT and a broker restart loses only what overflows the queue.
+
 The shell only moves bytes and time: datagrams go into :class:`gcs.mavlink.MavlinkCodec`
 (the project's one MAVLink stack), decoded messages into
 :meth:`sim_bridge.simulator.Simulator.deliver`, and the messages that come back are encoded
@@ -19,14 +23,17 @@ import contextlib
 import csv
 import json
 import logging
+import random
 import time
 import typing
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
 from gcs.mavlink import (
+    Backoff,
     MavlinkCodec,
     MessageReceived,
     SigningConfig,
@@ -37,7 +44,14 @@ from gcs.mavlink import (
 
 from .simulator import CameraReport, Outgoing, Simulator
 
-__all__ = ["SimOutput", "SimRunResult", "detection_json", "run_simulator"]
+__all__ = [
+    "DetectionPublisher",
+    "PublisherStats",
+    "SimOutput",
+    "SimRunResult",
+    "detection_json",
+    "run_simulator",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -154,6 +168,137 @@ def detection_json(report: CameraReport, *, target_id: int, boot_unix_us: int) -
     return json.dumps(doc, separators=(",", ":"))
 
 
+@dataclass
+class PublisherStats:
+    """What :class:`DetectionPublisher` did: messages published, dropped because the queue
+    was full (or still queued when the run ended), connections made and lost."""
+
+    published: int = 0
+    dropped: int = 0
+    connects: int = 0
+    failures: int = 0
+
+
+class DetectionPublisher:
+    """Publishes the camera's detections to a broker, whatever the broker does.
+
+    :meth:`put` never waits: messages go into a queue of ``queue`` entries (the oldest is
+    dropped, and counted, when it is full); :meth:`run` connects, publishes the queue in
+    order and, when the connection fails, retries after ``backoff``'s delay. A message whose
+    publication failed stays at the head of the queue and goes first after reconnecting.
+
+    Args:
+        connect: makes a fresh ``aiomqtt.Client`` (an async context manager) per attempt.
+        label: how the broker is named in the log (``host:port``).
+        qos: MQTT QoS of every message (0, 1 or 2).
+        queue: messages kept while the broker is away.
+        backoff: reconnect delays.
+        rng: the jitter's generator.
+    """
+
+    def __init__(self, connect: Callable[[], Any], *, label: str, qos: int = 0,
+                 queue: int = 1000, backoff: Backoff | None = None,
+                 rng: random.Random | None = None) -> None:
+        if qos not in (0, 1, 2):
+            raise ValueError(f"qos must be 0, 1 or 2, not {qos}")
+        if queue < 1:
+            raise ValueError(f"queue must be >= 1, not {queue}")
+        self._connect = connect
+        self.label = label
+        self.qos = qos
+        self._queue: deque[tuple[str, str]] = deque(maxlen=queue)
+        self._backoff = backoff or Backoff()
+        self._rng = rng or random.Random(0)
+        self._wake = asyncio.Event()
+        self._closing = False
+        self.connected = False
+        self.stats = PublisherStats()
+
+    @property
+    def pending(self) -> int:
+        """Messages queued and not yet published."""
+        return len(self._queue)
+
+    def put(self, topic: str, payload: str) -> None:
+        """Queue one message (never waits)."""
+        if len(self._queue) == self._queue.maxlen:
+            self.stats.dropped += 1
+        self._queue.append((topic, payload))
+        self._wake.set()
+
+    def close(self) -> None:
+        """Let :meth:`run` return once the queue is empty."""
+        self._closing = True
+        self._wake.set()
+
+    async def run(self) -> None:
+        """Connect, publish, reconnect; returns after :meth:`close` with an empty queue."""
+        import aiomqtt
+
+        attempt = 0
+        while True:
+            try:
+                async with self._connect() as client:
+                    self.connected = True
+                    self.stats.connects += 1
+                    attempt = 0
+                    logger.info("MQTT %s: connected, publishing detections", self.label)
+                    # Nothing is subscribed: the message iterator ends only with the
+                    # connection (MqttError), which is noticed even while nothing is sent.
+                    watcher = asyncio.create_task(_until_disconnected(client))
+                    try:
+                        await self._publish_queue(client, watcher)
+                        return
+                    finally:
+                        watcher.cancel()
+                        with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
+                            await watcher
+            except aiomqtt.MqttError as exc:
+                self.stats.failures += 1
+                if self._closing:
+                    # Nothing more will come: what is queued cannot be delivered.
+                    self.stats.dropped += len(self._queue)
+                    self._queue.clear()
+                    return
+                delay = self._backoff.delay(attempt, self._rng)
+                attempt += 1
+                logger.warning("MQTT %s: %s; %d detections queued; retry in %.2f s",
+                               self.label, exc, len(self._queue), delay)
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(delay):
+                        while not self._closing:
+                            self._wake.clear()
+                            await self._wake.wait()
+            finally:
+                self.connected = False
+
+
+    async def _publish_queue(self, client: Any, watcher: asyncio.Task[None]) -> None:
+        """Publish the queue until :meth:`close` empties it; raises MqttError (from a
+        publication or the ``watcher``) when the connection is lost."""
+        while True:
+            while self._queue:
+                topic, payload = self._queue[0]
+                await client.publish(topic, payload, qos=self.qos)
+                self._queue.popleft()
+                self.stats.published += 1
+            if self._closing:
+                return
+            self._wake.clear()
+            woken = asyncio.create_task(self._wake.wait())
+            try:
+                await asyncio.wait({woken, watcher}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                woken.cancel()
+            if watcher.done():
+                watcher.result()  # the connection's MqttError
+
+
+async def _until_disconnected(client: Any) -> None:
+    async for _ in client.messages:
+        pass
+
+
 @dataclass(frozen=True)
 class SimRunResult:
     steps: int
@@ -161,6 +306,7 @@ class SimRunResult:
     wall_time: float
     lockstep_timeouts: int
     rejected: int
+    mqtt: PublisherStats | None = field(default=None)
 
 
 async def run_simulator(
@@ -172,8 +318,9 @@ async def run_simulator(
     lockstep: bool = False,
     lockstep_timeout_s: float = 2.0,
     truth_log: str | Path | None = None,
-    mqtt: tuple[str, int] | None = None,
-    mqtt_topic: str = "persense/detections",
+    mqtt: DetectionPublisher | None = None,
+    mqtt_topic: str = "persense/detections/{target_id}",
+    mqtt_flush_s: float = 2.0,
     boot_unix_us: int = 0,
     ready: asyncio.Event | None = None,
 ) -> SimRunResult:
@@ -182,6 +329,9 @@ async def run_simulator(
     Real time: ticks are paced so that simulated time runs ``speed`` times the wall clock.
     Lockstep: each step waits until :meth:`Simulator.lockstep_ready`, or
     ``lockstep_timeout_s`` of wall clock (logged and counted).
+    MQTT: every detection is handed to ``mqtt`` on ``mqtt_topic`` (``{target_id}`` replaced
+    by the target's id); at the end the publisher has ``mqtt_flush_s`` of wall clock to
+    deliver what is queued.
     """
     loop = asyncio.get_running_loop()
     wake = asyncio.Event()
@@ -197,12 +347,10 @@ async def run_simulator(
                 Path(truth_log).open("w", newline="", encoding="utf-8"))  # noqa: SIM115
             writer = csv.writer(truth_file)
             writer.writerow(sim.columns)
-        client: Any = None
+        topic = mqtt_topic.format(target_id=sim.config.target_id)
         if mqtt is not None:
-            import aiomqtt
-
-            client = await stack.enter_async_context(
-                aiomqtt.Client(hostname=mqtt[0], port=mqtt[1]))
+            publishing = asyncio.create_task(mqtt.run(), name="mqtt")
+            stack.push_async_callback(_finish_publishing, mqtt, publishing, mqtt_flush_s)
         if ready is not None:
             ready.set()
 
@@ -214,10 +362,10 @@ async def run_simulator(
                 writer.writerows(sim.truth)
             sim.truth.clear()
             reports, sim.reports = sim.reports, []
-            if client is not None:
+            if mqtt is not None:
                 for r in reports:
-                    await client.publish(mqtt_topic, detection_json(
-                        r, target_id=sim.config.target_id, boot_unix_us=boot_unix_us))
+                    mqtt.put(topic, detection_json(r, target_id=sim.config.target_id,
+                                                   boot_unix_us=boot_unix_us))
 
         async def pause_if_due(t0: float, t1: float) -> None:
             fault = sim.faults.pause_starting(t0, t1)
@@ -262,4 +410,23 @@ async def run_simulator(
         steps=sim.stats.steps, sim_time=sim.t, wall_time=loop.time() - started,
         lockstep_timeouts=sim.stats.lockstep_timeouts,
         rejected=sum(out.rejected for out in outputs),
+        mqtt=mqtt.stats if mqtt is not None else None,
     )
+
+
+async def _finish_publishing(publisher: DetectionPublisher, task: asyncio.Task[None],
+                             flush_s: float) -> None:
+    """Give ``publisher`` ``flush_s`` seconds to deliver its queue, then stop it; what is
+    left is counted as dropped."""
+    publisher.close()
+    try:
+        async with asyncio.timeout(flush_s):
+            await asyncio.shield(task)
+    except TimeoutError:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        publisher.stats.dropped += publisher.pending
+        if publisher.pending:
+            logger.warning("MQTT %s: %d detections not delivered", publisher.label,
+                           publisher.pending)

@@ -10,23 +10,105 @@ import argparse
 import asyncio
 import dataclasses
 import logging
+import math
 import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
 from gcs.commands._args import host_port
-from gcs.mavlink import SigningConfig, UdpInUrl, UdpOutUrl, parse_link_url, read_key_file
+from gcs.mavlink import (
+    Backoff,
+    SigningConfig,
+    UdpInUrl,
+    UdpOutUrl,
+    parse_link_url,
+    read_key_file,
+)
+from gcs.mqtt_client import BrokerCredentials
 from gcs.settings import load_map, load_settings, read_map_file
 from planner.config import dataclass_from_mapping
 from planner.errors import ConfigError
 from sim_bridge.faults import FaultSchedule, load_fault_schedule
 from sim_bridge.mavlink_vehicle import Autopilot, StreamRates
-from sim_bridge.sim_shell import SimOutput, run_simulator
+from sim_bridge.sim_shell import DetectionPublisher, SimOutput, run_simulator
 from sim_bridge.simulator import CameraParams, SimConfig, Simulator
 from sim_bridge.target import BEHAVIOURS
 
-__all__ = ["SimSection", "add_parser", "run"]
+__all__ = ["SimMqttSection", "SimSection", "add_parser", "check_topic", "run"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimMqttSection:
+    """The ``sim.mqtt`` section: the broker the detections are published to (``host: null``
+    and no ``--mqtt``: not published) and how the publisher authenticates (docs/security.md).
+
+    Attributes:
+        topic: ``{target_id}`` is replaced by the target's id; the default is the daemon's
+            ``{prefix}/detections/{target}`` with its default prefix.
+        qos: MQTT QoS of the detections.
+        queue: detections kept while the broker is away (the oldest are dropped beyond).
+        reconnect_initial, reconnect_max: the reconnect backoff, s.
+        The other fields are those of ``gcs.mqtt`` (:class:`gcs.mqtt_client.BrokerCredentials`).
+    """
+
+    host: str | None = None
+    port: int = 1883
+    topic: str = "persense/detections/{target_id}"
+    qos: int = 0
+    client_id: str | None = None
+    username: str | None = None
+    password_file: str | None = None
+    tls_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    queue: int = 1000
+    reconnect_initial: float = 0.5
+    reconnect_max: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.port <= 65535:
+            raise ConfigError("sim.mqtt.port", "must be 1..65535")
+        if self.qos not in (0, 1, 2):
+            raise ConfigError("sim.mqtt.qos", f"must be 0, 1 or 2, not {self.qos}")
+        if self.queue < 1:
+            raise ConfigError("sim.mqtt.queue", f"must be >= 1, not {self.queue}")
+        if not (0 < self.reconnect_initial <= self.reconnect_max
+                and math.isfinite(self.reconnect_max)):
+            raise ConfigError("sim.mqtt.reconnect_initial",
+                              "needs 0 < reconnect_initial <= reconnect_max")
+        check_topic(self.topic)
+        _ = self.credentials  # checks the username, password and TLS fields
+
+    @property
+    def credentials(self) -> BrokerCredentials:
+        return BrokerCredentials(where="sim.mqtt", client_id=self.client_id,
+                                 username=self.username, password_file=self.password_file,
+                                 tls_ca=self.tls_ca, tls_cert=self.tls_cert,
+                                 tls_key=self.tls_key)
+
+
+def check_topic(topic: str) -> str:
+    """``topic`` with ``{target_id}`` put in (as 1), checked for a publisher: not empty, no
+    wildcard (+, #) or NUL, at most 65535 bytes of UTF-8 (MQTT 3.1.1 section 4.7).
+
+    Raises:
+        ConfigError: naming ``sim.mqtt.topic`` and the reason.
+    """
+    try:
+        text = topic.format(target_id=1)
+    except (KeyError, IndexError, ValueError) as exc:
+        raise ConfigError("sim.mqtt.topic",
+                          f"{topic!r}: only {{target_id}} may be substituted ({exc})") from None
+    if not text:
+        raise ConfigError("sim.mqtt.topic", "must not be empty")
+    bad = sorted({c for c in text if c in "+#\0"})
+    if bad:
+        raise ConfigError("sim.mqtt.topic",
+                          f"{topic!r}: a topic to publish on cannot hold {bad}")
+    if len(text.encode()) > 65535:
+        raise ConfigError("sim.mqtt.topic", "longer than 65535 bytes")
+    return text
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -41,7 +123,7 @@ class SimSection:
     speed: float = 1.0
     duration: float = 3600.0
     lockstep_timeout: float = 2.0
-    mqtt_topic: str = "persense/detections"
+    mqtt: SimMqttSection = field(default_factory=SimMqttSection)
     initial_mode: int | None = None
     camera: CameraParams = field(default_factory=CameraParams)
     rates: StreamRates = field(default_factory=StreamRates)
@@ -64,7 +146,17 @@ def add_parser(sub: Any) -> None:
     clock.add_argument("--speed", type=float, metavar="X", help="simulated/wall time ratio")
     clock.add_argument("--lockstep", action="store_true", help="the lockstep handshake")
     p.add_argument("--signing-key", metavar="FILE", help="passphrase file (first line)")
-    p.add_argument("--mqtt", metavar="HOST:PORT", help="publish detections to this broker")
+    p.add_argument("--mqtt", metavar="HOST:PORT",
+                   help="publish detections to this broker (replaces sim.mqtt host/port)")
+    p.add_argument("--mqtt-topic", metavar="TOPIC",
+                   help="topic of the detections, {target_id} substituted "
+                        "(default persense/detections/{target_id})")
+    p.add_argument("--mqtt-username", metavar="NAME", help="broker username")
+    p.add_argument("--mqtt-password-file", metavar="FILE",
+                   help="file whose first line is the broker password (needs --mqtt-username)")
+    p.add_argument("--mqtt-tls-ca", metavar="FILE", help="CA certificate: connect with TLS")
+    p.add_argument("--mqtt-tls-cert", metavar="FILE", help="client certificate (with its key)")
+    p.add_argument("--mqtt-tls-key", metavar="FILE", help="client certificate's key")
     p.add_argument("--truth-log", metavar="FILE", help="truth CSV (the campaign's columns)")
     p.add_argument("--faults", metavar="FILE", help="fault schedule (YAML)")
     p.add_argument("--duration", type=float, metavar="S", help="simulated seconds")
@@ -92,6 +184,21 @@ def _outputs_spec(section: SimSection, args: argparse.Namespace) -> list[tuple[s
     return [(f"{scheme}:{first.host}:{args.port_per_vehicle + 10 * i}", [i]) for i in everyone]
 
 
+def _publisher(cfg: SimMqttSection) -> DetectionPublisher | None:
+    """The detection publisher of ``sim.mqtt``, or None without a broker. The password and
+    the TLS files are read now, so that a wrong path stops the simulator before it flies."""
+    if cfg.host is None:
+        return None
+    import aiomqtt
+
+    host, port = cfg.host, cfg.port
+    options = cfg.credentials.client_options()
+    return DetectionPublisher(
+        lambda: aiomqtt.Client(hostname=host, port=port, keepalive=10, **options),
+        label=f"{host}:{port}{' (TLS)' if cfg.tls_ca else ''}", qos=cfg.qos, queue=cfg.queue,
+        backoff=Backoff(initial_s=cfg.reconnect_initial, max_s=cfg.reconnect_max))
+
+
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="persense sim: %(message)s", stream=sys.stderr)
@@ -101,6 +208,13 @@ def run(args: argparse.Namespace) -> int:
                                                "speed", "duration", "initial_mode")
                  if getattr(args, k) is not None}
     section = dataclasses.replace(section, **overrides)
+    broker = {k: getattr(args, f"mqtt_{k}") for k in ("topic", "username", "password_file",
+                                                       "tls_ca", "tls_cert", "tls_key")
+              if getattr(args, f"mqtt_{k}") is not None}
+    if args.mqtt:
+        broker["host"], broker["port"] = host_port(args.mqtt)
+    if broker:
+        section = dataclasses.replace(section, mqtt=dataclasses.replace(section.mqtt, **broker))
     if not 1 <= section.uavs <= 250:
         raise ConfigError("sim.uavs", "must be 1..250")
     if section.speed <= 0 or section.duration <= 0:
@@ -120,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
     sim = Simulator(city, settings.planner, settings.vehicle, settings.scenario, config,
                     faults=faults, boot_unix_us=boot_unix_us)
     spec = _outputs_spec(section, args)
-    mqtt = host_port(args.mqtt) if args.mqtt else None
+    publisher = _publisher(section.mqtt)
 
     async def main() -> int:
         outputs = [SimOutput(url, uavs, sim, signing) for url, uavs in spec]
@@ -132,7 +246,7 @@ def run(args: argparse.Namespace) -> int:
             result = await run_simulator(
                 sim, outputs, duration=section.duration, speed=section.speed,
                 lockstep=args.lockstep, lockstep_timeout_s=section.lockstep_timeout,
-                truth_log=args.truth_log, mqtt=mqtt, mqtt_topic=section.mqtt_topic,
+                truth_log=args.truth_log, mqtt=publisher, mqtt_topic=section.mqtt.topic,
                 boot_unix_us=boot_unix_us)
         finally:
             for out in outputs:
@@ -142,6 +256,10 @@ def run(args: argparse.Namespace) -> int:
                      result.sim_time, result.wall_time,
                      result.sim_time / max(result.wall_time, 1e-9), result.lockstep_timeouts,
                      result.rejected)
+        if result.mqtt is not None:
+            m = result.mqtt
+            logging.info("MQTT: %d detections published, %d dropped; %d connections, "
+                         "%d failed", m.published, m.dropped, m.connects, m.failures)
         return 0
 
     return asyncio.run(main())

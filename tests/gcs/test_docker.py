@@ -40,4 +40,4 @@ def test_the_compose_configuration_parses_and_routes_detections_over_mqtt() -> N
     gcs = gcs_settings(load_settings(ROOT / "configs" / "docker.yaml"))
     assert gcs.detection_sources == ("mqtt",) and gcs.mqtt.host == "mosquitto"
     sim = load_settings(ROOT / "configs" / "docker.yaml").section("sim")
-    assert sim["mqtt_topic"] == f"{gcs.mqtt.prefix}/detections/1"
+    assert sim["mqtt"]["topic"].format(target_id=1) == f"{gcs.mqtt.prefix}/detections/1"

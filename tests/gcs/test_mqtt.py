@@ -28,8 +28,8 @@ def test_detections_over_mqtt_drive_the_track(tmp_path: Path,
                                               mosquitto: tuple[str, int]) -> None:
     host, port = mosquitto
     config = tmp_path / "mqtt.yaml"
-    config.write_text("sim:\n  mqtt_topic: persense/detections/1\n"
-                      "gcs:\n  detection_sources: [mqtt]\n", encoding="utf-8")
+    # The simulator's default topic is the daemon's default subscription.
+    config.write_text("gcs:\n  detection_sources: [mqtt]\n", encoding="utf-8")
     broker = f"{host}:{port}"
     spec = ClosedLoopSpec(seed=2, duration=40.0, config=str(config),
                           extra_gcs=("--mqtt", broker), extra_sim=("--mqtt", broker))

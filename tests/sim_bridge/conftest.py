@@ -27,7 +27,7 @@ from gcs.mavlink import MavlinkCodec, MessageReceived, SigningConfig, dialect
 from gcs.settings import load_map, load_settings
 from planner.citymap import CityMap
 from sim_bridge.faults import FaultSchedule
-from sim_bridge.sim_shell import SimOutput, run_simulator
+from sim_bridge.sim_shell import DetectionPublisher, SimOutput, run_simulator
 from sim_bridge.simulator import SimConfig, Simulator
 
 M = dialect
@@ -41,6 +41,13 @@ def city() -> CityMap:
 
 def _wall_us() -> int:
     return time.time_ns() // 1000
+
+
+def _publisher(host: str, port: int) -> DetectionPublisher:
+    import aiomqtt
+
+    return DetectionPublisher(lambda: aiomqtt.Client(hostname=host, port=port),
+                              label=f"{host}:{port}")
 
 
 class SimHarness:
@@ -70,8 +77,9 @@ class SimHarness:
         self.peer: Any = None
         self.received: list[Any] = []
         self.rejected = 0
+        self.publisher = _publisher(*mqtt) if mqtt is not None else None
         self._args: dict[str, Any] = dict(speed=speed, duration=duration, lockstep=config.lockstep,
-                          lockstep_timeout_s=2.0, mqtt=mqtt, truth_log=truth_log)
+                          lockstep_timeout_s=2.0, mqtt=self.publisher, truth_log=truth_log)
         self._signing = signing
         self._loop = asyncio.new_event_loop()
         self._ready = threading.Event()

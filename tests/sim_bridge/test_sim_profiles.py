@@ -104,7 +104,7 @@ def test_mqtt_detections_follow_the_schema(harness: Make,
 
     async def subscribe(ready: asyncio.Event) -> None:
         async with aiomqtt.Client(hostname=mosquitto[0], port=mosquitto[1]) as client:
-            await client.subscribe("persense/detections")
+            await client.subscribe("persense/detections/1")  # the default topic
             ready.set()
             async with asyncio.timeout(10):
                 async for message in client.messages:
