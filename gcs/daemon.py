@@ -853,7 +853,7 @@ class GcsDaemon:
         cfg = self.gcs.mqtt
         assert cfg.host is not None
         return aiomqtt.Client(hostname=cfg.host, port=cfg.port, keepalive=10,
-                              **cfg.credentials.client_options())
+                              **cfg.client_options("gcs.mqtt"))
 
     async def _mqtt_loop(self) -> None:
         """Detections and operator commands in; reconnects with capped, jittered backoff."""

@@ -18,7 +18,7 @@ from planner.config import PlannerConfig, dataclass_from_mapping
 from planner.errors import ConfigError
 
 from .mavlink import parse_link_url
-from .mqtt_client import BrokerCredentials
+from .mqtt_client import BrokerAccount
 from .safety import Geofence
 from .settings import Settings
 
@@ -47,11 +47,12 @@ class StreamRequest:
 
 
 @dataclass(frozen=True, kw_only=True)
-class MqttSettings:
+class MqttSettings(BrokerAccount):
     """The broker (``host: null`` disables MQTT) and the topic layout under ``prefix``.
 
     Topics: ``{prefix}/detections/{target}`` (in), ``{prefix}/cmd`` (in, never retained),
-    ``{prefix}/status`` (out, retained, ``status_hz``).
+    ``{prefix}/status`` (out, retained, ``status_hz``). The account's fields (username,
+    password file, TLS) are :class:`gcs.mqtt_client.BrokerAccount`'s.
     """
 
     host: str | None = None
@@ -59,23 +60,9 @@ class MqttSettings:
     prefix: str = "persense"
     target: str = "+"
     status_hz: float = 1.0
-    client_id: str | None = None
-    username: str | None = None
-    password_file: str | None = None
-    tls_ca: str | None = None
-    tls_cert: str | None = None
-    tls_key: str | None = None
     max_payload: int = 4096
     reconnect_initial: float = 0.5
     reconnect_max: float = 10.0
-
-    @property
-    def credentials(self) -> BrokerCredentials:
-        """The client identity and TLS fields, checked (:class:`BrokerCredentials`)."""
-        return BrokerCredentials(where="gcs.mqtt", client_id=self.client_id,
-                                 username=self.username, password_file=self.password_file,
-                                 tls_ca=self.tls_ca, tls_cert=self.tls_cert,
-                                 tls_key=self.tls_key)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -200,7 +187,7 @@ class GcsSettings:
                 and math.isfinite(self.mqtt.reconnect_max)):
             raise ConfigError("gcs.mqtt.reconnect_initial",
                               "needs 0 < reconnect_initial <= reconnect_max")
-        _ = self.mqtt.credentials  # checks the username, password and TLS fields
+        self.mqtt.check_account("gcs.mqtt")
         if not 0 <= self.signing.link_id <= 255:
             raise ConfigError("gcs.signing.link_id", "must be 0..255")
         if not all(0 <= i < 2**24 for i in self.signing.unsigned_message_ids):

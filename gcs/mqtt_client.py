@@ -1,4 +1,4 @@
-"""A broker's credentials, checked once and turned into aiomqtt client options.
+"""A broker account's fields, checked once and turned into aiomqtt client options.
 
 The daemon (``gcs.mqtt``) and the simulator's detection publisher (``sim.mqtt``) connect to
 the same kind of broker: a username with a password read from a file, and TLS with a CA and
@@ -14,16 +14,15 @@ from typing import Any
 
 from planner.errors import ConfigError
 
-__all__ = ["BrokerCredentials", "read_password"]
+__all__ = ["BrokerAccount", "read_password"]
 
 
 @dataclass(frozen=True, kw_only=True)
-class BrokerCredentials:
-    """Who a client is to the broker, and how it trusts it.
+class BrokerAccount:
+    """Who a client is to the broker, and how it trusts it: the fields shared by
+    ``gcs.mqtt`` and ``sim.mqtt``.
 
     Attributes:
-        where: the configuration path of these fields (``gcs.mqtt``, ``sim.mqtt``): the
-            prefix of every error.
         client_id: the MQTT client identifier; None lets the client library choose.
         username: sent in CONNECT; None connects anonymously.
         password_file: a file whose first line is the password (needs ``username``).
@@ -32,7 +31,6 @@ class BrokerCredentials:
             (both or neither; they need ``tls_ca``).
     """
 
-    where: str
     client_id: str | None = None
     username: str | None = None
     password_file: str | None = None
@@ -40,29 +38,31 @@ class BrokerCredentials:
     tls_cert: str | None = None
     tls_key: str | None = None
 
-    def __post_init__(self) -> None:
+    def check_account(self, where: str) -> None:
+        """Raises ConfigError, naming ``where``'s field, for fields that do not go together."""
         if self.username is not None and not self.username:
-            raise ConfigError(f"{self.where}.username", "must not be empty")
+            raise ConfigError(f"{where}.username", "must not be empty")
         if self.password_file is not None and self.username is None:
-            raise ConfigError(f"{self.where}.password_file", f"needs {self.where}.username")
+            raise ConfigError(f"{where}.password_file", f"needs {where}.username")
         if (self.tls_cert is None) != (self.tls_key is None):
-            raise ConfigError(f"{self.where}.tls_cert", "tls_cert and tls_key go together")
+            raise ConfigError(f"{where}.tls_cert", "tls_cert and tls_key go together")
         if self.tls_cert is not None and self.tls_ca is None:
-            raise ConfigError(f"{self.where}.tls_ca", "a client certificate needs tls_ca")
+            raise ConfigError(f"{where}.tls_ca", "a client certificate needs tls_ca")
 
-    def client_options(self) -> dict[str, Any]:
+    def client_options(self, where: str) -> dict[str, Any]:
         """Keyword arguments of ``aiomqtt.Client`` (besides host and port): the identifier,
         the username and the password read now, and the TLS parameters.
 
         Raises:
-            ConfigError: the password file cannot be read, or a TLS file does not exist.
+            ConfigError: naming ``where``'s field, when the password file cannot be read or
+                a TLS file does not exist.
         """
         import aiomqtt
 
         for name in ("tls_ca", "tls_cert", "tls_key"):
             path = getattr(self, name)
             if path is not None and not Path(path).is_file():
-                raise ConfigError(f"{self.where}.{name}", f"{path} is not a readable file")
+                raise ConfigError(f"{where}.{name}", f"{path} is not a readable file")
         tls = None
         if self.tls_ca is not None:
             tls = aiomqtt.TLSParameters(ca_certs=self.tls_ca, certfile=self.tls_cert,
@@ -70,7 +70,7 @@ class BrokerCredentials:
         return {
             "identifier": self.client_id,
             "username": self.username,
-            "password": read_password(self.password_file, f"{self.where}.password_file"),
+            "password": read_password(self.password_file, f"{where}.password_file"),
             "tls_params": tls,
         }
 

@@ -25,7 +25,7 @@ from gcs.mavlink import (
     parse_link_url,
     read_key_file,
 )
-from gcs.mqtt_client import BrokerCredentials
+from gcs.mqtt_client import BrokerAccount
 from gcs.settings import load_map, load_settings, read_map_file
 from planner.config import dataclass_from_mapping
 from planner.errors import ConfigError
@@ -39,7 +39,7 @@ __all__ = ["SimMqttSection", "SimSection", "add_parser", "check_topic", "run"]
 
 
 @dataclass(frozen=True, kw_only=True)
-class SimMqttSection:
+class SimMqttSection(BrokerAccount):
     """The ``sim.mqtt`` section: the broker the detections are published to (``host: null``
     and no ``--mqtt``: not published) and how the publisher authenticates (docs/security.md).
 
@@ -49,19 +49,13 @@ class SimMqttSection:
         qos: MQTT QoS of the detections.
         queue: detections kept while the broker is away (the oldest are dropped beyond).
         reconnect_initial, reconnect_max: the reconnect backoff, s.
-        The other fields are those of ``gcs.mqtt`` (:class:`gcs.mqtt_client.BrokerCredentials`).
+        The account's fields are those of ``gcs.mqtt`` (:class:`gcs.mqtt_client.BrokerAccount`).
     """
 
     host: str | None = None
     port: int = 1883
     topic: str = "persense/detections/{target_id}"
     qos: int = 0
-    client_id: str | None = None
-    username: str | None = None
-    password_file: str | None = None
-    tls_ca: str | None = None
-    tls_cert: str | None = None
-    tls_key: str | None = None
     queue: int = 1000
     reconnect_initial: float = 0.5
     reconnect_max: float = 10.0
@@ -78,14 +72,7 @@ class SimMqttSection:
             raise ConfigError("sim.mqtt.reconnect_initial",
                               "needs 0 < reconnect_initial <= reconnect_max")
         check_topic(self.topic)
-        _ = self.credentials  # checks the username, password and TLS fields
-
-    @property
-    def credentials(self) -> BrokerCredentials:
-        return BrokerCredentials(where="sim.mqtt", client_id=self.client_id,
-                                 username=self.username, password_file=self.password_file,
-                                 tls_ca=self.tls_ca, tls_cert=self.tls_cert,
-                                 tls_key=self.tls_key)
+        self.check_account("sim.mqtt")
 
 
 def check_topic(topic: str) -> str:
@@ -192,7 +179,7 @@ def _publisher(cfg: SimMqttSection) -> DetectionPublisher | None:
     import aiomqtt
 
     host, port = cfg.host, cfg.port
-    options = cfg.credentials.client_options()
+    options = cfg.client_options("sim.mqtt")
     return DetectionPublisher(
         lambda: aiomqtt.Client(hostname=host, port=port, keepalive=10, **options),
         label=f"{host}:{port}{' (TLS)' if cfg.tls_ca else ''}", qos=cfg.qos, queue=cfg.queue,
