@@ -267,6 +267,8 @@ class SimVehicle:
         loiter_xy: the point the vehicle loiters about at start, map frame, m.
         lockstep: GLOBAL_POSITION_INT and ATTITUDE are sent by the simulator once per step
             (the lockstep handshake) instead of as periodic streams.
+        offboard_loss_s: PX4: a setpoint gap longer than this is offboard loss, s
+            (``PX4_OFFBOARD_LOSS_S``; the lockstep simulator lengthens it by one step).
     """
 
     def __init__(
@@ -280,6 +282,7 @@ class SimVehicle:
         boot_unix_us: int = 0,
         loiter_xy: tuple[float, float] | None = None,
         lockstep: bool = False,
+        offboard_loss_s: float = PX4_OFFBOARD_LOSS_S,
     ) -> None:
         self.system_id = system_id
         self.component_id = int(M.MAV_COMP_ID_AUTOPILOT1)
@@ -298,6 +301,7 @@ class SimVehicle:
         self.throttle = 50.0
         self._queued: list[Any] = []
         self._lockstep = lockstep
+        self.offboard_loss_s = offboard_loss_s
         self._streams = _Intervals()
         intervals = (rates or StreamRates()).intervals()
         for name, dt in intervals.items():
@@ -419,7 +423,7 @@ class SimVehicle:
         af = self.airframe
         ob = self.offboard
         if self.custom_mode == PX4_OFFBOARD:
-            if ob.last_t is None or t - ob.last_t > PX4_OFFBOARD_LOSS_S:
+            if ob.last_t is None or t - ob.last_t > self.offboard_loss_s:
                 # Offboard loss (setpoints slower than 2 Hz): failsafe Hold (AUTO.LOITER).
                 self._enter_mode(PX4_HOLD, t)
             else:
@@ -605,7 +609,7 @@ class SimVehicle:
             if mode == PX4_OFFBOARD:
                 ob = self.offboard
                 streaming = (ob.first_t is not None and ob.last_t is not None
-                             and t - ob.last_t <= PX4_OFFBOARD_LOSS_S
+                             and t - ob.last_t <= self.offboard_loss_s
                              and ob.last_t - ob.first_t >= PX4_OFFBOARD_MIN_STREAM_S)
                 if not streaming:
                     return int(M.MAV_RESULT_TEMPORARILY_REJECTED)
@@ -826,7 +830,7 @@ class SimVehicle:
     def _px4_setpoint(self, msg: Any, t: float) -> None:
         """PX4 counts any setpoint as offboard proof of life, in any mode."""
         ob = self.offboard
-        if ob.last_t is None or t - ob.last_t > PX4_OFFBOARD_LOSS_S:
+        if ob.last_t is None or t - ob.last_t > self.offboard_loss_s:
             ob.first_t = t
         ob.last_t = t
         self.last_setpoint_ms = int(msg.time_boot_ms)

@@ -34,7 +34,7 @@ from planner.visibility import VisibilityModel
 
 from .closed_loop import ScenarioSpec, initial_uav_states, trace_columns
 from .faults import FaultSchedule, LinkDirection
-from .mavlink_vehicle import Autopilot, SimVehicle, StreamRates
+from .mavlink_vehicle import PX4_OFFBOARD_LOSS_S, Autopilot, SimVehicle, StreamRates
 from .target import TargetSimulator
 from .vehicle import FixedWing, VehicleParams
 
@@ -179,10 +179,17 @@ class Simulator:
                                     np.random.default_rng(uav_ss))
         self._noise = np.random.default_rng(noise_ss)
         self._camera_noise = np.random.default_rng(camera_ss)
+        # PX4 leaves OFFBOARD when setpoints come slower than 2 Hz (PX4 user guide,
+        # "Offboard Mode"; here a 0.5 s gap). In lockstep the ground station answers only
+        # once per step, at t_k, so its answer stands for the stream through the step it
+        # answers: the loss timer runs from the step's end, and a step left unanswered
+        # (lockstep timeout) is still offboard loss.
+        loss_s = PX4_OFFBOARD_LOSS_S + (self.dt if config.lockstep else 0.0)
         self.vehicles = [
             SimVehicle(system_id=i + 1, airframe=FixedWing(s, vehicle), origin=city.origin,
                        autopilot=config.autopilot, rates=config.rates,
-                       boot_unix_us=boot_unix_us, lockstep=config.lockstep)
+                       boot_unix_us=boot_unix_us, lockstep=config.lockstep,
+                       offboard_loss_s=loss_s)
             for i, s in enumerate(starts)
         ]
         if config.initial_mode is not None:

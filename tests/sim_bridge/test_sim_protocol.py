@@ -334,3 +334,25 @@ def test_px4_attitude_target_stream_enters_and_leaves_offboard(world: World) -> 
     assert all(mode == PX4_OFFBOARD for dt, mode in modes if dt < 0.45)
     assert all(mode == PX4_HOLD for dt, mode in modes if dt > 0.65)
     assert {mode for _, mode in modes} == {PX4_OFFBOARD, PX4_HOLD}
+
+
+def test_px4_lockstep_step_answers_are_the_offboard_stream(world: World) -> None:
+    # In lockstep the ground station answers once per step (ΔT = 1 s, slower than PX4's
+    # 2 Hz): each answer stands for the stream through its step, so OFFBOARD holds while
+    # every step is answered, and a step left unanswered is offboard loss 0.5 s after it.
+    w = world(SimConfig(n_uavs=1, autopilot=Autopilot.PX4, lockstep=True,
+                        initial_mode=PX4_OFFBOARD))
+    v, phi = w.sim.vehicles[0], math.radians(-15.0)
+    for _ in range(5):
+        w.sim.step_begin()
+        w.attitude_target(_q(phi), type_mask=0b00000111, thrust=0.6)
+        assert w.sim.lockstep_ready()
+        w.sim.step_end()
+        assert v.custom_mode == PX4_OFFBOARD
+    assert abs(v.airframe.state.phi - phi) < math.radians(0.5)
+    w.sim.step_begin()  # nobody answers step 5 (a lockstep timeout)
+    for _ in range(round(0.5 * w.sim.physics_hz)):
+        w.sim.tick()
+    assert v.custom_mode == PX4_OFFBOARD
+    w.sim.step_end()
+    assert v.custom_mode == PX4_HOLD
