@@ -4,7 +4,8 @@
 all start the two programs with the command lines built here (:func:`gcs_command`,
 :func:`sim_command`), so that what is tested is what is shipped. The daemon listens on a
 loopback port the OS picks and reports it in its ``--ready-file``; the simulator then sends
-to it, in lockstep: the clock advances when every GUIDED vehicle has answered the step.
+to it, in lockstep: the clock advances when every GUIDED (PX4: OFFBOARD) vehicle has
+answered the step.
 
 Visibility is measured from the simulator's truth log, never from what the daemon believed.
 """
@@ -22,10 +23,12 @@ import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
+
+from .guidance_out import ARDUPLANE_GUIDED, PX4_OFFBOARD
 
 __all__ = [
     "ClosedLoopResult",
@@ -36,9 +39,12 @@ __all__ = [
     "sim_command",
 ]
 
-GUIDED = 15
-"""ArduPlane GUIDED: the simulated UAVs start in it, so that the lockstep clock waits for the
-daemon from step 0 (vehicles in other modes do not hold it)."""
+
+def _guidance_mode(autopilot: str | None) -> int:
+    """The mode the simulated UAVs start in, ArduPlane GUIDED or PX4 OFFBOARD, so that the
+    lockstep clock waits for the daemon from step 0 (vehicles in other modes do not hold it).
+    """
+    return PX4_OFFBOARD if autopilot == "px4" else ARDUPLANE_GUIDED
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -52,6 +58,13 @@ class ClosedLoopSpec:
         config: a configuration file both programs read (None: embedded defaults).
         faults: a simulator fault schedule (YAML), or None.
         lockstep: lockstep clock, else real time at ``speed``.
+        autopilot: the simulator's ``--autopilot`` (``ardupilot`` or ``px4``); None: the
+            configuration's ``sim.autopilot`` (ArduPlane by default).
+        profile: the daemon's ``--profile`` (``auto``, ``ardupilot``, ``px4``, ``position``);
+            None: the configuration's ``gcs.profile`` (``auto`` by default).
+        start_in_guidance: the vehicles start in their guidance mode (ArduPlane GUIDED, PX4
+            OFFBOARD), which the lockstep clock needs; False leaves them in the autopilot's
+            own start mode (LOITER, PX4 Hold) for the daemon to switch, in real time.
         extra_gcs, extra_sim: further command-line arguments.
     """
 
@@ -63,6 +76,9 @@ class ClosedLoopSpec:
     faults: str | None = None
     lockstep: bool = True
     speed: float = 1.0
+    autopilot: Literal["ardupilot", "px4"] | None = None
+    profile: Literal["auto", "ardupilot", "px4", "position"] | None = None
+    start_in_guidance: bool = True
     extra_gcs: tuple[str, ...] = ()
     extra_sim: tuple[str, ...] = ()
 
@@ -108,6 +124,8 @@ def gcs_command(
         cmd += ["--status-file", str(status)]
     if ready is not None:
         cmd += ["--ready-file", str(ready)]
+    if spec.profile is not None:
+        cmd += ["--profile", spec.profile]
     return [*cmd, *spec.extra_gcs]
 
 
@@ -121,7 +139,12 @@ def sim_command(
         cmd += ["--config", spec.config]
     cmd += ["--uavs", str(spec.n_uavs), "--behaviour", spec.behaviour, "--seed", str(spec.seed),
             "--duration", f"{spec.duration:g}", "--mavlink", mavlink,
-            "--truth-log", str(truth_log), "--initial-mode", str(GUIDED), "--cue"]
+            "--truth-log", str(truth_log)]
+    if spec.start_in_guidance:
+        cmd += ["--initial-mode", str(_guidance_mode(spec.autopilot))]
+    cmd += ["--cue"]
+    if spec.autopilot is not None:
+        cmd += ["--autopilot", spec.autopilot]
     cmd += ["--lockstep"] if spec.lockstep else ["--speed", f"{spec.speed:g}"]
     if spec.faults:
         cmd += ["--faults", spec.faults]
