@@ -18,7 +18,8 @@ Three profiles (``gcs.profile`` in the configuration, or ``auto`` from HEARTBEAT
   of the vehicles' clock. PX4 refuses OFFBOARD unless setpoints have streamed for a while
   (PX4 docs, "Offboard Mode": "the vehicle must be already receiving a stream of MAVLink
   setpoint messages before this mode can be engaged"), so the switch is requested only after
-  ``px4_prestream_s`` (1 s) of streaming; a stream slower than 2 Hz makes PX4 leave OFFBOARD.
+  ``px4_prestream_s`` (1 s) of streaming, and again at most once a HEARTBEAT period until
+  the switch shows; a stream slower than 2 Hz makes PX4 leave OFFBOARD.
 - ``position`` -- for autopilots that refuse attitude targets: MAV_CMD_DO_REPOSITION
   (COMMAND_INT) to the point of the planned path at least 2·R_min ahead. A nearer point lies
   inside the waypoint acceptance radius, and the aircraft would loiter at once. The altitude
@@ -186,6 +187,8 @@ class GuidanceOutput:
             (ArduPlane: well inside the 3 s override timeout).
         stream_hz: PX4 setpoint rate on the vehicles' clock, Hz (>= 5).
         px4_prestream_s: stream this long before requesting OFFBOARD, s.
+        px4_mode_retry_s: ask for OFFBOARD again only this long after the last request, s
+            (a HEARTBEAT period: the accepted switch shows in the next HEARTBEAT).
     """
 
     system_id: int
@@ -197,11 +200,13 @@ class GuidanceOutput:
     resend_s: float = 1.5
     stream_hz: float = 10.0
     px4_prestream_s: float = 1.0
+    px4_mode_retry_s: float = 1.0
     _bank: float | None = None
     _point: tuple[float, float] | None = None
     _sent_t: float = -math.inf
     _sent_ms: int = 0
     _stream_started: float | None = None
+    _mode_asked: float | None = None
     _altitude_sent: float | None = field(default=None)
 
     def plan(
@@ -246,10 +251,15 @@ class GuidanceOutput:
         wanted = guidance_mode(self.profile)
         if custom_mode == wanted:
             return None
-        started = self._stream_started
-        if self.profile is Profile.PX4 and (
-                started is None or t - started < self.px4_prestream_s):
-            return None
+        if self.profile is Profile.PX4:
+            started, asked = self._stream_started, self._mode_asked
+            if started is None or t - started < self.px4_prestream_s:
+                return None
+            # Asked for at every setpoint of the stream until HEARTBEAT (1 Hz) shows the
+            # switch, PX4 would get ten DO_SET_MODE a second: once per HEARTBEAT period.
+            if asked is not None and 0.0 <= t - asked < self.px4_mode_retry_s:
+                return None
+            self._mode_asked = t
         return set_mode_request(self.profile, wanted, "guidance")
 
     def altitude_request(self) -> CommandRequest | None:

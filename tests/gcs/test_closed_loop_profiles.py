@@ -12,6 +12,7 @@ the simulator alone), against 60-90 % when the daemon guides them.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 import re
 from pathlib import Path
@@ -188,7 +189,8 @@ def test_px4_offboard_handshake_from_hold_in_real_time(tmp_path: Path) -> None:
     assert result.final_status["counters"]["steps"] > 0
     for sysid in ALTITUDES:
         clock = 0  # the vehicle's time_boot_ms, as the daemon last heard it
-        stream_ms = request_ms = offboard_i = None
+        stream_ms = offboard_i = None
+        requests_ms = []
         for i, m in enumerate(msgs):
             src, kind = m.get_srcSystem(), m.get_type()
             if src == sysid and kind in ("GLOBAL_POSITION_INT", "ATTITUDE"):
@@ -202,11 +204,13 @@ def test_px4_offboard_handshake_from_hold_in_real_time(tmp_path: Path) -> None:
                 if kind == "SET_POSITION_TARGET_GLOBAL_INT" and stream_ms is None:
                     stream_ms = clock
                 elif (kind == "COMMAND_LONG" and m.command == M.MAV_CMD_DO_SET_MODE
-                      and m.param2 == 6 and request_ms is None):
-                    request_ms = clock
-        assert stream_ms is not None and request_ms is not None and offboard_i is not None
-        # PX4 refuses OFFBOARD before setpoints have streamed for 1 s: the daemon waits.
-        assert request_ms - stream_ms >= 1000
+                      and m.param2 == 6):
+                    requests_ms.append(clock)
+        assert stream_ms is not None and requests_ms and offboard_i is not None
+        # PX4 refuses OFFBOARD before setpoints have streamed for 1 s: the daemon waits;
+        # and asks again only a HEARTBEAT period later, not at every setpoint.
+        assert requests_ms[0] - stream_ms >= 1000
+        assert all(b - a >= 1000 for a, b in itertools.pairwise(requests_ms))
         after = [m for m in msgs[offboard_i:] if m.get_srcSystem() == GCS_SYSID
                  and m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"
                  and m.target_system == sysid]
