@@ -50,9 +50,12 @@ def test_lockstep_closed_loop_equals_the_in_process_campaign(short_run: ClosedLo
 def test_tlog_holds_both_directions_and_mavutil_reads_it(short_run: ClosedLoopResult) -> None:
     log = mavutil.mavlink_connection(str(short_run.tlog))
     seen: dict[tuple[int, str], int] = {}
-    while (msg := log.recv_match()) is not None:
-        key = (msg.get_srcSystem(), msg.get_type())
-        seen[key] = seen.get(key, 0) + 1
+    try:
+        while (msg := log.recv_match()) is not None:
+            key = (msg.get_srcSystem(), msg.get_type())
+            seen[key] = seen.get(key, 0) + 1
+    finally:
+        log.close()  # else the file is closed by the garbage collector, in another test
     assert seen[(1, "GLOBAL_POSITION_INT")] == 60 and seen[(2, "GLOBAL_POSITION_INT")] == 60
     assert seen[(255, "SET_ATTITUDE_TARGET")] >= 120  # every step, both UAVs
     assert seen[(255, "HEARTBEAT")] >= 1 and (1, "COMMAND_ACK") in seen
