@@ -56,6 +56,8 @@ planner:
       road_heading: false      # true: start from the latest detections' segment and direction
       road_hedge: 0.0          # eps > 0 at level all: plan on (1 - eps)*P_all + eps*P_road
       n_sim: null              # null: as prediction.n_sim
+      decision_distance: null  # m; with braking, brake for a node over at most this much road
+      speed_cap: false         # true: the samples drive no faster than v_T,max
   guidance:
     planner: paper
     rate_fractions: [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]  # paper: Eq. 49

@@ -156,6 +156,14 @@ class CooperativePredictionParams:
             (docs/cooperative.md).
         n_sim: N_sim of this mode's predictor (None: ``prediction.n_sim``). Ours: None;
             200 measured −0.009 ± 0.004 over the same 200 paired runs.
+        decision_distance: with ``braking``, a target commits to its manoeuvre at most this
+            far before an intersection, m, so Eq. 27 is evaluated at the slowest speed it
+            reaches braking over min(road ahead, decision_distance) (None: over the whole
+            road ahead, every later intersection getting its whole block). A target at
+            24 m/s then turns at later intersections but never U-turns there.
+        speed_cap: at the dynamics and all levels the samples drive no faster than
+            v_T,max (``TargetParams.v_max``): the tracking filter's speed overshoots it for
+            a few seconds after a turn or a jump of the detections, and the target cannot.
     """
 
     braking: bool = True
@@ -171,6 +179,8 @@ class CooperativePredictionParams:
     road_heading: bool = False
     road_hedge: float = 0.0
     n_sim: int | None = None
+    decision_distance: float | None = None
+    speed_cap: bool = False
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -419,6 +429,10 @@ def _validate_cooperative_prediction(c: CooperativePredictionParams) -> None:
     if not (math.isfinite(c.road_hedge) and 0.0 <= c.road_hedge < 1.0):
         raise ConfigError("prediction.cooperative.road_hedge",
                           f"must be in [0, 1), not {c.road_hedge!r}")
+    dd = c.decision_distance
+    if dd is not None and not (math.isfinite(dd) and dd >= 0.0):
+        raise ConfigError("prediction.cooperative.decision_distance",
+                          f"must be a finite number >= 0 or null, not {dd!r}")
 
 
 def _validate_cooperative(c: CooperativeParams) -> None:
