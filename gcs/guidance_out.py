@@ -18,7 +18,7 @@ Three profiles (``gcs.profile`` in the configuration, or ``auto`` from HEARTBEAT
   of the vehicles' clock. PX4 refuses OFFBOARD unless setpoints have streamed for a while
   (PX4 docs, "Offboard Mode": "the vehicle must be already receiving a stream of MAVLink
   setpoint messages before this mode can be engaged"), so the switch is requested only after
-  ``px4_prestream_s`` (1 s) of streaming, and again at most once a HEARTBEAT period until
+  ``px4_prestream_s`` (1.5 s) of streaming, and again at most once a HEARTBEAT period until
   the switch shows; a stream slower than 2 Hz makes PX4 leave OFFBOARD.
 - ``position`` -- for autopilots that refuse attitude targets: MAV_CMD_DO_REPOSITION
   (COMMAND_INT) to the point of the planned path at least 2·R_min ahead. A nearer point lies
@@ -186,7 +186,10 @@ class GuidanceOutput:
         resend_s: re-send the last setpoint after this much vehicles' time without one, s
             (ArduPlane: well inside the 3 s override timeout).
         stream_hz: PX4 setpoint rate on the vehicles' clock, Hz (>= 5).
-        px4_prestream_s: stream this long before requesting OFFBOARD, s.
+        px4_prestream_s: stream this long before requesting OFFBOARD, s. PX4 "enables
+            offboard control only after receiving the signal for more than a second" (PX4
+            docs, "Offboard Mode"); half a second more keeps a request sent after 1 s of the
+            vehicles' clock, which reaches PX4 late by the link's latency, from being refused.
         px4_mode_retry_s: ask for OFFBOARD again only this long after the last request, s
             (a HEARTBEAT period: the accepted switch shows in the next HEARTBEAT).
     """
@@ -199,7 +202,7 @@ class GuidanceOutput:
     r_min: float
     resend_s: float = 1.5
     stream_hz: float = 10.0
-    px4_prestream_s: float = 1.0
+    px4_prestream_s: float = 1.5
     px4_mode_retry_s: float = 1.0
     _bank: float | None = None
     _point: tuple[float, float] | None = None

@@ -97,12 +97,13 @@ def test_px4_streams_before_it_asks_for_offboard() -> None:
     assert out.mode_request(0.0, PX4_HOLD) is None  # not streaming yet
     t = 0.0
     sent = []
-    while t < 1.0:
+    # PX4 engages OFFBOARD after more than a second of stream; asked at 1.5 s, not before.
+    while t < 1.5:
         sent += out.keepalive(t)
         assert out.mode_request(t, PX4_HOLD) is None
         t = round(t + 0.1, 6)
-    assert len(sent) >= 5  # >= 5 Hz over the first second
-    request = out.mode_request(1.0, PX4_HOLD)
+    assert len(sent) >= 7  # >= 5 Hz
+    request = out.mode_request(1.5, PX4_HOLD)
     assert request is not None and request.command == M.MAV_CMD_DO_SET_MODE
     assert request.params == (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6.0, 0.0)  # OFFBOARD
     assert out.mode_request(2.0, PX4_OFFBOARD) is None
