@@ -8,7 +8,10 @@ daemon and is treated as hostile until it has passed, in order:
 3. the JSON Schema of its topic, docs/schemas/detection.schema.json or cmd.schema.json
    (``schema``): required fields, types, integer ranges, no unknown fields;
 4. finite numbers (``not_finite``: NaN, ±Infinity and numbers too large for a float, which
-   Python's JSON reader accepts although JSON has none) and WGS-84 ranges (``out_of_range``).
+   Python's JSON reader accepts although JSON has none) and physical ranges (``out_of_range``):
+   WGS-84 latitude and longitude, and a cue's ``sigma`` (at most ``max_sigma``) and speed
+   (``hypot(vn, ve)`` at most ``max_speed``). Unbounded, a cue's σ² overflows the track
+   estimator's covariance; the daemon passes bounds from the map and the target model.
 
 What needs the daemon's state -- the operating area, the vehicles' clock -- is judged by
 :func:`detection_in_map`: ``outside_area``, ``future``, ``stale`` and ``no_clock`` (no
@@ -27,6 +30,8 @@ from typing import Any, Literal
 from planner.errors import PlannerError
 
 __all__ = [
+    "MAX_CUE_SIGMA",
+    "MAX_CUE_SPEED",
     "REJECT_REASONS",
     "DetectionDoc",
     "InputRejected",
@@ -53,6 +58,10 @@ _COMMAND_FIELDS: dict[str, frozenset[str]] = {
     "cue": frozenset({"cmd", "lat", "lon", "vn", "ve", "sigma"}),
 }
 _MAX_UINT64 = 2**64 - 1
+MAX_CUE_SIGMA = 100_000.0
+"""The largest cue ``sigma`` any map admits, m (also docs/schemas/cmd.schema.json's)."""
+MAX_CUE_SPEED = 100.0
+"""The largest cue ``vn``/``ve`` any target admits, m/s (also the schema's)."""
 
 
 class InputRejected(PlannerError, ValueError):
@@ -202,8 +211,15 @@ def parse_detection(payload: bytes | str, *, max_bytes: int = 4096) -> Detection
                         velocity=velocity, h_acc=h_acc, sysid=sysid)
 
 
-def parse_operator_command(payload: bytes | str, *, max_bytes: int = 4096) -> OperatorCommand:
+def parse_operator_command(payload: bytes | str, *, max_bytes: int = 4096,
+                           max_sigma: float = MAX_CUE_SIGMA,
+                           max_speed: float = math.inf) -> OperatorCommand:
     """Check one operator command (docs/schemas/cmd.schema.json).
+
+    Args:
+        max_sigma: the largest cue ``sigma`` accepted, m.
+        max_speed: the largest cue speed ``hypot(vn, ve)`` accepted, m/s (each of ``vn``
+            and ``ve`` is at most :data:`MAX_CUE_SPEED` regardless, as in the schema).
 
     Raises:
         InputRejected: too large, not JSON, not the schema, not finite, or out of range.
@@ -233,6 +249,16 @@ def parse_operator_command(payload: bytes | str, *, max_bytes: int = 4096) -> Op
             sigma = _number(doc, "sigma")
             if sigma is not None and sigma <= 0:
                 raise InputRejected("schema", f"sigma {sigma} must be > 0")
-            return OperatorCommand("cue", lat=lat, lon=lon, vn=_number(doc, "vn") or 0.0,
-                                   ve=_number(doc, "ve") or 0.0,
+            if sigma is not None and sigma > min(max_sigma, MAX_CUE_SIGMA):
+                raise InputRejected("out_of_range", f"sigma {sigma:g} m > "
+                                                    f"{min(max_sigma, MAX_CUE_SIGMA):g} m")
+            vn, ve = _number(doc, "vn") or 0.0, _number(doc, "ve") or 0.0
+            for key, v in (("vn", vn), ("ve", ve)):
+                if abs(v) > MAX_CUE_SPEED:
+                    raise InputRejected("out_of_range", f"{key} {v:g} m/s outside "
+                                                        f"±{MAX_CUE_SPEED:g}")
+            if math.hypot(vn, ve) > max_speed:
+                raise InputRejected("out_of_range", f"speed {math.hypot(vn, ve):g} m/s > "
+                                                    f"{max_speed:g} m/s")
+            return OperatorCommand("cue", lat=lat, lon=lon, vn=vn, ve=ve,
                                    sigma=sigma if sigma is not None else 10.0)

@@ -134,6 +134,60 @@ def test_operator_commands_are_checked_against_their_schema() -> None:
             parse_operator_command(bad, max_bytes=200_000)
 
 
+CMD_SCHEMA = json.loads((SCHEMAS / "cmd.schema.json").read_text())
+
+
+def test_a_cue_with_an_unphysical_sigma_or_speed_is_refused() -> None:
+    # sigma² of 1e200 overflows the track estimator's covariance.
+    for bad, reason in (('{"cmd": "cue", "lat": 40.7, "lon": -74, "sigma": 1e200}', "out_of_range"),
+                        ('{"cmd": "cue", "lat": 40.7, "lon": -74, "sigma": 1e308}', "out_of_range"),
+                        ('{"cmd": "cue", "lat": 40.7, "lon": -74, "vn": 1e200}', "out_of_range"),
+                        ('{"cmd": "cue", "lat": 40.7, "lon": -74, "ve": -101}', "out_of_range"),
+                        ('{"cmd": "cue", "lat": 40.7, "lon": -74, "sigma": 1e400}', "not_finite")):
+        with pytest.raises(InputRejected) as info:
+            parse_operator_command(bad)
+        assert info.value.reason == reason, bad
+    # The daemon's bounds: the operating area's size and twice v_T,max.
+    cue = '{"cmd": "cue", "lat": 40.7, "lon": -74, "vn": 30, "ve": 40, "sigma": 5000}'
+    assert parse_operator_command(cue).sigma == 5000.0
+    for kwargs in ({"max_sigma": 4000.0}, {"max_speed": 49.0}):
+        with pytest.raises(InputRejected) as info:
+            parse_operator_command(cue, **kwargs)  # type: ignore[arg-type]
+        assert info.value.reason == "out_of_range"
+    ok = parse_operator_command(cue, max_sigma=5000.0, max_speed=50.0)
+    assert (ok.vn, ok.ve, ok.sigma) == (30.0, 40.0, 5000.0)
+
+
+CMD_CASES = [
+    ({"cmd": "pause"}, True), ({"cmd": "resume"}, True),
+    ({"cmd": "level", "level": "road"}, True), ({"cmd": "planner", "planner": "cooperative"}, True),
+    ({"cmd": "cue", "lat": 40.7, "lon": -74.0}, True),
+    ({"cmd": "cue", "lat": -90, "lon": 180, "vn": -100, "ve": 100, "sigma": 100_000}, True),
+    ({"cmd": "planner", "planner": 5}, False), ({"cmd": "planner", "level": "x"}, False),
+    ({"cmd": "planner", "planner": ""}, False), ({"cmd": "planner", "planner": "p" * 65}, False),
+    ({"cmd": "pause", "now": True}, False), ({"cmd": "resume", "level": "road"}, False),
+    ({"cmd": "level", "level": "everything"}, False), ({"cmd": "level"}, False),
+    ({"cmd": "cue", "lat": 95, "lon": 0}, False), ({"cmd": "cue", "lat": 0, "lon": -181}, False),
+    ({"cmd": "cue", "lat": 0}, False), ({"cmd": "cue", "lat": 0, "lon": 0, "sigma": 0}, False),
+    ({"cmd": "cue", "lat": 0, "lon": 0, "sigma": 1e200}, False),
+    ({"cmd": "cue", "lat": 0, "lon": 0, "vn": 1e200}, False),
+    ({"cmd": "cue", "lat": 0, "lon": 0, "ve": "1"}, False),
+    ({"cmd": "cue", "lat": 0, "lon": 0, "extra": 1}, False),
+    ({"cmd": "rm -rf"}, False), ({"cmd": 1}, False), ({}, False), ([], False),
+]
+
+
+@pytest.mark.parametrize(("doc", "valid"), CMD_CASES)
+def test_the_cmd_schema_agrees_with_the_parser(doc: Any, valid: bool) -> None:
+    assert jsonschema.Draft202012Validator(CMD_SCHEMA).is_valid(doc) is valid
+    try:
+        parse_operator_command(json.dumps(doc))
+        accepted = True
+    except InputRejected:
+        accepted = False
+    assert accepted is valid
+
+
 # -- detections: properties -----------------------------------------------------------------
 
 json_values = st.recursive(
