@@ -6,8 +6,13 @@ raw MAVLink frame. There is no file header and no record length; a reader finds 
 length from the MAVLink header.
 
 Segments of one run, in write order: ``NAME.tlog``, ``NAME.1.tlog``, ``NAME.2.tlog``, ...
-A segment is closed (flushed and fsync'ed) before it would exceed ``max_bytes``; a record is
-never split across segments. Writes are buffered and flushed whenever the timestamp of the
+A run never overwrites another: with ``unique=True`` a run whose name is taken (by any
+segment of an earlier run) is written as the first free of ``NAME-1.tlog``, ``NAME-2.tlog``,
+... instead (whose segments are ``NAME-1.1.tlog``, ...), chosen with exclusive creation so
+that two writers started at once never share a name.
+
+A segment is closed (flushed and fsync'ed) before it would exceed ``max_bytes``; a record
+is never split across segments. Writes are buffered and flushed whenever the timestamp of the
 record being written is at least ``flush_interval_us`` past the last flush, and on close.
 
 As the MAVLink devguide asks of telemetry logs ("Message Signing: Logging"), frames are
@@ -33,9 +38,11 @@ from gcs.mavlink.events import Direction
 
 __all__ = [
     "DEFAULT_MAX_BYTES",
+    "MAX_RUN_NAMES",
     "TlogRecord",
     "TlogWriter",
     "read_tlog",
+    "run_path",
     "segment_path",
     "tlog_segments",
 ]
@@ -44,6 +51,16 @@ logger = logging.getLogger(__name__)
 
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 _STAMP = struct.Struct(">Q")
+MAX_RUN_NAMES = 10_000
+"""How many ``NAME-n`` names a ``unique`` writer tries before it gives up."""
+
+
+def run_path(path: str | Path, n: int) -> Path:
+    """The ``n``-th alternative name of a run: 0 is ``path`` itself, n is ``STEM-n.SUFFIX``."""
+    path = Path(path)
+    if n == 0:
+        return path
+    return path.with_name(f"{path.stem}-{n}{path.suffix}")
 
 
 def segment_path(path: str | Path, index: int) -> Path:
@@ -74,13 +91,17 @@ class TlogWriter:
     Args:
         path: the first segment, e.g. ``runs/2024-05-01T10-00-00.tlog``. Neither it nor any
             numbered segment of it may exist: a run never overwrites another.
+        unique: when ``path`` (or a segment of it) exists, write the run under the first free
+            :func:`run_path` name instead of raising (:attr:`base` says which).
         max_bytes: segment size limit in bytes (>= 1).
         flush_interval_us: flush when a record's timestamp is this far past the last flush.
         keep_signatures: log frames exactly as sent/received (signatures and SETUP_SIGNING
             keys included) instead of sanitized.
 
     Raises:
-        FileExistsError: a segment of this run already exists.
+        FileExistsError: a segment of this run already exists (without ``unique``, or when
+            every name up to :data:`MAX_RUN_NAMES` is taken).
+        OSError: the file cannot be created.
     """
 
     def __init__(
@@ -90,23 +111,44 @@ class TlogWriter:
         max_bytes: int = DEFAULT_MAX_BYTES,
         flush_interval_us: int = 1_000_000,
         keep_signatures: bool = False,
+        unique: bool = False,
     ) -> None:
         if max_bytes < 1:
             raise ValueError(f"max_bytes must be >= 1, got {max_bytes}")
         if flush_interval_us < 0:
             raise ValueError(f"flush_interval_us must be >= 0, got {flush_interval_us}")
-        self._base = Path(path)
-        existing = tlog_segments(self._base)
-        if existing:
-            raise FileExistsError(f"telemetry log segment {existing[0]} already exists")
         self._max_bytes = max_bytes
         self._flush_interval_us = flush_interval_us
         self._keep_signatures = keep_signatures
         self._index = 0
-        self._file: IO[bytes] | None = self._open(0)
+        self._file: IO[bytes] | None = None
+        for n in range(MAX_RUN_NAMES if unique else 1):
+            self._base = run_path(path, n)
+            existing = tlog_segments(self._base)
+            if existing:
+                if not unique:
+                    raise FileExistsError(f"telemetry log segment {existing[0]} already exists")
+                continue
+            try:
+                self._file = self._open(0)
+            except FileExistsError:
+                if not unique:
+                    raise
+                continue  # created by another writer since tlog_segments looked
+            break
+        if self._file is None:
+            raise FileExistsError(f"telemetry log {path}: every name up to "
+                                  f"{run_path(path, MAX_RUN_NAMES - 1).name} is taken")
+        if self._base != Path(path):
+            logger.info("telemetry log %s exists; this run is %s", path, self._base)
         self._size = 0
         self._last_flush_us: int | None = None
         self._records = 0
+
+    @property
+    def base(self) -> Path:
+        """The run's first segment (``path``, or the free name ``unique`` chose)."""
+        return self._base
 
     @property
     def path(self) -> Path:

@@ -232,6 +232,28 @@ def test_a_run_never_overwrites_another(tmp_path: Path) -> None:
         TlogWriter(path)
 
 
+def test_a_unique_run_takes_the_next_free_name_and_keeps_the_old_run(tmp_path: Path) -> None:
+    path = tmp_path / "gcs.tlog"
+    records = conversation(4)
+    write_log(path, records[:2])
+    before = path.read_bytes()
+    # A restart with the same name: a new run, the old one untouched.
+    with TlogWriter(path, unique=True) as second:
+        assert second.base == tmp_path / "gcs-1.tlog"
+        for t_us, raw in records[2:]:
+            second.write(raw, t_us=t_us)
+    assert path.read_bytes() == before
+    assert [r.t_us for r in read_tlog(tmp_path / "gcs-1.tlog")] == [t for t, _ in records[2:]]
+    # A name is taken by any segment of a run, and two writers open at once never share one.
+    segment_path(tmp_path / "gcs-2.tlog", 1).write_bytes(b"")
+    with TlogWriter(path, unique=True) as a, TlogWriter(path, unique=True, max_bytes=40) as b:
+        assert (a.base.name, b.base.name) == ("gcs-3.tlog", "gcs-4.tlog")
+        for t_us, raw in records:
+            b.write(raw, t_us=t_us)
+        assert b.segments[1] == tmp_path / "gcs-4.1.tlog"  # its segments follow its name
+    assert tlog_segments(path) == [path]
+
+
 def test_close_is_idempotent_and_writes_after_close_fail(tmp_path: Path) -> None:
     log = TlogWriter(tmp_path / "closed.tlog")
     log.close()
