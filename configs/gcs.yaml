@@ -22,10 +22,11 @@ gcs:
   command_timeout: 1.0         # s per COMMAND_ACK wait
   command_attempts: 3
   detection_max_age: 5.0       # s behind the newest telemetry: an MQTT detection is stale
+  detection_max_future: 2.0    # s ahead of the newest telemetry: an MQTT detection is refused
   detection_sources: [mavlink, mqtt]
   safe_mode: loiter            # on exit and pause
   planner_seed: 0
-  tlog_dir: runs
+  tlog_dir: runs               # gcs-<time>.tlog; a taken name becomes gcs-<time>-1.tlog, ...
   tlog_max_bytes: 67108864     # 64 MiB per segment
   mqtt:
     host: null                 # e.g. 127.0.0.1; null: no broker
@@ -33,8 +34,23 @@ gcs:
     prefix: persense           # {prefix}/detections/{target}, {prefix}/cmd, {prefix}/status
     target: "+"                # which target ids to subscribe to
     status_hz: 1.0
+    max_payload: 4096          # bytes; a larger detection or command is refused unread
+    reconnect_initial: 0.5     # s, first reconnect delay (doubled, jittered) ...
+    reconnect_max: 10.0        # s ... up to this
+    client_id: null            # MQTT client identifier; null: the client library's
+    username: null             # null: anonymous (docs/security.md)
+    password_file: null        # first line is the password; needs username
+    tls_ca: null               # CA certificate (PEM) of the broker; null: no TLS
+    tls_cert: null             # client certificate and ...
+    tls_key: null              # ... its key, for brokers that require one (need tls_ca)
   geofence:
     polygon: null              # [[x, y], ...] map frame, m; null: the map's extent + margin
     margin: 1000.0             # m
     min_altitude: 60.0         # m above home
     min_separation: 10.0       # m; each UAV flies its own altitude at least this far apart
+    buffer: null               # m a planned path stays inside the boundary; null: 2 R_min
+  signing:                     # MAVLink 2 signing of every link (docs/security.md)
+    key_file: null             # passphrase file (first line); null: unsigned links
+    accept_unsigned: false     # with a key, also act on unsigned packets
+    unsigned_message_ids: []   # accepted unsigned anyway, e.g. [109] for SiK RADIO_STATUS
+    link_id: 0                 # the link id in our signatures

@@ -192,6 +192,33 @@ class GcsSettings:
             raise ConfigError("gcs.signing.link_id", "must be 0..255")
         if not all(0 <= i < 2**24 for i in self.signing.unsigned_message_ids):
             raise ConfigError("gcs.signing.unsigned_message_ids", "message ids are 0..2^24-1")
+        if self.tlog_max_bytes < 1:
+            raise ConfigError("gcs.tlog_max_bytes", "must be >= 1 (bytes per tlog segment)")
+        if self.planner_seed < 0:
+            raise ConfigError("gcs.planner_seed", "must be >= 0 (a numpy SeedSequence seed)")
+        _check_geofence(self.geofence)
+        check_topic_level(self.mqtt.prefix, "gcs.mqtt.prefix", levels=True)
+        if self.mqtt.target != "+":
+            check_topic_level(self.mqtt.target, "gcs.mqtt.target", levels=False)
+
+
+def check_topic_level(name: str, field: str, *, levels: bool) -> None:
+    """Raise ConfigError (naming ``field``) unless ``name`` may stand in a topic the daemon
+    subscribes to and publishes on (MQTT 3.1.1 section 4.7): not empty, no wildcard ``+`` or
+    ``#``, no NUL, not a ``$`` topic (the broker's own, section 4.7.2), at most 65535 bytes;
+    with ``levels=False``, also a single level (no ``/``)."""
+    if not name:
+        raise ConfigError(field, "must not be empty")
+    if "+" in name or "#" in name:
+        raise ConfigError(field, f"{name!r}: the wildcards + and # are not allowed in a topic")
+    if "\0" in name:
+        raise ConfigError(field, "must not contain NUL")
+    if name.startswith("$"):
+        raise ConfigError(field, f"{name!r}: topics starting with $ are the broker's")
+    if not levels and "/" in name:
+        raise ConfigError(field, f"{name!r}: must be a single topic level (no /) or +")
+    if len(name.encode("utf-8", "surrogatepass")) > 60000:
+        raise ConfigError(field, "is too long for an MQTT topic")
 
 
 def gcs_settings(settings: Settings) -> GcsSettings:
@@ -212,13 +239,76 @@ def vehicle_altitude(planner: PlannerConfig, index: int) -> float:
     return alts[index % len(alts)] + span * (index // len(alts))
 
 
+def _check_simple(poly: np.ndarray) -> None:
+    """Raise ConfigError when two non-adjacent edges of ``poly`` (N, 2) cross or touch: a
+    self-intersecting boundary has no single inside."""
+    n = len(poly)
+    edges = [(poly[i], poly[(i + 1) % n]) for i in range(n)]
+
+    def orient(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> float:
+        return float((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+
+    def on(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> bool:
+        return bool(min(a[0], b[0]) <= c[0] <= max(a[0], b[0])
+                    and min(a[1], b[1]) <= c[1] <= max(a[1], b[1]))
+
+    for i in range(n):
+        for j in range(i + 1, n):
+            if j == i + 1 or (i == 0 and j == n - 1):
+                continue  # adjacent edges share a vertex
+            (p1, p2), (q1, q2) = edges[i], edges[j]
+            d1, d2 = orient(q1, q2, p1), orient(q1, q2, p2)
+            d3, d4 = orient(p1, p2, q1), orient(p1, p2, q2)
+            if ((d1 > 0 > d2 or d1 < 0 < d2) and (d3 > 0 > d4 or d3 < 0 < d4)) or (
+                    (d1 == 0 and on(q1, q2, p1)) or (d2 == 0 and on(q1, q2, p2))
+                    or (d3 == 0 and on(p1, p2, q1)) or (d4 == 0 and on(p1, p2, q2))):
+                raise ConfigError("gcs.geofence.polygon",
+                                  f"edges {i} and {j} cross: the boundary must not "
+                                  "intersect itself")
+
+
+def _polygon(g: GeofenceSettings) -> np.ndarray:
+    assert g.polygon is not None
+    try:
+        poly = np.array([list(p) for p in g.polygon], dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError("gcs.geofence.polygon", "vertices are [x, y] pairs") from None
+    if poly.ndim != 2 or poly.shape[1] != 2:
+        raise ConfigError("gcs.geofence.polygon", "vertices are [x, y] pairs")
+    if not np.isfinite(poly).all():
+        raise ConfigError("gcs.geofence.polygon", "vertices must be finite numbers")
+    if len(poly) < 3:
+        raise ConfigError("gcs.geofence.polygon", "needs at least 3 [x, y] vertices")
+    _check_simple(poly)
+    return poly
+
+
+def _check_geofence(g: GeofenceSettings) -> None:
+    """Every ``gcs.geofence`` field in range (the polygon's area is Geofence's check)."""
+    if g.polygon is not None:
+        _polygon(g)
+    # A negative margin would turn the rectangle inside out (and, past half the map's size,
+    # enlarge it): an area inside the map is given as a polygon instead.
+    if not (math.isfinite(g.margin) and g.margin >= 0):
+        raise ConfigError("gcs.geofence.margin", "must be a number >= 0 (m); for an area "
+                                                 "inside the map give a polygon")
+    if not (math.isfinite(g.min_altitude) and g.min_altitude >= 0):
+        raise ConfigError("gcs.geofence.min_altitude", "must be a number >= 0 (m above home)")
+    if not (math.isfinite(g.min_separation) and g.min_separation >= 0):
+        raise ConfigError("gcs.geofence.min_separation", "must be a number >= 0")
+    if g.buffer is not None and not (math.isfinite(g.buffer) and g.buffer >= 0):
+        raise ConfigError("gcs.geofence.buffer", "must be a number >= 0")
+
+
 def geofence_for(gcs: GcsSettings, city: CityMap, planner: PlannerConfig) -> Geofence:
-    """The operating area of the settings (the map's extent plus margin when unset)."""
+    """The operating area of the settings (the map's extent plus margin when unset).
+
+    Raises:
+        ConfigError: a geofence field is out of range (names it).
+    """
     g = gcs.geofence
     if g.polygon is not None:
-        poly = np.array([list(p) for p in g.polygon], dtype=float)
-        if poly.ndim != 2 or poly.shape[1] != 2:
-            raise ConfigError("gcs.geofence.polygon", "vertices are [x, y] pairs")
+        poly = _polygon(g)
     else:
         x0, y0, x1, y1 = city.extent
         m = g.margin

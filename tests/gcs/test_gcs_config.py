@@ -1,0 +1,74 @@
+"""The ``gcs:`` section: configs/gcs.yaml lists every field with its default; every field is
+range-checked at start-up with an error that names it."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from gcs.gcs_config import GcsSettings, gcs_settings
+from gcs.settings import load_settings
+from planner.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[2]
+# configs/gcs.yaml's values that are not the defaults: an example deployment.
+EXAMPLE = {"vehicles": [1, 2]}
+
+
+def _defaults(cls: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        value = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if dataclasses.is_dataclass(value):
+            out[f.name] = _defaults(type(value))
+        else:
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def test_configs_gcs_yaml_lists_every_field_with_its_default() -> None:
+    doc = yaml.safe_load((ROOT / "configs" / "gcs.yaml").read_text(encoding="utf-8"))["gcs"]
+    assert doc == {**_defaults(GcsSettings), **EXAMPLE}
+    gcs = gcs_settings(load_settings(ROOT / "configs" / "gcs.yaml"))
+    assert dataclasses.replace(gcs, vehicles=()) == GcsSettings()
+
+
+@pytest.mark.parametrize(("text", "field"), [
+    ("geofence: {margin: -5000}", "gcs.geofence.margin"),
+    ("geofence: {margin: .inf}", "gcs.geofence.margin"),
+    ("geofence: {min_altitude: -1}", "gcs.geofence.min_altitude"),
+    ("geofence: {min_separation: -1}", "gcs.geofence.min_separation"),
+    ("geofence: {buffer: -1}", "gcs.geofence.buffer"),
+    ("geofence: {polygon: [[0, 0], [100, 100], [100, 0], [0, 100]]}", "gcs.geofence.polygon"),
+    ("geofence: {polygon: [[0, 0], [100, 0]]}", "gcs.geofence.polygon"),
+    ("geofence: {polygon: [[0, 0], [.nan, 0], [0, 100]]}", "gcs.geofence.polygon"),
+    ("tlog_max_bytes: 0", "gcs.tlog_max_bytes"),
+    ("planner_seed: -1", "gcs.planner_seed"),
+    ("mqtt: {prefix: 'a/#'}", "gcs.mqtt.prefix"),
+    ("mqtt: {prefix: 'a/+/b'}", "gcs.mqtt.prefix"),
+    ("mqtt: {prefix: ''}", "gcs.mqtt.prefix"),
+    ("mqtt: {prefix: '$SYS'}", "gcs.mqtt.prefix"),
+    ("mqtt: {target: 'a/b'}", "gcs.mqtt.target"),
+    ("mqtt: {target: '#'}", "gcs.mqtt.target"),
+    ("mqtt: {target: '1+'}", "gcs.mqtt.target"),
+    ("mqtt: {target: ''}", "gcs.mqtt.target"),
+])
+def test_each_out_of_range_field_is_named(tmp_path: Path, text: str, field: str) -> None:
+    file = tmp_path / "bad.yaml"
+    file.write_text(f"gcs: {{{text}}}\n", encoding="utf-8")
+    with pytest.raises(ConfigError) as info:
+        gcs_settings(load_settings(file))
+    assert info.value.field == f"{file}: {field}", info.value
+
+
+def test_valid_topics_and_fences_are_accepted(tmp_path: Path) -> None:
+    file = tmp_path / "ok.yaml"
+    file.write_text("gcs:\n  mqtt: {prefix: site/a, target: '7'}\n"
+                    "  geofence: {margin: 0, polygon: [[0, 0], [100, 0], [100, 100], [0, 100]]}\n",
+                    encoding="utf-8")
+    gcs = gcs_settings(load_settings(file))
+    assert (gcs.mqtt.prefix, gcs.mqtt.target, gcs.geofence.margin) == ("site/a", "7", 0.0)
