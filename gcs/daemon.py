@@ -570,9 +570,10 @@ class GcsDaemon:
         # Every live vehicle in its guidance mode reports step T (a vehicle discovered in
         # this very step may not have sent its state yet); planned are those that did.
         guided = self._guided()
+        wait_camera = self.gcs.wait_for_camera
         complete = bool(guided) and all(
             v.has_state and v.state_t >= t_step - _EPS
-            and (not self.gcs.wait_for_camera or v.camera_t >= t_step - _EPS)
+            and (not wait_camera or not v.camera_every_frame or v.camera_t >= t_step - _EPS)
             for v in guided)
         planned = [v for v in guided if v.has_state]
         # Awaited as well: vehicles not yet discovered, and, after a clock reset, those
@@ -583,9 +584,24 @@ class GcsDaemon:
             return
         if not complete or expected:
             self.counters.steps_short += 1
+            if wait_camera:
+                self._sightings_only(guided, t_step)
         self._step(t_step, planned)
         self._step_reached = None
         self._next_k = max(self._next_k + 1, math.floor(clock / dt + _EPS))
+
+    def _sightings_only(self, guided: list[VehicleSession], t_step: float) -> None:
+        """Vehicles whose state of ``t_step`` came but not its camera frame, after the whole
+        grace: their cameras report sightings only (CAMERA_TRACKING_GEO_STATUS is "sent
+        while in active tracking"; IDLE frames are a lockstep simulator's), so the next steps
+        do not wait for their frames, until an IDLE frame shows they report every frame."""
+        for v in guided:
+            if (v.camera_every_frame and v.has_state and v.state_t >= t_step - _EPS
+                    and v.camera_t < t_step - _EPS):
+                v.camera_every_frame = False
+                logger.info("vehicle %d: no camera frame with its state of t=%.1f; steps "
+                            "no longer wait for its frames (a camera reporting sightings "
+                            "only)", v.system_id, t_step)
 
     def _step(self, t_step: float, planned: list[VehicleSession]) -> None:
         ms = ms_from_seconds(t_step)

@@ -68,6 +68,9 @@ class VehicleSession:
         boot_unix_us: Unix µs at time_boot_ms = 0, from SYSTEM_TIME (None until heard).
         last_seen: shell clock of the last message, s. live: in planning (not lost).
         camera_t: vehicles' time of the last CAMERA_TRACKING_GEO_STATUS, s.
+        camera_every_frame: its camera reports every frame, IDLE when it sees nothing, so a
+            step may wait for its frame; False once a step's state came without the frame
+            (a camera that reports sightings only), True again at its next IDLE frame.
     """
 
     system_id: int
@@ -87,6 +90,7 @@ class VehicleSession:
     last_seen: float = -math.inf
     live: bool = True
     camera_t: float = -math.inf
+    camera_every_frame: bool = True
 
     @property
     def has_state(self) -> bool:
@@ -253,6 +257,7 @@ class Fleet:
         if old == -math.inf or t >= old - REBOOT_S:
             return []
         v.position_t = v.attitude_t = v.camera_t = -math.inf
+        v.camera_every_frame = True
         v.boot_unix_us = None
         return [VehicleRebooted(v.system_id, old, t)]
 
@@ -267,6 +272,7 @@ class Fleet:
             # rebooted meanwhile (a restarted simulator), so its times are of the old boot.
             old = v.clock_t
             v.position_t = v.attitude_t = v.camera_t = -math.inf
+            v.camera_every_frame = True
             v.boot_unix_us = None
             events.append(VehicleRebooted(v.system_id, old, fleet_t))
         return events
@@ -277,6 +283,7 @@ class Fleet:
         t = v.clock_t if v.clock_t > -math.inf else 0.0
         v.camera_t = t
         if not msg.tracking_status & M.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE:
+            v.camera_every_frame = True  # an IDLE frame: this camera reports every frame
             return [CameraReport(v.system_id, t, None)]
         if not _lat_lon_ok(msg.lat, msg.lon):
             return []  # an ACTIVE report without a WGS-84 position is no detection

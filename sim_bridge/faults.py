@@ -18,6 +18,7 @@ ground) or ``both`` (default). ``pause`` freezes the whole simulator (no ``uav``
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -112,8 +113,10 @@ def parse_fault_schedule(raw: Any, *, n_uavs: int, where: str = "faults") -> Fau
             duration = float(entry["duration"])
         except (KeyError, TypeError, ValueError):
             raise ConfigError(at, "needs numeric 'start' and 'duration'") from None
-        if start < 0 or duration <= 0:
-            raise ConfigError(at, "needs start >= 0 and duration > 0")
+        if not (math.isfinite(start) and start >= 0):
+            raise ConfigError(f"{at}.start", f"must be a finite number >= 0, not {start}")
+        if not (math.isfinite(duration) and duration > 0):
+            raise ConfigError(f"{at}.duration", f"must be a finite number > 0, not {duration}")
         uav = entry.get("uav")
         if kind is FaultKind.PAUSE:
             if uav is not None:

@@ -20,6 +20,7 @@ seed, map, behaviour and commands.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Collection
 from dataclasses import dataclass, field
@@ -28,8 +29,10 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
+from gcs.gcs_config import vehicle_altitude
 from planner.citymap import CityMap
 from planner.config import PlannerConfig
+from planner.errors import ConfigError
 from planner.visibility import VisibilityModel
 
 from .closed_loop import ScenarioSpec, initial_uav_states, trace_columns
@@ -59,6 +62,18 @@ class CameraParams:
     sigma_alt: float = 2.0
     sigma_vel: float = 0.5
     range: float | None = None
+
+    def __post_init__(self) -> None:
+        # A zero noise is a perfect camera; a zero rate or range is no camera at all.
+        for name, low_ok in (("rate_hz", False), ("sigma", True), ("sigma_alt", True),
+                             ("sigma_vel", True), ("range", False)):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if not (math.isfinite(value) and (value >= 0 if low_ok else value > 0)):
+                raise ConfigError(f"sim.camera.{name}",
+                                  f"must be a finite number {'>=' if low_ok else '>'} 0, "
+                                  f"not {value}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -177,6 +192,12 @@ class Simulator:
         t0 = self.target.state
         starts = initial_uav_states(np.array([t0.x, t0.y]), spec, planner,
                                     np.random.default_rng(uav_ss))
+        # Each vehicle starts at the altitude the daemon assigns it and climbs it to
+        # (gcs_config.vehicle_altitude: planner.uav.altitudes, further cycles stacked above),
+        # so that a third UAV does not start at the first one's height; for as many UAVs as
+        # altitudes this is planner.uav.altitude(i), the campaign's start.
+        starts = [dataclasses.replace(s, z=vehicle_altitude(planner, i))
+                  for i, s in enumerate(starts)]
         self._noise = np.random.default_rng(noise_ss)
         self._camera_noise = np.random.default_rng(camera_ss)
         # PX4 leaves OFFBOARD when setpoints come slower than 2 Hz (PX4 user guide,
@@ -283,10 +304,12 @@ class Simulator:
         if self.config.cue and self.k == 0:
             out.append((0, _target_cue(origin, ts.x, ts.y, ts.vx, ts.vy, self.sigma, ms)))
         for i, v in enumerate(self.vehicles):
+            # Periodic messages due now (HEARTBEAT first) go before the step's camera frame,
+            # so that a ground station discovers every vehicle within step 0 (the first
+            # tick at t_k then finds them sent).
+            due = v.telemetry_due(self.t)
+            out += [(i, m) for m in due]
             if self.config.lockstep:
-                # Periodic messages due now (HEARTBEAT first) go before the step's state,
-                # so that a ground station discovers every vehicle within step 0.
-                out += [(i, m) for m in v.telemetry_due(self.t)]
                 out += [(i, m) for m in v.step_telemetry(self.t)]
             if self.faults.camera_off(i, self.t):
                 continue
@@ -294,6 +317,13 @@ class Simulator:
                 if self.config.lockstep:
                     out.append((i, _camera_idle()))
                 continue
+            if not self.config.lockstep and not {"GLOBAL_POSITION_INT", "ATTITUDE"} <= {
+                    m.get_type() for m in due}:
+                # CAMERA_TRACKING_GEO_STATUS has no time field: a ground station stamps a
+                # frame with the state report before it. In real time the requested streams
+                # need not fall on t_k, so a frame comes after the state of its own time, as
+                # in lockstep, not after a report up to a stream period older.
+                out += [(i, m) for m in v.step_telemetry(self.t)]
             x, y = ts.x + eps[i, 0], ts.y + eps[i, 1]
             lat, lon, _ = origin.to_geodetic(x, y, 0.0)
             s = states[i]

@@ -11,6 +11,7 @@ import asyncio
 import dataclasses
 import logging
 import math
+import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -19,7 +20,9 @@ from typing import Any
 from gcs.commands._args import host_port
 from gcs.mavlink import (
     Backoff,
+    LinkUrlError,
     SigningConfig,
+    SigningKeyError,
     UdpInUrl,
     UdpOutUrl,
     parse_link_url,
@@ -31,7 +34,12 @@ from planner.config import dataclass_from_mapping
 from planner.errors import ConfigError
 from sim_bridge.faults import FaultSchedule, load_fault_schedule
 from sim_bridge.mavlink_vehicle import Autopilot, StreamRates
-from sim_bridge.sim_shell import DetectionPublisher, SimOutput, run_simulator
+from sim_bridge.sim_shell import (
+    DetectionPublisher,
+    SimOutput,
+    SimRunResult,
+    run_simulator,
+)
 from sim_bridge.simulator import CameraParams, SimConfig, Simulator
 from sim_bridge.target import BEHAVIOURS
 
@@ -115,6 +123,35 @@ class SimSection:
     camera: CameraParams = field(default_factory=CameraParams)
     rates: StreamRates = field(default_factory=StreamRates)
 
+    def __post_init__(self) -> None:
+        if not 1 <= self.uavs <= 250:
+            raise ConfigError("sim.uavs", f"must be 1..250, not {self.uavs}")
+        if self.seed < 0:
+            raise ConfigError("sim.seed", f"must be >= 0, not {self.seed}")
+        autopilots = [a.value for a in Autopilot]
+        if self.autopilot not in autopilots:
+            raise ConfigError("sim.autopilot", f"one of {autopilots}, not {self.autopilot!r}")
+        if not self.mavlink:
+            raise ConfigError("sim.mavlink", "needs at least one output URL")
+        for name in ("speed", "duration", "lockstep_timeout"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"sim.{name}", f"must be a finite number > 0, not {value}")
+        if self.initial_mode is not None and not 0 <= self.initial_mode <= _UINT32_MAX:
+            raise ConfigError("sim.initial_mode",
+                              f"a MAVLink custom_mode is 0..{_UINT32_MAX}, not "
+                              f"{self.initial_mode}")
+        # StreamRates: 0 disables a message (its documented meaning), a negative, NaN or
+        # infinite rate is an error.
+        for f in dataclasses.fields(self.rates):
+            hz = getattr(self.rates, f.name)
+            if not (math.isfinite(hz) and hz >= 0):
+                raise ConfigError(f"sim.rates.{f.name}",
+                                  f"must be a finite rate >= 0 Hz (0 disables), not {hz}")
+
+
+_UINT32_MAX = 2**32 - 1  # HEARTBEAT.custom_mode is a uint32_t
+
 
 def add_parser(sub: Any) -> None:
     p = sub.add_parser("sim", help="MAVLink 2 simulator of N fixed-wing UAVs and a ground target")
@@ -158,17 +195,55 @@ def add_parser(sub: Any) -> None:
 
 
 def _outputs_spec(section: SimSection, args: argparse.Namespace) -> list[tuple[str, list[int]]]:
+    """(URL, vehicle indices) of every output socket.
+
+    Raises:
+        ConfigError: naming ``--mavlink`` (or ``sim.mavlink``) or ``--port-per-vehicle``.
+    """
+    option = "--mavlink" if args.mavlink else "sim.mavlink"
     urls = list(args.mavlink or section.mavlink)
     everyone = list(range(section.uavs))
+    parsed = []
     for url in urls:
-        if not isinstance(parse_link_url(url), UdpInUrl | UdpOutUrl):
-            raise ConfigError("--mavlink", f"{url!r}: the simulator speaks UDP (udpin/udpout)")
+        try:
+            link = parse_link_url(url)
+        except LinkUrlError as exc:
+            raise ConfigError(option, str(exc)) from None
+        if not isinstance(link, UdpInUrl | UdpOutUrl):
+            raise ConfigError(option, f"{url!r}: the simulator speaks UDP (udpin/udpout)")
+        parsed.append(link)
     if args.port_per_vehicle is None:
         return [(u, everyone) for u in urls]
-    first = parse_link_url(urls[0])
-    assert isinstance(first, UdpInUrl | UdpOutUrl)
+    base, last = args.port_per_vehicle, args.port_per_vehicle + 10 * (section.uavs - 1)
+    if base < 1 or last > 65535:
+        raise ConfigError("--port-per-vehicle",
+                          f"ports {base}..{last} (BASE+10*i for {section.uavs} vehicles) "
+                          f"must lie in 1..65535")
+    first = parsed[0]
     scheme = "udpin" if isinstance(first, UdpInUrl) else "udpout"
-    return [(f"{scheme}:{first.host}:{args.port_per_vehicle + 10 * i}", [i]) for i in everyone]
+    return [(f"{scheme}:{first.host}:{base + 10 * i}", [i]) for i in everyone]
+
+
+def _signing(path: str) -> SigningConfig:
+    """The signing configuration of ``--signing-key`` (reads the file now)."""
+    try:
+        return SigningConfig(key=read_key_file(path))
+    except OSError as exc:
+        raise ConfigError("--signing-key", f"cannot read {path}: {exc.strerror or exc}"
+                          ) from None
+    except (SigningKeyError, UnicodeDecodeError) as exc:
+        raise ConfigError("--signing-key", str(exc)) from None
+
+
+def _check_truth_log(path: str) -> None:
+    """Create (empty) the ``--truth-log`` file now, so that a path that cannot be written
+    stops the simulator before it opens a socket."""
+    try:
+        with open(path, "w", encoding="utf-8"):
+            pass
+    except OSError as exc:
+        raise ConfigError("--truth-log", f"cannot write {path}: {exc.strerror or exc}"
+                          ) from None
 
 
 def _publisher(cfg: SimMqttSection) -> DetectionPublisher | None:
@@ -190,11 +265,19 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="persense sim: %(message)s", stream=sys.stderr)
     settings = load_settings(args.config)
-    section = dataclass_from_mapping(SimSection, settings.section("sim"), "sim")
+    try:
+        section = dataclass_from_mapping(SimSection, settings.section("sim"), "sim")
+    except ConfigError as exc:
+        raise ConfigError(f"{settings.path or '<defaults>'}: {exc.field}", exc.reason
+                          ) from None
     overrides = {k: getattr(args, k) for k in ("uavs", "behaviour", "seed", "autopilot",
                                                "speed", "duration", "initial_mode")
                  if getattr(args, k) is not None}
-    section = dataclasses.replace(section, **overrides)
+    try:
+        section = dataclasses.replace(section, **overrides)
+    except ConfigError as exc:
+        option = exc.field.removeprefix("sim.").replace("_", "-")
+        raise ConfigError(f"--{option}", exc.reason) from None
     broker = {k: getattr(args, f"mqtt_{k}") for k in ("topic", "username", "password_file",
                                                        "tls_ca", "tls_cert", "tls_key")
               if getattr(args, f"mqtt_{k}") is not None}
@@ -202,16 +285,10 @@ def run(args: argparse.Namespace) -> int:
         broker["host"], broker["port"] = host_port(args.mqtt)
     if broker:
         section = dataclasses.replace(section, mqtt=dataclasses.replace(section.mqtt, **broker))
-    if not 1 <= section.uavs <= 250:
-        raise ConfigError("sim.uavs", "must be 1..250")
-    if section.speed <= 0 or section.duration <= 0:
-        raise ConfigError("sim.speed", "speed and duration must be > 0")
     city = read_map_file(args.map) if args.map else load_map(settings.map)
     faults = (load_fault_schedule(args.faults, n_uavs=section.uavs) if args.faults
               else FaultSchedule())
-    signing = None
-    if args.signing_key:
-        signing = SigningConfig(key=read_key_file(args.signing_key))
+    signing = _signing(args.signing_key) if args.signing_key else None
     config = SimConfig(n_uavs=section.uavs, behaviour=section.behaviour, seed=section.seed,
                        autopilot=Autopilot(section.autopilot), lockstep=args.lockstep,
                        initial_mode=section.initial_mode, cue=args.cue,
@@ -222,20 +299,47 @@ def run(args: argparse.Namespace) -> int:
                     faults=faults, boot_unix_us=boot_unix_us)
     spec = _outputs_spec(section, args)
     publisher = _publisher(section.mqtt)
+    if args.truth_log:
+        _check_truth_log(args.truth_log)
 
     async def main() -> int:
         outputs = [SimOutput(url, uavs, sim, signing) for url, uavs in spec]
+        # SIGTERM (``docker stop``) ends the run as SIGINT does: the run is cancelled, so the
+        # truth log is flushed and closed, the MQTT publisher has its flush and the sockets
+        # are closed. A requested stop is a clean end: exit status 0, as ``persense gcs``.
+        loop = asyncio.get_running_loop()
+        terminated = False
+        running: asyncio.Task[SimRunResult] | None = None
+
+        def terminate() -> None:
+            nonlocal terminated
+            terminated = True
+            if running is not None:
+                running.cancel()
+
+        loop.add_signal_handler(signal.SIGTERM, terminate)
         try:
             for out in outputs:
                 await out.open()
                 logging.info("%s carries sysid %s (local %s)", out.url,
                              ",".join(str(i + 1) for i in sorted(out.uavs)), out.local_address)
-            result = await run_simulator(
+            if terminated:
+                return 0
+            running = asyncio.create_task(run_simulator(
                 sim, outputs, duration=section.duration, speed=section.speed,
                 lockstep=args.lockstep, lockstep_timeout_s=section.lockstep_timeout,
                 truth_log=args.truth_log, mqtt=publisher, mqtt_topic=section.mqtt.topic,
-                boot_unix_us=boot_unix_us)
+                boot_unix_us=boot_unix_us), name="simulator")
+            try:
+                result = await running
+            except asyncio.CancelledError:
+                if not terminated:
+                    raise
+                logging.info("SIGTERM: stopped after %d steps, %.1f s simulated",
+                             sim.stats.steps, sim.t)
+                return 0
         finally:
+            loop.remove_signal_handler(signal.SIGTERM)
             for out in outputs:
                 out.close()
         logging.info("done: %d steps, %.1f s simulated in %.2f s wall (x%.1f); "

@@ -106,3 +106,30 @@ def test_the_daemon_keeps_its_visibility_tables_across_runs(tmp_path: Path) -> N
     assert cold_truth.keys() == warm_truth.keys()
     for column, values in cold_truth.items():
         np.testing.assert_array_equal(warm_truth[column], values, err_msg=column)
+
+
+def test_real_time_steps_do_not_wait_for_a_camera_that_reports_sightings_only(
+        tmp_path: Path) -> None:
+    # In real time the simulator's camera, like a real one, sends CAMERA_TRACKING_GEO_STATUS
+    # only while it sees the target. With the embedded defaults (wait_for_camera) a step
+    # waits out its grace for a missing frame once per vehicle, not every step; and each
+    # frame follows the state report of its own time, so detections carry the step's time.
+    spec = ClosedLoopSpec(seed=2, duration=16.0, lockstep=False, speed=2.0,
+                          extra_sim=("--cue",))
+    result = asyncio.run(run_closed_loop(spec, tmp_path / "out", timeout_s=120.0))
+    counters = result.final_status["counters"]
+    assert counters["steps"] >= 14
+    assert counters["steps_short"] <= 2  # the first step a vehicle's frame did not come
+    assert counters["detections_accepted"] >= 10
+    log = (tmp_path / "out" / "gcs.log").read_text()
+    assert "steps no longer wait for its frames" in log
+    frames = [(r.message.get_srcSystem(), r.message.get_type(), getattr(r.message,
+              "time_boot_ms", None)) for r in read_tlog(result.tlog)
+              if r.message.get_type() in ("GLOBAL_POSITION_INT", "CAMERA_TRACKING_GEO_STATUS")]
+    # Every frame of a vehicle comes right after a position report of a whole second.
+    last_ms: dict[int, int] = {}
+    for sysid, kind, ms in frames:
+        if kind == "GLOBAL_POSITION_INT":
+            last_ms[sysid] = ms
+        else:
+            assert last_ms[sysid] % 1000 == 0
