@@ -210,6 +210,8 @@ class _Counters:
     vehicles_returned: int = 0
     operator_commands: int = 0
     operator_rejected: int = 0
+    operator_retained: int = 0  # retained commands, ignored
+    mqtt_errors: int = 0  # messages whose handling failed unexpectedly
     clock_resets: int = 0
     mqtt_connects: int = 0
     mqtt_rejected: dict[str, int] = dataclasses.field(default_factory=dict)
@@ -257,6 +259,11 @@ class GcsDaemon:
             logger.info("visibility cache %s: %d table rows loaded",
                         visibility_cache.directory, loaded)
         self.fence = envelope_for(gcs, city, planner, bank_limit=vehicle_bank_limit)
+        # A cue's bounds: no σ beyond the operating area's diagonal, no speed beyond twice
+        # v_T,max (the sighting's own error on top of the fastest target).
+        lo, hi = self.fence.polygon.min(axis=0), self.fence.polygon.max(axis=0)
+        self.cue_max_sigma = float(np.hypot(*(hi - lo)))
+        self.cue_max_speed = 2.0 * planner.target.v_max
         self.fleet = Fleet(city.origin, link_timeout_s=gcs.link_timeout)
         self.signing = signing_config(gcs)
         self.evaluation = evaluation
@@ -306,17 +313,37 @@ class GcsDaemon:
     # -- lifecycle -------------------------------------------------------------------------
 
     async def __aenter__(self) -> GcsDaemon:
-        self.tlog_path.parent.mkdir(parents=True, exist_ok=True)
-        self._tlog = TlogWriter(self.tlog_path, max_bytes=self.gcs.tlog_max_bytes)
+        """Open the tlog and the links, and start the loops.
+
+        Raises:
+            ConfigError: the tlog cannot be created (field ``tlog``) or a link cannot be
+                opened (``gcs.mavlink[i]``: address in use, not local, name unknown).
+        """
+        try:
+            self.tlog_path.parent.mkdir(parents=True, exist_ok=True)
+            # Never overwrite: a taken name (a restart, two daemons in the same second)
+            # becomes the next free NAME-n.tlog (docs/gcs.md, "Telemetry log").
+            self._tlog = TlogWriter(self.tlog_path, max_bytes=self.gcs.tlog_max_bytes,
+                                    unique=True)
+        except OSError as exc:
+            raise ConfigError("tlog", f"cannot create {self.tlog_path}: "
+                                      f"{exc.strerror or exc}") from None
+        self.tlog_path = self._tlog.base
         stack = self._stack
         try:
-            for url in self.gcs.mavlink:
+            for i, url in enumerate(self.gcs.mavlink):
                 link = MavlinkLink(url, on_packet=self._tlog.on_packet,
                                    command_policy=self._policy, signing=self.signing)
-                self._links.append(await stack.enter_async_context(link))
+                try:
+                    self._links.append(await stack.enter_async_context(link))
+                except OSError as exc:
+                    raise ConfigError(f"gcs.mavlink[{i}]", f"cannot open {url}: "
+                                                           f"{exc.strerror or exc}") from None
         except BaseException:
             await stack.aclose()
             self._tlog.close()
+            if self._tlog.records_written == 0:
+                self.tlog_path.unlink(missing_ok=True)  # a run that never started
             raise
         self._group = asyncio.TaskGroup()
         await self._group.__aenter__()
@@ -393,7 +420,9 @@ class GcsDaemon:
             OperatorCommandError: malformed or unknown command, or an invalid value.
         """
         try:
-            command = parse_operator_command(payload, max_bytes=self.gcs.mqtt.max_payload)
+            command = parse_operator_command(payload, max_bytes=self.gcs.mqtt.max_payload,
+                                             max_sigma=self.cue_max_sigma,
+                                             max_speed=self.cue_max_speed)
         except InputRejected as exc:
             raise OperatorCommandError(str(exc)) from None
         self.counters.operator_commands += 1
@@ -892,9 +921,7 @@ class GcsDaemon:
                     logger.info("MQTT %s:%d%s: %s and %s", cfg.host, cfg.port,
                                 " (TLS)" if cfg.tls_ca else "", detections, commands)
                     async for message in client.messages:
-                        self._on_mqtt(str(message.topic), bytes(message.payload)
-                                      if isinstance(message.payload, bytes | bytearray)
-                                      else str(message.payload).encode())
+                        self._on_mqtt_message(message)
             except aiomqtt.MqttError as exc:
                 self._mqtt = None
                 delay = backoff.delay(attempt, self._rng)
@@ -911,9 +938,32 @@ class GcsDaemon:
         reasons[exc.reason] = reasons.get(exc.reason, 0) + 1
         self._reject_log(what, exc.reason, exc.detail)
 
-    def _on_mqtt(self, topic: str, payload: bytes) -> None:
+    def _on_mqtt_message(self, message: Any) -> None:
+        """One aiomqtt message. Nothing in it may stop the daemon (docs/security.md): a
+        failure nobody foresaw is logged with the topic and counted (``mqtt_errors``), and
+        the next message is read."""
+        topic = str(message.topic)
+        payload = message.payload
+        raw = bytes(payload) if isinstance(payload, bytes | bytearray) else str(payload).encode()
+        try:
+            self._on_mqtt(topic, raw, retained=bool(message.retain))
+        except Exception:
+            self.counters.mqtt_errors += 1
+            n = self.counters.mqtt_errors
+            if n <= self._reject_log.first or n % self._reject_log.every == 0:
+                logger.exception("MQTT message on %s (#%d) could not be handled; ignored",
+                                 topic[:80], n)
+
+    def _on_mqtt(self, topic: str, payload: bytes, *, retained: bool = False) -> None:
         self._last_input = time.perf_counter()
         if topic == f"{self.gcs.mqtt.prefix}/cmd":
+            if retained:
+                # A retained command is an old one, replayed by the broker at every
+                # (re)connect: obeying it would pause (or re-cue) at each reconnect.
+                self.counters.operator_retained += 1
+                self._reject_log(f"operator command on {topic}", "retained",
+                                 "retained commands are ignored; publish without retain")
+                return
             try:
                 self.operator(payload)
             except OperatorCommandError as exc:

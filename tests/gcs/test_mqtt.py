@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import json
 import os
 import signal
@@ -15,6 +16,9 @@ import aiomqtt
 import jsonschema
 
 from gcs.closed_loop_run import ClosedLoopSpec, gcs_command, run_closed_loop, sim_command
+from gcs.daemon import GcsDaemon
+from gcs.gcs_config import gcs_settings
+from gcs.settings import load_map, load_settings
 
 SCHEMAS = Path(__file__).resolve().parents[2] / "docs" / "schemas"
 WAIT_S = 20.0
@@ -118,5 +122,49 @@ def test_operator_pause_resume_level_and_retained_status(
                     proc.kill()
                     await proc.wait()
             logs.close()
+
+    asyncio.run(main())
+
+
+async def _until(pred: Callable[[], bool]) -> None:
+    async with asyncio.timeout(WAIT_S):
+        while not pred():
+            await asyncio.sleep(0.02)
+
+
+def test_no_payload_stops_the_daemon_and_retained_commands_are_ignored(
+        tmp_path: Path, mosquitto: tuple[str, int]) -> None:
+    host, port = mosquitto
+    settings = load_settings(None)
+    base = gcs_settings(settings)
+    gcs = dataclasses.replace(base, mavlink=("udpin:127.0.0.1:0",),
+                              mqtt=dataclasses.replace(base.mqtt, host=host, port=port))
+    city = load_map(settings.map)
+    x0, y0, x1, y1 = city.extent
+    lat, lon, _ = city.origin.to_geodetic((x0 + x1) / 2, (y0 + y1) / 2, 0.0)
+
+    async def main() -> None:
+        async with aiomqtt.Client(hostname=host, port=port) as client:
+            # An old pause the broker keeps and hands to every (re)connecting subscriber.
+            await client.publish("persense/cmd", json.dumps({"cmd": "pause"}), qos=1,
+                                 retain=True)
+        async with GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog"
+                             ) as daemon:
+            await _until(lambda: daemon.counters.operator_retained == 1)
+            assert not daemon.paused
+            async with aiomqtt.Client(hostname=host, port=port) as client:
+                for hostile in ({"sigma": 1e200}, {"sigma": 1e308}, {"vn": 1e200},
+                                {"ve": 60.0, "vn": 0.0}):
+                    await client.publish("persense/cmd", json.dumps(
+                        {"cmd": "cue", "lat": lat, "lon": lon, **hostile}), qos=1)
+                await client.publish("persense/cmd", json.dumps(
+                    {"cmd": "cue", "lat": lat, "lon": lon, "vn": 3.0, "sigma": 20.0}), qos=1)
+                c = daemon.counters
+                await _until(lambda: c.operator_commands + c.operator_rejected == 5)
+            assert (c.operator_rejected, c.operator_commands, c.mqtt_errors) == (4, 1, 0)
+            tracker = daemon.session.tracker
+            assert tracker.initialised and tracker.velocity[1] == 3.0
+            assert daemon.status()["counters"]["operator_retained"] == 1
+            assert not daemon.paused
 
     asyncio.run(main())
