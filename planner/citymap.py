@@ -27,6 +27,7 @@ from .geodesy import GeodeticOrigin
 __all__ = [
     "CARDINALS",
     "DIRECTION_VECTORS",
+    "MAX_CELLS",
     "Building",
     "CellGrid",
     "CityMap",
@@ -42,6 +43,10 @@ Int = NDArray[np.int64]
 Bool = NDArray[np.bool_]
 
 CARDINALS = ("N", "E", "S", "W")
+MAX_CELLS = 2**21
+"""The most cells a map's grid may have (a 14 km square of 10 m cells): every cell costs the
+visibility and prediction tables memory, and a far-off building or a tiny cell size would
+otherwise ask for gigabytes."""
 # Unit vectors of N, E, S, W in the map frame (x east, y north): (4, 2).
 DIRECTION_VECTORS: Float = np.array([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0]])
 
@@ -388,6 +393,11 @@ class CityMap:
         y0 = math.floor(lo[1] / cell_size) * cell_size
         nx = max(1, math.ceil((hi[0] - x0) / cell_size - 1e-9))
         ny = max(1, math.ceil((hi[1] - y0) / cell_size - 1e-9))
+        if nx * ny > MAX_CELLS:
+            raise MapError("cell_size", f"the buildings and roads span {hi[0] - lo[0]:.0f} m x "
+                           f"{hi[1] - lo[1]:.0f} m: {nx} x {ny} cells of {cell_size:g} m, more "
+                           f"than {MAX_CELLS}; use larger cells, or check for a building or "
+                           "intersection far from the others")
         centres = CellGrid(x0, y0, cell_size, nx, ny, np.zeros(nx * ny, dtype=bool)).centres
         is_road = np.zeros(nx * ny, dtype=bool)
         # Per segment, test only the cells inside its bounding box grown by half its width.

@@ -103,6 +103,12 @@ def map_from_dict(data: Any) -> CityMap:
             if not isinstance(xy, list) or len(xy) != 2:
                 raise MapError(q, "must be a pair [x, y]")
             fp.append((_num(xy[0], f"{q}[0]"), _num(xy[1], f"{q}[1]")))
+        crossing = _crossing_edges(np.array(fp))
+        if crossing is not None:
+            i, j = crossing
+            raise MapError(f"{p}.footprint", f"is not a simple polygon: edge {i} (vertices "
+                           f"{i}-{(i + 1) % len(fp)}) meets edge {j} (vertices "
+                           f"{j}-{(j + 1) % len(fp)})")
         building = Building(np.array(fp), _num(b["height"], f"{p}.height", positive=True))
         if building.area <= 1e-9:
             raise MapError(f"{p}.footprint", "has zero area")
@@ -153,6 +159,23 @@ def _segments_cross(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.ndarr
     o3 = orient(q1, q2, p1)
     o4 = orient(q1, q2, p2)
     return np.asarray((o1 != o2) & (o3 != o4))
+
+
+def _crossing_edges(fp: np.ndarray) -> tuple[int, int] | None:
+    """The first two edges of the closed polygon (K, 2) that are not neighbours and meet
+    (cross or touch), or None for a simple polygon (docs/map-format.md: the footprint of
+    Eq. 2 is a simple polygon; the visibility kernel's even-odd test assumes it)."""
+    k = len(fp)
+    nxt = np.roll(fp, -1, axis=0)
+    for i in range(k - 2):
+        # Edges i + 2 .. k - 1, without k - 1 when i = 0 (it shares vertex 0 with edge 0).
+        j = np.arange(i + 2, k - 1 if i == 0 else k)
+        if j.size == 0:
+            continue
+        meets = _segments_cross(fp[i], nxt[i], fp[j], nxt[j])
+        if meets.any():
+            return i, int(j[np.argmax(meets)])
+    return None
 
 
 def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -109,6 +109,23 @@ def _small() -> dict:  # type: ignore[type-arg]
         (lambda d: d["roads"]["intersections"][0].__setitem__("d", [0, 0, 0, 0]),
          r"intersections\[0\]\.d"),
         (lambda d: d.__setitem__("colour", "red"), "unknown key"),
+        # Self-intersecting footprints: a bow tie whose signed area cancels, and a crossing.
+        (lambda d: d["buildings"][0].__setitem__(
+            "footprint", [[20.0, 20.0], [80.0, 80.0], [80.0, 20.0], [20.0, 80.0]]),
+         r"buildings\[0\]\.footprint: is not a simple polygon: edge 0 .* meets edge 2"),
+        (lambda d: d["buildings"][0].__setitem__(
+            "footprint", [[20.0, 20.0], [80.0, 80.0], [80.0, 20.0], [20.0, 60.0]]),
+         r"buildings\[0\]\.footprint: is not a simple polygon"),
+        # A vertex on a non-neighbouring edge (the polygon touches itself).
+        (lambda d: d["buildings"][0].__setitem__(
+            "footprint", [[20.0, 20.0], [80.0, 20.0], [50.0, 50.0], [80.0, 80.0],
+                          [20.0, 80.0], [50.0, 20.0]]),
+         r"buildings\[0\]\.footprint: is not a simple polygon"),
+        # A grid of billions of cells: a building far away, and a tiny cell size.
+        (lambda d: d["buildings"][0].__setitem__(
+            "footprint", [[5e6, 5e6], [5e6 + 50, 5e6], [5e6 + 50, 5e6 + 50], [5e6, 5e6 + 50]]),
+         "cell_size: the buildings and roads span"),
+        (lambda d: d.__setitem__("cell_size", 0.01), "cell_size: .* more than 2097152"),
     ],
 )
 def test_loader_names_the_offending_element(mutate, element) -> None:  # type: ignore[no-untyped-def]
