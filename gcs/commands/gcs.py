@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import dataclasses
 import datetime
 import json
@@ -16,6 +17,7 @@ import logging
 import math
 import signal
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +65,17 @@ def add_parser(sub: Any) -> None:
 
 
 
+def _check_writable(path: str | Path, option: str) -> None:
+    """Raise ConfigError naming ``option`` unless a file can be created beside ``path``."""
+    directory = Path(path).parent
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=directory):
+            pass
+    except OSError as exc:
+        raise ConfigError(option, f"cannot write {path}: {exc.strerror or exc}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="persense gcs: %(message)s", stream=sys.stderr)
@@ -89,22 +102,32 @@ def run(args: argparse.Namespace) -> int:
     tlog = Path(args.tlog) if args.tlog else Path(gcs.tlog_dir) / f"gcs-{stamp}.tlog"
     visibility_cache = (None if args.no_cache
                         else VisibilityCache(args.cache or default_cache_dir()))
+    for option, path in (("--status-file", args.status_file), ("--ready-file", args.ready_file)):
+        if path is not None:
+            _check_writable(path, option)
     evaluation = None
     if args.evaluation_seed is not None:
+        if args.evaluation_seed < 0:
+            raise ConfigError("--evaluation-seed", f"{args.evaluation_seed} must be >= 0")
         evaluation = Evaluation(seed=args.evaluation_seed, behaviour=args.evaluation_behaviour,
                                 record_length=settings.scenario.record_length)
 
     async def main() -> int:
         loop = asyncio.get_running_loop()
-        async with GcsDaemon(city, settings.planner, gcs, tlog_path=tlog,
-                             evaluation=evaluation, status_path=args.status_file,
-                             vehicle_bank_limit=math.radians(settings.vehicle.bank_limit_deg),
-                             visibility_cache=visibility_cache) as daemon:
+        daemon = GcsDaemon(city, settings.planner, gcs, tlog_path=tlog,
+                           evaluation=evaluation, status_path=args.status_file,
+                           vehicle_bank_limit=math.radians(settings.vehicle.bank_limit_deg),
+                           visibility_cache=visibility_cache)
+        async with contextlib.AsyncExitStack() as stack:
+            try:
+                await stack.enter_async_context(daemon)
+            except ConfigError as exc:
+                raise _as_option(exc, args) from None
             loop.add_signal_handler(signal.SIGTERM, daemon.request_stop)
             loop.add_signal_handler(signal.SIGINT, daemon.request_stop)
             loop.add_signal_handler(signal.SIGUSR1, daemon.pause)
             loop.add_signal_handler(signal.SIGUSR2, daemon.resume)
-            logging.info("tlog %s", tlog)
+            logging.info("tlog %s", daemon.tlog_path)
             if args.ready_file:
                 addresses = [list(a)[:2] if a else None for a in daemon.local_addresses]
                 Path(args.ready_file).write_text(json.dumps({"mavlink": addresses}),
@@ -113,3 +136,13 @@ def run(args: argparse.Namespace) -> int:
         return 0
 
     return asyncio.run(main())
+
+
+def _as_option(exc: ConfigError, args: argparse.Namespace) -> ConfigError:
+    """The daemon's start-up error named as the user gave the value: ``--tlog`` or
+    ``gcs.tlog_dir`` for the tlog, ``--mavlink`` for a link given on the command line."""
+    if exc.field == "tlog":
+        return ConfigError("--tlog" if args.tlog else "gcs.tlog_dir", exc.reason)
+    if args.mavlink and exc.field.startswith("gcs.mavlink["):
+        return ConfigError("--mavlink", exc.reason)  # the reason names the URL
+    return exc

@@ -1,0 +1,108 @@
+"""``persense gcs`` through the real command-line entry point: start-up errors are one line
+naming the option or field, exit status 2; a run never overwrites or trips over another's
+tlog."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import signal
+import socket
+import sys
+from pathlib import Path
+
+import pytest
+
+from gcs.cli import main
+
+START_S = 60.0
+
+
+def _lines(capsys: pytest.CaptureFixture[str]) -> list[str]:
+    return [line for line in capsys.readouterr().err.splitlines()
+            if line.startswith("persense gcs: invalid")]
+
+
+@pytest.mark.parametrize(("args", "config", "named"), [
+    (["--mavlink", "udpin:10.255.255.1:14550"], "", "--mavlink: cannot open"),
+    (["--mavlink", "udpout:nonexistent.invalid:14550"], "", "--mavlink: cannot open"),
+    (["--tlog", "/proc/persense/x.tlog"], "", "--tlog: cannot create"),
+    (["--status-file", "/proc/persense/status.json"], "", "--status-file: cannot write"),
+    (["--evaluation-seed", "-1"], "", "--evaluation-seed"),
+    ([], "gcs: {tlog_max_bytes: 0}", "gcs.tlog_max_bytes"),
+    ([], "gcs: {planner_seed: -1}", "gcs.planner_seed"),
+    ([], "gcs: {mqtt: {prefix: 'a/#'}}", "gcs.mqtt.prefix"),
+    ([], "gcs: {geofence: {margin: -5000}}", "gcs.geofence.margin"),
+])
+def test_start_up_errors_are_one_line_and_exit_2(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], config: str,
+        named: str) -> None:
+    cfg = tmp_path / "gcs.yaml"
+    cfg.write_text(config or "gcs: {}\n", encoding="utf-8")
+    link = [] if "--mavlink" in args else ["--mavlink", "udpin:127.0.0.1:0"]
+    argv = ["gcs", "--config", str(cfg), "--no-cache", *link, "--tlog",
+            str(tmp_path / "g.tlog"), *args]
+    assert main(argv) == 2
+    lines = _lines(capsys)
+    assert len(lines) == 1 and named in lines[0], lines
+
+
+def test_a_udp_port_in_use_is_an_error_naming_the_link(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        assert main(["gcs", "--no-cache", "--mavlink", f"udpin:127.0.0.1:{port}",
+                     "--tlog", str(tmp_path / "g.tlog")]) == 2
+    lines = _lines(capsys)
+    assert len(lines) == 1 and "--mavlink: cannot open" in lines[0] and "in use" in lines[0]
+    assert not (tmp_path / "g.tlog").exists()  # a run that never started leaves no tlog
+
+
+async def _daemon(tmp_path: Path, name: str, *args: str) -> asyncio.subprocess.Process:
+    ready = tmp_path / f"{name}.ready"
+    with (tmp_path / f"{name}.log").open("wb") as log:
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "gcs.cli", "gcs", "--no-cache", "--mavlink",
+            "udpin:127.0.0.1:0", "--ready-file", str(ready), *args, stderr=log)
+    async with asyncio.timeout(START_S):
+        while not ready.exists():
+            assert proc.returncode is None, (tmp_path / f"{name}.log").read_text()
+            await asyncio.sleep(0.05)
+    return proc
+
+
+async def _stop(*procs: asyncio.subprocess.Process) -> list[int]:
+    for proc in procs:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGTERM)
+    codes = []
+    for proc in procs:
+        try:
+            async with asyncio.timeout(20.0):
+                codes.append(await proc.wait())
+        except TimeoutError:
+            proc.kill()
+            codes.append(await proc.wait())
+    return codes
+
+
+def test_restarts_and_daemons_started_together_never_share_a_tlog(tmp_path: Path) -> None:
+    cfg = tmp_path / "gcs.yaml"
+    cfg.write_text(f"gcs: {{tlog_dir: {tmp_path / 'runs'}}}\n", encoding="utf-8")
+
+    async def run() -> None:
+        # Two daemons at once on the default name (one-second resolution).
+        a, b = await asyncio.gather(_daemon(tmp_path, "a", "--config", str(cfg)),
+                                    _daemon(tmp_path, "b", "--config", str(cfg)))
+        assert await _stop(a, b) == [0, 0]
+        assert len(list((tmp_path / "runs").glob("gcs-*.tlog"))) == 2
+        # The same --tlog twice (a restart): the second run is gcs-1.tlog.
+        fixed = tmp_path / "fixed" / "gcs.tlog"
+        for name in ("c", "d"):
+            proc = await _daemon(tmp_path, name, "--tlog", str(fixed))
+            assert await _stop(proc) == [0]
+        assert sorted(p.name for p in fixed.parent.iterdir()) == ["gcs-1.tlog", "gcs.tlog"]
+        assert f"tlog {fixed.parent / 'gcs-1.tlog'}" in (tmp_path / "d.log").read_text()
+
+    asyncio.run(run())
