@@ -27,6 +27,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from planner.citymap import CityMap
 from planner.config import GuidanceParams, PlannerConfig, UavParams
+from planner.errors import ConfigError
 from planner.guidance import (
     _coordinate_descent,
     _exhaustive,
@@ -71,6 +72,16 @@ class BenchSettings:
     reference_uavs: tuple[int, ...] = (2, 3)
     reference_steps: int = 6
     seed: int = 1
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ConfigError("steps", f"must be >= 1, not {self.steps}")
+        if not 0 <= self.warmup < self.steps:
+            raise ConfigError("warmup", f"must be 0..steps-1 ({self.steps - 1}), "
+                                        f"not {self.warmup}")
+        if self.reference_steps < 1:
+            raise ConfigError("reference_steps",
+                              f"must be >= 1, not {self.reference_steps}")
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from gcs.resolution import (
 from gcs.safety import Geofence
 from planner.citymap import CityMap
 from planner.config import PlannerConfig
+from planner.errors import ConfigError
 from planner.kinematics import UavState
 from planner.prediction import Predictor, ProbabilityMap
 from planner.session import PlannerSession
@@ -32,6 +33,7 @@ from planner.visibility import VisibilityModel
 
 from .mavlink_vehicle import roll_from_attitude_target
 from .target import (
+    BEHAVIOURS,
     IntersectionPassage,
     TargetSimulator,
     TargetState,
@@ -67,6 +69,25 @@ class ScenarioSpec:
     n_uavs: int = 2
     start_distance: tuple[float, float] = (150.0, 300.0)
     record_length: int = 10
+
+    def __post_init__(self) -> None:
+        if self.behaviour not in BEHAVIOURS:
+            raise ConfigError("scenario.behaviour",
+                              f"one of {list(BEHAVIOURS)}, not {self.behaviour!r}")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ConfigError("scenario.duration",
+                              f"must be a finite number > 0, not {self.duration}")
+        if self.n_uavs < 1:
+            raise ConfigError("scenario.n_uavs", f"must be >= 1, not {self.n_uavs}")
+        if len(self.start_distance) != 2:
+            raise ConfigError("scenario.start_distance", "must be [low, high], m")
+        low, high = self.start_distance
+        if not (math.isfinite(low) and math.isfinite(high) and 0 <= low <= high):
+            raise ConfigError("scenario.start_distance",
+                              f"needs finite 0 <= low <= high, m, not [{low}, {high}]")
+        if self.record_length < 1:
+            raise ConfigError("scenario.record_length",
+                              f"must be >= 1, not {self.record_length}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -14,6 +14,7 @@ import os
 import time
 from typing import Any
 
+from gcs.commands._args import int_at_least
 from gcs.settings import load_settings
 from sim_bridge.bench import BenchSettings, run_bench
 from sim_bridge.campaign import Campaign, CampaignSettings, run_campaign
@@ -35,9 +36,9 @@ def add_parser(sub: Any) -> None:
                    help="configuration file (default: embedded paper defaults)")
     p.add_argument("--quick", action="store_true",
                    help="tiny sizes; the campaign's wall time extrapolated from a sample")
-    p.add_argument("--steps", type=int, metavar="N",
+    p.add_argument("--steps", type=int_at_least(1), metavar="N",
                    help=f"closed-loop steps per configuration (default {BenchSettings.steps})")
-    p.add_argument("--workers", type=int, metavar="K",
+    p.add_argument("--workers", type=int_at_least(1), metavar="K",
                    help="campaign processes (default: every core)")
     p.add_argument("--json", action="store_true", help="print every figure as a JSON last line")
     p.set_defaults(run=run)

@@ -14,11 +14,11 @@ import os
 import re
 import sys
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from gcs.commands._args import int_at_least, writable_dir
 from gcs.progress import ProgressBar, format_duration
 from gcs.settings import load_map, load_settings, read_map_file
 from planner.config import INFORMATION_LEVELS, PLANNERS, dataclass_from_mapping
@@ -39,18 +39,6 @@ def _key_list(valid: Sequence[str], what: str) -> Callable[[str], tuple[str, ...
             return select_keys([v.strip() for v in text.split(",") if v.strip()], valid, what)
         except ValueError as exc:
             raise argparse.ArgumentTypeError(str(exc)) from None
-    return parse
-
-
-def _int_at_least(low: int) -> Callable[[str], int]:
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if v < low:
-            raise argparse.ArgumentTypeError(f"must be >= {low}, not {v}")
-        return v
     return parse
 
 
@@ -81,13 +69,13 @@ def add_parser(sub: Any) -> None:
                     "table2.md and figures to --out.")
     p.add_argument("--config", metavar="FILE",
                    help="configuration file (default: embedded paper defaults)")
-    p.add_argument("--scenarios", type=_int_at_least(1), metavar="N",
+    p.add_argument("--scenarios", type=int_at_least(1), metavar="N",
                    help="scenarios per behaviour (default 20, the paper's)")
     p.add_argument("--behaviours", type=_key_list(BEHAVIOURS, "behaviour"), metavar="A,B",
                    help=f"behaviour sets (default all: {','.join(BEHAVIOURS)})")
     p.add_argument("--levels", type=_key_list(INFORMATION_LEVELS, "level"), metavar="A,B",
                    help=f"information levels (default all: {','.join(INFORMATION_LEVELS)})")
-    p.add_argument("--first", type=_int_at_least(0), default=0, metavar="I",
+    p.add_argument("--first", type=int_at_least(0), default=0, metavar="I",
                    help="index of the first scenario (default 0): --first 17 --scenarios 1 "
                         "reruns scenario 17 alone")
     p.add_argument("--planner", type=_key_list(PLANNERS, "planner"), metavar="NAME[,NAME]",
@@ -95,12 +83,12 @@ def add_parser(sub: Any) -> None:
                         f"paper's method; valid: {','.join(PLANNERS)})")
     p.add_argument("--map", metavar="FILE",
                    help="run every scenario on this persense map instead of generated cities")
-    p.add_argument("--seed", type=_int_at_least(0), metavar="S",
+    p.add_argument("--seed", type=int_at_least(0), metavar="S",
                    help="run seeds are SeedSequence([S, behaviour index, scenario index])")
     p.add_argument("--duration", type=_positive, metavar="SECONDS",
                    help="simulated seconds per run (default: scenario.duration, 300)")
     where = p.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=_int_at_least(1), metavar="K",
+    where.add_argument("--workers", type=int_at_least(1), metavar="K",
                        help="processes (default: every core; 1 runs in this process)")
     where.add_argument("--scheduler", type=_scheduler, metavar="tcp://HOST:PORT",
                        help="send the runs to this Dask distributed scheduler")
@@ -158,9 +146,12 @@ def run(args: argparse.Namespace) -> int:
         if round(args.duration / settings.planner.dt) < 1:
             return _error("--duration", f"{args.duration:g} s is shorter than one time step "
                                         f"({settings.planner.dt:g} s)")
-    out = Path(cs.out)
-    if out.exists() and not out.is_dir():
-        return _error("--out", f"{out} exists and is not a directory")
+    # Every file is written after the last run: a directory that cannot be written must
+    # stop the campaign before the first.
+    try:
+        out = writable_dir(cs.out)
+    except ConfigError as exc:
+        return _error("--out", exc.reason)
 
     if args.map is not None:
         try:

@@ -35,3 +35,17 @@ def test_quick_bench_reports_figures_and_agrees_with_the_reference(
     assert {(c["uavs"], c["horizon"], c["blocks"]) for c in figures["configs"]} == {
         (2, 7, 10), (16, 7, 10)}
     assert any("speed-up" in line for line in out[:-1])
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--steps", "0"], "argument --steps: must be >= 1, not 0"),
+    (["--steps", "-1"], "argument --steps: must be >= 1, not -1"),
+    (["--workers", "0"], "argument --workers: must be >= 1, not 0"),
+])
+def test_bad_arguments_exit_2_naming_the_argument(
+    capsys: pytest.CaptureFixture[str], argv: list[str], message: str,
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "--quick", *argv])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err

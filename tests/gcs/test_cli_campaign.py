@@ -352,3 +352,36 @@ def test_a_bad_campaign_section_names_the_file_and_field(run_cli: Run, tmp_path:
     ran = run_cli("--config", str(cfg), name="badsection")
     assert ran.status == 2
     assert f"{cfg}: campaign.levels" in ran.stderr and "unknown level 'everything'" in ran.stderr
+
+
+@pytest.mark.parametrize("out", ["/proc/persense-campaign", "/etc/passwd/sub"])
+def test_an_unwritable_out_is_refused_before_any_run(
+    out: str, capsys: pytest.CaptureFixture[str],
+) -> None:
+    argv = ["campaign", "--scenarios", "1", "--behaviours", "random", "--levels", "none",
+            "--duration", "2", "--workers", "1", "--out", out]
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    assert captured.err.strip().startswith(f"persense campaign: argument --out: cannot write "
+                                           f"in {out}: ")
+    assert "campaign:" not in captured.out  # no run was started
+
+
+@pytest.mark.parametrize(("section", "field"), [
+    ("n_uavs: 0", "scenario.n_uavs"),
+    ("duration: -1", "scenario.duration"),
+    ("start_distance: [300, 150]", "scenario.start_distance"),
+    ("start_distance: [-10, 150]", "scenario.start_distance"),
+    ("behaviour: zigzag", "scenario.behaviour"),
+    ("record_length: 0", "scenario.record_length"),
+])
+def test_a_bad_scenario_section_names_the_file_and_field(
+    run_cli: Run, tmp_path: Path, section: str, field: str,
+) -> None:
+    cfg = tmp_path / "s.yaml"
+    cfg.write_text(f"scenario:\n  {section}\n")
+    ran = run_cli("--config", str(cfg), "--scenarios", "1", "--duration", "2",
+                  "--workers", "1", name="badscenario")
+    assert ran.status == 2
+    assert len(ran.stderr.strip().splitlines()) == 1, ran.stderr
+    assert f"{cfg}: {field}" in ran.stderr

@@ -7,9 +7,10 @@ import pytest
 
 from planner.citymap import CityMap
 from planner.config import PlannerConfig
+from planner.errors import ConfigError
 from planner.guidance import plan_guidance
 from planner.manhattan import ManhattanSpec, generate_manhattan
-from sim_bridge.bench import _closed_loop, reference_predict
+from sim_bridge.bench import BenchSettings, _closed_loop, reference_predict
 
 CONFIG = PlannerConfig().with_level("all")
 
@@ -49,3 +50,17 @@ def test_reference_predictor_draws_the_same_samples(city: CityMap) -> None:
         samples = reference_predict(predictor, rec.estimate, rng, accuracies=rec.accuracies,
                                     level=rec.level)
         np.testing.assert_array_equal(samples, rec.prediction.samples)
+
+
+@pytest.mark.parametrize(("fields", "name"), [
+    ({"steps": 0, "warmup": 0}, "steps"),
+    ({"steps": 10, "warmup": 10}, "warmup"),
+    ({"steps": 10, "warmup": -1}, "warmup"),
+    ({"reference_steps": 0}, "reference_steps"),
+])
+def test_bench_settings_without_a_timed_step_are_refused(
+    fields: dict[str, int], name: str,
+) -> None:
+    with pytest.raises(ConfigError) as exc:
+        BenchSettings(**fields)
+    assert exc.value.field == name
