@@ -9,9 +9,11 @@ daemon and is treated as hostile until it has passed, in order:
    (``schema``): required fields, types, integer ranges, no unknown fields;
 4. finite numbers (``not_finite``: NaN, ±Infinity and numbers too large for a float, which
    Python's JSON reader accepts although JSON has none) and physical ranges (``out_of_range``):
-   WGS-84 latitude and longitude, and a cue's ``sigma`` (at most ``max_sigma``) and speed
-   (``hypot(vn, ve)`` at most ``max_speed``). Unbounded, a cue's σ² overflows the track
-   estimator's covariance; the daemon passes bounds from the map and the target model.
+   WGS-84 latitude and longitude, a detection's ``h_acc`` (at most :data:`MAX_CUE_SIGMA`) and
+   velocity (each axis at most :data:`MAX_CUE_SPEED`), and a cue's ``sigma`` (at most
+   ``max_sigma``) and speed (``hypot(vn, ve)`` at most ``max_speed``). Unbounded, a σ² of
+   1e200 overflows the track estimator's covariance; for a cue the daemon passes bounds from
+   the map and the target model.
 
 What needs the daemon's state -- the operating area, the vehicles' clock -- is judged by
 :func:`detection_in_map`: ``outside_area``, ``future``, ``stale`` and ``no_clock`` (no
@@ -59,9 +61,10 @@ _COMMAND_FIELDS: dict[str, frozenset[str]] = {
 }
 _MAX_UINT64 = 2**64 - 1
 MAX_CUE_SIGMA = 100_000.0
-"""The largest cue ``sigma`` any map admits, m (also docs/schemas/cmd.schema.json's)."""
+"""The largest cue ``sigma`` or detection ``h_acc`` any map admits, m (also the schemas')."""
 MAX_CUE_SPEED = 100.0
-"""The largest cue ``vn``/``ve`` any target admits, m/s (also the schema's)."""
+"""The largest cue ``vn``/``ve`` or detection velocity axis any target admits, m/s (also the
+schemas')."""
 
 
 class InputRejected(PlannerError, ValueError):
@@ -193,6 +196,8 @@ def parse_detection(payload: bytes | str, *, max_bytes: int = 4096) -> Detection
         if value is not None and value < 0:
             raise InputRejected("schema", f"{key} {value} < 0")
     h_acc = _number(doc, "h_acc")
+    if h_acc is not None and h_acc > MAX_CUE_SIGMA:
+        raise InputRejected("out_of_range", f"h_acc {h_acc:g} m > {MAX_CUE_SIGMA:g} m")
     velocity = None
     if "velocity" in doc:
         vel = _fields(doc["velocity"], _VELOCITY_FIELDS, "velocity")
@@ -200,6 +205,9 @@ def parse_detection(payload: bytes | str, *, max_bytes: int = 4096) -> Detection
         east = _number(vel, "east", required=True)
         _number(vel, "down")
         assert north is not None and east is not None
+        if max(abs(north), abs(east)) > MAX_CUE_SPEED:
+            raise InputRejected("out_of_range", f"velocity ({north:g}, {east:g}) m/s outside "
+                                                f"±{MAX_CUE_SPEED:g}")
         velocity = (north, east)
     if "source" not in doc:
         raise InputRejected("schema", "source is required")

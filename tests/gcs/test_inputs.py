@@ -118,6 +118,18 @@ def test_each_bad_detection_is_refused_with_its_reason(payload: bytes | str, rea
     assert _reason(payload) == reason
 
 
+def test_a_detection_with_an_unphysical_accuracy_or_velocity_is_refused() -> None:
+    # h_acc² of 1e200 overflows the track estimator when the detection is fused.
+    for doc in (_doc(h_acc=1e200), _doc(h_acc=100_001.0),
+                _doc(velocity={"north": 1e200, "east": 0.0}),
+                _doc(velocity={"north": 0.0, "east": -101.0})):
+        assert _reason(json.dumps(doc)) == "out_of_range", doc
+        assert not jsonschema.Draft202012Validator(DETECTION_SCHEMA).is_valid(doc)
+    det = detection_from_json(json.dumps(_doc(h_acc=100_000.0)), _fleet(), max_age=5.0,
+                              fence=FENCE)
+    assert det.sigma == 100_000.0
+
+
 def test_without_a_vehicles_clock_a_detection_cannot_be_placed_in_time() -> None:
     assert _reason(json.dumps(_doc()), Fleet(ORIGIN)) == "no_clock"
 
@@ -233,6 +245,7 @@ def _check_detection_parser(payload: bytes) -> None:
     jsonschema.validate(json.loads(payload), DETECTION_SCHEMA)
     values = [det.t, det.x, det.y, det.sigma, det.vx or 0.0, det.vy or 0.0]
     assert all(math.isfinite(v) for v in values) and det.sigma > 0
+    assert math.isfinite(det.sigma**2)  # the track estimator's covariance
     assert FENCE.contains(np.array([[det.x, det.y]]))[0]
     assert 95.0 - 1e-6 <= det.t <= 102.0 + 1e-6
 
