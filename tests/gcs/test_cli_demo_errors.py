@@ -1,0 +1,58 @@
+"""``persense demo``'s command line: bad input stops it before either process starts, and
+``--json`` leaves stdout to the JSON summary."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from gcs.cli import main
+
+
+def _fails(capsys: pytest.CaptureFixture[str], argv: list[str], field: str) -> None:
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert field in err, err
+    assert captured.out == ""  # refused before anything started
+
+
+@pytest.mark.parametrize("mode", [[], ["--in-process"]])
+def test_negative_seed_is_refused(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                  mode: list[str]) -> None:
+    _fails(capsys, ["demo", "--seed", "-1", "--duration", "2", "--out", str(tmp_path / "o"),
+                    *mode], "--seed")
+
+
+def test_missing_fault_file_is_refused(capsys: pytest.CaptureFixture[str],
+                                       tmp_path: Path) -> None:
+    missing = tmp_path / "no-such-faults.yaml"
+    _fails(capsys, ["demo", "--faults", str(missing), "--duration", "2",
+                    "--out", str(tmp_path / "o")], str(missing))
+    assert not (tmp_path / "o" / "sim.log").exists()
+
+
+@pytest.mark.parametrize("out", ["/proc/persense-demo", "/etc/passwd/sub"])
+def test_unwritable_out_is_refused(capsys: pytest.CaptureFixture[str], out: str) -> None:
+    _fails(capsys, ["demo", "--duration", "2", "--out", out], "--out")
+
+
+def test_in_process_json_is_all_of_stdout(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo", "--in-process", "--duration", "10", "--json"]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert summary["mode"] == "in-process" and summary["steps"] == 10
+    assert "visibility ratio" in captured.err
+
+
+def test_closed_loop_json_is_all_of_stdout(capsys: pytest.CaptureFixture[str],
+                                           tmp_path: Path) -> None:
+    assert main(["demo", "--duration", "3", "--json", "--out", str(tmp_path / "o")]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert summary["mode"] == "mavlink" and summary["steps"] == 3
+    assert Path(summary["truth_log"]).is_file()
+    assert "visibility ratio" in captured.err
