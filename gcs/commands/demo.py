@@ -15,15 +15,20 @@ import asyncio
 import dataclasses
 import datetime
 import json
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from gcs.closed_loop_run import ClosedLoopSpec, read_truth_log, run_closed_loop
+from gcs.commands._args import writable_dir
 from gcs.settings import load_map, load_settings
+from planner.errors import ConfigError
 from sim_bridge.closed_loop import run_scenario
+from sim_bridge.faults import load_fault_schedule
 from sim_bridge.target import BEHAVIOURS
 
 __all__ = ["add_parser", "run"]
@@ -54,19 +59,56 @@ def _positive(text: str) -> float:
     return v
 
 
+def _output_folder(out: str | None) -> Path:
+    """``--out``, which must not hold a run already (a run is never overwritten), or a new
+    ``runs/<timestamp>[-n]/`` (the first free n: demos started in the same second).
+
+    Raises:
+        ConfigError: ``--out`` holds a run.
+    """
+    if out is not None:
+        taken = [name for name in ("gcs.tlog", "truth.csv") if (Path(out) / name).exists()]
+        if taken:
+            raise ConfigError("--out", f"{out} already holds a run ({taken[0]}); runs are "
+                                       "never overwritten: give a new folder")
+        return Path(out)
+    stamp = Path("runs") / datetime.datetime.now().strftime("%Y%m%dT%H%M%S")
+    for n in range(10_000):
+        folder = stamp if n == 0 else stamp.with_name(f"{stamp.name}-{n}")
+        try:
+            folder.mkdir(parents=True)
+        except FileExistsError:
+            continue
+        return folder
+    raise ConfigError("--out", f"every folder {stamp}-n is taken")
+
+
+def _say(args: argparse.Namespace) -> Callable[[str], None]:
+    """Where the human-readable lines go: stdout, or stderr with ``--json``, whose stdout is
+    then the JSON summary alone."""
+    stream = sys.stderr if args.json else sys.stdout
+    return lambda line: print(line, file=stream, flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.in_process:
-        return _run_in_process(args)
-    out = Path(args.out) if args.out else Path("runs") / datetime.datetime.now().strftime(
-        "%Y%m%dT%H%M%S")
-    spec = ClosedLoopSpec(seed=args.seed, behaviour=args.behaviour, n_uavs=args.uavs,
-                          duration=args.duration, config=args.config, faults=args.faults)
-    print(f"closed loop: persense sim + persense gcs over loopback UDP, lockstep; "
-          f"{args.behaviour}, {args.uavs} UAVs, {args.duration:g} s, seed {args.seed}; "
-          f"output {out}/", flush=True)
-    result = asyncio.run(run_closed_loop(spec, out))
+    # What the two processes would refuse is checked here first: a bad value is then one
+    # line naming it, not a process that failed.
     settings = load_settings(args.config)
     city = load_map(settings.map)
+    if args.seed < 0:
+        raise ConfigError("--seed", f"must be >= 0, not {args.seed}")
+    if args.in_process:
+        return _run_in_process(args)
+    if args.faults:
+        load_fault_schedule(args.faults, n_uavs=args.uavs)
+    out = writable_dir(_output_folder(args.out))
+    say = _say(args)
+    spec = ClosedLoopSpec(seed=args.seed, behaviour=args.behaviour, n_uavs=args.uavs,
+                          duration=args.duration, config=args.config, faults=args.faults)
+    say(f"closed loop: persense sim + persense gcs over loopback UDP, lockstep; "
+        f"{args.behaviour}, {args.uavs} UAVs, {args.duration:g} s, seed {args.seed}; "
+        f"output {out}/")
+    result = asyncio.run(run_closed_loop(spec, out))
     from sim_bridge.figures import plot_trajectory
 
     png = out / "trajectory.png"
@@ -74,10 +116,10 @@ def run(args: argparse.Namespace) -> int:
                     title=f"{args.behaviour}, seed {args.seed}: visibility "
                           f"{result.visibility:.3f} (MAVLink closed loop)")
     latency = result.final_status.get("latency_ms", {})
-    print(f"visibility ratio {result.visibility:.3f} over {result.steps} steps "
-          f"(wall {result.wall_s:.1f} s; step latency median "
-          f"{_ms(latency.get('median'))}, p99 {_ms(latency.get('p99'))})")
-    print(f"tlog {result.tlog}\ntruth log {result.truth_log}\ntrajectory {png}")
+    say(f"visibility ratio {result.visibility:.3f} over {result.steps} steps "
+        f"(wall {result.wall_s:.1f} s; step latency median "
+        f"{_ms(latency.get('median'))}, p99 {_ms(latency.get('p99'))})")
+    say(f"tlog {result.tlog}\ntruth log {result.truth_log}\ntrajectory {png}")
     if args.json:
         print(json.dumps({
             "visibility": result.visibility, "steps": result.steps, "tlog": str(result.tlog),
@@ -101,10 +143,11 @@ def _run_in_process(args: argparse.Namespace) -> int:
                           vehicle=settings.vehicle)
     wall = time.perf_counter() - started
     ms = float(np.median(result.plan_step_s) * 1e3)
-    print(f"behaviour {args.behaviour}, {args.uavs} UAVs, {result.steps} steps of "
-          f"{settings.planner.dt:g} s, level {settings.planner.prediction.level} (in process)")
-    print(f"visibility ratio {result.visibility_ratio:.3f}  "
-          f"(median planning step {ms:.2f} ms, wall {wall:.1f} s)")
+    say = _say(args)
+    say(f"behaviour {args.behaviour}, {args.uavs} UAVs, {result.steps} steps of "
+        f"{settings.planner.dt:g} s, level {settings.planner.prediction.level} (in process)")
+    say(f"visibility ratio {result.visibility_ratio:.3f}  "
+        f"(median planning step {ms:.2f} ms, wall {wall:.1f} s)")
     if args.json:
         print(json.dumps({"visibility": result.visibility_ratio, "steps": result.steps,
                           "plan_step_ms_median": ms, "wall_s": wall,
