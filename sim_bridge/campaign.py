@@ -29,7 +29,7 @@ import sys
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -52,6 +52,7 @@ from .visibility_cache import VisibilityCache
 __all__ = [
     "MAP_MODES",
     "Campaign",
+    "CampaignInterrupted",
     "CampaignResult",
     "CampaignSettings",
     "ProgressFn",
@@ -297,6 +298,15 @@ class CampaignResult:
         raise KeyError(task)
 
 
+class CampaignInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`run_campaign`: a KeyboardInterrupt that carries the runs that
+    had finished (``partial``, in :meth:`Campaign.tasks` order), so that they can be kept."""
+
+    def __init__(self, partial: CampaignResult) -> None:
+        super().__init__(f"{len(partial.outcomes)} of {partial.campaign.n_runs} runs finished")
+        self.partial = partial
+
+
 @dataclass(frozen=True, eq=False)
 class _MapTables:
     city: CityMap
@@ -422,7 +432,9 @@ def _dask_run(campaign: Campaign, i: int, task: RunTask) -> tuple[int, RunOutcom
     return i, execute_run(campaign, task)
 
 
-def _serial(campaign: Campaign, tasks: list[RunTask]) -> Iterator[tuple[int, RunOutcome]]:
+def _serial(
+    campaign: Campaign, tasks: list[RunTask]
+) -> Generator[tuple[int, RunOutcome], None, None]:
     for i, task in enumerate(tasks):
         yield i, execute_run(campaign, task)
 
@@ -465,7 +477,7 @@ def _start_method() -> str:
 def _pool(
     campaign: Campaign, tasks: list[RunTask], workers: int,
     on_idle: Callable[[], None] | None = None,
-) -> Iterator[tuple[int, RunOutcome]]:
+) -> Generator[tuple[int, RunOutcome], None, None]:
     """The runs on a local process pool, as they finish; ``on_idle`` is called once, after
     the outcomes received so far were yielded, when fewer units of work are left than
     workers (from then on a core idles until the end)."""
@@ -503,7 +515,7 @@ def _probe(address: str) -> None:
 
 def _dask(
     campaign: Campaign, tasks: list[RunTask], address: str
-) -> Iterator[tuple[int, RunOutcome]]:
+) -> Generator[tuple[int, RunOutcome], None, None]:
     try:
         import distributed
     except ImportError:
@@ -552,6 +564,7 @@ def run_campaign(
 
     Raises:
         ConfigError: ``workers`` < 1, or the scheduler is unreachable or dask is missing.
+        CampaignInterrupted: Ctrl-C (KeyboardInterrupt) while running, with the runs done.
     """
     n_workers = (os.cpu_count() or 1) if workers is None else workers
     if n_workers < 1:
@@ -568,10 +581,16 @@ def run_campaign(
         stream = _pool(campaign, tasks, n_workers, None if tail is None else (
             lambda: tail(tuple(o for o in outcomes if o is not None))))
     outcomes: list[RunOutcome | None] = [None] * len(tasks)
-    for done, (i, outcome) in enumerate(stream, start=1):
-        outcomes[i] = outcome
-        if progress is not None:
-            progress(done, len(tasks))
+    try:
+        for done, (i, outcome) in enumerate(stream, start=1):
+            outcomes[i] = outcome
+            if progress is not None:
+                progress(done, len(tasks))
+    except KeyboardInterrupt:
+        stream.close()  # the pool's workers are stopped before the runs are handed back
+        finished = tuple(o for o in outcomes if o is not None)
+        raise CampaignInterrupted(
+            CampaignResult(campaign, finished, time.perf_counter() - started)) from None
     wall = time.perf_counter() - started
     assert all(o is not None for o in outcomes)
     return CampaignResult(campaign, tuple(o for o in outcomes if o is not None), wall)

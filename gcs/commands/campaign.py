@@ -24,8 +24,20 @@ from gcs.settings import load_map, load_settings, read_map_file
 from planner.config import INFORMATION_LEVELS, PLANNERS, dataclass_from_mapping
 from planner.errors import ConfigError, MapError
 from planner.manhattan import ManhattanSpec
-from sim_bridge.campaign import Campaign, CampaignSettings, run_campaign, select_keys
-from sim_bridge.campaign_report import SampleFigures, format_tables, summarise, write_outputs
+from sim_bridge.campaign import (
+    Campaign,
+    CampaignInterrupted,
+    CampaignSettings,
+    run_campaign,
+    select_keys,
+)
+from sim_bridge.campaign_report import (
+    SampleFigures,
+    format_tables,
+    summarise,
+    write_outputs,
+    write_runs_csv,
+)
 from sim_bridge.target import BEHAVIOURS
 
 __all__ = ["add_parser", "run"]
@@ -186,8 +198,16 @@ def run(args: argparse.Namespace) -> int:
           f"on {maps}, {runner}", flush=True)
     # The sample run's figures are drawn on the first core the pool leaves idle.
     figures = SampleFigures(campaign, out)
-    result = run_campaign(campaign, workers=args.workers, scheduler=args.scheduler,
-                          progress=ProgressBar(sys.stderr), tail=figures.start)
+    try:
+        result = run_campaign(campaign, workers=args.workers, scheduler=args.scheduler,
+                              progress=ProgressBar(sys.stderr), tail=figures.start)
+    except CampaignInterrupted as exc:
+        # The runs that finished are kept, under a name that no complete campaign writes.
+        partial = out / "runs.partial.csv"
+        write_runs_csv(partial, exc.partial)
+        print(f"\ninterrupted: {len(exc.partial.outcomes)} of {campaign.n_runs} runs "
+              f"finished, written to {partial}", file=sys.stderr, flush=True)
+        raise
     summary = summarise(result)
     written = write_outputs(result, out, summary, sample_figures=figures.join())
     print()

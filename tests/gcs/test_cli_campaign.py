@@ -385,3 +385,48 @@ def test_a_bad_scenario_section_names_the_file_and_field(
     assert ran.status == 2
     assert len(ran.stderr.strip().splitlines()) == 1, ran.stderr
     assert f"{cfg}: {field}" in ran.stderr
+
+
+def test_ctrl_c_keeps_the_runs_that_finished(tmp_path: Path) -> None:
+    """SIGINT (Ctrl-C) after the first run: exit 130, and the finished runs in
+    runs.partial.csv, each row the one a complete campaign writes for that run."""
+    import csv
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "interrupted"
+    argv = [sys.executable, "-m", "gcs.cli", "campaign", "--scenarios", "4", "--behaviours",
+            "random", "--levels", "all", "--duration", "20", "--workers", "1", "--no-cache",
+            "--out", str(out)]
+    err = tmp_path / "err.txt"
+    with err.open("wb") as stderr:
+        proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=stderr,
+                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        try:
+            deadline = time.monotonic() + 120.0
+            while " 1/4 runs" not in err.read_text(errors="replace"):
+                assert proc.poll() is None and time.monotonic() < deadline
+                time.sleep(0.05)
+            proc.send_signal(signal.SIGINT)
+            assert proc.wait(timeout=60) == 130
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert "runs finished, written to" in err.read_text()
+    assert not (out / "runs.csv").exists()
+    with (out / "runs.partial.csv").open(newline="") as f:
+        partial = list(csv.DictReader(f))
+    assert 1 <= len(partial) < 4
+    full = tmp_path / "full"
+    assert main(["campaign", *argv[argv.index("--scenarios"):argv.index("--out")],
+                 "--out", str(full)]) == 0
+    with (full / "runs.csv").open(newline="") as f:
+        rows = {r["scenario"]: r for r in csv.DictReader(f)}
+    for r in partial:
+        expected = rows[r["scenario"]]
+        assert (r["visibility_ratio"], r["steps"]) == (expected["visibility_ratio"],
+                                                       expected["steps"])
