@@ -212,6 +212,7 @@ class _Counters:
     operator_rejected: int = 0
     operator_retained: int = 0  # retained commands, ignored
     mqtt_errors: int = 0  # messages whose handling failed unexpectedly
+    status_write_errors: int = 0  # status-file writes that failed (retried each period)
     clock_resets: int = 0
     mqtt_connects: int = 0
     mqtt_rejected: dict[str, int] = dataclasses.field(default_factory=dict)
@@ -270,6 +271,7 @@ class GcsDaemon:
         self.session = self._new_session()
         self.tlog_path = Path(tlog_path)
         self.status_path = Path(status_path) if status_path is not None else None
+        self._status_error: str | None = None  # the last status-file write's failure
         self.counters = _Counters()
         self.latencies_ms: deque[float] = deque(maxlen=100_000)
         self.paused = False
@@ -871,11 +873,29 @@ class GcsDaemon:
         }
 
     def _write_status(self) -> None:
+        """The status document to ``status_path``, atomically (a temporary file renamed
+        over it). A write that fails (disk full, the path taken by a directory) is logged
+        once per distinct reason, counted, and tried again at the next period: the status
+        file is a view of the daemon, never a reason to stop guiding the UAVs."""
         if self.status_path is None:
             return
         tmp = self.status_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.status()), encoding="utf-8")
-        os.replace(tmp, self.status_path)
+        try:
+            tmp.write_text(json.dumps(self.status()), encoding="utf-8")
+            os.replace(tmp, self.status_path)
+        except OSError as exc:
+            self.counters.status_write_errors += 1
+            reason = f"{type(exc).__name__}: {exc.strerror or exc}"
+            if reason != self._status_error:
+                logger.warning("status file %s: cannot write it (%s); trying again every "
+                               "period", self.status_path, reason)
+            self._status_error = reason
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)
+            return
+        if self._status_error is not None:
+            logger.info("status file %s: written again", self.status_path)
+            self._status_error = None
 
     async def _status_loop(self) -> None:
         period = 1.0 / self.gcs.mqtt.status_hz

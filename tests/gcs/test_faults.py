@@ -308,3 +308,43 @@ def test_a_30_s_camera_outage_is_bridged_by_the_lost_target_prediction(tmp_path:
     assert len(again) and again[0] < 100.0
     assert visible[(t >= 90) & (t < 150)].mean() > 0.4
     assert result.final_status["counters"]["steps"] == 150
+
+
+def test_a_status_file_that_cannot_be_written_does_not_stop_the_daemon(tmp_path: Path) -> None:
+    # The status path taken by a directory mid-run: each write fails (the rename onto a
+    # directory), the daemon logs it once, counts it and guides on; freed, it is written again.
+    spec = ClosedLoopSpec(seed=2, duration=600.0)
+    port = _free_udp_port()
+    tlog, status = tmp_path / "gcs.tlog", tmp_path / "status.json"
+
+    async def main() -> None:
+        programs = Programs(tmp_path)
+        try:
+            gcs = await programs.start("gcs", gcs_command(
+                spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=tlog, status=status))
+            await asyncio.sleep(1.0)
+            await programs.start("sim", sim_command(spec, mavlink=f"udpout:127.0.0.1:{port}",
+                                                    truth_log=tmp_path / "truth.csv"))
+            await _until(lambda: _steps(status) >= 5, "5 planned steps")
+            status.unlink()
+            status.mkdir()
+            await _until(lambda: "cannot write it" in programs.log("gcs"), "the warning")
+            steps_before = len([r for r in read_tlog(tlog)
+                                if r.message.get_type() == "SET_ATTITUDE_TARGET"])
+            await asyncio.sleep(2.0)  # at least two more status periods, all failing
+            assert gcs.returncode is None
+            steps_after = len([r for r in read_tlog(tlog)
+                               if r.message.get_type() == "SET_ATTITUDE_TARGET"])
+            assert steps_after > steps_before  # still guiding, setpoints still logged
+            status.rmdir()
+            await _until(lambda: _status(status).get("counters", {}).get(
+                "status_write_errors", 0) >= 2, "the status file written again")
+            gcs.send_signal(signal.SIGTERM)
+            async with asyncio.timeout(WAIT_S):
+                assert await gcs.wait() == 0
+        finally:
+            await programs.stop_all()
+
+    asyncio.run(main())
+    log = (tmp_path / "gcs.log").read_text()
+    assert log.count("cannot write it") == 1 and "written again" in log
