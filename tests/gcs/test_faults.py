@@ -61,6 +61,17 @@ class Programs:
         self.procs.append(proc)
         return proc
 
+    async def start_pair(self, spec: ClosedLoopSpec, port: int, tlog: Path,
+                         status: Path) -> asyncio.subprocess.Process:
+        """The daemon on udpin ``port``, then, a second later, the simulator sending to it
+        (truth log ``truth.csv``); returns the daemon."""
+        gcs = await self.start("gcs", gcs_command(
+            spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=tlog, status=status))
+        await asyncio.sleep(1.0)
+        await self.start("sim", sim_command(spec, mavlink=f"udpout:127.0.0.1:{port}",
+                                            truth_log=self.out / "truth.csv"))
+        return gcs
+
     def log(self, name: str) -> str:
         return (self.out / f"{name}.log").read_text()
 
@@ -115,11 +126,7 @@ def test_sigterm_leaves_every_uav_in_loiter_and_flushes_the_logs(tmp_path: Path)
     async def main() -> None:
         programs = Programs(tmp_path)
         try:
-            gcs = await programs.start("gcs", gcs_command(
-                spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=tlog, status=status))
-            await asyncio.sleep(1.0)
-            await programs.start("sim", sim_command(spec, mavlink=f"udpout:127.0.0.1:{port}",
-                                                    truth_log=tmp_path / "truth.csv"))
+            gcs = await programs.start_pair(spec, port, tlog, status)
             await _until(lambda: _steps(status) >= 20, "20 planned steps")
             gcs.send_signal(signal.SIGTERM)
             async with asyncio.timeout(WAIT_S):
@@ -320,11 +327,7 @@ def test_a_status_file_that_cannot_be_written_does_not_stop_the_daemon(tmp_path:
     async def main() -> None:
         programs = Programs(tmp_path)
         try:
-            gcs = await programs.start("gcs", gcs_command(
-                spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=tlog, status=status))
-            await asyncio.sleep(1.0)
-            await programs.start("sim", sim_command(spec, mavlink=f"udpout:127.0.0.1:{port}",
-                                                    truth_log=tmp_path / "truth.csv"))
+            gcs = await programs.start_pair(spec, port, tlog, status)
             await _until(lambda: _steps(status) >= 5, "5 planned steps")
             status.unlink()
             status.mkdir()
