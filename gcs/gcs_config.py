@@ -18,7 +18,7 @@ from planner.config import PlannerConfig, dataclass_from_mapping
 from planner.errors import ConfigError
 
 from .mavlink import parse_link_url
-from .mqtt_client import BrokerAccount
+from .mqtt_client import BrokerAccount, check_topic_level
 from .safety import Geofence
 from .settings import Settings
 
@@ -200,25 +200,6 @@ class GcsSettings:
         check_topic_level(self.mqtt.prefix, "gcs.mqtt.prefix", levels=True)
         if self.mqtt.target != "+":
             check_topic_level(self.mqtt.target, "gcs.mqtt.target", levels=False)
-
-
-def check_topic_level(name: str, field: str, *, levels: bool) -> None:
-    """Raise ConfigError (naming ``field``) unless ``name`` may stand in a topic the daemon
-    subscribes to and publishes on (MQTT 3.1.1 section 4.7): not empty, no wildcard ``+`` or
-    ``#``, no NUL, not a ``$`` topic (the broker's own, section 4.7.2), at most 65535 bytes;
-    with ``levels=False``, also a single level (no ``/``)."""
-    if not name:
-        raise ConfigError(field, "must not be empty")
-    if "+" in name or "#" in name:
-        raise ConfigError(field, f"{name!r}: the wildcards + and # are not allowed in a topic")
-    if "\0" in name:
-        raise ConfigError(field, "must not contain NUL")
-    if name.startswith("$"):
-        raise ConfigError(field, f"{name!r}: topics starting with $ are the broker's")
-    if not levels and "/" in name:
-        raise ConfigError(field, f"{name!r}: must be a single topic level (no /) or +")
-    if len(name.encode("utf-8", "surrogatepass")) > 60000:
-        raise ConfigError(field, "is too long for an MQTT topic")
 
 
 def gcs_settings(settings: Settings) -> GcsSettings:

@@ -14,7 +14,7 @@ from typing import Any
 
 from planner.errors import ConfigError
 
-__all__ = ["BrokerAccount", "read_password"]
+__all__ = ["BrokerAccount", "check_topic_level", "read_password"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -89,3 +89,22 @@ def read_password(path: str | None, field: str) -> str | None:
         reason = exc.strerror if isinstance(exc, OSError) else "not UTF-8 text"
         raise ConfigError(field, f"cannot read {path}: {reason}") from None
     return text.split("\n", 1)[0].removesuffix("\r")
+
+
+def check_topic_level(name: str, field: str, *, levels: bool) -> None:
+    """Raise ConfigError (naming ``field``) unless ``name`` may stand in a topic that is
+    published on or subscribed to as it is (MQTT 3.1.1 section 4.7): not empty, no wildcard ``+`` or
+    ``#``, no NUL, not a ``$`` topic (the broker's own, section 4.7.2), at most 65535 bytes;
+    with ``levels=False``, also a single level (no ``/``)."""
+    if not name:
+        raise ConfigError(field, "must not be empty")
+    if "+" in name or "#" in name:
+        raise ConfigError(field, f"{name!r}: a topic cannot hold the wildcards + and #")
+    if "\0" in name:
+        raise ConfigError(field, "must not contain NUL")
+    if name.startswith("$"):
+        raise ConfigError(field, f"{name!r}: topics starting with $ are the broker's")
+    if not levels and "/" in name:
+        raise ConfigError(field, f"{name!r}: must be a single topic level (no /) or +")
+    if len(name.encode("utf-8", "surrogatepass")) > 60000:
+        raise ConfigError(field, "is too long for an MQTT topic")

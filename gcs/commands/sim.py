@@ -28,7 +28,7 @@ from gcs.mavlink import (
     parse_link_url,
     read_key_file,
 )
-from gcs.mqtt_client import BrokerAccount
+from gcs.mqtt_client import BrokerAccount, check_topic_level
 from gcs.settings import load_map, load_settings, read_map_file
 from planner.config import dataclass_from_mapping
 from planner.errors import ConfigError
@@ -84,8 +84,8 @@ class SimMqttSection(BrokerAccount):
 
 
 def check_topic(topic: str) -> str:
-    """``topic`` with ``{target_id}`` put in (as 1), checked for a publisher: not empty, no
-    wildcard (+, #) or NUL, at most 65535 bytes of UTF-8 (MQTT 3.1.1 section 4.7).
+    """``topic`` with ``{target_id}`` put in (as 1), checked for a publisher as the daemon's
+    prefix is (:func:`gcs.mqtt_client.check_topic_level`).
 
     Raises:
         ConfigError: naming ``sim.mqtt.topic`` and the reason.
@@ -95,14 +95,7 @@ def check_topic(topic: str) -> str:
     except (KeyError, IndexError, ValueError) as exc:
         raise ConfigError("sim.mqtt.topic",
                           f"{topic!r}: only {{target_id}} may be substituted ({exc})") from None
-    if not text:
-        raise ConfigError("sim.mqtt.topic", "must not be empty")
-    bad = sorted({c for c in text if c in "+#\0"})
-    if bad:
-        raise ConfigError("sim.mqtt.topic",
-                          f"{topic!r}: a topic to publish on cannot hold {bad}")
-    if len(text.encode()) > 65535:
-        raise ConfigError("sim.mqtt.topic", "longer than 65535 bytes")
+    check_topic_level(text, "sim.mqtt.topic", levels=True)
     return text
 
 
