@@ -93,9 +93,10 @@ def read_password(path: str | None, field: str) -> str | None:
 
 def check_topic_level(name: str, field: str, *, levels: bool) -> None:
     """Raise ConfigError (naming ``field``) unless ``name`` may stand in a topic that is
-    published on or subscribed to as it is (MQTT 3.1.1 section 4.7): not empty, no wildcard ``+`` or
-    ``#``, no NUL, not a ``$`` topic (the broker's own, section 4.7.2), at most 65535 bytes;
-    with ``levels=False``, also a single level (no ``/``)."""
+    published on or subscribed to as it is (MQTT 3.1.1 section 4.7): not empty, no wildcard
+    ``+`` or ``#``, no NUL, not a ``$`` topic (the broker's own, section 4.7.2), at most
+    60,000 bytes (room for the levels after it within MQTT's 65,535); with
+    ``levels=False``, also a single level (no ``/``)."""
     if not name:
         raise ConfigError(field, "must not be empty")
     if "+" in name or "#" in name:
