@@ -203,6 +203,12 @@ class PredictionParams:
             a run of this many legs that is exactly a shortest legal route; 0 (the default)
             is Eq. 34 as written, which a randomly driving target satisfies about half the
             time (see docs/behaviour.md for the measured trade-off).
+        carry_after: once the target has been lost this long, s, each prediction continues
+            the previous one's samples instead of drawing them all again (ours,
+            docs/prediction.md "Carrying samples while the target is lost"): the same
+            distribution at every horizon step, one step of draws instead of k* (or of
+            round(lost_for/Δt) + k* propagation steps), so a long loss costs a bounded time
+            per step. None: every prediction draws afresh, as Alg. 1 and 3 read.
         cooperative: the ``cooperative`` planner mode's prediction (ours; the ``paper``
             mode ignores it).
     """
@@ -216,6 +222,7 @@ class PredictionParams:
     turn_ratio_threshold: float = 0.85
     intersection_radius: float = 10.0
     shortest_path_min_legs: int = 0
+    carry_after: float | None = None
     cooperative: CooperativePredictionParams = field(
         default_factory=CooperativePredictionParams
     )
@@ -390,6 +397,9 @@ def _validate(cfg: PlannerConfig) -> None:
     _positive("prediction.intersection_radius", p.intersection_radius)
     if p.shortest_path_min_legs < 0:
         raise ConfigError("prediction.shortest_path_min_legs", "must be >= 0")
+    if p.carry_after is not None and not (math.isfinite(p.carry_after) and p.carry_after >= 0.0):
+        raise ConfigError("prediction.carry_after",
+                          f"must be a finite number of seconds >= 0 or null, not {p.carry_after}")
     _validate_cooperative_prediction(p.cooperative)
     g = cfg.guidance
     if g.planner not in PLANNERS:

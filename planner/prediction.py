@@ -17,6 +17,11 @@ What each information level uses (docs/prediction.md has the full account):
   the nearest road cell.
 * ``dynamics``: as ``road`` with Eq. 27-29 in place of Eq. 24.
 * ``all``: as ``dynamics``, then every recognised pattern refines the PMF (Eq. 30-32).
+
+While the target stays lost, a prediction may continue the previous one (:class:`LostCarry`,
+``PredictionParams.carry_after``): the estimate is the same and ``lost_for`` has grown by
+Δt, so its step m has the distribution of the previous prediction's step m + 1. It keeps those
+k* − 1 steps and draws only its last one.
 """
 
 from __future__ import annotations
@@ -49,6 +54,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "MANOEUVRE_CARDINAL_SHIFT",
+    "LostCarry",
     "NegativeInformation",
     "PredictionError",
     "Predictor",
@@ -154,6 +160,8 @@ class ProbabilityMap:
         prob: (k*, P) P(c, m) = N_rep(c, m) / N_sim; 0 on padding; each row sums to 1.
         cell_xy: (k*, P, 2) centres of those cells, m (padding: the row's first cell).
         level: the information level that produced the map.
+        carry: what the next prediction of the same lost target may continue from
+            (:meth:`Predictor.predict`'s ``carry``); None when the predictor keeps none.
     """
 
     samples: Float
@@ -161,6 +169,7 @@ class ProbabilityMap:
     prob: Float
     cell_xy: Float
     level: str
+    carry: LostCarry | None = None
 
     @property
     def horizon(self) -> int:
@@ -169,6 +178,54 @@ class ProbabilityMap:
 
 
 # --- Eq. 22 and Alg. 2: manoeuvres as velocity rotations -------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class LostCarry:
+    """What one prediction leaves for the next while the target stays lost (ours).
+
+    Alg. 1 and 3 draw every prediction afresh. While the target is lost the estimate stays
+    the last one and only ``lost_for`` grows, by Δt a planning step. Step m of the next
+    prediction then has exactly the distribution of step m + 1 of this one:
+    * Eq. 16-20 (``none``): r_m = v_T,max·(m·Δt + lost_for) is this prediction's r_{m+1};
+    * Alg. 3 (the road levels): round(lost_for/Δt) + m propagation steps from the same
+      initial state, the chain being Markov in each sample's state.
+    The next prediction therefore keeps this one's steps 2..k* and draws only its step k*:
+    N_sim new draws in place of k*·N_sim, and one propagation step in place of
+    round(lost_for/Δt) + k*. Consecutive maps of one loss share samples; each map, taken
+    alone, has the distribution fresh draws would give (docs/prediction.md).
+
+    Attributes:
+        key: the predictor, level, estimate and patterns it was drawn for; a carry is used
+            only by a prediction with the same key.
+        lost_for: the ``lost_for`` it was drawn for, s.
+        samples: (k*, N_sim, 2) its sample positions, m.
+        road: the road levels' sample state after the last kept step (None at ``none``).
+    """
+
+    key: tuple[object, ...]
+    lost_for: float
+    samples: Float
+    road: _RoadState | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class _RoadState:
+    """Every sample's state after a prediction's last kept step (Alg. 3): directed
+    segment ``d``, place ``s`` and segment length, kept horizon steps ``kept_d``/``kept_s``
+    (k*, N_sim), and what stays fixed along the propagation (lateral place, speed, the
+    per-step distance, the braking marks, the manoeuvre tables)."""
+
+    d: Int
+    s: Float
+    seg_len: Float
+    kept_d: Int
+    kept_s: Float
+    lateral: Float
+    speeds: Float
+    ds: Float
+    brake_from: Float | None
+    ctx: _Context
 
 
 def velocity_update(turn: ArrayLike, velocity: ArrayLike) -> Float:
@@ -358,6 +415,7 @@ class Predictor:
         accuracies: PatternAccuracies | None = None,
         level: str | None = None,
         negative: NegativeInformation | None = None,
+        carry: LostCarry | None = None,
     ) -> ProbabilityMap:
         """The probability map of the next k* steps.
 
@@ -371,9 +429,16 @@ class Predictor:
                 (road levels only; ours, the cooperative mode): after each lost step, the
                 samples any UAV would have seen then are replaced by copies of the others
                 (unless every sample would have been seen).
+            carry: the previous map's ``carry``. It is continued (:class:`LostCarry`) when
+                ``lost_for`` >= ``params.carry_after``, there is no ``negative``, it was
+                drawn by this predictor for the same level, estimate and patterns, and
+                ``lost_for`` is one step on (``none``: by Δt within 1 µs; the road levels:
+                round(lost_for/Δt) one more); otherwise every sample is drawn afresh.
 
         Returns:
-            The map; same ``rng`` state, same map, bit for bit.
+            The map, with the ``carry`` for the next prediction when ``params.carry_after``
+            is set and there is no ``negative``; same ``rng`` state and ``carry``, same map,
+            bit for bit.
 
         Raises:
             PredictionError: unknown level, accuracies out of [0, 1], or a road level on a
@@ -397,22 +462,49 @@ class Predictor:
                 decelerating=acc.decelerating * coop.decelerating_weight,
                 high_turn_ratio=acc.high_turn_ratio * coop.high_turn_ratio_weight,
             )
+        after = self.params.carry_after
+        keep = after is not None and negative is None
+        key = self._carry_key(lv, estimate, acc) if keep else ()
+        start = (carry if keep and carry is not None and carry.key == key
+                 and after is not None and estimate.lost_for >= after else None)
+        road: _RoadState | None = None
         if lv == "none":
-            samples = self._sample_disk(estimate, rng)
+            if start is not None and abs(estimate.lost_for - start.lost_for - self.dt) <= 1e-6:
+                last = self._sample_disk(estimate, rng, first=self.params.horizon)
+                samples = np.concatenate((start.samples[1:], last))
+            else:
+                samples = self._sample_disk(estimate, rng)
             cells = self.city.cells.cell_of(samples)  # closest cell, any cell (Eq. 15)
         else:
             if self._roads.seg_nodes.shape[0] == 0 or self._nearest_road_cell[0] < 0:
                 raise PredictionError("level", f"{lv!r} needs a map with roads")
-            samples = self._propagate(estimate, rng, lv, acc, negative)
+            if (start is not None and start.road is not None
+                    and round(estimate.lost_for / self.dt)
+                    == round(start.lost_for / self.dt) + 1):
+                samples, road = self._continue(start.road, rng)
+            else:
+                samples, road = self._propagate(estimate, rng, lv, acc, negative)
             # Closest road cell (section 4): the cell holding the sample, moved to the
             # nearest road cell when the sample sits at the road's very edge.
             cells = self._nearest_road_cell[self.city.cells.cell_of(samples)]
-        return self._probability_map(samples, cells, lv)
+        out = self._probability_map(samples, cells, lv)
+        if not keep:
+            return out
+        return dataclasses.replace(out, carry=LostCarry(key, estimate.lost_for, out.samples, road))
+
+    def _carry_key(self, level: str, estimate: TargetEstimate,
+                   acc: PatternAccuracies) -> tuple[object, ...]:
+        """What a :class:`LostCarry` must have been drawn for to be continued."""
+        return (id(self), level, estimate.t, estimate.position.tobytes(),
+                estimate.velocity.tobytes(), estimate.position_sigma, _pattern_values(acc),
+                acc.origin_node, acc.slowing_down, acc.manoeuvre_counts)
 
     # --- none: Eq. 16-20 ----------------------------------------------------------------------
 
-    def _sample_disk(self, estimate: TargetEstimate, rng: np.random.Generator) -> Float:
-        """(k*, N_sim, 2) uniform draws from the candidate region R_ftp of each step (Eq. 16).
+    def _sample_disk(self, estimate: TargetEstimate, rng: np.random.Generator,
+                     first: int = 1) -> Float:
+        """(k* − first + 1, N_sim, 2) uniform draws from the candidate region R_ftp of
+        steps ``first``..k* (Eq. 16).
 
         Eq. 17 gives one radius, v_T,max·t*, for the whole window; here step m has its own,
         r_m = v_T,max·(m·dt + lost_for): the region reachable by the time of step m, with
@@ -423,8 +515,9 @@ class Predictor:
         at the disk's centre, or at the nearest road cell's centre when the centre itself is
         in a building.
         """
-        k, n = self.params.horizon, self.params.n_sim
-        steps = np.arange(1, k + 1, dtype=float)
+        n = self.params.n_sim
+        steps = np.arange(first, self.params.horizon + 1, dtype=float)
+        k = steps.size
         radius = self.target.v_max * (steps * self.dt + estimate.lost_for)  # (k,) m, Eq. 17
         centre = estimate.position
         cx, cy = centre[0], centre[1]
@@ -454,8 +547,9 @@ class Predictor:
     def _propagate(
         self, estimate: TargetEstimate, rng: np.random.Generator, level: str,
         acc: PatternAccuracies, negative: NegativeInformation | None = None,
-    ) -> Float:
-        """(k*, N_sim, 2) sample positions propagated along the road graph (Alg. 3, Eq. 12).
+    ) -> tuple[Float, _RoadState]:
+        """(k*, N_sim, 2) sample positions propagated along the road graph (Alg. 3, Eq. 12),
+        and the samples' state after the last step.
 
         Initial state: the estimate snapped to its segment (:func:`snap_to_road`); the
         along-road place spread by N(0, position_sigma); the direction from the velocity, or
@@ -514,12 +608,7 @@ class Predictor:
         seg_len = ctx.d_length[d]  # (N,) m, of each sample's segment
         ctx.cross_intersections(d, s, seg_len, rng, brake_from, speeds)
         for step in range(extra + k):
-            if brake_from is None:
-                ctx.drive_step(d, s, seg_len, ds, rng)
-            else:
-                ctx.midblock_manoeuvre(d, s, seg_len, rng, brake_from)
-                s += ds  # Eq. 12
-                ctx.cross_intersections(d, s, seg_len, rng, brake_from, speeds)
+            _drive(ctx, d, s, seg_len, ds, rng, brake_from, speeds)
             if step >= extra:
                 kept_d[step - extra] = d
                 kept_s[step - extra] = s
@@ -533,11 +622,32 @@ class Predictor:
                             if arr is not None:
                                 arr[dst] = arr[src]
                         ds = speeds * self.dt
-        kept_seg = (kept_d >> 1).reshape(-1)
-        kept_fwd = ((kept_d & 1) == 0).reshape(-1)
+        state = _RoadState(d, s, seg_len, kept_d, kept_s, lateral, speeds, ds, brake_from, ctx)
+        return self._positions(state), state
+
+    def _continue(self, start: _RoadState, rng: np.random.Generator
+                  ) -> tuple[Float, _RoadState]:
+        """:meth:`_propagate` one step on from ``start`` (:class:`LostCarry`): its kept
+        steps 2..k*, then one more propagation step."""
+        d, s, seg_len = start.d.copy(), start.s.copy(), start.seg_len.copy()
+        brake_from = None if start.brake_from is None else start.brake_from.copy()
+        _drive(start.ctx, d, s, seg_len, start.ds, rng, brake_from, start.speeds)
+        state = dataclasses.replace(
+            start, d=d, s=s, seg_len=seg_len, brake_from=brake_from,
+            kept_d=np.concatenate((start.kept_d[1:], d[None])),
+            kept_s=np.concatenate((start.kept_s[1:], s[None])),
+        )
+        return self._positions(state), state
+
+    def _positions(self, state: _RoadState) -> Float:
+        """(k*, N_sim, 2) the positions of the kept steps of ``state``."""
+        k, n = state.kept_d.shape
+        kept_seg = (state.kept_d >> 1).reshape(-1)
+        kept_fwd = ((state.kept_d & 1) == 0).reshape(-1)
         # s < 0 only while braking (cooperative mode) holds a sample at its node.
-        out = roads.positions(kept_seg, kept_fwd, np.maximum(kept_s.reshape(-1), 0.0),
-                              lateral[None, :].repeat(k, axis=0).reshape(-1))
+        out = self._roads.positions(kept_seg, kept_fwd,
+                                    np.maximum(state.kept_s.reshape(-1), 0.0),
+                                    state.lateral[None, :].repeat(k, axis=0).reshape(-1))
         return out.reshape(k, n, 2)
 
     @staticmethod
@@ -609,6 +719,17 @@ class Predictor:
         for arr in (samples, out_cells, out_prob, out_xy):
             arr.setflags(write=False)
         return ProbabilityMap(samples, out_cells, out_prob, out_xy, level)
+
+
+def _drive(ctx: _Context, d: Int, s: Float, seg_len: Float, ds: Float,
+           rng: np.random.Generator, brake_from: Float | None, speeds: Float) -> None:
+    """One propagation step of every sample, in place (Alg. 3, Eq. 12)."""
+    if brake_from is None:
+        ctx.drive_step(d, s, seg_len, ds, rng)
+    else:
+        ctx.midblock_manoeuvre(d, s, seg_len, rng, brake_from)
+        s += ds  # Eq. 12
+        ctx.cross_intersections(d, s, seg_len, rng, brake_from, speeds)
 
 
 @dataclass(frozen=True, eq=False)

@@ -30,7 +30,13 @@ from .cooperative import plan_cooperative
 from .guidance import GuidanceResult, plan_guidance
 from .kinematics import UavState
 from .patterns import PatternAccuracies
-from .prediction import NegativeInformation, Predictor, ProbabilityMap, TargetEstimate
+from .prediction import (
+    LostCarry,
+    NegativeInformation,
+    Predictor,
+    ProbabilityMap,
+    TargetEstimate,
+)
 from .tracking import (
     Detection,
     TrackEstimator,
@@ -151,6 +157,10 @@ class PlannerSession:
         # The cooperative mode's road-level hedge map (prediction.cooperative.road_hedge):
         # its own random stream, made on first use (_hedge_rng).
         self._hedge: np.random.Generator | None = None
+        # What the last prediction (and the hedge's) left for the next while the target
+        # stays lost (prediction.carry_after): each continues only its own.
+        self._carry: LostCarry | None = None
+        self._hedge_carry: LostCarry | None = None
 
     # Operator controls -------------------------------------------------------------------
     def set_level(self, level: str) -> None:
@@ -299,13 +309,15 @@ class PlannerSession:
             )
         prediction = self._predictor().predict(
             estimate, self.rng, accuracies=accuracies, level=self.config.prediction.level,
-            negative=negative,
+            negative=negative, carry=self._carry,
         )
+        self._carry = prediction.carry
         eps = self.config.prediction.cooperative.road_hedge
         if (self.config.guidance.planner == "cooperative" and eps > 0.0
                 and self.config.prediction.level == "all"):
             road = self._predictor().predict(estimate, self._hedge_rng(), level="road",
-                                             negative=negative)
+                                             negative=negative, carry=self._hedge_carry)
+            self._hedge_carry = road.carry
             prediction = mix_maps(prediction, road, eps)
         return estimate, accuracies, prediction
 

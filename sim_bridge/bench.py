@@ -39,7 +39,13 @@ from planner.guidance import (
 from planner.kinematics import UavState, propagate_uav, step_uav
 from planner.manhattan import ManhattanSpec, generate_manhattan
 from planner.patterns import PatternAccuracies
-from planner.prediction import Predictor, ProbabilityMap, TargetEstimate, turn_election
+from planner.prediction import (
+    LostCarry,
+    Predictor,
+    ProbabilityMap,
+    TargetEstimate,
+    turn_election,
+)
 from planner.session import PlannerSession
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel, line_of_sight_reference
@@ -129,7 +135,7 @@ class _TimedPredictor(Predictor):
         super().__init__(*args, **kwargs)
         self.log: list[float] = []
         self.calls: list[tuple[TargetEstimate, dict[str, Any], PatternAccuracies, str,
-                               ProbabilityMap]] = []
+                               LostCarry | None, ProbabilityMap]] = []
         self.record = False
 
     def predict(
@@ -144,7 +150,7 @@ class _TimedPredictor(Predictor):
         self.log.append(time.perf_counter() - started)
         if self.record:
             self.calls.append((estimate, state, accuracies or PatternAccuracies(),
-                               level or self.params.level, out))
+                               level or self.params.level, options.get("carry"), out))
         return out
 
 
@@ -158,6 +164,7 @@ class _Recorded:
     rng_state: dict[str, Any]
     accuracies: PatternAccuracies
     level: str
+    carry: LostCarry | None
     prediction: ProbabilityMap
     choice: NDArray[np.int64]
 
@@ -216,8 +223,8 @@ def _closed_loop(
         plan = session.step(t, uavs, dets)
         totals.append(time.perf_counter() - started)
         if pred.record and len(pred.calls) > n_calls and plan.guidance is not None:
-            est, state, acc, level, p = pred.calls[-1]
-            recorded.append(_Recorded(list(uavs), est, state, acc, level, p,
+            est, state, acc, level, carry, p = pred.calls[-1]
+            recorded.append(_Recorded(list(uavs), est, state, acc, level, carry, p,
                                       plan.guidance.choice.copy()))
         rates = [c.psi_rate for c in plan.commands] if plan.commands else [0.0] * n_uavs
         new = []
@@ -238,13 +245,15 @@ def _closed_loop(
 
 def reference_predict(
     predictor: Predictor, estimate: TargetEstimate, rng: np.random.Generator, *,
-    accuracies: PatternAccuracies, level: str,
+    accuracies: PatternAccuracies, level: str, carry: LostCarry | None = None,
 ) -> Float:
     """Alg. 3 for the road levels one sample at a time: (k*, N_sim, 2) sample positions.
 
     The random draws are those of :meth:`Predictor.predict` (a vector per step, as there),
     each PMF is built for one sample from Eq. 24/27 and Eq. 30-32, and TURN_ELECTION picks
-    one manoeuvre; so the same generator state gives the same samples.
+    one manoeuvre; so the same generator state gives the same samples. A ``carry`` the
+    predictor would continue (the same loss one step on) is continued here too: its steps
+    2..k*, then one more step of every sample from the state it holds.
     """
     from planner._road_samples import snap_to_road
     from planner.prediction import _Context
@@ -255,17 +264,30 @@ def reference_predict(
     k, n = predictor.params.horizon, predictor.params.n_sim
     extra = round(estimate.lost_for / predictor.dt)
     speed = max(float(np.hypot(*estimate.velocity)), predictor.target.v3)
-    snap = snap_to_road(roads, predictor.city.roads, estimate.position, estimate.velocity,
-                        radius=predictor.params.intersection_radius, stopped_speed=0.5)
-    lateral = rng.uniform(-0.5, 0.5, n)
-    fwd_v = rng.random(n) < 0.5 if snap.direction == 0 else np.full(n, snap.direction > 0)
-    length = float(roads.seg_length[snap.seg])
-    along = snap.s_start + estimate.position_sigma * rng.standard_normal(n)
     ctx = _Context(predictor, level, accuracies, speed)  # only its PMF methods are used
-    seg = [snap.seg] * n
-    fwd = [bool(f) for f in fwd_v]
-    s = [max(float(a) if f else length - float(a), 0.0) for a, f in zip(along, fwd, strict=True)]
     radius = predictor.params.intersection_radius
+    start = carry.road if carry is not None else None
+    after = predictor.params.carry_after
+    if (after is None or estimate.lost_for < after or carry is None or start is None
+            or carry.key != predictor._carry_key(level, estimate, accuracies)
+            or extra != round(carry.lost_for / predictor.dt) + 1):
+        start = None
+    if start is not None:
+        seg = [int(d) >> 1 for d in start.d]
+        fwd = [int(d) & 1 == 0 for d in start.d]
+        s = [float(v) for v in start.s]
+        lateral = start.lateral
+    else:
+        snap = snap_to_road(roads, predictor.city.roads, estimate.position, estimate.velocity,
+                            radius=radius, stopped_speed=0.5)
+        lateral = rng.uniform(-0.5, 0.5, n)
+        fwd_v = rng.random(n) < 0.5 if snap.direction == 0 else np.full(n, snap.direction > 0)
+        length = float(roads.seg_length[snap.seg])
+        along = snap.s_start + estimate.position_sigma * rng.standard_normal(n)
+        seg = [snap.seg] * n
+        fwd = [bool(f) for f in fwd_v]
+        s = [max(float(a) if f else length - float(a), 0.0)
+             for a, f in zip(along, fwd, strict=True)]
 
     def cross() -> None:
         for _ in range(64):
@@ -284,9 +306,7 @@ def reference_predict(
         for i in range(n):
             s[i] = min(s[i], float(np.nextafter(roads.seg_length[seg[i]], 0.0)))
 
-    cross()
-    out = np.empty((k, n, 2))
-    for step in range(extra + k):
+    def drive() -> None:
         seg_len = [float(roads.seg_length[g]) for g in seg]
         mid = [i for i in range(n) if s[i] > radius and seg_len[i] - s[i] > radius]
         if mid:
@@ -299,11 +319,23 @@ def reference_predict(
         for i in range(n):
             s[i] += speed * predictor.dt
         cross()
+
+    def positions() -> Float:
+        return np.array([roads.positions(np.array([seg[i]]), np.array([fwd[i]]),
+                                         np.array([s[i]]), np.array([lateral[i]]))[0]
+                         for i in range(n)])
+
+    out = np.empty((k, n, 2))
+    if start is not None and carry is not None:
+        out[:-1] = carry.samples[1:]
+        drive()
+        out[-1] = positions()
+        return out
+    cross()
+    for step in range(extra + k):
+        drive()
         if step >= extra:
-            for i in range(n):
-                out[step - extra, i] = roads.positions(
-                    np.array([seg[i]]), np.array([fwd[i]]), np.array([s[i]]),
-                    np.array([lateral[i]]))[0]
+            out[step - extra] = positions()
     return out
 
 
@@ -397,7 +429,7 @@ def _compare(
     rng = np.random.default_rng()
     rng.bit_generator.state = rec.rng_state
     samples = reference_predict(predictor, rec.estimate, rng, accuracies=rec.accuracies,
-                                level=rec.level)
+                                level=rec.level, carry=rec.carry)
     prob, cell_xy = _reference_map(predictor, samples)
     ref_choice, _ = reference_guidance(city, rec.uavs, prob, cell_xy, uav=config.uav, params=g,
                                        dt=config.dt, sensor_range=config.sensor.range)
@@ -405,7 +437,8 @@ def _compare(
     started = time.perf_counter()
     rng = np.random.default_rng()
     rng.bit_generator.state = rec.rng_state
-    fast_map = predictor.predict(rec.estimate, rng, accuracies=rec.accuracies, level=rec.level)
+    fast_map = predictor.predict(rec.estimate, rng, accuracies=rec.accuracies, level=rec.level,
+                                 carry=rec.carry)
     fast = plan_guidance(rec.uavs, fast_map, visibility, uav=config.uav, params=g, dt=config.dt)
     fast_s = time.perf_counter() - started
     tables = candidate_tables(rec.uavs, fast_map, visibility, uav=config.uav, params=g,

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from typing import Any
 
 import numpy as np
 import pytest
+import scipy.stats
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -19,6 +21,7 @@ from planner.config import (
     PlannerConfig,
     PredictionParams,
     TargetParams,
+    dataclass_from_mapping,
 )
 from planner.errors import ConfigError
 from planner.geodesy import GeodeticOrigin
@@ -897,6 +900,140 @@ def test_default_level_comes_from_params(table1_city: CityMap) -> None:
     pred = Predictor(table1_city, params=PredictionParams(level="road"), target=TARGET, dt=1.0)
     m = pred.predict(_estimate(500.0, 430.0, 0.0, 10.0), np.random.default_rng(0))
     assert m.level == "road"
+
+
+# --- Carrying samples while the target is lost (LostCarry) --------------------------------------
+
+
+def _lost_chain(pred: Predictor, est: TargetEstimate, steps: int, seed: int, *,
+                level: str, acc: PatternAccuracies | None = None) -> list[ProbabilityMap]:
+    """``steps`` predictions of one loss, each given the previous one's carry."""
+    rng = np.random.default_rng(seed)
+    maps: list[ProbabilityMap] = []
+    for j in range(steps):
+        lost = dataclasses.replace(est, lost_for=est.lost_for + j * pred.dt)
+        maps.append(pred.predict(lost, rng, accuracies=acc, level=level,
+                                 carry=maps[-1].carry if maps else None))
+    return maps
+
+
+@pytest.fixture(scope="module")
+def carrying(table1_city: CityMap) -> Predictor:
+    """Carries from the first lost step on."""
+    return Predictor(table1_city, params=PredictionParams(carry_after=0.0), target=TARGET,
+                     dt=1.0)
+
+
+ALL_ACC = PatternAccuracies(traffic_rules=0.8, shortest_path=1.0, decelerating=0.6,
+                            high_turn_ratio=0.3, slowing_down=True, origin_node=5)
+
+
+@pytest.mark.parametrize("level", INFORMATION_LEVELS)
+def test_a_carried_prediction_keeps_the_previous_steps_2_to_k(
+    carrying: Predictor, level: str
+) -> None:
+    est = _estimate(502.0, 430.0, 3.0, 15.0, position_sigma=4.0)
+    maps = _lost_chain(carrying, est, 5, 30, level=level, acc=ALL_ACC)
+    for before, after in itertools.pairwise(maps):
+        np.testing.assert_array_equal(after.samples[:-1], before.samples[1:])
+        assert not np.array_equal(after.samples[-1], before.samples[-1])
+        assert after.carry is not None and after.carry.lost_for == before.carry.lost_for + 1.0
+
+
+@pytest.mark.parametrize("level", INFORMATION_LEVELS)
+def test_a_carried_step_has_the_distribution_of_fresh_draws(
+    table1_city: CityMap, level: str
+) -> None:
+    # The last step of a prediction 4 s into a loss, continued from the three before it,
+    # against the same step drawn afresh: the distance from the estimate has the same
+    # distribution (two-sample Kolmogorov-Smirnov). A continuation one propagation step off
+    # (10 m at 10 m/s) or a disk of the next step's radius is told apart.
+    pred = Predictor(table1_city, params=PredictionParams(n_sim=4000, carry_after=0.0),
+                     target=TARGET, dt=1.0)
+    est = _estimate(502.0, 430.0, 0.0, 10.0, position_sigma=3.0)
+
+    def distance(m: ProbabilityMap) -> np.ndarray:
+        return np.hypot(*(m.samples[-1] - est.position).T)
+
+    carried = distance(_lost_chain(pred, est, 5, 31, level=level, acc=ALL_ACC)[-1])
+    fresh, wrong = (
+        distance(pred.predict(dataclasses.replace(est, lost_for=lost), np.random.default_rng(32),
+                              accuracies=ALL_ACC, level=level))
+        for lost in (4.0, 5.0)
+    )
+    assert scipy.stats.ks_2samp(carried, fresh).pvalue > 1e-3
+    assert scipy.stats.ks_2samp(wrong, fresh).pvalue < 1e-6
+
+
+def test_a_carry_continues_only_the_same_loss(carrying: Predictor) -> None:
+    # Anything but the same estimate, level and patterns one step on: drawn afresh, bit for
+    # bit what a prediction without the carry gives.
+    pred = carrying
+    est = _estimate(502.0, 430.0, 3.0, 15.0, position_sigma=4.0, lost_for=2.0)
+    carry = pred.predict(est, np.random.default_rng(35), accuracies=ALL_ACC).carry
+    one_on = dataclasses.replace(est, lost_for=3.0)
+    moved = _estimate(510.0, 430.0, 3.0, 15.0, position_sigma=4.0, lost_for=3.0)
+    cases: list[tuple[TargetEstimate, PatternAccuracies, str, Predictor]] = [
+        (moved, ALL_ACC, "all", pred),
+        (dataclasses.replace(one_on, position_sigma=5.0), ALL_ACC, "all", pred),
+        (dataclasses.replace(one_on, t=1.0), ALL_ACC, "all", pred),
+        (dataclasses.replace(est, lost_for=4.0), ALL_ACC, "all", pred),  # two steps on
+        (est, ALL_ACC, "all", pred),  # no step on
+        (one_on, dataclasses.replace(ALL_ACC, decelerating=0.5), "all", pred),
+        (one_on, ALL_ACC, "dynamics", pred),
+        (one_on, ALL_ACC, "all", Predictor(pred.city, params=pred.params, target=TARGET,
+                                          dt=1.0)),
+    ]
+    for e, acc, level, p in cases:
+        with_carry = p.predict(e, np.random.default_rng(36), accuracies=acc, level=level,
+                               carry=carry)
+        without = p.predict(e, np.random.default_rng(36), accuracies=acc, level=level)
+        np.testing.assert_array_equal(with_carry.samples, without.samples)
+    continued = pred.predict(one_on, np.random.default_rng(36), accuracies=ALL_ACC,
+                             carry=carry)
+    assert carry is not None
+    np.testing.assert_array_equal(continued.samples[:-1], carry.samples[1:])
+
+
+def test_predictions_are_carried_only_from_carry_after_on(table1_city: CityMap) -> None:
+    # carry_after None (the default): every prediction is fresh, the same as one without a
+    # carry. 2.5 s: the steps lost for 0, 1 and 2 s are fresh, those from 3 s carried.
+    est = _estimate(502.0, 430.0, 3.0, 15.0, position_sigma=4.0)
+    fresh_pred = Predictor(table1_city, params=PredictionParams(), target=TARGET, dt=1.0)
+    late = Predictor(table1_city, params=PredictionParams(carry_after=2.5), target=TARGET,
+                     dt=1.0)
+    for level in INFORMATION_LEVELS:
+        chain = _lost_chain(fresh_pred, est, 4, 37, level=level, acc=ALL_ACC)
+        assert all(m.carry is None for m in chain)
+        rng = np.random.default_rng(37)
+        for j, m in enumerate(chain):  # each the fresh prediction of its own lost_for
+            fresh = late.predict(dataclasses.replace(est, lost_for=float(j)), rng,
+                                 accuracies=ALL_ACC, level=level)
+            np.testing.assert_array_equal(m.samples, fresh.samples)
+        chain = _lost_chain(late, est, 6, 38, level=level, acc=ALL_ACC)
+        carried = [np.array_equal(b.samples[1:], a.samples[:-1])
+                   for b, a in itertools.pairwise(chain)]
+        assert carried == [False, False, True, True, True]
+    for bad in (-1.0, math.inf, math.nan):
+        with pytest.raises(ConfigError, match="prediction.carry_after"):
+            PlannerConfig(prediction=PredictionParams(carry_after=bad))
+    with pytest.raises(ConfigError, match="prediction.carry_after: must be a number"):
+        dataclass_from_mapping(PlannerConfig, {"prediction": {"carry_after": "soon"}})
+
+
+def test_negative_information_is_never_carried(table1_city: CityMap) -> None:
+    pred = Predictor(table1_city, params=PredictionParams(carry_after=0.0), target=TARGET,
+                     dt=1.0, cooperative=CooperativePredictionParams())
+    vis = VisibilityModel.for_map(table1_city, sensor_range=400.0)
+    est = _estimate(502.0, 430.0, 0.0, 10.0, lost_for=1.0)
+    first = pred.predict(dataclasses.replace(est, lost_for=0.0), np.random.default_rng(38),
+                         level="road")
+    negative = NegativeInformation(vis, [np.array([[502.0, 600.0, 100.0]])])
+    m = pred.predict(est, np.random.default_rng(39), level="road", negative=negative,
+                     carry=first.carry)
+    assert m.carry is None
+    fresh = pred.predict(est, np.random.default_rng(39), level="road", negative=negative)
+    np.testing.assert_array_equal(m.samples, fresh.samples)
 
 
 # --- Errors and the free-space helper ------------------------------------------------------------

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -43,12 +45,19 @@ def test_coordinate_descent_matches_the_exhaustive_optimum(
 
 
 def test_reference_predictor_draws_the_same_samples(city: CityMap) -> None:
-    _, recorded, _, predictor = _closed_loop(city, CONFIG, 2, 40, 0, 4, record=40)
-    for rec in recorded[::8]:
+    # Fresh predictions and, while the target is lost, continued ones (LostCarry): the
+    # reference continues a carry exactly when the predictor does.
+    config = CONFIG.replace(prediction=dataclasses.replace(CONFIG.prediction, carry_after=0.0))
+    _, recorded, _, predictor = _closed_loop(city, config, 2, 60, 0, 4, record=60)
+    continued = [rec for rec in recorded if rec.carry is not None
+                 and rec.estimate.lost_for > 0.0
+                 and np.array_equal(rec.prediction.samples[:-1], rec.carry.samples[1:])]
+    assert len(continued) >= 3
+    for rec in recorded[::8] + continued[:3]:
         rng = np.random.default_rng()
         rng.bit_generator.state = rec.rng_state
         samples = reference_predict(predictor, rec.estimate, rng, accuracies=rec.accuracies,
-                                    level=rec.level)
+                                    level=rec.level, carry=rec.carry)
         np.testing.assert_array_equal(samples, rec.prediction.samples)
 
 

@@ -1,16 +1,21 @@
-"""Does coordinate descent lose visibility? The same campaign with both joint searches.
+"""Does a fast path lose visibility? The same campaign with and without it, paired.
 
 Runs one campaign subset twice on the same seeds (so the same cities, targets, UAV starts
-and detection noise): once with the exhaustive 9^N search of Π2 that the campaign uses for
-2 UAVs, once with ``guidance.exhaustive_max_uavs = 1``, which forces sequential best
-response (coordinate descent, docs/performance.md). Prints, per behaviour and level, the
-mean visibility ratio of each and the paired difference (coordinate − exhaustive, mean ±
-sample standard deviation and ± standard error over the scenarios), and how many runs flew
-bit-identical trajectories (every trace column equal). A benchmark, not a test.
+and detection noise), once per arm of ``--variant``:
+* ``coordinate``: the exhaustive 9^N search of Π2 that the campaign uses for 2 UAVs against
+  ``guidance.exhaustive_max_uavs = 1``, which forces sequential best response (coordinate
+  descent, docs/performance.md);
+* ``carry``: every prediction drawn afresh (``prediction.carry_after: null``, the default)
+  against predictions that continue the previous one while the target is lost
+  (``carry_after`` = ``--carry-after`` s, docs/prediction.md).
+Prints, per behaviour and level, the mean visibility ratio of each and the paired
+difference (second arm − first, mean ± sample standard deviation and ± standard error over
+the scenarios), how many runs flew bit-identical trajectories (every trace column equal)
+and each arm's wall time. A benchmark, not a test.
 
-    .venv/bin/python benchmarks/coordinate_campaign.py [--config configs/paper.yaml]
-        [--scenarios 4] [--behaviours a,b] [--levels a,b] [--seed 0] [--workers 2]
-        [--cache DIR]
+    .venv/bin/python benchmarks/paired_campaign.py --variant coordinate|carry
+        [--config configs/paper.yaml] [--scenarios 4] [--first 0] [--behaviours a,b]
+        [--levels a,b] [--seed 0] [--workers 2] [--cache DIR] [--carry-after S]
 """
 
 from __future__ import annotations
@@ -30,6 +35,28 @@ from sim_bridge.campaign import Campaign, CampaignResult, RunOutcome, run_campai
 from sim_bridge.target import BEHAVIOURS
 
 _Key = tuple[str, str, int]  # behaviour, level, scenario index
+_Arms = tuple[tuple[str, PlannerConfig], tuple[str, PlannerConfig]]
+
+
+def _coordinate(config: PlannerConfig) -> _Arms:
+    """The exhaustive search against coordinate descent (exhaustive_max_uavs = 1)."""
+    coordinate = config.replace(
+        guidance=dataclasses.replace(config.guidance, exhaustive_max_uavs=1)
+    )
+    return ("exhaustive", config), ("coordinate", coordinate)
+
+
+def _carry(config: PlannerConfig, after: float) -> _Arms:
+    """Fresh draws at every prediction against carrying samples once the target has been
+    lost for ``after`` s."""
+    def with_carry(value: float | None) -> PlannerConfig:
+        return config.replace(
+            prediction=dataclasses.replace(config.prediction, carry_after=value)
+        )
+    return ("fresh", with_carry(None)), ("carry", with_carry(after))
+
+
+_VARIANTS = ("coordinate", "carry")
 
 
 def _by_key(result: CampaignResult) -> dict[_Key, RunOutcome]:
@@ -51,8 +78,12 @@ def _cell(diffs: list[float]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variant", choices=tuple(_VARIANTS), required=True)
     ap.add_argument("--config", default="configs/paper.yaml")
     ap.add_argument("--scenarios", type=int, default=4)
+    ap.add_argument("--first", type=int, default=0, help="index of the first scenario")
+    ap.add_argument("--carry-after", type=float, default=0.0,
+                    help="--variant carry: prediction.carry_after of the second arm, s")
     ap.add_argument("--behaviours", default=",".join(BEHAVIOURS))
     ap.add_argument("--levels", default=",".join(INFORMATION_LEVELS))
     ap.add_argument("--seed", type=int, default=0)
@@ -64,41 +95,40 @@ def main() -> None:
     settings = load_settings(args.config)
     behaviours = select_keys(args.behaviours.split(","), BEHAVIOURS, "behaviour")
     levels = select_keys(args.levels.split(","), INFORMATION_LEVELS, "level")
-    exhaustive: PlannerConfig = settings.planner
-    coordinate = exhaustive.replace(
-        guidance=dataclasses.replace(exhaustive.guidance, exhaustive_max_uavs=1)
-    )
+    arms = (_coordinate(settings.planner) if args.variant == "coordinate"
+            else _carry(settings.planner, args.carry_after))
     manhattan = dataclass_from_mapping(ManhattanSpec, settings.map.manhattan, "map.manhattan")
 
-    with tempfile.TemporaryDirectory(prefix="persense-coordinate-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="persense-paired-") as tmp:
         cache = args.cache or tmp
-        results = {}
-        for name, config in (("exhaustive", exhaustive), ("coordinate", coordinate)):
+        results = []
+        for name, config in arms:
             campaign = Campaign(
                 config=config, vehicle=settings.vehicle, scenario=settings.scenario,
                 behaviours=behaviours, levels=levels, planners=("paper",),
-                scenarios=args.scenarios, seed=args.seed, manhattan=manhattan,
-                traces=True, cache_dir=cache,
+                scenarios=args.scenarios, seed=args.seed, first=args.first,
+                manhattan=manhattan, traces=True, cache_dir=cache,
             )
             started = time.perf_counter()
-            results[name] = _by_key(run_campaign(campaign, workers=args.workers))
-            print(f"{name}: {campaign.n_runs} runs, exhaustive_max_uavs "
-                  f"{config.guidance.exhaustive_max_uavs}, {settings.scenario.n_uavs} UAVs, "
+            results.append(_by_key(run_campaign(campaign, workers=args.workers)))
+            print(f"{name}: {campaign.n_runs} runs, {settings.scenario.n_uavs} UAVs, "
                   f"{time.perf_counter() - started:.1f} s", flush=True)
 
-    ex, co = results["exhaustive"], results["coordinate"]
+    (first_name, _), (second_name, _) = arms
+    ex, co = results
     print()
-    print(f"Paired difference coordinate − exhaustive of the visibility ratio, mean ± std "
-          f"(± standard error) over {args.scenarios} scenarios per behaviour, seed "
-          f"{args.seed}; identical: runs whose trajectories are bit-identical")
+    print(f"Paired difference {second_name} − {first_name} of the visibility ratio, mean ± "
+          f"std (± standard error) over {args.scenarios} scenarios per behaviour from index "
+          f"{args.first}, seed {args.seed}; identical: runs whose trajectories are "
+          f"bit-identical")
     print()
-    print("| behaviour | level | exhaustive | coordinate | difference | identical |")
+    print(f"| behaviour | level | {first_name} | {second_name} | difference | identical |")
     print("|---|---|---:|---:|---:|---:|")
     all_diffs: dict[str, list[float]] = {lv: [] for lv in levels}
     all_same: dict[str, int] = {lv: 0 for lv in levels}
     for b in behaviours:
         for lv in levels:
-            keys = [(b, lv, i) for i in range(args.scenarios)]
+            keys = [(b, lv, i) for i in range(args.first, args.first + args.scenarios)]
             e = [ex[k].visibility_ratio for k in keys]
             c = [co[k].visibility_ratio for k in keys]
             same = sum(_same_flight(ex[k], co[k]) for k in keys)
