@@ -23,11 +23,13 @@ from .safety import Geofence
 from .settings import Settings
 
 __all__ = [
+    "ROAD_LEVELS",
     "GcsSettings",
     "GeofenceSettings",
     "MqttSettings",
     "SigningSettings",
     "StreamRequest",
+    "check_level_on_map",
     "envelope_for",
     "gcs_settings",
     "geofence_for",
@@ -209,6 +211,33 @@ def gcs_settings(settings: Settings) -> GcsSettings:
     except ConfigError as exc:
         where = settings.path or "<defaults>"
         raise ConfigError(f"{where}: {exc.field}", exc.reason) from None
+
+
+# The information levels whose prediction moves the target along the road cells (paper
+# section 4, Eq. 17-30): every level but ``none``, whose disk of Eq. 15 needs no road.
+ROAD_LEVELS: tuple[str, ...] = ("dynamics", "road", "all")
+
+
+def check_level_on_map(level: str, city: CityMap, *, field: str, map_name: str) -> None:
+    """Refuse an information level that can never plan on ``city``.
+
+    :meth:`planner.prediction.Predictor.predict` raises at every step of a road level on a
+    map without a road cell (a cell whose centre lies on a road): no segment, or roads too
+    narrow for the cells. The map loader accepts such a map, so the programs check the
+    level against it before they start, and the daemon before it switches level.
+
+    Args:
+        level: the information level (``planner.prediction.level``).
+        city: the map.
+        field: the configuration path or option that set ``level``, for the error.
+        map_name: the map as the user knows it ("the map FILE"), for the error.
+
+    Raises:
+        ConfigError: ``level`` is a road level and ``city`` has no road cell; names ``field``.
+    """
+    if level in ROAD_LEVELS and (not city.roads.segments or city.cells.road_cells.size == 0):
+        raise ConfigError(field, f"{level!r} needs a map with roads; {map_name} has none "
+                                 "(no cell centre lies on a road)")
 
 
 def vehicle_altitude(planner: PlannerConfig, index: int) -> float:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from gcs.commands._args import int_at_least, writable_dir
+from gcs.gcs_config import ROAD_LEVELS, check_level_on_map
 from gcs.progress import ProgressBar, format_duration
 from gcs.settings import load_map, load_settings, read_map_file
 from planner.config import INFORMATION_LEVELS, PLANNERS, dataclass_from_mapping
@@ -180,6 +181,16 @@ def run(args: argparse.Namespace) -> int:
     else:
         city = None
         maps = "a generated city per scenario"
+    # A road level on a map without road cells would fail every run of that level.
+    road_levels = [lv for lv in cs.levels if lv in ROAD_LEVELS]
+    if city is not None and road_levels:
+        try:
+            check_level_on_map(road_levels[0], city, field=f"{where}: campaign.levels",
+                               map_name=maps)
+        except ConfigError as exc:
+            if args.levels:
+                return _error("--levels", exc.reason)
+            raise
     manhattan = dataclass_from_mapping(ManhattanSpec, settings.map.manhattan, "map.manhattan")
     campaign = Campaign(
         config=settings.planner, vehicle=settings.vehicle, scenario=scenario,
