@@ -41,7 +41,7 @@ from planner.tracking import Detection
 from planner.visibility import VisibilityModel
 from sim_bridge.visibility_cache import VisibilityCache
 
-from .gcs_config import GcsSettings, envelope_for, vehicle_altitude
+from .gcs_config import GcsSettings, check_level_on_map, envelope_for, vehicle_altitude
 from .guidance_out import (
     CommandRequest,
     GuidanceOutput,
@@ -435,6 +435,8 @@ class GcsDaemon:
                 case "resume":
                     self.resume()
                 case "level":
+                    check_level_on_map(str(command.value), self.city, field="level",
+                                       map_name="the daemon's map")
                     self.session.set_level(str(command.value))
                     logger.info("information level: %s", command.value)
                 case "planner":

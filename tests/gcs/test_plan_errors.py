@@ -1,5 +1,5 @@
-"""An information level the map can never plan with is refused at start-up (``persense
-gcs``, ``demo``, ``campaign``).
+"""An information level the map can never plan with is refused: at start-up (``persense
+gcs``, ``demo``, ``campaign``) and when an operator asks for it over MQTT.
 
 The map without a road cell is a real one the loader accepts: a 2 m road on 10 m cells
 (no cell centre lies on it).
@@ -7,15 +7,23 @@ The map without a road cell is a real one the loader accepts: a 2 m road on 10 m
 
 from __future__ import annotations
 
+import asyncio
+import dataclasses
 import json
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
+import aiomqtt
 import pytest
 
 from gcs.cli import main
-from gcs.settings import read_map_file
+from gcs.daemon import GcsDaemon
+from gcs.gcs_config import gcs_settings
+from gcs.settings import load_settings, read_map_file
+
+WAIT_S = 20.0
 
 THIN_ROADS = {
     "format": "persense-map", "version": 1, "origin": {"lat": 47.0, "lon": 8.0},
@@ -85,3 +93,40 @@ def test_campaign_refuses_road_levels_on_a_map_without_roads_before_the_first_ru
     # Level none plans on it.
     assert main([*common, "--levels", "none", "--out", str(tmp_path / "c")]) == 0
     assert (tmp_path / "c" / "summary.json").exists()
+
+
+async def _until(pred: Callable[[], bool], what: str) -> None:
+    try:
+        async with asyncio.timeout(WAIT_S):
+            while not pred():
+                await asyncio.sleep(0.02)
+    except TimeoutError:
+        raise AssertionError(f"timed out waiting for {what}") from None
+
+
+def test_an_operator_road_level_on_a_map_without_roads_is_rejected(
+        tmp_path: Path, mosquitto: tuple[str, int]) -> None:
+    host, port = mosquitto
+    settings = load_settings(None)
+    base = gcs_settings(settings)
+    gcs = dataclasses.replace(base, mavlink=("udpin:127.0.0.1:0",),
+                              mqtt=dataclasses.replace(base.mqtt, host=host, port=port))
+    city = read_map_file(_thin_map(tmp_path))
+    planner = settings.planner.with_level("none")
+
+    async def run() -> None:
+        async with GcsDaemon(city, planner, gcs, tlog_path=tmp_path / "g.tlog") as daemon:
+            c = daemon.counters
+            await _until(lambda: c.mqtt_connects == 1, "the MQTT connection")
+            async with aiomqtt.Client(hostname=host, port=port) as client:
+                for level in ("road", "all", "none"):
+                    await client.publish("persense/cmd", json.dumps(
+                        {"cmd": "level", "level": level}), qos=1)
+                # Each is counted as it is parsed (operator_commands), then applied or
+                # rejected in the same call.
+                await _until(lambda: c.operator_commands == 3, "three commands handled")
+            assert (c.operator_rejected, c.mqtt_errors) == (2, 0)
+            assert daemon.session.config.prediction.level == "none"
+            assert daemon.status()["level"] == "none"
+
+    asyncio.run(run())
