@@ -212,6 +212,7 @@ class _Counters:
     operator_rejected: int = 0
     operator_retained: int = 0  # retained commands, ignored
     mqtt_errors: int = 0  # messages whose handling failed unexpectedly
+    plan_errors: int = 0  # planning steps that raised (skipped, the UAVs held)
     status_write_errors: int = 0  # status-file writes that failed (retried each period)
     clock_resets: int = 0
     mqtt_connects: int = 0
@@ -644,7 +645,24 @@ class GcsDaemon:
         if not ready:
             return
         uavs = [v.uav_state(default_speed=self.planner.uav.speed) for v in ready]
-        plan = self.session.step(t_step, uavs, detections)
+        try:
+            plan = self.session.step(t_step, uavs, detections)
+        except Exception as exc:
+            # A planning step that fails must not end the daemon (its receive loop): the
+            # step is skipped, every UAV holds its last setpoint, and the next step plans
+            # again. Logged like an MQTT message that failed: the first few with their
+            # traceback, then every ``every``-th.
+            self.counters.plan_errors += 1
+            n = self.counters.plan_errors
+            if n <= self._reject_log.first:
+                logger.exception("t=%.1f: planning step failed (#%d); UAVs hold their last "
+                                 "setpoint", t_step, n)
+            elif n % self._reject_log.every == 0:
+                logger.warning("t=%.1f: planning step failed (#%d): %s: %s; UAVs hold their "
+                               "last setpoint", t_step, n, type(exc).__name__, exc)
+            for v in ready:
+                self._send(v.system_id, self._outputs[v.system_id].hold(t_step, ms))
+            return
         self._last_plan = plan
         self.counters.steps += 1
         for i, v in enumerate(ready):

@@ -1,8 +1,11 @@
-"""An information level the map can never plan with is refused: at start-up (``persense
-gcs``, ``demo``, ``campaign``) and when an operator asks for it over MQTT.
+"""A planning step that raises does not stop ``persense gcs``, and an information level the
+map can never plan with is refused: at start-up (``persense gcs``, ``demo``, ``campaign``)
+and when an operator asks for it over MQTT.
 
 The map without a road cell is a real one the loader accepts: a 2 m road on 10 m cells
-(no cell centre lies on it).
+(no cell centre lies on it). The failing step is a real vehicle state: an ArduPlane in
+GUIDED reporting ``relative_alt`` 0 (on the runway), which the planner's visibility model
+refuses (every UAV altitude must be above the ground).
 """
 
 from __future__ import annotations
@@ -10,10 +13,13 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
+import logging
+import socket
 import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import aiomqtt
 import pytest
@@ -21,9 +27,13 @@ import pytest
 from gcs.cli import main
 from gcs.daemon import GcsDaemon
 from gcs.gcs_config import gcs_settings
-from gcs.settings import load_settings, read_map_file
+from gcs.mavlink import dialect
+from gcs.resolution import position_to_wire
+from gcs.settings import load_map, load_settings, read_map_file
 
+M = dialect
 WAIT_S = 20.0
+GUIDED = 15
 
 THIN_ROADS = {
     "format": "persense-map", "version": 1, "origin": {"lat": 47.0, "lon": 8.0},
@@ -130,3 +140,93 @@ def test_an_operator_road_level_on_a_map_without_roads_is_rejected(
             assert daemon.status()["level"] == "none"
 
     asyncio.run(run())
+
+
+class _Vehicle:
+    """An ArduPlane on a loopback UDP socket: real MAVLink 2 frames to the daemon; every
+    command it gets is acknowledged (MAV_RESULT_ACCEPTED) and every frame kept."""
+
+    def __init__(self, daemon: GcsDaemon) -> None:
+        self.daemon_address = tuple(daemon.local_addresses[0])[:2]
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.parser = M.MAVLink(None)
+        self.received: list[Any] = []
+        self.origin = daemon.city.origin
+
+    def send(self, msg: Any) -> None:
+        self.sock.sendto(msg.pack(self.mav), self.daemon_address)
+
+    def state(self, t: float, x: float, y: float, z: float) -> None:
+        """HEARTBEAT in GUIDED, then GLOBAL_POSITION_INT and ATTITUDE of time ``t``."""
+        ms = round(t * 1000)
+        w = position_to_wire(self.origin, x, y, z)
+        self.send(M.MAVLink_heartbeat_message(
+            M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+            M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_SAFETY_ARMED, GUIDED,
+            M.MAV_STATE_ACTIVE, 3))
+        self.send(M.MAVLink_global_position_int_message(ms, w.lat_e7, w.lon_e7, w.alt_mm,
+                                                        w.relative_alt_mm, 0, 0, 0, 0))
+        self.send(M.MAVLink_attitude_message(ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+    async def serve(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            data = await loop.sock_recv(self.sock, 65536)
+            for msg in self.parser.parse_buffer(data) or []:
+                self.received.append(msg)
+                if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
+                    self.send(M.MAVLink_command_ack_message(msg.command,
+                                                           M.MAV_RESULT_ACCEPTED))
+
+
+def test_a_planning_step_that_raises_is_skipped_the_uav_held_and_the_daemon_plans_on(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    settings = load_settings(None)
+    gcs = dataclasses.replace(gcs_settings(settings), mavlink=("udpin:127.0.0.1:0",),
+                              vehicles=(1,), wait_for_camera=False)
+    city = load_map(settings.map)
+    x0, y0, x1, y1 = city.extent
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    lat, lon, _ = city.origin.to_geodetic(cx, cy, 0.0)
+    caplog.set_level(logging.INFO, logger="persense.gcs")
+
+    async def run() -> None:
+        async with GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog"
+                             ) as daemon:
+            c = daemon.counters
+            vehicle = _Vehicle(daemon)
+            serving = asyncio.create_task(vehicle.serve())
+            try:
+                daemon.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": lon}))
+                # On the runway (relative_alt 0): every step raises in the planner.
+                for k in (1, 2, 3):
+                    vehicle.state(float(k), cx, cy, 0.0)
+                    await _until(lambda: c.plan_errors == k, f"failed step {k}")  # noqa: B023
+                # Airborne: the next steps are planned.
+                for k in (4, 5, 6):
+                    vehicle.state(float(k), cx, cy, 100.0)
+                    await _until(lambda: c.steps == k - 3, f"planned step {k}")  # noqa: B023
+                await asyncio.sleep(0.2)
+            finally:
+                serving.cancel()
+                vehicle.sock.close()
+            assert c.plan_errors == 3 and c.steps == 3
+            assert daemon.status()["counters"]["plan_errors"] == 3
+            assert daemon._last_plan is not None and daemon._last_plan.commands
+            # Each failed step was answered with a hold (ArduPlane before its first plan:
+            # the altitude alone), each planned one with an attitude setpoint.
+            held = {m.time_boot_ms for m in vehicle.received
+                    if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"}
+            assert {1000, 2000, 3000} <= held
+            planned = {m.time_boot_ms for m in vehicle.received
+                       if m.get_type() == "SET_ATTITUDE_TARGET"}
+            assert {4000, 5000, 6000} <= planned
+
+    asyncio.run(run())
+    failed = [r for r in caplog.records if "planning step failed" in r.getMessage()]
+    assert len(failed) == 3
+    assert all(r.exc_info is not None and r.exc_info[0] is ValueError for r in failed)
+    assert "above the ground" in str(failed[0].exc_info[1])  # type: ignore[index]
