@@ -269,9 +269,16 @@ class RoadNetwork:
 def check_road_ids(
     intersections: tuple[Intersection, ...], segments: tuple[Segment, ...]
 ) -> None:
-    """Raise :class:`MapError` for duplicate ids and dangling or looping segments."""
+    """Raise :class:`MapError` for a map without an intersection or a segment, duplicate ids
+    and dangling or looping segments."""
     if not intersections:
         raise MapError("roads.intersections", "a map needs at least one intersection")
+    if not segments:
+        # The target of paper section 3.2 drives on the road network: without a segment it
+        # has nowhere to go (a lone intersection is the only such map that is strongly
+        # connected; validate_map refuses the others for that).
+        raise MapError("roads.segments", "a map needs at least one segment (the target "
+                                         "drives on the roads)")
     ids: set[int] = set()
     for i, n in enumerate(intersections):
         if n.id in ids:

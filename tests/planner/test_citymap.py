@@ -171,6 +171,21 @@ def test_not_strongly_connected_rejected() -> None:
         map_from_dict(data)
 
 
+def test_a_map_without_segments_is_refused_like_one_without_intersections() -> None:
+    # A lone intersection is strongly connected: the road-graph test alone lets it through.
+    roads: dict[str, list[object]] = {"intersections": [{"id": 1, "x": 0, "y": 0}],
+                                      "segments": []}
+    data = {"origin": {"lat": 47.0, "lon": 8.0}, "cell_size": 10, "buildings": [],
+            "roads": roads}
+    with pytest.raises(MapError) as err:
+        map_from_dict(data)
+    assert str(err.value) == ("invalid map: roads.segments: a map needs at least one segment "
+                              "(the target drives on the roads)")
+    roads["intersections"] = []
+    with pytest.raises(MapError, match="roads.intersections: a map needs at least one"):
+        map_from_dict(data)
+
+
 def test_invalid_json_is_a_map_error() -> None:
     with pytest.raises(MapError, match="not valid JSON"):
         map_from_json("{")
