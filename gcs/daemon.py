@@ -213,6 +213,7 @@ class _Counters:
     operator_retained: int = 0  # retained commands, ignored
     mqtt_errors: int = 0  # messages whose handling failed unexpectedly
     plan_errors: int = 0  # planning steps that raised (skipped, the UAVs held)
+    vehicles_grounded: int = 0  # a guided vehicle reported relative_alt <= 0: held, unplanned
     status_write_errors: int = 0  # status-file writes that failed (retried each period)
     clock_resets: int = 0
     mqtt_connects: int = 0
@@ -297,6 +298,9 @@ class GcsDaemon:
         self._tasks: list[asyncio.Task[Any]] = []
         self._reject_log = _RejectLog()
         self._last_cue: TargetCue | None = None
+        # Guided vehicles whose last state was on the ground (relative_alt <= 0): held,
+        # out of the planned set until airborne again (_step).
+        self._grounded: set[int] = set()
 
     def _new_session(self) -> PlannerSession:
         """A planner session as configured (and, for evaluation, as the campaign seeds it)."""
@@ -642,6 +646,7 @@ class GcsDaemon:
         ready = [v for v in planned if v.state_t >= t_step - dt_tolerance(self.planner.dt)]
         detections = [d for d in self._pending if d.t <= t_step + _EPS]
         self._pending = [d for d in self._pending if d.t > t_step + _EPS]
+        ready = self._airborne(ready, t_step, ms)
         if not ready:
             return
         uavs = [v.uav_state(default_speed=self.planner.uav.speed) for v in ready]
@@ -689,6 +694,34 @@ class GcsDaemon:
             else:
                 self._send(v.system_id, messages)
         self.latencies_ms.append((time.perf_counter() - self._last_input) * 1e3)
+
+    def _airborne(self, ready: list[VehicleSession], t_step: float,
+                  ms: int) -> list[VehicleSession]:
+        """The vehicles of ``ready`` above the ground; the others are held.
+
+        The visibility model (Eq. 45) needs every UAV above the ground, so a guided vehicle
+        reporting ``relative_alt`` <= 0 (on the runway, before its climb) would fail the
+        whole team's step: it is left out of the step and answered as a step without a
+        plan, and the others are planned. Each change (grounded, airborne again) is logged
+        once per vehicle; landings are counted in ``vehicles_grounded``.
+        """
+        airborne = []
+        for v in ready:
+            sysid = v.system_id
+            if v.z > 0.0:
+                airborne.append(v)
+                if sysid in self._grounded:
+                    self._grounded.discard(sysid)
+                    logger.info("t=%.1f vehicle %d airborne again (%.1f m): planned",
+                                t_step, sysid, v.z)
+                continue
+            if sysid not in self._grounded:
+                self._grounded.add(sysid)
+                self.counters.vehicles_grounded += 1
+                logger.warning("t=%.1f vehicle %d on the ground (relative_alt %.1f m): held, "
+                               "not planned until it is above the ground", t_step, sysid, v.z)
+            self._send(sysid, self._outputs[sysid].hold(t_step, ms))
+        return airborne
 
     def _keepalive(self, sysid: int) -> None:
         out = self._outputs.get(sysid)

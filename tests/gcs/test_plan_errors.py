@@ -1,11 +1,12 @@
-"""A planning step that raises does not stop ``persense gcs``, and an information level the
-map can never plan with is refused: at start-up (``persense gcs``, ``demo``, ``campaign``)
-and when an operator asks for it over MQTT.
+"""Maps and vehicle states ``persense gcs`` can never plan with: an information level the map
+has no road for is refused at start-up (``persense gcs``, ``demo``, ``campaign``) and when an
+operator asks for it over MQTT; a map without a segment is refused by the loader (``gcs``,
+``sim``, ``campaign``); a vehicle on the ground is held while the others are planned.
 
 The map without a road cell is a real one the loader accepts: a 2 m road on 10 m cells
-(no cell centre lies on it). The failing step is a real vehicle state: an ArduPlane in
+(no cell centre lies on it). The grounded vehicle is a real vehicle state: an ArduPlane in
 GUIDED reporting ``relative_alt`` 0 (on the runway), which the planner's visibility model
-refuses (every UAV altitude must be above the ground).
+would refuse (every UAV altitude must be above the ground).
 """
 
 from __future__ import annotations
@@ -105,6 +106,29 @@ def test_campaign_refuses_road_levels_on_a_map_without_roads_before_the_first_ru
     assert (tmp_path / "c" / "summary.json").exists()
 
 
+def test_a_map_without_segments_is_refused_in_one_line_by_gcs_sim_and_campaign(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    lone = tmp_path / "lone.json"
+    lone.write_text(json.dumps({**THIN_ROADS, "roads": {
+        "intersections": [{"id": 1, "x": 0, "y": 0}], "segments": []}}), encoding="utf-8")
+    refused = (f"invalid map: {lone}: roads.segments: a map needs at least one segment (the "
+               "target drives on the roads)")
+    # Subprocesses with a timeout: a daemon or simulator that is not refused runs on.
+    for command, args in (("gcs", ["--no-cache", "--mavlink", "udpin:127.0.0.1:0",
+                                   "--tlog", str(tmp_path / "g.tlog")]),
+                          ("sim", ["--mavlink", "udpout:127.0.0.1:9", "--duration", "2"])):
+        proc = subprocess.run([sys.executable, "-m", "gcs.cli", command, "--map", str(lone),
+                               *args], capture_output=True, text=True, timeout=60)
+        assert (proc.returncode, _one_line(proc.stderr)) == (2, f"persense {command}: "
+                                                                f"{refused}")
+    assert not (tmp_path / "g.tlog").exists()
+    assert main(["campaign", "--map", str(lone), "--scenarios", "1", "--levels", "none",
+                 "--duration", "2", "--workers", "1", "--out", str(tmp_path / "c")]) == 2
+    captured = capsys.readouterr()
+    assert _one_line(captured.err) == f"persense campaign: argument --map: {refused}"
+    assert "campaign:" not in captured.out
+
+
 async def _until(pred: Callable[[], bool], what: str) -> None:
     try:
         async with asyncio.timeout(WAIT_S):
@@ -146,12 +170,12 @@ class _Vehicle:
     """An ArduPlane on a loopback UDP socket: real MAVLink 2 frames to the daemon; every
     command it gets is acknowledged (MAV_RESULT_ACCEPTED) and every frame kept."""
 
-    def __init__(self, daemon: GcsDaemon) -> None:
+    def __init__(self, daemon: GcsDaemon, sysid: int = 1) -> None:
         self.daemon_address = tuple(daemon.local_addresses[0])[:2]
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.setblocking(False)
-        self.mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.mav = M.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.parser = M.MAVLink(None)
         self.received: list[Any] = []
         self.origin = daemon.city.origin
@@ -171,6 +195,10 @@ class _Vehicle:
                                                         w.relative_alt_mm, 0, 0, 0, 0))
         self.send(M.MAVLink_attitude_message(ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
 
+    def times(self, message: str) -> set[int]:
+        """time_boot_ms of every ``message`` (a setpoint type) received."""
+        return {m.time_boot_ms for m in self.received if m.get_type() == message}
+
     async def serve(self) -> None:
         loop = asyncio.get_running_loop()
         while True:
@@ -182,11 +210,11 @@ class _Vehicle:
                                                            M.MAV_RESULT_ACCEPTED))
 
 
-def test_a_planning_step_that_raises_is_skipped_the_uav_held_and_the_daemon_plans_on(
+def test_a_grounded_vehicle_is_held_and_the_airborne_one_is_planned(
         tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     settings = load_settings(None)
     gcs = dataclasses.replace(gcs_settings(settings), mavlink=("udpin:127.0.0.1:0",),
-                              vehicles=(1,), wait_for_camera=False)
+                              vehicles=(1, 2), wait_for_camera=False)
     city = load_map(settings.map)
     x0, y0, x1, y1 = city.extent
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
@@ -197,36 +225,43 @@ def test_a_planning_step_that_raises_is_skipped_the_uav_held_and_the_daemon_plan
         async with GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog"
                              ) as daemon:
             c = daemon.counters
-            vehicle = _Vehicle(daemon)
-            serving = asyncio.create_task(vehicle.serve())
+            flying, grounded = _Vehicle(daemon, 1), _Vehicle(daemon, 2)
+            serving = [asyncio.create_task(v.serve()) for v in (flying, grounded)]
             try:
                 daemon.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": lon}))
-                # On the runway (relative_alt 0): every step raises in the planner.
+                # Vehicle 2 on the runway (relative_alt 0), vehicle 1 at 100 m: planned
+                # alone; vehicle 2 is held.
                 for k in (1, 2, 3):
-                    vehicle.state(float(k), cx, cy, 0.0)
-                    await _until(lambda: c.plan_errors == k, f"failed step {k}")  # noqa: B023
-                # Airborne: the next steps are planned.
-                for k in (4, 5, 6):
-                    vehicle.state(float(k), cx, cy, 100.0)
-                    await _until(lambda: c.steps == k - 3, f"planned step {k}")  # noqa: B023
+                    flying.state(float(k), cx, cy, 100.0)
+                    grounded.state(float(k), cx + 300.0, cy, 0.0)
+                    await _until(lambda: c.steps == k, f"planned step {k}")  # noqa: B023
+                    assert daemon._last_plan is not None
+                    assert len(daemon._last_plan.commands) == 1
+                # Airborne: planned with vehicle 1 from the next step.
+                for k in (4, 5):
+                    flying.state(float(k), cx, cy, 100.0)
+                    grounded.state(float(k), cx + 300.0, cy, 110.0)
+                    await _until(lambda: c.steps == k, f"planned step {k}")  # noqa: B023
+                    assert len(daemon._last_plan.commands) == 2
                 await asyncio.sleep(0.2)
             finally:
-                serving.cancel()
-                vehicle.sock.close()
-            assert c.plan_errors == 3 and c.steps == 3
-            assert daemon.status()["counters"]["plan_errors"] == 3
-            assert daemon._last_plan is not None and daemon._last_plan.commands
-            # Each failed step was answered with a hold (ArduPlane before its first plan:
-            # the altitude alone), each planned one with an attitude setpoint.
-            held = {m.time_boot_ms for m in vehicle.received
-                    if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"}
-            assert {1000, 2000, 3000} <= held
-            planned = {m.time_boot_ms for m in vehicle.received
-                       if m.get_type() == "SET_ATTITUDE_TARGET"}
-            assert {4000, 5000, 6000} <= planned
+                for task in serving:
+                    task.cancel()
+                for v in (flying, grounded):
+                    v.sock.close()
+            assert (c.plan_errors, c.vehicles_grounded) == (0, 1)
+            assert daemon.status()["counters"]["vehicles_grounded"] == 1
+            attitude = "SET_ATTITUDE_TARGET"
+            assert {1000, 2000, 3000, 4000, 5000} <= flying.times(attitude)
+            # The grounded vehicle got a hold for each step (ArduPlane before its first plan:
+            # the altitude alone), and attitude setpoints only once airborne.
+            assert {1000, 2000, 3000} <= grounded.times("SET_POSITION_TARGET_GLOBAL_INT")
+            assert {4000, 5000} <= grounded.times(attitude)
+            assert min(grounded.times(attitude)) == 4000
 
     asyncio.run(run())
-    failed = [r for r in caplog.records if "planning step failed" in r.getMessage()]
-    assert len(failed) == 3
-    assert all(r.exc_info is not None and r.exc_info[0] is ValueError for r in failed)
-    assert "above the ground" in str(failed[0].exc_info[1])  # type: ignore[index]
+    messages = [r.getMessage() for r in caplog.records]
+    assert sum("vehicle 2 on the ground" in m for m in messages) == 1
+    assert sum("vehicle 2 airborne again" in m for m in messages) == 1
+    assert not any("planning step failed" in m or "vehicle 1 on the ground" in m
+                   for m in messages)
