@@ -302,8 +302,9 @@ class GcsDaemon:
         # out of the planned set until airborne again (_step).
         self._grounded: set[int] = set()
 
-    def _new_session(self) -> PlannerSession:
-        """A planner session as configured (and, for evaluation, as the campaign seeds it)."""
+    def _new_session(self, config: PlannerConfig | None = None) -> PlannerSession:
+        """A planner session as configured (and, for evaluation, as the campaign seeds it),
+        with ``config`` instead of the start-up configuration when given."""
         seed: Any = self.gcs.planner_seed
         record: Sequence[Any] = ()
         if self.evaluation is not None:
@@ -314,8 +315,8 @@ class GcsDaemon:
             record = initial_behavioural_record(
                 self.city, self.evaluation.behaviour, np.random.default_rng(streams[4]),
                 n=self.evaluation.record_length)
-        return PlannerSession(self.city, self.planner, seed=seed, initial_record=record,
-                              visibility=self.visibility)
+        return PlannerSession(self.city, config if config is not None else self.planner,
+                              seed=seed, initial_record=record, visibility=self.visibility)
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -562,10 +563,14 @@ class GcsDaemon:
     def _reset_clock(self, clock: float) -> None:
         """The vehicles' clock went back (every vehicle rebooted, the simulator restarted):
         the track and plan belong to the old time base, so planning starts afresh, with the
-        newest cue if it belongs to the new one."""
+        newest cue if it belongs to the new one. What the operator chose stays: the new
+        session keeps the old one's configuration (its information level and planner mode,
+        the only settings a command changes there; a pause is the daemon's own state)."""
         self.counters.clock_resets += 1
-        logger.warning("vehicles' clock went back to %.1f s: new planner session", clock)
-        self.session = self._new_session()
+        config = self.session.config
+        logger.warning("vehicles' clock went back to %.1f s: new planner session (level %s, "
+                       "planner %s)", clock, config.prediction.level, config.guidance.planner)
+        self.session = self._new_session(config)
         self._pending.clear()
         self._next_k = None
         self._step_reached = None

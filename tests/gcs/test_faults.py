@@ -3,7 +3,8 @@
 A UAV's link dropping and returning is tests/gcs/test_closed_loop.py's
 ``test_link_loss_and_return_of_one_uav_during_a_demo_length_run``. Here: the daemon stopped
 by SIGTERM and by SIGKILL, the broker going away and coming back, the simulator restarting,
-and a 30 s camera outage. Every process is stopped before its test returns.
+and a 30 s camera outage. Every process is stopped before its test returns. In process,
+over loopback UDP: an operator's level and planner kept across the simulator's restart.
 """
 
 from __future__ import annotations
@@ -29,10 +30,13 @@ from gcs.closed_loop_run import (
     run_closed_loop,
     sim_command,
 )
+from gcs.daemon import GcsDaemon
+from gcs.gcs_config import gcs_settings
 from gcs.mavlink import dialect, read_tlog
 from gcs.settings import load_map, load_settings
 from sim_bridge.closed_loop import run_scenario, trace_columns
 from tests.conftest import Broker
+from tests.gcs.test_plan_errors import _Vehicle
 
 M = dialect
 WAIT_S = 30.0
@@ -351,3 +355,46 @@ def test_a_status_file_that_cannot_be_written_does_not_stop_the_daemon(tmp_path:
     asyncio.run(main())
     log = (tmp_path / "gcs.log").read_text()
     assert log.count("cannot write it") == 1 and "written again" in log
+
+
+def test_an_operator_level_and_planner_outlive_the_simulator_restart(tmp_path: Path) -> None:
+    # In process, one vehicle over loopback UDP: its clock going back (the simulator
+    # restarted) makes a new planner session, which keeps what the operator chose.
+    settings = load_settings(None)
+    gcs = dataclasses.replace(gcs_settings(settings), mavlink=("udpin:127.0.0.1:0",),
+                              vehicles=(1,), wait_for_camera=False)
+    city = load_map(settings.map)
+    x0, y0, x1, y1 = city.extent
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    start = settings.planner
+    level = "none" if start.prediction.level != "none" else "road"
+    planner = "cooperative" if start.guidance.planner == "paper" else "paper"
+
+    async def run() -> None:
+        async with GcsDaemon(city, start, gcs, tlog_path=tmp_path / "g.tlog") as daemon:
+            c = daemon.counters
+            vehicle = _Vehicle(daemon)
+            serving = asyncio.create_task(vehicle.serve())
+            try:
+                for k in (1, 2, 3):
+                    vehicle.state(float(k), cx, cy, 100.0)
+                    await _until(lambda: c.steps == k, f"step {k}")  # noqa: B023
+                daemon.operator(json.dumps({"cmd": "level", "level": level}))
+                daemon.operator(json.dumps({"cmd": "planner", "planner": planner}))
+                before = daemon.session
+                # A new boot: the clock back to 1 s.
+                vehicle.state(1.0, cx, cy, 100.0)
+                await _until(lambda: c.clock_resets == 1, "the clock reset")
+                vehicle.state(2.0, cx, cy, 100.0)
+                await _until(lambda: c.steps >= 4, "a step on the new clock")
+            finally:
+                serving.cancel()
+                vehicle.sock.close()
+            assert daemon.session is not before  # planning started afresh
+            config = daemon.session.config
+            assert (config.prediction.level, config.guidance.planner) == (level, planner)
+            assert (daemon.status()["level"], daemon.status()["planner"]) == (level, planner)
+            # Nothing else of the start-up configuration changed.
+            assert config == start.with_level(level).with_planner(planner)
+
+    asyncio.run(run())
