@@ -213,8 +213,8 @@ def gcs_settings(settings: Settings) -> GcsSettings:
         raise ConfigError(f"{where}: {exc.field}", exc.reason) from None
 
 
-# The information levels whose prediction moves the target along the road cells (paper
-# section 4, Eq. 17-30): every level but ``none``, whose disk of Eq. 15 needs no road.
+# The information levels whose prediction moves the target along the roads (paper section
+# 4, Alg. 3): every level but ``none``, whose disk (Eq. 16-20) needs no road.
 ROAD_LEVELS: tuple[str, ...] = ("dynamics", "road", "all")
 
 
