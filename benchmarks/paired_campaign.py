@@ -5,9 +5,9 @@ and detection noise), once per arm of ``--variant``:
 * ``coordinate``: the exhaustive 9^N search of Π2 that the campaign uses for 2 UAVs against
   ``guidance.exhaustive_max_uavs = 1``, which forces sequential best response (coordinate
   descent, docs/performance.md);
-* ``carry``: every prediction drawn afresh (``prediction.carry_after: null``, the default)
-  against predictions that continue the previous one while the target is lost
-  (``carry_after`` = ``--carry-after`` s, docs/prediction.md).
+* ``carry``: every prediction drawn afresh (``prediction.carry_after: null``) against
+  predictions that continue the previous one once the target has been lost for
+  ``--carry-after`` s (``prediction.carry_after``, docs/prediction.md).
 Prints, per behaviour and level, the mean visibility ratio of each and the paired
 difference (second arm − first, mean ± sample standard deviation and ± standard error over
 the scenarios), how many runs flew bit-identical trajectories (every trace column equal)
@@ -15,7 +15,8 @@ and each arm's wall time. A benchmark, not a test.
 
     .venv/bin/python benchmarks/paired_campaign.py --variant coordinate|carry
         [--config configs/paper.yaml] [--scenarios 4] [--first 0] [--behaviours a,b]
-        [--levels a,b] [--seed 0] [--workers 2] [--cache DIR] [--carry-after S]
+        [--levels a,b] [--planner paper|cooperative] [--seed 0] [--workers 2]
+        [--cache DIR] [--carry-after S]
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import time
 import numpy as np
 
 from gcs.settings import load_settings
-from planner.config import INFORMATION_LEVELS, PlannerConfig, dataclass_from_mapping
+from planner.config import INFORMATION_LEVELS, PLANNERS, PlannerConfig, dataclass_from_mapping
 from planner.manhattan import ManhattanSpec
 from sim_bridge.campaign import Campaign, CampaignResult, RunOutcome, run_campaign, select_keys
 from sim_bridge.target import BEHAVIOURS
@@ -86,6 +87,7 @@ def main() -> None:
                     help="--variant carry: prediction.carry_after of the second arm, s")
     ap.add_argument("--behaviours", default=",".join(BEHAVIOURS))
     ap.add_argument("--levels", default=",".join(INFORMATION_LEVELS))
+    ap.add_argument("--planner", choices=PLANNERS, default="paper")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", default=None,
@@ -105,7 +107,7 @@ def main() -> None:
         for name, config in arms:
             campaign = Campaign(
                 config=config, vehicle=settings.vehicle, scenario=settings.scenario,
-                behaviours=behaviours, levels=levels, planners=("paper",),
+                behaviours=behaviours, levels=levels, planners=(args.planner,),
                 scenarios=args.scenarios, seed=args.seed, first=args.first,
                 manhattan=manhattan, traces=True, cache_dir=cache,
             )

@@ -42,7 +42,7 @@ planner:
     turn_ratio_threshold: 0.85 # paper: Eq. 38 applies from T_r = 0.85
     intersection_radius: 10.0  # ours: "at an intersection" within half a road width
     shortest_path_min_legs: 0  # paper: Eq. 34 as written; N > 0 (ours) needs N legs of exact shortest route
-    carry_after: null          # ours: lost this long (s), continue the last prediction instead of redrawing it; null: never
+    carry_after: 30.0          # ours: lost this long (s), continue the last prediction instead of redrawing it; null: never
     cooperative:               # ours, all of it: the cooperative planner's prediction (docs/prediction.md)
       braking: true            # Eq. 27 at the slowest arrival speed braking at accel_max reaches
       traffic_rules_weight: 1.0    # A_i multipliers; 1 is the paper's refinement

@@ -208,7 +208,9 @@ class PredictionParams:
             docs/prediction.md "Carrying samples while the target is lost"): the same
             distribution at every horizon step, one step of draws instead of k* (or of
             round(lost_for/Δt) + k* propagation steps), so a long loss costs a bounded time
-            per step. None: every prediction draws afresh, as Alg. 1 and 3 read.
+            per step (ours: 30; carried from the first lost step the correlated maps cost
+            visibility, from 30 s nothing measurable). None: every prediction draws afresh,
+            as Alg. 1 and 3 read.
         cooperative: the ``cooperative`` planner mode's prediction (ours; the ``paper``
             mode ignores it).
     """
@@ -222,7 +224,7 @@ class PredictionParams:
     turn_ratio_threshold: float = 0.85
     intersection_radius: float = 10.0
     shortest_path_min_legs: int = 0
-    carry_after: float | None = None
+    carry_after: float | None = 30.0
     cooperative: CooperativePredictionParams = field(
         default_factory=CooperativePredictionParams
     )

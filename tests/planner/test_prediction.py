@@ -996,10 +996,11 @@ def test_a_carry_continues_only_the_same_loss(carrying: Predictor) -> None:
 
 
 def test_predictions_are_carried_only_from_carry_after_on(table1_city: CityMap) -> None:
-    # carry_after None (the default): every prediction is fresh, the same as one without a
-    # carry. 2.5 s: the steps lost for 0, 1 and 2 s are fresh, those from 3 s carried.
+    # carry_after None: every prediction is fresh, the same as one without a carry. 2.5 s:
+    # the steps lost for 0, 1 and 2 s are fresh, those from 3 s carried.
     est = _estimate(502.0, 430.0, 3.0, 15.0, position_sigma=4.0)
-    fresh_pred = Predictor(table1_city, params=PredictionParams(), target=TARGET, dt=1.0)
+    fresh_pred = Predictor(table1_city, params=PredictionParams(carry_after=None),
+                           target=TARGET, dt=1.0)
     late = Predictor(table1_city, params=PredictionParams(carry_after=2.5), target=TARGET,
                      dt=1.0)
     for level in INFORMATION_LEVELS:
