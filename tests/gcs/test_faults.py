@@ -37,6 +37,7 @@ from gcs.settings import load_map, load_settings
 from sim_bridge.closed_loop import run_scenario, trace_columns
 from tests.conftest import Broker
 from tests.gcs.test_plan_errors import _Vehicle
+from tests.gcs.waiting import until
 
 M = dialect
 WAIT_S = 30.0
@@ -94,12 +95,7 @@ class Programs:
 
 
 async def _until(pred: Callable[[], bool], what: str, timeout: float = WAIT_S) -> None:
-    try:
-        async with asyncio.timeout(timeout):
-            while not pred():
-                await asyncio.sleep(0.05)
-    except TimeoutError:
-        raise AssertionError(f"timed out waiting for {what}") from None
+    await until(pred, what, timeout=timeout, poll=0.05)
 
 
 def _status(path: Path) -> dict[str, Any]:

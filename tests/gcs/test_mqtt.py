@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import json
 import os
 import signal
@@ -17,8 +16,8 @@ import jsonschema
 
 from gcs.closed_loop_run import ClosedLoopSpec, gcs_command, run_closed_loop, sim_command
 from gcs.daemon import GcsDaemon
-from gcs.gcs_config import gcs_settings
-from gcs.settings import load_map, load_settings
+from gcs.settings import load_map
+from tests.gcs.waiting import broker_settings, until
 
 SCHEMAS = Path(__file__).resolve().parents[2] / "docs" / "schemas"
 WAIT_S = 20.0
@@ -127,18 +126,13 @@ def test_operator_pause_resume_level_and_retained_status(
 
 
 async def _until(pred: Callable[[], bool]) -> None:
-    async with asyncio.timeout(WAIT_S):
-        while not pred():
-            await asyncio.sleep(0.02)
+    await until(pred, timeout=WAIT_S)
 
 
 def test_no_payload_stops_the_daemon_and_retained_commands_are_ignored(
         tmp_path: Path, mosquitto: tuple[str, int]) -> None:
     host, port = mosquitto
-    settings = load_settings(None)
-    base = gcs_settings(settings)
-    gcs = dataclasses.replace(base, mavlink=("udpin:127.0.0.1:0",),
-                              mqtt=dataclasses.replace(base.mqtt, host=host, port=port))
+    settings, gcs = broker_settings(host, port)
     city = load_map(settings.map)
     x0, y0, x1, y1 = city.extent
     lat, lon, _ = city.origin.to_geodetic((x0 + x1) / 2, (y0 + y1) / 2, 0.0)

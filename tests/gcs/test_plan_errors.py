@@ -31,6 +31,7 @@ from gcs.gcs_config import gcs_settings
 from gcs.mavlink import dialect
 from gcs.resolution import position_to_wire
 from gcs.settings import load_map, load_settings, read_map_file
+from tests.gcs.waiting import broker_settings, until
 
 M = dialect
 WAIT_S = 20.0
@@ -130,21 +131,13 @@ def test_a_map_without_segments_is_refused_in_one_line_by_gcs_sim_and_campaign(
 
 
 async def _until(pred: Callable[[], bool], what: str) -> None:
-    try:
-        async with asyncio.timeout(WAIT_S):
-            while not pred():
-                await asyncio.sleep(0.02)
-    except TimeoutError:
-        raise AssertionError(f"timed out waiting for {what}") from None
+    await until(pred, what, timeout=WAIT_S)
 
 
 def test_an_operator_road_level_on_a_map_without_roads_is_rejected(
         tmp_path: Path, mosquitto: tuple[str, int]) -> None:
     host, port = mosquitto
-    settings = load_settings(None)
-    base = gcs_settings(settings)
-    gcs = dataclasses.replace(base, mavlink=("udpin:127.0.0.1:0",),
-                              mqtt=dataclasses.replace(base.mqtt, host=host, port=port))
+    settings, gcs = broker_settings(host, port)
     city = read_map_file(_thin_map(tmp_path))
     planner = settings.planner.with_level("none")
 
