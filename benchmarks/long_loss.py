@@ -38,7 +38,7 @@ def main() -> None:
     levels = [lv for lv in args.levels.split(",") if lv in INFORMATION_LEVELS]
     city = generate_manhattan(ManhattanSpec(), np.random.default_rng(7))
     target = TargetParams()
-    fresh = Predictor(city, params=PredictionParams(), target=target, dt=1.0)
+    fresh = Predictor(city, params=PredictionParams(carry_after=None), target=target, dt=1.0)
     carrying = Predictor(city, params=PredictionParams(carry_after=args.carry_after),
                          target=target, dt=1.0)
     roads = city.roads

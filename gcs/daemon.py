@@ -192,8 +192,12 @@ class _RejectLog:
     def __call__(self, what: str, reason: str, detail: str) -> None:
         n = self.counts.get(reason, 0) + 1
         self.counts[reason] = n
-        if n <= self.first or n % self.every == 0:
+        if self.logs(n):
             logger.warning("%s rejected (%s, #%d): %s", what, reason, n, detail)
+
+    def logs(self, n: int) -> bool:
+        """Whether the ``n``-th of a kind is logged: the first few, then every ``every``-th."""
+        return n <= self.first or n % self.every == 0
 
 
 @dataclass
@@ -213,7 +217,7 @@ class _Counters:
     operator_retained: int = 0  # retained commands, ignored
     mqtt_errors: int = 0  # messages whose handling failed unexpectedly
     plan_errors: int = 0  # planning steps that raised (skipped, the UAVs held)
-    vehicles_grounded: int = 0  # a guided vehicle reported relative_alt <= 0: held, unplanned
+    vehicles_grounded: int = 0  # times a guided vehicle was found not above the ground: held
     status_write_errors: int = 0  # status-file writes that failed (retried each period)
     clock_resets: int = 0
     mqtt_connects: int = 0
@@ -667,7 +671,7 @@ class GcsDaemon:
             if n <= self._reject_log.first:
                 logger.exception("t=%.1f: planning step failed (#%d); UAVs hold their last "
                                  "setpoint", t_step, n)
-            elif n % self._reject_log.every == 0:
+            elif self._reject_log.logs(n):
                 logger.warning("t=%.1f: planning step failed (#%d): %s: %s; UAVs hold their "
                                "last setpoint", t_step, n, type(exc).__name__, exc)
             for v in ready:
@@ -708,7 +712,8 @@ class GcsDaemon:
         reporting ``relative_alt`` <= 0 (on the runway, before its climb) would fail the
         whole team's step: it is left out of the step and answered as a step without a
         plan, and the others are planned. Each change (grounded, airborne again) is logged
-        once per vehicle; landings are counted in ``vehicles_grounded``.
+        once per vehicle; each time a guided vehicle is found on the ground (first seen on
+        the runway, or landed) counts in ``vehicles_grounded``.
         """
         airborne = []
         for v in ready:
@@ -723,8 +728,8 @@ class GcsDaemon:
             if sysid not in self._grounded:
                 self._grounded.add(sysid)
                 self.counters.vehicles_grounded += 1
-                logger.warning("t=%.1f vehicle %d on the ground (relative_alt %.1f m): held, "
-                               "not planned until it is above the ground", t_step, sysid, v.z)
+                logger.warning("t=%.1f vehicle %d not above the ground (relative_alt %.1f m): "
+                               "held, not planned until it is", t_step, sysid, v.z)
             self._send(sysid, self._outputs[sysid].hold(t_step, ms))
         return airborne
 
@@ -1028,7 +1033,7 @@ class GcsDaemon:
         except Exception:
             self.counters.mqtt_errors += 1
             n = self.counters.mqtt_errors
-            if n <= self._reject_log.first or n % self._reject_log.every == 0:
+            if self._reject_log.logs(n):
                 logger.exception("MQTT message on %s (#%d) could not be handled; ignored",
                                  topic[:80], n)
 

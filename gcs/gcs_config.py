@@ -30,6 +30,7 @@ __all__ = [
     "SigningSettings",
     "StreamRequest",
     "check_level_on_map",
+    "check_planner_level",
     "envelope_for",
     "gcs_settings",
     "geofence_for",
@@ -238,6 +239,16 @@ def check_level_on_map(level: str, city: CityMap, *, field: str, map_name: str) 
     if level in ROAD_LEVELS and (not city.roads.segments or city.cells.road_cells.size == 0):
         raise ConfigError(field, f"{level!r} needs a map with roads; {map_name} has none "
                                  "(no cell centre lies on a road)")
+
+
+def check_planner_level(settings: Settings, city: CityMap, map_file: str | None) -> None:
+    """:func:`check_level_on_map` for the configured ``planner.prediction.level`` of a
+    program's settings, on the map it loaded (``map_file``, or the generated city)."""
+    where = settings.path or "<defaults>"
+    check_level_on_map(settings.planner.prediction.level, city,
+                       field=f"{where}: planner.prediction.level",
+                       map_name=f"the map {map_file}" if map_file else
+                       f"the generated city (map.seed {settings.map.seed})")
 
 
 def vehicle_altitude(planner: PlannerConfig, index: int) -> float:

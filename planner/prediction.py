@@ -27,6 +27,7 @@ k* − 1 steps and draws only its last one.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import operator
 from collections.abc import Sequence
@@ -85,6 +86,8 @@ _MAX_HOPS = 64
 _MAX_CONTEXTS = 64
 # The A_i of a PatternAccuracies in PATTERNS order, as one tuple (a context's key).
 _pattern_values = operator.attrgetter(*PATTERNS)
+# Each predictor's token in the keys of the carries it makes: unlike id(), never reused.
+_PREDICTOR_TOKENS = itertools.count()
 
 
 class PredictionError(PlannerError, ValueError):
@@ -226,6 +229,14 @@ class _RoadState:
     ds: Float
     brake_from: Float | None
     ctx: _Context
+
+    def frozen(self) -> _RoadState:
+        """Itself, its arrays made read-only: a carry is continued from copies."""
+        for arr in (self.d, self.s, self.seg_len, self.kept_d, self.kept_s, self.lateral,
+                    self.speeds, self.ds, self.brake_from):
+            if arr is not None:
+                arr.setflags(write=False)
+        return self
 
 
 def velocity_update(turn: ArrayLike, velocity: ArrayLike) -> Float:
@@ -406,6 +417,7 @@ class Predictor:
         # before any pattern refines them, per (level, speed class, prior).
         self._full: _FullTables | None = None
         self._base_pmfs: dict[tuple[object, ...], Float] = {}
+        self._token = next(_PREDICTOR_TOKENS)
 
     def predict(
         self,
@@ -495,7 +507,7 @@ class Predictor:
     def _carry_key(self, level: str, estimate: TargetEstimate,
                    acc: PatternAccuracies) -> tuple[object, ...]:
         """What a :class:`LostCarry` must have been drawn for to be continued."""
-        return (id(self), level, estimate.t, estimate.position.tobytes(),
+        return (self._token, level, estimate.t, estimate.position.tobytes(),
                 estimate.velocity.tobytes(), estimate.position_sigma, _pattern_values(acc),
                 acc.origin_node, acc.slowing_down, acc.manoeuvre_counts)
 
@@ -623,7 +635,7 @@ class Predictor:
                                 arr[dst] = arr[src]
                         ds = speeds * self.dt
         state = _RoadState(d, s, seg_len, kept_d, kept_s, lateral, speeds, ds, brake_from, ctx)
-        return self._positions(state), state
+        return self._positions(state), state.frozen()
 
     def _continue(self, start: _RoadState, rng: np.random.Generator
                   ) -> tuple[Float, _RoadState]:
@@ -637,7 +649,7 @@ class Predictor:
             kept_d=np.concatenate((start.kept_d[1:], d[None])),
             kept_s=np.concatenate((start.kept_s[1:], s[None])),
         )
-        return self._positions(state), state
+        return self._positions(state), state.frozen()
 
     def _positions(self, state: _RoadState) -> Float:
         """(k*, N_sim, 2) the positions of the kept steps of ``state``."""

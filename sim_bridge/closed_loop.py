@@ -7,6 +7,7 @@ of sight within range (the planner's own Eq. 45 model, evaluated on the true pos
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -297,7 +298,9 @@ def run_scenario(
         plan = session.step(t, uavs, detections)
         plan_s[k] = time.perf_counter() - started
         if snapshot_step is not None and k == snapshot_step:
-            snapshot = plan.prediction
+            # The map alone: its carry (the samples' state) is the planner's, not the figure's.
+            snapshot = (None if plan.prediction is None
+                        else dataclasses.replace(plan.prediction, carry=None))
         if trace is not None:
             row = [t, ts.x, ts.y]
             for i, s in enumerate(states):

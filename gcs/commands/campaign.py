@@ -159,13 +159,6 @@ def run(args: argparse.Namespace) -> int:
         if round(args.duration / settings.planner.dt) < 1:
             return _error("--duration", f"{args.duration:g} s is shorter than one time step "
                                         f"({settings.planner.dt:g} s)")
-    # Every file is written after the last run: a directory that cannot be written must
-    # stop the campaign before the first.
-    try:
-        out = writable_dir(cs.out)
-    except ConfigError as exc:
-        return _error("--out", exc.reason)
-
     if args.map is not None:
         try:
             city = read_map_file(args.map)
@@ -191,6 +184,12 @@ def run(args: argparse.Namespace) -> int:
             if args.levels:
                 return _error("--levels", exc.reason)
             raise
+    # Every file is written after the last run: a directory that cannot be written must
+    # stop the campaign before the first (and is made only once the inputs are valid).
+    try:
+        out = writable_dir(cs.out)
+    except ConfigError as exc:
+        return _error("--out", exc.reason)
     manhattan = dataclass_from_mapping(ManhattanSpec, settings.map.manhattan, "map.manhattan")
     campaign = Campaign(
         config=settings.planner, vehicle=settings.vehicle, scenario=scenario,

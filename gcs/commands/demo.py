@@ -25,7 +25,7 @@ import numpy as np
 
 from gcs.closed_loop_run import ClosedLoopSpec, read_truth_log, run_closed_loop
 from gcs.commands._args import writable_dir
-from gcs.gcs_config import check_level_on_map
+from gcs.gcs_config import check_planner_level
 from gcs.settings import load_map, load_settings
 from planner.errors import ConfigError
 from sim_bridge.closed_loop import run_scenario
@@ -96,10 +96,7 @@ def run(args: argparse.Namespace) -> int:
     # line naming it, not a process that failed.
     settings = load_settings(args.config)
     city = load_map(settings.map)
-    check_level_on_map(settings.planner.prediction.level, city,
-                       field=f"{settings.path or '<defaults>'}: planner.prediction.level",
-                       map_name=f"the map {settings.map.file}" if settings.map.file else
-                       f"the generated city (map.seed {settings.map.seed})")
+    check_planner_level(settings, city, settings.map.file)
     if args.seed < 0:
         raise ConfigError("--seed", f"must be >= 0, not {args.seed}")
     if args.in_process:

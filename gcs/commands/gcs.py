@@ -23,7 +23,7 @@ from typing import Any
 
 from gcs.commands._args import host_port
 from gcs.daemon import Evaluation, GcsDaemon
-from gcs.gcs_config import check_level_on_map, gcs_settings
+from gcs.gcs_config import check_planner_level, gcs_settings
 from gcs.settings import load_map, load_settings, read_map_file
 from planner.errors import ConfigError
 from sim_bridge.target import BEHAVIOURS
@@ -99,11 +99,7 @@ def run(args: argparse.Namespace) -> int:
                                                                    key_file=args.signing_key))
     city = read_map_file(args.map) if args.map else load_map(settings.map)
     # A level the map cannot plan with would fail every planning step: refused here.
-    map_file = args.map or settings.map.file
-    check_level_on_map(settings.planner.prediction.level, city,
-                       field=f"{settings.path or '<defaults>'}: planner.prediction.level",
-                       map_name=f"the map {map_file}" if map_file else
-                       f"the generated city (map.seed {settings.map.seed})")
+    check_planner_level(settings, city, args.map or settings.map.file)
     stamp = datetime.datetime.now().strftime("%Y%m%dT%H%M%S")
     tlog = Path(args.tlog) if args.tlog else Path(gcs.tlog_dir) / f"gcs-{stamp}.tlog"
     visibility_cache = (None if args.no_cache

@@ -102,6 +102,8 @@ def test_campaign_refuses_road_levels_on_a_map_without_roads_before_the_first_ru
     assert main([*common, "--levels", "none,road", "--out", str(tmp_path / "b")]) == 2
     assert _one_line(capsys.readouterr().err) == (
         "persense campaign: argument --levels: 'road' " + REFUSED.format(map=thin))
+    # A refused campaign leaves no output directory behind.
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
     # Level none plans on it.
     assert main([*common, "--levels", "none", "--out", str(tmp_path / "c")]) == 0
     assert (tmp_path / "c" / "summary.json").exists()
@@ -254,7 +256,7 @@ def test_a_grounded_vehicle_is_held_and_the_airborne_one_is_planned(
 
     asyncio.run(run())
     messages = [r.getMessage() for r in caplog.records]
-    assert sum("vehicle 2 on the ground" in m for m in messages) == 1
+    assert sum("vehicle 2 not above the ground" in m for m in messages) == 1
     assert sum("vehicle 2 airborne again" in m for m in messages) == 1
-    assert not any("planning step failed" in m or "vehicle 1 on the ground" in m
+    assert not any("planning step failed" in m or "vehicle 1 not above the ground" in m
                    for m in messages)

@@ -938,6 +938,9 @@ def test_a_carried_prediction_keeps_the_previous_steps_2_to_k(
         np.testing.assert_array_equal(after.samples[:-1], before.samples[1:])
         assert not np.array_equal(after.samples[-1], before.samples[-1])
         assert after.carry is not None and after.carry.lost_for == before.carry.lost_for + 1.0
+        road = after.carry.road
+        assert (road is None) == (level == "none")
+        assert road is None or not (road.d.flags.writeable or road.s.flags.writeable)
 
 
 @pytest.mark.parametrize("level", INFORMATION_LEVELS)
@@ -965,23 +968,26 @@ def test_a_carried_step_has_the_distribution_of_fresh_draws(
     assert scipy.stats.ks_2samp(wrong, fresh).pvalue < 1e-6
 
 
-def test_a_carry_continues_only_the_same_loss(carrying: Predictor) -> None:
+@pytest.mark.parametrize("level", INFORMATION_LEVELS)
+def test_a_carry_continues_only_the_same_loss(carrying: Predictor, level: str) -> None:
     # Anything but the same estimate, level and patterns one step on: drawn afresh, bit for
     # bit what a prediction without the carry gives.
     pred = carrying
+    other = "dynamics" if level != "dynamics" else "none"
     est = _estimate(502.0, 430.0, 3.0, 15.0, position_sigma=4.0, lost_for=2.0)
-    carry = pred.predict(est, np.random.default_rng(35), accuracies=ALL_ACC).carry
+    carry = pred.predict(est, np.random.default_rng(35), accuracies=ALL_ACC, level=level).carry
     one_on = dataclasses.replace(est, lost_for=3.0)
     moved = _estimate(510.0, 430.0, 3.0, 15.0, position_sigma=4.0, lost_for=3.0)
     cases: list[tuple[TargetEstimate, PatternAccuracies, str, Predictor]] = [
-        (moved, ALL_ACC, "all", pred),
-        (dataclasses.replace(one_on, position_sigma=5.0), ALL_ACC, "all", pred),
-        (dataclasses.replace(one_on, t=1.0), ALL_ACC, "all", pred),
-        (dataclasses.replace(est, lost_for=4.0), ALL_ACC, "all", pred),  # two steps on
-        (est, ALL_ACC, "all", pred),  # no step on
-        (one_on, dataclasses.replace(ALL_ACC, decelerating=0.5), "all", pred),
-        (one_on, ALL_ACC, "dynamics", pred),
-        (one_on, ALL_ACC, "all", Predictor(pred.city, params=pred.params, target=TARGET,
+        (moved, ALL_ACC, level, pred),
+        (dataclasses.replace(one_on, position_sigma=5.0), ALL_ACC, level, pred),
+        (dataclasses.replace(one_on, t=1.0), ALL_ACC, level, pred),
+        (dataclasses.replace(est, lost_for=4.0), ALL_ACC, level, pred),  # two steps on
+        (dataclasses.replace(est, lost_for=2.5), ALL_ACC, level, pred),  # half a step on
+        (est, ALL_ACC, level, pred),  # no step on
+        (one_on, dataclasses.replace(ALL_ACC, decelerating=0.5), level, pred),
+        (one_on, ALL_ACC, other, pred),
+        (one_on, ALL_ACC, level, Predictor(pred.city, params=pred.params, target=TARGET,
                                           dt=1.0)),
     ]
     for e, acc, level, p in cases:
@@ -990,7 +996,7 @@ def test_a_carry_continues_only_the_same_loss(carrying: Predictor) -> None:
         without = p.predict(e, np.random.default_rng(36), accuracies=acc, level=level)
         np.testing.assert_array_equal(with_carry.samples, without.samples)
     continued = pred.predict(one_on, np.random.default_rng(36), accuracies=ALL_ACC,
-                             carry=carry)
+                             level=level, carry=carry)
     assert carry is not None
     np.testing.assert_array_equal(continued.samples[:-1], carry.samples[1:])
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -272,6 +273,27 @@ def test_cooperative_road_hedge_mixes_in_the_road_level_map(table1_city: CityMap
     assert _first_map(table1_city, hedged.with_level("road"), seed=4).samples.shape[1] == n
     with pytest.raises(ConfigError, match="road_hedge"):
         _with_coop(config, road_hedge=1.0)
+
+
+def test_the_hedge_map_and_the_level_all_map_each_continue_their_own_carry(
+    table1_city: CityMap
+) -> None:
+    # Lost from t = 0 on, carried from the first lost step: each part of the mixture keeps
+    # its own previous steps 2..k*, the level-all part those of the level-all map, the
+    # road-level part those of the road-level map.
+    config = _with_coop(PlannerConfig().with_planner("cooperative"), road_hedge=0.25)
+    config = config.replace(prediction=dataclasses.replace(config.prediction, carry_after=0.0))
+    n = config.prediction.n_sim
+    session = PlannerSession(table1_city, config, seed=4)
+    session.cue(0.0, (100.0, 500.0), (16.0, 0.0))
+    maps = []
+    for t in (0.0, 1.0, 2.0, 3.0):
+        prediction = session.step(t, two_uavs()).prediction
+        assert prediction is not None
+        maps.append(prediction.samples)
+    for before, after in itertools.pairwise(maps):
+        for part in (slice(0, n), slice(n, 2 * n)):
+            np.testing.assert_array_equal(after[:-1, part], before[1:, part])
 
 
 def test_cooperative_mode_may_set_its_own_n_sim(table1_city: CityMap) -> None:
