@@ -36,7 +36,7 @@ from gcs.mavlink import dialect, read_tlog
 from gcs.settings import load_map, load_settings
 from sim_bridge.closed_loop import run_scenario, trace_columns
 from tests.conftest import Broker
-from tests.gcs.test_plan_errors import _Vehicle
+from tests.gcs.plane import LoopbackPlane as _Vehicle
 from tests.gcs.waiting import until
 
 M = dialect

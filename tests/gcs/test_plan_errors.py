@@ -15,12 +15,10 @@ import asyncio
 import dataclasses
 import json
 import logging
-import socket
 import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import aiomqtt
 import pytest
@@ -28,14 +26,11 @@ import pytest
 from gcs.cli import main
 from gcs.daemon import GcsDaemon
 from gcs.gcs_config import gcs_settings
-from gcs.mavlink import dialect
-from gcs.resolution import position_to_wire
 from gcs.settings import load_map, load_settings, read_map_file
+from tests.gcs.plane import LoopbackPlane as _Vehicle
 from tests.gcs.waiting import broker_settings, until
 
-M = dialect
 WAIT_S = 20.0
-GUIDED = 15
 
 THIN_ROADS = {
     "format": "persense-map", "version": 1, "origin": {"lat": 47.0, "lon": 8.0},
@@ -159,50 +154,6 @@ def test_an_operator_road_level_on_a_map_without_roads_is_rejected(
             assert daemon.status()["level"] == "none"
 
     asyncio.run(run())
-
-
-class _Vehicle:
-    """An ArduPlane on a loopback UDP socket: real MAVLink 2 frames to the daemon; every
-    command it gets is acknowledged (MAV_RESULT_ACCEPTED) and every frame kept."""
-
-    def __init__(self, daemon: GcsDaemon, sysid: int = 1) -> None:
-        self.daemon_address = tuple(daemon.local_addresses[0])[:2]
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.setblocking(False)
-        self.mav = M.MAVLink(None, srcSystem=sysid, srcComponent=1)
-        self.parser = M.MAVLink(None)
-        self.received: list[Any] = []
-        self.origin = daemon.city.origin
-
-    def send(self, msg: Any) -> None:
-        self.sock.sendto(msg.pack(self.mav), self.daemon_address)
-
-    def state(self, t: float, x: float, y: float, z: float) -> None:
-        """HEARTBEAT in GUIDED, then GLOBAL_POSITION_INT and ATTITUDE of time ``t``."""
-        ms = round(t * 1000)
-        w = position_to_wire(self.origin, x, y, z)
-        self.send(M.MAVLink_heartbeat_message(
-            M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
-            M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_SAFETY_ARMED, GUIDED,
-            M.MAV_STATE_ACTIVE, 3))
-        self.send(M.MAVLink_global_position_int_message(ms, w.lat_e7, w.lon_e7, w.alt_mm,
-                                                        w.relative_alt_mm, 0, 0, 0, 0))
-        self.send(M.MAVLink_attitude_message(ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
-
-    def times(self, message: str) -> set[int]:
-        """time_boot_ms of every ``message`` (a setpoint type) received."""
-        return {m.time_boot_ms for m in self.received if m.get_type() == message}
-
-    async def serve(self) -> None:
-        loop = asyncio.get_running_loop()
-        while True:
-            data = await loop.sock_recv(self.sock, 65536)
-            for msg in self.parser.parse_buffer(data) or []:
-                self.received.append(msg)
-                if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
-                    self.send(M.MAVLink_command_ack_message(msg.command,
-                                                           M.MAV_RESULT_ACCEPTED))
 
 
 def test_a_grounded_vehicle_is_held_and_the_airborne_one_is_planned(
