@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import reprlib
 import types
 import typing
 from dataclasses import dataclass, field
@@ -18,6 +19,8 @@ from .errors import ConfigError
 
 __all__ = [
     "INFORMATION_LEVELS",
+    "MAX_HORIZON",
+    "MAX_N_SIM",
     "PLANNERS",
     "CooperativeParams",
     "CooperativePredictionParams",
@@ -359,6 +362,13 @@ class PlannerConfig:
         return self.replace(guidance=dataclasses.replace(self.guidance, planner=name))
 
 
+# Sizes the prediction allocates arrays of (N_sim samples x k* steps, float64): beyond
+# these bounds (1000 and 140 times the defaults) the arrays would not fit in memory, so the
+# value is refused here rather than as a numpy error or an out-of-memory kill mid-run.
+MAX_N_SIM = 100_000
+MAX_HORIZON = 1_000
+
+
 def _positive(path: str, v: float) -> None:
     if not (math.isfinite(v) and v > 0):
         raise ConfigError(path, f"must be a finite number > 0, not {v!r}")
@@ -384,10 +394,11 @@ def _validate(cfg: PlannerConfig) -> None:
     p = cfg.prediction
     if p.level not in INFORMATION_LEVELS:
         raise ConfigError("prediction.level", f"{p.level!r} is not one of {INFORMATION_LEVELS}")
-    if p.n_sim < 1:
-        raise ConfigError("prediction.n_sim", "must be >= 1")
-    if p.horizon < 1:
-        raise ConfigError("prediction.horizon", "must be >= 1")
+    if not 1 <= p.n_sim <= MAX_N_SIM:
+        raise ConfigError("prediction.n_sim", f"must be in 1..{MAX_N_SIM}, not {_show(p.n_sim)}")
+    if not 1 <= p.horizon <= MAX_HORIZON:
+        raise ConfigError("prediction.horizon",
+                          f"must be in 1..{MAX_HORIZON} steps, not {_show(p.horizon)}")
     if not 0.0 <= p.midblock_uturn_prob <= 1.0:
         raise ConfigError("prediction.midblock_uturn_prob", "must be in [0, 1]")
     if not 0.0 <= p.k_reduction < 1.0:
@@ -436,8 +447,9 @@ def _validate_cooperative_prediction(c: CooperativePredictionParams) -> None:
     if not (math.isfinite(c.speed_sigma) and c.speed_sigma >= 0.0):
         raise ConfigError("prediction.cooperative.speed_sigma",
                           f"must be a finite number >= 0, not {c.speed_sigma!r}")
-    if c.n_sim is not None and c.n_sim < 1:
-        raise ConfigError("prediction.cooperative.n_sim", f"must be >= 1 or null, not {c.n_sim!r}")
+    if c.n_sim is not None and not 1 <= c.n_sim <= MAX_N_SIM:
+        raise ConfigError("prediction.cooperative.n_sim",
+                          f"must be in 1..{MAX_N_SIM} or null, not {_show(c.n_sim)}")
     if not (math.isfinite(c.road_hedge) and 0.0 <= c.road_hedge < 1.0):
         raise ConfigError("prediction.cooperative.road_hedge",
                           f"must be in [0, 1), not {c.road_hedge!r}")
@@ -455,6 +467,9 @@ def _validate_cooperative(c: CooperativeParams) -> None:
     for i, steps in enumerate(c.segment_steps):
         if steps < 1:
             raise ConfigError(f"{where}.segment_steps[{i}]", "must be >= 1")
+    if c.horizon > MAX_HORIZON:
+        raise ConfigError(f"{where}.segment_steps",
+                          f"sum to {_show(c.horizon)} steps, more than {MAX_HORIZON}")
     for i, fractions in enumerate(c.segment_fractions):
         if not fractions:
             raise ConfigError(f"{where}.segment_fractions[{i}]", "needs at least one value")
@@ -478,6 +493,16 @@ def _validate_cooperative(c: CooperativeParams) -> None:
 
 T = TypeVar("T")
 
+# Values are quoted in error messages through a bounded repr: a message stays one short line
+# whatever the value (a list of a hundred thousand entries, an integer of a thousand digits).
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxdict, _REPR.maxstring, _REPR.maxother = 2, 4, 4, 60, 60
+
+
+def _show(value: Any) -> str:
+    text = _REPR.repr(value)
+    return text if len(text) <= 100 else text[:97] + "..."
+
 
 def _coerce(value: Any, tp: Any, path: str) -> Any:
     """Check ``value`` against the annotation ``tp`` and convert lists to tuples."""
@@ -486,7 +511,7 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
         return dataclass_from_mapping(tp, value, path)
     if origin is Literal:
         if value not in get_args(tp):
-            raise ConfigError(path, f"{value!r} is not one of {get_args(tp)}")
+            raise ConfigError(path, f"{_show(value)} is not one of {get_args(tp)}")
         return value
     if origin is tuple:
         if not isinstance(value, list | tuple):
@@ -508,21 +533,27 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
         raise ConfigError(path, "; ".join(errors))
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(path, f"must be true or false, not {value!r}")
+            raise ConfigError(path, f"must be true or false, not {_show(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(path, f"must be an integer, not {value!r}")
+            raise ConfigError(path, f"must be an integer, not {_show(value)}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(path, f"must be a number, not {value!r}")
-        if not math.isfinite(float(value)):
+            raise ConfigError(path, f"must be a number, not {_show(value)}")
+        try:
+            number = float(value)
+        except OverflowError:  # an int beyond 1.8e308
+            raise ConfigError(path, f"must be a finite number, not {_show(value)}") from None
+        if not math.isfinite(number):
             raise ConfigError(path, f"must be a finite number, not {value!r}")
-        return float(value)
+        return number
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(path, f"must be a string, not {value!r}")
+            raise ConfigError(path, f"must be a string, not {_show(value)}")
+        if "\0" in value:  # no path, URL or name holds one; open() would raise ValueError
+            raise ConfigError(path, "must not contain a NUL character")
         return value
     return value
 

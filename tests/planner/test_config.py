@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from planner.config import PlannerConfig, planner_config_from_mapping
+from planner.config import MAX_HORIZON, MAX_N_SIM, PlannerConfig, planner_config_from_mapping
 from planner.errors import ConfigError
 
 
@@ -52,3 +52,37 @@ def test_with_level_and_planner() -> None:
     assert (c.prediction.level, c.guidance.planner) == ("none", "paper")
     with pytest.raises(ConfigError):
         PlannerConfig().with_level("bogus")
+
+
+@pytest.mark.parametrize(
+    ("data", "field", "reason"),
+    [
+        # An int beyond a double's range (YAML reads 1 followed by 400 zeros as an int).
+        ({"dt": 10**400}, "dt", "must be a finite number, not 1000"),
+        ({"uav": {"speed": -(10**400)}}, "uav.speed", "must be a finite number"),
+        # Sizes the prediction allocates (N_sim x k*): numpy's error or an OOM kill before.
+        ({"prediction": {"n_sim": 10**30}}, "prediction.n_sim", "must be in 1..100000"),
+        ({"prediction": {"horizon": 10**30}}, "prediction.horizon", "must be in 1..1000"),
+        ({"prediction": {"cooperative": {"n_sim": 10**9}}}, "prediction.cooperative.n_sim",
+         "must be in 1..100000"),
+        ({"guidance": {"cooperative": {"segment_steps": [3, 10**30]}}},
+         "guidance.cooperative.segment_steps", "more than 1000"),
+        ({"prediction": {"level": "\0"}}, "prediction.level", "is not one of"),
+    ],
+)
+def test_out_of_range_numbers(data: dict, field: str, reason: str) -> None:  # type: ignore[type-arg]
+    with pytest.raises(ConfigError) as err:
+        planner_config_from_mapping(data)
+    assert err.value.field == field and reason in err.value.reason
+
+
+def test_error_quotes_a_long_value_briefly() -> None:
+    with pytest.raises(ConfigError) as err:
+        planner_config_from_mapping({"dt": [[list(range(1000))] * 1000] * 1000})
+    assert err.value.field == "dt" and len(err.value.reason) < 200
+
+
+def test_limits_admit_the_defaults_by_far() -> None:
+    cfg = planner_config_from_mapping({"prediction": {"n_sim": MAX_N_SIM, "horizon": MAX_HORIZON}})
+    assert cfg.prediction.n_sim == MAX_N_SIM and cfg.prediction.horizon == MAX_HORIZON
+    assert planner_config_from_mapping({"dt": 10**300}).dt == 1e300
