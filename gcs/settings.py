@@ -14,6 +14,8 @@ Omitted sections and fields take the embedded defaults, which are the values in
 from __future__ import annotations
 
 import dataclasses
+import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,9 +31,144 @@ from planner.mapformat import map_from_json
 from sim_bridge.closed_loop import ScenarioSpec
 from sim_bridge.vehicle import VehicleParams
 
-__all__ = ["MapSettings", "Settings", "load_map", "load_settings", "read_map_file"]
+__all__ = [
+    "MAX_CONFIG_BYTES",
+    "MAX_MAP_BYTES",
+    "MapSettings",
+    "Settings",
+    "load_map",
+    "load_settings",
+    "parse_yaml",
+    "read_map_file",
+    "read_text_file",
+]
 
 SECTIONS = ("map", "planner", "vehicle", "scenario", "campaign", "gcs", "sim")
+
+# Input files are read whole, so their size is bounded before they are (docs/security.md):
+# configs/paper.yaml is 6 kB and the map of a 40x40-block city 0.5 MB; 1 MB and 64 MB leave
+# room for any real configuration and city, and keep a wrong path (a log, a disk image)
+# from being read into memory.
+MAX_CONFIG_BYTES = 1 << 20
+MAX_MAP_BYTES = 64 << 20
+# A YAML document's values counted with every alias expanded, and its nesting depth: a
+# configuration holds a few hundred values, and an alias bomb (each anchor a list of nine
+# aliases of the previous one) would otherwise expand without bound in every later walk
+# of the values (an error message's repr, a copy, a pickle).
+MAX_YAML_VALUES = 100_000
+MAX_YAML_DEPTH = 64
+
+
+def read_text_file(path: str | Path, *, limit: int, error: Any, name: str) -> str:
+    """The UTF-8 text of the regular file ``path``, at most ``limit`` bytes.
+
+    A FIFO, a device or a directory is refused before it is opened (reading a FIFO without
+    a writer blocks for ever, /dev/zero never ends), as is a path holding a NUL byte.
+
+    Raises:
+        ``error(name, reason)`` (ConfigError or MapError): the reason says what is wrong.
+    """
+    try:
+        info = os.stat(path)
+    except OSError as exc:
+        raise error(name, f"cannot read: {exc.strerror or exc}") from None
+    except ValueError:
+        raise error(name, "cannot read: the path contains a NUL byte") from None
+    if stat.S_ISDIR(info.st_mode):
+        raise error(name, "cannot read: Is a directory")
+    if not stat.S_ISREG(info.st_mode):
+        raise error(name, "cannot read: not a regular file (a FIFO, socket or device)")
+    try:
+        with open(path, "rb") as f:
+            data = f.read(limit + 1)
+    except OSError as exc:
+        raise error(name, f"cannot read: {exc.strerror or exc}") from None
+    if len(data) > limit:
+        raise error(name, f"larger than the {limit >> 20} MB an input file may hold")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(name, f"not UTF-8 text: {exc.reason} at byte {exc.start}") from None
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a key given twice in one mapping (PyYAML keeps the
+    last silently: two ``planner:`` sections would drop the first without a word) and an
+    integer too long for Python to convert (a plain ValueError in PyYAML)."""
+
+    def construct_mapping(self, node: yaml.MappingNode,
+                          deep: bool = False) -> dict[Any, Any]:
+        if isinstance(node, yaml.MappingNode):
+            seen: set[Any] = set()
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue  # ``<<: *base``: its keys may be overridden, as YAML says
+                key = self.construct_object(key_node, deep=deep)
+                try:
+                    if key in seen:
+                        raise yaml.constructor.ConstructorError(
+                            None, None, f"duplicate key {key!r}", key_node.start_mark)
+                    seen.add(key)
+                except TypeError:
+                    pass  # an unhashable key: SafeConstructor refuses it itself
+        return super().construct_mapping(node, deep=deep)
+
+    def construct_yaml_int(self, node: yaml.ScalarNode) -> int:
+        try:
+            return super().construct_yaml_int(node)
+        except ValueError as exc:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"integer out of range ({str(exc).split(';')[0]})",
+                node.start_mark) from None
+
+
+_StrictLoader.add_constructor("tag:yaml.org,2002:int", _StrictLoader.construct_yaml_int)
+
+
+def _yaml_error(exc: yaml.YAMLError) -> str:
+    """One line: the problem and where (PyYAML's message spans several, with a snippet)."""
+    if isinstance(exc, yaml.MarkedYAMLError):
+        mark = exc.problem_mark or exc.context_mark
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        what = " ".join(p for p in (exc.context, exc.problem) if p)
+        return " ".join(f"{what}{where}".split())
+    return " ".join(str(exc).split())
+
+
+def _check_size(value: Any) -> None:
+    """Walk ``value`` with every alias expanded; raise ValueError past the bounds."""
+    count = 0
+    stack: list[tuple[Any, int]] = [(value, 0)]
+    while stack:
+        item, depth = stack.pop()
+        count += 1
+        if count > MAX_YAML_VALUES:
+            raise ValueError(f"more than {MAX_YAML_VALUES} values once its aliases are "
+                             "expanded (an alias bomb or a recursive alias?)")
+        if depth > MAX_YAML_DEPTH:
+            raise ValueError(f"nested deeper than {MAX_YAML_DEPTH} levels")
+        if isinstance(item, dict):
+            stack.extend((v, depth + 1) for kv in item.items() for v in kv)
+        elif isinstance(item, list):
+            stack.extend((v, depth + 1) for v in item)
+
+
+def parse_yaml(text: str) -> Any:
+    """Parse YAML text with the bounds of :class:`_StrictLoader` and :func:`_check_size`.
+
+    Raises:
+        ValueError: the text is not valid YAML, repeats a key or exceeds the bounds; the
+            message is one line.
+    """
+    try:
+        value = yaml.load(text, Loader=_StrictLoader)  # a SafeLoader: no arbitrary objects
+    except yaml.YAMLError as exc:
+        raise ValueError(f"not valid YAML: {_yaml_error(exc)}") from None
+    except RecursionError:
+        raise ValueError(f"not valid YAML: nested deeper than {MAX_YAML_DEPTH} levels"
+                         ) from None
+    _check_size(value)
+    return value
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -71,17 +208,11 @@ def load_settings(path: str | Path | None) -> Settings:
     raw: Any = {}
     where = str(path) if path is not None else "<defaults>"
     if path is not None:
+        text = read_text_file(path, limit=MAX_CONFIG_BYTES, error=ConfigError, name=where)
         try:
-            text = Path(path).read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(where, f"cannot read: {exc.strerror or exc}") from None
-        except UnicodeDecodeError as exc:
-            raise ConfigError(where, f"not UTF-8 text: {exc.reason} at byte {exc.start}"
-                              ) from None
-        try:
-            raw = yaml.safe_load(text) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(where, f"not valid YAML: {exc}") from None
+            raw = parse_yaml(text) or {}
+        except ValueError as exc:
+            raise ConfigError(where, str(exc)) from None
     if not isinstance(raw, dict):
         raise ConfigError(where, "must hold a mapping of sections")
     unknown = sorted(set(raw) - set(SECTIONS))
@@ -107,12 +238,7 @@ def load_settings(path: str | Path | None) -> Settings:
 
 def read_map_file(path: str | Path) -> CityMap:
     """Load a persense map JSON file; errors name the file and the element."""
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise MapError(str(path), f"cannot read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise MapError(str(path), f"not UTF-8 text: {exc.reason} at byte {exc.start}") from None
+    text = read_text_file(path, limit=MAX_MAP_BYTES, error=MapError, name=str(path))
     try:
         return map_from_json(text)
     except MapError as exc:

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from gcs.settings import load_map, load_settings, read_map_file
+from gcs.settings import MAX_CONFIG_BYTES, load_map, load_settings, read_map_file
 from planner.config import PlannerConfig
 from planner.errors import ConfigError, MapError
 from planner.manhattan import ManhattanSpec, generate_manhattan
@@ -74,3 +75,57 @@ def test_bad_map_file_names_file_and_element(tmp_path: Path) -> None:
     with pytest.raises(MapError) as err:
         read_map_file(f)
     assert str(f) in str(err.value) and "segments[0].to" in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("text", "reason"),
+    [
+        # PyYAML keeps the last of two equal keys: the first section would vanish silently.
+        ("planner: {dt: 1.0}\nplanner: {dt: 2.0}\n", "duplicate key 'planner' at line 2"),
+        ("planner:\n  dt: 1\n  dt: 2\n", "duplicate key 'dt' at line 3"),
+        # An integer beyond Python's 4300-digit conversion limit (PyYAML: a bare ValueError).
+        ("planner: {dt: " + "9" * 5000 + "}", "integer out of range"),
+        # An alias bomb: nine aliases of the previous anchor, nine levels (9^9 values).
+        ("planner:\n  dt:\n    - &a0 [l, l, l, l, l, l, l, l, l]\n"
+         + "".join(f"    - &a{i} [" + ", ".join([f"*a{i - 1}"] * 9) + "]\n"
+                   for i in range(1, 9)), "more than 100000 values"),
+        ("planner: {dt: &a [*a]}", "nested deeper than 64 levels"),
+        ("planner: " + "[" * 20000 + "]" * 20000, "nested deeper than 64 levels"),
+        # PyYAML's message spans four lines with a snippet; ours is one.
+        ("planner:\n\tdt: 1\n", "found character '\\t' that cannot start any token at line 2"),
+        ("planner: {dt: " + "1" + "0" * 400 + "}", "planner.dt: must be a finite number"),
+        ("map: {file: \"a\\0b.json\"}", "map.file: must not contain a NUL character"),
+    ],
+)
+def test_yaml_bounds_and_one_line_errors(tmp_path: Path, text: str, reason: str) -> None:
+    f = tmp_path / "bad.yaml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load_settings(f)
+    assert reason in str(err.value)
+    assert "\n" not in str(err.value) and len(str(err.value)) < 400
+
+
+def test_yaml_merge_keys_may_be_overridden(tmp_path: Path) -> None:
+    f = tmp_path / "merge.yaml"
+    f.write_text("planner:\n  uav: &u {speed: 25.0, r_min: 90.0}\n  target:\n    <<: {v1: 21.0}\n"
+                 "    v1: 20.0\n")
+    s = load_settings(f)
+    assert s.planner.uav.speed == 25.0 and s.planner.target.v1 == 20.0
+
+
+def test_non_regular_and_oversized_inputs(tmp_path: Path) -> None:
+    fifo = tmp_path / "fifo.yaml"
+    os.mkfifo(fifo)  # reading it without a writer would block for ever
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_settings(fifo)
+    with pytest.raises(MapError, match="not a regular file"):
+        read_map_file("/dev/zero")
+    with pytest.raises(ConfigError, match="Is a directory"):
+        load_settings(tmp_path)
+    big = tmp_path / "big.yaml"
+    big.write_text("#" * (MAX_CONFIG_BYTES + 1))
+    with pytest.raises(ConfigError, match="larger than the 1 MB"):
+        load_settings(big)
+    with pytest.raises(MapError, match="NUL byte"):
+        read_map_file("a\0b.json")
