@@ -30,6 +30,7 @@ __all__ = [
     "SensorParams",
     "TargetParams",
     "UavParams",
+    "brief_repr",
     "dataclass_from_mapping",
     "planner_config_from_mapping",
 ]
@@ -395,10 +396,11 @@ def _validate(cfg: PlannerConfig) -> None:
     if p.level not in INFORMATION_LEVELS:
         raise ConfigError("prediction.level", f"{p.level!r} is not one of {INFORMATION_LEVELS}")
     if not 1 <= p.n_sim <= MAX_N_SIM:
-        raise ConfigError("prediction.n_sim", f"must be in 1..{MAX_N_SIM}, not {_show(p.n_sim)}")
+        raise ConfigError("prediction.n_sim",
+                          f"must be in 1..{MAX_N_SIM}, not {brief_repr(p.n_sim)}")
     if not 1 <= p.horizon <= MAX_HORIZON:
         raise ConfigError("prediction.horizon",
-                          f"must be in 1..{MAX_HORIZON} steps, not {_show(p.horizon)}")
+                          f"must be in 1..{MAX_HORIZON} steps, not {brief_repr(p.horizon)}")
     if not 0.0 <= p.midblock_uturn_prob <= 1.0:
         raise ConfigError("prediction.midblock_uturn_prob", "must be in [0, 1]")
     if not 0.0 <= p.k_reduction < 1.0:
@@ -449,7 +451,7 @@ def _validate_cooperative_prediction(c: CooperativePredictionParams) -> None:
                           f"must be a finite number >= 0, not {c.speed_sigma!r}")
     if c.n_sim is not None and not 1 <= c.n_sim <= MAX_N_SIM:
         raise ConfigError("prediction.cooperative.n_sim",
-                          f"must be in 1..{MAX_N_SIM} or null, not {_show(c.n_sim)}")
+                          f"must be in 1..{MAX_N_SIM} or null, not {brief_repr(c.n_sim)}")
     if not (math.isfinite(c.road_hedge) and 0.0 <= c.road_hedge < 1.0):
         raise ConfigError("prediction.cooperative.road_hedge",
                           f"must be in [0, 1), not {c.road_hedge!r}")
@@ -469,7 +471,7 @@ def _validate_cooperative(c: CooperativeParams) -> None:
             raise ConfigError(f"{where}.segment_steps[{i}]", "must be >= 1")
     if c.horizon > MAX_HORIZON:
         raise ConfigError(f"{where}.segment_steps",
-                          f"sum to {_show(c.horizon)} steps, more than {MAX_HORIZON}")
+                          f"sum to {brief_repr(c.horizon)} steps, more than {MAX_HORIZON}")
     for i, fractions in enumerate(c.segment_fractions):
         if not fractions:
             raise ConfigError(f"{where}.segment_fractions[{i}]", "needs at least one value")
@@ -499,7 +501,8 @@ _REPR = reprlib.Repr()
 _REPR.maxlevel, _REPR.maxlist, _REPR.maxdict, _REPR.maxstring, _REPR.maxother = 2, 4, 4, 60, 60
 
 
-def _show(value: Any) -> str:
+def brief_repr(value: Any) -> str:
+    """``repr(value)`` cut to at most 100 characters, for error messages."""
     text = _REPR.repr(value)
     return text if len(text) <= 100 else text[:97] + "..."
 
@@ -511,7 +514,7 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
         return dataclass_from_mapping(tp, value, path)
     if origin is Literal:
         if value not in get_args(tp):
-            raise ConfigError(path, f"{_show(value)} is not one of {get_args(tp)}")
+            raise ConfigError(path, f"{brief_repr(value)} is not one of {get_args(tp)}")
         return value
     if origin is tuple:
         if not isinstance(value, list | tuple):
@@ -533,25 +536,25 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
         raise ConfigError(path, "; ".join(errors))
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(path, f"must be true or false, not {_show(value)}")
+            raise ConfigError(path, f"must be true or false, not {brief_repr(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(path, f"must be an integer, not {_show(value)}")
+            raise ConfigError(path, f"must be an integer, not {brief_repr(value)}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(path, f"must be a number, not {_show(value)}")
+            raise ConfigError(path, f"must be a number, not {brief_repr(value)}")
         try:
             number = float(value)
         except OverflowError:  # an int beyond 1.8e308
-            raise ConfigError(path, f"must be a finite number, not {_show(value)}") from None
+            raise ConfigError(path, f"must be a finite number, not {brief_repr(value)}") from None
         if not math.isfinite(number):
             raise ConfigError(path, f"must be a finite number, not {value!r}")
         return number
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(path, f"must be a string, not {_show(value)}")
+            raise ConfigError(path, f"must be a string, not {brief_repr(value)}")
         if "\0" in value:  # no path, URL or name holds one; open() would raise ValueError
             raise ConfigError(path, "must not contain a NUL character")
         return value

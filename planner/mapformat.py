@@ -14,12 +14,14 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 
 from .citymap import Building, CityMap, Intersection, Segment, check_road_ids
+from .config import brief_repr
 from .errors import MapError
 from .geodesy import GeodeticOrigin
 
 __all__ = [
     "FORMAT_NAME",
     "FORMAT_VERSION",
+    "MAX_EXTENT",
     "map_from_dict",
     "map_from_json",
     "map_to_dict",
@@ -30,6 +32,11 @@ __all__ = [
 
 FORMAT_NAME = "persense-map"
 FORMAT_VERSION = 1
+# The longest side of a map's cell grid, m. The free-space test (planner._free_space) buckets
+# the whole extent in 20 m squares; 20 km (a 14 km square of 10 m cells is the cell cap,
+# citymap.MAX_CELLS) keeps that to a million buckets, where a map of 1e9 m cells, whose grid
+# is aligned on multiples of the cell size, asked for 10^16 and never started.
+MAX_EXTENT = 20_000.0
 
 
 def _keys(
@@ -48,7 +55,10 @@ def _keys(
 def _num(value: Any, path: str, *, positive: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise MapError(path, f"must be a number, not {type(value).__name__}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an integer beyond 1.8e308
+        raise MapError(path, f"must be a finite number, not {brief_repr(value)}") from None
     if not math.isfinite(v):
         raise MapError(path, f"must be a finite number, not {value!r}")
     if positive and v <= 0.0:
@@ -58,7 +68,7 @@ def _num(value: Any, path: str, *, positive: bool = False) -> float:
 
 def _int(value: Any, path: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise MapError(path, f"must be an integer, not {value!r}")
+        raise MapError(path, f"must be an integer, not {brief_repr(value)}")
     return value
 
 
@@ -76,9 +86,10 @@ def map_from_dict(data: Any) -> CityMap:
     """
     _keys(data, "map", {"origin", "cell_size", "buildings", "roads"}, {"format", "version"})
     if data.get("format", FORMAT_NAME) != FORMAT_NAME:
-        raise MapError("format", f"must be {FORMAT_NAME!r}, not {data['format']!r}")
-    if data.get("version", FORMAT_VERSION) != FORMAT_VERSION:
-        raise MapError("version", f"unsupported version {data['version']!r}")
+        raise MapError("format", f"must be {FORMAT_NAME!r}, not {brief_repr(data['format'])}")
+    version = data.get("version", FORMAT_VERSION)
+    if isinstance(version, bool) or version != FORMAT_VERSION:  # true == 1 in Python
+        raise MapError("version", f"unsupported version {brief_repr(version)}")
     o = data["origin"]
     _keys(o, "origin", {"lat", "lon"}, {"alt"})
     lat = _num(o["lat"], "origin.lat")
@@ -140,6 +151,12 @@ def map_from_dict(data: Any) -> CityMap:
                                 _num(s["width"], f"{p}.width", positive=True), oneway))
     city = CityMap.build(tuple(buildings), tuple(intersections), tuple(segments),
                          cell_size=cell_size, origin=origin)
+    x0, y0, x1, y1 = city.extent
+    if max(x1 - x0, y1 - y0) > MAX_EXTENT:
+        raise MapError("cell_size", f"the cell grid of {cell_size:g} m cells spans "
+                                    f"{x1 - x0:.6g} m x {y1 - y0:.6g} m, more than "
+                                    f"{MAX_EXTENT:g} m; use smaller cells, or check for a "
+                                    "building or intersection far from the others")
     validate_map(city)
     for i, d in given_d.items():
         derived = [int(v) for v in city.roads.allowed[i]]
@@ -287,8 +304,27 @@ def map_to_json(city: CityMap, *, indent: int | None = None) -> str:
 def map_from_json(text: str) -> CityMap:
     """Parse JSON text; invalid JSON is a :class:`MapError` too."""
     try:
-        data = json.loads(text, parse_constant=lambda c: float(c))
+        data = json.loads(text, parse_constant=lambda c: float(c),
+                          object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as exc:
         raise MapError("map", f"not valid JSON: {exc}") from None
+    except RecursionError:
+        raise MapError("map", "not valid JSON: nested too deeply") from None
+    except MapError:
+        raise
+    except ValueError as exc:  # an integer beyond Python's 4300-digit conversion limit
+        raise MapError("map", f"not valid JSON: {str(exc).split(';')[0]}") from None
     return map_from_dict(data)
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object, refusing a key given twice (``json`` keeps the last silently, as
+    PyYAML does; the configuration loader refuses both the same way)."""
+    obj: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in obj:
+            raise MapError("map", f"not valid JSON: duplicate key {brief_repr(key)} in an "
+                                  f"object of keys {brief_repr([k for k, _ in pairs])}")
+        obj[key] = value
+    return obj
 
