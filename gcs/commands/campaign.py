@@ -41,7 +41,7 @@ from sim_bridge.campaign_report import (
 )
 from sim_bridge.target import BEHAVIOURS
 
-__all__ = ["add_parser", "run"]
+__all__ = ["MAX_RUNS", "add_parser", "run"]
 
 _SCHEDULER = re.compile(r"^tcp://(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(?P<port>\d{1,5})$")
 
@@ -122,6 +122,13 @@ def add_parser(sub: Any) -> None:
     p.set_defaults(run=run)
 
 
+# Runs per campaign: the runs are listed before the first starts and every outcome is kept
+# until the tables are written, so --scenarios 10**9 asked for 2·10^10 run records (terabytes
+# of memory) before anything ran. 100000 runs (a day on one core at the paper's settings) is
+# 250 times the full Table 2; a longer campaign is split with --first.
+MAX_RUNS = 100_000
+
+
 def _error(argument: str, message: str) -> int:
     print(f"persense campaign: argument {argument}: {message}", file=sys.stderr)
     return 2
@@ -184,6 +191,13 @@ def run(args: argparse.Namespace) -> int:
             if args.levels:
                 return _error("--levels", exc.reason)
             raise
+    runs = len(cs.planners) * len(cs.behaviours) * cs.scenarios * len(cs.levels)
+    if runs > MAX_RUNS:
+        message = (f"{cs.scenarios} scenarios make {runs} runs, more than {MAX_RUNS}; split "
+                   "the campaign with --first")
+        if args.scenarios is not None:
+            return _error("--scenarios", message)
+        raise ConfigError(f"{where}: campaign.scenarios", message)
     # Every file is written after the last run: a directory that cannot be written must
     # stop the campaign before the first (and is made only once the inputs are valid).
     try:

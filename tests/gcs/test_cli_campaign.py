@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from gcs.cli import main
+from gcs.commands.campaign import MAX_RUNS
 from planner.config import PLANNERS
 from planner.manhattan import ManhattanSpec, generate_manhattan
 from planner.mapformat import map_from_json, map_to_json
@@ -308,6 +309,10 @@ def test_an_out_path_that_is_a_file_is_refused(tmp_path: Path,
     (["--scheduler", "tcp://127.0.0.1:70000"], "argument --scheduler: port 70000"),
     (["--workers", "2", "--scheduler", "tcp://127.0.0.1:8786"],
      "argument --scheduler: not allowed with argument --workers"),
+    # The run list would be built before the first run (2e10 records): refused first.
+    (["--scenarios", str(10**9)], "argument --scenarios: 1000000000 scenarios make "
+                                  "20000000000 runs, more than 100000; split the campaign "
+                                  "with --first"),
 ])
 def test_bad_arguments_exit_2_naming_the_argument(
     run_cli: Run, argv: list[str], message: str
@@ -315,6 +320,16 @@ def test_bad_arguments_exit_2_naming_the_argument(
     ran = run_cli(*argv, name="bad")
     assert ran.status == 2
     assert message in ran.stderr
+    assert not (ran.out / "summary.json").exists()
+
+
+def test_too_many_scenarios_in_the_campaign_section(run_cli: Run, tmp_path: Path) -> None:
+    config = tmp_path / "many.yaml"
+    config.write_text("campaign: {scenarios: 30000, levels: [none, all]}\n")
+    ran = run_cli("--config", str(config), name="many")
+    assert ran.status == 2
+    assert (f"{config}: campaign.scenarios: 30000 scenarios make 300000 runs, more than "
+            f"{MAX_RUNS}") in ran.stderr
     assert not (ran.out / "summary.json").exists()
 
 
