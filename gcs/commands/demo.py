@@ -15,6 +15,7 @@ import asyncio
 import dataclasses
 import datetime
 import json
+import math
 import sys
 import time
 from collections.abc import Callable
@@ -55,8 +56,10 @@ def _positive(text: str) -> float:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+    # inf passed here and failed later, in-process as scenario.duration and over MAVLink
+    # as a traceback when the simulator refused it.
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
     return v
 
 

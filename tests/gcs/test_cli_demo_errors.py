@@ -56,3 +56,17 @@ def test_closed_loop_json_is_all_of_stdout(capsys: pytest.CaptureFixture[str],
     assert summary["mode"] == "mavlink" and summary["steps"] == 3
     assert Path(summary["truth_log"]).is_file()
     assert "visibility ratio" in captured.err
+
+
+@pytest.mark.parametrize("value", ["inf", "-inf", "nan", "0"])
+@pytest.mark.parametrize("mode", [[], ["--in-process"]])
+def test_duration_must_be_finite_and_positive(capsys: pytest.CaptureFixture[str],
+                                              tmp_path: Path, mode: list[str],
+                                              value: str) -> None:
+    # argparse's refusal: exit status 2, one usage line and one naming the option.
+    with pytest.raises(SystemExit) as stop:
+        main(["demo", *mode, f"--duration={value}", "--out", str(tmp_path / "o")])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"argument --duration: '{value}' must be a finite number > 0" in err
+    assert not (tmp_path / "o").exists()
