@@ -8,6 +8,8 @@ misconfiguration gets the same error, naming the field, from either.
 
 from __future__ import annotations
 
+import errno
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -84,6 +86,8 @@ def read_password(path: str | None, field: str) -> str | None:
     if path is None:
         return None
     try:
+        if not stat.S_ISREG(Path(path).stat().st_mode):  # a FIFO would block for ever
+            raise OSError(errno.EINVAL, "not a regular file (a FIFO, socket or device)")
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         reason = exc.strerror if isinstance(exc, OSError) else "not UTF-8 text"

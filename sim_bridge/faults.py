@@ -23,8 +23,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from planner.errors import ConfigError
 
 __all__ = ["Fault", "FaultKind", "FaultSchedule", "LinkDirection", "load_fault_schedule"]
@@ -135,11 +133,14 @@ def parse_fault_schedule(raw: Any, *, n_uavs: int, where: str = "faults") -> Fau
 
 
 def load_fault_schedule(path: str | Path, *, n_uavs: int) -> FaultSchedule:
-    """Read and validate a fault schedule file (shell side)."""
+    """Read and validate a fault schedule file (shell side), with the configuration
+    loader's bounds (a regular file of at most 1 MB, no duplicate key, no alias bomb)."""
+    # Imported here: gcs.settings imports this package.
+    from gcs.settings import MAX_CONFIG_BYTES, parse_yaml, read_text_file
+
+    text = read_text_file(path, limit=MAX_CONFIG_BYTES, error=ConfigError, name=str(path))
     try:
-        raw = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(str(path), f"cannot read: {exc.strerror or exc}") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(str(path), f"not valid YAML: {exc}") from None
+        raw = parse_yaml(text)
+    except ValueError as exc:
+        raise ConfigError(str(path), str(exc)) from None
     return parse_fault_schedule(raw, n_uavs=n_uavs, where=str(path))

@@ -18,8 +18,10 @@ Time is always passed in (``now_us``, Unix µs); nothing here reads a clock.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import hmac
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -69,6 +71,8 @@ def read_key_file(path: str | Path) -> bytes:
         OSError: the file cannot be read.
         SigningKeyError: the first line is empty.
     """
+    if not stat.S_ISREG(Path(path).stat().st_mode):  # a FIFO would block the read for ever
+        raise OSError(errno.EINVAL, "not a regular file (a FIFO, socket or device)")
     text = Path(path).read_text(encoding="utf-8")
     first_line = text.split("\n", 1)[0].removesuffix("\r")
     if not first_line:

@@ -104,3 +104,24 @@ def test_sigterm_flushes_the_truth_log_and_exits_0(tmp_path: Path) -> None:
     rows = truth.read_text(encoding="utf-8").splitlines()
     assert rows[0].startswith("t,")
     assert len(rows) > 5
+
+
+@pytest.mark.parametrize(("option", "text", "reason"), [
+    # A FIFO without a writer blocked the read for ever.
+    ("--faults", None, "cannot read: not a regular file"),
+    ("--signing-key", None, "--signing-key: cannot read"),
+    # PyYAML kept the second list silently; the configuration loader's rules apply.
+    ("--faults", "faults:\n  - {start: 1, duration: 2, fault: pause}\nfaults: []\n",
+     "duplicate key 'faults' at line 3"),
+    ("--faults", "faults: [\n", "not valid YAML"),
+])
+def test_fault_and_key_files_are_read_with_the_config_bounds(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, option: str, text: str | None,
+    reason: str,
+) -> None:
+    path = tmp_path / "input"
+    if text is None:
+        os.mkfifo(path)
+    else:
+        path.write_text(text, encoding="utf-8")
+    _fails(capsys, [*BASE, option, str(path)], reason)
