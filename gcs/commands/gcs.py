@@ -82,13 +82,19 @@ def run(args: argparse.Namespace) -> int:
     settings = load_settings(args.config)
     gcs = gcs_settings(settings)
     if args.mavlink:
-        gcs = dataclasses.replace(gcs, mavlink=tuple(args.mavlink))
+        try:
+            gcs = dataclasses.replace(gcs, mavlink=tuple(args.mavlink))
+        except ConfigError as exc:
+            raise ConfigError("--mavlink", exc.reason) from None  # the reason names the URL
     if args.vehicles:
         try:
             ids = tuple(int(v) for v in args.vehicles.split(","))
         except ValueError:
             raise ConfigError("--vehicles", f"{args.vehicles!r} is not a list of ids") from None
-        gcs = dataclasses.replace(gcs, vehicles=ids)
+        try:
+            gcs = dataclasses.replace(gcs, vehicles=ids)
+        except ConfigError as exc:
+            raise ConfigError("--vehicles", exc.reason) from None
     if args.profile:
         gcs = dataclasses.replace(gcs, profile=args.profile)
     if args.mqtt:
@@ -97,6 +103,10 @@ def run(args: argparse.Namespace) -> int:
     if args.signing_key:
         gcs = dataclasses.replace(gcs, signing=dataclasses.replace(gcs.signing,
                                                                    key_file=args.signing_key))
+    if gcs.mqtt.host is not None:
+        # The password and TLS files are read now, as the simulator does: read by the
+        # daemon's MQTT task, a missing file ended the daemon in a traceback.
+        gcs.mqtt.client_options("gcs.mqtt")
     city = read_map_file(args.map) if args.map else load_map(settings.map)
     # A level the map cannot plan with would fail every planning step: refused here.
     check_planner_level(settings, city, args.map or settings.map.file)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import signal
 import socket
 import sys
@@ -33,11 +34,25 @@ def _lines(capsys: pytest.CaptureFixture[str]) -> list[str]:
     ([], "gcs: {planner_seed: -1}", "gcs.planner_seed"),
     ([], "gcs: {mqtt: {prefix: 'a/#'}}", "gcs.mqtt.prefix"),
     ([], "gcs: {geofence: {margin: -5000}}", "gcs.geofence.margin"),
+    # Checked when the command line replaced the field: named as the option given.
+    (["--vehicles", "1,1"], "", "--vehicles: system ids must be distinct"),
+    (["--mavlink", "udpin:0.0.0.0:99999"], "", "--mavlink: bad MAVLink link URL"),
+    # Read by the daemon's MQTT task, a missing password file was a traceback (exit 1).
+    ([], "gcs: {mqtt: {host: 127.0.0.1, username: u, password_file: /no/such/pw}}",
+     "gcs.mqtt.password_file: cannot read /no/such/pw"),
+    # A FIFO without a writer blocked the read for ever.
+    ([], "gcs: {signing: {key_file: FIFO}}", "gcs.signing.key_file: cannot read"),
+    ([], "gcs: {mqtt: {host: 127.0.0.1, username: u, password_file: FIFO}}",
+     "gcs.mqtt.password_file: cannot read"),
+    ([], "gcs: {mqtt: {port: 1883}}\ngcs: {}\n", "duplicate key 'gcs'"),
 ])
 def test_start_up_errors_are_one_line_and_exit_2(
         tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], config: str,
         named: str) -> None:
     cfg = tmp_path / "gcs.yaml"
+    if "FIFO" in config:
+        os.mkfifo(tmp_path / "fifo")
+        config = config.replace("FIFO", str(tmp_path / "fifo"))
     cfg.write_text(config or "gcs: {}\n", encoding="utf-8")
     link = [] if "--mavlink" in args else ["--mavlink", "udpin:127.0.0.1:0"]
     argv = ["gcs", "--config", str(cfg), "--no-cache", *link, "--tlog",
