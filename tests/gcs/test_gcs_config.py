@@ -4,13 +4,14 @@ range-checked at start-up with an error that names it."""
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
 
-from gcs.gcs_config import GcsSettings, gcs_settings
+from gcs.gcs_config import MAX_FENCE_VERTICES, GcsSettings, gcs_settings
 from gcs.settings import load_settings
 from planner.errors import ConfigError
 
@@ -72,3 +73,24 @@ def test_valid_topics_and_fences_are_accepted(tmp_path: Path) -> None:
                     encoding="utf-8")
     gcs = gcs_settings(load_settings(file))
     assert (gcs.mqtt.prefix, gcs.mqtt.target, gcs.geofence.margin) == ("site/a", "7", 0.0)
+
+
+def _circle(n: int) -> list[list[float]]:
+    return [[1000 * math.cos(2 * math.pi * i / n), 1000 * math.sin(2 * math.pi * i / n)]
+            for i in range(n)]
+
+
+def test_large_fences_are_checked_and_bounded(tmp_path: Path) -> None:
+    file = tmp_path / "fence.yaml"
+    file.write_text(f"gcs: {{geofence: {{polygon: {_circle(2000)}}}}}\n", encoding="utf-8")
+    gcs = gcs_settings(load_settings(file))  # the pairwise test took 37 s for 3000
+    assert gcs.geofence.polygon is not None and len(gcs.geofence.polygon) == 2000
+    crossed = _circle(2000)
+    crossed[10], crossed[1010] = crossed[1010], crossed[10]
+    file.write_text(f"gcs: {{geofence: {{polygon: {crossed}}}}}\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match="gcs.geofence.polygon: edges 9 and 1010 cross"):
+        gcs_settings(load_settings(file))
+    file.write_text(f"gcs: {{geofence: {{polygon: {_circle(MAX_FENCE_VERTICES + 1)}}}}}\n",
+                    encoding="utf-8")
+    with pytest.raises(ConfigError, match=f"has 10001 vertices, more than {MAX_FENCE_VERTICES}"):
+        gcs_settings(load_settings(file))
