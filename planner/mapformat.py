@@ -22,6 +22,7 @@ __all__ = [
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "MAX_EXTENT",
+    "MAX_FOOTPRINT_VERTICES",
     "map_from_dict",
     "map_from_json",
     "map_to_dict",
@@ -37,6 +38,10 @@ FORMAT_VERSION = 1
 # citymap.MAX_CELLS) keeps that to a million buckets, where a map of 1e9 m cells, whose grid
 # is aligned on multiples of the cell size, asked for 10^16 and never started.
 MAX_EXTENT = 20_000.0
+# Vertices of one footprint: the simple-polygon test is quadratic in them (a 64 MB file could
+# hold one footprint of three million, days of work). OpenStreetMap caps a way, and so a
+# simple building outline, at 2000 nodes.
+MAX_FOOTPRINT_VERTICES = 2000
 
 
 def _keys(
@@ -108,6 +113,9 @@ def map_from_dict(data: Any) -> CityMap:
         pts = _list(b["footprint"], f"{p}.footprint")
         if len(pts) < 3:
             raise MapError(f"{p}.footprint", f"needs at least 3 vertices, has {len(pts)}")
+        if len(pts) > MAX_FOOTPRINT_VERTICES:
+            raise MapError(f"{p}.footprint", f"has {len(pts)} vertices, more than "
+                                             f"{MAX_FOOTPRINT_VERTICES}")
         fp = []
         for j, xy in enumerate(pts):
             q = f"{p}.footprint[{j}]"

@@ -4,6 +4,7 @@ element, never another exception, and valid maps load as before."""
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -12,7 +13,14 @@ import pytest
 
 from planner.errors import MapError
 from planner.manhattan import ManhattanSpec, generate_manhattan
-from planner.mapformat import MAX_EXTENT, map_from_dict, map_from_json, map_to_dict, map_to_json
+from planner.mapformat import (
+    MAX_EXTENT,
+    MAX_FOOTPRINT_VERTICES,
+    map_from_dict,
+    map_from_json,
+    map_to_dict,
+    map_to_json,
+)
 
 
 def _text() -> str:
@@ -67,3 +75,21 @@ def test_bounds_keep_valid_maps() -> None:
     data = json.loads(text)
     data["cell_size"] = 100.0  # large cells on a small map: still a 2 km grid, loads
     assert map_from_dict(data).extent[2] - map_from_dict(data).extent[0] <= MAX_EXTENT
+
+
+def _circle(n: int, cx: float, cy: float, r: float) -> list[list[float]]:
+    return [[cx + r * math.cos(2 * math.pi * i / n), cy + r * math.sin(2 * math.pi * i / n)]
+            for i in range(n)]
+
+
+def test_footprint_vertices_are_bounded() -> None:
+    data = json.loads(_text())
+    # A round tower inside block (0, 0), whose buildings the generator put at 14..86 m.
+    data["buildings"] = [{"footprint": _circle(MAX_FOOTPRINT_VERTICES, 50.0, 50.0, 30.0),
+                          "height": 40.0}]
+    assert len(map_from_dict(data).buildings[0].footprint) == MAX_FOOTPRINT_VERTICES
+    data["buildings"][0]["footprint"] = _circle(MAX_FOOTPRINT_VERTICES + 1, 50.0, 50.0, 30.0)
+    with pytest.raises(MapError) as err:
+        map_from_dict(data)
+    assert err.value.element == "buildings[0].footprint"
+    assert err.value.reason == f"has 2001 vertices, more than {MAX_FOOTPRINT_VERTICES}"
