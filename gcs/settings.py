@@ -27,7 +27,7 @@ from planner.citymap import CityMap
 from planner.config import PlannerConfig, dataclass_from_mapping
 from planner.errors import ConfigError, MapError
 from planner.manhattan import ManhattanSpec, generate_manhattan
-from planner.mapformat import map_from_json
+from planner.mapformat import MAX_EXTENT, map_from_json
 from sim_bridge.closed_loop import ScenarioSpec
 from sim_bridge.vehicle import VehicleParams
 
@@ -221,7 +221,16 @@ def load_settings(path: str | Path | None) -> Settings:
     try:
         map_settings = dataclass_from_mapping(MapSettings, raw.get("map") or {}, "map")
         if map_settings.manhattan:
-            dataclass_from_mapping(ManhattanSpec, map_settings.manhattan, "map.manhattan")
+            spec = dataclass_from_mapping(ManhattanSpec, map_settings.manhattan,
+                                          "map.manhattan")
+            # The generator lays out every block before the map's cell bound is applied:
+            # blocks_x 10**12 never returned. The map loader's bound applies to it first.
+            for name in ("blocks_x", "blocks_y"):
+                side = getattr(spec, name) * spec.pitch
+                if side > MAX_EXTENT:
+                    raise ConfigError(f"map.manhattan.{name}",
+                                      f"{getattr(spec, name)} blocks of {spec.pitch:g} m span "
+                                      f"{side:.6g} m, more than {MAX_EXTENT:g} m")
         planner = dataclass_from_mapping(PlannerConfig, raw.get("planner") or {}, "planner")
         vehicle = dataclass_from_mapping(VehicleParams, raw.get("vehicle") or {}, "vehicle")
         scenario = dataclass_from_mapping(ScenarioSpec, raw.get("scenario") or {}, "scenario")

@@ -95,6 +95,11 @@ def test_bad_map_file_names_file_and_element(tmp_path: Path) -> None:
         ("planner:\n\tdt: 1\n", "found character '\\t' that cannot start any token at line 2"),
         ("planner: {dt: " + "1" + "0" * 400 + "}", "planner.dt: must be a finite number"),
         ("map: {file: \"a\\0b.json\"}", "map.file: must not contain a NUL character"),
+        # The generator laid out 10^12 blocks before any bound applied.
+        ("map: {manhattan: {blocks_x: 1000000000000}}",
+         "map.manhattan.blocks_x: 1000000000000 blocks of 100 m span 1e+14 m, more than "
+         "20000 m"),
+        ("map: {manhattan: {blocks_y: 21, pitch: 1000}}", "map.manhattan.blocks_y"),
     ],
 )
 def test_yaml_bounds_and_one_line_errors(tmp_path: Path, text: str, reason: str) -> None:
