@@ -53,6 +53,10 @@ __all__ = [
 ]
 
 
+# Passages in an initial behavioural record, at most (section 6 uses 10).
+_MAX_RECORD = 10_000
+
+
 @dataclass(frozen=True, kw_only=True)
 class ScenarioSpec:
     """One closed-loop run.
@@ -86,9 +90,11 @@ class ScenarioSpec:
         if not (math.isfinite(low) and math.isfinite(high) and 0 <= low <= high):
             raise ConfigError("scenario.start_distance",
                               f"needs finite 0 <= low <= high, m, not [{low}, {high}]")
-        if self.record_length < 1:
+        # The record is driven before the run (about 0.5 ms a passage): a bound keeps a
+        # typing slip (10**18) from a set-up that never ends.
+        if not 1 <= self.record_length <= _MAX_RECORD:
             raise ConfigError("scenario.record_length",
-                              f"must be >= 1, not {self.record_length}")
+                              f"must be in 1..{_MAX_RECORD} passages, not {self.record_length}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -389,6 +389,7 @@ def test_an_unwritable_out_is_refused_before_any_run(
     ("start_distance: [-10, 150]", "scenario.start_distance"),
     ("behaviour: zigzag", "scenario.behaviour"),
     ("record_length: 0", "scenario.record_length"),
+    ("record_length: 1000000000000000000", "scenario.record_length"),  # set-up without end
 ])
 def test_a_bad_scenario_section_names_the_file_and_field(
     run_cli: Run, tmp_path: Path, section: str, field: str,
