@@ -507,6 +507,20 @@ def brief_repr(value: Any) -> str:
     return text if len(text) <= 100 else text[:97] + "..."
 
 
+def number_or_reason(value: Any) -> float | str:
+    """``value`` as a finite float, or why it is not one (for the caller's error): not a
+    number (booleans are not), beyond a double's range, or not finite."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return f"must be a number, not {brief_repr(value)}"
+    try:
+        number = float(value)
+    except OverflowError:  # an int beyond 1.8e308
+        return f"must be a finite number, not {brief_repr(value)}"
+    if not math.isfinite(number):
+        return f"must be a finite number, not {value!r}"
+    return number
+
+
 def _coerce(value: Any, tp: Any, path: str) -> Any:
     """Check ``value`` against the annotation ``tp`` and convert lists to tuples."""
     origin = get_origin(tp)
@@ -543,14 +557,9 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
             raise ConfigError(path, f"must be an integer, not {brief_repr(value)}")
         return value
     if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(path, f"must be a number, not {brief_repr(value)}")
-        try:
-            number = float(value)
-        except OverflowError:  # an int beyond 1.8e308
-            raise ConfigError(path, f"must be a finite number, not {brief_repr(value)}") from None
-        if not math.isfinite(number):
-            raise ConfigError(path, f"must be a finite number, not {value!r}")
+        number = number_or_reason(value)
+        if isinstance(number, str):
+            raise ConfigError(path, number)
         return number
     if tp is str:
         if not isinstance(value, str):

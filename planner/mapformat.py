@@ -7,14 +7,13 @@ job. :func:`map_from_dict` validates everything and names the offending element.
 from __future__ import annotations
 
 import json
-import math
 from typing import Any
 
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
 from .citymap import Building, CityMap, Intersection, Segment, check_road_ids
-from .config import brief_repr
+from .config import brief_repr, number_or_reason
 from .errors import MapError
 from .geodesy import GeodeticOrigin
 
@@ -60,12 +59,9 @@ def _keys(
 def _num(value: Any, path: str, *, positive: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise MapError(path, f"must be a number, not {type(value).__name__}")
-    try:
-        v = float(value)
-    except OverflowError:  # an integer beyond 1.8e308
-        raise MapError(path, f"must be a finite number, not {brief_repr(value)}") from None
-    if not math.isfinite(v):
-        raise MapError(path, f"must be a finite number, not {value!r}")
+    v = number_or_reason(value)
+    if isinstance(v, str):
+        raise MapError(path, v)
     if positive and v <= 0.0:
         raise MapError(path, f"must be > 0, not {value!r}")
     return v

@@ -32,6 +32,15 @@ def test_paper_yaml_equals_embedded_defaults() -> None:
     assert a.content_hash == generated.content_hash
 
 
+def _refused(tmp_path: Path, text: str) -> tuple[Path, str]:
+    """Write ``text`` as a configuration file; the file and load_settings' error."""
+    f = tmp_path / "bad.yaml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load_settings(f)
+    return f, str(err.value)
+
+
 @pytest.mark.parametrize(
     ("text", "field"),
     [
@@ -46,12 +55,9 @@ def test_paper_yaml_equals_embedded_defaults() -> None:
     ],
 )
 def test_errors_name_file_and_field(tmp_path: Path, text: str, field: str) -> None:
-    f = tmp_path / "bad.yaml"
-    f.write_text(text)
-    with pytest.raises(ConfigError) as err:
-        load_settings(f)
-    assert str(f) in str(err.value)
-    assert field in str(err.value)
+    f, message = _refused(tmp_path, text)
+    assert str(f) in message
+    assert field in message
 
 
 def test_missing_file(tmp_path: Path) -> None:
@@ -103,12 +109,9 @@ def test_bad_map_file_names_file_and_element(tmp_path: Path) -> None:
     ],
 )
 def test_yaml_bounds_and_one_line_errors(tmp_path: Path, text: str, reason: str) -> None:
-    f = tmp_path / "bad.yaml"
-    f.write_text(text)
-    with pytest.raises(ConfigError) as err:
-        load_settings(f)
-    assert reason in str(err.value)
-    assert "\n" not in str(err.value) and len(str(err.value)) < 400
+    _, message = _refused(tmp_path, text)
+    assert reason in message
+    assert "\n" not in message and len(message) < 400
 
 
 def test_yaml_merge_keys_may_be_overridden(tmp_path: Path) -> None:
