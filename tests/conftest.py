@@ -164,6 +164,23 @@ def broker(tmp_path: Path) -> Iterator[Callable[..., Broker]]:
         b.stop()
 
 
+# paho leaves the TLS socket of a connection the broker refused to the garbage collector.
+PAHO_REFUSED_TLS = pytest.mark.filterwarnings(
+    "ignore:Exception ignored in. <ssl.SSLSocket:pytest.PytestUnraisableExceptionWarning")
+
+
+def secured_broker(broker: Callable[..., Broker], tmp_path: Path, *,
+                   passwords: dict[str, str], acl: str, user: str,
+                   ) -> tuple[Broker, TlsFiles, Path]:
+    """A broker with TLS, ``passwords`` and ``acl``; the TLS files, and a password file
+    holding ``user``'s password."""
+    tls = make_tls_files(tmp_path / "tls")
+    b = broker(passwords=passwords, acl=acl, tls=tls)
+    secret = tmp_path / f"{user}.pass"
+    secret.write_text(passwords[user] + "\n")
+    return b, tls, secret
+
+
 @pytest.fixture
 def mosquitto(broker: Callable[..., Broker]) -> tuple[str, int]:
     """A real anonymous mosquitto broker on a free loopback port."""

@@ -77,6 +77,22 @@ class Programs:
                                             truth_log=self.out / "truth.csv"))
         return gcs
 
+    async def start_long_pair(self, steps: int) -> asyncio.subprocess.Process:
+        """:meth:`start_pair` of a 600 s run (seed 2) on a free port, with the tlog and status
+        file ``gcs.tlog`` and ``status.json`` in ``out``, once ``steps`` steps are planned."""
+        status = self.out / "status.json"
+        gcs = await self.start_pair(ClosedLoopSpec(seed=2, duration=600.0), _free_udp_port(),
+                                    self.out / "gcs.tlog", status)
+        await _until(lambda: _steps(status) >= steps, f"{steps} planned steps")
+        return gcs
+
+    @staticmethod
+    async def sigterm(gcs: asyncio.subprocess.Process) -> None:
+        """SIGTERM the daemon; it must exit 0 within the wait."""
+        gcs.send_signal(signal.SIGTERM)
+        async with asyncio.timeout(WAIT_S):
+            assert await gcs.wait() == 0
+
     def log(self, name: str) -> str:
         return (self.out / f"{name}.log").read_text()
 
@@ -119,18 +135,12 @@ def _in_process(seed: int, duration: float) -> Any:
 
 
 def test_sigterm_leaves_every_uav_in_loiter_and_flushes_the_logs(tmp_path: Path) -> None:
-    spec = ClosedLoopSpec(seed=2, duration=600.0)
-    port = _free_udp_port()
     tlog, status = tmp_path / "gcs.tlog", tmp_path / "status.json"
 
     async def main() -> None:
         programs = Programs(tmp_path)
         try:
-            gcs = await programs.start_pair(spec, port, tlog, status)
-            await _until(lambda: _steps(status) >= 20, "20 planned steps")
-            gcs.send_signal(signal.SIGTERM)
-            async with asyncio.timeout(WAIT_S):
-                assert await gcs.wait() == 0
+            await programs.sigterm(await programs.start_long_pair(20))
         finally:
             await programs.stop_all()
 
@@ -320,15 +330,12 @@ def test_a_30_s_camera_outage_is_bridged_by_the_lost_target_prediction(tmp_path:
 def test_a_status_file_that_cannot_be_written_does_not_stop_the_daemon(tmp_path: Path) -> None:
     # The status path taken by a directory mid-run: each write fails (the rename onto a
     # directory), the daemon logs it once, counts it and guides on; freed, it is written again.
-    spec = ClosedLoopSpec(seed=2, duration=600.0)
-    port = _free_udp_port()
     tlog, status = tmp_path / "gcs.tlog", tmp_path / "status.json"
 
     async def main() -> None:
         programs = Programs(tmp_path)
         try:
-            gcs = await programs.start_pair(spec, port, tlog, status)
-            await _until(lambda: _steps(status) >= 5, "5 planned steps")
+            gcs = await programs.start_long_pair(5)
             status.unlink()
             status.mkdir()
             await _until(lambda: "cannot write it" in programs.log("gcs"), "the warning")
@@ -342,9 +349,7 @@ def test_a_status_file_that_cannot_be_written_does_not_stop_the_daemon(tmp_path:
             status.rmdir()
             await _until(lambda: _status(status).get("counters", {}).get(
                 "status_write_errors", 0) >= 2, "the status file written again")
-            gcs.send_signal(signal.SIGTERM)
-            async with asyncio.timeout(WAIT_S):
-                assert await gcs.wait() == 0
+            await programs.sigterm(gcs)
         finally:
             await programs.stop_all()
 

@@ -22,7 +22,7 @@ from typing import Any
 import aiomqtt
 import pytest
 
-from tests.conftest import Broker, TlsFiles, make_tls_files
+from tests.conftest import PAHO_REFUSED_TLS, Broker, TlsFiles, secured_broker
 
 WAIT_S = 20.0
 USERS = {"persense-gcs": "gcs-secret", "vision": "vision-secret", "operator": "op-secret"}
@@ -72,15 +72,11 @@ async def _refused(client: aiomqtt.Client) -> str:
     return str(info.value)
 
 
-# paho leaves the TLS socket of a connection the broker refused to the garbage collector.
-@pytest.mark.filterwarnings(
-    "ignore:Exception ignored in. <ssl.SSLSocket:pytest.PytestUnraisableExceptionWarning")
+@PAHO_REFUSED_TLS
 def test_tls_passwords_and_acls_keep_out_who_does_not_belong(
         tmp_path: Path, broker: Callable[..., Broker]) -> None:
-    tls = make_tls_files(tmp_path / "tls")
-    b = broker(passwords=USERS, acl=ACL, tls=tls)
-    secret = tmp_path / "mqtt.pass"
-    secret.write_text(USERS["persense-gcs"] + "\n")
+    b, tls, secret = secured_broker(broker, tmp_path, passwords=USERS, acl=ACL,
+                                    user="persense-gcs")
     config = tmp_path / "gcs.yaml"
     config.write_text(
         "gcs:\n  mqtt:\n"

@@ -19,7 +19,7 @@ from gcs.commands.sim import SimMqttSection, check_topic
 from gcs.mavlink import Backoff
 from planner.errors import ConfigError
 from sim_bridge.sim_shell import DetectionPublisher
-from tests.conftest import Broker, make_tls_files
+from tests.conftest import PAHO_REFUSED_TLS, Broker, secured_broker
 
 WAIT_S = 20.0
 SCHEMA = Path(__file__).resolve().parents[2] / "docs" / "schemas" / "detection.schema.json"
@@ -49,15 +49,10 @@ async def _collect(client: aiomqtt.Client, n: int, last: str | None = None) -> l
     raise AssertionError("unreachable")
 
 
-# paho leaves the TLS socket of a connection the broker refused to the garbage collector.
-@pytest.mark.filterwarnings(
-    "ignore:Exception ignored in. <ssl.SSLSocket:pytest.PytestUnraisableExceptionWarning")
+@PAHO_REFUSED_TLS
 def test_persense_sim_publishes_with_a_password_over_tls(
         tmp_path: Path, broker: Callable[..., Broker]) -> None:
-    tls = make_tls_files(tmp_path / "tls")
-    b = broker(passwords=USERS, acl=ACL, tls=tls)
-    secret = tmp_path / "vision.pass"
-    secret.write_text(USERS["vision"] + "\n")
+    b, tls, secret = secured_broker(broker, tmp_path, passwords=USERS, acl=ACL, user="vision")
     log = tmp_path / "sim.log"
 
     async def main_() -> None:
