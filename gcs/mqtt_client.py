@@ -8,13 +8,13 @@ misconfiguration gets the same error, naming the field, from either.
 
 from __future__ import annotations
 
-import errno
-import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from planner.errors import ConfigError
+
+from .files import read_regular_text
 
 __all__ = ["BrokerAccount", "check_topic_level", "read_password"]
 
@@ -86,9 +86,7 @@ def read_password(path: str | None, field: str) -> str | None:
     if path is None:
         return None
     try:
-        if not stat.S_ISREG(Path(path).stat().st_mode):  # a FIFO would block for ever
-            raise OSError(errno.EINVAL, "not a regular file (a FIFO, socket or device)")
-        text = Path(path).read_text(encoding="utf-8")
+        text = read_regular_text(path)
     except (OSError, UnicodeDecodeError) as exc:
         reason = exc.strerror if isinstance(exc, OSError) else "not UTF-8 text"
         raise ConfigError(field, f"cannot read {path}: {reason}") from None

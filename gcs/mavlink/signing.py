@@ -18,13 +18,12 @@ Time is always passed in (``now_us``, Unix µs); nothing here reads a clock.
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import hmac
-import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from gcs.files import read_regular_text
 from gcs.mavlink import _frame
 from gcs.mavlink.errors import SigningKeyError
 from gcs.mavlink.events import RejectReason
@@ -71,9 +70,7 @@ def read_key_file(path: str | Path) -> bytes:
         OSError: the file cannot be read.
         SigningKeyError: the first line is empty.
     """
-    if not stat.S_ISREG(Path(path).stat().st_mode):  # a FIFO would block the read for ever
-        raise OSError(errno.EINVAL, "not a regular file (a FIFO, socket or device)")
-    text = Path(path).read_text(encoding="utf-8")
+    text = read_regular_text(path)
     first_line = text.split("\n", 1)[0].removesuffix("\r")
     if not first_line:
         raise SigningKeyError(f"signing key file {str(path)!r} has an empty first line")
