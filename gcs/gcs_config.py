@@ -253,12 +253,10 @@ def check_planner_level(settings: Settings, city: CityMap, map_file: str | None)
 
 
 def vehicle_altitude(planner: PlannerConfig, index: int) -> float:
-    """Height of the ``index``-th vehicle, m: ``planner.uav.altitudes`` in turn, each
-    further cycle above the last (by the list's span plus 10 m), so that no two vehicles
-    share an altitude."""
-    alts = planner.uav.altitudes
-    span = max(alts) - min(alts) + 10.0
-    return alts[index % len(alts)] + span * (index // len(alts))
+    """Height of the ``index``-th vehicle, m: ``planner.uav.altitude(index)``, the height the
+    in-process campaign and bench fly it at (``planner.uav.altitudes`` in turn, each further
+    repetition stacked above the last)."""
+    return planner.uav.altitude(index)
 
 
 # An operating area drawn by hand has tens of vertices; 10000 are checked in about 3 s.

@@ -48,9 +48,10 @@ class UavParams:
     Attributes:
         speed: constant airspeed v, m/s (paper Table 1: 29).
         r_min: minimum turning radius R_min, m (paper Table 1: 100).
-        altitudes: flight height above the origin of UAV i, m, cycled when there are more
-            UAVs than entries (paper Table 1: 100; ours: 100 and 110 so that two UAVs never
-            share an altitude).
+        altitudes: flight height above the origin of UAV i, m (paper Table 1: 100; ours:
+            100 and 110 so that two UAVs never share an altitude); with more UAVs than
+            entries the list is repeated, each repetition stacked above the last
+            (``altitude``).
     """
 
     speed: float = 29.0
@@ -68,7 +69,12 @@ class UavParams:
         return self.speed / self.r_min
 
     def altitude(self, i: int) -> float:
-        return self.altitudes[i % len(self.altitudes)]
+        """Height of UAV ``i``, m: ``altitudes`` in turn, each further repetition above the
+        last by the list's span plus 10 m, so that no two UAVs share an altitude (a third
+        UAV at the first one's height would leave Eq. 54 as the only separation)."""
+        alts = self.altitudes
+        span = max(alts) - min(alts) + 10.0
+        return alts[i % len(alts)] + span * (i // len(alts))
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -193,9 +193,8 @@ class Simulator:
         starts = initial_uav_states(np.array([t0.x, t0.y]), spec, planner,
                                     np.random.default_rng(uav_ss))
         # Each vehicle starts at the altitude the daemon assigns it and climbs it to
-        # (gcs_config.vehicle_altitude: planner.uav.altitudes, further cycles stacked above),
-        # so that a third UAV does not start at the first one's height; for as many UAVs as
-        # altitudes this is planner.uav.altitude(i), the campaign's start.
+        # (gcs_config.vehicle_altitude, which is planner.uav.altitude(i), the campaign's
+        # start too: planner.uav.altitudes, further repetitions stacked above).
         starts = [dataclasses.replace(s, z=vehicle_altitude(planner, i))
                   for i, s in enumerate(starts)]
         self._noise = np.random.default_rng(noise_ss)

@@ -25,6 +25,15 @@ def test_parse_nested_values() -> None:
     assert c.prediction.level == "road"
 
 
+def test_further_uavs_fly_stacked_above_the_altitude_list() -> None:
+    # The campaign, the bench and the daemon all fly UAV i at uav.altitude(i): a third UAV
+    # of (100, 110) is above both, not at the first one's height.
+    uav = PlannerConfig().uav
+    assert [uav.altitude(i) for i in range(5)] == [100.0, 110.0, 120.0, 130.0, 140.0]
+    one = planner_config_from_mapping({"uav": {"altitudes": [90]}}).uav
+    assert [one.altitude(i) for i in range(3)] == [90.0, 100.0, 110.0]
+
+
 @pytest.mark.parametrize(
     ("data", "field"),
     [
