@@ -179,7 +179,10 @@ class PlannerSession:
         """Start the track from a cue "by other means" (paper 3.1: initially detected)."""
         self.tracker.initialise(t, position, velocity, position_sigma=sigma,
                                 velocity_sigma=max(sigma, 1.0))
+        # A new track: the old one's fixes and speeds say nothing of it (Eq. 36-37 would fit
+        # the new track's first speed together with the old track's).
         self._fixes.clear()
+        self._speeds.clear()
         self._fix(t)
 
     def _fix(self, t: float) -> None:
@@ -243,6 +246,7 @@ class PlannerSession:
             if u.accepted:
                 if u.reason in ("initialised", "reset"):
                     self._fixes.clear()
+                    self._speeds.clear()
                 self._fixes.append((det.t, det.x, det.y))
         if fresh:
             del self._fixes[: max(0, len(self._fixes) - 16)]

@@ -156,6 +156,48 @@ def test_patterns_are_measured_at_each_fix_and_kept_while_lost(table1_city: City
     assert session.step(3.0, uavs).accuracies.origin_node is None
 
 
+def _slowing_after(session: PlannerSession, t0: float) -> list[tuple[str, bool]]:
+    """Six steps of a new track 600 m from the old one, driving east at 8 m/s."""
+    uavs = two_uavs()
+    out = []
+    for j in range(1, 7):
+        t = t0 + j
+        plan = session.step(t, uavs, [Detection(t=t, x=700.0 + 8.0 * j, y=100.0, source=1)])
+        out.append((plan.detections[0].reason, plan.accuracies.slowing_down))
+    return out
+
+
+def _after_a_track(city: CityMap) -> PlannerSession:
+    """A session that tracked a target driving east at 12 m/s for 12 s."""
+    session = PlannerSession(city, PlannerConfig(), seed=3)
+    session.cue(0.0, (100.0, 500.0), (12.0, 0.0))
+    for k in range(1, 13):
+        session.step(float(k), two_uavs(),
+                     [Detection(t=float(k), x=100.0 + 12.0 * k, y=500.0, source=1)])
+    return session
+
+
+def test_a_reset_track_measures_its_deceleration_on_its_own_speeds(
+    table1_city: CityMap,
+) -> None:
+    # Eq. 36-37's slowing-down test fits the recent speeds; after the tracker resets onto a
+    # new track, the old track's speeds must not enter the fit.
+    after = _slowing_after(_after_a_track(table1_city), 12.0)
+    assert "reset" in [reason for reason, _ in after]
+    alone = _slowing_after(PlannerSession(table1_city, PlannerConfig(), seed=3), 12.0)
+    first = [reason for reason, _ in after].index("reset")
+    assert [s for _, s in after[first:]] == [s for _, s in alone[:len(after) - first]]
+
+
+def test_a_cue_starts_the_deceleration_fit_afresh(table1_city: CityMap) -> None:
+    session = _after_a_track(table1_city)
+    session.cue(12.5, (700.0, 100.0), (8.0, 0.0))
+    fresh = PlannerSession(table1_city, PlannerConfig(), seed=3)
+    fresh.cue(12.5, (700.0, 100.0), (8.0, 0.0))
+    assert [s for _, s in _slowing_after(session, 12.5)] == [
+        s for _, s in _slowing_after(fresh, 12.5)]
+
+
 def test_cooperative_mode_predicts_with_its_refinements(table1_city: CityMap) -> None:
     config = PlannerConfig().with_planner("cooperative")
     session = PlannerSession(table1_city, config, seed=4)
