@@ -10,7 +10,7 @@ from pathlib import Path
 
 from planner.errors import ConfigError
 
-__all__ = ["host_port", "int_at_least", "writable_dir"]
+__all__ = ["host_port", "int_at_least", "writable_dir", "writable_file"]
 
 
 def host_port(text: str, *, option: str = "--mqtt") -> tuple[str, int]:
@@ -51,4 +51,25 @@ def writable_dir(path: str | Path, *, option: str = "--out") -> Path:
         os.unlink(probe)
     except OSError as exc:
         raise ConfigError(option, f"cannot write in {out}: {exc.strerror or exc}") from None
+    return out
+
+
+def writable_file(path: str | Path, *, option: str) -> Path:
+    """Check, before any work whose results would go there is started, that the output
+    file ``path`` can be written: it is not a directory, and a file can be created in its
+    directory (made, with its parents, when missing). The file itself is not created.
+
+    Raises:
+        ConfigError: naming ``option``: ``path`` is a directory, or its directory cannot be
+            created or written.
+    """
+    out = Path(path)
+    if out.is_dir():
+        raise ConfigError(option, f"{out} is a directory")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out.parent):
+            pass
+    except OSError as exc:
+        raise ConfigError(option, f"cannot write {out}: {exc.strerror or exc}") from None
     return out

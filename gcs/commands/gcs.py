@@ -17,11 +17,10 @@ import logging
 import math
 import signal
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
-from gcs.commands._args import host_port
+from gcs.commands._args import host_port, writable_file
 from gcs.daemon import Evaluation, GcsDaemon
 from gcs.gcs_config import check_planner_level, gcs_settings
 from gcs.settings import load_map, load_settings, read_map_file
@@ -64,18 +63,6 @@ def add_parser(sub: Any) -> None:
     p.set_defaults(run=run)
 
 
-
-def _check_writable(path: str | Path, option: str) -> None:
-    """Raise ConfigError naming ``option`` unless a file can be created beside ``path``."""
-    directory = Path(path).parent
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=directory):
-            pass
-    except OSError as exc:
-        raise ConfigError(option, f"cannot write {path}: {exc.strerror or exc}") from None
-
-
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="persense gcs: %(message)s", stream=sys.stderr)
@@ -116,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
                         else VisibilityCache(args.cache or default_cache_dir()))
     for option, path in (("--status-file", args.status_file), ("--ready-file", args.ready_file)):
         if path is not None:
-            _check_writable(path, option)
+            writable_file(path, option=option)
     evaluation = None
     if args.evaluation_seed is not None:
         if args.evaluation_seed < 0:
@@ -142,8 +129,12 @@ def run(args: argparse.Namespace) -> int:
             logging.info("tlog %s", daemon.tlog_path)
             if args.ready_file:
                 addresses = [list(a)[:2] if a else None for a in daemon.local_addresses]
-                Path(args.ready_file).write_text(json.dumps({"mavlink": addresses}),
-                                                 encoding="utf-8")
+                try:
+                    Path(args.ready_file).write_text(json.dumps({"mavlink": addresses}),
+                                                     encoding="utf-8")
+                except OSError as exc:  # e.g. an existing read-only file, which the check passes
+                    raise ConfigError("--ready-file", f"cannot write {args.ready_file}: "
+                                      f"{exc.strerror or exc}") from None
             await daemon.run()
         return 0
 

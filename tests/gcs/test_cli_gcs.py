@@ -9,6 +9,7 @@ import contextlib
 import os
 import signal
 import socket
+import subprocess
 import sys
 from pathlib import Path
 
@@ -60,6 +61,27 @@ def test_start_up_errors_are_one_line_and_exit_2(
     assert main(argv) == 2
     lines = _lines(capsys)
     assert len(lines) == 1 and named in lines[0], lines
+
+
+@pytest.mark.parametrize("option", [
+    # The daemon started and then crashed on the ready file (IsADirectoryError, exit 1).
+    "--ready-file",
+    # The daemon ran, logging every period that it could not write the status file.
+    "--status-file",
+])
+def test_an_output_file_that_is_a_directory_is_refused_at_start_up(
+        tmp_path: Path, option: str) -> None:
+    taken = tmp_path / "taken"
+    taken.mkdir()
+    # A process, so that a daemon which starts anyway is stopped by the timeout.
+    proc = subprocess.run(
+        [sys.executable, "-m", "gcs.cli", "gcs", "--no-cache", "--mavlink", "udpin:127.0.0.1:0",
+         "--tlog", str(tmp_path / "g.tlog"), option, str(taken)],
+        capture_output=True, text=True, timeout=20.0)
+    lines = proc.stderr.splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert lines[0] == f"persense gcs: invalid configuration: {option}: {taken} is a directory"
+    assert not (tmp_path / "g.tlog").exists()  # nothing ran
 
 
 def test_a_udp_port_in_use_is_an_error_naming_the_link(
