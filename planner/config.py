@@ -68,6 +68,14 @@ class UavParams:
         """Maximum heading rate ψ̇_max = u_max / v = v / R_min, rad/s (Eq. 50)."""
         return self.speed / self.r_min
 
+    def rate_scale(self, speed: float) -> float:
+        """The fraction of ψ̇_max a UAV flying at ``speed`` may turn at: 1 up to the
+        configured speed v; above it v / speed, so that its lateral acceleration
+        speed·ψ̇ stays within u_max (Eq. 50 at the speed flown; the bank angle it needs is
+        then no more than at v), and its radius, above R_min. Below v, ψ̇_max keeps the
+        radius at R_min or more."""
+        return self.speed / speed if speed > self.speed else 1.0
+
     def altitude(self, i: int) -> float:
         """Height of UAV ``i``, m: ``altitudes`` in turn, each further repetition above the
         last by the list's span plus 10 m, so that no two UAVs share an altitude (a third

@@ -160,7 +160,9 @@ def cooperative_tables(
                 warm[i, 0] = shifted_plan(prev)
         tables = np.concatenate([tables, warm], axis=1)
     fractions = np.asarray(tables, dtype=float)  # (N, S, H)
-    rates = fractions * uav.psi_rate_max  # Eq. 48-49: |ψ̇| ≤ ψ̇_max
+    # Eq. 48-49: |ψ̇| ≤ ψ̇_max, and ≤ u_max / speed for a UAV faster than v (rate_scale).
+    scale = np.array([uav.rate_scale(u.speed) for u in uavs], dtype=float)[:, None, None]
+    rates = fractions * uav.psi_rate_max * scale
     paths = sequence_paths(uavs, rates, dt)
 
     entries = map_entries(prediction, coop.entry_grid)
@@ -350,7 +352,8 @@ def plan_cooperative(
         previous: the last step's chosen sequences by ``uav_id`` (the warm start).
 
     Returns:
-        The guidance result (first-step heading rates, |ψ̇| ≤ ψ̇_max) and the sequences.
+        The guidance result (first-step heading rates, |ψ̇| ≤ ψ̇_max and |speed·ψ̇| ≤
+        u_max) and the sequences.
 
     Raises:
         ValueError: the prediction's horizon is not ``params.cooperative.horizon``.
@@ -379,7 +382,8 @@ def plan_cooperative(
     fractions = t.fractions[idx, choice]  # (N, H)
     result = GuidanceResult(
         success=True,
-        psi_rates=fractions[:, 0] * uav.psi_rate_max,
+        psi_rates=fractions[:, 0] * uav.psi_rate_max
+        * np.array([uav.rate_scale(u.speed) for u in uavs], dtype=float),
         choice=choice,
         cost=float(sum(costs.values())),
         costs=costs,

@@ -60,7 +60,7 @@ class CandidateTables:
     """Everything the joint search needs, per UAV i and candidate a (A candidates).
 
     Attributes:
-        rates: (A,) heading-rate candidates, rad/s.
+        rates: (N, A) heading-rate candidates of each UAV, rad/s.
         paths: (N, A, k*, 3) positions p_i(t + m·ΔT), m = 1..k*, map frame, m.
         visible: (N, A, k*, P) Eq. 45 for each predicted cell.
         visibility_loss: (N, A) J¹ (Eq. 51).
@@ -90,12 +90,15 @@ def candidate_tables(
     """Evaluate every candidate of every UAV against the probability map."""
     n = len(uavs)
     k = prediction.prob.shape[0]
-    rates = _rates(tuple(params.rate_fractions), uav.psi_rate_max)  # Eq. 49
+    # Eq. 49, per UAV: a UAV flying faster than v turns at most at u_max / speed
+    # (UavParams.rate_scale, exactly 1 at or below v).
+    scale = np.array([uav.rate_scale(u.speed) for u in uavs], dtype=float)
+    rates = _rates(tuple(params.rate_fractions), uav.psi_rate_max)[None, :] * scale[:, None]
     state = np.array([(u.x, u.y, u.psi, u.speed, u.z) for u in uavs], dtype=float)
     state = state.reshape(n, 5)
     x0, y0, psi0, v = state[:, 0:1], state[:, 1:2], state[:, 2:3], state[:, 3:4]  # (N, 1)
     z = state[:, 4]
-    px, py, _ = propagate_uav(x0, y0, psi0, v, rates[None, :], dt, k)  # (N, A, k*)
+    px, py, _ = propagate_uav(x0, y0, psi0, v, rates, dt, k)  # (N, A, k*)
     paths = np.empty((*px.shape, 3))
     paths[..., 0] = px
     paths[..., 1] = py
@@ -118,7 +121,7 @@ def candidate_tables(
     # and the strict method flies straight on (least effort) and never returns. For such a UAV
     # only, add the expected end-of-horizon distance to the last predicted step, divided by
     # the distance flown over the horizon, so that turning back towards the target wins.
-    tie = np.zeros((n, len(rates)))
+    tie = np.zeros((n, rates.shape[1]))
     sees_any = np.asarray(vis.reshape(n, -1).any(axis=1)) if n else np.zeros(0, dtype=bool)
     if params.tie_break and not sees_any.all():
         end = paths[:, :, -1, :2]  # (N, A, 2)
@@ -362,7 +365,7 @@ def plan_guidance(
     }
     return GuidanceResult(
         success=True,
-        psi_rates=t.rates[choice],
+        psi_rates=t.rates[idx, choice],
         choice=choice,
         cost=float(sum(costs.values())),
         costs=costs,

@@ -113,6 +113,29 @@ def test_commands_match_bank_and_acceleration(table1_city: CityMap) -> None:
         assert abs(c.lateral_accel) <= PlannerConfig().uav.u_max + 1e-9
 
 
+@pytest.mark.parametrize("planner", ["paper", "cooperative"])
+def test_a_uav_faster_than_configured_keeps_within_u_max(
+    table1_city: CityMap, planner: str,
+) -> None:
+    # An aircraft reporting 38 m/s against the configured 29 m/s: Eq. 49's full rate would
+    # need u = 38·ψ̇_max = 11.0 m/s² (48° of bank) against u_max = 8.41 m/s² (40.6°).
+    config = PlannerConfig().with_planner(planner)
+    fast = [dataclasses.replace(u, speed=38.0) for u in two_uavs()]
+    u_max = config.uav.u_max
+    session = PlannerSession(table1_city, config, seed=0)
+    session.cue(0.0, (100.0, 500.0), (8.0, 0.0))
+    turned = 0.0
+    for k in range(12):
+        plan = session.step(float(k), fast, [])
+        for c in plan.commands:
+            assert abs(c.lateral_accel) <= u_max * (1 + 1e-12)
+            assert abs(c.psi_rate) <= config.uav.psi_rate_max
+            turned = max(turned, abs(c.lateral_accel))
+        fast = [dataclasses.replace(u, psi=u.psi + c.psi_rate * config.dt)
+                for u, c in zip(fast, plan.commands, strict=True)]
+    assert turned > 0.5 * u_max  # the UAVs did turn: the bound was tested
+
+
 def test_operator_can_switch_level(table1_city: CityMap) -> None:
     session = PlannerSession(table1_city, seed=0)
     session.cue(0.0, (100.0, 500.0), (8.0, 0.0))
