@@ -382,6 +382,11 @@ class PlannerConfig:
 # value is refused here rather than as a numpy error or an out-of-memory kill mid-run.
 MAX_N_SIM = 100_000
 MAX_HORIZON = 1_000
+# The cooperative planner's command sequences per UAV (the product of its segments' rate
+# counts; 45 by default): its tables grow as S² for two UAVs and (N·S)² for the collision
+# term, 32 MB for two UAVs at this bound; 6561 sequences (four segments of Eq. 49's nine
+# rates) would need 1.4 GB at the first step.
+MAX_SEQUENCES = 1_000
 
 
 def _positive(path: str, v: float) -> None:
@@ -492,6 +497,11 @@ def _validate_cooperative(c: CooperativeParams) -> None:
         for j, f in enumerate(fractions):
             if not (math.isfinite(f) and -1.0 <= f <= 1.0):
                 raise ConfigError(f"{where}.segment_fractions[{i}][{j}]", "must be in [-1, 1]")
+    sequences = math.prod(len(f) for f in c.segment_fractions)
+    if sequences > MAX_SEQUENCES:
+        raise ConfigError(f"{where}.segment_fractions",
+                          f"give {brief_repr(sequences)} command sequences (the product of the "
+                          f"segments' rate counts), more than {MAX_SEQUENCES}")
     if not 0.0 < c.discount <= 1.0:
         raise ConfigError(f"{where}.discount", "must be in (0, 1]")
     if not (math.isfinite(c.tempering) and 0.0 < c.tempering <= 1.0):

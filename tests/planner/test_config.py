@@ -76,6 +76,12 @@ def test_with_level_and_planner() -> None:
          "must be in 1..100000"),
         ({"guidance": {"cooperative": {"segment_steps": [3, 10**30]}}},
          "guidance.cooperative.segment_steps", "more than 1000"),
+        # Four segments of Eq. 49's nine rates: 6561 sequences, 1.4 GB of tables at the
+        # first step.
+        ({"guidance": {"cooperative": {"segment_steps": [3, 3, 3, 3],
+                                       "segment_fractions": [[-1, -0.75, -0.5, -0.25, 0, 0.25,
+                                                              0.5, 0.75, 1]] * 4}}},
+         "guidance.cooperative.segment_fractions", "6561 command sequences"),
         ({"prediction": {"level": "\0"}}, "prediction.level", "is not one of"),
     ],
 )
