@@ -101,7 +101,10 @@ def run(args: argparse.Namespace) -> int:
     tlog = Path(args.tlog) if args.tlog else Path(gcs.tlog_dir) / f"gcs-{stamp}.tlog"
     visibility_cache = (None if args.no_cache
                         else VisibilityCache(args.cache or default_cache_dir()))
-    for option, path in (("--status-file", args.status_file), ("--ready-file", args.ready_file)):
+    # A --tlog that is a directory was written as the file DIR-1 beside it (the daemon takes
+    # the next free name when one is taken).
+    for option, path in (("--tlog", args.tlog), ("--status-file", args.status_file),
+                         ("--ready-file", args.ready_file)):
         if path is not None:
             writable_file(path, option=option)
     evaluation = None

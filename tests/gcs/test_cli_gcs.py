@@ -28,7 +28,7 @@ def _lines(capsys: pytest.CaptureFixture[str]) -> list[str]:
 @pytest.mark.parametrize(("args", "config", "named"), [
     (["--mavlink", "udpin:10.255.255.1:14550"], "", "--mavlink: cannot open"),
     (["--mavlink", "udpout:nonexistent.invalid:14550"], "", "--mavlink: cannot open"),
-    (["--tlog", "/proc/persense/x.tlog"], "", "--tlog: cannot create"),
+    (["--tlog", "/proc/persense/x.tlog"], "", "--tlog: cannot write"),
     (["--status-file", "/proc/persense/status.json"], "", "--status-file: cannot write"),
     (["--evaluation-seed", "-1"], "", "--evaluation-seed"),
     ([], "gcs: {tlog_max_bytes: 0}", "gcs.tlog_max_bytes"),
@@ -64,6 +64,8 @@ def test_start_up_errors_are_one_line_and_exit_2(
 
 
 @pytest.mark.parametrize("option", [
+    # The log was written as the file DIR-1 beside the directory.
+    "--tlog",
     # The daemon started and then crashed on the ready file (IsADirectoryError, exit 1).
     "--ready-file",
     # The daemon ran, logging every period that it could not write the status file.
@@ -81,7 +83,7 @@ def test_an_output_file_that_is_a_directory_is_refused_at_start_up(
     lines = proc.stderr.splitlines()
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr
     assert lines[0] == f"persense gcs: invalid configuration: {option}: {taken} is a directory"
-    assert not (tmp_path / "g.tlog").exists()  # nothing ran
+    assert [p.name for p in tmp_path.iterdir()] == ["taken"]  # nothing ran, nothing written
 
 
 def test_a_udp_port_in_use_is_an_error_naming_the_link(
