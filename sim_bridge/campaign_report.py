@@ -75,9 +75,10 @@ def persense_version() -> str:
             return "unknown"
 
 
-def _std(values: NDArray[np.float64]) -> float:
-    """Sample standard deviation (n - 1); 0 for a single scenario."""
-    return float(np.std(values, ddof=1)) if values.size > 1 else 0.0
+def _std(values: NDArray[np.float64]) -> float | None:
+    """Sample standard deviation (n - 1); None (null in summary.json) for a single
+    scenario, which has none."""
+    return float(np.std(values, ddof=1)) if values.size > 1 else None
 
 
 def summarise(result: CampaignResult, *, version: str | None = None) -> dict[str, Any]:
@@ -92,7 +93,7 @@ def summarise(result: CampaignResult, *, version: str | None = None) -> dict[str
         t = o.task
         ratios.setdefault((t.planner, t.behaviour, t.level), []).append(o.visibility_ratio)
     table: dict[str, dict[str, dict[str, float]]] = {}
-    std: dict[str, dict[str, dict[str, float]]] = {}
+    std: dict[str, dict[str, dict[str, float | None]]] = {}
     delta: dict[str, dict[str, dict[str, float | None]]] = {}
     for p in c.planners:
         table[p], std[p], delta[p] = {}, {}, {}
@@ -130,13 +131,18 @@ def _mean_over_behaviours(summary: dict[str, Any], planner: str, level: str) -> 
     return float(np.mean([row[level] for row in summary["table"][planner].values()]))
 
 
+def _mean_sd(mean: float, sd: float | None) -> str:
+    """``mean ± sd``, or the mean alone when one scenario leaves no standard deviation."""
+    return f"{mean:.2f}" if sd is None else f"{mean:.2f} ± {sd:.2f}"
+
+
 def _planner_rows(summary: dict[str, Any], planner: str) -> list[list[str]]:
     """Header, one row per behaviour, the average row and the Eq. 55 row of one planner."""
     levels = _levels(summary, planner)
     rows = [["Target's behaviour", *(LEVEL_LABELS[lv] for lv in levels)]]
     for b, row in summary["table"][planner].items():
         sd = summary["std"][planner][b]
-        rows.append([BEHAVIOUR_LABELS[b], *(f"{row[lv]:.2f} ± {sd[lv]:.2f}" for lv in levels)])
+        rows.append([BEHAVIOUR_LABELS[b], *(_mean_sd(row[lv], sd[lv]) for lv in levels)])
     means = {lv: _mean_over_behaviours(summary, planner, lv) for lv in levels}
     rows.append(["Average", *(f"{means[lv]:.2f}" for lv in levels)])
     if "none" in means and means["none"] > 0:
@@ -159,7 +165,8 @@ def _text_block(rows: list[list[str]]) -> list[str]:
 
 
 def format_tables(summary: dict[str, Any]) -> str:
-    """Table 2 in the paper's layout, mean ± std, one block per planner side by side."""
+    """Table 2 in the paper's layout, mean ± std (the mean alone for one scenario), one
+    block per planner side by side."""
     blocks = []
     for p in summary["table"]:
         body = _text_block(_planner_rows(summary, p))
@@ -178,12 +185,15 @@ def format_tables(summary: dict[str, Any]) -> str:
 
 def table_markdown(summary: dict[str, Any]) -> str:
     """table2.md: one Markdown table per planner."""
+    spread = ("mean ± sample standard deviation over the scenarios"
+              if summary["scenarios_per_behaviour"] > 1
+              else "one scenario per cell, so no standard deviation")
     out = [
         "# Table 2: average visibility",
         "",
         f"{summary['scenarios_per_behaviour']} scenarios per behaviour, {summary['steps']} "
         f"steps each, seed {summary['seed']}, sensor range {summary['sensor_range_m']:g} m; "
-        "mean ± sample standard deviation over the scenarios. Δ is Eq. 55 on the average.",
+        f"{spread}. Δ is Eq. 55 on the average.",
     ]
     for p in summary["table"]:
         rows = _planner_rows(summary, p)

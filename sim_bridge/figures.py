@@ -52,9 +52,11 @@ def plot_visibility_bars(summary: dict[str, Any], path: Path) -> None:
         x = np.arange(len(behaviours))
         for j, lv in enumerate(levels):
             means = [summary["table"][p][b][lv] for b in behaviours]
+            # One scenario per cell has no standard deviation (null): no error bar.
             sds = [summary["std"][p][b][lv] for b in behaviours]
+            yerr = None if any(sd is None for sd in sds) else sds
             xs = x + (j - (len(levels) - 1) / 2) * width
-            ax.bar(xs, means, width, yerr=sds, capsize=2, color=_LEVEL_COLOURS[lv],
+            ax.bar(xs, means, width, yerr=yerr, capsize=2, color=_LEVEL_COLOURS[lv],
                    label=_LEVEL_NAMES[lv])
             for xi, b, m in zip(xs, behaviours, means, strict=True):
                 d = summary["delta_pct"][p][b][lv]

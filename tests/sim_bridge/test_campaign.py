@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 import threading
 from pathlib import Path
@@ -260,8 +261,8 @@ def test_workers_below_one_are_refused() -> None:
 # --- the summary ---------------------------------------------------------------------------
 
 def _synthetic(ratios: dict[tuple[str, str, int], float], levels: tuple[str, ...],
-               planners: tuple[str, ...] = ("paper",)) -> CampaignResult:
-    c = _campaign(behaviours=("random", "traffic_rules"), levels=levels, scenarios=2,
+               planners: tuple[str, ...] = ("paper",), scenarios: int = 2) -> CampaignResult:
+    c = _campaign(behaviours=("random", "traffic_rules"), levels=levels, scenarios=scenarios,
                   planners=planners, scenario=ScenarioSpec(duration=4.0))
     outcomes = tuple(
         RunOutcome(task=t, visibility_ratio=ratios[(t.behaviour, t.level, t.index)],
@@ -309,6 +310,24 @@ def test_table_is_printed_in_the_paper_s_layout() -> None:
     row = next(line for line in lines if line.startswith("Target that follows traffic rules"))
     assert row.split()[-6:] == ["0.50", "±", "0.00", "0.75", "±", "0.35"]
     assert any(line.startswith("Average") for line in lines)
+
+
+def test_one_scenario_per_cell_has_no_standard_deviation(tmp_path: Path) -> None:
+    # The sample standard deviation of one value does not exist: null, not 0.0, and the
+    # tables print the value without "±".
+    result = _synthetic(RATIOS, ("none", "all"), scenarios=1)
+    s = summarise(result)
+    assert s["std"]["paper"] == {"random": {"none": None, "all": None},
+                                 "traffic_rules": {"none": None, "all": None}}
+    row = next(line for line in format_tables(s).splitlines()
+               if line.startswith("Target that follows traffic rules"))
+    assert row.split()[-2:] == ["0.50", "1.00"] and "±" not in row
+    write_outputs(result, tmp_path, s, sample_figures=[])
+    assert json.loads((tmp_path / "summary.json").read_text())["std"] == s["std"]
+    md = (tmp_path / "table2.md").read_text()
+    assert "| Target that follows traffic rules (TFTR) | 0.50 | 1.00 |" in md
+    assert "±" not in md
+    assert (tmp_path / "fig7_visibility.png").stat().st_size > 0
 
 
 def test_several_planners_sit_side_by_side() -> None:
