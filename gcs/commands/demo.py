@@ -39,10 +39,14 @@ __all__ = ["add_parser", "run"]
 def add_parser(sub: Any) -> None:
     p = sub.add_parser("demo", help="the MAVLink closed loop (simulator + daemon) on defaults")
     p.add_argument("--config", help="configuration file (default: embedded paper defaults)")
-    p.add_argument("--behaviour", default="traffic_rules", choices=BEHAVIOURS)
-    p.add_argument("--duration", type=_positive, default=300.0, help="simulated seconds")
-    p.add_argument("--uavs", type=int, default=2, choices=range(1, 17), metavar="N")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--behaviour", default="traffic_rules", choices=BEHAVIOURS,
+                   help="the target's behaviour (default traffic_rules)")
+    p.add_argument("--duration", type=_positive, default=300.0, metavar="S",
+                   help="simulated seconds (default 300)")
+    p.add_argument("--uavs", type=int, default=2, choices=range(1, 17), metavar="N",
+                   help="UAVs, 1 to 16 (default 2)")
+    p.add_argument("--seed", type=int, default=1,
+                   help="scenario seed, >= 0: target, UAV starts, noise, planner (default 1)")
     p.add_argument("--out", metavar="DIR", help="output folder (default runs/<timestamp>/)")
     p.add_argument("--faults", metavar="FILE", help="simulator fault schedule (YAML)")
     p.add_argument("--in-process", action="store_true",

@@ -70,3 +70,14 @@ def test_duration_must_be_finite_and_positive(capsys: pytest.CaptureFixture[str]
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert f"argument --duration: '{value}' must be a finite number > 0" in err
     assert not (tmp_path / "o").exists()
+
+
+def test_help_gives_every_option_s_default(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as stop:
+        main(["demo", "--help"])
+    assert stop.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    for option, default in (("--duration S", "default 300"), ("--seed SEED", "default 1"),
+                            ("--uavs N", "default 2"), ("--behaviour", "default traffic_rules")):
+        after = text.split(f" {option} ", 1)[1]
+        assert default in after.split(" --", 1)[0], (option, after[:120])
