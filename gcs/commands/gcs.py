@@ -52,7 +52,11 @@ def add_parser(sub: Any) -> None:
                    help="write the links' local addresses here (JSON) once they are open")
     p.add_argument("--evaluation-seed", type=int, metavar="S",
                    help="evaluation only: planner seed and behavioural record of scenario S")
-    p.add_argument("--evaluation-behaviour", choices=BEHAVIOURS, default="traffic_rules")
+    p.add_argument("--evaluation-behaviour", choices=BEHAVIOURS, metavar="B",
+                   help="evaluation only, needs --evaluation-seed: the behaviour set the "
+                        "planner's initial behavioural record is drawn from, as the "
+                        "simulator's --behaviour (default traffic_rules; "
+                        f"{', '.join(BEHAVIOURS)})")
     cache = p.add_mutually_exclusive_group()
     cache.add_argument("--cache", metavar="DIR",
                        help="directory of the per-map visibility tables kept across runs "
@@ -66,6 +70,9 @@ def add_parser(sub: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="persense gcs: %(message)s", stream=sys.stderr)
+    if args.evaluation_behaviour is not None and args.evaluation_seed is None:
+        # Without a seed there is no evaluation: the behaviour would be ignored.
+        raise ConfigError("--evaluation-behaviour", "needs --evaluation-seed")
     settings = load_settings(args.config)
     gcs = gcs_settings(settings)
     if args.mavlink:
@@ -111,7 +118,8 @@ def run(args: argparse.Namespace) -> int:
     if args.evaluation_seed is not None:
         if args.evaluation_seed < 0:
             raise ConfigError("--evaluation-seed", f"{args.evaluation_seed} must be >= 0")
-        evaluation = Evaluation(seed=args.evaluation_seed, behaviour=args.evaluation_behaviour,
+        evaluation = Evaluation(seed=args.evaluation_seed,
+                                behaviour=args.evaluation_behaviour or "traffic_rules",
                                 record_length=settings.scenario.record_length)
 
     async def main() -> int:
