@@ -218,6 +218,7 @@ class _Counters:
     mqtt_errors: int = 0  # messages whose handling failed unexpectedly
     plan_errors: int = 0  # planning steps that raised (skipped, the UAVs held)
     vehicles_grounded: int = 0  # times a guided vehicle was found not above the ground: held
+    detections_expired: int = 0  # kept through steps without a ready vehicle, then too old
     status_write_errors: int = 0  # status-file writes that failed (retried each period)
     clock_resets: int = 0
     mqtt_connects: int = 0
@@ -653,11 +654,19 @@ class GcsDaemon:
     def _step(self, t_step: float, planned: list[VehicleSession]) -> None:
         ms = ms_from_seconds(t_step)
         ready = [v for v in planned if v.state_t >= t_step - dt_tolerance(self.planner.dt)]
-        detections = [d for d in self._pending if d.t <= t_step + _EPS]
-        self._pending = [d for d in self._pending if d.t > t_step + _EPS]
         ready = self._airborne(ready, t_step, ms)
         if not ready:
+            # Nobody to plan for (every vehicle grounded, out of GUIDED/OFFBOARD or late):
+            # the detections wait for the next planned step, which fuses them in time order,
+            # as long as they are no older than detection_max_age; the older ones are dropped
+            # and counted. Fusing them here would run a prediction for no one.
+            horizon = t_step - self.gcs.detection_max_age
+            kept = [d for d in self._pending if d.t >= horizon]
+            self.counters.detections_expired += len(self._pending) - len(kept)
+            self._pending = kept
             return
+        detections = [d for d in self._pending if d.t <= t_step + _EPS]
+        self._pending = [d for d in self._pending if d.t > t_step + _EPS]
         uavs = [v.uav_state(default_speed=self.planner.uav.speed) for v in ready]
         try:
             plan = self.session.step(t_step, uavs, detections)

@@ -1,7 +1,8 @@
 """Maps and vehicle states ``persense gcs`` can never plan with: an information level the map
 has no road for is refused at start-up (``persense gcs``, ``demo``, ``campaign``) and when an
 operator asks for it over MQTT; a map without a segment is refused by the loader (``gcs``,
-``sim``, ``campaign``); a vehicle on the ground is held while the others are planned.
+``sim``, ``campaign``); a vehicle on the ground is held while the others are planned, and
+the sightings that come while none can be planned wait for the next planned step.
 
 The map without a road cell is a real one the loader accepts: a 2 m road on 10 m cells
 (no cell centre lies on it). The grounded vehicle is a real vehicle state: an ArduPlane in
@@ -22,10 +23,12 @@ from pathlib import Path
 
 import aiomqtt
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
 
 from gcs.cli import main
 from gcs.daemon import GcsDaemon
 from gcs.gcs_config import gcs_settings
+from gcs.resolution import position_to_wire
 from gcs.settings import load_map, load_settings, read_map_file
 from tests.gcs.plane import LoopbackPlane as _Vehicle
 from tests.gcs.waiting import broker_settings, until
@@ -211,3 +214,53 @@ def test_a_grounded_vehicle_is_held_and_the_airborne_one_is_planned(
     assert sum("vehicle 2 airborne again" in m for m in messages) == 1
     assert not any("planning step failed" in m or "vehicle 1 not above the ground" in m
                    for m in messages)
+
+
+def test_detections_while_no_vehicle_can_be_planned_wait_for_the_next_step(
+        tmp_path: Path) -> None:
+    # The only vehicle is on the runway at t = 1, 2 while its camera sees the target: no
+    # step is planned, and the sightings are fused at t = 3, when it is airborne; the one
+    # from before detection_max_age is dropped and counted.
+    settings = load_settings(None)
+    gcs = dataclasses.replace(gcs_settings(settings), mavlink=("udpin:127.0.0.1:0",),
+                              vehicles=(1,), wait_for_camera=False, detection_max_age=1.5)
+    city = load_map(settings.map)
+    x0, y0, x1, y1 = city.extent
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    lat, lon, _ = city.origin.to_geodetic(cx, cy, 0.0)
+
+    def sighting(plane: _Vehicle, x: float) -> None:
+        w = position_to_wire(city.origin, x, cy, 0.0)
+        plane.send(M.MAVLink_camera_tracking_geo_status_message(
+            M.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, w.lat_e7, w.lon_e7, 0.0, 3.0,
+            float("nan"), float("nan"), float("nan"), float("nan"), float("nan"),
+            float("nan"), float("nan"), float("nan"), 0))
+
+    async def run() -> None:
+        async with GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog"
+                             ) as daemon:
+            c = daemon.counters
+            plane = _Vehicle(daemon, 1)
+            serving = asyncio.create_task(plane.serve())
+            try:
+                daemon.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": lon}))
+                for k in (0, 1, 2):  # grounded
+                    plane.state(float(k), cx, cy, 0.0)
+                    sighting(plane, cx + 5.0 * k)
+                    await until(lambda: c.detections_mavlink == k + 1,  # noqa: B023
+                                f"sighting {k}", timeout=WAIT_S)
+                assert c.vehicles_grounded == 1
+                assert c.steps == 0
+                plane.state(3.0, cx, cy, 100.0)
+                await until(lambda: c.steps == 1, "the first planned step", timeout=WAIT_S)
+                plan = daemon._last_plan
+                assert plan is not None
+                # The sightings of t = 1 and 2, fused: the estimate is a fresh fix.
+                assert [u.accepted for u in plan.detections] == [True, True]
+                assert plan.estimate is not None and plan.estimate.lost_for == 0.0
+                assert c.detections_expired == 1  # t = 0, over 1.5 s old at t = 2
+            finally:
+                serving.cancel()
+                plane.sock.close()
+
+    asyncio.run(run())
