@@ -38,7 +38,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--mavlink", action="append", metavar="URL",
                    help="link URL (udpin:0.0.0.0:14550, udpout:H:P, tcp:H:P, /dev/ttyUSB0,57600)"
                         "; repeat for more links; replaces gcs.mavlink")
-    p.add_argument("--profile", choices=("auto", "ardupilot", "px4", "position"))
+    p.add_argument("--profile", choices=("auto", "ardupilot", "px4", "position"),
+                   help="guidance output per autopilot (replaces gcs.profile; auto picks by "
+                        "HEARTBEAT.autopilot)")
     p.add_argument("--vehicles", metavar="IDS", help="expected system ids, e.g. 1,2 "
                                                      "(replaces gcs.vehicles)")
     p.add_argument("--mqtt", metavar="HOST:PORT", help="broker (replaces gcs.mqtt host/port)")
@@ -63,7 +65,7 @@ def add_parser(sub: Any) -> None:
                             "(default: $PERSENSE_CACHE, else ~/.cache/persense)")
     cache.add_argument("--no-cache", action="store_true",
                        help="keep the visibility tables in memory only")
-    p.add_argument("--verbose", "-v", action="store_true")
+    p.add_argument("--verbose", "-v", action="store_true", help="log at DEBUG level")
     p.set_defaults(run=run)
 
 

@@ -149,16 +149,23 @@ _UINT32_MAX = 2**32 - 1  # HEARTBEAT.custom_mode is a uint32_t
 def add_parser(sub: Any) -> None:
     p = sub.add_parser("sim", help="MAVLink 2 simulator of N fixed-wing UAVs and a ground target")
     p.add_argument("--config", help="configuration file (e.g. configs/sim.yaml)")
-    p.add_argument("--uavs", type=int, metavar="N")
+    p.add_argument("--uavs", type=int, metavar="N",
+                   help="UAVs, sysid 1..N (default sim.uavs, 2)")
     p.add_argument("--map", help="persense map JSON (default: the configured map)")
-    p.add_argument("--behaviour", choices=BEHAVIOURS)
-    p.add_argument("--seed", type=int)
+    p.add_argument("--behaviour", choices=BEHAVIOURS, metavar="KEY",
+                   help="the target's behaviour set (default sim.behaviour, traffic_rules; "
+                        f"{', '.join(BEHAVIOURS)})")
+    p.add_argument("--seed", type=int, metavar="S",
+                   help="scenario seed, the campaign's streams: the same seed and commands "
+                        "give the campaign's truth (default sim.seed, 1)")
     p.add_argument("--mavlink", action="append", metavar="URL",
                    help="udpout:HOST:PORT or udpin:HOST:PORT; repeat for more outputs "
                         "(default udpout:127.0.0.1:14550)")
     p.add_argument("--port-per-vehicle", type=int, metavar="BASE",
                    help="vehicle i on its own port BASE+10*i (scheme and host of --mavlink)")
-    p.add_argument("--autopilot", choices=[a.value for a in Autopilot])
+    p.add_argument("--autopilot", choices=[a.value for a in Autopilot],
+                   help="ardupilot (ArduPlane GUIDED) or px4 (OFFBOARD) (default "
+                        "sim.autopilot, ardupilot)")
     clock = p.add_mutually_exclusive_group()
     clock.add_argument("--speed", type=float, metavar="X", help="simulated/wall time ratio")
     clock.add_argument("--lockstep", action="store_true", help="the lockstep handshake")
@@ -182,7 +189,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--cue", action="store_true",
                    help="send the target's true state at t=0 as FOLLOW_TARGET (the initial "
                         "detection by other means that starts a ground station's track)")
-    p.add_argument("--verbose", "-v", action="store_true")
+    p.add_argument("--verbose", "-v", action="store_true", help="log at DEBUG level")
     p.set_defaults(run=run)
 
 
