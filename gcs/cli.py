@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.metadata
 import sys
 from collections.abc import Sequence
 
@@ -19,11 +20,21 @@ __all__ = ["main"]
 COMMANDS = ("demo", "campaign", "sim", "gcs", "bench")
 
 
+def version() -> str:
+    """The installed distribution's version; the package's ``__version__`` when persense
+    runs from a source tree that was never installed; else ``unknown``."""
+    try:
+        return importlib.metadata.version("persense")
+    except importlib.metadata.PackageNotFoundError:
+        return str(getattr(importlib.import_module("gcs"), "__version__", "unknown"))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="persense",
         description="Information-driven persistent sensing of a ground target with UAVs.",
     )
+    parser.add_argument("--version", action="version", version=f"persense {version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
         importlib.import_module(f"gcs.commands.{name}").add_parser(sub)

@@ -1,12 +1,20 @@
-"""The ``persense`` entry point itself: the subcommands' help."""
+"""The ``persense`` entry point itself: ``--version`` and the subcommands' help."""
 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 
 import pytest
 
-from gcs.cli import build_parser
+from gcs.cli import build_parser, main
+
+
+def test_version_prints_the_installed_version(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as stop:
+        main(["--version"])
+    assert stop.value.code == 0
+    assert capsys.readouterr().out == f"persense {importlib.metadata.version('persense')}\n"
 
 
 @pytest.mark.parametrize("command", ["gcs", "sim", "campaign", "bench"])
