@@ -32,7 +32,15 @@ _UAV_COLOURS = ("#1f77b4", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf"
 
 def _save(fig: Figure, path: Path) -> None:
     FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=120)
+    # "tight" grows the saved area to every artist: a legend beside the axes and the axis
+    # labels are never cut at the image's edge.
+    fig.savefig(path, dpi=120, bbox_inches="tight", pad_inches=0.1)
+
+
+def _uav_label(i: int) -> str:
+    """UAV i of a trace (column ``uav{i}_*``) by its MAVLink system id, i + 1, the number
+    the daemon's log and status give it."""
+    return f"UAV {i + 1}"
 
 
 def plot_visibility_bars(summary: dict[str, Any], path: Path) -> None:
@@ -110,8 +118,11 @@ def _runs(flags: NDArray[np.bool_]) -> list[tuple[int, int, bool]]:
 def plot_trajectory(
     city: CityMap, trace: dict[str, NDArray[np.float64]], n_uavs: int, path: Path, *,
     title: str,
-) -> None:
+) -> Figure:
     """Fig. 6: buildings, roads, the target's path (seen / lost stretches) and the UAVs' paths.
+
+    The UAVs are named by their MAVLink system ids (``uav0`` is UAV 1) and the legend sits
+    below the map.
 
     Args:
         city: the map the run drove on.
@@ -119,13 +130,16 @@ def plot_trajectory(
         n_uavs: UAVs in the trace.
         path: the PNG to write.
         title: the figure's title.
+
+    Returns:
+        The figure written.
     """
     fig = Figure(figsize=(8.0, 8.0), layout="constrained")
     ax = fig.add_subplot()
     _draw_city(ax, city)
     for i in range(n_uavs):
         ax.plot(trace[f"uav{i}_x"], trace[f"uav{i}_y"], lw=0.8,
-                color=_UAV_COLOURS[i % len(_UAV_COLOURS)], label=f"UAV {i}", zorder=3)
+                color=_UAV_COLOURS[i % len(_UAV_COLOURS)], label=_uav_label(i), zorder=3)
         ax.plot(trace[f"uav{i}_x"][0], trace[f"uav{i}_y"][0], "o", ms=4,
                 color=_UAV_COLOURS[i % len(_UAV_COLOURS)], zorder=3)
     tx, ty = trace["target_x"], trace["target_y"]
@@ -146,8 +160,12 @@ def plot_trajectory(
     ax.set_xlim(xs.min() - 20.0, xs.max() + 20.0)
     ax.set_ylim(ys.min() - 20.0, ys.max() + 20.0)
     ax.set_title(title, fontsize=10)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8)
+    # Below the map, in rows of up to six entries: the map keeps the figure's full width.
+    handles, labels = ax.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncols=min(len(labels), 6),
+               fontsize=8)
     _save(fig, path)
+    return fig
 
 
 def plot_probability_map(
@@ -189,7 +207,7 @@ def plot_probability_map(
             zorder=6)
     for i in range(n_uavs):
         ax.plot(trace[f"uav{i}_x"][k], trace[f"uav{i}_y"][k], "^", ms=9,
-                color=_UAV_COLOURS[i % len(_UAV_COLOURS)], label=f"UAV {i}", zorder=6)
+                color=_UAV_COLOURS[i % len(_UAV_COLOURS)], label=_uav_label(i), zorder=6)
     # Zoom on the prediction with a margin that keeps the UAVs in view.
     xs = np.concatenate([snapshot.cell_xy[valid][:, 0],
                          [trace[f"uav{i}_x"][k] for i in range(n_uavs)]])
