@@ -304,27 +304,33 @@ def run(args: argparse.Namespace) -> int:
 
     async def main() -> int:
         outputs = [SimOutput(url, uavs, sim, signing) for url, uavs in spec]
-        # SIGTERM (``docker stop``) ends the run as SIGINT does: the run is cancelled, so the
-        # truth log is flushed and closed, the MQTT publisher has its flush and the sockets
-        # are closed. A requested stop is a clean end: exit status 0, as ``persense gcs``.
+        # SIGTERM (``docker stop``) and SIGINT (Ctrl-C) cancel the run, so the truth log is
+        # flushed and closed, the MQTT publisher has its flush and the sockets are closed;
+        # both log where the run stopped. A requested stop is a clean end: exit status 0, as
+        # ``persense gcs``; Ctrl-C gives 130, as an interrupted command does.
         loop = asyncio.get_running_loop()
-        terminated = False
+        stopped_by: signal.Signals | None = None
         running: asyncio.Task[SimRunResult] | None = None
 
-        def terminate() -> None:
-            nonlocal terminated
-            terminated = True
+        def terminate(signum: signal.Signals) -> None:
+            nonlocal stopped_by
+            stopped_by = signum
             if running is not None:
                 running.cancel()
 
-        loop.add_signal_handler(signal.SIGTERM, terminate)
+        def exit_status(signum: signal.Signals) -> int:
+            return 130 if signum == signal.SIGINT else 0
+
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(signum, terminate, signum)
         try:
             for out in outputs:
                 await out.open()
                 logging.info("%s carries sysid %s (local %s)", out.url,
                              ",".join(str(i + 1) for i in sorted(out.uavs)), out.local_address)
-            if terminated:
-                return 0
+            if stopped_by is not None:
+                logging.info("%s: stopped before the first step", stopped_by.name)
+                return exit_status(stopped_by)
             running = asyncio.create_task(run_simulator(
                 sim, outputs, duration=section.duration, speed=section.speed,
                 lockstep=args.lockstep, lockstep_timeout_s=section.lockstep_timeout,
@@ -333,20 +339,21 @@ def run(args: argparse.Namespace) -> int:
             try:
                 result = await running
             except asyncio.CancelledError:
-                if not terminated:
+                if stopped_by is None:
                     raise
-                logging.info("SIGTERM: stopped after %d steps, %.1f s simulated",
-                             sim.stats.steps, sim.t)
-                return 0
+                logging.info("%s: stopped after %d steps, %.1f s simulated",
+                             stopped_by.name, sim.stats.steps, sim.t)
+                return exit_status(stopped_by)
         finally:
-            loop.remove_signal_handler(signal.SIGTERM)
+            for signum in (signal.SIGTERM, signal.SIGINT):
+                loop.remove_signal_handler(signum)
             for out in outputs:
                 out.close()
-        logging.info("done: %d steps, %.1f s simulated in %.2f s wall (x%.1f); "
-                     "%d lockstep timeouts; %d packets rejected", result.steps,
-                     result.sim_time, result.wall_time,
-                     result.sim_time / max(result.wall_time, 1e-9), result.lockstep_timeouts,
-                     result.rejected)
+        # Lockstep timeouts exist only in lockstep mode (--speed runs on the wall clock).
+        timeouts = f"{result.lockstep_timeouts} lockstep timeouts; " if args.lockstep else ""
+        logging.info("done: %d steps, %.1f s simulated in %.2f s wall (x%.1f); %s"
+                     "%d packets rejected", result.steps, result.sim_time, result.wall_time,
+                     result.sim_time / max(result.wall_time, 1e-9), timeouts, result.rejected)
         if result.mqtt is not None:
             m = result.mqtt
             logging.info("MQTT: %d detections published, %d dropped; %d connections, "

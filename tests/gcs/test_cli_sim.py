@@ -1,8 +1,9 @@
 """``persense sim``'s command line: bad input is one line naming the field (exit status 2),
-and SIGTERM ends a run as cleanly as SIGINT."""
+SIGTERM and SIGINT end a run cleanly, saying where it stopped."""
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import subprocess
@@ -79,7 +80,21 @@ def test_fault_with_nan_duration_is_refused(
     _fails(capsys, [*BASE, "--faults", str(faults)], "faults[0].duration")
 
 
-def test_sigterm_flushes_the_truth_log_and_exits_0(tmp_path: Path) -> None:
+def test_a_speed_run_reports_no_lockstep_timeouts(caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.INFO):
+        assert main(BASE) == 0
+    done = [r.getMessage() for r in caplog.records if r.getMessage().startswith("done:")]
+    # A --speed run has no lockstep: "0 lockstep timeouts" there read as a lockstep result.
+    assert len(done) == 1 and "lockstep" not in done[0] and "packets rejected" in done[0]
+
+
+@pytest.mark.parametrize(("signum", "status"), [
+    (signal.SIGTERM, 0),
+    # Ctrl-C: the run was flushed too, but ended without a line saying where it stopped.
+    (signal.SIGINT, 130),
+])
+def test_a_signal_flushes_the_truth_log_and_says_where_the_run_stopped(
+        tmp_path: Path, signum: signal.Signals, status: int) -> None:
     truth = tmp_path / "truth.csv"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
@@ -93,14 +108,14 @@ def test_sigterm_flushes_the_truth_log_and_exits_0(tmp_path: Path) -> None:
             if "carries sysid" in proc.stderr.readline():
                 break
         time.sleep(1.0)  # ~20 simulated steps, all still in the file's buffer
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(signum)
         _, err = proc.communicate(timeout=30.0)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 0, err
-    assert "SIGTERM" in err
+    assert proc.returncode == status, err
+    assert f"persense sim: {signum.name}: stopped after " in err, err
     rows = truth.read_text(encoding="utf-8").splitlines()
     assert rows[0].startswith("t,")
     assert len(rows) > 5
