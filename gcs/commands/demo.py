@@ -5,13 +5,15 @@ UDP, in lockstep (2 UAVs, a ``traffic_rules`` target, 300 s by default; detectio
 over MAVLink, so no broker is needed), and prints the visibility ratio measured from the
 simulator's truth log. The tlog, the truth log and a trajectory PNG go to ``--out DIR``
 (default ``runs/<timestamp>/``). ``--in-process`` runs the same scenario in one process
-without MAVLink (``sim_bridge.closed_loop.run_scenario``).
+without MAVLink (``sim_bridge.closed_loop.run_scenario``); with ``--out`` its trace goes
+there as ``truth.csv``, with the trajectory PNG.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import csv
 import dataclasses
 import datetime
 import json
@@ -23,13 +25,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from gcs.closed_loop_run import ClosedLoopSpec, read_truth_log, run_closed_loop
 from gcs.commands._args import writable_dir
 from gcs.gcs_config import check_planner_level
 from gcs.settings import load_map, load_settings
 from planner.errors import ConfigError
-from sim_bridge.closed_loop import run_scenario
+from sim_bridge.closed_loop import run_scenario, trace_columns
 from sim_bridge.faults import load_fault_schedule
 from sim_bridge.target import BEHAVIOURS
 
@@ -47,7 +50,9 @@ def add_parser(sub: Any) -> None:
                    help="UAVs, 1 to 16 (default 2)")
     p.add_argument("--seed", type=int, default=1,
                    help="scenario seed, >= 0: target, UAV starts, noise, planner (default 1)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default runs/<timestamp>/)")
+    p.add_argument("--out", metavar="DIR",
+                   help="output folder (default runs/<timestamp>/; with --in-process, none: "
+                        "nothing is written unless --out is given)")
     p.add_argument("--faults", metavar="FILE", help="simulator fault schedule (YAML)")
     p.add_argument("--in-process", action="store_true",
                    help="one process, no MAVLink (the campaign's closed loop)")
@@ -142,14 +147,30 @@ def _ms(value: Any) -> str:
     return f"{value:.1f} ms" if isinstance(value, int | float) else "n/a"
 
 
+def _write_truth_log(path: Path, trace: dict[str, NDArray[np.float64]], n_uavs: int) -> None:
+    """The in-process run's trace as the simulator writes its truth log: the same columns
+    (``closed_loop.trace_columns``), every value at full precision."""
+    cols = trace_columns(n_uavs)
+    with path.open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        w.writerows(np.column_stack([trace[c] for c in cols]).tolist())
+
+
 def _run_in_process(args: argparse.Namespace) -> int:
+    """``run_scenario`` on the demo's scenario. With ``--out``, the files of the MAVLink
+    demo that exist without MAVLink go there: ``truth.csv`` (the run's trace, which is its
+    truth) and ``trajectory.png``; there is no tlog, status or process log. Without
+    ``--out`` nothing is written: the in-process run is the quick check of a scenario."""
     settings = load_settings(args.config)
     city = load_map(settings.map)
+    out = writable_dir(_output_folder(args.out)) if args.out is not None else None
     spec = dataclasses.replace(settings.scenario, behaviour=args.behaviour,
                                duration=args.duration, n_uavs=args.uavs)
     started = time.perf_counter()
+    # Recording the trace does not change the run (it only copies states).
     result = run_scenario(city, settings.planner, spec, np.random.SeedSequence(args.seed),
-                          vehicle=settings.vehicle)
+                          vehicle=settings.vehicle, record_trace=out is not None)
     wall = time.perf_counter() - started
     ms = float(np.median(result.plan_step_s) * 1e3)
     say = _say(args)
@@ -157,9 +178,21 @@ def _run_in_process(args: argparse.Namespace) -> int:
         f"{settings.planner.dt:g} s, level {settings.planner.prediction.level} (in process)")
     say(f"visibility ratio {result.visibility_ratio:.3f}  "
         f"(median planning step {ms:.2f} ms, wall {wall:.1f} s)")
+    files: dict[str, str] = {}
+    if out is not None:
+        from sim_bridge.figures import plot_trajectory
+
+        assert result.trace is not None
+        truth, png = out / "truth.csv", out / "trajectory.png"
+        _write_truth_log(truth, result.trace, args.uavs)
+        plot_trajectory(city, result.trace, args.uavs, png,
+                        title=f"{args.behaviour}, seed {args.seed}: visibility "
+                              f"{result.visibility_ratio:.3f} (in process)")
+        say(f"truth log {truth}\ntrajectory {png}")
+        files = {"truth_log": str(truth), "trajectory": str(png)}
     if args.json:
         print(json.dumps({"visibility": result.visibility_ratio, "steps": result.steps,
                           "plan_step_ms_median": ms, "wall_s": wall,
                           "behaviour": args.behaviour, "seed": args.seed,
-                          "mode": "in-process"}))
+                          "mode": "in-process", **files}))
     return 0

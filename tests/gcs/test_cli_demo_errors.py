@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from gcs.cli import main
+from gcs.closed_loop_run import read_truth_log
 
 
 def _fails(capsys: pytest.CaptureFixture[str], argv: list[str], field: str) -> None:
@@ -46,6 +47,21 @@ def test_in_process_json_is_all_of_stdout(capsys: pytest.CaptureFixture[str]) ->
     summary = json.loads(captured.out)
     assert summary["mode"] == "in-process" and summary["steps"] == 10
     assert "visibility ratio" in captured.err
+
+
+def test_in_process_writes_its_truth_log_and_trajectory_to_out(
+        capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    assert main(["demo", "--in-process", "--duration", "10", "--json", "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["truth_log"] == str(out / "truth.csv")
+    assert summary["trajectory"] == str(out / "trajectory.png")
+    truth = read_truth_log(out / "truth.csv")
+    assert len(truth["t"]) == summary["steps"] == 10
+    assert truth["visible"].mean() == summary["visibility"]
+    assert (out / "trajectory.png").stat().st_size > 0
+    # A run is never overwritten, in process as over MAVLink.
+    _fails(capsys, ["demo", "--in-process", "--duration", "10", "--out", str(out)], "--out")
 
 
 def test_closed_loop_json_is_all_of_stdout(capsys: pytest.CaptureFixture[str],
