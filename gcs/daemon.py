@@ -82,6 +82,7 @@ from .vehicles import (
     VehicleRebooted,
     VehicleReturned,
     VehicleSession,
+    mode_name,
 )
 
 __all__ = ["Evaluation", "GcsDaemon", "OperatorCommandError", "detection_from_json",
@@ -460,8 +461,13 @@ class GcsDaemon:
                         raise OperatorCommandError(
                             f"cue: ({x:.0f}, {y:.0f}) m is outside the operating area")
                     t = self.fleet.clock_t()
-                    self._cue(TargetCue(t=t if t > -math.inf else 0.0, x=x, y=y,
-                                        vx=command.ve, vy=command.vn, sigma=command.sigma))
+                    cue = TargetCue(t=t if t > -math.inf else 0.0, x=x, y=y,
+                                    vx=command.ve, vy=command.vn, sigma=command.sigma)
+                    self._last_cue = cue
+                    self._cue(cue)
+                    logger.info("operator cue at t=%.1f: (%.1f, %.1f) m, velocity (%.1f, "
+                                "%.1f) m/s, sigma %.1f m", cue.t, cue.x, cue.y, cue.vx,
+                                cue.vy, cue.sigma)
         except ConfigError as exc:
             raise OperatorCommandError(str(exc)) from None
 
@@ -498,9 +504,9 @@ class GcsDaemon:
                 if (greet := self._vehicle_link.get(sysid)) is not None:
                     self._send_heartbeat([greet])
                 profile = self._set_up(sysid)
-                logger.info("vehicle %d discovered: autopilot %d, mode %d, profile %s, "
-                            "altitude %.0f m", sysid, autopilot, mode, profile,
-                            self._outputs[sysid].altitude)
+                logger.info("vehicle %d discovered: autopilot %d, mode %s, profile %s, "
+                            "altitude %.0f m", sysid, autopilot, mode_name(autopilot, mode),
+                            profile, self._outputs[sysid].altitude)
             case VehicleRebooted(system_id=sysid, old_t=old_t, new_t=new_t):
                 # A new boot: its streams, mode and GUIDED altitude are the autopilot's
                 # defaults again, and the setpoint stream starts on its new clock.
@@ -519,7 +525,9 @@ class GcsDaemon:
                 if not self.paused:
                     self._request_guidance_mode(v)
             case ModeChanged(system_id=sysid, old=old, new=new):
-                logger.info("vehicle %d: mode %d -> %d", sysid, old, new)
+                autopilot = self.fleet.vehicles[sysid].autopilot
+                logger.info("vehicle %d: mode %s -> %s", sysid, mode_name(autopilot, old),
+                            mode_name(autopilot, new))
                 out = self._outputs.get(sysid)
                 if out is not None and new == guidance_mode(out.profile):
                     out.altitude_lost()
@@ -907,7 +915,8 @@ class GcsDaemon:
         for sysid, v in sorted(self.fleet.vehicles.items()):
             out = self._outputs.get(sysid)
             uavs.append({
-                "sysid": sysid, "live": v.live, "mode": v.custom_mode, "armed": v.armed,
+                "sysid": sysid, "live": v.live, "mode": v.custom_mode,
+                "mode_name": mode_name(v.autopilot, v.custom_mode), "armed": v.armed,
                 "profile": str(out.profile) if out else None,
                 "altitude_cmd": out.altitude if out else None,
                 "x": _finite(v.x), "y": _finite(v.y), "z": _finite(v.z),

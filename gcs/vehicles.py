@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any, TypeAlias
 
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
 from planner.geodesy import GeodeticOrigin
@@ -42,6 +43,7 @@ __all__ = [
     "VehicleRebooted",
     "VehicleReturned",
     "VehicleSession",
+    "mode_name",
 ]
 
 M = dialect
@@ -51,6 +53,23 @@ _NOT_VEHICLES = frozenset({
     int(M.MAV_TYPE_ADSB), int(M.MAV_TYPE_CAMERA), int(M.MAV_TYPE_ANTENNA_TRACKER),
 })  # fmt: skip
 """HEARTBEAT types that are not aircraft: other ground stations, companions, payloads."""
+
+
+def mode_name(autopilot: int, custom_mode: int) -> str:
+    """An operator's name for HEARTBEAT.custom_mode, with the number: ``GUIDED (15)``.
+
+    ArduPilot: Plane's ``Mode::Number`` (ArduPlane/mode.h); PX4: the main and sub mode of
+    ``px4_custom_mode.h`` (bits 16-23, 24-31). The tables are pymavlink's, the ones
+    MAVProxy shows. Any other autopilot, or a number neither knows, is the number alone.
+    """
+    name: str | None = None
+    if autopilot == dialect.MAV_AUTOPILOT_ARDUPILOTMEGA:
+        name = mavutil.mode_mapping_bynumber(dialect.MAV_TYPE_FIXED_WING).get(custom_mode)
+    elif autopilot == dialect.MAV_AUTOPILOT_PX4:
+        px4 = mavutil.interpret_px4_mode(dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                         custom_mode)
+        name = None if px4 == "UNKNOWN" else px4
+    return f"{name} ({custom_mode})" if name else str(custom_mode)
 
 
 @dataclass

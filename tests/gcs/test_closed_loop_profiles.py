@@ -99,6 +99,8 @@ def _assert_completed(result: ClosedLoopResult, profile: str, mode: int) -> None
     assert counters["replacements"] == 0 and counters["packets_rejected"] == 0
     assert [(u["sysid"], u["profile"], u["mode"]) for u in status["uavs"]] == [
         (1, profile, mode), (2, profile, mode)]
+    name = "OFFBOARD" if profile == "px4" else "GUIDED"
+    assert {u["mode_name"] for u in status["uavs"]} == {f"{name} ({mode})"}
     assert _failures_before_exit(result.tlog.parent) == []
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import os
 import signal
 from collections.abc import Callable
@@ -13,6 +14,7 @@ from typing import Any
 
 import aiomqtt
 import jsonschema
+import pytest
 
 from gcs.closed_loop_run import ClosedLoopSpec, gcs_command, run_closed_loop, sim_command
 from gcs.daemon import GcsDaemon
@@ -130,12 +132,13 @@ async def _until(pred: Callable[[], bool]) -> None:
 
 
 def test_no_payload_stops_the_daemon_and_retained_commands_are_ignored(
-        tmp_path: Path, mosquitto: tuple[str, int]) -> None:
+        tmp_path: Path, mosquitto: tuple[str, int], caplog: pytest.LogCaptureFixture) -> None:
     host, port = mosquitto
     settings, gcs = broker_settings(host, port)
     city = load_map(settings.map)
     x0, y0, x1, y1 = city.extent
     lat, lon, _ = city.origin.to_geodetic((x0 + x1) / 2, (y0 + y1) / 2, 0.0)
+    caplog.set_level(logging.INFO, logger="persense.gcs")
 
     async def main() -> None:
         async with aiomqtt.Client(hostname=host, port=port) as client:
@@ -158,6 +161,8 @@ def test_no_payload_stops_the_daemon_and_retained_commands_are_ignored(
             assert (c.operator_rejected, c.operator_commands, c.mqtt_errors) == (4, 1, 0)
             tracker = daemon.session.tracker
             assert tracker.initialised and tracker.velocity[1] == 3.0
+            # The accepted cue is logged, like every other accepted command.
+            assert sum("operator cue at" in r.getMessage() for r in caplog.records) == 1
             assert daemon.status()["counters"]["operator_retained"] == 1
             assert not daemon.paused
 

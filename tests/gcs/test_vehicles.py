@@ -17,6 +17,7 @@ from gcs.vehicles import (
     VehicleDiscovered,
     VehicleLost,
     VehicleReturned,
+    mode_name,
 )
 from planner.geodesy import GeodeticOrigin
 
@@ -129,3 +130,15 @@ def test_follow_target_is_a_cue_with_velocity_and_sigma() -> None:
     c = event.cue
     assert (c.t, c.vx, c.vy, c.sigma) == (0.0, -3.0, 4.0, 3.0)
     assert c.x == pytest.approx(-200.0, abs=0.02) and c.y == pytest.approx(500.0, abs=0.02)
+
+
+def test_modes_are_named_as_the_autopilot_names_them() -> None:
+    ardupilot, px4 = dialect.MAV_AUTOPILOT_ARDUPILOTMEGA, dialect.MAV_AUTOPILOT_PX4
+    assert mode_name(ardupilot, 15) == "GUIDED (15)"  # ArduPlane/mode.h
+    assert mode_name(ardupilot, 12) == "LOITER (12)"
+    assert mode_name(px4, 6 << 16) == "OFFBOARD (393216)"  # px4_custom_mode.h: main mode 6
+    assert mode_name(px4, (4 << 16) | (3 << 24)) == "LOITER (50593792)"  # AUTO, sub LOITER
+    # A number neither table knows, or another autopilot's: the number alone.
+    assert mode_name(ardupilot, 99) == "99"
+    assert mode_name(px4, 12345) == "12345"
+    assert mode_name(dialect.MAV_AUTOPILOT_GENERIC, 15) == "15"
