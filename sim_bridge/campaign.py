@@ -59,6 +59,7 @@ __all__ = [
     "RunOutcome",
     "RunTask",
     "TailFn",
+    "check_scheduler",
     "execute_run",
     "map_seed",
     "run_campaign",
@@ -513,16 +514,29 @@ def _probe(address: str) -> None:
         raise ConfigError("--scheduler", f"cannot reach {address}: {exc}") from None
 
 
-def _dask(
-    campaign: Campaign, tasks: list[RunTask], address: str
-) -> Generator[tuple[int, RunOutcome], None, None]:
+def check_scheduler(address: str) -> None:
+    """What :func:`run_campaign` checks of its ``scheduler`` before the first run, for a
+    caller that must know before it prints anything: dask.distributed is installed and
+    something listens at ``address`` (``tcp://host:port``).
+
+    Raises:
+        ConfigError: naming ``--scheduler``, with the reason.
+    """
     try:
-        import distributed
+        import distributed  # noqa: F401
     except ImportError:
         raise ConfigError("--scheduler", "needs dask.distributed "
                           "(pip install 'persense[distributed]')") from None
-    dd: Any = distributed  # untyped library
     _probe(address)
+
+
+def _dask(
+    campaign: Campaign, tasks: list[RunTask], address: str
+) -> Generator[tuple[int, RunOutcome], None, None]:
+    check_scheduler(address)
+    import distributed
+
+    dd: Any = distributed  # untyped library
     try:
         client = dd.Client(address, timeout=_SCHEDULER_TIMEOUT_S, set_as_default=False)
     except (OSError, TimeoutError) as exc:

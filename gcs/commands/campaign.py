@@ -29,6 +29,7 @@ from sim_bridge.campaign import (
     Campaign,
     CampaignInterrupted,
     CampaignSettings,
+    check_scheduler,
     run_campaign,
     select_keys,
 )
@@ -198,6 +199,9 @@ def run(args: argparse.Namespace) -> int:
         if args.scenarios is not None:
             return _error("--scenarios", message)
         raise ConfigError(f"{where}: campaign.scenarios", message)
+    if args.scheduler is not None:
+        # Before anything is printed: run_campaign would draw the progress bar first.
+        check_scheduler(args.scheduler)
     # Every file is written after the last run: a directory that cannot be written must
     # stop the campaign before the first (and is made only once the inputs are valid).
     try:

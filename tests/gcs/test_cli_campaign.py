@@ -358,7 +358,12 @@ def test_an_unreachable_scheduler_names_the_argument(run_cli: Run) -> None:
     ran = run_cli("--scenarios", "1", "--behaviours", "random", "--levels", "none",
                   "--duration", "2", "--scheduler", f"tcp://127.0.0.1:{port}", name="nosched")
     assert ran.status == 2
-    assert f"--scheduler: cannot reach tcp://127.0.0.1:{port}" in ran.stderr
+    # One line and nothing else: the progress bar was drawn before the error.
+    lines = ran.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(
+        f"persense campaign: invalid configuration: --scheduler: cannot reach "
+        f"tcp://127.0.0.1:{port}: "), ran.stderr
+    assert ran.stdout == "" and list(ran.out.iterdir()) == []
 
 
 def test_a_bad_campaign_section_names_the_file_and_field(run_cli: Run, tmp_path: Path) -> None:
