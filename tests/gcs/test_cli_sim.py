@@ -40,6 +40,7 @@ def _fails(capsys: pytest.CaptureFixture[str], argv: list[str], field: str) -> s
     (["--initial-mode", "-1"], "--initial-mode"),
     (["--initial-mode", str(2**32)], "--initial-mode"),
     (["--truth-log", "/proc/no/such/truth.csv"], "--truth-log"),
+    (["--truth-log", "/"], "--truth-log: cannot write /: Is a directory"),
     (["--signing-key", "/no/such/key"], "--signing-key"),
 ])
 def test_bad_option_is_one_line_naming_it(
