@@ -131,9 +131,10 @@ def gcs_command(
 
 def sim_command(
     spec: ClosedLoopSpec, *, mavlink: str, truth_log: Path | str,
-    program: Sequence[str] | None = None,
+    done: Path | str | None = None, program: Sequence[str] | None = None,
 ) -> list[str]:
-    """The simulator's command line for ``spec``."""
+    """The simulator's command line for ``spec``; with ``done``, it writes that file when
+    the duration is over and holds its links open, answering, until it is stopped."""
     cmd = [*(program if program is not None else _persense()), "sim"]
     if spec.config:
         cmd += ["--config", spec.config]
@@ -148,6 +149,8 @@ def sim_command(
     cmd += ["--lockstep"] if spec.lockstep else ["--speed", f"{spec.speed:g}"]
     if spec.faults:
         cmd += ["--faults", spec.faults]
+    if done is not None:
+        cmd += ["--done-file", str(done), "--hold"]
     return [*cmd, *spec.extra_sim]
 
 
@@ -165,6 +168,14 @@ async def _wait_for_file(path: Path, proc: asyncio.subprocess.Process, timeout: 
             if proc.returncode is not None:
                 raise RuntimeError(f"persense gcs exited ({proc.returncode}) before it was ready")
             await asyncio.sleep(0.05)
+
+
+async def _wait_for_end(done: Path, sim: asyncio.subprocess.Process) -> None:
+    """Until the simulator's duration is over (its ``--done-file``) or it exits."""
+    while not done.exists() and sim.returncode is None:
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(0.02):
+                await sim.wait()
 
 
 async def _stop(proc: asyncio.subprocess.Process, timeout: float) -> int:
@@ -189,6 +200,8 @@ async def run_closed_loop(
 ) -> ClosedLoopResult:
     """Run the daemon, then the simulator against it, until the simulator's duration ends.
 
+    The simulator then holds its links open (``--hold``) and the daemon is stopped first,
+    so that its exit sequence (every UAV to LOITER) is acknowledged; then the simulator.
     Both processes' stderr go to ``out/gcs.log`` and ``out/sim.log``. Both are always
     stopped (SIGTERM, then SIGKILL) before this returns or raises.
 
@@ -201,9 +214,10 @@ async def run_closed_loop(
         RuntimeError: a process failed.
     """
     out.mkdir(parents=True, exist_ok=True)
-    tlog, truth, status, ready = (out / "gcs.tlog", out / "truth.csv", out / "status.json",
-                                  out / "ready.json")
-    for stale in (ready, status):
+    tlog, truth, status, ready, done = (out / "gcs.tlog", out / "truth.csv",
+                                        out / "status.json", out / "ready.json",
+                                        out / "sim-done.json")
+    for stale in (ready, status, done):
         stale.unlink(missing_ok=True)
     environment = {**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1"}
     started = time.perf_counter()
@@ -217,16 +231,19 @@ async def run_closed_loop(
             await _wait_for_file(ready, gcs, 60.0)
             port = json.loads(ready.read_text(encoding="utf-8"))["mavlink"][0][1]
             sim = await asyncio.create_subprocess_exec(
-                *sim_command(spec, mavlink=f"udpout:127.0.0.1:{port}", truth_log=truth),
+                *sim_command(spec, mavlink=f"udpout:127.0.0.1:{port}", truth_log=truth,
+                             done=done),
                 stdout=sim_log, stderr=asyncio.subprocess.STDOUT, env=environment)
             async with asyncio.timeout(timeout_s):
                 if during is not None:
                     await during(port)
-                sim_rc = await sim.wait()
+                await _wait_for_end(done, sim)
         finally:
+            # The daemon first: its exit sequence asks every UAV for LOITER, which a held
+            # simulator still acknowledges. Then the simulator, which ends with status 0.
+            gcs_rc = await _stop(gcs, 15.0)
             if sim is not None:
                 sim_rc = await _stop(sim, 5.0)
-            gcs_rc = await _stop(gcs, 15.0)
     wall = time.perf_counter() - started
     if sim_rc != 0:
         raise RuntimeError(f"persense sim failed ({sim_rc}); see {out / 'sim.log'}")

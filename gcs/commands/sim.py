@@ -9,15 +9,17 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
+import json
 import logging
 import math
 import signal
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
-from gcs.commands._args import host_port
+from gcs.commands._args import host_port, writable_file
 from gcs.mavlink import (
     Backoff,
     LinkUrlError,
@@ -184,6 +186,13 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--truth-log", metavar="FILE", help="truth CSV (the campaign's columns)")
     p.add_argument("--faults", metavar="FILE", help="fault schedule (YAML)")
     p.add_argument("--duration", type=float, metavar="S", help="simulated seconds")
+    p.add_argument("--done-file", metavar="FILE",
+                   help="write the run's steps and simulated time here (JSON) once the "
+                        "duration is over")
+    p.add_argument("--hold", action="store_true",
+                   help="once the duration is over, keep the links open and answered, the "
+                        "world stopped, until SIGTERM/SIGINT: a ground station stopped then "
+                        "has its exit commands acknowledged")
     p.add_argument("--initial-mode", type=int, metavar="MODE",
                    help="custom mode to start in (default LOITER; PX4 Hold)")
     p.add_argument("--cue", action="store_true",
@@ -301,6 +310,8 @@ def run(args: argparse.Namespace) -> int:
     publisher = _publisher(section.mqtt)
     if args.truth_log:
         _check_truth_log(args.truth_log)
+    if args.done_file:
+        writable_file(args.done_file, option="--done-file")
 
     async def main() -> int:
         outputs = [SimOutput(url, uavs, sim, signing) for url, uavs in spec]
@@ -312,9 +323,12 @@ def run(args: argparse.Namespace) -> int:
         stopped_by: signal.Signals | None = None
         running: asyncio.Task[SimRunResult] | None = None
 
+        held = asyncio.Event()
+
         def terminate(signum: signal.Signals) -> None:
             nonlocal stopped_by
             stopped_by = signum
+            held.set()
             if running is not None:
                 running.cancel()
 
@@ -344,6 +358,18 @@ def run(args: argparse.Namespace) -> int:
                 logging.info("%s: stopped after %d steps, %.1f s simulated",
                              stopped_by.name, sim.stats.steps, sim.t)
                 return exit_status(stopped_by)
+            if args.done_file:
+                done = Path(args.done_file)
+                tmp = done.with_name(done.name + ".tmp")
+                tmp.write_text(json.dumps({"steps": result.steps, "sim_time": result.sim_time}),
+                               encoding="utf-8")
+                tmp.replace(done)  # whole or absent: a reader polls for it
+            if args.hold:
+                # The sockets' protocols answer on their own (COMMAND_ACK, mode changes):
+                # no step, no telemetry, only replies, until the stop.
+                logging.info("duration over after %d steps: holding the links open until "
+                             "SIGTERM", result.steps)
+                await held.wait()
         finally:
             for signum in (signal.SIGTERM, signal.SIGINT):
                 loop.remove_signal_handler(signum)
@@ -358,6 +384,7 @@ def run(args: argparse.Namespace) -> int:
             m = result.mqtt
             logging.info("MQTT: %d detections published, %d dropped; %d connections, "
                          "%d failed", m.published, m.dropped, m.connects, m.failures)
-        return 0
+        # A held run ends on a signal: Ctrl-C still gives 130.
+        return 0 if stopped_by is None else exit_status(stopped_by)
 
     return asyncio.run(main())

@@ -3,6 +3,7 @@ SIGTERM and SIGINT end a run cleanly, saying where it stopped."""
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -42,6 +43,7 @@ def _fails(capsys: pytest.CaptureFixture[str], argv: list[str], field: str) -> s
     (["--truth-log", "/proc/no/such/truth.csv"], "--truth-log"),
     (["--truth-log", "/"], "--truth-log: cannot write /: Is a directory"),
     (["--signing-key", "/no/such/key"], "--signing-key"),
+    (["--done-file", "/"], "--done-file: / is a directory"),
 ])
 def test_bad_option_is_one_line_naming_it(
     capsys: pytest.CaptureFixture[str], args: list[str], field: str,
@@ -120,6 +122,31 @@ def test_a_signal_flushes_the_truth_log_and_says_where_the_run_stopped(
     rows = truth.read_text(encoding="utf-8").splitlines()
     assert rows[0].startswith("t,")
     assert len(rows) > 5
+
+
+def test_a_held_run_writes_its_done_file_and_stays_up_until_stopped(tmp_path: Path) -> None:
+    # --hold: after the duration the links stay open (a ground station stopping then has its
+    # exit commands acknowledged) until SIGTERM, which ends it with status 0.
+    done = tmp_path / "done.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gcs.cli", "sim", "--duration", "2", "--speed", "1000",
+         "--mavlink", "udpout:127.0.0.1:9", "--done-file", str(done), "--hold"],
+        stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        deadline = time.monotonic() + 60.0
+        while not done.exists() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.02)
+        assert json.loads(done.read_text(encoding="utf-8")) == {"steps": 2, "sim_time": 2.0}
+        time.sleep(0.3)
+        assert proc.poll() is None  # held
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert "holding the links open" in err and "done: 2 steps" in err, err
 
 
 @pytest.mark.parametrize(("option", "text", "reason"), [

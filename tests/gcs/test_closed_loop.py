@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as M
 
 from gcs.closed_loop_run import ClosedLoopResult, ClosedLoopSpec, read_truth_log, run_closed_loop
 from gcs.mavlink import read_tlog
@@ -45,6 +46,19 @@ def test_lockstep_closed_loop_equals_the_in_process_campaign(short_run: ClosedLo
     status = short_run.final_status
     assert status["counters"]["steps"] == 60 and status["counters"]["replacements"] == 0
     assert status["latency_ms"]["samples"] == 60
+
+
+def test_a_run_ends_clean_with_every_uav_left_in_loiter(short_run: ClosedLoopResult) -> None:
+    # The simulator holds its links open after its duration and the daemon is stopped
+    # first: its exit sequence is acknowledged, no command fails, both programs exit 0.
+    log = (short_run.tlog.parent / "gcs.log").read_text()
+    assert "exit: 2 of 2 UAVs left in LOITER" in log and "no COMMAND_ACK" not in log
+    assert short_run.final_status["counters"]["commands_failed"] == 0
+    assert (short_run.sim_rc, short_run.gcs_rc) == (0, 0)
+    acks = {r.message.get_srcSystem() for r in read_tlog(short_run.tlog)
+            if r.message.get_type() == "COMMAND_ACK" and r.message.command == M.MAV_CMD_DO_SET_MODE
+            and r.message.result == M.MAV_RESULT_ACCEPTED}
+    assert acks == {1, 2}
 
 
 def test_tlog_holds_both_directions_and_mavutil_reads_it(short_run: ClosedLoopResult) -> None:
