@@ -112,6 +112,11 @@ def run(args: argparse.Namespace) -> int:
     if args.seed < 0:
         raise ConfigError("--seed", f"must be >= 0, not {args.seed}")
     if args.in_process:
+        if args.faults:
+            # The fault schedule acts on the simulator's links, which the in-process loop
+            # has none of: accepting it would run a different experiment than asked.
+            raise ConfigError("--faults", "needs the two-process demo; --in-process has no "
+                              "MAVLink links to fault")
         return _run_in_process(args)
     if args.faults:
         load_fault_schedule(args.faults, n_uavs=args.uavs)

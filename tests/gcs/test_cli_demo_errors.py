@@ -36,6 +36,15 @@ def test_missing_fault_file_is_refused(capsys: pytest.CaptureFixture[str],
     assert not (tmp_path / "o" / "sim.log").exists()
 
 
+def test_faults_are_refused_in_process(capsys: pytest.CaptureFixture[str],
+                                      tmp_path: Path) -> None:
+    # The schedule faults the simulator's links; the in-process loop would ignore it.
+    faults = tmp_path / "faults.yaml"
+    faults.write_text("faults:\n  - {start: 1, duration: 2, fault: pause}\n", encoding="utf-8")
+    _fails(capsys, ["demo", "--in-process", "--faults", str(faults), "--duration", "2"],
+           "--faults: needs the two-process demo")
+
+
 @pytest.mark.parametrize("out", ["/proc/persense-demo", "/etc/passwd/sub"])
 def test_unwritable_out_is_refused(capsys: pytest.CaptureFixture[str], out: str) -> None:
     _fails(capsys, ["demo", "--duration", "2", "--out", out], "--out")
