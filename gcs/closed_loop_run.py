@@ -129,6 +129,13 @@ def gcs_command(
     return [*cmd, *spec.extra_gcs]
 
 
+def _number(x: float) -> str:
+    """``x`` for a command line, exactly (the shortest repr; 300, not 300.0): ``:g`` kept 6
+    digits, so a 1234567 s run was asked for 1.23457e+06 s."""
+    text = repr(float(x))
+    return text[:-2] if text.endswith(".0") else text
+
+
 def sim_command(
     spec: ClosedLoopSpec, *, mavlink: str, truth_log: Path | str,
     done: Path | str | None = None, program: Sequence[str] | None = None,
@@ -139,14 +146,14 @@ def sim_command(
     if spec.config:
         cmd += ["--config", spec.config]
     cmd += ["--uavs", str(spec.n_uavs), "--behaviour", spec.behaviour, "--seed", str(spec.seed),
-            "--duration", f"{spec.duration:g}", "--mavlink", mavlink,
+            "--duration", _number(spec.duration), "--mavlink", mavlink,
             "--truth-log", str(truth_log)]
     if spec.start_in_guidance:
         cmd += ["--initial-mode", str(_guidance_mode(spec.autopilot))]
     cmd += ["--cue"]
     if spec.autopilot is not None:
         cmd += ["--autopilot", spec.autopilot]
-    cmd += ["--lockstep"] if spec.lockstep else ["--speed", f"{spec.speed:g}"]
+    cmd += ["--lockstep"] if spec.lockstep else ["--speed", _number(spec.speed)]
     if spec.faults:
         cmd += ["--faults", spec.faults]
     if done is not None:

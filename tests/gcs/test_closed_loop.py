@@ -15,7 +15,13 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from gcs.closed_loop_run import ClosedLoopResult, ClosedLoopSpec, read_truth_log, run_closed_loop
+from gcs.closed_loop_run import (
+    ClosedLoopResult,
+    ClosedLoopSpec,
+    read_truth_log,
+    run_closed_loop,
+    sim_command,
+)
 from gcs.mavlink import read_tlog
 from gcs.settings import load_map, load_settings
 from sim_bridge.closed_loop import run_scenario, trace_columns
@@ -147,3 +153,11 @@ def test_real_time_steps_do_not_wait_for_a_camera_that_reports_sightings_only(
             last_ms[sysid] = ms
         else:
             assert last_ms[sysid] % 1000 == 0
+
+
+def test_the_simulator_is_asked_for_exactly_the_spec_s_duration_and_speed() -> None:
+    # ``:g`` kept 6 significant digits: a 1234567 s run was asked for 1.23457e+06 s.
+    spec = ClosedLoopSpec(duration=1234567.0, lockstep=False, speed=2.5)
+    cmd = sim_command(spec, mavlink="udpout:127.0.0.1:9", truth_log="t.csv", program=())
+    assert cmd[cmd.index("--duration") + 1] == "1234567"
+    assert cmd[cmd.index("--speed") + 1] == "2.5"
