@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.metadata
 import sys
 from collections.abc import Sequence
 
@@ -21,12 +20,11 @@ COMMANDS = ("demo", "campaign", "sim", "gcs", "bench")
 
 
 def version() -> str:
-    """The installed distribution's version; the package's ``__version__`` when persense
-    runs from a source tree that was never installed; else ``unknown``."""
-    try:
-        return importlib.metadata.version("persense")
-    except importlib.metadata.PackageNotFoundError:
-        return str(getattr(importlib.import_module("gcs"), "__version__", "unknown"))
+    """The installed distribution's version, else the source tree's pyproject.toml (the one
+    rule the campaign's summary.json records too)."""
+    from sim_bridge.campaign_report import persense_version
+
+    return persense_version()
 
 
 def build_parser() -> argparse.ArgumentParser:
