@@ -607,8 +607,20 @@ class GcsDaemon:
                 out.append(v)
         return out
 
+    def _expire_pending(self, t: float) -> None:
+        """Drop the pending detections older than ``detection_max_age`` at vehicles' time
+        ``t`` (kept through steps that planned no one, or a pause), counting them."""
+        horizon = t - self.gcs.detection_max_age
+        kept = [d for d in self._pending if d.t >= horizon]
+        self.counters.detections_expired += len(self._pending) - len(kept)
+        self._pending = kept
+
     def _maybe_step(self, now: float) -> None:
         if self.paused:
+            # No step while paused: the detections wait, as long as they are not too old.
+            clock = self.fleet.clock_t()
+            if clock > -math.inf:
+                self._expire_pending(clock)
             return
         clock = self.fleet.clock_t()
         if clock == -math.inf:
@@ -668,10 +680,7 @@ class GcsDaemon:
             # the detections wait for the next planned step, which fuses them in time order,
             # as long as they are no older than detection_max_age; the older ones are dropped
             # and counted. Fusing them here would run a prediction for no one.
-            horizon = t_step - self.gcs.detection_max_age
-            kept = [d for d in self._pending if d.t >= horizon]
-            self.counters.detections_expired += len(self._pending) - len(kept)
-            self._pending = kept
+            self._expire_pending(t_step)
             return
         detections = [d for d in self._pending if d.t <= t_step + _EPS]
         self._pending = [d for d in self._pending if d.t > t_step + _EPS]

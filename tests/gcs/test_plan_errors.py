@@ -30,6 +30,7 @@ from gcs.daemon import GcsDaemon
 from gcs.gcs_config import gcs_settings
 from gcs.resolution import position_to_wire
 from gcs.settings import load_map, load_settings, read_map_file
+from planner.citymap import CityMap
 from tests.gcs.plane import LoopbackPlane as _Vehicle
 from tests.gcs.waiting import broker_settings, until
 
@@ -216,6 +217,15 @@ def test_a_grounded_vehicle_is_held_and_the_airborne_one_is_planned(
                    for m in messages)
 
 
+def _sighting(plane: _Vehicle, city: CityMap, x: float, y: float) -> None:
+    """An ACTIVE CAMERA_TRACKING_GEO_STATUS of the target at (x, y): a sighting at the
+    vehicle's latest state's time."""
+    w = position_to_wire(city.origin, x, y, 0.0)
+    nan = float("nan")
+    plane.send(M.MAVLink_camera_tracking_geo_status_message(
+        M.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, w.lat_e7, w.lon_e7, 0.0, 3.0, *([nan] * 8), 0))
+
+
 def test_detections_while_no_vehicle_can_be_planned_wait_for_the_next_step(
         tmp_path: Path) -> None:
     # The only vehicle is on the runway at t = 1, 2 while its camera sees the target: no
@@ -229,13 +239,6 @@ def test_detections_while_no_vehicle_can_be_planned_wait_for_the_next_step(
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
     lat, lon, _ = city.origin.to_geodetic(cx, cy, 0.0)
 
-    def sighting(plane: _Vehicle, x: float) -> None:
-        w = position_to_wire(city.origin, x, cy, 0.0)
-        plane.send(M.MAVLink_camera_tracking_geo_status_message(
-            M.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, w.lat_e7, w.lon_e7, 0.0, 3.0,
-            float("nan"), float("nan"), float("nan"), float("nan"), float("nan"),
-            float("nan"), float("nan"), float("nan"), 0))
-
     async def run() -> None:
         async with GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog"
                              ) as daemon:
@@ -246,7 +249,7 @@ def test_detections_while_no_vehicle_can_be_planned_wait_for_the_next_step(
                 daemon.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": lon}))
                 for k in (0, 1, 2):  # grounded
                     plane.state(float(k), cx, cy, 0.0)
-                    sighting(plane, cx + 5.0 * k)
+                    _sighting(plane, city, cx + 5.0 * k, cy)
                     await until(lambda: c.detections_mavlink == k + 1,  # noqa: B023
                                 f"sighting {k}", timeout=WAIT_S)
                 assert c.vehicles_grounded == 1
@@ -259,6 +262,48 @@ def test_detections_while_no_vehicle_can_be_planned_wait_for_the_next_step(
                 assert [u.accepted for u in plan.detections] == [True, True]
                 assert plan.estimate is not None and plan.estimate.lost_for == 0.0
                 assert c.detections_expired == 1  # t = 0, over 1.5 s old at t = 2
+            finally:
+                serving.cancel()
+                plane.sock.close()
+
+    asyncio.run(run())
+
+
+def test_detections_during_a_pause_wait_and_expire(tmp_path: Path) -> None:
+    # Paused for 8 s with detection_max_age 1.5 s: the older sightings are dropped and
+    # counted as they age, and the step after the resume fuses the last two.
+    settings = load_settings(None)
+    gcs = dataclasses.replace(gcs_settings(settings), mavlink=("udpin:127.0.0.1:0",),
+                              vehicles=(1,), wait_for_camera=False, detection_max_age=1.5)
+    city = load_map(settings.map)
+    x0, y0, x1, y1 = city.extent
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    lat, lon, _ = city.origin.to_geodetic(cx, cy, 0.0)
+
+    async def run() -> None:
+        async with GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog"
+                             ) as daemon:
+            c = daemon.counters
+            plane = _Vehicle(daemon, 1)
+            serving = asyncio.create_task(plane.serve())
+            try:
+                daemon.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": lon}))
+                daemon.pause()
+                for k in range(8):
+                    plane.state(float(k), cx, cy, 100.0)
+                    _sighting(plane, city, cx + 5.0 * k, cy)
+                    await until(lambda: c.detections_mavlink == k + 1,  # noqa: B023
+                                f"sighting {k}", timeout=WAIT_S)
+                # At the state of t = 7 those of t = 0..5 were over 1.5 s old.
+                assert (c.steps, c.detections_expired) == (0, 6)
+                daemon.resume()
+                plane.state(8.0, cx, cy, 100.0)
+                await until(lambda: daemon._last_plan is not None
+                            and daemon._last_plan.t == 8.0, "the step of t = 8", timeout=WAIT_S)
+                plan = daemon._last_plan
+                # The kept sightings were fused (the first step after the resume may be
+                # t = 7 or 8): the estimate is a fix of then, not the cue of t = 0.
+                assert plan.estimate is not None and plan.estimate.t >= 7.0
             finally:
                 serving.cancel()
                 plane.sock.close()
