@@ -383,10 +383,11 @@ class PlannerConfig:
 MAX_N_SIM = 100_000
 MAX_HORIZON = 1_000
 # The cooperative planner's command sequences per UAV (the product of its segments' rate
-# counts; 45 by default): its tables grow as S² for two UAVs and (N·S)² for the collision
-# term, 32 MB for two UAVs at this bound; 6561 sequences (four segments of Eq. 49's nine
-# rates) would need 1.4 GB at the first step.
-MAX_SEQUENCES = 1_000
+# counts; 45 by default). Its tables grow as S² for two UAVs and (N·S)² for the collision
+# term, and one step's time with them: at 216 sequences a step took 0.1 s and 110 MB of
+# memory with two UAVs, 0.4 s with eight; at 1000, 1.9 s and 590 MB with two, 9.9 s and
+# 1.3 GB with eight, every step overrunning the 1 s period.
+MAX_SEQUENCES = 256
 
 
 def _positive(path: str, v: float) -> None:
