@@ -2,7 +2,10 @@
 
 ``persense demo``, the closed-loop tests, the latency benchmark and the docker compose file
 all start the two programs with the command lines built here (:func:`gcs_command`,
-:func:`sim_command`), so that what is tested is what is shipped. The daemon listens on a
+:func:`sim_command`), so that what is tested is what is shipped. The demo and the tests add
+the simulator's ``--done-file``/``--hold`` and stop the daemon first, so that its exit
+sequence is acknowledged; the compose file does not (``docker compose down`` stops the
+simulator, which depends on the daemon, before the daemon in any case). The daemon listens on a
 loopback port the OS picks and reports it in its ``--ready-file``; the simulator then sends
 to it, in lockstep: the clock advances when every GUIDED (PX4: OFFBOARD) vehicle has
 answered the step.

@@ -368,7 +368,7 @@ def run(args: argparse.Namespace) -> int:
                 # The sockets' protocols answer on their own (COMMAND_ACK, mode changes):
                 # no step, no telemetry, only replies, until the stop.
                 logging.info("duration over after %d steps: holding the links open until "
-                             "SIGTERM", result.steps)
+                             "SIGTERM or SIGINT", result.steps)
                 await held.wait()
         finally:
             for signum in (signal.SIGTERM, signal.SIGINT):
