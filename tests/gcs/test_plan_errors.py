@@ -13,12 +13,13 @@ would refuse (every UAV altitude must be above the ground).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import json
 import logging
 import subprocess
 import sys
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 
 import aiomqtt
@@ -226,11 +227,11 @@ def _sighting(plane: _Vehicle, city: CityMap, x: float, y: float) -> None:
         M.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, w.lat_e7, w.lon_e7, 0.0, 3.0, *([nan] * 8), 0))
 
 
-def test_detections_while_no_vehicle_can_be_planned_wait_for_the_next_step(
-        tmp_path: Path) -> None:
-    # The only vehicle is on the runway at t = 1, 2 while its camera sees the target: no
-    # step is planned, and the sightings are fused at t = 3, when it is airborne; the one
-    # from before detection_max_age is dropped and counted.
+@contextlib.asynccontextmanager
+async def _cued_plane(tmp_path: Path) -> AsyncIterator[tuple[GcsDaemon, _Vehicle, CityMap,
+                                                              float, float]]:
+    """A daemon flying one loopback ArduPlane (no camera wait, detection_max_age 1.5 s),
+    the target cued at the map's centre (cx, cy)."""
     settings = load_settings(None)
     gcs = dataclasses.replace(gcs_settings(settings), mavlink=("udpin:127.0.0.1:0",),
                               vehicles=(1,), wait_for_camera=False, detection_max_age=1.5)
@@ -238,33 +239,40 @@ def test_detections_while_no_vehicle_can_be_planned_wait_for_the_next_step(
     x0, y0, x1, y1 = city.extent
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
     lat, lon, _ = city.origin.to_geodetic(cx, cy, 0.0)
+    async with GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog") as daemon:
+        plane = _Vehicle(daemon, 1)
+        serving = asyncio.create_task(plane.serve())
+        try:
+            daemon.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": lon}))
+            yield daemon, plane, city, cx, cy
+        finally:
+            serving.cancel()
+            plane.sock.close()
 
+
+def test_detections_while_no_vehicle_can_be_planned_wait_for_the_next_step(
+        tmp_path: Path) -> None:
+    # The only vehicle is on the runway at t = 1, 2 while its camera sees the target: no
+    # step is planned, and the sightings are fused at t = 3, when it is airborne; the one
+    # from before detection_max_age is dropped and counted.
     async def run() -> None:
-        async with GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog"
-                             ) as daemon:
+        async with _cued_plane(tmp_path) as (daemon, plane, city, cx, cy):
             c = daemon.counters
-            plane = _Vehicle(daemon, 1)
-            serving = asyncio.create_task(plane.serve())
-            try:
-                daemon.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": lon}))
-                for k in (0, 1, 2):  # grounded
-                    plane.state(float(k), cx, cy, 0.0)
-                    _sighting(plane, city, cx + 5.0 * k, cy)
-                    await until(lambda: c.detections_mavlink == k + 1,  # noqa: B023
-                                f"sighting {k}", timeout=WAIT_S)
-                assert c.vehicles_grounded == 1
-                assert c.steps == 0
-                plane.state(3.0, cx, cy, 100.0)
-                await until(lambda: c.steps == 1, "the first planned step", timeout=WAIT_S)
-                plan = daemon._last_plan
-                assert plan is not None
-                # The sightings of t = 1 and 2, fused: the estimate is a fresh fix.
-                assert [u.accepted for u in plan.detections] == [True, True]
-                assert plan.estimate is not None and plan.estimate.lost_for == 0.0
-                assert c.detections_expired == 1  # t = 0, over 1.5 s old at t = 2
-            finally:
-                serving.cancel()
-                plane.sock.close()
+            for k in (0, 1, 2):  # grounded
+                plane.state(float(k), cx, cy, 0.0)
+                _sighting(plane, city, cx + 5.0 * k, cy)
+                await until(lambda: c.detections_mavlink == k + 1,  # noqa: B023
+                            f"sighting {k}", timeout=WAIT_S)
+            assert c.vehicles_grounded == 1
+            assert c.steps == 0
+            plane.state(3.0, cx, cy, 100.0)
+            await until(lambda: c.steps == 1, "the first planned step", timeout=WAIT_S)
+            plan = daemon._last_plan
+            assert plan is not None
+            # The sightings of t = 1 and 2, fused: the estimate is a fresh fix.
+            assert [u.accepted for u in plan.detections] == [True, True]
+            assert plan.estimate is not None and plan.estimate.lost_for == 0.0
+            assert c.detections_expired == 1  # t = 0, over 1.5 s old at t = 2
 
     asyncio.run(run())
 
@@ -272,40 +280,24 @@ def test_detections_while_no_vehicle_can_be_planned_wait_for_the_next_step(
 def test_detections_during_a_pause_wait_and_expire(tmp_path: Path) -> None:
     # Paused for 8 s with detection_max_age 1.5 s: the older sightings are dropped and
     # counted as they age, and the step after the resume fuses the last two.
-    settings = load_settings(None)
-    gcs = dataclasses.replace(gcs_settings(settings), mavlink=("udpin:127.0.0.1:0",),
-                              vehicles=(1,), wait_for_camera=False, detection_max_age=1.5)
-    city = load_map(settings.map)
-    x0, y0, x1, y1 = city.extent
-    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    lat, lon, _ = city.origin.to_geodetic(cx, cy, 0.0)
-
     async def run() -> None:
-        async with GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog"
-                             ) as daemon:
+        async with _cued_plane(tmp_path) as (daemon, plane, city, cx, cy):
             c = daemon.counters
-            plane = _Vehicle(daemon, 1)
-            serving = asyncio.create_task(plane.serve())
-            try:
-                daemon.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": lon}))
-                daemon.pause()
-                for k in range(8):
-                    plane.state(float(k), cx, cy, 100.0)
-                    _sighting(plane, city, cx + 5.0 * k, cy)
-                    await until(lambda: c.detections_mavlink == k + 1,  # noqa: B023
-                                f"sighting {k}", timeout=WAIT_S)
-                # At the state of t = 7 those of t = 0..5 were over 1.5 s old.
-                assert (c.steps, c.detections_expired) == (0, 6)
-                daemon.resume()
-                plane.state(8.0, cx, cy, 100.0)
-                await until(lambda: daemon._last_plan is not None
-                            and daemon._last_plan.t == 8.0, "the step of t = 8", timeout=WAIT_S)
-                plan = daemon._last_plan
-                # The kept sightings were fused (the first step after the resume may be
-                # t = 7 or 8): the estimate is a fix of then, not the cue of t = 0.
-                assert plan.estimate is not None and plan.estimate.t >= 7.0
-            finally:
-                serving.cancel()
-                plane.sock.close()
+            daemon.pause()
+            for k in range(8):
+                plane.state(float(k), cx, cy, 100.0)
+                _sighting(plane, city, cx + 5.0 * k, cy)
+                await until(lambda: c.detections_mavlink == k + 1,  # noqa: B023
+                            f"sighting {k}", timeout=WAIT_S)
+            # At the state of t = 7 those of t = 0..5 were over 1.5 s old.
+            assert (c.steps, c.detections_expired) == (0, 6)
+            daemon.resume()
+            plane.state(8.0, cx, cy, 100.0)
+            await until(lambda: daemon._last_plan is not None
+                        and daemon._last_plan.t == 8.0, "the step of t = 8", timeout=WAIT_S)
+            plan = daemon._last_plan
+            # The kept sightings were fused (the first step after the resume may be
+            # t = 7 or 8): the estimate is a fix of then, not the cue of t = 0.
+            assert plan.estimate is not None and plan.estimate.t >= 7.0
 
     asyncio.run(run())
