@@ -71,7 +71,7 @@ planner:
     tie_break_weight: 1.0      # ours
     exhaustive_max_uavs: 3     # ours: exhaustive 9^N search up to 3 UAVs, coordinate descent beyond
     cooperative:               # ours, all of it: the planner "cooperative" (docs/cooperative.md)
-      segment_steps: [3, 9]    # two constant-rate segments, horizon 12 s
+      segment_steps: [4, 8]    # two constant-rate segments, horizon 12 s
       segment_fractions: [[-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0],
                           [-1.0, -0.5, 0.0, 0.5, 1.0]]
       discount: 1.0            # weight of horizon step m: discount^m

@@ -257,7 +257,7 @@ class CooperativeParams:
 
     Attributes:
         segment_steps: steps of each constant-rate segment of a command sequence; their sum
-            is the planning horizon H, which is also the prediction's (ours: 3 + 9 = 12).
+            is the planning horizon H, which is also the prediction's (ours: 4 + 8 = 12).
         segment_fractions: the heading rates each segment may hold, as fractions of ψ̇_max
             (ours: Eq. 49's nine, then five).
         discount: weight γ^m of horizon step m in the visibility loss (ours: 1, no discount).
@@ -293,7 +293,7 @@ class CooperativeParams:
         terminal_view_weight: weight of each terminal view, times P(c, H) (ours: 0).
     """
 
-    segment_steps: tuple[int, ...] = (3, 9)
+    segment_steps: tuple[int, ...] = (4, 8)
     segment_fractions: tuple[tuple[float, ...], ...] = (_EQ49, (-1.0, -0.5, 0.0, 0.5, 1.0))
     discount: float = 1.0
     redundancy_weight: float = 0.3

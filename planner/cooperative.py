@@ -8,7 +8,7 @@ loss (Eq. 51) and holds one heading rate over the horizon (Eq. 49), this planner
   the same branch of the prediction while another branch goes unwatched; for two UAVs and
   sequences A and B the whole table is one matrix product, (miss_A · w) @ miss_Bᵀ;
 * searches piecewise-constant command sequences over a longer horizon (segments of
-  ``CooperativeParams``, e.g. 3 s at one of Eq. 49's rates, then 9 s at one of five), plus
+  ``CooperativeParams``, e.g. 4 s at one of Eq. 49's rates, then 8 s at one of five), plus
   the previous plan moved on by one step (a warm start);
 * adds a terminal value: each UAV's expected distance from its lead point (a point ahead of
   its final position along its final heading) to the target's last predicted cells, so that
