@@ -42,7 +42,7 @@ from ._coop_sequences import sequence_paths, sequence_table, shifted_plan
 from ._coop_visibility import MapEntries, map_entries, visibility_matrix
 from .config import GuidanceParams, UavParams
 from .guidance import GuidanceResult, PredictionLike, VisibilityFn, collision_penalty
-from .kinematics import UavState
+from .kinematics import UavState, turn_rate_limits
 
 __all__ = ["CooperativeResult", "CooperativeTables", "cooperative_tables", "plan_cooperative"]
 
@@ -160,9 +160,8 @@ def cooperative_tables(
                 warm[i, 0] = shifted_plan(prev)
         tables = np.concatenate([tables, warm], axis=1)
     fractions = np.asarray(tables, dtype=float)  # (N, S, H)
-    # Eq. 48-49: |ψ̇| ≤ ψ̇_max, and ≤ u_max / speed for a UAV faster than v (rate_scale).
-    scale = np.array([uav.rate_scale(u.speed) for u in uavs], dtype=float)[:, None, None]
-    rates = fractions * uav.psi_rate_max * scale
+    # Eq. 48-49: |ψ̇| ≤ ψ̇_max, and ≤ u_max / speed for a UAV faster than v.
+    rates = fractions * turn_rate_limits(uav, uavs)[:, None, None]
     paths = sequence_paths(uavs, rates, dt)
 
     entries = map_entries(prediction, coop.entry_grid)
@@ -382,8 +381,7 @@ def plan_cooperative(
     fractions = t.fractions[idx, choice]  # (N, H)
     result = GuidanceResult(
         success=True,
-        psi_rates=fractions[:, 0] * uav.psi_rate_max
-        * np.array([uav.rate_scale(u.speed) for u in uavs], dtype=float),
+        psi_rates=fractions[:, 0] * turn_rate_limits(uav, uavs),
         choice=choice,
         cost=float(sum(costs.values())),
         costs=costs,

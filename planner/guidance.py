@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .config import GuidanceParams, UavParams
-from .kinematics import UavState, propagate_uav
+from .kinematics import UavState, propagate_uav, turn_rate_limits
 
 __all__ = [
     "CandidateTables",
@@ -90,10 +90,9 @@ def candidate_tables(
     """Evaluate every candidate of every UAV against the probability map."""
     n = len(uavs)
     k = prediction.prob.shape[0]
-    # Eq. 49, per UAV: a UAV flying faster than v turns at most at u_max / speed
-    # (UavParams.rate_scale, exactly 1 at or below v).
-    scale = np.array([uav.rate_scale(u.speed) for u in uavs], dtype=float)
-    rates = _rates(tuple(params.rate_fractions), uav.psi_rate_max)[None, :] * scale[:, None]
+    # Eq. 49, per UAV (turn_rate_limits: ψ̇_max, or u_max / speed above v).
+    fractions = np.asarray(params.rate_fractions, dtype=float)
+    rates = fractions[None, :] * turn_rate_limits(uav, uavs)[:, None]
     state = np.array([(u.x, u.y, u.psi, u.speed, u.z) for u in uavs], dtype=float)
     state = state.reshape(n, 5)
     x0, y0, psi0, v = state[:, 0:1], state[:, 1:2], state[:, 2:3], state[:, 3:4]  # (N, 1)
@@ -143,14 +142,6 @@ def candidate_tables(
 # f of Eq. 54 is exactly 0.0 in double precision once (d − d0 − Δd/2) / (Δd/8) >= this
 # (tanh rounds to 1 from about 19.1 on).
 _PENALTY_ZERO = 20.0
-
-
-@functools.cache
-def _rates(fractions: tuple[float, ...], psi_rate_max: float) -> Float:
-    """The heading-rate candidates of Eq. 49, rad/s, read-only, made once per setting."""
-    rates = np.asarray(fractions, dtype=float) * psi_rate_max
-    rates.setflags(write=False)
-    return rates
 
 
 @functools.cache

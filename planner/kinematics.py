@@ -6,10 +6,15 @@ Heading ψ is measured from north, clockwise (Eq. 9): ẋ = v·sin ψ, ẏ = v·
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+if TYPE_CHECKING:
+    from .config import UavParams
 
 __all__ = [
     "UavState",
@@ -17,6 +22,7 @@ __all__ = [
     "propagate_target",
     "propagate_uav",
     "step_uav",
+    "turn_rate_limits",
     "wrap_angle",
 ]
 
@@ -71,6 +77,13 @@ def step_uav(
         y + v * np.cos(psi) * dt,
         psi + np.asarray(psi_rate, dtype=float) * dt,
     )
+
+
+def turn_rate_limits(uav: UavParams, uavs: Sequence[UavState]) -> Float:
+    """The heading-rate limit of each UAV, rad/s: ψ̇_max (Eq. 50), and u_max / speed for one
+    flying faster than the configured v (``UavParams.rate_scale``; exactly ψ̇_max at or
+    below v), so that speed·ψ̇ never exceeds u_max."""
+    return np.array([uav.psi_rate_max * uav.rate_scale(u.speed) for u in uavs], dtype=float)
 
 
 def propagate_uav(
