@@ -41,7 +41,13 @@ from numpy.typing import NDArray
 from ._coop_sequences import sequence_paths, sequence_table, shifted_plan
 from ._coop_visibility import MapEntries, map_entries, visibility_matrix
 from .config import GuidanceParams, UavParams
-from .guidance import GuidanceResult, PredictionLike, VisibilityFn, collision_penalty
+from .guidance import (
+    GuidanceResult,
+    PredictionLike,
+    VisibilityFn,
+    as_probability,
+    collision_penalty,
+)
 from .kinematics import UavState, turn_rate_limits
 
 __all__ = ["CooperativeResult", "CooperativeTables", "cooperative_tables", "plan_cooperative"]
@@ -387,7 +393,7 @@ def plan_cooperative(
         costs=costs,
         visibility_loss=chosen_miss @ t.prob,
         paths=t.paths[idx, choice],
-        predicted_visibility=float((1.0 - none_sees) @ t.prob / h),
+        predicted_visibility=as_probability((1.0 - none_sees) @ t.prob / h),
         search=search,
         evaluated=evaluated,
     )

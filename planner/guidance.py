@@ -24,6 +24,7 @@ __all__ = [
     "CandidateTables",
     "GuidanceResult",
     "VisibilityFn",
+    "as_probability",
     "candidate_tables",
     "collision_penalty",
     "plan_guidance",
@@ -47,6 +48,16 @@ class PredictionLike(Protocol):
 
     @property
     def cell_xy(self) -> Float: ...  # (k*, P, 2)
+
+
+def as_probability(value: float) -> float:
+    """``value`` clipped to [0, 1]: a probability computed as a sum of probabilities.
+
+    A row of the probability map sums to 1 only up to rounding (1 + 2.2e-16 is common), so
+    Σ_m Σ_c P(c, m)·seen / k* can come out a few ulp above 1 when every cell is seen; what
+    the planner reports as a probability never leaves [0, 1].
+    """
+    return min(1.0, max(0.0, float(value)))
 
 
 def collision_penalty(d: ArrayLike, d_min: float, delta_d: float) -> Float:
@@ -347,7 +358,7 @@ def plan_guidance(
     vis = t.visible[idx, choice]  # (N, k*, P)
     seen = vis.any(axis=0)  # (k*, P)
     k = prediction.prob.shape[0]
-    predicted_visibility = float((seen * prediction.prob).sum() / max(k, 1))
+    predicted_visibility = as_probability((seen * prediction.prob).sum() / max(k, 1))
     costs = {
         "visibility": params.w1 * float(j1.sum()),
         "control": params.w2 * float(j2.sum()),

@@ -160,7 +160,8 @@ class ProbabilityMap:
     Attributes:
         samples: (k*, N_sim, 2) predicted sample positions, m, map frame.
         cells: (k*, P) int64 cell indices present at each step, ascending, padded with -1.
-        prob: (k*, P) P(c, m) = N_rep(c, m) / N_sim; 0 on padding; each row sums to 1.
+        prob: (k*, P) P(c, m) = N_rep(c, m) / N_sim; 0 on padding; each row sums to 1 up to
+            rounding (a few ulp either side).
         cell_xy: (k*, P, 2) centres of those cells, m (padding: the row's first cell).
         level: the information level that produced the map.
         carry: what the next prediction of the same lost target may continue from

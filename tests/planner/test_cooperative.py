@@ -23,6 +23,7 @@ from planner.cooperative import cooperative_tables, plan_cooperative
 from planner.errors import ConfigError
 from planner.guidance import GuidanceResult, plan_guidance
 from planner.kinematics import UavState, step_uav
+from planner.manhattan import ManhattanSpec, generate_manhattan
 from planner.session import PlannerSession
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel
@@ -396,3 +397,76 @@ def test_three_uavs_are_searched_by_coordinate_descent_on_the_joint_objective() 
                               params=GUIDANCE, dt=1.0).guidance
     # Alone, UAV 2 crosses to the likelier branch A before the horizon ends.
     assert single.search == "exhaustive" and single.paths[0, -1, 1] > 0.0
+
+
+class Everywhere:
+    """A hand-made Eq. 45 under which every UAV sees every cell."""
+
+    def visible(self, uav_xyz: ArrayLike, target_xy: ArrayLike) -> NDArray[np.bool_]:
+        u, t = np.asarray(uav_xyz, dtype=float), np.asarray(target_xy, dtype=float)
+        return np.ones(np.broadcast_shapes(u.shape[:-1], t.shape[:-1]), dtype=bool)
+
+
+def test_a_map_whose_rows_round_above_one_still_reports_a_probability() -> None:
+    # 0.4 + 0.4 + 0.2 is 1, but seven (or twelve) such rows sum to 1.0000000000000002 per
+    # step in floating point: a map that every UAV sees whole must predict a visibility of
+    # exactly 1, not a hair above it.
+    probs = [0.4, 0.4, 0.2]
+    cells = [(0.0, 0.0), (300.0, 0.0), (0.0, 300.0)]
+    assert np.tile(probs, (7, 1)).sum() / 7 > 1.0
+    paper = plan_guidance(SPLIT_UAVS, StaticMap.of(7, cells, probs), Everywhere(), uav=UAV,
+                          params=GuidanceParams(), dt=1.0)
+    coop = plan_cooperative(SPLIT_UAVS, StaticMap.of(H, cells, probs), Everywhere(), uav=UAV,
+                            params=GUIDANCE, dt=1.0).guidance
+    assert paper.predicted_visibility == 1.0
+    assert coop.predicted_visibility == 1.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    weights=st.lists(st.floats(1e-6, 1.0), min_size=1, max_size=12),
+    xy=st.lists(st.tuples(st.floats(-800, 800), st.floats(-800, 800)), min_size=12,
+                max_size=12),
+    uavs=st.lists(st.tuples(st.floats(-600, 600), st.floats(-600, 600), st.floats(-4, 4)),
+                  min_size=1, max_size=3),
+    everywhere=st.booleans(),
+)
+def test_predicted_visibility_is_a_probability_for_any_map_and_states(
+    weights: list[float], xy: list[tuple[float, float]],
+    uavs: list[tuple[float, float, float]], everywhere: bool,
+) -> None:
+    probs = (np.asarray(weights) / np.sum(weights)).tolist()  # a row sums to 1 up to rounding
+    cells = xy[: len(probs)]
+    states = [UavState(uav_id=i + 1, x=x, y=y, z=100.0 + 10.0 * i, psi=psi, speed=29.0)
+              for i, (x, y, psi) in enumerate(uavs)]
+    vis = Everywhere() if everywhere else HalfPlanes()
+    paper = plan_guidance(states, StaticMap.of(7, cells, probs), vis, uav=UAV,
+                          params=GuidanceParams(), dt=1.0)
+    coop = plan_cooperative(states, StaticMap.of(H, cells, probs), vis, uav=UAV,
+                            params=GUIDANCE, dt=1.0).guidance
+    for r in (paper, coop):
+        assert 0.0 <= r.predicted_visibility <= 1.0
+        if everywhere:
+            assert r.predicted_visibility == pytest.approx(1.0)
+
+
+@settings(max_examples=8, deadline=None)
+@given(
+    city_seed=st.integers(0, 2**16), session_seed=st.integers(0, 2**16),
+    planner=st.sampled_from(["paper", "cooperative"]),
+    uav=st.tuples(st.floats(-300, 1300), st.floats(-300, 1300), st.floats(-4, 4)),
+    target=st.tuples(st.floats(0, 1000), st.floats(0, 1000)),
+)
+def test_predicted_visibility_is_a_probability_on_generated_cities(
+    city_seed: int, session_seed: int, planner: str, uav: tuple[float, float, float],
+    target: tuple[float, float],
+) -> None:
+    city = generate_manhattan(ManhattanSpec(), np.random.default_rng(city_seed))
+    session = PlannerSession(city, PlannerConfig().with_planner(planner), seed=session_seed)
+    states = [UavState(uav_id=1, x=uav[0], y=uav[1], z=100.0, psi=uav[2], speed=29.0),
+              UavState(uav_id=2, x=uav[1], y=uav[0], z=110.0, psi=-uav[2], speed=29.0)]
+    session.cue(0.0, target, (8.0, 0.0))
+    for k in range(3):
+        plan = session.step(float(k), states)
+        assert plan.guidance is not None
+        assert 0.0 <= plan.guidance.predicted_visibility <= 1.0
