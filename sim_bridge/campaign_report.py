@@ -10,12 +10,14 @@ import csv
 import importlib.metadata
 import json
 import math
+import platform
 import threading
 import tomllib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy
 from numpy.typing import NDArray
 
 from planner.mapformat import map_to_json
@@ -29,6 +31,7 @@ __all__ = [
     "SUMMARY_KEYS",
     "SampleFigures",
     "format_tables",
+    "numerics_versions",
     "persense_version",
     "summarise",
     "table_markdown",
@@ -40,7 +43,7 @@ __all__ = [
 
 SUMMARY_KEYS: tuple[str, ...] = (
     "table", "std", "delta_pct", "runs", "scenarios_per_behaviour", "steps", "seed",
-    "sensor_range_m", "wall_s", "plan_step_ms_median", "version",
+    "sensor_range_m", "wall_s", "plan_step_ms_median", "version", "environment",
 )
 
 # Row and column names of the paper's Table 2.
@@ -73,6 +76,16 @@ def persense_version() -> str:
             return str(tomllib.loads(pyproject.read_text(encoding="utf-8"))["project"]["version"])
         except (OSError, KeyError, tomllib.TOMLDecodeError):
             return "unknown"
+
+
+def numerics_versions() -> dict[str, str]:
+    """The Python, numpy and scipy versions that computed a result.
+
+    A campaign's ratios are bit-identical only within one such set (a numpy or scipy release
+    may round a sum differently), so summary.json records it beside persense's version.
+    """
+    return {"python": platform.python_version(), "numpy": np.__version__,
+            "scipy": scipy.__version__}
 
 
 def _std(values: NDArray[np.float64]) -> float | None:
@@ -119,6 +132,7 @@ def summarise(result: CampaignResult, *, version: str | None = None) -> dict[str
         "wall_s": result.wall_s,
         "plan_step_ms_median": float(np.median(steps) * 1e3) if steps.size else 0.0,
         "version": persense_version() if version is None else version,
+        "environment": numerics_versions(),
     }
 
 

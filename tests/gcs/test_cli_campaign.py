@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import platform
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,6 +13,7 @@ from typing import Any
 import matplotlib.image
 import numpy as np
 import pytest
+import scipy
 
 from gcs.cli import main
 from gcs.commands.campaign import MAX_RUNS
@@ -87,6 +89,9 @@ def test_summary_has_the_issue_s_keys_and_shape(small: Ran) -> None:
     assert s["sensor_range_m"] == 400.0
     assert s["wall_s"] > 0 and s["plan_step_ms_median"] > 0
     assert isinstance(s["version"], str) and s["version"]
+    # The numerics that computed it: ratios are bit-identical only within one such set.
+    assert s["environment"] == {"python": platform.python_version(),
+                                "numpy": np.__version__, "scipy": scipy.__version__}
 
 
 def test_json_prints_the_summary_as_the_last_line(small: Ran) -> None:
