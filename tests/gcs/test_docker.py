@@ -41,3 +41,15 @@ def test_the_compose_configuration_parses_and_routes_detections_over_mqtt() -> N
     assert gcs.detection_sources == ("mqtt",) and gcs.mqtt.host == "mosquitto"
     sim = load_settings(ROOT / "configs" / "docker.yaml").section("sim")
     assert sim["mqtt"]["topic"].format(target_id=1) == f"{gcs.mqtt.prefix}/detections/1"
+
+
+def test_the_image_installs_from_the_locks_make_demo_installs() -> None:
+    runs = [line for line in (ROOT / "docker" / "Dockerfile").read_text(
+        encoding="utf-8").replace("\\\n", " ").splitlines() if line.startswith("RUN ")]
+    installs = " ".join(runs)
+    for lock in ("requirements/build.txt", "requirements/runtime.txt"):
+        assert f"--require-hashes -r {lock}" in installs
+    assert "--no-deps --no-build-isolation ." in installs
+    makefile = (ROOT / "Makefile").read_text(encoding="utf-8")
+    assert "$(PIP) install --require-hashes -r $(LOCKS)/runtime.txt" in makefile
+    assert "--no-deps --no-build-isolation --editable ." in makefile
