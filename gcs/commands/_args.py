@@ -4,13 +4,22 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
 from planner.errors import ConfigError
 
-__all__ = ["host_port", "int_at_least", "writable_dir", "writable_file"]
+__all__ = [
+    "first_free_dir",
+    "host_port",
+    "human_lines",
+    "int_at_least",
+    "unused_dir",
+    "writable_dir",
+    "writable_file",
+]
 
 
 def host_port(text: str, *, option: str = "--mqtt") -> tuple[str, int]:
@@ -19,6 +28,13 @@ def host_port(text: str, *, option: str = "--mqtt") -> tuple[str, int]:
     if not sep or not port.isdigit() or not 0 < int(port) < 65536:
         raise ConfigError(option, f"{text!r} is not HOST:PORT with a port in 1..65535")
     return host or "127.0.0.1", int(port)
+
+
+def human_lines(*, json_out: bool) -> Callable[[str], None]:
+    """Where a command's human-readable lines go: stdout, or stderr with ``--json``, whose
+    stdout is then the JSON summary alone."""
+    stream = sys.stderr if json_out else sys.stdout
+    return lambda line: print(line, file=stream, flush=True)
 
 
 def int_at_least(low: int) -> Callable[[str], int]:
@@ -32,6 +48,43 @@ def int_at_least(low: int) -> Callable[[str], int]:
             raise argparse.ArgumentTypeError(f"must be >= {low}, not {v}")
         return v
     return parse
+
+
+def unused_dir(path: str | Path, *, option: str, results: tuple[str, ...]) -> Path:
+    """``path``, which must not hold the results of an earlier run: results are never
+    overwritten.
+
+    Args:
+        path: the output directory asked for (it may not exist yet).
+        option: the option or field that named it, for the error.
+        results: the file names an earlier run leaves there (``summary.json``, ``gcs.tlog``).
+
+    Raises:
+        ConfigError: naming ``option``: ``path`` holds one of ``results``.
+    """
+    out = Path(path)
+    taken = [name for name in results if (out / name).exists()]
+    if taken:
+        raise ConfigError(option, f"{out} already holds a run ({taken[0]}); results are never "
+                                  "overwritten: give a new folder")
+    return out
+
+
+def first_free_dir(base: Path, *, option: str) -> Path:
+    """Create and return the first of ``base``, ``base-1``, ``base-2``, ... that does not
+    exist yet (two runs started together never share one).
+
+    Raises:
+        ConfigError: naming ``option``: every name is taken.
+    """
+    for n in range(10_000):
+        folder = base if n == 0 else base.with_name(f"{base.name}-{n}")
+        try:
+            folder.mkdir(parents=True)
+        except FileExistsError:
+            continue
+        return folder
+    raise ConfigError(option, f"every folder {base}-n is taken")
 
 
 def writable_dir(path: str | Path, *, option: str = "--out") -> Path:

@@ -14,11 +14,18 @@ import os
 import re
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from gcs.commands._args import int_at_least, writable_dir
+from gcs.commands._args import (
+    first_free_dir,
+    human_lines,
+    int_at_least,
+    unused_dir,
+    writable_dir,
+)
 from gcs.gcs_config import ROAD_LEVELS, check_level_on_map
 from gcs.progress import ProgressBar, format_duration
 from gcs.settings import load_map, load_settings, read_map_file
@@ -106,7 +113,9 @@ def add_parser(sub: Any) -> None:
                        help="processes (default: every core; 1 runs in this process)")
     where.add_argument("--scheduler", type=_scheduler, metavar="tcp://HOST:PORT",
                        help="send the runs to this Dask distributed scheduler")
-    p.add_argument("--out", metavar="DIR", help="output directory (default runs/campaign)")
+    p.add_argument("--out", metavar="DIR",
+                   help="output directory, which must not hold an earlier campaign's results "
+                        "(default: runs/campaign, or the first free runs/campaign-N)")
     p.add_argument("--traces", action="store_true",
                    help="also write every run's trace CSV and the maps they ran on")
     p.add_argument("--json", action="store_true",
@@ -148,6 +157,25 @@ def _cache_dir(args: argparse.Namespace) -> str | None:
         return str(args.cache)
     env = os.environ.get("PERSENSE_CACHE")
     return env if env else None
+
+
+# What a campaign leaves in its folder; a folder holding one of them is never written again.
+CAMPAIGN_RESULTS = ("summary.json", "runs.csv", "runs.partial.csv", "table2.md")
+
+
+def _output_dir(args: argparse.Namespace, cs: CampaignSettings, section: Any,
+                where: str) -> Path:
+    """Where the campaign writes: ``--out`` or ``campaign.out``, refused when it holds an
+    earlier campaign's results; the embedded default ``runs/campaign`` moves on to the first
+    free ``runs/campaign-N`` instead."""
+    if args.out is not None:
+        return unused_dir(args.out, option="--out", results=CAMPAIGN_RESULTS)
+    if "out" in section:
+        return unused_dir(cs.out, option=f"{where}: campaign.out", results=CAMPAIGN_RESULTS)
+    try:
+        return unused_dir(cs.out, option="--out", results=CAMPAIGN_RESULTS)
+    except ConfigError:
+        return first_free_dir(Path(cs.out), option="--out")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -205,8 +233,10 @@ def run(args: argparse.Namespace) -> int:
     # Every file is written after the last run: a directory that cannot be written must
     # stop the campaign before the first (and is made only once the inputs are valid).
     try:
-        out = writable_dir(cs.out)
+        out = writable_dir(_output_dir(args, cs, settings.section("campaign"), where))
     except ConfigError as exc:
+        if exc.field != "--out":
+            raise
         return _error("--out", exc.reason)
     manhattan = dataclass_from_mapping(ManhattanSpec, settings.map.manhattan, "map.manhattan")
     campaign = Campaign(
@@ -219,11 +249,12 @@ def run(args: argparse.Namespace) -> int:
     )
     runner = (f"Dask scheduler {args.scheduler}" if args.scheduler
               else f"{args.workers or 'every core as'} worker(s)")
-    print(f"campaign: {campaign.n_runs} runs ({len(cs.planners)} planner(s) x "
+    say = human_lines(json_out=args.json)
+    say(f"campaign: {campaign.n_runs} runs ({len(cs.planners)} planner(s) x "
           f"{len(cs.behaviours)} behaviour(s) x {cs.scenarios} scenario(s)"
           f"{f' from index {args.first}' if args.first else ''} x "
           f"{len(cs.levels)} level(s)), {campaign.steps} steps each, seed {cs.seed}, "
-          f"on {maps}, {runner}", flush=True)
+          f"on {maps}, {runner}")
     # The sample run's figures are drawn on the first core the pool leaves idle.
     figures = SampleFigures(campaign, out)
     try:
@@ -238,19 +269,19 @@ def run(args: argparse.Namespace) -> int:
         raise
     summary = summarise(result)
     written = write_outputs(result, out, summary, sample_figures=figures.join())
-    print()
-    print(format_tables(summary))
-    print()
-    print(f"wall time {format_duration(result.wall_s)} ({result.wall_s:.1f} s), median "
-          f"planning step {summary['plan_step_ms_median']:.2f} ms")
+    say("")
+    say(format_tables(summary))
+    say("")
+    say(f"wall time {format_duration(result.wall_s)} ({result.wall_s:.1f} s), median "
+        f"planning step {summary['plan_step_ms_median']:.2f} ms")
     if len(cs.planners) > 1:
         for p in cs.planners:
             steps = np.concatenate([o.plan_step_s for o in result.outcomes
                                     if o.task.planner == p])
-            print(f"  planner {p}: median planning step {float(np.median(steps)) * 1e3:.2f} ms")
+            say(f"  planner {p}: median planning step {float(np.median(steps)) * 1e3:.2f} ms")
     traces = sum(1 for p in written if p.parent.name == "traces")
-    print(f"wrote {len(written) - traces} files to {out}"
-          + (f" and {traces} traces to {out / 'traces'}" if traces else ""))
+    say(f"wrote {len(written) - traces} files to {out}"
+        + (f" and {traces} traces to {out / 'traces'}" if traces else ""))
     if args.json:
         print(json.dumps(json.loads((out / "summary.json").read_text(encoding="utf-8"))))
     return 0

@@ -18,9 +18,7 @@ import dataclasses
 import datetime
 import json
 import math
-import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +26,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gcs.closed_loop_run import ClosedLoopSpec, read_truth_log, run_closed_loop
-from gcs.commands._args import writable_dir
+from gcs.commands._args import (
+    first_free_dir,
+    human_lines,
+    unused_dir,
+    writable_dir,
+)
 from gcs.gcs_config import check_planner_level
 from gcs.settings import load_map, load_settings
 from planner.errors import ConfigError
@@ -80,27 +83,9 @@ def _output_folder(out: str | None) -> Path:
         ConfigError: ``--out`` holds a run.
     """
     if out is not None:
-        taken = [name for name in ("gcs.tlog", "truth.csv") if (Path(out) / name).exists()]
-        if taken:
-            raise ConfigError("--out", f"{out} already holds a run ({taken[0]}); runs are "
-                                       "never overwritten: give a new folder")
-        return Path(out)
-    stamp = Path("runs") / datetime.datetime.now().strftime("%Y%m%dT%H%M%S")
-    for n in range(10_000):
-        folder = stamp if n == 0 else stamp.with_name(f"{stamp.name}-{n}")
-        try:
-            folder.mkdir(parents=True)
-        except FileExistsError:
-            continue
-        return folder
-    raise ConfigError("--out", f"every folder {stamp}-n is taken")
-
-
-def _say(args: argparse.Namespace) -> Callable[[str], None]:
-    """Where the human-readable lines go: stdout, or stderr with ``--json``, whose stdout is
-    then the JSON summary alone."""
-    stream = sys.stderr if args.json else sys.stdout
-    return lambda line: print(line, file=stream, flush=True)
+        return unused_dir(out, option="--out", results=("gcs.tlog", "truth.csv"))
+    stamp = datetime.datetime.now().strftime("%Y%m%dT%H%M%S")
+    return first_free_dir(Path("runs") / stamp, option="--out")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -121,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     if args.faults:
         load_fault_schedule(args.faults, n_uavs=args.uavs)
     out = writable_dir(_output_folder(args.out))
-    say = _say(args)
+    say = human_lines(json_out=args.json)
     spec = ClosedLoopSpec(seed=args.seed, behaviour=args.behaviour, n_uavs=args.uavs,
                           duration=args.duration, config=args.config, faults=args.faults)
     say(f"closed loop: persense sim + persense gcs over loopback UDP, lockstep; "
@@ -178,7 +163,7 @@ def _run_in_process(args: argparse.Namespace) -> int:
                           vehicle=settings.vehicle, record_trace=out is not None)
     wall = time.perf_counter() - started
     ms = float(np.median(result.plan_step_s) * 1e3)
-    say = _say(args)
+    say = human_lines(json_out=args.json)
     say(f"behaviour {args.behaviour}, {args.uavs} UAVs, {result.steps} steps of "
         f"{settings.planner.dt:g} s, level {settings.planner.prediction.level} (in process)")
     say(f"visibility ratio {result.visibility_ratio:.3f}  "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
+import re
 import tomllib
 from pathlib import Path
 
@@ -36,3 +37,35 @@ def test_every_option_has_a_help_text(command: str) -> None:
     parser = sub.choices[command]
     bare = [a.option_strings[0] for a in parser._actions if not a.help]
     assert bare == [], f"persense {command}: options without help: {bare}"
+
+
+# Where each command's synopsis stands: the code block line that starts `persense COMMAND`.
+SYNOPSES = {"gcs": "docs/gcs.md", "demo": "docs/gcs.md", "sim": "docs/simulator.md",
+            "campaign": "docs/campaign.md", "bench": "docs/performance.md"}
+
+
+def synopsis_options(doc: Path, command: str) -> set[str]:
+    """The options of ``persense COMMAND``'s synopsis in ``doc``: its first line and the
+    indented lines that continue it."""
+    lines = doc.read_text(encoding="utf-8").splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(f"persense {command} "))
+    block = [lines[start]]
+    for line in lines[start + 1:]:
+        if not line.startswith(" "):
+            break
+        block.append(line)
+    return set(re.findall(r"(?<![\w-])(--?[a-z][a-z-]*)", " ".join(block)[len(command) + 9:]))
+
+
+@pytest.mark.parametrize("command", sorted(SYNOPSES))
+def test_the_docs_synopsis_lists_every_option_of_the_command(command: str) -> None:
+    sub = next(a for a in build_parser()._actions
+               if isinstance(a, argparse._SubParsersAction))
+    parser = sub.choices[command]
+    actions = [set(a.option_strings) for a in parser._actions
+               if a.option_strings and "--help" not in a.option_strings]
+    documented = synopsis_options(Path(__file__).parents[2] / SYNOPSES[command], command)
+    missing = sorted(min(names) for names in actions if not names & documented)
+    unknown = sorted(documented - set().union(*actions))
+    assert (missing, unknown) == ([], []), (
+        f"persense {command}: in --help only {missing}, in {SYNOPSES[command]} only {unknown}")

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import csv
+import io
 import json
 import platform
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -94,12 +96,14 @@ def test_summary_has_the_issue_s_keys_and_shape(small: Ran) -> None:
                                 "numpy": np.__version__, "scipy": scipy.__version__}
 
 
-def test_json_prints_the_summary_as_the_last_line(small: Ran) -> None:
-    assert json.loads(small.stdout.splitlines()[-1]) == small.summary
+def test_json_prints_the_summary_alone_on_stdout(small: Ran) -> None:
+    # As `persense demo --json`: the table and the progress go to stderr.
+    assert len(small.stdout.splitlines()) == 1
+    assert json.loads(small.stdout) == small.summary
 
 
 def test_table_2_is_printed_with_the_paper_s_rows_and_columns(small: Ran) -> None:
-    lines = small.stdout.splitlines()
+    lines = small.stderr.splitlines()  # --json: the human-readable lines are on stderr
     header = next(line for line in lines if line.startswith("Target's behaviour"))
     assert header.split("  ")[0] == "Target's behaviour"
     assert header.index("No information") < header.index("All information")
@@ -107,6 +111,37 @@ def test_table_2_is_printed_with_the_paper_s_rows_and_columns(small: Ran) -> Non
     row = next(line for line in lines if line.startswith("Decelerating target (DT)"))
     assert f"{s['none']:.2f} ±" in row and f"{s['all']:.2f} ±" in row
     assert "Target's behaviour" in (small.out / "table2.md").read_text()
+
+
+def test_a_folder_holding_a_campaign_is_never_overwritten(small: Ran) -> None:
+    before = {p.name: p.read_bytes() for p in small.out.iterdir() if p.is_file()}
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(sys, "stdout", stdout)
+        m.setattr(sys, "stderr", stderr)
+        status = main(["campaign", *SMALL, "--workers", "1", "--out", str(small.out)])
+    assert status == 2
+    assert stdout.getvalue() == ""
+    assert stderr.getvalue().splitlines() == [
+        f"persense campaign: argument --out: {small.out} already holds a run (summary.json); "
+        "results are never overwritten: give a new folder"]
+    assert {p.name: p.read_bytes() for p in small.out.iterdir() if p.is_file()} == before
+
+
+def test_the_default_folder_moves_on_when_it_holds_a_campaign(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs" / "campaign").mkdir(parents=True)
+    (tmp_path / "runs" / "campaign" / "summary.json").write_text("{}", encoding="utf-8")
+    argv = ["campaign", "--scenarios", "1", "--behaviours", "random", "--levels", "none",
+            "--duration", "4", "--workers", "1", "--seed", "3"]
+    assert main(argv) == 0
+    assert main(argv) == 0
+    assert (tmp_path / "runs" / "campaign" / "summary.json").read_text() == "{}"
+    for n in (1, 2):
+        assert (tmp_path / "runs" / f"campaign-{n}" / "summary.json").is_file()
+    assert f"files to {Path('runs') / 'campaign-2'}" in capsys.readouterr().out
 
 
 def test_runs_csv_has_one_row_per_run(small: Ran) -> None:
