@@ -213,6 +213,7 @@ class _Counters:
     commands_failed: int = 0
     vehicles_lost: int = 0
     vehicles_returned: int = 0
+    vehicles_taken: int = 0  # times another controller took a vehicle out of its guidance mode
     operator_commands: int = 0
     operator_rejected: int = 0
     operator_retained: int = 0  # retained commands, ignored
@@ -283,6 +284,11 @@ class GcsDaemon:
         self.counters = _Counters()
         self.latencies_ms: deque[float] = deque(maxlen=100_000)
         self.paused = False
+        # Vehicles kept out of guidance until an operator resumes them: "pilot" (another
+        # controller, a second ground station, an RC pilot or the autopilot, changed its
+        # mode while it was guided and in contact) or "operator" (a pause of that vehicle
+        # alone). The daemon never fights either.
+        self._released: dict[int, str] = {}
         self._links: list[MavlinkLink] = []
         self._vehicle_link: dict[int, MavlinkLink] = {}
         self._outputs: dict[int, GuidanceOutput] = {}
@@ -409,22 +415,62 @@ class GcsDaemon:
 
     # -- operator controls -----------------------------------------------------------------
 
-    def pause(self) -> None:
-        """Stop guiding; every UAV loiters where it is."""
+    def pause(self, vehicle: int | None = None) -> None:
+        """Stop guiding: every UAV, or only ``vehicle`` (a MAVLink system id), loiters where
+        it is.
+
+        Raises:
+            OperatorCommandError: ``vehicle`` is not a known vehicle.
+        """
+        if vehicle is not None:
+            self._known(vehicle)
+            if self._released.get(vehicle) == "operator":
+                return
+            self._released[vehicle] = "operator"
+            logger.info("vehicle %d paused: to %s, out of planning", vehicle,
+                        self.gcs.safe_mode.upper())
+            self._spawn(self._leave_safe("pause", only=vehicle), f"pause {vehicle}")
+            return
         if self.paused:
             return
         self.paused = True
         logger.info("paused: UAVs to %s", self.gcs.safe_mode.upper())
         self._spawn(self._leave_safe("pause"), "pause")
 
-    def resume(self) -> None:
-        if not self.paused:
+    def resume(self, vehicle: int | None = None) -> None:
+        """Guide again: every UAV (a pause ends, and vehicles another controller took or that
+        were paused alone are handed back), or only ``vehicle``.
+
+        Raises:
+            OperatorCommandError: ``vehicle`` is not a known vehicle, or the whole daemon is
+                paused (resume every vehicle first).
+        """
+        if vehicle is not None:
+            v = self._known(vehicle)
+            if self.paused:
+                raise OperatorCommandError(f"vehicle: every vehicle is paused; resume them all "
+                                           f"before resuming vehicle {vehicle} alone")
+            held = self._released.pop(vehicle, None)
+            logger.info("vehicle %d resumed%s", vehicle,
+                        f" (held by the {held})" if held else "")
+            self._request_guidance_mode(v)
             return
-        self.paused = False
-        self._next_k = None
-        logger.info("resumed")
+        handed_back = sorted(self._released)
+        self._released.clear()
+        if self.paused:
+            self.paused = False
+            self._next_k = None
+        logger.info("resumed%s",
+                    f" (handed back: vehicles {handed_back})" if handed_back else "")
         for v in self.fleet.live():
             self._request_guidance_mode(v)
+
+    def _known(self, vehicle: int) -> VehicleSession:
+        v = self.fleet.vehicles.get(vehicle)
+        if v is None:
+            raise OperatorCommandError(f"vehicle: {vehicle} is not a known vehicle "
+                                       f"(known: {sorted(self.fleet.vehicles)})")
+        return v
 
     def operator(self, payload: bytes | str) -> None:
         """Apply one operator command: ``{"cmd": "pause" | "resume" | "level" | "planner" |
@@ -443,9 +489,9 @@ class GcsDaemon:
         try:
             match command.cmd:
                 case "pause":
-                    self.pause()
+                    self.pause(command.vehicle)
                 case "resume":
-                    self.resume()
+                    self.resume(command.vehicle)
                 case "level":
                     check_level_on_map(str(command.value), self.city, field="level",
                                        map_name="the daemon's map")
@@ -529,7 +575,23 @@ class GcsDaemon:
                 logger.info("vehicle %d: mode %s -> %s", sysid, mode_name(autopilot, old),
                             mode_name(autopilot, new))
                 out = self._outputs.get(sysid)
+                v = self.fleet.vehicles[sysid]
+                if (out is not None and old == guidance_mode(out.profile) and v.live
+                        and not self.paused and sysid not in self._released):
+                    # Not the daemon's doing (its own LOITER comes with a pause): the daemon
+                    # does not fight whoever did it, and waits for an operator's resume.
+                    # (A mode changed while the link was lost, an autopilot failsafe, is
+                    # met by the GUIDED request that greets the vehicle's return.)
+                    self._released[sysid] = "pilot"
+                    self.counters.vehicles_taken += 1
+                    logger.warning("vehicle %d taken out of %s by another controller (now "
+                                   "%s): out of planning until resumed", sysid,
+                                   mode_name(autopilot, old), mode_name(autopilot, new))
                 if out is not None and new == guidance_mode(out.profile):
+                    if self._released.pop(sysid, None) is not None:
+                        logger.info("vehicle %d put back in %s by another controller: "
+                                    "taken back into planning", sysid,
+                                    mode_name(autopilot, new))
                     out.altitude_lost()
                     if not self.paused:
                         self._request_altitude(sysid)
@@ -603,6 +665,8 @@ class GcsDaemon:
         out = []
         for v in self.fleet.live():
             g = self._outputs.get(v.system_id)
+            if v.system_id in self._released:
+                continue
             if g is not None and v.custom_mode == guidance_mode(g.profile):
                 out.append(v)
         return out
@@ -762,7 +826,7 @@ class GcsDaemon:
     def _keepalive(self, sysid: int) -> None:
         out = self._outputs.get(sysid)
         v = self.fleet.vehicles.get(sysid)
-        if out is None or v is None or self.paused or not v.live:
+        if out is None or v is None or self.paused or not v.live or sysid in self._released:
             return
         if out.profile is not Profile.PX4 and v.custom_mode != guidance_mode(out.profile):
             return
@@ -796,7 +860,7 @@ class GcsDaemon:
 
     def _request_guidance_mode(self, v: VehicleSession) -> None:
         out = self._outputs.get(v.system_id)
-        if out is None or out.profile is Profile.PX4:
+        if out is None or out.profile is Profile.PX4 or v.system_id in self._released:
             return  # PX4: requested by the stream once it has run long enough
         request = out.mode_request(v.clock_t, v.custom_mode)
         if request is not None:
@@ -859,11 +923,14 @@ class GcsDaemon:
                                      (float(msg_id), 1e6 / hz), reason=f"{field_.name} stream")
             await self._run_command(sysid, request)
 
-    async def _leave_safe(self, why: str) -> None:
-        """Every live vehicle in its guidance mode to the safe mode (LOITER), concurrently."""
+    async def _leave_safe(self, why: str, *, only: int | None = None) -> None:
+        """Every live vehicle (or only the vehicle ``only``) to the safe mode (LOITER),
+        concurrently."""
         policy = RetryPolicy(timeout_us=round(self.gcs.command_timeout * 1e6 / 2), attempts=2)
         jobs = []
         for v in self.fleet.live():
+            if only is not None and v.system_id != only:
+                continue
             out = self._outputs.get(v.system_id)
             if out is None:
                 continue
@@ -926,6 +993,7 @@ class GcsDaemon:
             uavs.append({
                 "sysid": sysid, "live": v.live, "mode": v.custom_mode,
                 "mode_name": mode_name(v.autopilot, v.custom_mode), "armed": v.armed,
+                "held": self._released.get(sysid),
                 "profile": str(out.profile) if out else None,
                 "altitude_cmd": out.altitude if out else None,
                 "x": _finite(v.x), "y": _finite(v.y), "z": _finite(v.z),

@@ -53,8 +53,8 @@ _DETECTION_FIELDS = frozenset({"target_id", "time_unix_us", "time_boot_ms", "lat
 _VELOCITY_FIELDS = frozenset({"north", "east", "down"})
 _SOURCE_FIELDS = frozenset({"sysid", "compid"})
 _COMMAND_FIELDS: dict[str, frozenset[str]] = {
-    "pause": frozenset({"cmd"}),
-    "resume": frozenset({"cmd"}),
+    "pause": frozenset({"cmd", "vehicle"}),
+    "resume": frozenset({"cmd", "vehicle"}),
     "level": frozenset({"cmd", "level"}),
     "planner": frozenset({"cmd", "planner"}),
     "cue": frozenset({"cmd", "lat", "lon", "vn", "ve", "sigma"}),
@@ -102,12 +102,14 @@ class DetectionDoc:
 class OperatorCommand:
     """An operator command that passed its schema (docs/schemas/cmd.schema.json).
 
-    ``value`` is the ``level`` or ``planner`` name; ``lat``/``lon`` (degrees), ``vn``/``ve``
-    (m/s) and ``sigma`` (m) belong to ``cue``.
+    ``value`` is the ``level`` or ``planner`` name; ``vehicle`` the MAVLink system id a
+    ``pause`` or ``resume`` is for (None: every vehicle); ``lat``/``lon`` (degrees),
+    ``vn``/``ve`` (m/s) and ``sigma`` (m) belong to ``cue``.
     """
 
     cmd: Literal["pause", "resume", "level", "planner", "cue"]
     value: str | None = None
+    vehicle: int | None = None
     lat: float = 0.0
     lon: float = 0.0
     vn: float = 0.0
@@ -241,7 +243,11 @@ def parse_operator_command(payload: bytes | str, *, max_bytes: int = 4096,
     _fields(doc, _COMMAND_FIELDS[cmd], f"cmd {cmd}")
     match cmd:
         case "pause" | "resume":
-            return OperatorCommand(cmd)
+            vehicle = doc.get("vehicle")
+            if vehicle is not None and (isinstance(vehicle, bool) or not isinstance(vehicle, int)
+                                        or not 1 <= vehicle <= 255):
+                raise InputRejected("schema", "vehicle must be a MAVLink system id, 1 to 255")
+            return OperatorCommand(cmd, vehicle=vehicle)
         case "level":
             level = doc.get("level")
             if level not in LEVELS:

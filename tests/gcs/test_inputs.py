@@ -172,6 +172,10 @@ def test_a_cue_with_an_unphysical_sigma_or_speed_is_refused() -> None:
 
 CMD_CASES = [
     ({"cmd": "pause"}, True), ({"cmd": "resume"}, True),
+    ({"cmd": "pause", "vehicle": 1}, True), ({"cmd": "resume", "vehicle": 255}, True),
+    ({"cmd": "resume", "vehicle": 0}, False), ({"cmd": "pause", "vehicle": 256}, False),
+    ({"cmd": "resume", "vehicle": True}, False), ({"cmd": "resume", "vehicle": "1"}, False),
+    ({"cmd": "pause", "vehicle": 1.5}, False),
     ({"cmd": "level", "level": "road"}, True), ({"cmd": "planner", "planner": "cooperative"}, True),
     ({"cmd": "cue", "lat": 40.7, "lon": -74.0}, True),
     ({"cmd": "cue", "lat": -90, "lon": 180, "vn": -100, "ve": 100, "sigma": 100_000}, True),

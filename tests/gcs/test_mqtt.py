@@ -8,13 +8,16 @@ import json
 import logging
 import os
 import signal
-from collections.abc import Callable
+import socket
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
 
 import aiomqtt
 import jsonschema
 import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as M
 
 from gcs.closed_loop_run import ClosedLoopSpec, gcs_command, run_closed_loop, sim_command
 from gcs.daemon import GcsDaemon
@@ -63,6 +66,55 @@ def _modes(doc: dict[str, Any]) -> set[int]:
     return {u["mode"] for u in doc["uavs"]}
 
 
+@contextlib.asynccontextmanager
+async def _daemon_and_simulator(tmp_path: Path, spec: ClosedLoopSpec, broker: str,
+                                *, sim_links: tuple[str, ...] = ()) -> AsyncIterator[None]:
+    """``persense gcs`` (udpin, MQTT at ``broker``) and ``persense sim`` sending to it, as
+    two processes, stopped (SIGTERM, then SIGKILL) on the way out. ``sim_links``: more
+    ``--mavlink`` links of the simulator's."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    ready = tmp_path / "ready.json"
+    procs: list[asyncio.subprocess.Process] = []
+    with contextlib.ExitStack() as logs:
+        gcs_log = logs.enter_context((tmp_path / "gcs.log").open("wb"))
+        sim_log = logs.enter_context((tmp_path / "sim.log").open("wb"))
+        try:
+            gcs = await asyncio.create_subprocess_exec(
+                *gcs_command(spec, mavlink="udpin:127.0.0.1:0", tlog=tmp_path / "g.tlog",
+                             ready=ready), "--mqtt", broker,
+                stderr=gcs_log, env=env)
+            procs.append(gcs)
+            async with asyncio.timeout(WAIT_S):
+                while not ready.exists():
+                    await asyncio.sleep(0.05)
+            udp = json.loads(ready.read_text())["mavlink"][0][1]
+            extra = [arg for link in sim_links for arg in ("--mavlink", link)]
+            sim = await asyncio.create_subprocess_exec(
+                *sim_command(spec, mavlink=f"udpout:127.0.0.1:{udp}",
+                             truth_log=tmp_path / "truth.csv"), *extra,
+                stderr=sim_log, env=env)
+            procs.append(sim)
+            yield
+        finally:
+            for proc in procs:
+                if proc.returncode is None:
+                    with contextlib.suppress(ProcessLookupError):
+                        proc.send_signal(signal.SIGTERM)
+            for proc in procs:
+                try:
+                    async with asyncio.timeout(10.0):
+                        await proc.wait()
+                except TimeoutError:
+                    proc.kill()
+                    await proc.wait()
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
 def test_operator_pause_resume_level_and_retained_status(
         tmp_path: Path, mosquitto: tuple[str, int]) -> None:
     host, port = mosquitto
@@ -70,29 +122,9 @@ def test_operator_pause_resume_level_and_retained_status(
     config.write_text("gcs:\n  wait_for_camera: false\n", encoding="utf-8")
     spec = ClosedLoopSpec(seed=2, duration=200.0, config=str(config), lockstep=False,
                           speed=4.0)
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    ready = tmp_path / "ready.json"
 
     async def main() -> None:
-        procs: list[asyncio.subprocess.Process] = []
-        logs = contextlib.ExitStack()
-        gcs_log = logs.enter_context((tmp_path / "gcs.log").open("wb"))
-        sim_log = logs.enter_context((tmp_path / "sim.log").open("wb"))
-        try:
-            gcs = await asyncio.create_subprocess_exec(
-                *gcs_command(spec, mavlink="udpin:127.0.0.1:0", tlog=tmp_path / "g.tlog",
-                             ready=ready), "--mqtt", f"{host}:{port}",
-                stderr=gcs_log, env=env)
-            procs.append(gcs)
-            async with asyncio.timeout(WAIT_S):
-                while not ready.exists():
-                    await asyncio.sleep(0.05)
-            udp = json.loads(ready.read_text())["mavlink"][0][1]
-            sim = await asyncio.create_subprocess_exec(
-                *sim_command(spec, mavlink=f"udpout:127.0.0.1:{udp}",
-                             truth_log=tmp_path / "truth.csv"),
-                stderr=sim_log, env=env)
-            procs.append(sim)
+        async with _daemon_and_simulator(tmp_path, spec, f"{host}:{port}"):
             async with aiomqtt.Client(hostname=host, port=port) as client:
                 await client.subscribe("persense/status")
                 doc = await _status_until(client, lambda d: len(d["uavs"]) == 2
@@ -110,19 +142,67 @@ def test_operator_pause_resume_level_and_retained_status(
                 await late.subscribe("persense/status")
                 doc = await _status_until(late, lambda d: True)
                 assert doc["level"] == "road"
-        finally:
-            for proc in procs:
-                if proc.returncode is None:
-                    with contextlib.suppress(ProcessLookupError):
-                        proc.send_signal(signal.SIGTERM)
-            for proc in procs:
-                try:
-                    async with asyncio.timeout(10.0):
-                        await proc.wait()
-                except TimeoutError:
-                    proc.kill()
-                    await proc.wait()
-            logs.close()
+
+    asyncio.run(main())
+
+
+def _mode_of(doc: dict[str, Any]) -> dict[int, tuple[int, str | None]]:
+    return {u["sysid"]: (u["mode"], u["held"]) for u in doc["uavs"]}
+
+
+def test_a_vehicle_a_pilot_takes_is_left_to_them_until_handed_back_alone(
+        tmp_path: Path, mosquitto: tuple[str, int]) -> None:
+    """A second ground station switches UAV 1 to LOITER; the daemon leaves it there and
+    guides UAV 2 on; `resume` for vehicle 1 alone hands it back, UAV 2 never leaving GUIDED.
+    A pause of UAV 2 alone then leaves UAV 1 guided."""
+    host, port = mosquitto
+    config = tmp_path / "rt.yaml"
+    config.write_text("gcs:\n  wait_for_camera: false\n", encoding="utf-8")
+    spec = ClosedLoopSpec(seed=2, duration=200.0, config=str(config), lockstep=False,
+                          speed=4.0)
+    pilot_port = _free_udp_port()
+    seen: list[dict[int, tuple[int, str | None]]] = []
+
+    async def status(client: aiomqtt.Client, pred: Callable[[dict[str, Any]], bool]
+                     ) -> dict[str, Any]:
+        def record(doc: dict[str, Any]) -> bool:
+            seen.append(_mode_of(doc))
+            return pred(doc)
+        return await _status_until(client, record)
+
+    async def main() -> None:
+        async with (_daemon_and_simulator(tmp_path, spec, f"{host}:{port}",
+                                          sim_links=(f"udpin:127.0.0.1:{pilot_port}",)),
+                    aiomqtt.Client(hostname=host, port=port) as client):
+            await client.subscribe("persense/status")
+            await status(client, lambda d: _mode_of(d) == {1: (15, None), 2: (15, None)})
+            seen.clear()  # from here on, UAV 2 must stay guided until its own pause
+            pilot = mavutil.mavlink_connection(f"udpout:127.0.0.1:{pilot_port}",
+                                               source_system=200, source_component=190)
+            try:
+                pilot.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0,
+                                         M.MAV_STATE_ACTIVE)
+                pilot.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                            M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 12,
+                                            0, 0, 0, 0, 0)
+            finally:
+                pilot.close()
+            doc = await status(client, lambda d: _mode_of(d)[1] == (12, "pilot"))
+            steps = doc["counters"]["steps"]
+            assert doc["counters"]["vehicles_taken"] == 1
+            # Left alone: ten more planning steps, and UAV 1 is still the pilot's.
+            doc = await status(client, lambda d: d["counters"]["steps"] >= steps + 10)
+            assert _mode_of(doc) == {1: (12, "pilot"), 2: (15, None)}
+            await client.publish("persense/cmd", json.dumps({"cmd": "resume",
+                                                             "vehicle": 1}))
+            await status(client, lambda d: _mode_of(d) == {1: (15, None), 2: (15, None)})
+            assert all(modes[2] == (15, None) for modes in seen)
+            await client.publish("persense/cmd", json.dumps({"cmd": "pause",
+                                                             "vehicle": 2}))
+            doc = await status(client, lambda d: _mode_of(d)[2] == (12, "operator"))
+            assert _mode_of(doc)[1] == (15, None) and not doc["paused"]
+            await client.publish("persense/cmd", json.dumps({"cmd": "resume"}))
+            await status(client, lambda d: _mode_of(d) == {1: (15, None), 2: (15, None)})
 
     asyncio.run(main())
 
