@@ -224,9 +224,14 @@ def test_first_reruns_one_scenario_alone(small: Ran, run_cli: Run) -> None:
 def test_a_dask_scheduler_gives_the_identical_table(small: Ran, run_cli: Run) -> None:
     distributed = pytest.importorskip("distributed")
     # Two threads on one worker: runs of one campaign execute concurrently in one process.
+    # No dashboard, and the scheduler's HTTP server (health routes) on a free port: its
+    # default 8787 is taken by any other Dask on the machine, and the warning that it moved
+    # fails the test.
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
                                   protocol="tcp://", host="127.0.0.1",
-                                  dashboard_address=None) as cluster:
+                                  dashboard_address=None,
+                                  scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                                  ) as cluster:
         address = cluster.scheduler_address
         assert address.startswith("tcp://127.0.0.1:")
         ran = run_cli(*SMALL, "--scheduler", address, name="dask")
