@@ -4,7 +4,7 @@
 # map the simulator flies in.
 
 gcs:
-  mavlink: [udpin:0.0.0.0:14550]   # where `persense sim` (and ArduPlane SITL) send by default
+  mavlink: [udpin:127.0.0.1:14551]   # `persense sim` sends here; 14550 stays QGroundControl's
   profile: auto                # auto (from HEARTBEAT.autopilot) | ardupilot | px4 | position
   vehicles: [1, 2]             # expected sysids; the i-th flies at planner.uav.altitudes[i]
   link_timeout: 3.0            # s without a message: out of planning (logged)

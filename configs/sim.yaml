@@ -7,7 +7,9 @@ sim:
   behaviour: traffic_rules
   seed: 1
   autopilot: ardupilot         # ardupilot (ArduPlane 4.5 GUIDED) | px4 (OFFBOARD)
-  mavlink: [udpout:127.0.0.1:14550]   # QGroundControl / MAVProxy listen here
+  mavlink:                     # every output carries every vehicle
+    - udpout:127.0.0.1:14551   # persense gcs listens here (gcs.mavlink)
+    - udpout:127.0.0.1:14550   # QGroundControl / MAVProxy listen here: watch beside the daemon
   speed: 1.0                   # simulated seconds per wall second (real-time mode)
   duration: 3600.0             # simulated seconds
   lockstep_timeout: 2.0        # wall seconds a lockstep step waits for the setpoints

@@ -135,7 +135,9 @@ class GcsSettings:
             size.
     """
 
-    mavlink: tuple[str, ...] = ("udpin:0.0.0.0:14550",)
+    # Loopback only, and not 14550, the port QGroundControl and MAVProxy take on the same
+    # machine: the simulator sends to both (docs/gcs.md, "Watching alongside the daemon").
+    mavlink: tuple[str, ...] = ("udpin:127.0.0.1:14551",)
     profile: Literal["auto", "ardupilot", "px4", "position"] = "auto"
     vehicles: tuple[int, ...] = ()
     link_timeout: float = 3.0

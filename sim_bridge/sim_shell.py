@@ -360,6 +360,10 @@ async def run_simulator(
                     out.send(i, msg)
             if writer is not None:
                 writer.writerows(sim.truth)
+                # Every step reaches the file: a killed simulator loses none, and a
+                # healthcheck sees the log grow (docker/compose.yaml).
+                assert truth_file is not None
+                truth_file.flush()
             sim.truth.clear()
             reports, sim.reports = sim.reports, []
             if mqtt is not None:

@@ -36,7 +36,8 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--config", help="configuration file (e.g. configs/gcs.yaml)")
     p.add_argument("--map", help="persense map JSON (default: the configured map)")
     p.add_argument("--mavlink", action="append", metavar="URL",
-                   help="link URL (udpin:0.0.0.0:14550, udpout:H:P, tcp:H:P, /dev/ttyUSB0,57600)"
+                   help="link URL (udpin:127.0.0.1:14551, the default; udpout:H:P, tcp:H:P, "
+                        "/dev/ttyUSB0,57600)"
                         "; repeat for more links; replaces gcs.mavlink")
     p.add_argument("--profile", choices=("auto", "ardupilot", "px4", "position"),
                    help="guidance output per autopilot (replaces gcs.profile; auto picks by "

@@ -109,7 +109,9 @@ class SimSection:
     behaviour: str = "traffic_rules"
     seed: int = 1
     autopilot: str = "ardupilot"
-    mavlink: tuple[str, ...] = ("udpout:127.0.0.1:14550",)
+    # The daemon's input (gcs.mavlink's default), then the port QGroundControl and MAVProxy
+    # listen on, so that a newcomer sees the vehicles beside the daemon (docs/simulator.md).
+    mavlink: tuple[str, ...] = ("udpout:127.0.0.1:14551", "udpout:127.0.0.1:14550")
     speed: float = 1.0
     duration: float = 3600.0
     lockstep_timeout: float = 2.0
@@ -162,7 +164,8 @@ def add_parser(sub: Any) -> None:
                         "give the campaign's truth (default sim.seed, 1)")
     p.add_argument("--mavlink", action="append", metavar="URL",
                    help="udpout:HOST:PORT or udpin:HOST:PORT; repeat for more outputs "
-                        "(default udpout:127.0.0.1:14550)")
+                        "(default: udpout:127.0.0.1:14551, where persense gcs listens, and "
+                        "udpout:127.0.0.1:14550, where QGroundControl and MAVProxy listen)")
     p.add_argument("--port-per-vehicle", type=int, metavar="BASE",
                    help="vehicle i on its own port BASE+10*i (scheme and host of --mavlink)")
     p.add_argument("--autopilot", choices=[a.value for a in Autopilot],
