@@ -15,6 +15,7 @@ import datetime
 import json
 import logging
 import math
+import os
 import signal
 import sys
 from pathlib import Path
@@ -142,9 +143,13 @@ def run(args: argparse.Namespace) -> int:
             logging.info("tlog %s", daemon.tlog_path)
             if args.ready_file:
                 addresses = [list(a)[:2] if a else None for a in daemon.local_addresses]
+                ready = Path(args.ready_file)
+                tmp = ready.with_name(ready.name + ".tmp")
                 try:
-                    Path(args.ready_file).write_text(json.dumps({"mavlink": addresses}),
-                                                     encoding="utf-8")
+                    # Renamed into place: whoever waits for the file never reads it half
+                    # written (an empty file between its creation and the write).
+                    tmp.write_text(json.dumps({"mavlink": addresses}), encoding="utf-8")
+                    os.replace(tmp, ready)
                 except OSError as exc:  # e.g. an existing read-only file, which the check passes
                     raise ConfigError("--ready-file", f"cannot write {args.ready_file}: "
                                       f"{exc.strerror or exc}") from None
