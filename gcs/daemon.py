@@ -209,6 +209,7 @@ class _Counters:
     detections_mqtt: int = 0
     detections_dropped: int = 0
     replacements: int = 0
+    setpoints_moved: int = 0  # position setpoints moved inside the operating area
     commands_ok: int = 0
     commands_failed: int = 0
     vehicles_lost: int = 0
@@ -566,7 +567,8 @@ class GcsDaemon:
         self._outputs[sysid] = GuidanceOutput(
             system_id=sysid, component_id=v.component_id, profile=profile,
             origin=self.city.origin, altitude=altitude, r_min=self.planner.uav.r_min,
-            resend_s=self.gcs.setpoint_resend, stream_hz=self.gcs.px4_stream_hz)
+            resend_s=self.gcs.setpoint_resend, stream_hz=self.gcs.px4_stream_hz,
+            fence=self.fence)
         self._spawn(self._request_streams(sysid), f"streams {sysid}")
         if not self.paused:
             self._request_guidance_mode(v)
@@ -709,14 +711,22 @@ class GcsDaemon:
             out = self._outputs[v.system_id]
             if plan.commands:
                 cmd = plan.commands[i]
+                speed = uavs[i].speed
                 safe = self.fence.check_command(x=v.x, y=v.y, psi=v.psi, bank=cmd.bank_angle,
-                                                path=cmd.path)
+                                                path=cmd.path, speed=speed, dt=self.planner.dt)
                 if safe.replaced:
                     self.counters.replacements += 1
                     logger.warning("t=%.1f vehicle %d: command replaced: %s", t_step,
                                    v.system_id, safe.reason)
+                # The setpoint follows the command flown: the replacement's own path.
                 messages, commands = out.plan(t_step, ms, bank=safe.bank,
-                                              position=(v.x, v.y), path=cmd.path)
+                                              position=(v.x, v.y), path=safe.path)
+                if out.setpoint_moved:
+                    self.counters.setpoints_moved += 1
+                    n = self.counters.setpoints_moved
+                    if self._reject_log.logs(n):
+                        logger.warning("t=%.1f vehicle %d: position setpoint moved inside "
+                                       "the operating area (#%d)", t_step, v.system_id, n)
             else:
                 messages, commands = out.hold(t_step, ms), []
             for request in commands:

@@ -26,6 +26,11 @@ Three profiles (``gcs.profile`` in the configuration, or ``auto`` from HEARTBEAT
   rides in the same command; a SET_POSITION_TARGET_GLOBAL_INT with the altitude alone (Plane
   uses only its altitude) marks each step for a lockstep simulator.
 
+Every position setpoint of the ``px4`` and ``position`` profiles is checked against the
+operating area on its own, whatever the command it comes from: a point outside it, or nearer
+its boundary than the envelope's buffer, is moved inside (:meth:`gcs.safety.Geofence.
+setpoint_inside`), so that an autopilot flying to it and loitering about it stays inside.
+
 On exit or pause each UAV is put in a safe mode, LOITER by default (:func:`safe_mode`).
 """
 
@@ -43,6 +48,7 @@ from pymavlink.dialects.v20 import ardupilotmega as dialect
 from planner.geodesy import GeodeticOrigin
 
 from .resolution import f32, position_to_wire, roll_quaternion
+from .safety import Geofence
 
 __all__ = [
     "ARDUPLANE_GUIDED",
@@ -192,6 +198,8 @@ class GuidanceOutput:
             vehicles' clock, which reaches PX4 late by the link's latency, from being refused.
         px4_mode_retry_s: ask for OFFBOARD again only this long after the last request, s
             (a HEARTBEAT period: the accepted switch shows in the next HEARTBEAT).
+        fence: the operating area every position setpoint is kept inside (None: unchecked).
+        setpoint_moved: the last plan's position setpoint was moved inside the area.
     """
 
     system_id: int
@@ -204,6 +212,8 @@ class GuidanceOutput:
     stream_hz: float = 10.0
     px4_prestream_s: float = 1.5
     px4_mode_retry_s: float = 1.0
+    fence: Geofence | None = None
+    setpoint_moved: bool = False
     _bank: float | None = None
     _point: tuple[float, float] | None = None
     _sent_t: float = -math.inf
@@ -222,10 +232,15 @@ class GuidanceOutput:
             t: the step's time on the vehicles' clock, s.
             time_boot_ms: the step's time_boot_ms (a lockstep simulator matches it).
             bank: φ, rad (right turn positive). position: the UAV's (x, y), m.
-            path: (k*, 3) the planned path, map frame, m.
+            path: (k*, 3) the path under ``bank``, map frame, m (the envelope's
+                replacement path when it replaced the command).
         """
         self._bank = bank
-        self._point = point_ahead(position, path, 2.0 * self.r_min)
+        x, y = point_ahead(position, path, 2.0 * self.r_min)
+        self.setpoint_moved = False
+        if self.fence is not None and self.profile is not Profile.ARDUPILOT:
+            x, y, self.setpoint_moved = self.fence.setpoint_inside(x, y)
+        self._point = (x, y)
         self._sent_ms = time_boot_ms
         commands: list[CommandRequest] = []
         if self.profile is Profile.POSITION:

@@ -318,7 +318,8 @@ def run_scenario(
                 if envelope is not None:
                     here = states[i]
                     bank = envelope.check_command(x=here.x, y=here.y, psi=here.psi, bank=bank,
-                                                  path=plan.commands[i].path).bank
+                                                  path=plan.commands[i].path,
+                                                  speed=uavs[i].speed, dt=config.dt).bank
                 veh.set_bank(wire.bank(bank) if wire is not None else bank)
             veh.advance(config.dt)
     cols = trace_columns(n)
