@@ -15,6 +15,7 @@ gcs:
     VFR_HUD: 2.0
     SYSTEM_TIME: 1.0
     HEARTBEAT: 1.0
+    EXTENDED_SYS_STATE: 1.0    # landed_state: a vehicle on the ground leaves planning
   step_grace: 0.25             # s (shell clock) a step waits for every vehicle's report
   wait_for_camera: true        # a step also waits for each CAMERA_TRACKING_GEO_STATUS
   setpoint_resend: 1.5         # s of vehicles' time; ArduPlane drops a forced roll after 3 s

@@ -220,6 +220,7 @@ class _Counters:
     mqtt_errors: int = 0  # messages whose handling failed unexpectedly
     plan_errors: int = 0  # planning steps that raised (skipped, the UAVs held)
     vehicles_grounded: int = 0  # times a guided vehicle was found not above the ground: held
+    vehicles_dropped: int = 0  # times a vehicle went down (disarmed, landed, emergency)
     detections_expired: int = 0  # kept through steps without a ready vehicle, then too old
     status_write_errors: int = 0  # status-file writes that failed (retried each period)
     clock_resets: int = 0
@@ -308,6 +309,8 @@ class GcsDaemon:
         # Guided vehicles whose last state was on the ground (relative_alt <= 0): held,
         # out of the planned set until airborne again (_step).
         self._grounded: set[int] = set()
+        # Vehicles dropped from planning, with why (VehicleSession.down).
+        self._down: dict[int, str] = {}
 
     def _new_session(self, config: PlannerConfig | None = None) -> PlannerSession:
         """A planner session as configured (and, for evaluation, as the campaign seeds it),
@@ -601,13 +604,35 @@ class GcsDaemon:
     # -- the guidance loop -----------------------------------------------------------------
 
     def _guided(self) -> list[VehicleSession]:
-        """Vehicles in planning: live and in their guidance mode (GUIDED, OFFBOARD)."""
+        """Vehicles in planning: live, in their guidance mode (GUIDED, OFFBOARD), and not
+        down (disarmed, on the ground, in emergency: :meth:`_check_down`)."""
         out = []
         for v in self.fleet.live():
             g = self._outputs.get(v.system_id)
-            if g is not None and v.custom_mode == guidance_mode(g.profile):
+            down = self._check_down(v)
+            if g is not None and v.custom_mode == guidance_mode(g.profile) and not down:
                 out.append(v)
         return out
+
+    def _check_down(self, v: VehicleSession) -> bool:
+        """Whether ``v`` is down (:attr:`VehicleSession.down`): dropped from planning, the
+        others planned without it. Each change is logged once and shown in status
+        (``uavs[].dropped``); each drop counts in ``vehicles_dropped``."""
+        sysid = v.system_id
+        reason = v.down
+        if reason != self._down.get(sysid):
+            if reason is None:
+                del self._down[sysid]
+                logger.warning("vehicle %d: armed and flying again; back in planning", sysid)
+            else:
+                first = sysid not in self._down
+                if first:
+                    self.counters.vehicles_dropped += 1
+                self._down[sysid] = reason
+                logger.warning("vehicle %d %s: %s (landed_state %s, system_status %s)", sysid,
+                               "dropped from planning" if first else "still out of planning",
+                               reason, v.landed_state, v.system_status)
+        return reason is not None
 
     def _expire_pending(self, t: float) -> None:
         """Drop the pending detections older than ``detection_max_age`` at vehicles' time
@@ -772,7 +797,7 @@ class GcsDaemon:
     def _keepalive(self, sysid: int) -> None:
         out = self._outputs.get(sysid)
         v = self.fleet.vehicles.get(sysid)
-        if out is None or v is None or self.paused or not v.live:
+        if out is None or v is None or self.paused or not v.live or self._check_down(v):
             return
         if out.profile is not Profile.PX4 and v.custom_mode != guidance_mode(out.profile):
             return
@@ -941,6 +966,11 @@ class GcsDaemon:
                 "x": _finite(v.x), "y": _finite(v.y), "z": _finite(v.z),
                 "heading_deg": _finite(math.degrees(v.psi)), "airspeed": v.airspeed,
                 "t": _finite(v.clock_t),
+                "planned": (v.live and out is not None and not self.paused
+                            and v.custom_mode == guidance_mode(out.profile)
+                            and sysid not in self._down and sysid not in self._grounded),
+                "dropped": self._down.get(sysid),
+                "system_status": v.system_status, "landed_state": v.landed_state,
             })
         lat_ms = sorted(self.latencies_ms)
         links = [link.stats for link in self._links]

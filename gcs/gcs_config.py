@@ -48,6 +48,7 @@ class StreamRequest:
     VFR_HUD: float = 2.0
     SYSTEM_TIME: float = 1.0
     HEARTBEAT: float = 1.0
+    EXTENDED_SYS_STATE: float = 1.0  # landed_state: a vehicle on the ground leaves planning
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -2,8 +2,9 @@
 
 A :class:`Fleet` discovers a vehicle by its HEARTBEAT and keeps, per system id, what the
 planner needs: the map-frame position (GLOBAL_POSITION_INT through the map's geodetic
-origin), the heading (ATTITUDE.yaw), the airspeed (VFR_HUD), the mode and armed state
-(HEARTBEAT), the boot epoch (SYSTEM_TIME) and when it was last heard. The vehicles' clock is
+origin), the heading (ATTITUDE.yaw), the airspeed (VFR_HUD), the mode, armed state and
+system status (HEARTBEAT), the landed state (EXTENDED_SYS_STATE), the boot epoch
+(SYSTEM_TIME) and when it was last heard. The vehicles' clock is
 ``time_boot_ms``; the shell's monotonic clock (``now``, s) judges link loss. Nothing here
 reads a clock or touches a socket.
 
@@ -81,6 +82,8 @@ class VehicleSession:
         autopilot: HEARTBEAT.autopilot (MAV_AUTOPILOT_ARDUPILOTMEGA = 3, MAV_AUTOPILOT_PX4 = 12).
         vehicle_type: HEARTBEAT.type (MAV_TYPE_FIXED_WING = 1).
         custom_mode: the autopilot's mode number; armed: HEARTBEAT base_mode SAFETY_ARMED.
+        system_status: HEARTBEAT.system_status (MAV_STATE; None until heard).
+        landed_state: EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE; None until heard).
         x, y, z: map frame, m (z = relative_alt); position_t: its time_boot_ms in s.
         psi: heading from north, clockwise, rad; attitude_t: its time_boot_ms in s.
         airspeed: VFR_HUD.airspeed, m/s (None until heard).
@@ -98,6 +101,8 @@ class VehicleSession:
     vehicle_type: int
     custom_mode: int = 0
     armed: bool = False
+    system_status: int | None = None
+    landed_state: int | None = None
     x: float = math.nan
     y: float = math.nan
     z: float = math.nan
@@ -110,6 +115,21 @@ class VehicleSession:
     live: bool = True
     camera_t: float = -math.inf
     camera_every_frame: bool = True
+
+    @property
+    def down(self) -> str | None:
+        """Why this vehicle cannot be guided, or None: disarmed (its motor stopped: it
+        glides down, or stands on the ground), on the ground (EXTENDED_SYS_STATE), in
+        emergency (HEARTBEAT system_status MAV_STATE_EMERGENCY: "lost control ... and going
+        down"; ArduPlane's crash detection reports it)."""
+        reasons = []
+        if not self.armed:
+            reasons.append("disarmed")
+        if self.landed_state == M.MAV_LANDED_STATE_ON_GROUND:
+            reasons.append("on the ground")
+        if self.system_status == M.MAV_STATE_EMERGENCY:
+            reasons.append("emergency")
+        return ", ".join(reasons) or None
 
     @property
     def has_state(self) -> bool:
@@ -239,6 +259,7 @@ class Fleet:
                 events.append(ModeChanged(sysid, v.custom_mode, int(msg.custom_mode)))
                 v.custom_mode = int(msg.custom_mode)
             v.armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+            v.system_status = int(msg.system_status)
         if v is None:
             if name == "FOLLOW_TARGET":
                 return [*events, *self._cue(sysid, msg)]
@@ -262,6 +283,9 @@ class Fleet:
             case "VFR_HUD":
                 if math.isfinite(msg.airspeed) and 0.0 <= msg.airspeed < 1000.0:
                     v.airspeed = float(msg.airspeed)
+            case "EXTENDED_SYS_STATE":
+                if 0 <= msg.landed_state <= M.MAV_LANDED_STATE_LANDING:  # MAV_LANDED_STATE
+                    v.landed_state = int(msg.landed_state)
             case "SYSTEM_TIME":
                 if msg.time_unix_usec > 0:
                     v.boot_unix_us = int(msg.time_unix_usec) - int(msg.time_boot_ms) * 1000

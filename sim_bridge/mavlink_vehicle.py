@@ -105,6 +105,7 @@ _STREAMABLE = {
     "SYSTEM_TIME": M.MAVLINK_MSG_ID_SYSTEM_TIME,
     "GPS_RAW_INT": M.MAVLINK_MSG_ID_GPS_RAW_INT,
     "ATTITUDE": M.MAVLINK_MSG_ID_ATTITUDE,
+    "EXTENDED_SYS_STATE": M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
     "GLOBAL_POSITION_INT": M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
     "VFR_HUD": M.MAVLINK_MSG_ID_VFR_HUD,
     "HOME_POSITION": M.MAVLINK_MSG_ID_HOME_POSITION,
@@ -152,6 +153,7 @@ class StreamRates:
     GLOBAL_POSITION_INT: float = 4.0
     VFR_HUD: float = 2.0
     HOME_POSITION: float = 0.2
+    EXTENDED_SYS_STATE: float = 1.0
 
     def intervals(self) -> dict[str, float]:
         """Message name -> interval, s (inf when disabled)."""
@@ -332,7 +334,11 @@ class SimVehicle:
 
     @property
     def holds_lockstep(self) -> bool:
-        """True in GUIDED (ArduPilot) or OFFBOARD (PX4): the lockstep clock waits for us."""
+        """True in GUIDED (ArduPilot) or OFFBOARD (PX4): the lockstep clock waits for us.
+        A disarmed vehicle (gliding down, or on the ground) holds no one: nothing it is
+        sent changes its flight."""
+        if not self.armed or self.landed:
+            return False
         if self.autopilot is Autopilot.PX4:
             return self.custom_mode == PX4_OFFBOARD
         return self.custom_mode == GUIDED
@@ -926,7 +932,10 @@ class SimVehicle:
                     base |= M.MAV_MODE_FLAG_GUIDED_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
                 ap = (M.MAV_AUTOPILOT_PX4 if self.autopilot is Autopilot.PX4
                       else M.MAV_AUTOPILOT_ARDUPILOTMEGA)
-                status = M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
+                # GCS_MAVLINK_Plane::vehicle_system_status(): a crashed plane is
+                # EMERGENCY. Disarmed in flight, the aircraft glides to the ground: "in
+                # mayday and going down" (MAV_STATE), and on it, crashed.
+                status = M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_EMERGENCY
                 return M.MAVLink_heartbeat_message(
                     M.MAV_TYPE_FIXED_WING, ap, base, self.custom_mode, status, 3)
             case "SYS_STATUS":
@@ -955,6 +964,12 @@ class SimVehicle:
                 return M.MAVLink_vfr_hud_message(
                     v, v, round(hdg_deg) % 360, round(self.throttle) if self.armed else 0,
                     amsl, vz_up)
+            case "EXTENDED_SYS_STATE":
+                # GCS_MAVLINK_Plane::landed_state(): IN_AIR while flying, else ON_GROUND;
+                # vtol_state UNDEFINED for a plane that is not a QuadPlane.
+                landed = (M.MAV_LANDED_STATE_ON_GROUND if self.landed
+                          else M.MAV_LANDED_STATE_IN_AIR)
+                return M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, landed)
             case "HOME_POSITION":
                 o = self.origin
                 return M.MAVLink_home_position_message(

@@ -287,7 +287,13 @@ class Simulator:
         ts = self.target.state
         states = [v.airframe.state for v in self.vehicles]
         uav_xyz = np.array([[s.x, s.y, s.z] for s in states])
-        seen = self.visibility.visible(uav_xyz, np.broadcast_to([ts.x, ts.y], (n, 2)))
+        # A camera on the ground (a UAV that came down) sees nothing; Eq. 45 is for UAVs
+        # above it.
+        up = (uav_xyz[:, 2] > 0.0) & np.array([not v.landed for v in self.vehicles])
+        seen = np.zeros(n, dtype=bool)
+        if up.any():
+            seen[up] = self.visibility.visible(uav_xyz[up],
+                                               np.broadcast_to([ts.x, ts.y], (int(up.sum()), 2)))
         # Drawn for every UAV at every step, seen or not, as run_scenario does.
         eps = self._noise.normal(0.0, self.sigma, size=(n, 2))
         cam = self.config.camera
@@ -348,8 +354,9 @@ class Simulator:
         for i, v in enumerate(self.vehicles):
             out += [(i, m) for m in v.telemetry_due(t)]
             v.control(t)
-            v.airframe.advance(h)
-            v.after_advance()
+            if not v.landed:  # on the ground it stays where it came down
+                v.airframe.advance(h)
+                v.after_advance()
         self._tick += 1
         if self._tick % self.ticks_per_step == 0:
             self.target.step(self.dt)

@@ -93,6 +93,7 @@ def test_forced_disarm_in_flight_and_rearm(world: World) -> None:
     assert w.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == M.MAV_RESULT_ACCEPTED
     hb = _last(w, w.run(1.0), "HEARTBEAT")
     assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.system_status == M.MAV_STATE_EMERGENCY  # motor stopped, going down
     assert w.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == M.MAV_RESULT_ACCEPTED
     assert w.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
     assert _last(w, w.run(1.0), "HEARTBEAT").base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
