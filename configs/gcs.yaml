@@ -29,6 +29,7 @@ gcs:
   planner_seed: 0
   tlog_dir: runs               # gcs-<time>.tlog; a taken name becomes gcs-<time>-1.tlog, ...
   tlog_max_bytes: 67108864     # 64 MiB per segment
+  tlog_buffer_bytes: 16777216  # 16 MiB of records kept while the tlog cannot be written
   mqtt:
     host: null                 # e.g. 127.0.0.1; null: no broker
     port: 1883

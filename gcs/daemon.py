@@ -342,7 +342,7 @@ class GcsDaemon:
             # Never overwrite: a taken name (a restart, two daemons in the same second)
             # becomes the next free NAME-n.tlog (docs/gcs.md, "Telemetry log").
             self._tlog = TlogWriter(self.tlog_path, max_bytes=self.gcs.tlog_max_bytes,
-                                    unique=True)
+                                    max_pending_bytes=self.gcs.tlog_buffer_bytes, unique=True)
         except OSError as exc:
             raise ConfigError("tlog", f"cannot create {self.tlog_path}: "
                                       f"{exc.strerror or exc}") from None
@@ -395,7 +395,11 @@ class GcsDaemon:
             finally:
                 await self._stack.aclose()
                 if self._tlog is not None:
-                    self._tlog.close()
+                    tlog = self._tlog
+                    tlog.close()
+                    logger.info("tlog %s: %d records, %d of them dropped, %d failed writes",
+                                self.tlog_path, tlog.records_written, tlog.records_dropped,
+                                tlog.write_errors)
                 if self.visibility_cache is not None:
                     self.visibility_cache.save(self.visibility)
 
@@ -975,6 +979,7 @@ class GcsDaemon:
         lat_ms = sorted(self.latencies_ms)
         links = [link.stats for link in self._links]
         tracker = self.session.tracker
+        tlog = self._tlog
         return {
             "time_unix": time.time(),
             "vehicles_t": _finite(self.fleet.clock_t()),
@@ -998,8 +1003,14 @@ class GcsDaemon:
                 "packets_rejected": sum(s.codec.rejected_total for s in links),
                 "packets_rejected_by_reason": _by_reason(links),
                 "packets_sent": sum(s.codec.packets_sent for s in links),
+                # A tlog that cannot be written (disk full) never stops guidance: failed
+                # writes, records waiting in memory for space, and records lost.
+                "tlog_write_errors": tlog.write_errors if tlog is not None else 0,
+                "tlog_pending_bytes": tlog.pending_bytes if tlog is not None else 0,
+                "tlog_records_dropped": tlog.records_dropped if tlog is not None else 0,
             },
             "tlog": str(self.tlog_path),
+            "tlog_error": tlog.error if tlog is not None else None,
         }
 
     def _write_status(self) -> None:

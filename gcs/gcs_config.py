@@ -133,7 +133,8 @@ class GcsSettings:
         safe_mode: what UAVs are left in on exit or pause (LOITER).
         planner_seed: the planner session's seed.
         tlog_dir: where the run's tlog goes (``--tlog`` overrides); tlog_max_bytes: segment
-            size.
+            size; tlog_buffer_bytes: the newest records kept in memory while the tlog cannot
+            be written (disk full), bytes; older ones are dropped and counted.
     """
 
     mavlink: tuple[str, ...] = ("udpin:0.0.0.0:14550",)
@@ -155,6 +156,7 @@ class GcsSettings:
     planner_seed: int = 0
     tlog_dir: str = "runs"
     tlog_max_bytes: int = 64 * 1024 * 1024
+    tlog_buffer_bytes: int = 16 * 1024 * 1024
     mqtt: MqttSettings = field(default_factory=MqttSettings)
     geofence: GeofenceSettings = field(default_factory=GeofenceSettings)
     signing: SigningSettings = field(default_factory=SigningSettings)
@@ -199,6 +201,9 @@ class GcsSettings:
             raise ConfigError("gcs.signing.unsigned_message_ids", "message ids are 0..2^24-1")
         if self.tlog_max_bytes < 1:
             raise ConfigError("gcs.tlog_max_bytes", "must be >= 1 (bytes per tlog segment)")
+        if self.tlog_buffer_bytes < 1:
+            raise ConfigError("gcs.tlog_buffer_bytes", "must be >= 1 (bytes of tlog records "
+                                                      "kept while the log cannot be written)")
         if self.planner_seed < 0:
             raise ConfigError("gcs.planner_seed", "must be >= 0 (a numpy SeedSequence seed)")
         _check_geofence(self.geofence)

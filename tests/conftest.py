@@ -186,3 +186,36 @@ def mosquitto(broker: Callable[..., Broker]) -> tuple[str, int]:
     """A real anonymous mosquitto broker on a free loopback port."""
     b = broker()
     return b.host, b.port
+
+
+@pytest.fixture
+def small_tmpfs(tmp_path: Path) -> Iterator[Path]:
+    """A 1 MiB tmpfs mounted for the test (a disk the test can fill), unmounted after it.
+    Skipped when not root or when the mount fails (no CAP_SYS_ADMIN, e.g. in a container)."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    where = tmp_path / "tmpfs"
+    where.mkdir()
+    mount = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(where)],
+                           capture_output=True, text=True, timeout=30)
+    if mount.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs: {mount.stderr.strip()}")
+    try:
+        yield where
+    finally:
+        if subprocess.run(["umount", str(where)], capture_output=True, timeout=30).returncode:
+            subprocess.run(["umount", "-l", str(where)], capture_output=True, timeout=30)
+
+
+def fill_disk(directory: Path, *, leave: int) -> Path:
+    """A file that fills ``directory``'s file system up to ``leave`` bytes (whole pages)."""
+    filler = directory / "filler"
+    block = b"\0" * 4096
+    with filler.open("wb", buffering=0) as f:
+        while True:
+            try:
+                f.write(block)
+            except OSError:
+                break
+    os.truncate(filler, max(0, filler.stat().st_size - leave))
+    return filler

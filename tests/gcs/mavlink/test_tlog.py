@@ -266,3 +266,32 @@ def test_close_is_idempotent_and_writes_after_close_fail(tmp_path: Path) -> None
 def test_negative_timestamp_is_refused(tmp_path: Path) -> None:
     with TlogWriter(tmp_path / "neg.tlog") as log, pytest.raises(ValueError, match=">= 0"):
         log.write(b"", t_us=-1)
+
+
+def test_a_full_disk_keeps_the_newest_records_and_writing_resumes(small_tmpfs: Path) -> None:
+    from tests.conftest import fill_disk
+
+    filler = fill_disk(small_tmpfs, leave=4096)  # one page left
+    path = small_tmpfs / "flight.tlog"
+    records = conversation(400)
+    bound = 2000
+    log = TlogWriter(path, flush_interval_us=0, max_pending_bytes=bound)
+    for t, frame in records:
+        log.write(frame, t_us=t)  # never raises, though the disk is full
+    assert log.write_errors > 0 and log.error is not None and "No space left" in log.error
+    assert path.stat().st_size == 4096  # the page, ending inside a record
+    assert log.records_dropped > 0 and 0 < log.pending_bytes <= bound + 100
+    filler.unlink()  # space returns: the next flush writes what waits
+    assert log.flush_if_due(records[-1][0] + 1)
+    assert log.error is None and log.pending_bytes == 0
+    log.close()
+    kept = [r.t_us for r in read_tlog(path)]
+    sent = [t for t, _ in records]
+    # Whole records only; the first ones up to the full page (the one it cut completed),
+    # then, after the dropped ones, the newest, to the last.
+    assert len(kept) + log.records_dropped == len(records)
+    head = next(i for i, t in enumerate(kept) if t != sent[i])
+    assert kept[:head] == sent[:head] and kept[head:] == sent[-(len(kept) - head):]
+    newest = sum(8 + len(frame) for _, frame in records[-(len(kept) - head):])
+    assert bound - 100 <= newest <= bound + 100  # the memory held the newest `bound` bytes
+    assert sum(len(read_with_mavutil(p)) for p in log.segments) == len(kept)
