@@ -15,6 +15,7 @@ gcs:
     VFR_HUD: 2.0
     SYSTEM_TIME: 1.0
     HEARTBEAT: 1.0
+    EXTENDED_SYS_STATE: 1.0    # landed_state: a vehicle on the ground leaves planning
   step_grace: 0.25             # s (shell clock) a step waits for every vehicle's report
   wait_for_camera: true        # a step also waits for each CAMERA_TRACKING_GEO_STATUS
   setpoint_resend: 1.5         # s of vehicles' time; ArduPlane drops a forced roll after 3 s
@@ -28,6 +29,7 @@ gcs:
   planner_seed: 0
   tlog_dir: runs               # gcs-<time>.tlog; a taken name becomes gcs-<time>-1.tlog, ...
   tlog_max_bytes: 67108864     # 64 MiB per segment
+  tlog_buffer_bytes: 16777216  # 16 MiB of records kept while the tlog cannot be written
   mqtt:
     host: null                 # e.g. 127.0.0.1; null: no broker
     port: 1883

@@ -209,6 +209,7 @@ class _Counters:
     detections_mqtt: int = 0
     detections_dropped: int = 0
     replacements: int = 0
+    setpoints_moved: int = 0  # position setpoints moved inside the operating area
     commands_ok: int = 0
     commands_failed: int = 0
     vehicles_lost: int = 0
@@ -220,6 +221,7 @@ class _Counters:
     mqtt_errors: int = 0  # messages whose handling failed unexpectedly
     plan_errors: int = 0  # planning steps that raised (skipped, the UAVs held)
     vehicles_grounded: int = 0  # times a guided vehicle was found not above the ground: held
+    vehicles_dropped: int = 0  # times a vehicle went down (disarmed, landed, emergency)
     detections_expired: int = 0  # kept through steps without a ready vehicle, then too old
     status_write_errors: int = 0  # status-file writes that failed (retried each period)
     clock_resets: int = 0
@@ -313,6 +315,8 @@ class GcsDaemon:
         # Guided vehicles whose last state was on the ground (relative_alt <= 0): held,
         # out of the planned set until airborne again (_step).
         self._grounded: set[int] = set()
+        # Vehicles dropped from planning, with why (VehicleSession.down).
+        self._down: dict[int, str] = {}
 
     def _new_session(self, config: PlannerConfig | None = None) -> PlannerSession:
         """A planner session as configured (and, for evaluation, as the campaign seeds it),
@@ -344,7 +348,7 @@ class GcsDaemon:
             # Never overwrite: a taken name (a restart, two daemons in the same second)
             # becomes the next free NAME-n.tlog (docs/gcs.md, "Telemetry log").
             self._tlog = TlogWriter(self.tlog_path, max_bytes=self.gcs.tlog_max_bytes,
-                                    unique=True)
+                                    max_pending_bytes=self.gcs.tlog_buffer_bytes, unique=True)
         except OSError as exc:
             raise ConfigError("tlog", f"cannot create {self.tlog_path}: "
                                       f"{exc.strerror or exc}") from None
@@ -397,7 +401,11 @@ class GcsDaemon:
             finally:
                 await self._stack.aclose()
                 if self._tlog is not None:
-                    self._tlog.close()
+                    tlog = self._tlog
+                    tlog.close()
+                    logger.info("tlog %s: %d records, %d of them dropped, %d failed writes",
+                                self.tlog_path, tlog.records_written, tlog.records_dropped,
+                                tlog.write_errors)
                 if self.visibility_cache is not None:
                     self.visibility_cache.save(self.visibility)
 
@@ -628,7 +636,8 @@ class GcsDaemon:
         self._outputs[sysid] = GuidanceOutput(
             system_id=sysid, component_id=v.component_id, profile=profile,
             origin=self.city.origin, altitude=altitude, r_min=self.planner.uav.r_min,
-            resend_s=self.gcs.setpoint_resend, stream_hz=self.gcs.px4_stream_hz)
+            resend_s=self.gcs.setpoint_resend, stream_hz=self.gcs.px4_stream_hz,
+            fence=self.fence)
         self._spawn(self._request_streams(sysid), f"streams {sysid}")
         if not self.paused:
             self._request_guidance_mode(v)
@@ -661,15 +670,37 @@ class GcsDaemon:
     # -- the guidance loop -----------------------------------------------------------------
 
     def _guided(self) -> list[VehicleSession]:
-        """Vehicles in planning: live and in their guidance mode (GUIDED, OFFBOARD)."""
+        """Vehicles in planning: live, in their guidance mode (GUIDED, OFFBOARD), and not
+        down (disarmed, on the ground, in emergency: :meth:`_check_down`)."""
         out = []
         for v in self.fleet.live():
             g = self._outputs.get(v.system_id)
+            down = self._check_down(v)
             if v.system_id in self._released:
                 continue
-            if g is not None and v.custom_mode == guidance_mode(g.profile):
+            if g is not None and v.custom_mode == guidance_mode(g.profile) and not down:
                 out.append(v)
         return out
+
+    def _check_down(self, v: VehicleSession) -> bool:
+        """Whether ``v`` is down (:attr:`VehicleSession.down`): dropped from planning, the
+        others planned without it. Each change is logged once and shown in status
+        (``uavs[].dropped``); each drop counts in ``vehicles_dropped``."""
+        sysid = v.system_id
+        reason = v.down
+        if reason != self._down.get(sysid):
+            if reason is None:
+                del self._down[sysid]
+                logger.warning("vehicle %d: armed and flying again; back in planning", sysid)
+            else:
+                first = sysid not in self._down
+                if first:
+                    self.counters.vehicles_dropped += 1
+                self._down[sysid] = reason
+                logger.warning("vehicle %d %s: %s (landed_state %s, system_status %s)", sysid,
+                               "dropped from planning" if first else "still out of planning",
+                               reason, v.landed_state, v.system_status)
+        return reason is not None
 
     def _expire_pending(self, t: float) -> None:
         """Drop the pending detections older than ``detection_max_age`` at vehicles' time
@@ -773,14 +804,22 @@ class GcsDaemon:
             out = self._outputs[v.system_id]
             if plan.commands:
                 cmd = plan.commands[i]
+                speed = uavs[i].speed
                 safe = self.fence.check_command(x=v.x, y=v.y, psi=v.psi, bank=cmd.bank_angle,
-                                                path=cmd.path)
+                                                path=cmd.path, speed=speed, dt=self.planner.dt)
                 if safe.replaced:
                     self.counters.replacements += 1
                     logger.warning("t=%.1f vehicle %d: command replaced: %s", t_step,
                                    v.system_id, safe.reason)
+                # The setpoint follows the command flown: the replacement's own path.
                 messages, commands = out.plan(t_step, ms, bank=safe.bank,
-                                              position=(v.x, v.y), path=cmd.path)
+                                              position=(v.x, v.y), path=safe.path)
+                if out.setpoint_moved:
+                    self.counters.setpoints_moved += 1
+                    n = self.counters.setpoints_moved
+                    if self._reject_log.logs(n):
+                        logger.warning("t=%.1f vehicle %d: position setpoint moved inside "
+                                       "the operating area (#%d)", t_step, v.system_id, n)
             else:
                 messages, commands = out.hold(t_step, ms), []
             for request in commands:
@@ -826,7 +865,8 @@ class GcsDaemon:
     def _keepalive(self, sysid: int) -> None:
         out = self._outputs.get(sysid)
         v = self.fleet.vehicles.get(sysid)
-        if out is None or v is None or self.paused or not v.live or sysid in self._released:
+        if (out is None or v is None or self.paused or not v.live or sysid in self._released
+                or self._check_down(v)):
             return
         if out.profile is not Profile.PX4 and v.custom_mode != guidance_mode(out.profile):
             return
@@ -999,10 +1039,17 @@ class GcsDaemon:
                 "x": _finite(v.x), "y": _finite(v.y), "z": _finite(v.z),
                 "heading_deg": _finite(math.degrees(v.psi)), "airspeed": v.airspeed,
                 "t": _finite(v.clock_t),
+                "planned": (v.live and out is not None and not self.paused
+                            and v.custom_mode == guidance_mode(out.profile)
+                            and sysid not in self._down and sysid not in self._grounded
+                            and sysid not in self._released),
+                "dropped": self._down.get(sysid),
+                "system_status": v.system_status, "landed_state": v.landed_state,
             })
         lat_ms = sorted(self.latencies_ms)
         links = [link.stats for link in self._links]
         tracker = self.session.tracker
+        tlog = self._tlog
         return {
             "time_unix": time.time(),
             "vehicles_t": _finite(self.fleet.clock_t()),
@@ -1026,8 +1073,14 @@ class GcsDaemon:
                 "packets_rejected": sum(s.codec.rejected_total for s in links),
                 "packets_rejected_by_reason": _by_reason(links),
                 "packets_sent": sum(s.codec.packets_sent for s in links),
+                # A tlog that cannot be written (disk full) never stops guidance: failed
+                # writes, records waiting in memory for space, and records lost.
+                "tlog_write_errors": tlog.write_errors if tlog is not None else 0,
+                "tlog_pending_bytes": tlog.pending_bytes if tlog is not None else 0,
+                "tlog_records_dropped": tlog.records_dropped if tlog is not None else 0,
             },
             "tlog": str(self.tlog_path),
+            "tlog_error": tlog.error if tlog is not None else None,
         }
 
     def _write_status(self) -> None:
