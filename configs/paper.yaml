@@ -50,15 +50,12 @@ planner:
       decelerating_weight: 1.0
       high_turn_ratio_weight: 1.0
       decelerating_ahead: true  # the decelerating pattern speaks of the next node only
-      speed_sigma: 0.0         # m/s; > 0: each sample drives at its own speed
       record_prior: false      # true: manoeuvres weighted by their frequency in the record
       midblock_uturn_prob: null  # null: as prediction.midblock_uturn_prob
       negative_information: false  # true: while lost, drop samples a UAV would have seen
       road_heading: false      # true: start from the latest detections' segment and direction
       road_hedge: 0.0          # eps > 0 at level all: plan on (1 - eps)*P_all + eps*P_road
       n_sim: null              # null: as prediction.n_sim
-      decision_distance: null  # m; with braking, brake for a node over at most this much road
-      speed_cap: false         # true: the samples drive no faster than v_T,max
   guidance:
     planner: paper
     rate_fractions: [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]  # paper: Eq. 49

@@ -144,9 +144,6 @@ class CooperativePredictionParams:
             earlier, and nothing about the intersections after the next. Ours: on; on
             220 paired closed-loop runs at level all it raised the visibility by 0.013
             (decelerating target 0.028; docs/cooperative.md).
-        speed_sigma: at the dynamics and all levels each sample drives at its own constant
-            speed, the estimate's plus N(0, speed_sigma²), clipped to [V3, v_T,max], m/s
-            (0: every sample at the estimate's speed, as section 4).
         record_prior: at level all, each manoeuvre's probability at an intersection is
             multiplied by 4·(n_x + 1)/(n + 4), its Laplace-smoothed frequency among the n
             passages of the record, before the patterns refine the PMF (renormalised).
@@ -174,14 +171,6 @@ class CooperativePredictionParams:
             (docs/cooperative.md).
         n_sim: N_sim of this mode's predictor (None: ``prediction.n_sim``). Ours: None;
             200 measured −0.009 ± 0.004 over the same 200 paired runs.
-        decision_distance: with ``braking``, a target commits to its manoeuvre at most this
-            far before an intersection, m, so Eq. 27 is evaluated at the slowest speed it
-            reaches braking over min(road ahead, decision_distance) (None: over the whole
-            road ahead, every later intersection getting its whole block). A target at
-            24 m/s then turns at later intersections but never U-turns there.
-        speed_cap: at the dynamics and all levels the samples drive no faster than
-            v_T,max (``TargetParams.v_max``): the tracking filter's speed overshoots it for
-            a few seconds after a turn or a jump of the detections, and the target cannot.
     """
 
     braking: bool = True
@@ -190,15 +179,12 @@ class CooperativePredictionParams:
     decelerating_weight: float = 1.0
     high_turn_ratio_weight: float = 1.0
     decelerating_ahead: bool = True
-    speed_sigma: float = 0.0
     record_prior: bool = False
     midblock_uturn_prob: float | None = None
     negative_information: bool = False
     road_heading: bool = False
     road_hedge: float = 0.0
     n_sim: int | None = None
-    decision_distance: float | None = None
-    speed_cap: bool = False
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -466,19 +452,12 @@ def _validate_cooperative_prediction(c: CooperativePredictionParams) -> None:
     if u is not None and not (math.isfinite(u) and 0.0 <= u <= 1.0):
         raise ConfigError("prediction.cooperative.midblock_uturn_prob",
                           f"must be in [0, 1] or null, not {u!r}")
-    if not (math.isfinite(c.speed_sigma) and c.speed_sigma >= 0.0):
-        raise ConfigError("prediction.cooperative.speed_sigma",
-                          f"must be a finite number >= 0, not {c.speed_sigma!r}")
     if c.n_sim is not None and not 1 <= c.n_sim <= MAX_N_SIM:
         raise ConfigError("prediction.cooperative.n_sim",
                           f"must be in 1..{MAX_N_SIM} or null, not {brief_repr(c.n_sim)}")
     if not (math.isfinite(c.road_hedge) and 0.0 <= c.road_hedge < 1.0):
         raise ConfigError("prediction.cooperative.road_hedge",
                           f"must be in [0, 1), not {c.road_hedge!r}")
-    dd = c.decision_distance
-    if dd is not None and not (math.isfinite(dd) and dd >= 0.0):
-        raise ConfigError("prediction.cooperative.decision_distance",
-                          f"must be a finite number >= 0 or null, not {dd!r}")
 
 
 def _validate_cooperative(c: CooperativeParams) -> None:

@@ -582,11 +582,6 @@ class Predictor:
         k, n = self.params.horizon, self.params.n_sim
         extra = round(estimate.lost_for / self.dt)
         speed = max(float(np.hypot(*estimate.velocity)), self.target.v3)  # m/s
-        coop = self.cooperative
-        if coop is not None and coop.speed_cap and level != "road":
-            # Ours (cooperative mode): no faster than v_T,max (Table 1), which the filter's
-            # speed overshoots after a turn or a detection jump.
-            speed = min(speed, max(self.target.v_max, self.target.v3))
         snap = snap_to_road(
             roads, self.city.roads, estimate.position, estimate.velocity,
             radius=self.params.intersection_radius, stopped_speed=_STOPPED_SPEED,
@@ -604,13 +599,7 @@ class Predictor:
         # brake for the node ahead, m: its place now; once past its first node, −1 − that
         # place (the node itself after a crossing), so the next node can be told apart.
         brake_from = s.copy() if ctx.braking else None
-        if coop is not None and coop.speed_sigma > 0.0 and level != "road":
-            # Ours (cooperative mode): each sample keeps its own speed, spread about the
-            # estimate's (the target changes speed; the estimate's jitters).
-            draw = speed + coop.speed_sigma * rng.standard_normal(n)
-            speeds = np.clip(draw, self.target.v3, max(self.target.v_max, speed))
-        else:
-            speeds = np.full(n, speed)
+        speeds = np.full(n, speed)
         # A sample is (directed segment, s): d = 2·seg + (0 forward, 1 backward), the row of
         # the context's directed tables. The state of each kept step is stored; the positions
         # of all of them are computed at the end, in one pass.
@@ -896,11 +885,6 @@ class _Context:
         # int_exit_d flattened: the exit of manoeuvre x at arrival row r is entry 4·r + x.
         self.int_exit_flat = np.ascontiguousarray(self.int_exit_d).reshape(-1)
         self.radius = self.params.intersection_radius
-        # With braking: the road before a node over which a target may brake for the
-        # manoeuvre it commits to there (cooperative.decision_distance; inf: all of it).
-        coop = predictor.cooperative
-        dd = None if coop is None else coop.decision_distance
-        self.decision_distance = math.inf if dd is None else float(dd)
         t = self.target
         # The speed cap of each manoeuvre (straight, U, R, L) for the braking lag.
         self.manoeuvre_cap = np.array([np.inf, t.v2, t.v1, t.v1])
@@ -1139,9 +1123,7 @@ class _Context:
                 ahead = length_over - start
                 assert v_all is not None
                 v = np.maximum(v_all[over], self.target.v3)
-                # A target commits at most decision_distance before the node: it brakes for
-                # its manoeuvre over no more road than that.
-                cls = self._arrival_class(np.minimum(ahead, self.decision_distance), v)
+                cls = self._arrival_class(ahead, v)
                 if self.later_bounds is self.class_bounds:
                     bounds = self.class_bounds[cls, row]
                 else:

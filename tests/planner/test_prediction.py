@@ -539,59 +539,6 @@ def test_braking_gives_the_next_node_the_whole_block_to_brake_in() -> None:
         assert abs(float(np.mean(arm)) - 0.25) < 0.03
 
 
-def test_decision_distance_limits_the_braking_before_later_nodes() -> None:
-    # As above, with decision_distance = 40 m: at B the sample brakes over 40 m only,
-    # v_arr² = 576 − 2·3·40 = 336, 18.3 m/s in (V2, V1]: straight, right, left 1/3 each and
-    # no U-turn (Eq. 27). A is 10 m ahead: 10 < 40, straight on as before.
-    pred = _braking_predictor(TWO_PLUSES, decision_distance=40.0)
-    m = pred.predict(_estimate(0.0, -10.0, 0.0, 24.0), np.random.default_rng(23),
-                     level="dynamics")
-    x, y = m.samples[-1, :, 0], m.samples[-1, :, 1]
-    north = np.isclose(y, 158.0)
-    east, west = np.isclose(x, 58.0 - 4.0 / 3.0), np.isclose(x, -(58.0 - 4.0 / 3.0))
-    assert np.all(north | east | west)
-    for arm in (north, east, west):
-        assert abs(float(np.mean(arm)) - THIRD) < 0.03
-    # 50 m before the plus's centre: braking over 40 of them gives the same 1/3 each (all
-    # four 1/4 over the whole 50 m, test_braking_evaluates_eq27_...); 20 m before, unchanged.
-    m = pred.predict(_estimate(0.0, -50.0, 0.0, 24.0), np.random.default_rng(21),
-                     level="dynamics")
-    frac = _arm_fractions(m.samples[-1])
-    for arm, p in {"N": THIRD, "E": THIRD, "W": THIRD, "S": 0.0}.items():
-        assert abs(frac[arm] - p) < 0.03, (arm, frac)
-    near = _braking_predictor(PLUS_TWO_WAY, decision_distance=40.0)
-    whole = _braking_predictor(PLUS_TWO_WAY)
-    a = near.predict(_estimate(0.0, -20.0, 0.0, 24.0), np.random.default_rng(21),
-                     level="dynamics")
-    b = whole.predict(_estimate(0.0, -20.0, 0.0, 24.0), np.random.default_rng(21),
-                      level="dynamics")
-    np.testing.assert_array_equal(a.samples, b.samples)
-
-
-def test_speed_cap_keeps_the_samples_at_or_below_v_max() -> None:
-    # An estimate at 30 m/s east from x = 100: with speed_cap the samples drive at
-    # v_T,max = 25 m/s (x = 100 + 25·m), without it at 30; the road level is not capped.
-    capped = Predictor(STRAIGHT, params=PredictionParams(n_sim=50, midblock_uturn_prob=0.0),
-                       target=TARGET, dt=1.0,
-                       cooperative=CooperativePredictionParams(speed_cap=True))
-    plain = Predictor(STRAIGHT, params=PredictionParams(n_sim=50, midblock_uturn_prob=0.0),
-                      target=TARGET, dt=1.0, cooperative=CooperativePredictionParams())
-    est = _estimate(100.0, 0.0, 30.0, 0.0)
-    steps = np.arange(1, 8)[:, None] * np.ones(50)  # (7, 50): m of every sample
-    for level in ("dynamics", "all"):
-        m = capped.predict(est, np.random.default_rng(29), level=level)
-        np.testing.assert_allclose(m.samples[:, :, 0], 100.0 + 25.0 * steps)
-        m = plain.predict(est, np.random.default_rng(29), level=level)
-        np.testing.assert_allclose(m.samples[:, :, 0], 100.0 + 30.0 * steps)
-    m = capped.predict(est, np.random.default_rng(29), level="road")
-    np.testing.assert_allclose(m.samples[:, :, 0], 100.0 + 30.0 * steps)
-    # Below v_T,max nothing changes, draw for draw.
-    slow = _estimate(100.0, 0.0, 20.0, 0.0)
-    np.testing.assert_array_equal(
-        capped.predict(slow, np.random.default_rng(30), level="all").samples,
-        plain.predict(slow, np.random.default_rng(30), level="all").samples)
-
-
 def test_cooperative_pattern_weights_scale_the_accuracies() -> None:
     acc = PatternAccuracies(high_turn_ratio=1.0)
     off = _braking_predictor(PLUS_TWO_WAY, braking=False, high_turn_ratio_weight=0.0)
@@ -627,23 +574,6 @@ def test_decelerating_ahead_speaks_only_within_braking_distance(
     assert abs(_arm_fractions(m.samples[-1])["N"] - straight) < 0.03
 
 
-def test_speed_sigma_gives_each_sample_its_own_speed() -> None:
-    # 10 m/s east from x = 100 with speed_sigma = 2 m/s: after 5 s, x = 100 + 5·v_j with v_j
-    # ~ N(10, 2²) (V3 = 4 m/s is 3σ below): mean 150 m, std 10 m. The road level keeps
-    # the estimate's speed.
-    pred = Predictor(STRAIGHT, params=PredictionParams(n_sim=4000, midblock_uturn_prob=0.0),
-                     target=TARGET, dt=1.0,
-                     cooperative=CooperativePredictionParams(speed_sigma=2.0))
-    m = pred.predict(_estimate(100.0, 0.0, 10.0, 0.0), np.random.default_rng(26),
-                     level="dynamics")
-    x = m.samples[4, :, 0]
-    assert abs(float(np.mean(x)) - 150.0) < 0.6
-    assert abs(float(np.std(x)) - 10.0) < 0.6
-    assert float(np.min(m.samples[0, :, 0])) >= 100.0 + TARGET.v3 - 1e-9  # clipped at V3
-    m = pred.predict(_estimate(100.0, 0.0, 10.0, 0.0), np.random.default_rng(26), level="road")
-    np.testing.assert_allclose(m.samples[4, :, 0], 150.0)
-
-
 def test_record_prior_weighs_manoeuvres_by_their_frequency_in_the_record() -> None:
     # 10 m/s through the plus (Eq. 27: 1/4 each). A record of 6 straight, 0 U-turns, 2 right,
     # 0 left: weights 4·(7, 1, 3, 1)/12, so straight 7/12, U-turn 1/12, right 3/12, left 1/12.
@@ -659,14 +589,6 @@ def test_record_prior_weighs_manoeuvres_by_their_frequency_in_the_record() -> No
     m = pred.predict(THROUGH_CENTRE, np.random.default_rng(27), level="dynamics",
                      accuracies=acc)
     assert abs(_arm_fractions(m.samples[-1])["N"] - 0.25) < 0.03
-
-
-def test_cooperative_decision_distance_is_validated() -> None:
-    assert CooperativePredictionParams().decision_distance is None
-    for bad in (-1.0, float("nan"), float("inf")):
-        with pytest.raises(ConfigError, match="prediction.cooperative.decision_distance"):
-            PlannerConfig(prediction=PredictionParams(
-                cooperative=CooperativePredictionParams(decision_distance=bad)))
 
 
 def test_cooperative_midblock_uturn_prob_is_validated() -> None:
@@ -698,10 +620,9 @@ def test_negative_information_removes_samples_a_uav_would_have_seen() -> None:
 
 
 @pytest.mark.parametrize("name", ["traffic_rules_weight", "shortest_path_weight",
-                                  "decelerating_weight", "high_turn_ratio_weight",
-                                  "speed_sigma"])
+                                  "decelerating_weight", "high_turn_ratio_weight"])
 def test_cooperative_prediction_weights_are_validated(name: str) -> None:
-    for bad in (-0.1, float("nan")) + ((1.5,) if name != "speed_sigma" else ()):
+    for bad in (-0.1, float("nan"), 1.5):
         with pytest.raises(ConfigError, match=f"prediction.cooperative.{name}"):
             PlannerConfig(prediction=PredictionParams(
                 cooperative=CooperativePredictionParams(**{name: bad})))
