@@ -50,7 +50,6 @@ planner:
       decelerating_weight: 1.0
       high_turn_ratio_weight: 1.0
       decelerating_ahead: true  # the decelerating pattern speaks of the next node only
-      record_prior: false      # true: manoeuvres weighted by their frequency in the record
       midblock_uturn_prob: null  # null: as prediction.midblock_uturn_prob
       negative_information: false  # true: while lost, drop samples a UAV would have seen
       road_heading: false      # true: start from the latest detections' segment and direction

@@ -336,7 +336,6 @@ class RecordMeasures:
         cond_sp: Cond_SP of the record (Eq. 34), before the check of the fix.
         decelerating: Eq. 36-37, before the precondition on the fix's speed.
         high_turn_ratio: A of Eq. 38.
-        manoeuvre_counts: passages per manoeuvre (straight, U-turn, right, left).
     """
 
     traffic_rules: float
@@ -344,7 +343,6 @@ class RecordMeasures:
     cond_sp: bool
     decelerating: float
     high_turn_ratio: float
-    manoeuvre_counts: tuple[int, int, int, int]
 
 
 def record_measures(
@@ -371,12 +369,9 @@ def record_measures(
         origin, cond_sp = shortest_path_route(passages, roads.road_distance)
     decel = decelerating_accuracy(passages, v1=target.v1)
     turn_ratio = high_turn_ratio_accuracy(passages, threshold=params.turn_ratio_threshold)
-    counts = [0, 0, 0, 0]
-    for p in passages:
-        counts[p.manoeuvre] += 1
     return RecordMeasures(
         traffic_rules=traffic, origin_node=origin, cond_sp=cond_sp, decelerating=decel,
-        high_turn_ratio=turn_ratio, manoeuvre_counts=(counts[0], counts[1], counts[2], counts[3]),
+        high_turn_ratio=turn_ratio,
     )
 
 
@@ -442,7 +437,6 @@ def pattern_accuracies(
         high_turn_ratio=record.high_turn_ratio,
         slowing_down=slowing_down,
         origin_node=record.origin_node,
-        manoeuvre_counts=record.manoeuvre_counts,
     )
 
 

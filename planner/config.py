@@ -144,9 +144,6 @@ class CooperativePredictionParams:
             earlier, and nothing about the intersections after the next. Ours: on; on
             220 paired closed-loop runs at level all it raised the visibility by 0.013
             (decelerating target 0.028; docs/cooperative.md).
-        record_prior: at level all, each manoeuvre's probability at an intersection is
-            multiplied by 4·(n_x + 1)/(n + 4), its Laplace-smoothed frequency among the n
-            passages of the record, before the patterns refine the PMF (renormalised).
         midblock_uturn_prob: the per-step mid-block U-turn probability of this mode's
             prediction (None: ``prediction.midblock_uturn_prob``); over the 12-step horizon
             0.02 per step turns a fifth of the samples round.
@@ -179,7 +176,6 @@ class CooperativePredictionParams:
     decelerating_weight: float = 1.0
     high_turn_ratio_weight: float = 1.0
     decelerating_ahead: bool = True
-    record_prior: bool = False
     midblock_uturn_prob: float | None = None
     negative_information: bool = False
     road_heading: bool = False

@@ -25,9 +25,6 @@ class PatternAccuracies:
         slowing_down: the target is decelerating now (for the decelerating pattern's
             allowed set).
         origin_node: node index of p_T(0) for the shortest-path pattern (Eq. 34), or None.
-        manoeuvre_counts: passages of the record by manoeuvre (Eq. 22: straight, U-turn,
-            right, left), for the cooperative mode's record prior (not a pattern of the
-            paper's).
     """
 
     traffic_rules: float = 0.0
@@ -36,4 +33,3 @@ class PatternAccuracies:
     high_turn_ratio: float = 0.0
     slowing_down: bool = False
     origin_node: int | None = None
-    manoeuvre_counts: tuple[int, int, int, int] = (0, 0, 0, 0)

@@ -510,7 +510,7 @@ class Predictor:
         """What a :class:`LostCarry` must have been drawn for to be continued."""
         return (self._token, level, estimate.t, estimate.position.tobytes(),
                 estimate.velocity.tobytes(), estimate.position_sigma, _pattern_values(acc),
-                acc.origin_node, acc.slowing_down, acc.manoeuvre_counts)
+                acc.origin_node, acc.slowing_down)
 
     # --- none: Eq. 16-20 ----------------------------------------------------------------------
 
@@ -683,14 +683,11 @@ class Predictor:
         coop = self.cooperative
         braking = coop is not None and coop.braking and level in ("dynamics", "all")
         ahead = braking and coop is not None and coop.decelerating_ahead
-        prior = (acc.manoeuvre_counts if coop is not None and coop.record_prior
-                 and level == "all" else None)
         key = (level, v <= self.target.v1, v <= self.target.v2, _pattern_values(acc),
-               acc.origin_node, acc.slowing_down, braking, ahead, prior)
+               acc.origin_node, acc.slowing_down, braking, ahead)
         ctx = self._contexts.get(key)
         if ctx is None:
-            ctx = _Context(self, level, acc, speed, braking=braking, decelerating_ahead=ahead,
-                           record_prior=prior)
+            ctx = _Context(self, level, acc, speed, braking=braking, decelerating_ahead=ahead)
             if len(self._contexts) >= _MAX_CONTEXTS:
                 self._contexts.pop(next(iter(self._contexts)))
             self._contexts[key] = ctx
@@ -808,15 +805,9 @@ class _Context:
     def __init__(
         self, predictor: Predictor, level: str, acc: PatternAccuracies, speed: float, *,
         braking: bool = False, decelerating_ahead: bool = False,
-        record_prior: tuple[int, int, int, int] | None = None,
     ) -> None:
         self.roads = predictor._roads
         self.braking = braking
-        # Ours (cooperative mode): the record's Laplace-smoothed manoeuvre frequencies, x 4.
-        self.prior: Float | None = None
-        if record_prior is not None:
-            counts = np.asarray(record_prior, dtype=float)
-            self.prior = 4.0 * (counts + 1.0) / (counts.sum() + 4.0)
         self.dt = predictor.dt
         self.params = predictor.params
         self.target = predictor.target
@@ -1049,8 +1040,7 @@ class _Context:
         else:
             cards = (heading[:, None] + MANOEUVRE_CARDINAL_SHIFT[None, :]) % 4  # (N, 4)
             exists = roads.exit_segment[node[:, None], cards] >= 0
-        prior = None if self.prior is None else tuple(self.prior.tolist())
-        key = ("int", *self._speed_class(v), prior)
+        key = ("int", *self._speed_class(v))
         pmf = self._base_pmfs.get(key) if whole else None
         if pmf is None:
             if self.level == "road":
@@ -1058,8 +1048,6 @@ class _Context:
             else:
                 base = turn_pmf_dynamics(v, True, self.target)  # Eq. 27, E_I = 1
             pmf = base[None, :] * exists
-            if self.prior is not None:
-                pmf = pmf * self.prior[None, :]
             total = pmf.sum(axis=1)
             none_left = total <= 0.0
             pmf[none_left] = exists[none_left]

@@ -232,8 +232,6 @@ def test_seeded_record_is_recognised_from_the_start() -> None:
     acc = pattern_accuracies(seeded, city=GRID3, params=PARAMS, target=TARGET,
                              position=(200.0, 130.0), velocity=(0.0, 20.0), acceleration=0.0)
     assert (acc.traffic_rules, acc.shortest_path, acc.origin_node) == (1.0, 1.0, 1)
-    # E -> E straight, E -> N left, N -> N straight.
-    assert acc.manoeuvre_counts == (2, 0, 0, 1)
     # with_passage returns a new record and leaves the old one as it was.
     longer = seeded.with_passage(passage(8, N, N, t=-16))
     assert len(longer.passages) == 4 and len(seeded.passages) == 3

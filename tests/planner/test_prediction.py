@@ -574,23 +574,6 @@ def test_decelerating_ahead_speaks_only_within_braking_distance(
     assert abs(_arm_fractions(m.samples[-1])["N"] - straight) < 0.03
 
 
-def test_record_prior_weighs_manoeuvres_by_their_frequency_in_the_record() -> None:
-    # 10 m/s through the plus (Eq. 27: 1/4 each). A record of 6 straight, 0 U-turns, 2 right,
-    # 0 left: weights 4·(7, 1, 3, 1)/12, so straight 7/12, U-turn 1/12, right 3/12, left 1/12.
-    pred = Predictor(PLUS_TWO_WAY, params=PredictionParams(n_sim=6000, midblock_uturn_prob=0.0),
-                     target=TARGET, dt=1.0,
-                     cooperative=CooperativePredictionParams(record_prior=True))
-    acc = PatternAccuracies(manoeuvre_counts=(6, 0, 2, 0))
-    m = pred.predict(THROUGH_CENTRE, np.random.default_rng(27), level="all", accuracies=acc)
-    frac = _arm_fractions(m.samples[-1])
-    for arm, p in {"N": 7 / 12, "S": 1 / 12, "E": 3 / 12, "W": 1 / 12}.items():
-        assert abs(frac[arm] - p) < 0.03, (arm, frac)
-    # Below level all the record is not used.
-    m = pred.predict(THROUGH_CENTRE, np.random.default_rng(27), level="dynamics",
-                     accuracies=acc)
-    assert abs(_arm_fractions(m.samples[-1])["N"] - 0.25) < 0.03
-
-
 def test_cooperative_midblock_uturn_prob_is_validated() -> None:
     assert CooperativePredictionParams().midblock_uturn_prob is None
     with pytest.raises(ConfigError, match="prediction.cooperative.midblock_uturn_prob"):
