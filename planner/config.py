@@ -147,9 +147,6 @@ class CooperativePredictionParams:
         midblock_uturn_prob: the per-step mid-block U-turn probability of this mode's
             prediction (None: ``prediction.midblock_uturn_prob``); over the 12-step horizon
             0.02 per step turns a fifth of the samples round.
-        negative_information: while the target is lost, the road samples that a UAV would
-            have seen at a lost step (Eq. 45 from where it was) are replaced by copies of
-            the others: no detection came, so the target was not there.
         road_heading: the estimate the prediction starts from is constrained to the road
             once the filter lags: the segment of the latest detection (when it is more than
             10 m from both of its nodes), the direction on it from the least-squares slope
@@ -177,7 +174,6 @@ class CooperativePredictionParams:
     high_turn_ratio_weight: float = 1.0
     decelerating_ahead: bool = True
     midblock_uturn_prob: float | None = None
-    negative_information: bool = False
     road_heading: bool = False
     road_hedge: float = 0.0
     n_sim: int | None = None

@@ -30,9 +30,7 @@ import dataclasses
 import itertools
 import math
 import operator
-from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -50,13 +48,9 @@ from .config import (
 from .errors import PlannerError
 from .patterns import PATTERNS, PatternAccuracies
 
-if TYPE_CHECKING:
-    from .visibility import VisibilityModel
-
 __all__ = [
     "MANOEUVRE_CARDINAL_SHIFT",
     "LostCarry",
-    "NegativeInformation",
     "PredictionError",
     "Predictor",
     "ProbabilityMap",
@@ -134,20 +128,6 @@ class TargetEstimate:
                 raise PredictionError(f"estimate.{name}", f"must be finite and >= 0, not {v}")
         if not math.isfinite(self.t):
             raise PredictionError("estimate.t", f"must be finite, not {self.t}")
-
-
-@dataclass(frozen=True, eq=False)
-class NegativeInformation:
-    """Where the UAVs looked while the target was lost, and did not see it (ours).
-
-    Attributes:
-        visibility: the Eq. 45 model the detections come from.
-        uav_xyz: one entry per lost step j = 1..round(lost_for/Δt): the (U, 3) UAV positions,
-            map frame, m, at the estimate's time + j·Δt, or None where unknown.
-    """
-
-    visibility: VisibilityModel
-    uav_xyz: Sequence[Float | None]
 
 
 @dataclass(frozen=True, eq=False)
@@ -427,7 +407,6 @@ class Predictor:
         *,
         accuracies: PatternAccuracies | None = None,
         level: str | None = None,
-        negative: NegativeInformation | None = None,
         carry: LostCarry | None = None,
     ) -> ProbabilityMap:
         """The probability map of the next k* steps.
@@ -438,19 +417,15 @@ class Predictor:
             rng: every random draw comes from it.
             accuracies: the recognised patterns (used at level ``all`` only; None: none).
             level: information level; default ``params.level``.
-            negative: while the target is lost, where the UAVs looked without seeing it
-                (road levels only; ours, the cooperative mode): after each lost step, the
-                samples any UAV would have seen then are replaced by copies of the others
-                (unless every sample would have been seen).
             carry: the previous map's ``carry``. It is continued (:class:`LostCarry`) when
-                ``lost_for`` >= ``params.carry_after``, there is no ``negative``, it was
+                ``lost_for`` >= ``params.carry_after``, it was
                 drawn by this predictor for the same level, estimate and patterns, and
                 ``lost_for`` is one step on (``none``: by Δt within 1 µs; the road levels:
                 round(lost_for/Δt) one more); otherwise every sample is drawn afresh.
 
         Returns:
             The map, with the ``carry`` for the next prediction when ``params.carry_after``
-            is set and there is no ``negative``; same ``rng`` state and ``carry``, same map,
+            is set; same ``rng`` state and ``carry``, same map,
             bit for bit.
 
         Raises:
@@ -476,7 +451,7 @@ class Predictor:
                 high_turn_ratio=acc.high_turn_ratio * coop.high_turn_ratio_weight,
             )
         after = self.params.carry_after
-        keep = after is not None and negative is None
+        keep = after is not None
         key = self._carry_key(lv, estimate, acc) if keep else ()
         start = (carry if keep and carry is not None and carry.key == key
                  and after is not None and estimate.lost_for >= after else None)
@@ -496,7 +471,7 @@ class Predictor:
                     == round(start.lost_for / self.dt) + 1):
                 samples, road = self._continue(start.road, rng)
             else:
-                samples, road = self._propagate(estimate, rng, lv, acc, negative)
+                samples, road = self._propagate(estimate, rng, lv, acc)
             # Closest road cell (section 4): the cell holding the sample, moved to the
             # nearest road cell when the sample sits at the road's very edge.
             cells = self._nearest_road_cell[self.city.cells.cell_of(samples)]
@@ -559,7 +534,7 @@ class Predictor:
 
     def _propagate(
         self, estimate: TargetEstimate, rng: np.random.Generator, level: str,
-        acc: PatternAccuracies, negative: NegativeInformation | None = None,
+        acc: PatternAccuracies,
     ) -> tuple[Float, _RoadState]:
         """(k*, N_sim, 2) sample positions propagated along the road graph (Alg. 3, Eq. 12),
         and the samples' state after the last step.
@@ -614,16 +589,6 @@ class Predictor:
             if step >= extra:
                 kept_d[step - extra] = d
                 kept_s[step - extra] = s
-            elif negative is not None and step < len(negative.uav_xyz):
-                xyz = negative.uav_xyz[step]
-                if xyz is not None:
-                    pos = roads.positions(d >> 1, (d & 1) == 0, np.maximum(s, 0.0), lateral)
-                    dst, src = self._unseen_copies(negative, xyz, pos, rng)
-                    if dst is not None:
-                        for arr in (d, s, seg_len, lateral, speeds, brake_from):
-                            if arr is not None:
-                                arr[dst] = arr[src]
-                        ds = speeds * self.dt
         state = _RoadState(d, s, seg_len, kept_d, kept_s, lateral, speeds, ds, brake_from, ctx)
         return self._positions(state), state.frozen()
 
@@ -651,20 +616,6 @@ class Predictor:
                                     np.maximum(state.kept_s.reshape(-1), 0.0),
                                     state.lateral[None, :].repeat(k, axis=0).reshape(-1))
         return out.reshape(k, n, 2)
-
-    @staticmethod
-    def _unseen_copies(
-        negative: NegativeInformation, xyz: Float, pos: Float, rng: np.random.Generator
-    ) -> tuple[Int | None, Int | None]:
-        """Not detected, so not where a UAV could see it: the samples a UAV at ``xyz`` would
-        have seen (``dst``) and the unseen ones drawn to replace them (``src``); (None, None)
-        when no sample, or every sample, would have been seen."""
-        seen = negative.visibility.visible(xyz[:, None, :], pos[None]).any(axis=0)
-        n_seen = int(seen.sum())
-        if not 0 < n_seen < seen.size:
-            return None, None
-        src = rng.choice(np.flatnonzero(~seen), size=n_seen)
-        return np.flatnonzero(seen), np.asarray(src, dtype=np.int64)
 
     def _full_tables(self) -> _FullTables:
         """The index tables of every directed segment and arrival, built once."""

@@ -32,7 +32,6 @@ from .kinematics import UavState
 from .patterns import PatternAccuracies
 from .prediction import (
     LostCarry,
-    NegativeInformation,
     Predictor,
     ProbabilityMap,
     TargetEstimate,
@@ -148,9 +147,6 @@ class PlannerSession:
         # The cooperative planner: its longer-horizon predictor and last sequences by uav_id.
         self._coop_predictor: Predictor | None = None
         self._coop_previous: dict[int, np.ndarray] = {}
-        # (t, (U, 3) UAV positions) of the steps since the last fix: where the UAVs looked
-        # without seeing the target (the cooperative mode's negative information).
-        self._looked: list[tuple[float, np.ndarray]] = []
         # (t, x, y) of the accepted detections of the current track, the last few seconds:
         # the cooperative mode's road-constrained estimate (prediction.cooperative.road_heading).
         self._fixes: list[tuple[float, float, float]] = []
@@ -256,11 +252,6 @@ class PlannerSession:
             passage = self._detector.update(t, self.tracker.position, self.tracker.velocity)
             if passage is not None:
                 self.history = self.history.with_passage(passage)
-        if fresh:
-            self._looked.clear()
-        elif uavs and not detections:  # a rejected detection is no evidence of absence
-            self._looked.append((t, np.array([[u.x, u.y, u.z] for u in uavs], dtype=float)))
-            del self._looked[:-64]
         if self._last_fix is None:
             return PlanStep(t, (), None, None, None, PatternAccuracies(), tuple(updates))
         estimate, accuracies, prediction = self._predict(t)
@@ -301,26 +292,16 @@ class PlannerSession:
         accuracies = PatternAccuracies()
         if self.config.prediction.level == "all":
             accuracies = self._pattern_accuracies(fix)
-        negative = None
-        if (self.config.guidance.planner == "cooperative"
-                and self.config.prediction.cooperative.negative_information
-                and estimate.lost_for > 0.0 and self._looked):
-            dt = self.config.dt
-            looked = {round((lt - fix.t) / dt): xyz for lt, xyz in self._looked if lt > fix.t}
-            steps = round(estimate.lost_for / dt)
-            negative = NegativeInformation(
-                self.visibility, [looked.get(j) for j in range(1, steps + 1)]
-            )
         prediction = self._predictor().predict(
             estimate, self.rng, accuracies=accuracies, level=self.config.prediction.level,
-            negative=negative, carry=self._carry,
+            carry=self._carry,
         )
         self._carry = prediction.carry
         eps = self.config.prediction.cooperative.road_hedge
         if (self.config.guidance.planner == "cooperative" and eps > 0.0
                 and self.config.prediction.level == "all"):
             road = self._predictor().predict(estimate, self._hedge_rng(), level="road",
-                                             negative=negative, carry=self._hedge_carry)
+                                             carry=self._hedge_carry)
             self._hedge_carry = road.carry
             prediction = mix_maps(prediction, road, eps)
         return estimate, accuracies, prediction

@@ -29,7 +29,6 @@ from planner.mapformat import point_in_polygon
 from planner.patterns import PatternAccuracies
 from planner.prediction import (
     MANOEUVRE_CARDINAL_SHIFT,
-    NegativeInformation,
     PredictionError,
     Predictor,
     ProbabilityMap,
@@ -40,7 +39,6 @@ from planner.prediction import (
     turn_pmf_road,
     velocity_update,
 )
-from planner.visibility import VisibilityModel
 
 TARGET = TargetParams()  # V1 = 22, V2 = 18, V3 = 4, v_max = 25 m/s
 ORIGIN = GeodeticOrigin(40.0, -74.0)
@@ -581,27 +579,6 @@ def test_cooperative_midblock_uturn_prob_is_validated() -> None:
             cooperative=CooperativePredictionParams(midblock_uturn_prob=1.5)))
 
 
-def test_negative_information_removes_samples_a_uav_would_have_seen() -> None:
-    # Lost 1 s ago at x = 100 m, 10 m/s east, along-road spread 20 m. At the lost step a UAV
-    # 100 m above x = 0 with R_C = sqrt(100² + 100²) saw the road up to x = 100 m and saw no
-    # target: every sample was then beyond x = sqrt(100² − 10²) (it may be 10 m off the
-    # centreline), and 10·m m farther m steps later.
-    pred = _predictor(STRAIGHT, n_sim=2000, midblock_uturn_prob=0.0)
-    est = _estimate(100.0, 0.0, 10.0, 0.0, position_sigma=20.0, lost_for=1.0)
-    vis = VisibilityModel.for_map(STRAIGHT, sensor_range=math.hypot(100.0, 100.0))
-    looked = NegativeInformation(vis, [np.array([[0.0, 0.0, 100.0]])])
-    m = pred.predict(est, np.random.default_rng(28), level="road", negative=looked)
-    for step in range(m.horizon):
-        assert float(np.min(m.samples[step, :, 0])) > math.sqrt(99e2) + 10.0 * (step + 1)
-    plain = pred.predict(est, np.random.default_rng(28), level="road")
-    assert float(np.min(plain.samples[0, :, 0])) < 100.0
-    # A UAV that would have seen every sample says nothing: the map is the plain one.
-    everywhere = NegativeInformation(VisibilityModel.for_map(STRAIGHT, sensor_range=5000.0),
-                                     [np.array([[500.0, 0.0, 100.0]])])
-    m = pred.predict(est, np.random.default_rng(28), level="road", negative=everywhere)
-    np.testing.assert_array_equal(m.samples, plain.samples)
-
-
 @pytest.mark.parametrize("name", ["traffic_rules_weight", "shortest_path_weight",
                                   "decelerating_weight", "high_turn_ratio_weight"])
 def test_cooperative_prediction_weights_are_validated(name: str) -> None:
@@ -930,21 +907,6 @@ def test_predictions_are_carried_only_from_carry_after_on(table1_city: CityMap) 
             PlannerConfig(prediction=PredictionParams(carry_after=bad))
     with pytest.raises(ConfigError, match="prediction.carry_after: must be a number"):
         dataclass_from_mapping(PlannerConfig, {"prediction": {"carry_after": "soon"}})
-
-
-def test_negative_information_is_never_carried(table1_city: CityMap) -> None:
-    pred = Predictor(table1_city, params=PredictionParams(carry_after=0.0), target=TARGET,
-                     dt=1.0, cooperative=CooperativePredictionParams())
-    vis = VisibilityModel.for_map(table1_city, sensor_range=400.0)
-    est = _estimate(502.0, 430.0, 0.0, 10.0, lost_for=1.0)
-    first = pred.predict(dataclasses.replace(est, lost_for=0.0), np.random.default_rng(38),
-                         level="road")
-    negative = NegativeInformation(vis, [np.array([[502.0, 600.0, 100.0]])])
-    m = pred.predict(est, np.random.default_rng(39), level="road", negative=negative,
-                     carry=first.carry)
-    assert m.carry is None
-    fresh = pred.predict(est, np.random.default_rng(39), level="road", negative=negative)
-    np.testing.assert_array_equal(m.samples, fresh.samples)
 
 
 # --- Errors and the free-space helper ------------------------------------------------------------
