@@ -147,15 +147,6 @@ class CooperativePredictionParams:
         midblock_uturn_prob: the per-step mid-block U-turn probability of this mode's
             prediction (None: ``prediction.midblock_uturn_prob``); over the 12-step horizon
             0.02 per step turns a fifth of the samples round.
-        road_heading: the estimate the prediction starts from is constrained to the road
-            once the filter lags: the segment of the latest detection (when it is more than
-            10 m from both of its nodes), the direction on it from the least-squares slope
-            of the last 3 s of detections on it, the filter's speed along it; a filter
-            velocity within 30° of that is kept
-            (:func:`planner.tracking.road_constrained_state`). It refines Alg. 3's initial
-            state, which
-            docs/cooperative.md ("Where the misses come from") finds lagging through turns:
-            the filter's velocity still points down the old street after the target turned.
         road_hedge: at level all, the map the planner plans on is (1 − ε)·P_all + ε·P_road,
             ε = ``road_hedge``: the behaviour-informed map mixed with the uninformed
             road-level one (Alg. 3 with Eq. 24-25 only), a hedge against a misrecognised
@@ -174,7 +165,6 @@ class CooperativePredictionParams:
     high_turn_ratio_weight: float = 1.0
     decelerating_ahead: bool = True
     midblock_uturn_prob: float | None = None
-    road_heading: bool = False
     road_hedge: float = 0.0
     n_sim: int | None = None
 

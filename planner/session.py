@@ -36,13 +36,7 @@ from .prediction import (
     ProbabilityMap,
     TargetEstimate,
 )
-from .tracking import (
-    Detection,
-    TrackEstimator,
-    TrackParams,
-    TrackUpdate,
-    road_constrained_state,
-)
+from .tracking import Detection, TrackEstimator, TrackParams, TrackUpdate
 from .visibility import VisibilityModel
 
 __all__ = ["GRAVITY", "PlanStep", "PlannerSession", "UavCommand"]
@@ -147,9 +141,6 @@ class PlannerSession:
         # The cooperative planner: its longer-horizon predictor and last sequences by uav_id.
         self._coop_predictor: Predictor | None = None
         self._coop_previous: dict[int, np.ndarray] = {}
-        # (t, x, y) of the accepted detections of the current track, the last few seconds:
-        # the cooperative mode's road-constrained estimate (prediction.cooperative.road_heading).
-        self._fixes: list[tuple[float, float, float]] = []
         # The cooperative mode's road-level hedge map (prediction.cooperative.road_hedge):
         # its own random stream, made on first use (_hedge_rng).
         self._hedge: np.random.Generator | None = None
@@ -175,24 +166,13 @@ class PlannerSession:
         """Start the track from a cue "by other means" (paper 3.1: initially detected)."""
         self.tracker.initialise(t, position, velocity, position_sigma=sigma,
                                 velocity_sigma=max(sigma, 1.0))
-        # A new track: the old one's fixes and speeds say nothing of it (Eq. 36-37 would fit
-        # the new track's first speed together with the old track's).
-        self._fixes.clear()
+        # A new track: the old one's speeds say nothing of it (Eq. 36-37 would fit the new
+        # track's first speed together with the old track's).
         self._speeds.clear()
         self._fix(t)
 
     def _fix(self, t: float) -> None:
         pos, vel = self.tracker.position, self.tracker.velocity
-        if (self.config.guidance.planner == "cooperative"
-                and self.config.prediction.cooperative.road_heading):
-            roads = self.city.roads
-            nodes = roads.seg_nodes
-            state = road_constrained_state(
-                np.array(self._fixes, dtype=float).reshape(-1, 3), pos, vel,
-                roads.node_xy[nodes[:, 0]], roads.node_xy[nodes[:, 1]],
-            )
-            if state is not None:
-                pos, vel = state
         self._last_fix = TargetEstimate(
             t=t, position=pos, velocity=vel, position_sigma=self.tracker.position_sigma
         )
@@ -239,13 +219,8 @@ class PlannerSession:
             u = self.tracker.update(det)
             updates.append(u)
             fresh = fresh or u.accepted
-            if u.accepted:
-                if u.reason in ("initialised", "reset"):
-                    self._fixes.clear()
-                    self._speeds.clear()
-                self._fixes.append((det.t, det.x, det.y))
-        if fresh:
-            del self._fixes[: max(0, len(self._fixes) - 16)]
+            if u.accepted and u.reason in ("initialised", "reset"):
+                self._speeds.clear()
         if fresh:
             self.tracker.predict_to(t)
             self._fix(t)

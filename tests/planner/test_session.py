@@ -246,37 +246,6 @@ def test_cooperative_mode_may_set_its_own_midblock_uturn_rate(table1_city: CityM
     assert session.predictor.params.midblock_uturn_prob == 0.02
 
 
-def test_cooperative_road_heading_predicts_down_the_street_turned_into(
-    table1_city: CityMap,
-) -> None:
-    # North at 16 m/s up x = 500 through the node (500, 500), then east along y = 500 (both
-    # two-way); at t = 7 the target is 12 m along the east arm, the filter's velocity still
-    # mostly northbound.
-    def at(t: float) -> tuple[float, float]:
-        d = 16.0 * t - 100.0
-        return (500.0, 500.0 + d) if d <= 0.0 else (500.0 + d, 500.0)
-
-    config = PlannerConfig().with_planner("cooperative")
-    on = dataclasses.replace(config.prediction.cooperative, road_heading=True)
-    east = {}
-    for name, cfg in (("off", config), ("on", config.replace(
-            prediction=dataclasses.replace(config.prediction, cooperative=on)))):
-        session = PlannerSession(table1_city, cfg, seed=4)
-        for k in range(8):
-            x, y = at(float(k))
-            plan = session.step(float(k), two_uavs(), [Detection(t=float(k), x=x, y=y)])
-        assert plan.estimate is not None and plan.prediction is not None
-        vx, vy = plan.estimate.velocity
-        if name == "off":
-            assert vy > vx > 0.0  # the filter lags through the turn
-        else:
-            assert vx > 0.0 and vy == 0.0
-        first = plan.prediction.samples[0]  # one step ahead
-        east[name] = float(np.mean((np.abs(first[:, 1] - 500.0) < 10.0)
-                                   & (first[:, 0] > 510.0)))
-    assert east["on"] > 0.9 > 0.5 > east["off"]
-
-
 def _hand_map(cells: list[list[int]], prob: list[list[float]], n: int) -> ProbabilityMap:
     c = np.array(cells, dtype=np.int64)
     xy = np.stack([c * 10.0, c * 1.0], axis=-1)
