@@ -51,7 +51,6 @@ planner:
       high_turn_ratio_weight: 1.0
       decelerating_ahead: true  # the decelerating pattern speaks of the next node only
       midblock_uturn_prob: null  # null: as prediction.midblock_uturn_prob
-      road_hedge: 0.0          # eps > 0 at level all: plan on (1 - eps)*P_all + eps*P_road
       n_sim: null              # null: as prediction.n_sim
   guidance:
     planner: paper

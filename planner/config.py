@@ -147,13 +147,6 @@ class CooperativePredictionParams:
         midblock_uturn_prob: the per-step mid-block U-turn probability of this mode's
             prediction (None: ``prediction.midblock_uturn_prob``); over the 12-step horizon
             0.02 per step turns a fifth of the samples round.
-        road_hedge: at level all, the map the planner plans on is (1 − ε)·P_all + ε·P_road,
-            ε = ``road_hedge``: the behaviour-informed map mixed with the uninformed
-            road-level one (Alg. 3 with Eq. 24-25 only), a hedge against a misrecognised
-            behaviour or an over-sure pattern (0: the level-all map alone, as section 4).
-            Ours: 0; ε = 0.2 and 0.35 measured −0.005 ± 0.005 and +0.002 ± 0.004 over 200
-            paired closed-loop runs at level all, for about 1.3 ms more per step
-            (docs/cooperative.md).
         n_sim: N_sim of this mode's predictor (None: ``prediction.n_sim``). Ours: None;
             200 measured −0.009 ± 0.004 over the same 200 paired runs.
     """
@@ -165,7 +158,6 @@ class CooperativePredictionParams:
     high_turn_ratio_weight: float = 1.0
     decelerating_ahead: bool = True
     midblock_uturn_prob: float | None = None
-    road_hedge: float = 0.0
     n_sim: int | None = None
 
 
@@ -437,9 +429,6 @@ def _validate_cooperative_prediction(c: CooperativePredictionParams) -> None:
     if c.n_sim is not None and not 1 <= c.n_sim <= MAX_N_SIM:
         raise ConfigError("prediction.cooperative.n_sim",
                           f"must be in 1..{MAX_N_SIM} or null, not {brief_repr(c.n_sim)}")
-    if not (math.isfinite(c.road_hedge) and 0.0 <= c.road_hedge < 1.0):
-        raise ConfigError("prediction.cooperative.road_hedge",
-                          f"must be in [0, 1), not {c.road_hedge!r}")
 
 
 def _validate_cooperative(c: CooperativeParams) -> None:

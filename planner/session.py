@@ -141,13 +141,9 @@ class PlannerSession:
         # The cooperative planner: its longer-horizon predictor and last sequences by uav_id.
         self._coop_predictor: Predictor | None = None
         self._coop_previous: dict[int, np.ndarray] = {}
-        # The cooperative mode's road-level hedge map (prediction.cooperative.road_hedge):
-        # its own random stream, made on first use (_hedge_rng).
-        self._hedge: np.random.Generator | None = None
-        # What the last prediction (and the hedge's) left for the next while the target
-        # stays lost (prediction.carry_after): each continues only its own.
+        # What the last prediction left for the next while the target stays lost
+        # (prediction.carry_after).
         self._carry: LostCarry | None = None
-        self._hedge_carry: LostCarry | None = None
 
     # Operator controls -------------------------------------------------------------------
     def set_level(self, level: str) -> None:
@@ -272,34 +268,7 @@ class PlannerSession:
             carry=self._carry,
         )
         self._carry = prediction.carry
-        eps = self.config.prediction.cooperative.road_hedge
-        if (self.config.guidance.planner == "cooperative" and eps > 0.0
-                and self.config.prediction.level == "all"):
-            road = self._predictor().predict(estimate, self._hedge_rng(), level="road",
-                                             carry=self._hedge_carry)
-            self._hedge_carry = road.carry
-            prediction = mix_maps(prediction, road, eps)
         return estimate, accuracies, prediction
-
-    def _hedge_rng(self) -> np.random.Generator:
-        """The random stream of the road-level hedge map: derived from the session's seed,
-        never drawn from ``self.rng``, so the level-all map's draws are the same with the
-        hedge on or off (its runs and the runs without it share their random numbers) and
-        the stream is the same for the same seed. A child of the session's SeedSequence
-        under a spawn key of its own (no ``spawn()`` child uses it, and the parent's spawn
-        counter is left alone), or a jumped copy of the bit generator when it has none."""
-        if self._hedge is None:
-            bits = self.rng.bit_generator
-            ss = getattr(bits, "seed_seq", None)
-            if isinstance(ss, np.random.SeedSequence):
-                child = np.random.SeedSequence(
-                    ss.entropy, spawn_key=(*ss.spawn_key, _HEDGE_SPAWN_KEY),
-                    pool_size=ss.pool_size,
-                )
-                self._hedge = np.random.Generator(type(bits)(child))
-            else:
-                self._hedge = np.random.Generator(bits.jumped())  # type: ignore[attr-defined]
-        return self._hedge
 
     def _pattern_accuracies(self, fix: TargetEstimate) -> PatternAccuracies:
         """Eq. 33-38 for the record and the last fix, measured once per fix."""
@@ -350,51 +319,3 @@ class PlannerSession:
             )
         return coop
 
-
-# The spawn key of the road-level hedge map's stream (PlannerSession._hedge_rng): "hedg" in
-# ASCII, far from the small integers SeedSequence.spawn() hands out.
-_HEDGE_SPAWN_KEY = 0x68656467
-
-
-def mix_maps(informed: ProbabilityMap, hedge: ProbabilityMap, eps: float) -> ProbabilityMap:
-    """(1 − eps)·P_informed + eps·P_hedge, cell by cell and step by step (ours: the
-    cooperative mode's ``prediction.cooperative.road_hedge``).
-
-    Eq. 15's map of either stays a distribution: each row of the mixture sums to 1. The
-    cells of a row are ascending and padded with -1 as in :class:`ProbabilityMap`; the
-    samples are both maps' (informed first), the level the informed map's.
-
-    Raises:
-        ValueError: the maps' horizons differ or ``eps`` is not in [0, 1].
-    """
-    if not 0.0 <= eps <= 1.0:
-        raise ValueError(f"eps must be in [0, 1], not {eps!r}")
-    k = informed.horizon
-    if hedge.horizon != k:
-        raise ValueError(f"horizons differ: {k} and {hedge.horizon}")
-    cells = np.concatenate([informed.cells, hedge.cells], axis=1)  # (k, Pa + Pb)
-    prob = np.concatenate([(1.0 - eps) * informed.prob, eps * hedge.prob], axis=1)
-    xy = np.concatenate([informed.cell_xy, hedge.cell_xy], axis=1)
-    valid = cells >= 0
-    step = np.broadcast_to(np.arange(k)[:, None], cells.shape)[valid]
-    cell = cells[valid]
-    span = int(cell.max()) + 1
-    keys, first, inverse = np.unique(step * span + cell, return_index=True,
-                                     return_inverse=True)  # ascending: by step, then cell
-    total = np.bincount(inverse, weights=prob[valid], minlength=keys.size)
-    key_step = keys // span
-    starts = np.searchsorted(key_step, np.arange(k))
-    col = np.arange(keys.size) - starts[key_step]
-    width = int(col.max()) + 1
-    out_cells = np.full((k, width), -1, dtype=np.int64)
-    out_prob = np.zeros((k, width))
-    out_cells[key_step, col] = keys % span
-    out_prob[key_step, col] = total
-    flat_xy = xy[valid]
-    out_xy = np.empty((k, width, 2))
-    out_xy[:] = flat_xy[first][starts][:, None, :]  # padding: the row's first cell
-    out_xy[key_step, col] = flat_xy[first]
-    samples = np.concatenate([informed.samples, hedge.samples], axis=1)
-    for arr in (samples, out_cells, out_prob, out_xy):
-        arr.setflags(write=False)
-    return ProbabilityMap(samples, out_cells, out_prob, out_xy, informed.level)

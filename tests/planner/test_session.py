@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 
 import numpy as np
@@ -14,7 +13,7 @@ from planner.config import GuidanceParams, PlannerConfig
 from planner.errors import ConfigError
 from planner.kinematics import UavState, step_uav
 from planner.prediction import ProbabilityMap
-from planner.session import PlannerSession, mix_maps
+from planner.session import PlannerSession
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel
 
@@ -246,26 +245,6 @@ def test_cooperative_mode_may_set_its_own_midblock_uturn_rate(table1_city: CityM
     assert session.predictor.params.midblock_uturn_prob == 0.02
 
 
-def _hand_map(cells: list[list[int]], prob: list[list[float]], n: int) -> ProbabilityMap:
-    c = np.array(cells, dtype=np.int64)
-    xy = np.stack([c * 10.0, c * 1.0], axis=-1)
-    return ProbabilityMap(np.zeros((c.shape[0], n, 2)), c, np.array(prob), xy, "all")
-
-
-def test_mix_maps_is_the_weighted_sum_cell_by_cell() -> None:
-    informed = _hand_map([[3, 5, -1], [2, -1, -1]], [[0.5, 0.5, 0.0], [1.0, 0.0, 0.0]], 4)
-    road = _hand_map([[5, 7], [9, 2]], [[0.25, 0.75], [0.5, 0.5]], 2)
-    mixed = mix_maps(informed, road, 0.2)
-    assert mixed.cells.tolist() == [[3, 5, 7], [2, 9, -1]]
-    np.testing.assert_allclose(mixed.prob, [[0.4, 0.45, 0.15], [0.9, 0.1, 0.0]])
-    # Cell centres follow their cells; padding holds the row's first cell, as Eq. 15's maps.
-    assert mixed.cell_xy[..., 0].tolist() == [[30.0, 50.0, 70.0], [20.0, 90.0, 20.0]]
-    assert mixed.samples.shape == (2, 6, 2) and mixed.level == "all"
-    assert mix_maps(informed, road, 0.0).prob[0, :2].tolist() == [0.5, 0.5]
-    with pytest.raises(ValueError, match="horizons"):
-        mix_maps(informed, _hand_map([[1]], [[1.0]], 1), 0.2)
-
-
 def _with_coop(config: PlannerConfig, **changes: object) -> PlannerConfig:
     coop = dataclasses.replace(config.prediction.cooperative, **changes)
     return config.replace(prediction=dataclasses.replace(config.prediction, cooperative=coop))
@@ -277,57 +256,6 @@ def _first_map(city: CityMap, config: PlannerConfig, seed: int) -> ProbabilityMa
     plan = session.step(0.0, two_uavs())
     assert plan.prediction is not None
     return plan.prediction
-
-
-def test_cooperative_road_hedge_mixes_in_the_road_level_map(table1_city: CityMap) -> None:
-    config = PlannerConfig().with_planner("cooperative")
-    hedged = _with_coop(config, road_hedge=0.25)
-    off = _first_map(table1_city, config, seed=4)
-    on = _first_map(table1_city, hedged, seed=4)
-    n = config.prediction.n_sim
-    # The level-all map's draws come from the session's stream, untouched by the hedge: its
-    # samples are the first n of the mixture's, and every one of its cells keeps 3/4 of its
-    # probability at least (the road-level map adds the rest).
-    np.testing.assert_array_equal(on.samples[:, :n], off.samples)
-    assert on.samples.shape[1] == 2 * n
-    np.testing.assert_allclose(on.prob.sum(axis=1), 1.0)
-    for m in range(off.horizon):
-        p_on = dict(zip(on.cells[m].tolist(), on.prob[m].tolist(), strict=True))
-        for c, p in zip(off.cells[m].tolist(), off.prob[m].tolist(), strict=True):
-            if c >= 0:
-                assert p_on[c] >= 0.75 * p - 1e-12
-    # The road-level part: its own stream, the same for the same seed, another for another.
-    road = on.samples[:, n:]
-    np.testing.assert_array_equal(_first_map(table1_city, hedged, seed=4).samples[:, n:], road)
-    assert not np.array_equal(_first_map(table1_city, hedged, seed=5).samples[:, n:], road)
-    # Neither the paper mode nor a level below all mixes anything in.
-    paper = _with_coop(PlannerConfig(), road_hedge=0.25)
-    np.testing.assert_array_equal(_first_map(table1_city, paper, seed=4).samples,
-                                  _first_map(table1_city, PlannerConfig(), seed=4).samples)
-    assert _first_map(table1_city, hedged.with_level("road"), seed=4).samples.shape[1] == n
-    with pytest.raises(ConfigError, match="road_hedge"):
-        _with_coop(config, road_hedge=1.0)
-
-
-def test_the_hedge_map_and_the_level_all_map_each_continue_their_own_carry(
-    table1_city: CityMap
-) -> None:
-    # Lost from t = 0 on, carried from the first lost step: each part of the mixture keeps
-    # its own previous steps 2..k*, the level-all part those of the level-all map, the
-    # road-level part those of the road-level map.
-    config = _with_coop(PlannerConfig().with_planner("cooperative"), road_hedge=0.25)
-    config = config.replace(prediction=dataclasses.replace(config.prediction, carry_after=0.0))
-    n = config.prediction.n_sim
-    session = PlannerSession(table1_city, config, seed=4)
-    session.cue(0.0, (100.0, 500.0), (16.0, 0.0))
-    maps = []
-    for t in (0.0, 1.0, 2.0, 3.0):
-        prediction = session.step(t, two_uavs()).prediction
-        assert prediction is not None
-        maps.append(prediction.samples)
-    for before, after in itertools.pairwise(maps):
-        for part in (slice(0, n), slice(n, 2 * n)):
-            np.testing.assert_array_equal(after[:-1, part], before[1:, part])
 
 
 def test_cooperative_mode_may_set_its_own_n_sim(table1_city: CityMap) -> None:
