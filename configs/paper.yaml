@@ -50,8 +50,6 @@ planner:
       decelerating_weight: 1.0
       high_turn_ratio_weight: 1.0
       decelerating_ahead: true  # the decelerating pattern speaks of the next node only
-      midblock_uturn_prob: null  # null: as prediction.midblock_uturn_prob
-      n_sim: null              # null: as prediction.n_sim
   guidance:
     planner: paper
     rate_fractions: [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]  # paper: Eq. 49

@@ -144,11 +144,6 @@ class CooperativePredictionParams:
             earlier, and nothing about the intersections after the next. Ours: on; on
             220 paired closed-loop runs at level all it raised the visibility by 0.013
             (decelerating target 0.028; docs/cooperative.md).
-        midblock_uturn_prob: the per-step mid-block U-turn probability of this mode's
-            prediction (None: ``prediction.midblock_uturn_prob``); over the 12-step horizon
-            0.02 per step turns a fifth of the samples round.
-        n_sim: N_sim of this mode's predictor (None: ``prediction.n_sim``). Ours: None;
-            200 measured −0.009 ± 0.004 over the same 200 paired runs.
     """
 
     braking: bool = True
@@ -157,8 +152,6 @@ class CooperativePredictionParams:
     decelerating_weight: float = 1.0
     high_turn_ratio_weight: float = 1.0
     decelerating_ahead: bool = True
-    midblock_uturn_prob: float | None = None
-    n_sim: int | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -422,13 +415,6 @@ def _validate_cooperative_prediction(c: CooperativePredictionParams) -> None:
         v = getattr(c, name)
         if not (math.isfinite(v) and 0.0 <= v <= 1.0):
             raise ConfigError(f"prediction.cooperative.{name}", f"must be in [0, 1], not {v!r}")
-    u = c.midblock_uturn_prob
-    if u is not None and not (math.isfinite(u) and 0.0 <= u <= 1.0):
-        raise ConfigError("prediction.cooperative.midblock_uturn_prob",
-                          f"must be in [0, 1] or null, not {u!r}")
-    if c.n_sim is not None and not 1 <= c.n_sim <= MAX_N_SIM:
-        raise ConfigError("prediction.cooperative.n_sim",
-                          f"must be in 1..{MAX_N_SIM} or null, not {brief_repr(c.n_sim)}")
 
 
 def _validate_cooperative(c: CooperativeParams) -> None:

@@ -303,14 +303,8 @@ class PlannerSession:
         if self.config.guidance.planner != "cooperative":
             return self.predictor
         refinements = self.config.prediction.cooperative
-        uturn = refinements.midblock_uturn_prob
         params = dataclasses.replace(
-            self.predictor.params, horizon=self.config.guidance.cooperative.horizon,
-            midblock_uturn_prob=self.predictor.params.midblock_uturn_prob if uturn is None
-            else uturn,
-            n_sim=self.predictor.params.n_sim if refinements.n_sim is None
-            else refinements.n_sim,
-        )
+            self.predictor.params, horizon=self.config.guidance.cooperative.horizon)
         coop = self._coop_predictor
         if coop is None or coop.params != params or coop.cooperative != refinements:
             coop = self._coop_predictor = Predictor(

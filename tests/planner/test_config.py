@@ -72,8 +72,6 @@ def test_with_level_and_planner() -> None:
         # Sizes the prediction allocates (N_sim x k*): numpy's error or an OOM kill before.
         ({"prediction": {"n_sim": 10**30}}, "prediction.n_sim", "must be in 1..100000"),
         ({"prediction": {"horizon": 10**30}}, "prediction.horizon", "must be in 1..1000"),
-        ({"prediction": {"cooperative": {"n_sim": 10**9}}}, "prediction.cooperative.n_sim",
-         "must be in 1..100000"),
         ({"guidance": {"cooperative": {"segment_steps": [3, 10**30]}}},
          "guidance.cooperative.segment_steps", "more than 1000"),
         # Four segments of Eq. 49's nine rates: 6561 sequences, 1.4 GB of tables at the

@@ -572,13 +572,6 @@ def test_decelerating_ahead_speaks_only_within_braking_distance(
     assert abs(_arm_fractions(m.samples[-1])["N"] - straight) < 0.03
 
 
-def test_cooperative_midblock_uturn_prob_is_validated() -> None:
-    assert CooperativePredictionParams().midblock_uturn_prob is None
-    with pytest.raises(ConfigError, match="prediction.cooperative.midblock_uturn_prob"):
-        PlannerConfig(prediction=PredictionParams(
-            cooperative=CooperativePredictionParams(midblock_uturn_prob=1.5)))
-
-
 @pytest.mark.parametrize("name", ["traffic_rules_weight", "shortest_path_weight",
                                   "decelerating_weight", "high_turn_ratio_weight"])
 def test_cooperative_prediction_weights_are_validated(name: str) -> None:

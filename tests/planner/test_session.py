@@ -10,9 +10,7 @@ import pytest
 
 from planner.citymap import CityMap
 from planner.config import GuidanceParams, PlannerConfig
-from planner.errors import ConfigError
 from planner.kinematics import UavState, step_uav
-from planner.prediction import ProbabilityMap
 from planner.session import PlannerSession
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel
@@ -232,36 +230,3 @@ def test_cooperative_mode_predicts_with_its_refinements(table1_city: CityMap) ->
     assert session.predictor.cooperative is None  # the paper mode's is section 4's
     session.set_planner("paper")
     assert session._predictor() is session.predictor
-
-
-def test_cooperative_mode_may_set_its_own_midblock_uturn_rate(table1_city: CityMap) -> None:
-    config = PlannerConfig().with_planner("cooperative")
-    default = PlannerSession(table1_city, config, seed=4)._predictor()
-    assert default.params.midblock_uturn_prob == config.prediction.midblock_uturn_prob
-    coop = dataclasses.replace(config.prediction.cooperative, midblock_uturn_prob=0.005)
-    own = config.replace(prediction=dataclasses.replace(config.prediction, cooperative=coop))
-    session = PlannerSession(table1_city, own, seed=4)
-    assert session._predictor().params.midblock_uturn_prob == 0.005
-    assert session.predictor.params.midblock_uturn_prob == 0.02
-
-
-def _with_coop(config: PlannerConfig, **changes: object) -> PlannerConfig:
-    coop = dataclasses.replace(config.prediction.cooperative, **changes)
-    return config.replace(prediction=dataclasses.replace(config.prediction, cooperative=coop))
-
-
-def _first_map(city: CityMap, config: PlannerConfig, seed: int) -> ProbabilityMap:
-    session = PlannerSession(city, config, seed=seed)
-    session.cue(0.0, (100.0, 500.0), (16.0, 0.0))
-    plan = session.step(0.0, two_uavs())
-    assert plan.prediction is not None
-    return plan.prediction
-
-
-def test_cooperative_mode_may_set_its_own_n_sim(table1_city: CityMap) -> None:
-    config = _with_coop(PlannerConfig().with_planner("cooperative"), n_sim=150)
-    assert _first_map(table1_city, config, seed=4).samples.shape[1] == 150
-    session = PlannerSession(table1_city, config, seed=4)
-    assert session.predictor.params.n_sim == 100  # the paper mode's
-    with pytest.raises(ConfigError, match="n_sim"):
-        _with_coop(config, n_sim=0)
