@@ -74,9 +74,6 @@ planner:
       entry_grid: 20.0         # m, predicted cells merged into squares of this side
       warm_start: true         # the previous plan moved on by one step
       joint_terminal_weight: 1.0  # distance from the last predicted cells to the nearest lead point
-      tempering: 1.0           # entry weights P^tempering per step; 1: the map as it is
-      terminal_views: []       # m ahead of the final position: the last cells seen once more
-      terminal_view_weight: 0.0  # weight of each terminal view; 0: none
 
 vehicle:
   airspeed: 29.0               # paper: 29 m/s

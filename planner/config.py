@@ -235,15 +235,6 @@ class CooperativeParams:
             the target's last predicted cell to the *nearest* UAV's lead point (beyond
             ``terminal_radius``, per distance flown), so that the UAVs end the horizon spread
             over the branches the target can take next (ours: 1).
-        tempering: the visibility loss weighs each entry by P(c, m)^τ, renormalised per step;
-            τ < 1 gives unlikely branches more weight, a hedge against a prediction that is
-            too sure (ours: 1, the probability map as it is).
-        terminal_views: distances ahead of each UAV's final position along its final
-            heading, m, from which its line of sight to the target's last predicted cells
-            counts once more in the joint visibility loss (weight ``terminal_view_weight``
-            per point): a plan should end on the target's road, flying along it, where a
-            canyon's line of sight reaches far (ours: none).
-        terminal_view_weight: weight of each terminal view, times P(c, H) (ours: 0).
     """
 
     segment_steps: tuple[int, ...] = (4, 8)
@@ -257,9 +248,6 @@ class CooperativeParams:
     entry_grid: float = 20.0
     warm_start: bool = True
     joint_terminal_weight: float = 1.0
-    tempering: float = 1.0
-    terminal_views: tuple[float, ...] = ()
-    terminal_view_weight: float = 0.0
 
     @property
     def horizon(self) -> int:
@@ -441,17 +429,11 @@ def _validate_cooperative(c: CooperativeParams) -> None:
                           f"segments' rate counts), more than {MAX_SEQUENCES}")
     if not 0.0 < c.discount <= 1.0:
         raise ConfigError(f"{where}.discount", "must be in (0, 1]")
-    if not (math.isfinite(c.tempering) and 0.0 < c.tempering <= 1.0):
-        raise ConfigError(f"{where}.tempering", "must be in (0, 1]")
     for name in ("redundancy_weight", "terminal_weight", "terminal_lead", "terminal_radius",
-                 "control_weight", "entry_grid", "joint_terminal_weight",
-                 "terminal_view_weight"):
+                 "control_weight", "entry_grid", "joint_terminal_weight"):
         v = getattr(c, name)
         if not (math.isfinite(v) and v >= 0):
             raise ConfigError(f"{where}.{name}", "must be a finite number >= 0")
-    for i, ahead in enumerate(c.terminal_views):
-        if not (math.isfinite(ahead) and ahead >= 0):
-            raise ConfigError(f"{where}.terminal_views[{i}]", "must be a finite number >= 0")
 
 
 T = TypeVar("T")

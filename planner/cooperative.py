@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._coop_sequences import sequence_paths, sequence_table, shifted_plan
-from ._coop_visibility import MapEntries, map_entries, visibility_matrix
+from ._coop_visibility import map_entries, visibility_matrix
 from .config import GuidanceParams, UavParams
 from .guidance import (
     GuidanceResult,
@@ -65,11 +65,9 @@ class CooperativeTables:
     Attributes:
         fractions: (N, S, H) heading rate of every step, as a fraction of ψ̇_max.
         paths: (N, S, H, 3) positions p_i(t + m·ΔT), m = 1..H, map frame, m.
-        miss: (N, S, K) 1 − V over the map's K non-zero entries (planner._coop_visibility),
-            then over the terminal views' entries (the last step's, seen from points ahead
-            of each final position; ``CooperativeParams.terminal_views``).
-        weight: (K,) γ^m·P(c, m) of each entry; W_V·P(c, H) of a terminal view's.
-        prob: (K,) P(c, m) of each entry; 0 for a terminal view's.
+        miss: (N, S, K) 1 − V over the map's K non-zero entries (planner._coop_visibility).
+        weight: (K,) γ^m·P(c, m) of each entry.
+        prob: (K,) P(c, m) of each entry.
         steps: H.
         terminal: (N, S) W_T·Σ_c P(c, H)·max(0, ‖lead − c‖ − r_T) / (v·H·ΔT), the
             terminal value of each sequence's lead point.
@@ -171,32 +169,12 @@ def cooperative_tables(
     paths = sequence_paths(uavs, rates, dt)
 
     entries = map_entries(prediction, coop.entry_grid)
-    weight = _tempered(entries, coop.tempering) * coop.discount ** (entries.step + 1)
+    weight = entries.prob * coop.discount ** (entries.step + 1)
     last = slice(int(entries.bounds[h - 1]), int(entries.bounds[h]))
     psi_end = np.array([u.psi for u in uavs])[:, None] + np.sum(rates, axis=-1) * dt  # (N, S)
     ahead = np.stack([np.sin(psi_end), np.cos(psi_end)], axis=-1)  # (N, S, 2) final heading
-    views = coop.terminal_views if coop.terminal_view_weight > 0.0 else ()
-    if views:
-        # Terminal views: the last step's cells once more from points ahead of each final
-        # position (at its altitude), as extra steps H, H+1, ... of the paths and extra
-        # entries of the map, weighted W_V·P(c, H); they report no probability of their own.
-        points = paths[:, :, -1:, :].repeat(len(views), axis=2)  # (N, S, V, 3)
-        points[..., :2] += np.asarray(views)[None, None, :, None] * ahead[:, :, None, :]
-        k_t = last.stop - last.start
-        seen = visibility_matrix(
-            np.concatenate([paths, points], axis=2),
-            MapEntries(np.concatenate([entries.step, np.repeat(h + np.arange(len(views)), k_t)]),
-                       np.concatenate([entries.xy, np.tile(entries.xy[last], (len(views), 1))]),
-                       np.concatenate([entries.prob, np.zeros(k_t * len(views))]),
-                       entries.bounds),
-            visibility)
-        miss = 1.0 - seen
-        weight = np.concatenate(
-            [weight, np.tile(coop.terminal_view_weight * entries.prob[last], len(views))])
-        prob = np.concatenate([entries.prob, np.zeros(k_t * len(views))])
-    else:
-        miss = 1.0 - visibility_matrix(paths, entries, visibility)
-        prob = entries.prob
+    miss = 1.0 - visibility_matrix(paths, entries, visibility)
+    prob = entries.prob
 
     # Terminal value: the lead point of each sequence against the last step's cells.
     v = np.array([u.speed for u in uavs])[:, None]
@@ -248,19 +226,6 @@ def cooperative_tables(
     redundancy = coop.redundancy_weight * (miss @ weight)
     return CooperativeTables(fractions, paths, miss, weight, prob, h, terminal,
                              control, redundancy, pair, lead_cost, lead_weight)
-
-
-def _tempered(entries: MapEntries, tau: float) -> Float:
-    """(K,) P(c, m)^τ, renormalised so that each step keeps its mass (τ = 1: P itself)."""
-    if tau == 1.0:
-        return entries.prob
-    powered = entries.prob**tau
-    steps = len(entries.bounds) - 1
-    step_mass = np.bincount(entries.step, weights=entries.prob, minlength=steps)
-    step_powered = np.bincount(entries.step, weights=powered, minlength=steps)
-    # Every step listed has an entry with P > 0, so step_powered > 0 where it is indexed.
-    scale = step_mass[entries.step] / step_powered[entries.step]
-    return np.asarray(powered * scale)
 
 
 def _joint_lead(t: CooperativeTables, choice: Sequence[int]) -> float:

@@ -19,7 +19,7 @@ from planner._coop_sequences import sequence_paths, sequence_table
 from planner._coop_visibility import map_entries, visibility_matrix
 from planner.citymap import CityMap
 from planner.config import CooperativeParams, GuidanceParams, PlannerConfig, UavParams
-from planner.cooperative import cooperative_tables, plan_cooperative
+from planner.cooperative import plan_cooperative
 from planner.errors import ConfigError
 from planner.guidance import GuidanceResult, plan_guidance
 from planner.kinematics import UavState, step_uav
@@ -130,59 +130,6 @@ def test_joint_terminal_value_sends_the_uavs_to_different_branches() -> None:
     assert plan.search == "coordinate"
     ends = plan.paths[:, -1, 1]
     assert ends.max() > 150.0 and ends.min() < -150.0
-
-
-class EastOf:
-    """A hand-made Eq. 45: a UAV sees every target once it is east of x = 400 m."""
-
-    def visible(self, uav_xyz: ArrayLike, target_xy: ArrayLike) -> NDArray[np.bool_]:
-        u, t = np.asarray(uav_xyz, dtype=float), np.asarray(target_xy, dtype=float)
-        shape = np.broadcast_shapes(u.shape[:-1], t.shape[:-1])
-        return np.broadcast_to(u[..., 0] > 400.0, shape).copy()
-
-
-def test_terminal_view_keeps_a_uav_heading_where_it_will_see() -> None:
-    # Flying east from x = 0 at 29 m/s a UAV reaches at most 348 m in 12 s: nothing is seen
-    # within the horizon. The target's cell lies south-east; the terminal value alone turns
-    # the UAV towards it, so that 100 m ahead of its end it is still west of x = 400. With a
-    # terminal view 100 m ahead (weight 1), the plan ends heading so that this point sees the
-    # cell: the visibility loss is then H (every step missed), not H + 1. (H = 3 s + 9 s
-    # here, whatever the default.)
-    h = 12
-    uavs = [UavState(uav_id=1, x=0.0, y=0.0, z=100.0, psi=math.pi / 2, speed=29.0)]
-    cell = StaticMap.of(h, [(300.0, -400.0)], [1.0])
-
-    def plan(views: tuple[float, ...], weight: float) -> tuple[GuidanceResult, float]:
-        coop = dataclasses.replace(GUIDANCE.cooperative, segment_steps=(3, h - 3),
-                                   terminal_views=views, terminal_view_weight=weight)
-        result = plan_cooperative(uavs, cell, EastOf(), uav=UAV, dt=1.0,
-                                  params=dataclasses.replace(GUIDANCE, cooperative=coop))
-        g = result.guidance
-        psi_end = uavs[0].psi + float(np.sum(result.fractions[0])) * UAV.psi_rate_max
-        return g, float(g.paths[0, -1, 0] + 100.0 * math.sin(psi_end))
-
-    without, ahead_x = plan((), 0.0)
-    assert ahead_x < 400.0 and without.costs["visibility"] == pytest.approx(h)
-    with_view, ahead_x = plan((100.0,), 1.0)
-    assert ahead_x > 400.0 and with_view.costs["visibility"] == pytest.approx(h)
-    # A view reports no probability of its own: each UAV's expected loss is over the horizon.
-    np.testing.assert_allclose(with_view.visibility_loss, [float(h)])
-    assert with_view.predicted_visibility == 0.0
-
-
-def test_tempering_flattens_each_step_and_keeps_its_mass() -> None:
-    probs = [0.9, 0.09, 0.01]
-    cells = [(100.0, 100.0), (200.0, 100.0), (300.0, 100.0)]
-    weights = []
-    for tau in (1.0, 0.5):
-        coop = dataclasses.replace(GUIDANCE.cooperative, tempering=tau)
-        t = cooperative_tables(SPLIT_UAVS, StaticMap.of(H, cells, probs), HalfPlanes(),
-                               uav=UAV, params=dataclasses.replace(GUIDANCE, cooperative=coop),
-                               dt=1.0)
-        weights.append(t.weight.reshape(H, 3))
-    np.testing.assert_array_equal(weights[0], np.tile(probs, (H, 1)))
-    np.testing.assert_allclose(weights[1].sum(axis=1), 1.0)
-    np.testing.assert_allclose(weights[1][0], np.sqrt(probs) / np.sqrt(probs).sum())
 
 
 def test_visibility_matrix_equals_the_exact_kernel(table1_city: CityMap) -> None:
@@ -370,11 +317,7 @@ def test_campaign_cli_compares_both_planners(
      ({"segment_steps": (0, 9)}, "guidance.cooperative.segment_steps[0]"),
      ({"segment_fractions": ((1.5,), (0.0,))}, "guidance.cooperative.segment_fractions[0][0]"),
      ({"terminal_weight": -1.0}, "guidance.cooperative.terminal_weight"),
-     ({"joint_terminal_weight": -1.0}, "guidance.cooperative.joint_terminal_weight"),
-     ({"tempering": 0.0}, "guidance.cooperative.tempering"),
-     ({"tempering": 1.5}, "guidance.cooperative.tempering"),
-     ({"terminal_view_weight": -1.0}, "guidance.cooperative.terminal_view_weight"),
-     ({"terminal_views": (100.0, -50.0)}, "guidance.cooperative.terminal_views[1]")],
+     ({"joint_terminal_weight": -1.0}, "guidance.cooperative.joint_terminal_weight")],
 )
 def test_cooperative_params_are_validated(change: dict[str, object], field: str) -> None:
     coop = dataclasses.replace(CooperativeParams(), **change)  # type: ignore[arg-type]
