@@ -34,6 +34,33 @@ def test_further_uavs_fly_stacked_above_the_altitude_list() -> None:
     assert [one.altitude(i) for i in range(3)] == [90.0, 100.0, 110.0]
 
 
+# Options that measured as no gain or a loss and were removed (docs/research/): a file that
+# still sets one is refused, naming the field, rather than quietly planning without it.
+REMOVED = [
+    ("prediction", "speed_sigma", 2.0),
+    ("prediction", "speed_cap", True),
+    ("prediction", "decision_distance", 40.0),
+    ("prediction", "record_prior", True),
+    ("prediction", "negative_information", True),
+    ("prediction", "road_heading", True),
+    ("prediction", "road_hedge", 0.2),
+    ("prediction", "n_sim", 200),
+    ("prediction", "midblock_uturn_prob", 0.005),
+    ("guidance", "tempering", 0.7),
+    ("guidance", "terminal_views", [100.0]),
+    ("guidance", "terminal_view_weight", 1.0),
+]
+
+
+@pytest.mark.parametrize(("section", "name", "value"), REMOVED)
+def test_removed_options_are_refused_as_unknown_fields(section: str, name: str,
+                                                       value: object) -> None:
+    with pytest.raises(ConfigError) as err:
+        planner_config_from_mapping({section: {"cooperative": {name: value}}})
+    assert err.value.field == f"{section}.cooperative.{name}"
+    assert err.value.reason.startswith("unknown field")
+
+
 @pytest.mark.parametrize(
     ("data", "field"),
     [
