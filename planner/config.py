@@ -143,7 +143,7 @@ class CooperativePredictionParams:
             (v² − V1²)/(2·a_max) + v·Δt of it); a target that brakes late says nothing
             earlier, and nothing about the intersections after the next. Ours: on; on
             220 paired closed-loop runs at level all it raised the visibility by 0.013
-            (decelerating target 0.028; docs/cooperative.md).
+            (decelerating target 0.028; docs/research/cooperative-log.md).
     """
 
     braking: bool = True

@@ -46,7 +46,7 @@ def _refused(tmp_path: Path, text: str) -> tuple[Path, str]:
     [
         ("planner: {uav: {speed: -1}}", "uav.speed"),
         ("planner: {prediction: {level: psychic}}", "planner.prediction.level"),
-        # An option removed after it measured as no gain (docs/research/cooperative-log.md).
+        # An option removed after it measured as no gain (docs/research/removed-options.md).
         ("planner: {prediction: {cooperative: {road_hedge: 0.2}}}",
          "planner.prediction.cooperative.road_hedge: unknown field"),
         ("vehicle: {roll_tau: fast}", "vehicle.roll_tau"),

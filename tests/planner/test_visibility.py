@@ -739,7 +739,7 @@ def test_shadow_parallel_rays_are_those_a_scan_finds(n_bins: int) -> None:
 
 def test_cell_centres_inside_rectangles_are_hidden_from_everywhere() -> None:
     """Targets at cell centres strictly inside a rectangular footprint are answered without
-    the kernel (docs/performance.md, level none); the answers are the kernel's and the
+    the kernel (docs/research/performance-log.md, level none); the answers are the kernel's and the
     reference's, for UAVs overhead, inside the building, above its roof, beside it and far
     off; centres exactly on a wall and inside other footprints still take the kernel."""
     # Cells of 10 m from (−300, −300): centres at 5 + 10·k − 300; the rectangle's west wall
