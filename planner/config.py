@@ -143,45 +143,7 @@ class CooperativePredictionParams:
             (v² − V1²)/(2·a_max) + v·Δt of it); a target that brakes late says nothing
             earlier, and nothing about the intersections after the next. Ours: on; on
             220 paired closed-loop runs at level all it raised the visibility by 0.013
-            (decelerating target 0.028; docs/cooperative.md).
-        speed_sigma: at the dynamics and all levels each sample drives at its own constant
-            speed, the estimate's plus N(0, speed_sigma²), clipped to [V3, v_T,max], m/s
-            (0: every sample at the estimate's speed, as section 4).
-        record_prior: at level all, each manoeuvre's probability at an intersection is
-            multiplied by 4·(n_x + 1)/(n + 4), its Laplace-smoothed frequency among the n
-            passages of the record, before the patterns refine the PMF (renormalised).
-        midblock_uturn_prob: the per-step mid-block U-turn probability of this mode's
-            prediction (None: ``prediction.midblock_uturn_prob``); over the 12-step horizon
-            0.02 per step turns a fifth of the samples round.
-        negative_information: while the target is lost, the road samples that a UAV would
-            have seen at a lost step (Eq. 45 from where it was) are replaced by copies of
-            the others: no detection came, so the target was not there.
-        road_heading: the estimate the prediction starts from is constrained to the road
-            once the filter lags: the segment of the latest detection (when it is more than
-            10 m from both of its nodes), the direction on it from the least-squares slope
-            of the last 3 s of detections on it, the filter's speed along it; a filter
-            velocity within 30° of that is kept
-            (:func:`planner.tracking.road_constrained_state`). It refines Alg. 3's initial
-            state, which
-            docs/cooperative.md ("Where the misses come from") finds lagging through turns:
-            the filter's velocity still points down the old street after the target turned.
-        road_hedge: at level all, the map the planner plans on is (1 − ε)·P_all + ε·P_road,
-            ε = ``road_hedge``: the behaviour-informed map mixed with the uninformed
-            road-level one (Alg. 3 with Eq. 24-25 only), a hedge against a misrecognised
-            behaviour or an over-sure pattern (0: the level-all map alone, as section 4).
-            Ours: 0; ε = 0.2 and 0.35 measured −0.005 ± 0.005 and +0.002 ± 0.004 over 200
-            paired closed-loop runs at level all, for about 1.3 ms more per step
-            (docs/cooperative.md).
-        n_sim: N_sim of this mode's predictor (None: ``prediction.n_sim``). Ours: None;
-            200 measured −0.009 ± 0.004 over the same 200 paired runs.
-        decision_distance: with ``braking``, a target commits to its manoeuvre at most this
-            far before an intersection, m, so Eq. 27 is evaluated at the slowest speed it
-            reaches braking over min(road ahead, decision_distance) (None: over the whole
-            road ahead, every later intersection getting its whole block). A target at
-            24 m/s then turns at later intersections but never U-turns there.
-        speed_cap: at the dynamics and all levels the samples drive no faster than
-            v_T,max (``TargetParams.v_max``): the tracking filter's speed overshoots it for
-            a few seconds after a turn or a jump of the detections, and the target cannot.
+            (decelerating target 0.028; docs/research/cooperative-log.md).
     """
 
     braking: bool = True
@@ -190,15 +152,6 @@ class CooperativePredictionParams:
     decelerating_weight: float = 1.0
     high_turn_ratio_weight: float = 1.0
     decelerating_ahead: bool = True
-    speed_sigma: float = 0.0
-    record_prior: bool = False
-    midblock_uturn_prob: float | None = None
-    negative_information: bool = False
-    road_heading: bool = False
-    road_hedge: float = 0.0
-    n_sim: int | None = None
-    decision_distance: float | None = None
-    speed_cap: bool = False
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -282,15 +235,6 @@ class CooperativeParams:
             the target's last predicted cell to the *nearest* UAV's lead point (beyond
             ``terminal_radius``, per distance flown), so that the UAVs end the horizon spread
             over the branches the target can take next (ours: 1).
-        tempering: the visibility loss weighs each entry by P(c, m)^τ, renormalised per step;
-            τ < 1 gives unlikely branches more weight, a hedge against a prediction that is
-            too sure (ours: 1, the probability map as it is).
-        terminal_views: distances ahead of each UAV's final position along its final
-            heading, m, from which its line of sight to the target's last predicted cells
-            counts once more in the joint visibility loss (weight ``terminal_view_weight``
-            per point): a plan should end on the target's road, flying along it, where a
-            canyon's line of sight reaches far (ours: none).
-        terminal_view_weight: weight of each terminal view, times P(c, H) (ours: 0).
     """
 
     segment_steps: tuple[int, ...] = (4, 8)
@@ -304,9 +248,6 @@ class CooperativeParams:
     entry_grid: float = 20.0
     warm_start: bool = True
     joint_terminal_weight: float = 1.0
-    tempering: float = 1.0
-    terminal_views: tuple[float, ...] = ()
-    terminal_view_weight: float = 0.0
 
     @property
     def horizon(self) -> int:
@@ -462,23 +403,6 @@ def _validate_cooperative_prediction(c: CooperativePredictionParams) -> None:
         v = getattr(c, name)
         if not (math.isfinite(v) and 0.0 <= v <= 1.0):
             raise ConfigError(f"prediction.cooperative.{name}", f"must be in [0, 1], not {v!r}")
-    u = c.midblock_uturn_prob
-    if u is not None and not (math.isfinite(u) and 0.0 <= u <= 1.0):
-        raise ConfigError("prediction.cooperative.midblock_uturn_prob",
-                          f"must be in [0, 1] or null, not {u!r}")
-    if not (math.isfinite(c.speed_sigma) and c.speed_sigma >= 0.0):
-        raise ConfigError("prediction.cooperative.speed_sigma",
-                          f"must be a finite number >= 0, not {c.speed_sigma!r}")
-    if c.n_sim is not None and not 1 <= c.n_sim <= MAX_N_SIM:
-        raise ConfigError("prediction.cooperative.n_sim",
-                          f"must be in 1..{MAX_N_SIM} or null, not {brief_repr(c.n_sim)}")
-    if not (math.isfinite(c.road_hedge) and 0.0 <= c.road_hedge < 1.0):
-        raise ConfigError("prediction.cooperative.road_hedge",
-                          f"must be in [0, 1), not {c.road_hedge!r}")
-    dd = c.decision_distance
-    if dd is not None and not (math.isfinite(dd) and dd >= 0.0):
-        raise ConfigError("prediction.cooperative.decision_distance",
-                          f"must be a finite number >= 0 or null, not {dd!r}")
 
 
 def _validate_cooperative(c: CooperativeParams) -> None:
@@ -505,17 +429,11 @@ def _validate_cooperative(c: CooperativeParams) -> None:
                           f"segments' rate counts), more than {MAX_SEQUENCES}")
     if not 0.0 < c.discount <= 1.0:
         raise ConfigError(f"{where}.discount", "must be in (0, 1]")
-    if not (math.isfinite(c.tempering) and 0.0 < c.tempering <= 1.0):
-        raise ConfigError(f"{where}.tempering", "must be in (0, 1]")
     for name in ("redundancy_weight", "terminal_weight", "terminal_lead", "terminal_radius",
-                 "control_weight", "entry_grid", "joint_terminal_weight",
-                 "terminal_view_weight"):
+                 "control_weight", "entry_grid", "joint_terminal_weight"):
         v = getattr(c, name)
         if not (math.isfinite(v) and v >= 0):
             raise ConfigError(f"{where}.{name}", "must be a finite number >= 0")
-    for i, ahead in enumerate(c.terminal_views):
-        if not (math.isfinite(ahead) and ahead >= 0):
-            raise ConfigError(f"{where}.terminal_views[{i}]", "must be a finite number >= 0")
 
 
 T = TypeVar("T")

@@ -30,9 +30,7 @@ import dataclasses
 import itertools
 import math
 import operator
-from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -50,13 +48,9 @@ from .config import (
 from .errors import PlannerError
 from .patterns import PATTERNS, PatternAccuracies
 
-if TYPE_CHECKING:
-    from .visibility import VisibilityModel
-
 __all__ = [
     "MANOEUVRE_CARDINAL_SHIFT",
     "LostCarry",
-    "NegativeInformation",
     "PredictionError",
     "Predictor",
     "ProbabilityMap",
@@ -134,20 +128,6 @@ class TargetEstimate:
                 raise PredictionError(f"estimate.{name}", f"must be finite and >= 0, not {v}")
         if not math.isfinite(self.t):
             raise PredictionError("estimate.t", f"must be finite, not {self.t}")
-
-
-@dataclass(frozen=True, eq=False)
-class NegativeInformation:
-    """Where the UAVs looked while the target was lost, and did not see it (ours).
-
-    Attributes:
-        visibility: the Eq. 45 model the detections come from.
-        uav_xyz: one entry per lost step j = 1..round(lost_for/Δt): the (U, 3) UAV positions,
-            map frame, m, at the estimate's time + j·Δt, or None where unknown.
-    """
-
-    visibility: VisibilityModel
-    uav_xyz: Sequence[Float | None]
 
 
 @dataclass(frozen=True, eq=False)
@@ -427,7 +407,6 @@ class Predictor:
         *,
         accuracies: PatternAccuracies | None = None,
         level: str | None = None,
-        negative: NegativeInformation | None = None,
         carry: LostCarry | None = None,
     ) -> ProbabilityMap:
         """The probability map of the next k* steps.
@@ -438,19 +417,15 @@ class Predictor:
             rng: every random draw comes from it.
             accuracies: the recognised patterns (used at level ``all`` only; None: none).
             level: information level; default ``params.level``.
-            negative: while the target is lost, where the UAVs looked without seeing it
-                (road levels only; ours, the cooperative mode): after each lost step, the
-                samples any UAV would have seen then are replaced by copies of the others
-                (unless every sample would have been seen).
             carry: the previous map's ``carry``. It is continued (:class:`LostCarry`) when
-                ``lost_for`` >= ``params.carry_after``, there is no ``negative``, it was
+                ``lost_for`` >= ``params.carry_after``, it was
                 drawn by this predictor for the same level, estimate and patterns, and
                 ``lost_for`` is one step on (``none``: by Δt within 1 µs; the road levels:
                 round(lost_for/Δt) one more); otherwise every sample is drawn afresh.
 
         Returns:
             The map, with the ``carry`` for the next prediction when ``params.carry_after``
-            is set and there is no ``negative``; same ``rng`` state and ``carry``, same map,
+            is set; same ``rng`` state and ``carry``, same map,
             bit for bit.
 
         Raises:
@@ -476,7 +451,7 @@ class Predictor:
                 high_turn_ratio=acc.high_turn_ratio * coop.high_turn_ratio_weight,
             )
         after = self.params.carry_after
-        keep = after is not None and negative is None
+        keep = after is not None
         key = self._carry_key(lv, estimate, acc) if keep else ()
         start = (carry if keep and carry is not None and carry.key == key
                  and after is not None and estimate.lost_for >= after else None)
@@ -496,7 +471,7 @@ class Predictor:
                     == round(start.lost_for / self.dt) + 1):
                 samples, road = self._continue(start.road, rng)
             else:
-                samples, road = self._propagate(estimate, rng, lv, acc, negative)
+                samples, road = self._propagate(estimate, rng, lv, acc)
             # Closest road cell (section 4): the cell holding the sample, moved to the
             # nearest road cell when the sample sits at the road's very edge.
             cells = self._nearest_road_cell[self.city.cells.cell_of(samples)]
@@ -510,7 +485,7 @@ class Predictor:
         """What a :class:`LostCarry` must have been drawn for to be continued."""
         return (self._token, level, estimate.t, estimate.position.tobytes(),
                 estimate.velocity.tobytes(), estimate.position_sigma, _pattern_values(acc),
-                acc.origin_node, acc.slowing_down, acc.manoeuvre_counts)
+                acc.origin_node, acc.slowing_down)
 
     # --- none: Eq. 16-20 ----------------------------------------------------------------------
 
@@ -559,7 +534,7 @@ class Predictor:
 
     def _propagate(
         self, estimate: TargetEstimate, rng: np.random.Generator, level: str,
-        acc: PatternAccuracies, negative: NegativeInformation | None = None,
+        acc: PatternAccuracies,
     ) -> tuple[Float, _RoadState]:
         """(k*, N_sim, 2) sample positions propagated along the road graph (Alg. 3, Eq. 12),
         and the samples' state after the last step.
@@ -582,11 +557,6 @@ class Predictor:
         k, n = self.params.horizon, self.params.n_sim
         extra = round(estimate.lost_for / self.dt)
         speed = max(float(np.hypot(*estimate.velocity)), self.target.v3)  # m/s
-        coop = self.cooperative
-        if coop is not None and coop.speed_cap and level != "road":
-            # Ours (cooperative mode): no faster than v_T,max (Table 1), which the filter's
-            # speed overshoots after a turn or a detection jump.
-            speed = min(speed, max(self.target.v_max, self.target.v3))
         snap = snap_to_road(
             roads, self.city.roads, estimate.position, estimate.velocity,
             radius=self.params.intersection_radius, stopped_speed=_STOPPED_SPEED,
@@ -604,13 +574,7 @@ class Predictor:
         # brake for the node ahead, m: its place now; once past its first node, −1 − that
         # place (the node itself after a crossing), so the next node can be told apart.
         brake_from = s.copy() if ctx.braking else None
-        if coop is not None and coop.speed_sigma > 0.0 and level != "road":
-            # Ours (cooperative mode): each sample keeps its own speed, spread about the
-            # estimate's (the target changes speed; the estimate's jitters).
-            draw = speed + coop.speed_sigma * rng.standard_normal(n)
-            speeds = np.clip(draw, self.target.v3, max(self.target.v_max, speed))
-        else:
-            speeds = np.full(n, speed)
+        speeds = np.full(n, speed)
         # A sample is (directed segment, s): d = 2·seg + (0 forward, 1 backward), the row of
         # the context's directed tables. The state of each kept step is stored; the positions
         # of all of them are computed at the end, in one pass.
@@ -625,16 +589,6 @@ class Predictor:
             if step >= extra:
                 kept_d[step - extra] = d
                 kept_s[step - extra] = s
-            elif negative is not None and step < len(negative.uav_xyz):
-                xyz = negative.uav_xyz[step]
-                if xyz is not None:
-                    pos = roads.positions(d >> 1, (d & 1) == 0, np.maximum(s, 0.0), lateral)
-                    dst, src = self._unseen_copies(negative, xyz, pos, rng)
-                    if dst is not None:
-                        for arr in (d, s, seg_len, lateral, speeds, brake_from):
-                            if arr is not None:
-                                arr[dst] = arr[src]
-                        ds = speeds * self.dt
         state = _RoadState(d, s, seg_len, kept_d, kept_s, lateral, speeds, ds, brake_from, ctx)
         return self._positions(state), state.frozen()
 
@@ -663,20 +617,6 @@ class Predictor:
                                     state.lateral[None, :].repeat(k, axis=0).reshape(-1))
         return out.reshape(k, n, 2)
 
-    @staticmethod
-    def _unseen_copies(
-        negative: NegativeInformation, xyz: Float, pos: Float, rng: np.random.Generator
-    ) -> tuple[Int | None, Int | None]:
-        """Not detected, so not where a UAV could see it: the samples a UAV at ``xyz`` would
-        have seen (``dst``) and the unseen ones drawn to replace them (``src``); (None, None)
-        when no sample, or every sample, would have been seen."""
-        seen = negative.visibility.visible(xyz[:, None, :], pos[None]).any(axis=0)
-        n_seen = int(seen.sum())
-        if not 0 < n_seen < seen.size:
-            return None, None
-        src = rng.choice(np.flatnonzero(~seen), size=n_seen)
-        return np.flatnonzero(seen), np.asarray(src, dtype=np.int64)
-
     def _full_tables(self) -> _FullTables:
         """The index tables of every directed segment and arrival, built once."""
         if self._full is None:
@@ -694,14 +634,11 @@ class Predictor:
         coop = self.cooperative
         braking = coop is not None and coop.braking and level in ("dynamics", "all")
         ahead = braking and coop is not None and coop.decelerating_ahead
-        prior = (acc.manoeuvre_counts if coop is not None and coop.record_prior
-                 and level == "all" else None)
         key = (level, v <= self.target.v1, v <= self.target.v2, _pattern_values(acc),
-               acc.origin_node, acc.slowing_down, braking, ahead, prior)
+               acc.origin_node, acc.slowing_down, braking, ahead)
         ctx = self._contexts.get(key)
         if ctx is None:
-            ctx = _Context(self, level, acc, speed, braking=braking, decelerating_ahead=ahead,
-                           record_prior=prior)
+            ctx = _Context(self, level, acc, speed, braking=braking, decelerating_ahead=ahead)
             if len(self._contexts) >= _MAX_CONTEXTS:
                 self._contexts.pop(next(iter(self._contexts)))
             self._contexts[key] = ctx
@@ -819,15 +756,9 @@ class _Context:
     def __init__(
         self, predictor: Predictor, level: str, acc: PatternAccuracies, speed: float, *,
         braking: bool = False, decelerating_ahead: bool = False,
-        record_prior: tuple[int, int, int, int] | None = None,
     ) -> None:
         self.roads = predictor._roads
         self.braking = braking
-        # Ours (cooperative mode): the record's Laplace-smoothed manoeuvre frequencies, x 4.
-        self.prior: Float | None = None
-        if record_prior is not None:
-            counts = np.asarray(record_prior, dtype=float)
-            self.prior = 4.0 * (counts + 1.0) / (counts.sum() + 4.0)
         self.dt = predictor.dt
         self.params = predictor.params
         self.target = predictor.target
@@ -896,11 +827,6 @@ class _Context:
         # int_exit_d flattened: the exit of manoeuvre x at arrival row r is entry 4·r + x.
         self.int_exit_flat = np.ascontiguousarray(self.int_exit_d).reshape(-1)
         self.radius = self.params.intersection_radius
-        # With braking: the road before a node over which a target may brake for the
-        # manoeuvre it commits to there (cooperative.decision_distance; inf: all of it).
-        coop = predictor.cooperative
-        dd = None if coop is None else coop.decision_distance
-        self.decision_distance = math.inf if dd is None else float(dd)
         t = self.target
         # The speed cap of each manoeuvre (straight, U, R, L) for the braking lag.
         self.manoeuvre_cap = np.array([np.inf, t.v2, t.v1, t.v1])
@@ -1065,8 +991,7 @@ class _Context:
         else:
             cards = (heading[:, None] + MANOEUVRE_CARDINAL_SHIFT[None, :]) % 4  # (N, 4)
             exists = roads.exit_segment[node[:, None], cards] >= 0
-        prior = None if self.prior is None else tuple(self.prior.tolist())
-        key = ("int", *self._speed_class(v), prior)
+        key = ("int", *self._speed_class(v))
         pmf = self._base_pmfs.get(key) if whole else None
         if pmf is None:
             if self.level == "road":
@@ -1074,8 +999,6 @@ class _Context:
             else:
                 base = turn_pmf_dynamics(v, True, self.target)  # Eq. 27, E_I = 1
             pmf = base[None, :] * exists
-            if self.prior is not None:
-                pmf = pmf * self.prior[None, :]
             total = pmf.sum(axis=1)
             none_left = total <= 0.0
             pmf[none_left] = exists[none_left]
@@ -1139,9 +1062,7 @@ class _Context:
                 ahead = length_over - start
                 assert v_all is not None
                 v = np.maximum(v_all[over], self.target.v3)
-                # A target commits at most decision_distance before the node: it brakes for
-                # its manoeuvre over no more road than that.
-                cls = self._arrival_class(np.minimum(ahead, self.decision_distance), v)
+                cls = self._arrival_class(ahead, v)
                 if self.later_bounds is self.class_bounds:
                     bounds = self.class_bounds[cls, row]
                 else:
