@@ -317,7 +317,6 @@ def plan_guidance(
     params: GuidanceParams,
     dt: float,
     previous: Sequence[int] | None = None,
-    exhaustive_max_uavs: int = 3,
 ) -> GuidanceResult:
     """Solve Π2 (Eq. 47-49) for all UAVs jointly.
 
@@ -326,8 +325,9 @@ def plan_guidance(
         prediction: the probability map over the horizon.
         visibility: an Eq. 45 model (see planner.visibility.VisibilityModel).
         uav, params, dt: kinematics, guidance parameters and ΔT.
-        previous: last step's candidate indices, the start of coordinate descent.
-        exhaustive_max_uavs: up to this many UAVs the 9^N joint search is exhaustive.
+        previous: last step's candidate indices, the start of coordinate descent (used
+            above ``params.exhaustive_max_uavs`` UAVs; up to it the 9^N search is
+            exhaustive).
 
     Returns:
         The chosen heading rates and the cost of each objective.
@@ -336,7 +336,7 @@ def plan_guidance(
     if n == 0:
         return GuidanceResult(True, np.zeros(0), np.zeros(0, dtype=np.int64), 0.0)
     t = candidate_tables(uavs, prediction, visibility, uav=uav, params=params, dt=dt)
-    if n <= exhaustive_max_uavs:
+    if n <= params.exhaustive_max_uavs:
         choice, evaluated = _exhaustive(t, params)
         search = "exhaustive"
     else:

@@ -26,9 +26,9 @@ from .behaviour import (
 )
 from .citymap import CityMap
 from .config import PlannerConfig
-from .cooperative import plan_cooperative
-from .guidance import GuidanceResult, plan_guidance
+from .guidance import GuidanceResult
 from .kinematics import UavState
+from .modes import MODES, PlannerMode
 from .patterns import PatternAccuracies
 from .prediction import (
     LostCarry,
@@ -131,16 +131,15 @@ class PlannerSession:
         )
         self._last_fix: TargetEstimate | None = None
         self._speeds: list[tuple[float, float]] = []  # (t, speed) of fresh estimates
-        self._previous_choice: list[int] | None = None
         # Pattern accuracies of the last fix: they depend only on the record, the fix and
         # the speeds before it, so they are measured once per fresh fix (and per params).
         self._accuracies: tuple[tuple[object, ...], PatternAccuracies] | None = None
         # The record's part of them changes only with a passage (and the params): measured
         # once per record.
         self._record: tuple[tuple[object, ...], RecordMeasures] | None = None
-        # The cooperative planner: its longer-horizon predictor and last sequences by uav_id.
-        self._coop_predictor: Predictor | None = None
-        self._coop_previous: dict[int, np.ndarray] = {}
+        # One instance of each planner mode run so far, with its state between steps (a
+        # mode switched away from and back to carries on from where it was).
+        self._modes: dict[str, PlannerMode] = {}
         # What the last prediction left for the next while the target stays lost
         # (prediction.carry_after).
         self._carry: LostCarry | None = None
@@ -226,20 +225,7 @@ class PlannerSession:
         if self._last_fix is None:
             return PlanStep(t, (), None, None, None, PatternAccuracies(), tuple(updates))
         estimate, accuracies, prediction = self._predict(t)
-        if self.config.guidance.planner == "cooperative":
-            plan = plan_cooperative(
-                uavs, prediction, self.visibility, uav=self.config.uav,
-                params=self.config.guidance, dt=self.config.dt, previous=self._coop_previous,
-            )
-            self._coop_previous = {u.uav_id: plan.fractions[i] for i, u in enumerate(uavs)}
-            result = plan.guidance
-        else:
-            result = plan_guidance(
-                uavs, prediction, self.visibility, uav=self.config.uav,
-                params=self.config.guidance, dt=self.config.dt, previous=self._previous_choice,
-                exhaustive_max_uavs=self.config.guidance.exhaustive_max_uavs,
-            )
-            self._previous_choice = [int(c) for c in result.choice]
+        result = self._mode().plan(uavs, prediction, self.visibility, self.config)
         commands = tuple(
             UavCommand(
                 uav_id=u.uav_id,
@@ -263,7 +249,7 @@ class PlannerSession:
         accuracies = PatternAccuracies()
         if self.config.prediction.level == "all":
             accuracies = self._pattern_accuracies(fix)
-        prediction = self._predictor().predict(
+        prediction = self._mode().predictor(self.predictor, self.config).predict(
             estimate, self.rng, accuracies=accuracies, level=self.config.prediction.level,
             carry=self._carry,
         )
@@ -297,19 +283,10 @@ class PlannerSession:
         self._accuracies = (key, accuracies)
         return accuracies
 
-    def _predictor(self) -> Predictor:
-        """The predictor for the planner mode: cooperative plans over its own, longer horizon,
-        with its refinements of the model (``prediction.cooperative``)."""
-        if self.config.guidance.planner != "cooperative":
-            return self.predictor
-        refinements = self.config.prediction.cooperative
-        params = dataclasses.replace(
-            self.predictor.params, horizon=self.config.guidance.cooperative.horizon)
-        coop = self._coop_predictor
-        if coop is None or coop.params != params or coop.cooperative != refinements:
-            coop = self._coop_predictor = Predictor(
-                self.city, params=params, target=self.predictor.target,
-                dt=self.predictor.dt, cooperative=refinements,
-            )
-        return coop
-
+    def _mode(self) -> PlannerMode:
+        """The planner mode the configuration names (``guidance.planner``)."""
+        name = self.config.guidance.planner
+        mode = self._modes.get(name)
+        if mode is None:
+            mode = self._modes[name] = MODES[name](self.city)
+        return mode

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from planner.citymap import CityMap
-from planner.config import GuidanceParams, PlannerConfig
+from planner.config import PLANNERS, GuidanceParams, PlannerConfig
 from planner.kinematics import UavState, step_uav
+from planner.modes import MODES, CooperativePlanner, PaperPlanner
 from planner.session import PlannerSession
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel
@@ -225,8 +226,13 @@ def test_cooperative_mode_predicts_with_its_refinements(table1_city: CityMap) ->
     plan = session.step(0.0, two_uavs())
     assert plan.prediction is not None
     assert plan.prediction.horizon == config.guidance.cooperative.horizon
-    coop = session._predictor()
+    coop = CooperativePlanner(table1_city).predictor(session.predictor, config)
     assert coop.cooperative == config.prediction.cooperative
+    assert coop.params.horizon == config.guidance.cooperative.horizon
     assert session.predictor.cooperative is None  # the paper mode's is section 4's
-    session.set_planner("paper")
-    assert session._predictor() is session.predictor
+    paper = PaperPlanner(table1_city)
+    assert paper.predictor(session.predictor, config.with_planner("paper")) is session.predictor
+
+
+def test_every_configurable_planner_name_is_a_mode() -> None:
+    assert set(MODES) == set(PLANNERS)
