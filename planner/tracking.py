@@ -8,6 +8,7 @@ filter inside :class:`planner.session.PlannerSession`. State [x, y, vx, vy] in t
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,20 +59,34 @@ class TrackParams:
         accel_psd: white-acceleration spectral density q, m²/s³ (ours: 9, i.e. ~3 m/s²).
         initial_speed_sigma: 1σ of the unknown initial velocity, m/s (ours: 10).
         gate: Mahalanobis² innovation gate (ours: χ²₂ 99.9 % = 13.8).
-        reset_after_rejects: consecutive gated detections that re-initialise the track.
+        reset_sources: how many distinct sources must report out-of-gate detections that
+            agree with each other (each within the gate of a track started at another) to
+            re-initialise the track there (ours: 2). One source alone never moves the track
+            out of its gate, however often it reports: that takes a second source or a cue
+            (:meth:`TrackEstimator.initialise`).
+        reset_window: how far apart in time agreeing out-of-gate detections may be, s.
         manoeuvre_scale: process-noise factor of the manoeuvre retry (ours: 25, i.e. ~15 m/s²).
     """
 
     accel_psd: float = 9.0
     initial_speed_sigma: float = 10.0
     gate: float = CHI2_2DOF_999
-    reset_after_rejects: int = 3
+    reset_sources: int = 2
+    reset_window: float = 3.0
     manoeuvre_scale: float = 25.0
+
+    def __post_init__(self) -> None:
+        if self.reset_sources < 2:
+            raise ValueError(f"reset_sources must be >= 2, not {self.reset_sources}: one "
+                             "source alone must not move the track out of its gate")
+        if not (math.isfinite(self.reset_window) and self.reset_window > 0):
+            raise ValueError(f"reset_window must be a number > 0, not {self.reset_window}")
 
 
 @dataclass(frozen=True)
 class TrackUpdate:
-    """What one detection did: ``accepted`` or why not (``stale``, ``gated``)."""
+    """What one detection did: ``accepted`` (``reason`` ``initialised``, ``reset`` or empty)
+    or why not (``stale``, ``gated``)."""
 
     accepted: bool
     reason: str = ""
@@ -90,8 +105,11 @@ class TrackEstimator:
         self._p: Float | None = None  # (4, 4)
         self._t = -math.inf
         self._last_detection_t = -math.inf
-        self._rejects = 0
+        # Out-of-gate detections since the last accepted one, by source, the newest few of
+        # each: a flood from one source cannot push another source's out.
+        self._outliers: dict[int, deque[Detection]] = {}
         self.accepted = 0
+        self.resets = 0  # re-initialisations by agreeing out-of-gate sources
         self.rejected: dict[str, int] = {"stale": 0, "gated": 0}
 
     @property
@@ -117,7 +135,7 @@ class TrackEstimator:
         self._p = np.diag([position_sigma**2] * 2 + [vs**2] * 2)
         self._t = t
         self._last_detection_t = t
-        self._rejects = 0
+        self._outliers.clear()
 
     def _predicted(self, t: float, *, q_scale: float = 1.0) -> tuple[Float, Float]:
         assert self._x is not None and self._p is not None
@@ -139,7 +157,13 @@ class TrackEstimator:
         self._t = t
 
     def update(self, det: Detection) -> TrackUpdate:
-        """Fuse one detection (Kalman update with a position measurement, R = σ²·I)."""
+        """Fuse one detection (Kalman update with a position measurement, R = σ²·I).
+
+        A detection outside the gate is kept as an outlier. It re-initialises the track only
+        together with out-of-gate detections of ``reset_sources - 1`` other sources, within
+        ``reset_window`` s, that agree with it (the track restarts at the oldest of them and
+        fuses the others in time order); otherwise it is ``gated``.
+        """
         if self._x is None:
             self.initialise(det.t, (det.x, det.y), position_sigma=max(det.sigma, 0.1))
             self.accepted += 1
@@ -147,6 +171,28 @@ class TrackEstimator:
         if det.t < self._t - 1e-9:
             self.rejected["stale"] += 1
             return TrackUpdate(False, "stale")
+        d2 = self._fuse(det)
+        if d2 <= self.params.gate:
+            self._outliers.clear()
+            self.accepted += 1
+            return TrackUpdate(True, "", d2)
+        agreeing = self._agreeing(det)
+        if agreeing is not None:
+            first, *rest = agreeing
+            self.initialise(first.t, (first.x, first.y), position_sigma=max(first.sigma, 0.1))
+            for other in rest:
+                self._fuse(other)  # each was within the gate of a track started at ``first``
+            self.resets += 1
+            self.accepted += 1
+            return TrackUpdate(True, "reset", d2)
+        kept = self._outliers.setdefault(det.source, deque(maxlen=8))
+        kept.append(det)
+        self.rejected["gated"] += 1
+        return TrackUpdate(False, "gated", d2)
+
+    def _gate_d2(self, det: Detection) -> tuple[float, Float, Float, Float, Float]:
+        """Mahalanobis² of ``det`` against the track predicted to its time, with the
+        predicted state and covariance, the innovation and its covariance."""
         h = _H
         r = _I2 * max(det.sigma, 0.1) ** 2
         z = np.array([det.x, det.y])
@@ -161,23 +207,55 @@ class TrackEstimator:
             d2 = float(innov @ np.linalg.solve(s, innov))
             if d2 <= self.params.gate:
                 break
+        return d2, x, p, innov, s
+
+    def _fuse(self, det: Detection) -> float:
+        """The Kalman update with ``det`` when it is within the gate; its Mahalanobis²."""
+        d2, x, p, innov, s = self._gate_d2(det)
         if d2 > self.params.gate:
-            self._rejects += 1
-            if self._rejects >= self.params.reset_after_rejects:
-                self.initialise(det.t, (det.x, det.y), position_sigma=max(det.sigma, 0.1))
-                self.accepted += 1
-                return TrackUpdate(True, "reset", d2)
-            self.rejected["gated"] += 1
-            return TrackUpdate(False, "gated", d2)
+            return d2
+        h = _H
         k = p @ h.T @ np.linalg.inv(s)
         self._x = x + k @ innov
         self._p = (_I4 - k @ h) @ p
         self._p = (self._p + self._p.T) / 2.0
         self._t = det.t
         self._last_detection_t = det.t
-        self._rejects = 0
-        self.accepted += 1
-        return TrackUpdate(True, "", d2)
+        return d2
+
+    def _agreeing(self, det: Detection) -> list[Detection] | None:
+        """Out-of-gate detections of ``reset_sources`` distinct sources, ``det`` among them,
+        within ``reset_window`` s, each within the gate of a track started at the oldest of
+        them, oldest first; None when there are not so many."""
+        window = self.params.reset_window
+        for source in [s for s, kept in self._outliers.items()
+                       if not kept or kept[-1].t < det.t - window]:
+            del self._outliers[source]
+        candidates = sorted((d for s, kept in self._outliers.items() if s != det.source
+                             for d in kept if det.t - window <= d.t <= det.t + 1e-9),
+                            key=lambda d: d.t)
+        need = self.params.reset_sources
+        if len(candidates) < need - 1:
+            return None
+        for first in candidates:
+            # A track started at ``first`` (as a reset would start it) must gate ``det`` and
+            # one detection of each further source.
+            probe = TrackEstimator(self.params)
+            probe.initialise(first.t, (first.x, first.y), position_sigma=max(first.sigma, 0.1))
+            chosen = [first]
+            sources = {first.source, det.source}
+            if probe._gate_d2(det)[0] > self.params.gate:
+                continue
+            for d in candidates:
+                if len(sources) >= need:
+                    break
+                if (d.t >= first.t and d.source not in sources
+                        and probe._gate_d2(d)[0] <= self.params.gate):
+                    sources.add(d.source)
+                    chosen.append(d)
+            if len(sources) >= need:
+                return sorted([*chosen, det], key=lambda d: d.t)
+        return None
 
     @property
     def position(self) -> Float:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.tracking import Detection, TrackEstimator, road_constrained_state
+from planner.tracking import Detection, TrackEstimator, TrackParams, road_constrained_state
 
 
 def test_converges_on_constant_velocity_target() -> None:
@@ -19,17 +19,53 @@ def test_converges_on_constant_velocity_target() -> None:
     assert est.position_sigma < 3.0
 
 
-def test_gates_outliers_and_resets_after_persistent_ones() -> None:
+def _tracked(source: int = 1) -> TrackEstimator:
     est = TrackEstimator()
     for k in range(10):
-        est.update(Detection(t=float(k), x=10.0 * k, y=0.0, sigma=1.0))
-    out = est.update(Detection(t=10.0, x=600.0, y=600.0, sigma=1.0))
-    assert not out.accepted and out.reason == "gated"
-    assert est.rejected["gated"] == 1
-    assert est.update(Detection(t=10.5, x=600.0, y=600.0, sigma=1.0)).reason == "gated"
-    # A third consistent "outlier" means the target really is there: the track restarts.
-    assert est.update(Detection(t=11.0, x=600.0, y=600.0, sigma=1.0)).reason == "reset"
-    np.testing.assert_allclose(est.position, [600.0, 600.0])
+        est.update(Detection(t=float(k), x=10.0 * k, y=0.0, sigma=1.0, source=source))
+    return est
+
+
+def test_one_source_alone_never_moves_the_track_out_of_its_gate() -> None:
+    est = _tracked()
+    # The target goes on east at 10 m/s, seen at 1 Hz; a phantom 850 m away reports it at
+    # 5 Hz from another source for a minute: every phantom is gated, the track stays.
+    for k in range(300):
+        t = 10.0 + 0.2 * k
+        if k % 5 == 0:
+            assert est.update(Detection(t=t, x=10.0 * t, y=0.0, sigma=1.0, source=1)).accepted
+        out = est.update(Detection(t=t, x=600.0, y=600.0, sigma=1.0, source=2))
+        assert not out.accepted and out.reason == "gated"
+    assert est.rejected["gated"] == 300 and est.resets == 0
+    assert np.hypot(*(est.position - [690.0, 0.0])) < 3.0  # the last real sighting, t = 69
+
+
+def test_two_sources_that_agree_outside_the_gate_reinitialise_the_track() -> None:
+    est = _tracked()
+    assert est.update(Detection(t=10.0, x=600.0, y=600.0, sigma=1.0, source=2)).reason == "gated"
+    # A second source that disagrees with the first outlier does not make it true.
+    assert est.update(Detection(t=10.5, x=-600.0, y=600.0, sigma=1.0, source=3)).reason == "gated"
+    # One that agrees (within the gate of a track started at the first) does.
+    out = est.update(Detection(t=11.0, x=603.0, y=601.0, sigma=1.0, source=3))
+    assert out.accepted and out.reason == "reset" and est.resets == 1
+    np.testing.assert_allclose(est.position, [603.0, 601.0], atol=3.0)
+    # Agreement needs the detections close in time too (reset_window, 3 s).
+    est = _tracked()
+    est.update(Detection(t=10.0, x=600.0, y=600.0, sigma=1.0, source=2))
+    assert est.update(Detection(t=14.0, x=600.0, y=600.0, sigma=1.0, source=3)).reason == "gated"
+
+
+def test_a_cue_moves_the_track_where_no_second_source_agrees() -> None:
+    est = _tracked()
+    for k in range(5):
+        est.update(Detection(t=10.0 + k, x=600.0, y=600.0, sigma=1.0, source=1))
+    est.initialise(15.0, (600.0, 600.0), position_sigma=5.0)
+    assert est.update(Detection(t=16.0, x=600.0, y=600.0, sigma=1.0, source=1)).accepted
+
+
+def test_reset_sources_below_two_are_refused() -> None:
+    with pytest.raises(ValueError, match="reset_sources"):
+        TrackParams(reset_sources=1)
 
 
 def test_stale_detection_rejected() -> None:
