@@ -59,11 +59,12 @@ class TrackParams:
         accel_psd: white-acceleration spectral density q, m²/s³ (ours: 9, i.e. ~3 m/s²).
         initial_speed_sigma: 1σ of the unknown initial velocity, m/s (ours: 10).
         gate: Mahalanobis² innovation gate (ours: χ²₂ 99.9 % = 13.8).
-        reset_sources: how many distinct sources must report out-of-gate detections that
-            agree with each other (each within the gate of a track started at another) to
-            re-initialise the track there (ours: 2). One source alone never moves the track
-            out of its gate, however often it reports: that takes a second source or a cue
-            (:meth:`TrackEstimator.initialise`).
+        reset_after_rejects: consecutive gated detections before the track may re-initialise.
+        reset_sources: how many distinct sources must have reported out-of-gate detections
+            that agree with each other (each within the gate of a track started at the
+            newest) for the re-initialisation (ours: 2). One source alone never moves the
+            track out of its gate, however often it reports: that takes a second source or
+            a cue (:meth:`TrackEstimator.initialise`).
         reset_window: how far apart in time agreeing out-of-gate detections may be, s.
         manoeuvre_scale: process-noise factor of the manoeuvre retry (ours: 25, i.e. ~15 m/s²).
     """
@@ -71,6 +72,7 @@ class TrackParams:
     accel_psd: float = 9.0
     initial_speed_sigma: float = 10.0
     gate: float = CHI2_2DOF_999
+    reset_after_rejects: int = 3
     reset_sources: int = 2
     reset_window: float = 3.0
     manoeuvre_scale: float = 25.0
@@ -105,6 +107,7 @@ class TrackEstimator:
         self._p: Float | None = None  # (4, 4)
         self._t = -math.inf
         self._last_detection_t = -math.inf
+        self._rejects = 0
         # Out-of-gate detections since the last accepted one, by source, the newest few of
         # each: a flood from one source cannot push another source's out.
         self._outliers: dict[int, deque[Detection]] = {}
@@ -135,6 +138,7 @@ class TrackEstimator:
         self._p = np.diag([position_sigma**2] * 2 + [vs**2] * 2)
         self._t = t
         self._last_detection_t = t
+        self._rejects = 0
         self._outliers.clear()
 
     def _predicted(self, t: float, *, q_scale: float = 1.0) -> tuple[Float, Float]:
@@ -159,10 +163,10 @@ class TrackEstimator:
     def update(self, det: Detection) -> TrackUpdate:
         """Fuse one detection (Kalman update with a position measurement, R = σ²·I).
 
-        A detection outside the gate is kept as an outlier. It re-initialises the track only
-        together with out-of-gate detections of ``reset_sources - 1`` other sources, within
-        ``reset_window`` s, that agree with it (the track restarts at the oldest of them and
-        fuses the others in time order); otherwise it is ``gated``.
+        A detection outside the gate is kept as an outlier. It re-initialises the track at
+        itself when it is the ``reset_after_rejects``-th in a row and out-of-gate detections
+        of ``reset_sources - 1`` other sources, within ``reset_window`` s, agree with it;
+        otherwise it is ``gated``.
         """
         if self._x is None:
             self.initialise(det.t, (det.x, det.y), position_sigma=max(det.sigma, 0.1))
@@ -173,15 +177,13 @@ class TrackEstimator:
             return TrackUpdate(False, "stale")
         d2 = self._fuse(det)
         if d2 <= self.params.gate:
+            self._rejects = 0
             self._outliers.clear()
             self.accepted += 1
             return TrackUpdate(True, "", d2)
-        agreeing = self._agreeing(det)
-        if agreeing is not None:
-            first, *rest = agreeing
-            self.initialise(first.t, (first.x, first.y), position_sigma=max(first.sigma, 0.1))
-            for other in rest:
-                self._fuse(other)  # each was within the gate of a track started at ``first``
+        self._rejects += 1
+        if self._rejects >= self.params.reset_after_rejects and self._agreeing(det):
+            self.initialise(det.t, (det.x, det.y), position_sigma=max(det.sigma, 0.1))
             self.resets += 1
             self.accepted += 1
             return TrackUpdate(True, "reset", d2)
@@ -223,39 +225,33 @@ class TrackEstimator:
         self._last_detection_t = det.t
         return d2
 
-    def _agreeing(self, det: Detection) -> list[Detection] | None:
-        """Out-of-gate detections of ``reset_sources`` distinct sources, ``det`` among them,
-        within ``reset_window`` s, each within the gate of a track started at the oldest of
-        them, oldest first; None when there are not so many."""
+    def _agreeing(self, det: Detection) -> bool:
+        """Whether out-of-gate detections of ``reset_sources - 1`` sources other than
+        ``det``'s, at most ``reset_window`` s before it, lie within the gate of a track
+        started at ``det`` (as the re-initialisation would start it)."""
         window = self.params.reset_window
         for source in [s for s, kept in self._outliers.items()
                        if not kept or kept[-1].t < det.t - window]:
             del self._outliers[source]
-        candidates = sorted((d for s, kept in self._outliers.items() if s != det.source
-                             for d in kept if det.t - window <= d.t <= det.t + 1e-9),
-                            key=lambda d: d.t)
-        need = self.params.reset_sources
-        if len(candidates) < need - 1:
-            return None
-        for first in candidates:
-            # A track started at ``first`` (as a reset would start it) must gate ``det`` and
-            # one detection of each further source.
-            probe = TrackEstimator(self.params)
-            probe.initialise(first.t, (first.x, first.y), position_sigma=max(first.sigma, 0.1))
-            chosen = [first]
-            sources = {first.source, det.source}
-            if probe._gate_d2(det)[0] > self.params.gate:
+        probe = TrackEstimator(self.params)
+        probe.initialise(det.t, (det.x, det.y), position_sigma=max(det.sigma, 0.1))
+        # Time runs backwards for the probe, which the motion model does not mind: the
+        # prediction's uncertainty grows with |dt| either way.
+        agreeing = set()
+        for source, kept in self._outliers.items():
+            if source == det.source:
                 continue
-            for d in candidates:
-                if len(sources) >= need:
+            for d in kept:
+                if det.t - window <= d.t <= det.t + 1e-9 and probe._gate_to(d):
+                    agreeing.add(source)
                     break
-                if (d.t >= first.t and d.source not in sources
-                        and probe._gate_d2(d)[0] <= self.params.gate):
-                    sources.add(d.source)
-                    chosen.append(d)
-            if len(sources) >= need:
-                return sorted([*chosen, det], key=lambda d: d.t)
-        return None
+        return len(agreeing) >= self.params.reset_sources - 1
+
+    def _gate_to(self, det: Detection) -> bool:
+        """Whether ``det`` is within the gate of this track at ``|det.t - t|`` from it."""
+        there = Detection(t=self._t + abs(det.t - self._t), x=det.x, y=det.y, sigma=det.sigma,
+                          source=det.source)
+        return self._gate_d2(there)[0] <= self.params.gate
 
     @property
     def position(self) -> Float:

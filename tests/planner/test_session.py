@@ -185,7 +185,9 @@ def _slowing_after(session: PlannerSession, t0: float) -> list[tuple[str, bool]]
     out = []
     for j in range(1, 7):
         t = t0 + j
-        plan = session.step(t, uavs, [Detection(t=t, x=700.0 + 8.0 * j, y=100.0, source=1)])
+        # Seen by both UAVs in turn: two sources that agree re-initialise the track.
+        plan = session.step(t, uavs, [Detection(t=t, x=700.0 + 8.0 * j, y=100.0,
+                                                source=1 + j % 2)])
         out.append((plan.detections[0].reason, plan.accuracies.slowing_down))
     return out
 
