@@ -4,19 +4,23 @@ Every payload on ``{prefix}/detections/{target}`` and ``{prefix}/cmd`` comes fro
 daemon and is treated as hostile until it has passed, in order:
 
 1. a size limit (``too_large``), before it is parsed at all;
-2. UTF-8 JSON (``not_json``);
+2. UTF-8 JSON (``not_json``) with every key once per object (``duplicate_key``: Python's JSON
+   reader keeps the last of two, so ``{"lat": 1, "lat": 2}`` would mean what the last says
+   while a schema validator or another reader may take the first);
 3. the JSON Schema of its topic, docs/schemas/detection.schema.json or cmd.schema.json
    (``schema``): required fields, types, integer ranges, no unknown fields;
 4. finite numbers (``not_finite``: NaN, ±Infinity and numbers too large for a float, which
    Python's JSON reader accepts although JSON has none) and physical ranges (``out_of_range``):
-   WGS-84 latitude and longitude, a detection's ``h_acc`` (at most :data:`MAX_CUE_SIGMA`) and
+   WGS-84 latitude and longitude, a detection's ``h_acc`` (at least :data:`MIN_H_ACC`, at
+   most :data:`MAX_CUE_SIGMA`) and
    velocity (each axis at most :data:`MAX_CUE_SPEED`), and a cue's ``sigma`` (at most
    ``max_sigma``) and speed (``hypot(vn, ve)`` at most ``max_speed``). Unbounded, a σ² of
    1e200 overflows the track estimator's covariance; for a cue the daemon passes bounds from
    the map and the target model.
 
-What needs the daemon's state -- the operating area, the vehicles' clock -- is judged by
-:func:`detection_in_map`: ``outside_area``, ``future``, ``stale`` and ``no_clock`` (no
+What needs the daemon's state -- the tracked target, the operating area, the vehicles' clock
+-- is judged by ``gcs.daemon.detection_from_json``: ``other_target`` (a ``target_id`` the
+daemon does not track), ``outside_area``, ``future``, ``stale`` and ``no_clock`` (no
 SYSTEM_TIME heard yet, so Unix time cannot be put on the vehicles' clock). Every failure is an
 :class:`InputRejected` whose ``reason`` is one of :data:`REJECT_REASONS`: the key it is
 counted under in the status.
@@ -34,6 +38,7 @@ from planner.errors import PlannerError
 __all__ = [
     "MAX_CUE_SIGMA",
     "MAX_CUE_SPEED",
+    "MIN_H_ACC",
     "REJECT_REASONS",
     "DetectionDoc",
     "InputRejected",
@@ -42,8 +47,8 @@ __all__ = [
     "parse_operator_command",
 ]
 
-REJECT_REASONS = ("too_large", "not_json", "schema", "not_finite", "out_of_range",
-                  "outside_area", "future", "stale", "no_clock")
+REJECT_REASONS = ("too_large", "not_json", "duplicate_key", "schema", "not_finite",
+                  "out_of_range", "other_target", "outside_area", "future", "stale", "no_clock")
 """Why an MQTT payload was refused (the keys of the status's ``mqtt_rejected``)."""
 
 LEVELS = ("none", "dynamics", "road", "all")
@@ -62,6 +67,10 @@ _COMMAND_FIELDS: dict[str, frozenset[str]] = {
 _MAX_UINT64 = 2**64 - 1
 MAX_CUE_SIGMA = 100_000.0
 """The largest cue ``sigma`` or detection ``h_acc`` any map admits, m (also the schemas')."""
+MIN_H_ACC = 0.1
+"""The smallest detection ``h_acc`` accepted, m (also the schema's). No camera geolocates a
+ground vehicle from the air to better than 10 cm; an ``h_acc`` of 1e-300 would make one
+detection outweigh every other (the track estimator also floors σ at this value)."""
 MAX_CUE_SPEED = 100.0
 """The largest cue ``vn``/``ve`` or detection velocity axis any target admits, m/s (also the
 schemas')."""
@@ -120,9 +129,29 @@ def _load(payload: bytes | str, max_bytes: int) -> Any:
     if len(raw) > max_bytes:
         raise InputRejected("too_large", f"{len(raw)} bytes > {max_bytes}")
     try:
-        return json.loads(raw.decode("utf-8"))
+        return json.loads(raw.decode("utf-8"), object_pairs_hook=_unique_keys)
+    except _DuplicateKey as exc:
+        raise InputRejected("duplicate_key", f"key {exc.key[:40]!r} given twice in one "
+                                             "object") from None
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise InputRejected("not_json", str(exc)[:120]) from None
+
+
+class _DuplicateKey(Exception):
+    def __init__(self, key: str) -> None:
+        super().__init__(key)
+        self.key = key
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """``json.loads``' object hook: the object, unless a key comes twice (RFC 8259 4: "The
+    names within an object SHOULD be unique"; readers disagree on which one wins)."""
+    doc: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in doc:
+            raise _DuplicateKey(key)
+        doc[key] = value
+    return doc
 
 
 def _fields(doc: Any, allowed: frozenset[str], where: str) -> dict[str, Any]:
@@ -198,6 +227,9 @@ def parse_detection(payload: bytes | str, *, max_bytes: int = 4096) -> Detection
     h_acc = _number(doc, "h_acc")
     if h_acc is not None and h_acc > MAX_CUE_SIGMA:
         raise InputRejected("out_of_range", f"h_acc {h_acc:g} m > {MAX_CUE_SIGMA:g} m")
+    if h_acc is not None and h_acc < MIN_H_ACC:
+        raise InputRejected("out_of_range", f"h_acc {h_acc:g} m < {MIN_H_ACC:g} m, the "
+                                            "finest accuracy a camera geolocates to")
     velocity = None
     if "velocity" in doc:
         vel = _fields(doc["velocity"], _VELOCITY_FIELDS, "velocity")

@@ -64,7 +64,14 @@ class Geofence:
         return float(((x + xn) * cross).sum() / (6 * a)), float(((y + yn) * cross).sum() / (6 * a))
 
     def contains(self, points: NDArray[np.float64]) -> NDArray[np.bool_]:
-        """Even-odd test. ``points``: (K, 2+) map frame, m. Returns (K,) bool."""
+        """Strictly inside: the even-odd test, and a point on the boundary (an edge or a
+        vertex) is outside. ``points``: (K, 2+) map frame, m. Returns (K,) bool.
+
+        The even-odd crossing count alone counts a point on a left or bottom edge in and one
+        on a right or top edge out; the boundary test makes every edge the same. "On" is
+        exact in floating point: the cross product of the edge and the point is zero and the
+        point lies within the edge's bounds.
+        """
         pts = np.atleast_2d(np.asarray(points, dtype=float))[:, :2]
         x, y = pts[:, 0:1], pts[:, 1:2]
         p = self.polygon
@@ -74,7 +81,10 @@ class Geofence:
         with np.errstate(divide="ignore", invalid="ignore"):
             x_cross = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
         inside = np.logical_and(straddles, x < x_cross).sum(axis=1) % 2 == 1
-        return np.asarray(inside)
+        on_edge = (((x1 - x0) * (y - y0) - (y1 - y0) * (x - x0)) == 0) & (
+            (np.minimum(x0, x1) <= x) & (x <= np.maximum(x0, x1))
+            & (np.minimum(y0, y1) <= y) & (y <= np.maximum(y0, y1)))
+        return np.asarray(inside & ~on_edge.any(axis=1))
 
     def boundary_distance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
         """Distance from each point to the nearest edge, m. ``points``: (K, 2+)."""

@@ -130,6 +130,41 @@ def test_a_detection_with_an_unphysical_accuracy_or_velocity_is_refused() -> Non
     assert det.sigma == 100_000.0
 
 
+def test_a_key_given_twice_is_refused_in_detections_and_commands() -> None:
+    # json.loads keeps the last of two keys; a schema validator or another reader may not.
+    doc = json.dumps(_doc())
+    twice = doc.replace('"lat": 40.701', '"lat": 40.701, "lat": 40.702')
+    assert twice != doc and _reason(twice) == "duplicate_key"
+    nested = doc.replace('"sysid": 1', '"sysid": 1, "sysid": 2')
+    assert nested != doc and _reason(nested) == "duplicate_key"
+    for bad in ('{"cmd": "pause", "cmd": "resume"}',
+                '{"cmd": "cue", "lat": 40.7, "lon": -74, "sigma": 4, "sigma": 4000}'):
+        with pytest.raises(InputRejected) as info:
+            parse_operator_command(bad)
+        assert info.value.reason == "duplicate_key" and "given twice" in str(info.value), bad
+
+
+def test_an_h_acc_below_the_physical_minimum_is_refused_naming_the_field() -> None:
+    for h_acc in (1e-300, 0.0, 0.099):
+        with pytest.raises(InputRejected, match="h_acc") as info:
+            detection_from_json(json.dumps(_doc(h_acc=h_acc)), _fleet(), max_age=5.0,
+                                fence=FENCE)
+        assert info.value.reason == "out_of_range"
+        assert not jsonschema.Draft202012Validator(DETECTION_SCHEMA).is_valid(_doc(h_acc=h_acc))
+    det = detection_from_json(json.dumps(_doc(h_acc=0.1)), _fleet(), max_age=5.0,
+                              fence=FENCE)
+    assert det.sigma == 0.1  # gcs.inputs.MIN_H_ACC
+
+
+def test_a_detection_of_another_target_is_refused() -> None:
+    with pytest.raises(InputRejected) as info:
+        detection_from_json(json.dumps(_doc(target_id=2)), _fleet(), max_age=5.0, fence=FENCE,
+                            target_id=1)
+    assert info.value.reason == "other_target"
+    assert detection_from_json(json.dumps(_doc(target_id=1)), _fleet(), max_age=5.0,
+                               fence=FENCE, target_id=1).source == 1
+
+
 def test_without_a_vehicles_clock_a_detection_cannot_be_placed_in_time() -> None:
     assert _reason(json.dumps(_doc()), Fleet(ORIGIN)) == "no_clock"
 
@@ -443,3 +478,30 @@ def test_a_mangled_map_file_fails_with_an_error_that_names_the_file(
         read_map_file(file)
     except MapError as exc:
         assert str(file) in str(exc)
+
+
+def test_a_cue_on_the_operating_area_boundary_is_refused(tmp_path: Path) -> None:
+    import dataclasses
+
+    from gcs.daemon import GcsDaemon, OperatorCommandError
+    from gcs.gcs_config import GeofenceSettings
+    from gcs.resolution import position_from_wire
+    from gcs.settings import load_map
+
+    settings = load_settings(None)
+    city = load_map(settings.map)
+    lat, lon, _ = city.origin.to_geodetic(300.0, 400.0, 0.0)
+    x, y, _ = position_from_wire(city.origin, round(lat * 1e7), round(lon * 1e7), 0)
+    # The cue's own position (after the degE7 wire rounding) lies on the area's west edge,
+    # which the even-odd count alone counted in.
+    polygon = ((x, y - 1000.0), (x + 3000.0, y - 1000.0), (x + 3000.0, y + 1000.0),
+               (x, y + 1000.0))
+    gcs = dataclasses.replace(gcs_settings(settings), geofence=GeofenceSettings(
+        polygon=polygon, margin=0.0))
+    daemon = GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog")
+    with pytest.raises(OperatorCommandError, match="outside the operating area"):
+        daemon.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": lon}))
+    assert not daemon.session.tracker.initialised
+    _, inside, _ = city.origin.to_geodetic(x + 5.0, y, 0.0)  # 5 m east: inside
+    daemon.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": inside}))
+    assert daemon.session.tracker.initialised

@@ -21,6 +21,16 @@ def test_contains_is_the_polygon_interior() -> None:
     assert fence.centroid == pytest.approx((500.0, 500.0))
 
 
+def test_a_point_on_the_boundary_is_outside_on_every_edge_and_vertex() -> None:
+    # The crossing count alone put the left and bottom edges in, the right and top out.
+    for poly in (SQUARE, SQUARE[::-1], np.array([[0.0, 0.0], [1000.0, 0.0], [0.0, 1000.0]])):
+        fence = Geofence(poly)
+        edges = np.vstack([poly, (poly + np.roll(poly, -1, axis=0)) / 2])  # vertices, midpoints
+        assert not fence.contains(edges).any(), poly
+        assert fence.contains(np.array([[1e-9, 1e-9], [1.0, 500.0], [500.0, 1.0]])).all()
+        assert not fence.contains(np.array([[-1e-9, 500.0], [500.0, -1e-9]])).any()
+
+
 def test_a_path_inside_is_kept() -> None:
     fence = Geofence(SQUARE)
     path = np.array([[500.0, 500.0 + 29 * k, 100.0] for k in range(10)])
