@@ -2,6 +2,10 @@
 # The map, planner (dt, altitudes, R_min, sensor) and vehicle sections are those of
 # configs/paper.yaml, whose values are also the embedded defaults: the daemon plans on the
 # map the simulator flies in.
+#
+# This is the demo's configuration: unsigned MAVLink, an anonymous broker without TLS, a link
+# listening on every address. The daemon logs one "UNPROTECTED:" warning for each at
+# start-up. For real aircraft start from configs/gcs-secure.yaml (docs/security.md).
 
 gcs:
   mavlink: [udpin:0.0.0.0:14550]   # where `persense sim` (and ArduPlane SITL) send by default
@@ -23,7 +27,9 @@ gcs:
   command_attempts: 3
   detection_max_age: 5.0       # s behind the newest telemetry: an MQTT detection is stale
   detection_max_future: 2.0    # s ahead of the newest telemetry: an MQTT detection is refused
-  detection_sources: [mavlink, mqtt]
+  detection_sources: [mavlink]  # CAMERA_TRACKING_GEO_STATUS; [mqtt] for a vision pipeline
+                               # (both: a sighting sent both ways is fused once, counted)
+  target_id: 1                 # the one target tracked; MQTT detections of others are refused
   safe_mode: loiter            # on exit and pause
   planner_seed: 0
   tlog_dir: runs               # gcs-<time>.tlog; a taken name becomes gcs-<time>-1.tlog, ...
@@ -32,7 +38,7 @@ gcs:
     host: null                 # e.g. 127.0.0.1; null: no broker
     port: 1883
     prefix: persense           # {prefix}/detections/{target}, {prefix}/cmd, {prefix}/status
-    target: "+"                # which target ids to subscribe to
+    target: "+"                # topic level subscribed to: + or gcs.target_id
     status_hz: 1.0
     max_payload: 4096          # bytes; a larger detection or command is refused unread
     reconnect_initial: 0.5     # s, first reconnect delay (doubled, jittered) ...

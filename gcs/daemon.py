@@ -41,7 +41,13 @@ from planner.tracking import Detection
 from planner.visibility import VisibilityModel
 from sim_bridge.visibility_cache import VisibilityCache
 
-from .gcs_config import GcsSettings, check_level_on_map, envelope_for, vehicle_altitude
+from .gcs_config import (
+    GcsSettings,
+    check_level_on_map,
+    envelope_for,
+    unprotected_inputs,
+    vehicle_altitude,
+)
 from .guidance_out import (
     CommandRequest,
     GuidanceOutput,
@@ -85,12 +91,19 @@ from .vehicles import (
     mode_name,
 )
 
-__all__ = ["Evaluation", "GcsDaemon", "OperatorCommandError", "detection_from_json",
-           "signing_config"]
+__all__ = ["MQTT_SOURCE", "Evaluation", "GcsDaemon", "OperatorCommandError",
+           "detection_from_json", "signing_config"]
 
 logger = logging.getLogger("persense.gcs")
 M = dialect
 _EPS = 1e-6
+MQTT_SOURCE = 0
+"""The track estimator's source id of every MQTT detection. MQTT does not tell a subscriber
+who published a message, so a detection's ``source.sysid`` is only what its publisher
+claims: one compromised pipeline could claim two UAVs and re-initialise the track alone.
+The MQTT feed is therefore one source, whatever ids it names; each MAVLink camera (its
+vehicle's system id, 1..255, authenticated when the links are signed) is another. MAVLink
+system id 0 is the broadcast address, never a vehicle's."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -120,7 +133,7 @@ class OperatorCommandError(PlannerError, ValueError):
 
 def detection_from_json(
     payload: bytes | str, fleet: Fleet, *, max_age: float, max_future: float = 2.0,
-    fence: Geofence | None = None, max_bytes: int = 4096,
+    fence: Geofence | None = None, max_bytes: int = 4096, target_id: int | None = None,
 ) -> Detection:
     """An MQTT detection (docs/schemas/detection.schema.json) in the map frame.
 
@@ -135,11 +148,18 @@ def detection_from_json(
         max_future: further ahead of it than this is ``future``, s.
         fence: the operating area; a detection outside it is ``outside_area``.
         max_bytes: the payload size limit.
+        target_id: the tracked target; a detection of another is ``other_target``.
+
+    Returns:
+        The detection, its ``source`` the sysid the payload names.
 
     Raises:
         InputRejected: with the reason (one of ``gcs.inputs.REJECT_REASONS``).
     """
     doc = parse_detection(payload, max_bytes=max_bytes)
+    if target_id is not None and doc.target_id != target_id:
+        raise InputRejected("other_target", f"target_id {doc.target_id} is not the tracked "
+                                            f"target {target_id}")
     vehicle = fleet.vehicles.get(doc.sysid)
     epochs = [v.boot_unix_us for v in fleet.vehicles.values() if v.boot_unix_us is not None]
     epoch = vehicle.boot_unix_us if vehicle is not None and vehicle.boot_unix_us else (
@@ -208,6 +228,7 @@ class _Counters:
     detections_mavlink: int = 0
     detections_mqtt: int = 0
     detections_dropped: int = 0
+    detections_duplicate: int = 0  # a sighting that came both by MAVLink and MQTT: fused once
     replacements: int = 0
     commands_ok: int = 0
     commands_failed: int = 0
@@ -216,6 +237,7 @@ class _Counters:
     operator_commands: int = 0
     operator_rejected: int = 0
     operator_retained: int = 0  # retained commands, ignored
+    mqtt_cleared: int = 0  # empty payloads (a retained message being cleared), ignored
     mqtt_errors: int = 0  # messages whose handling failed unexpectedly
     plan_errors: int = 0  # planning steps that raised (skipped, the UAVs held)
     vehicles_grounded: int = 0  # times a guided vehicle was found not above the ground: held
@@ -304,6 +326,9 @@ class GcsDaemon:
         self._tasks: list[asyncio.Task[Any]] = []
         self._reject_log = _RejectLog()
         self._last_cue: TargetCue | None = None
+        # (source sysid, frame time in ms) -> how it came ("mavlink", "mqtt"), for the
+        # sightings of the last detection_max_age: one that comes both ways is fused once.
+        self._sightings: dict[tuple[int, int], str] = {}
         # Guided vehicles whose last state was on the ground (relative_alt <= 0): held,
         # out of the planned set until airborne again (_step).
         self._grounded: set[int] = set()
@@ -365,6 +390,8 @@ class GcsDaemon:
             self._start(self._receive(link), f"mavlink rx {link.url}")
             logger.info("link %d: %s (local %s), %s", i, link.url, link.local_address,
                         "signed" if self.signing is not None else "unsigned")
+        for warning in unprotected_inputs(self.gcs):
+            logger.warning("UNPROTECTED: %s", warning)
         self._start(self._heartbeat(), "gcs heartbeat")
         self._start(self._watchdog(), "watchdog")
         self._start(self._status_loop(), "status")
@@ -541,7 +568,8 @@ class GcsDaemon:
                                      f"vehicle {sysid}: ({det.x:.0f}, {det.y:.0f}) m")
                     return
                 self.counters.detections_mavlink += 1
-                if "mavlink" in self.gcs.detection_sources:
+                if "mavlink" in self.gcs.detection_sources and self._first_sighting(
+                        det, "mavlink"):
                     self._pending.append(det)
             case CameraReport():
                 pass
@@ -585,6 +613,7 @@ class GcsDaemon:
                        "planner %s)", clock, config.prediction.level, config.guidance.planner)
         self.session = self._new_session(config)
         self._pending.clear()
+        self._sightings.clear()
         self._next_k = None
         self._step_reached = None
         self._last_plan = None
@@ -954,6 +983,7 @@ class GcsDaemon:
                 **dataclasses.asdict(self.counters),
                 "detections_accepted": tracker.accepted,
                 "detections_rejected": dict(tracker.rejected),
+                "track_resets": tracker.resets,
                 "packets_received": sum(s.codec.messages_received for s in links),
                 "packets_rejected": sum(s.codec.rejected_total for s in links),
                 "packets_rejected_by_reason": _by_reason(links),
@@ -1066,6 +1096,11 @@ class GcsDaemon:
 
     def _on_mqtt(self, topic: str, payload: bytes, *, retained: bool = False) -> None:
         self._last_input = time.perf_counter()
+        if not payload:
+            # An empty message is how MQTT clears a retained one (3.1.1 section 3.3.1.3); the
+            # broker forwards it to the subscribers. Nothing to obey or fuse.
+            self.counters.mqtt_cleared += 1
+            return
         if topic == f"{self.gcs.mqtt.prefix}/cmd":
             if retained:
                 # A retained command is an old one, replayed by the broker at every
@@ -1083,16 +1118,47 @@ class GcsDaemon:
         if "mqtt" not in self.gcs.detection_sources:
             return
         try:
+            level = topic.rsplit("/", 1)[-1]
+            if level != str(self.gcs.target_id):
+                # The topic names another target than the one tracked (the subscription is
+                # {prefix}/detections/+ by default), whatever the payload says.
+                raise InputRejected("other_target", f"topic {topic[:80]!r} is not of the "
+                                                    f"tracked target {self.gcs.target_id}")
             det = detection_from_json(payload, self.fleet, max_age=self.gcs.detection_max_age,
                                       max_future=self.gcs.detection_max_future,
-                                      fence=self.fence, max_bytes=self.gcs.mqtt.max_payload)
+                                      fence=self.fence, max_bytes=self.gcs.mqtt.max_payload,
+                                      target_id=self.gcs.target_id)
         except InputRejected as exc:
             self.counters.detections_dropped += 1
             self._mqtt_reject(f"detection on {topic[:80]}", exc)
             return
         self.counters.detections_mqtt += 1
-        self._pending.append(det)
+        if self._first_sighting(det, "mqtt"):
+            self._pending.append(dataclasses.replace(det, source=MQTT_SOURCE))
         self._maybe_step(asyncio.get_running_loop().time())
+
+    def _first_sighting(self, det: Detection, way: str) -> bool:
+        """Whether ``det`` (its ``source`` the sysid it names) is not a sighting already
+        heard the other way: a camera that reports by CAMERA_TRACKING_GEO_STATUS and over
+        MQTT (``persense sim --mqtt``) would otherwise be fused twice, its σ² halved. The
+        same source and frame time (ms) is the same sighting. The first duplicate is logged
+        as a warning; each is counted in ``detections_duplicate``."""
+        if len(self.gcs.detection_sources) < 2:
+            return True
+        key = (det.source, round(det.t * 1000))
+        seen = self._sightings.get(key)
+        if seen is not None and seen != way:
+            self.counters.detections_duplicate += 1
+            if self.counters.detections_duplicate == 1:
+                logger.warning("vehicle %d's sighting of t=%.3f came by %s and by %s: fused "
+                               "once; list one of gcs.detection_sources (counted in "
+                               "detections_duplicate)", det.source, det.t, seen, way)
+            return False
+        self._sightings[key] = way
+        if len(self._sightings) > 4096:
+            horizon = round((det.t - self.gcs.detection_max_age) * 1000)
+            self._sightings = {k: v for k, v in self._sightings.items() if k[1] >= horizon}
+        return True
 
 
 def dt_tolerance(dt: float) -> float:

@@ -7,6 +7,7 @@ simulator flies in.
 
 from __future__ import annotations
 
+import ipaddress
 import math
 from dataclasses import dataclass, field
 from typing import Literal
@@ -18,6 +19,7 @@ from planner.config import PlannerConfig, dataclass_from_mapping
 from planner.errors import ConfigError
 
 from .mavlink import parse_link_url
+from .mavlink.urls import TcpInUrl, UdpInUrl
 from .mqtt_client import BrokerAccount, check_topic_level
 from .safety import Geofence
 from .settings import Settings
@@ -35,6 +37,7 @@ __all__ = [
     "envelope_for",
     "gcs_settings",
     "geofence_for",
+    "unprotected_inputs",
     "vehicle_altitude",
 ]
 
@@ -127,8 +130,11 @@ class GcsSettings:
         detection_max_future: MQTT detections further ahead of the vehicles' clock than this
             are dropped, s.
         detection_sources: which detections go to the track estimator: CAMERA_TRACKING_GEO_STATUS
-            (``mavlink``) and the MQTT detections topic (``mqtt``). Listing one source only
-            keeps a camera that reports both ways from being fused twice.
+            (``mavlink``, the default) and the MQTT detections topic (``mqtt``). With both,
+            a sighting that arrives both ways (the same source and frame time) is fused once
+            and counted in ``detections_duplicate``.
+        target_id: the one target the daemon tracks; MQTT detections of another
+            ``target_id`` are refused (``other_target``).
         safe_mode: what UAVs are left in on exit or pause (LOITER).
         planner_seed: the planner session's seed.
         tlog_dir: where the run's tlog goes (``--tlog`` overrides); tlog_max_bytes: segment
@@ -149,7 +155,8 @@ class GcsSettings:
     command_attempts: int = 3
     detection_max_age: float = 5.0
     detection_max_future: float = 2.0
-    detection_sources: tuple[Literal["mavlink", "mqtt"], ...] = ("mavlink", "mqtt")
+    detection_sources: tuple[Literal["mavlink", "mqtt"], ...] = ("mavlink",)
+    target_id: int = 1
     safe_mode: Literal["loiter"] = "loiter"
     planner_seed: int = 0
     tlog_dir: str = "runs"
@@ -204,6 +211,51 @@ class GcsSettings:
         check_topic_level(self.mqtt.prefix, "gcs.mqtt.prefix", levels=True)
         if self.mqtt.target != "+":
             check_topic_level(self.mqtt.target, "gcs.mqtt.target", levels=False)
+            if self.mqtt.target != str(self.target_id):
+                raise ConfigError("gcs.mqtt.target", f"{self.mqtt.target!r}: must be + or "
+                                                     f"gcs.target_id ({self.target_id})")
+        if not 0 <= self.target_id < 2**64:
+            raise ConfigError("gcs.target_id", "must be 0..2^64-1 (a detection's target_id)")
+        if not self.detection_sources or len(set(self.detection_sources)) != len(
+                self.detection_sources):
+            raise ConfigError("gcs.detection_sources", "needs mavlink, mqtt or both, once each")
+
+
+def _loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False  # a name: it may resolve to any address
+
+
+def unprotected_inputs(gcs: GcsSettings) -> list[str]:
+    """What in ``gcs`` lets someone without a key or an account in: one line each, for the
+    daemon's start-up warnings (docs/security.md, "Starting from a secure configuration").
+
+    Unsigned MAVLink (no ``signing.key_file``, or ``accept_unsigned``), an anonymous MQTT
+    account, MQTT without TLS, and each link listening on an address other than loopback.
+    """
+    out = []
+    if gcs.signing.key_file is None:
+        out.append("MAVLink links are not signed (gcs.signing.key_file is null): anyone who "
+                   "can reach a link can send commands, vehicles and positions")
+    elif gcs.signing.accept_unsigned:
+        out.append("MAVLink signing accepts unsigned packets (gcs.signing.accept_unsigned)")
+    if gcs.mqtt.host is not None:
+        if gcs.mqtt.username is None:
+            out.append(f"MQTT {gcs.mqtt.host}:{gcs.mqtt.port} is anonymous (gcs.mqtt.username "
+                       "is null): the broker cannot tell operators from anyone else")
+        if gcs.mqtt.tls_ca is None:
+            out.append(f"MQTT {gcs.mqtt.host}:{gcs.mqtt.port} is not encrypted (gcs.mqtt.tls_ca "
+                       "is null): passwords, commands and detections cross in clear")
+    for i, url in enumerate(gcs.mavlink):
+        link = parse_link_url(url)
+        if isinstance(link, UdpInUrl | TcpInUrl) and not _loopback(link.host):
+            out.append(f"gcs.mavlink[{i}] {url} listens on a non-loopback address: any host "
+                       "that can reach it is heard")
+    return out
 
 
 def gcs_settings(settings: Settings) -> GcsSettings:

@@ -57,6 +57,10 @@ def test_configs_gcs_yaml_lists_every_field_with_its_default() -> None:
     ("mqtt: {target: '#'}", "gcs.mqtt.target"),
     ("mqtt: {target: '1+'}", "gcs.mqtt.target"),
     ("mqtt: {target: ''}", "gcs.mqtt.target"),
+    ("target_id: 2, mqtt: {target: '3'}", "gcs.mqtt.target"),
+    ("target_id: -1", "gcs.target_id"),
+    ("detection_sources: []", "gcs.detection_sources"),
+    ("detection_sources: [mqtt, mqtt]", "gcs.detection_sources"),
 ])
 def test_each_out_of_range_field_is_named(tmp_path: Path, text: str, field: str) -> None:
     file = tmp_path / "bad.yaml"
@@ -68,7 +72,7 @@ def test_each_out_of_range_field_is_named(tmp_path: Path, text: str, field: str)
 
 def test_valid_topics_and_fences_are_accepted(tmp_path: Path) -> None:
     file = tmp_path / "ok.yaml"
-    file.write_text("gcs:\n  mqtt: {prefix: site/a, target: '7'}\n"
+    file.write_text("gcs:\n  target_id: 7\n  mqtt: {prefix: site/a, target: '7'}\n"
                     "  geofence: {margin: 0, polygon: [[0, 0], [100, 0], [100, 100], [0, 100]]}\n",
                     encoding="utf-8")
     gcs = gcs_settings(load_settings(file))

@@ -6,22 +6,32 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import os
 import signal
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import aiomqtt
 import jsonschema
+import numpy as np
 import pytest
 
-from gcs.closed_loop_run import ClosedLoopSpec, gcs_command, run_closed_loop, sim_command
+from gcs.closed_loop_run import (
+    ClosedLoopSpec,
+    gcs_command,
+    read_truth_log,
+    run_closed_loop,
+    sim_command,
+)
 from gcs.daemon import GcsDaemon
-from gcs.settings import load_map
+from gcs.settings import load_map, load_settings
 from tests.gcs.waiting import broker_settings, until
 
-SCHEMAS = Path(__file__).resolve().parents[2] / "docs" / "schemas"
+ROOT = Path(__file__).resolve().parents[2]
+SCHEMAS = ROOT / "docs" / "schemas"
 WAIT_S = 20.0
 
 
@@ -165,5 +175,125 @@ def test_no_payload_stops_the_daemon_and_retained_commands_are_ignored(
             assert sum("operator cue at" in r.getMessage() for r in caplog.records) == 1
             assert daemon.status()["counters"]["operator_retained"] == 1
             assert not daemon.paused
+
+    asyncio.run(main())
+
+
+def _phantom_doc(lat: float, lon: float, sysid: int, target_id: int = 1) -> str:
+    """A detection stamped 0.3 s ago on the wall clock, which a real-time (speed 1)
+    simulator's vehicles' Unix clock follows."""
+    return json.dumps({"target_id": target_id, "time_unix_us": time.time_ns() // 1000 - 300_000,
+                       "lat": lat, "lon": lon, "h_acc": 3.0, "source": {"sysid": sysid}})
+
+
+def test_a_phantom_at_5_hz_far_from_the_target_does_not_move_the_track(
+        tmp_path: Path, mosquitto: tuple[str, int]) -> None:
+    # A compromised vision pipeline: detections at 5 Hz, 900 m from the target, claiming
+    # UAV 1 and UAV 2 in turn, beside the UAVs' own CAMERA_TRACKING_GEO_STATUS; and some of
+    # another target. The track must stay on the real target.
+    host, port = mosquitto
+    config = tmp_path / "phantom.yaml"
+    config.write_text("gcs:\n  detection_sources: [mavlink, mqtt]\n  wait_for_camera: false\n",
+                      encoding="utf-8")
+    spec = ClosedLoopSpec(seed=2, duration=45.0, config=str(config), lockstep=False,
+                          speed=1.0, extra_gcs=("--mqtt", f"{host}:{port}"))
+    city = load_map(load_settings(None).map)
+    phantom_xy = (0.0, 900.0)
+    lat, lon, _ = city.origin.to_geodetic(*phantom_xy, 0.0)
+    sent = {"phantom": 0, "other": 0}
+
+    async def phantom(_udp_port: int) -> None:
+        async with aiomqtt.Client(hostname=host, port=port) as client:
+            for k in range(40 * 5):  # 40 s at 5 Hz
+                await client.publish("persense/detections/1", _phantom_doc(lat, lon, 1 + k % 2))
+                sent["phantom"] += 1
+                if k % 5 == 0:
+                    await client.publish("persense/detections/2",
+                                         _phantom_doc(lat, lon, 1, target_id=2))
+                    await client.publish("persense/detections/1",
+                                         _phantom_doc(lat, lon, 1, target_id=2))
+                    sent["other"] += 2
+                await asyncio.sleep(0.2)
+
+    result = asyncio.run(run_closed_loop(spec, tmp_path / "out", timeout_s=180.0,
+                                         during=phantom))
+    status = result.final_status
+    counters = status["counters"]
+    truth = read_truth_log(result.truth_log)
+    target = np.column_stack([truth["target_x"], truth["target_y"]])
+    assert np.hypot(*(target - phantom_xy).T).min() > 600.0  # the phantom is far from it
+    # The track is on the target, far from the phantom, and the UAVs kept seeing it.
+    track = status["track"]
+    k = int(np.argmin(np.abs(truth["t"] - track["t"])))
+    assert math.hypot(track["x"] - target[k, 0], track["y"] - target[k, 1]) < 50.0
+    assert math.hypot(track["x"] - phantom_xy[0], track["y"] - phantom_xy[1]) > 600.0
+    assert result.visibility > 0.5
+    # The phantom's detections passed validation and reached the track estimator, which
+    # refused every one (outside the gate, or older than the track); every detection
+    # accepted was a camera's own report, and the track was never re-initialised.
+    assert counters["detections_mqtt"] > 100
+    rejected = counters["detections_rejected"]
+    assert rejected["gated"] + rejected["stale"] == counters["detections_mqtt"]
+    assert rejected["gated"] > 100
+    assert counters["detections_accepted"] == counters["detections_mavlink"]
+    assert counters["track_resets"] == 0
+    assert counters["mqtt_rejected"]["other_target"] == sent["other"]
+
+
+def test_a_sighting_that_comes_both_ways_is_fused_once(
+        tmp_path: Path, mosquitto: tuple[str, int]) -> None:
+    # persense sim --mqtt sends each sighting as CAMERA_TRACKING_GEO_STATUS and over MQTT.
+    host, port = mosquitto
+    broker = f"{host}:{port}"
+    runs = {}
+    for name, sources in (("shipped", None), ("both", "[mavlink, mqtt]")):
+        config = ROOT / "configs" / "gcs.yaml"
+        if sources is not None:
+            config = tmp_path / f"{name}.yaml"
+            config.write_text(f"gcs:\n  detection_sources: {sources}\n", encoding="utf-8")
+        spec = ClosedLoopSpec(seed=2, duration=30.0, config=str(config),
+                              extra_gcs=("--mqtt", broker), extra_sim=("--mqtt", broker))
+        runs[name] = asyncio.run(run_closed_loop(spec, tmp_path / name, timeout_s=120.0))
+    for name, result in runs.items():
+        c = result.final_status["counters"]
+        assert c["detections_mavlink"] > 10, name
+        # Each sighting fused once: no more accepted than the cameras reported.
+        assert c["detections_accepted"] <= c["detections_mavlink"], (name, c)
+    # The shipped configuration fuses the cameras' MAVLink reports only.
+    assert runs["shipped"].final_status["counters"]["detections_mqtt"] == 0
+    both = runs["both"].final_status["counters"]
+    assert both["detections_mqtt"] > 10
+    assert both["detections_duplicate"] > 10
+    assert both["detections_duplicate"] == min(both["detections_mqtt"],
+                                               both["detections_mavlink"])
+    log = (tmp_path / "both" / "gcs.log").read_text()
+    assert log.count("came by mavlink and by mqtt") == 1
+    assert runs["shipped"].final_status["counters"]["detections_duplicate"] == 0
+
+
+def test_an_empty_message_clearing_a_retained_command_is_ignored(
+        tmp_path: Path, mosquitto: tuple[str, int]) -> None:
+    host, port = mosquitto
+    settings, gcs = broker_settings(host, port)
+    city = load_map(settings.map)
+
+    async def main() -> None:
+        async with GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog"
+                             ) as daemon:
+            c = daemon.counters
+            await _until(lambda: c.mqtt_connects == 1)
+            async with aiomqtt.Client(hostname=host, port=port) as client:
+                # The docs' advice for a command published with retain: clear it with an
+                # empty retained message (MQTT 3.1.1 section 3.3.1.3).
+                await client.publish("persense/cmd", json.dumps({"cmd": "level",
+                                                                 "level": "road"}),
+                                     qos=1, retain=True)
+                await client.publish("persense/cmd", b"", qos=1, retain=True)
+                await client.publish("persense/detections/1", b"", qos=1)
+                await client.publish("persense/cmd", json.dumps({"cmd": "resume"}), qos=1)
+            await _until(lambda: c.operator_commands == 2)
+            assert c.mqtt_cleared == 2
+            assert (c.operator_rejected, c.mqtt_rejected, c.mqtt_errors) == (0, {}, 0)
+            assert daemon.session.config.prediction.level == "road"
 
     asyncio.run(main())
