@@ -16,7 +16,7 @@ from planner.errors import PlannerError
 
 __all__ = ["main"]
 
-COMMANDS = ("demo", "campaign", "sim", "gcs", "bench")
+COMMANDS = ("demo", "campaign", "sim", "gcs", "bench", "keys")
 
 
 def version() -> str:

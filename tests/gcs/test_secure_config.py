@@ -1,0 +1,187 @@
+"""configs/gcs-secure.yaml and ``persense keys``: a real mosquitto started from the generated
+broker files, the daemon started from the shipped configuration; the demo configuration's
+start-up warnings."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import aiomqtt
+import pytest
+
+from gcs.gcs_config import gcs_settings, unprotected_inputs
+from gcs.settings import load_settings
+from tests.conftest import PAHO_REFUSED_TLS
+
+ROOT = Path(__file__).resolve().parents[2]
+WAIT_S = 20.0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _keys(directory: Path, port: int, *extra: str) -> Path:
+    """``persense keys`` into ``directory/keys`` for a broker on 127.0.0.1:``port``."""
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+    out = directory / "keys"
+    user = ("--broker-user", "root") if os.geteuid() == 0 else ()
+    done = subprocess.run([sys.executable, "-m", "gcs.cli", "keys", "--out", str(out),
+                           "--port", str(port), *user, *extra], capture_output=True,
+                          text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    return out
+
+
+@contextlib.contextmanager
+def _mosquitto(conf: Path, port: int) -> Iterator[subprocess.Popen[bytes]]:
+    """mosquitto started from ``conf`` as it is, until the block ends."""
+    exe = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
+    if not Path(exe).exists():
+        pytest.skip("mosquitto is not installed")
+    log = conf.parent / "mosquitto.log"
+    with log.open("wb") as out:
+        proc = subprocess.Popen([exe, "-c", str(conf), "-v"], stdout=out,
+                                stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 10.0
+        while True:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            assert proc.poll() is None, log.read_text()
+            assert time.monotonic() < deadline, "mosquitto did not start"
+            time.sleep(0.05)
+        yield proc
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+async def _status_until(path: Path, pred: Callable[[dict[str, Any]], bool]) -> dict[str, Any]:
+    async with asyncio.timeout(WAIT_S):
+        while True:
+            if path.exists():
+                with contextlib.suppress(ValueError):
+                    doc: dict[str, Any] = json.loads(path.read_text())
+                    if pred(doc):
+                        return doc
+            await asyncio.sleep(0.1)
+
+
+async def _stop(proc: asyncio.subprocess.Process) -> None:
+    if proc.returncode is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGTERM)
+    try:
+        async with asyncio.timeout(10.0):
+            await proc.wait()
+    except TimeoutError:
+        proc.kill()
+        await proc.wait()
+
+
+def _client(keys: Path, port: int, user: str | None, *, identifier: str | None = None,
+            ) -> aiomqtt.Client:
+    password = (keys / f"{user}.pass").read_text().strip() if user else None
+    return aiomqtt.Client(hostname="127.0.0.1", port=port, username=user, password=password,
+                          identifier=identifier, timeout=5.0,
+                          tls_params=aiomqtt.TLSParameters(ca_certs=str(keys / "ca.crt")))
+
+
+@PAHO_REFUSED_TLS
+def test_the_secure_configuration_starts_unwarned_and_no_account_can_take_its_client_id(
+        tmp_path: Path) -> None:
+    port = _free_port()
+    keys = _keys(tmp_path, port)
+    assert all((keys / f"{u}.pass").stat().st_mode & 0o077 == 0
+               for u in ("persense-gcs", "vision", "operator"))
+    status = tmp_path / "status.json"
+    log = tmp_path / "gcs.log"
+
+    async def main() -> None:
+        with log.open("wb") as err:
+            daemon = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "gcs.cli", "gcs", "--config",
+                str(ROOT / "configs" / "gcs-secure.yaml"), "--mavlink", "udpin:127.0.0.1:0",
+                "--mqtt", f"127.0.0.1:{port}", "--tlog", str(tmp_path / "g.tlog"),
+                "--status-file", str(status), "--no-cache", stderr=err, cwd=tmp_path,
+                env={**os.environ, "PYTHONUNBUFFERED": "1",
+                     "PYTHONPATH": str(ROOT)})
+        try:
+            await _status_until(status, lambda d: d["counters"]["mqtt_connects"] >= 1)
+            with pytest.raises(aiomqtt.MqttError):
+                async with _client(keys, port, None):
+                    pass
+            # The vision account connects with the daemon's client id: without
+            # use_username_as_clientid the broker hands the id over and drops the daemon.
+            async with _client(keys, port, "vision", identifier="persense-gcs") as vision:
+                await vision.publish("persense/cmd", json.dumps({"cmd": "pause"}), qos=1)
+                await asyncio.sleep(1.0)
+            async with _client(keys, port, "operator") as operator:
+                await operator.publish("persense/cmd", json.dumps({"cmd": "level",
+                                                                   "level": "road"}), qos=1)
+            doc = await _status_until(status, lambda d: d["level"] == "road")
+            assert doc["counters"]["mqtt_connects"] == 1  # never disconnected
+            assert not doc["paused"]  # the vision account cannot write commands
+        finally:
+            await _stop(daemon)
+        assert daemon.returncode == 0
+
+    with _mosquitto(keys / "mosquitto.conf", port):
+        asyncio.run(main())
+    text = log.read_text()
+    assert "MQTT 127.0.0.1" in text and "signed" in text
+    assert "UNPROTECTED" not in text, text
+
+
+def test_the_demo_configuration_says_what_is_unprotected(
+        tmp_path: Path, mosquitto: tuple[str, int]) -> None:
+    shipped = gcs_settings(load_settings(ROOT / "configs" / "gcs.yaml"))
+    warnings = unprotected_inputs(shipped)
+    assert len(warnings) == 2, warnings  # MQTT is off as shipped
+    assert "not signed" in warnings[0] and "udpin:0.0.0.0:14550" in warnings[1]
+    # The daemon says so at start-up, one line each; with a broker, two more lines.
+    host, port = mosquitto
+    ready = tmp_path / "ready.json"
+    log = tmp_path / "gcs.log"
+
+    async def main() -> None:
+        with log.open("wb") as err:
+            daemon = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "gcs.cli", "gcs", "--config",
+                str(ROOT / "configs" / "gcs.yaml"), "--mavlink", "udpin:127.0.0.1:0",
+                "--mqtt", f"{host}:{port}", "--tlog", str(tmp_path / "g.tlog"),
+                "--ready-file", str(ready), "--no-cache", stderr=err,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        try:
+            async with asyncio.timeout(WAIT_S):
+                while not ready.exists():
+                    await asyncio.sleep(0.05)
+        finally:
+            await _stop(daemon)
+
+    asyncio.run(main())
+    lines = [line for line in log.read_text().splitlines() if "UNPROTECTED" in line]
+    assert len(lines) == 3, lines
+    assert "not signed" in lines[0]
+    assert "anonymous" in lines[1] and "not encrypted" in lines[2]
