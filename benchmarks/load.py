@@ -78,7 +78,8 @@ async def main(args: argparse.Namespace) -> None:
     config = out / "load.yaml"
     config.write_text(
         "sim:\n  rates:\n    ATTITUDE: 10.0\n    GLOBAL_POSITION_INT: 10.0\n"
-        "gcs:\n  wait_for_camera: false\n  streams:\n    ATTITUDE: 10.0\n"
+        "gcs:\n  detection_sources: [mavlink, mqtt]\n  wait_for_camera: false\n"
+        "  streams:\n    ATTITUDE: 10.0\n"
         "    GLOBAL_POSITION_INT: 10.0\n  detection_max_age: 5.0\n", encoding="utf-8")
     status = out / "status.json"
     ids = ",".join(str(i + 1) for i in range(args.uavs))

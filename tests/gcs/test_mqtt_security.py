@@ -79,7 +79,7 @@ def test_tls_passwords_and_acls_keep_out_who_does_not_belong(
                                     user="persense-gcs")
     config = tmp_path / "gcs.yaml"
     config.write_text(
-        "gcs:\n  mqtt:\n"
+        "gcs:\n  detection_sources: [mqtt]\n  mqtt:\n"
         f"    host: {b.host}\n    port: {b.port}\n    username: persense-gcs\n"
         f"    password_file: {secret}\n    tls_ca: {tls.ca}\n", encoding="utf-8")
     status = tmp_path / "status.json"
