@@ -8,6 +8,7 @@ filter inside :class:`planner.session.PlannerSession`. State [x, y, vx, vy] in t
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,7 +59,13 @@ class TrackParams:
         accel_psd: white-acceleration spectral density q, m²/s³ (ours: 9, i.e. ~3 m/s²).
         initial_speed_sigma: 1σ of the unknown initial velocity, m/s (ours: 10).
         gate: Mahalanobis² innovation gate (ours: χ²₂ 99.9 % = 13.8).
-        reset_after_rejects: consecutive gated detections that re-initialise the track.
+        reset_after_rejects: consecutive gated detections before the track may re-initialise.
+        reset_sources: how many distinct sources must have reported out-of-gate detections
+            that agree with each other (each within the gate of a track started at the
+            newest) for the re-initialisation (ours: 2). One source alone never moves the
+            track out of its gate, however often it reports: that takes a second source or
+            a cue (:meth:`TrackEstimator.initialise`).
+        reset_window: how far apart in time agreeing out-of-gate detections may be, s.
         manoeuvre_scale: process-noise factor of the manoeuvre retry (ours: 25, i.e. ~15 m/s²).
     """
 
@@ -66,12 +73,22 @@ class TrackParams:
     initial_speed_sigma: float = 10.0
     gate: float = CHI2_2DOF_999
     reset_after_rejects: int = 3
+    reset_sources: int = 2
+    reset_window: float = 3.0
     manoeuvre_scale: float = 25.0
+
+    def __post_init__(self) -> None:
+        if self.reset_sources < 2:
+            raise ValueError(f"reset_sources must be >= 2, not {self.reset_sources}: one "
+                             "source alone must not move the track out of its gate")
+        if not (math.isfinite(self.reset_window) and self.reset_window > 0):
+            raise ValueError(f"reset_window must be a number > 0, not {self.reset_window}")
 
 
 @dataclass(frozen=True)
 class TrackUpdate:
-    """What one detection did: ``accepted`` or why not (``stale``, ``gated``)."""
+    """What one detection did: ``accepted`` (``reason`` ``initialised``, ``reset`` or empty)
+    or why not (``stale``, ``gated``)."""
 
     accepted: bool
     reason: str = ""
@@ -91,7 +108,11 @@ class TrackEstimator:
         self._t = -math.inf
         self._last_detection_t = -math.inf
         self._rejects = 0
+        # Out-of-gate detections since the last accepted one, by source, the newest few of
+        # each: a flood from one source cannot push another source's out.
+        self._outliers: dict[int, deque[Detection]] = {}
         self.accepted = 0
+        self.resets = 0  # re-initialisations by agreeing out-of-gate sources
         self.rejected: dict[str, int] = {"stale": 0, "gated": 0}
 
     @property
@@ -118,6 +139,7 @@ class TrackEstimator:
         self._t = t
         self._last_detection_t = t
         self._rejects = 0
+        self._outliers.clear()
 
     def _predicted(self, t: float, *, q_scale: float = 1.0) -> tuple[Float, Float]:
         assert self._x is not None and self._p is not None
@@ -139,7 +161,13 @@ class TrackEstimator:
         self._t = t
 
     def update(self, det: Detection) -> TrackUpdate:
-        """Fuse one detection (Kalman update with a position measurement, R = σ²·I)."""
+        """Fuse one detection (Kalman update with a position measurement, R = σ²·I).
+
+        A detection outside the gate is kept as an outlier. It re-initialises the track at
+        itself when it is the ``reset_after_rejects``-th in a row and out-of-gate detections
+        of ``reset_sources - 1`` other sources, within ``reset_window`` s, agree with it;
+        otherwise it is ``gated``.
+        """
         if self._x is None:
             self.initialise(det.t, (det.x, det.y), position_sigma=max(det.sigma, 0.1))
             self.accepted += 1
@@ -147,6 +175,26 @@ class TrackEstimator:
         if det.t < self._t - 1e-9:
             self.rejected["stale"] += 1
             return TrackUpdate(False, "stale")
+        d2 = self._fuse(det)
+        if d2 <= self.params.gate:
+            self._rejects = 0
+            self._outliers.clear()
+            self.accepted += 1
+            return TrackUpdate(True, "", d2)
+        self._rejects += 1
+        if self._rejects >= self.params.reset_after_rejects and self._agreeing(det):
+            self.initialise(det.t, (det.x, det.y), position_sigma=max(det.sigma, 0.1))
+            self.resets += 1
+            self.accepted += 1
+            return TrackUpdate(True, "reset", d2)
+        kept = self._outliers.setdefault(det.source, deque(maxlen=8))
+        kept.append(det)
+        self.rejected["gated"] += 1
+        return TrackUpdate(False, "gated", d2)
+
+    def _gate_d2(self, det: Detection) -> tuple[float, Float, Float, Float, Float]:
+        """Mahalanobis² of ``det`` against the track predicted to its time, with the
+        predicted state and covariance, the innovation and its covariance."""
         h = _H
         r = _I2 * max(det.sigma, 0.1) ** 2
         z = np.array([det.x, det.y])
@@ -161,23 +209,49 @@ class TrackEstimator:
             d2 = float(innov @ np.linalg.solve(s, innov))
             if d2 <= self.params.gate:
                 break
+        return d2, x, p, innov, s
+
+    def _fuse(self, det: Detection) -> float:
+        """The Kalman update with ``det`` when it is within the gate; its Mahalanobis²."""
+        d2, x, p, innov, s = self._gate_d2(det)
         if d2 > self.params.gate:
-            self._rejects += 1
-            if self._rejects >= self.params.reset_after_rejects:
-                self.initialise(det.t, (det.x, det.y), position_sigma=max(det.sigma, 0.1))
-                self.accepted += 1
-                return TrackUpdate(True, "reset", d2)
-            self.rejected["gated"] += 1
-            return TrackUpdate(False, "gated", d2)
+            return d2
+        h = _H
         k = p @ h.T @ np.linalg.inv(s)
         self._x = x + k @ innov
         self._p = (_I4 - k @ h) @ p
         self._p = (self._p + self._p.T) / 2.0
         self._t = det.t
         self._last_detection_t = det.t
-        self._rejects = 0
-        self.accepted += 1
-        return TrackUpdate(True, "", d2)
+        return d2
+
+    def _agreeing(self, det: Detection) -> bool:
+        """Whether out-of-gate detections of ``reset_sources - 1`` sources other than
+        ``det``'s, at most ``reset_window`` s before it, lie within the gate of a track
+        started at ``det`` (as the re-initialisation would start it)."""
+        window = self.params.reset_window
+        for source in [s for s, kept in self._outliers.items()
+                       if not kept or kept[-1].t < det.t - window]:
+            del self._outliers[source]
+        probe = TrackEstimator(self.params)
+        probe.initialise(det.t, (det.x, det.y), position_sigma=max(det.sigma, 0.1))
+        # Time runs backwards for the probe, which the motion model does not mind: the
+        # prediction's uncertainty grows with |dt| either way.
+        agreeing = set()
+        for source, kept in self._outliers.items():
+            if source == det.source:
+                continue
+            for d in kept:
+                if det.t - window <= d.t <= det.t + 1e-9 and probe._gate_to(d):
+                    agreeing.add(source)
+                    break
+        return len(agreeing) >= self.params.reset_sources - 1
+
+    def _gate_to(self, det: Detection) -> bool:
+        """Whether ``det`` is within the gate of this track at ``|det.t - t|`` from it."""
+        there = Detection(t=self._t + abs(det.t - self._t), x=det.x, y=det.y, sigma=det.sigma,
+                          source=det.source)
+        return self._gate_d2(there)[0] <= self.params.gate
 
     @property
     def position(self) -> Float:
