@@ -64,6 +64,7 @@ from .mavlink import (
     RetryPolicy,
     SigningConfig,
     SigningKeyError,
+    SigningState,
     TlogWriter,
     dialect,
     read_key_file,
@@ -275,6 +276,10 @@ class GcsDaemon:
         self.cue_max_speed = 2.0 * planner.target.v_max
         self.fleet = Fleet(city.origin, link_timeout_s=gcs.link_timeout)
         self.signing = signing_config(gcs)
+        # MAVLink 2 signing: timestamp state per (sysid, compid, link id), one table for
+        # every link of the daemon (as ArduPilot's signing_streams): a frame accepted on one
+        # link is a replay on all the others.
+        self.signing_state = SigningState(self.signing) if self.signing is not None else None
         self.evaluation = evaluation
         self.session = self._new_session()
         self.tlog_path = Path(tlog_path)
@@ -347,7 +352,8 @@ class GcsDaemon:
         try:
             for i, url in enumerate(self.gcs.mavlink):
                 link = MavlinkLink(url, on_packet=self._tlog.on_packet,
-                                   command_policy=self._policy, signing=self.signing)
+                                   command_policy=self._policy, signing=self.signing,
+                                   signing_state=self.signing_state)
                 try:
                     self._links.append(await stack.enter_async_context(link))
                 except OSError as exc:

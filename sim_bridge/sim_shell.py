@@ -37,6 +37,7 @@ from gcs.mavlink import (
     MavlinkCodec,
     MessageReceived,
     SigningConfig,
+    SigningState,
     UdpInUrl,
     UdpOutUrl,
     parse_link_url,
@@ -69,10 +70,16 @@ class SimOutput(asyncio.DatagramProtocol):
         uavs: indices of the vehicles this socket carries.
         sim: the world.
         signing: the signing key and rules, None for an unsigned link.
+        signing_state: the simulator's one replay table and signing clock, shared by every
+            output (None: this output's own). ArduPilot keeps one ``signing_streams`` table
+            for all its channels (GCS_Signing.cpp), and one signing timestamp, raised by
+            every accepted frame: a frame accepted on one output is a replay on every other,
+            and the vehicles' own timestamps follow the newest accepted one.
     """
 
     def __init__(
-        self, url: str, uavs: Sequence[int], sim: Simulator, signing: SigningConfig | None
+        self, url: str, uavs: Sequence[int], sim: Simulator, signing: SigningConfig | None,
+        *, signing_state: SigningState | None = None,
     ) -> None:
         parsed = parse_link_url(url)
         if not isinstance(parsed, UdpInUrl | UdpOutUrl):
@@ -80,10 +87,14 @@ class SimOutput(asyncio.DatagramProtocol):
         self.url = parsed
         self.uavs = frozenset(uavs)
         self.sim = sim
-        self.rx = MavlinkCodec(system_id=255, component_id=0, signing=signing)
+        if signing is not None and signing_state is None:
+            signing_state = SigningState(signing)
+        self.rx = MavlinkCodec(system_id=255, component_id=0, signing=signing,
+                               signing_state=signing_state)
         self.tx = {
             i: MavlinkCodec(system_id=sim.vehicles[i].system_id,
-                            component_id=sim.vehicles[i].component_id, signing=signing)
+                            component_id=sim.vehicles[i].component_id, signing=signing,
+                            signing_state=signing_state)
             for i in uavs
         }
         self.transport: asyncio.DatagramTransport | None = None

@@ -25,6 +25,7 @@ from gcs.mavlink import (
     LinkUrlError,
     SigningConfig,
     SigningKeyError,
+    SigningState,
     UdpInUrl,
     UdpOutUrl,
     parse_link_url,
@@ -314,7 +315,10 @@ def run(args: argparse.Namespace) -> int:
         writable_file(args.done_file, option="--done-file")
 
     async def main() -> int:
-        outputs = [SimOutput(url, uavs, sim, signing) for url, uavs in spec]
+        # One signing state for every output: one replay table, one signing clock.
+        state = SigningState(signing) if signing is not None else None
+        outputs = [SimOutput(url, uavs, sim, signing, signing_state=state)
+                   for url, uavs in spec]
         # SIGTERM (``docker stop``) and SIGINT (Ctrl-C) cancel the run, so the truth log is
         # flushed and closed, the MQTT publisher has its flush and the sockets are closed;
         # both log where the run stopped. A requested stop is a clean end: exit status 0, as

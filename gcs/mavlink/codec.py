@@ -76,9 +76,16 @@ class MavlinkCodec:
         component_id: our source component id (0-255).
         signing: signing key and acceptance rules; None disables signing (every
             CRC-valid packet is delivered, signed or not, and nothing is signed).
+        signing_state: the replay table and outgoing clock to use, shared with the other
+            codecs of the process (every link); None: a state of this codec's own. Its key
+            must be ``signing``'s.
 
-    The codec holds its own pymavlink ``MAVLink`` objects (they carry the sequence number
-    and signing timestamp), so two codecs never share state.
+    The codec holds its own pymavlink ``MAVLink`` objects (they carry the sequence number),
+    so two codecs share nothing but the ``signing_state`` they are given.
+
+    Raises:
+        ValueError: an id out of range, or a ``signing_state`` without ``signing`` or with
+            another key.
     """
 
     def __init__(
@@ -87,6 +94,7 @@ class MavlinkCodec:
         system_id: int = DEFAULT_SYSTEM_ID,
         component_id: int = DEFAULT_COMPONENT_ID,
         signing: SigningConfig | None = None,
+        signing_state: SigningState | None = None,
     ) -> None:
         if not 1 <= system_id <= 255:
             raise ValueError(f"system_id must be 1-255, got {system_id}")
@@ -95,7 +103,12 @@ class MavlinkCodec:
         self._system_id = system_id
         self._component_id = component_id
         self._signing = signing
-        self._signing_state = SigningState(signing) if signing is not None else None
+        if signing_state is not None and (signing is None
+                                          or signing_state.config.key != signing.key):
+            raise ValueError("signing_state needs the codec's signing config, with its key")
+        if signing_state is None and signing is not None:
+            signing_state = SigningState(signing)
+        self._signing_state = signing_state
         # Two MAVLink objects: the packer may hold a secret key (pymavlink then signs in
         # pack()); the parser never does, so its decode() never runs pymavlink's own
         # signature check -- ours runs before decode().

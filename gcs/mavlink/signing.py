@@ -6,10 +6,16 @@ Rules implemented (MAVLink devguide, "Message Signing"):
   as MAVProxy's ``signing setup PASSPHRASE`` derives it;
 - the 48-bit timestamp counts 10 µs units since 2015-01-01 00:00:00 UTC;
 - every outgoing packet carries a timestamp at least one more than the previous one, and
-  never behind the wall clock nor behind the newest correctly signed incoming timestamp;
+  never behind the wall clock; it is also past the newest correctly signed incoming
+  timestamp (the MAVLink C library raises its own timestamp to every accepted one), so a
+  peer whose clock was pushed ahead still accepts what we send;
 - an incoming signed packet is accepted only if its signature matches, and its timestamp is
   greater than the last one seen on its ``(sysid, compid, link_id)`` stream, or, for a new
   stream, at most one minute behind our own timestamp.
+
+One :class:`SigningState` serves every link of a process (ArduPilot keeps one
+``signing_streams`` table for all its channels, GCS_Signing.cpp): a frame accepted on one link
+is a replay on every other, since it still carries its stream's link id.
 
 Unlike pymavlink's ``MAVLink.check_signature`` the signature is verified *before* any stream
 state is touched, so a forged packet with a far-future timestamp cannot lock a stream out.
@@ -114,7 +120,12 @@ class SigningConfig:
 
 
 class SigningState:
-    """Timestamps of one signing participant: our outgoing clock and the incoming streams."""
+    """Timestamps of one signing participant: our outgoing clock and the incoming streams.
+
+    Share one instance between every codec of a process (every link, every simulated
+    vehicle's sender): the replay table then covers all of them, and the outgoing clock
+    stays monotonic whichever link a frame leaves on.
+    """
 
     def __init__(self, config: SigningConfig) -> None:
         self.config = config
@@ -127,8 +138,13 @@ class SigningState:
         return max(signing_timestamp(now_us), self._last_tx, self._newest_rx)
 
     def next_tx_timestamp(self, now_us: int) -> int:
-        """Claim the timestamp for the next outgoing packet (strictly increasing)."""
-        stamp = max(self._last_tx + 1, signing_timestamp(now_us), self._newest_rx)
+        """Claim the timestamp for the next outgoing packet (strictly increasing).
+
+        Strictly past the newest accepted incoming timestamp too: a peer that accepted a
+        frame stamped ahead of our clock signs its own frames from that stamp on (MAVLink C
+        library, ``mavlink_signature_check``), and rejects ours until they pass it.
+        """
+        stamp = max(self._last_tx + 1, signing_timestamp(now_us), self._newest_rx + 1)
         self._last_tx = stamp
         return stamp
 

@@ -40,7 +40,7 @@ from gcs.mavlink.commands import (
 )
 from gcs.mavlink.errors import CommandFailed, CommandTimeout, LinkClosed
 from gcs.mavlink.events import Direction, Event, MessageReceived, PacketRejected
-from gcs.mavlink.signing import SigningConfig
+from gcs.mavlink.signing import SigningConfig, SigningState
 from gcs.mavlink.urls import (
     LinkUrl,
     SerialUrl,
@@ -448,13 +448,17 @@ class MavlinkLink:
     transport's callbacks; TCP-client and serial links keep a reconnect task in the link's
     TaskGroup. Packets sent while there is nobody to send to are dropped and counted. A
     tcpin link serves several clients at once, each with its own framing; all share one
-    signing state, so a packet replayed on another connection is still a replay.
+    signing state, so a packet replayed on another connection is still a replay. Links
+    given the same ``signing_state`` share it in the same way.
 
     Args:
         url: a link URL (see :mod:`gcs.mavlink.urls`), parsed or not.
         system_id: our MAVLink system id.
         component_id: our MAVLink component id.
         signing: signing key and rules, None for an unsigned link.
+        signing_state: the process's replay table and outgoing signing clock, shared by
+            all its links (None: this link's own), so that a frame accepted on one link is
+            refused on every other.
         on_packet: called with (direction, raw frame, wall time µs) for every frame
             delivered or sent, e.g. ``TlogWriter.on_packet``. Its exceptions are logged.
         clock: the wall clock, Unix µs (a simulator passes its own).
@@ -477,6 +481,7 @@ class MavlinkLink:
         system_id: int = DEFAULT_SYSTEM_ID,
         component_id: int = DEFAULT_COMPONENT_ID,
         signing: SigningConfig | None = None,
+        signing_state: SigningState | None = None,
         on_packet: PacketHook | None = None,
         clock: Clock = wall_clock_us,
         backoff: Backoff | None = None,
@@ -487,7 +492,8 @@ class MavlinkLink:
         command_policy: RetryPolicy | None = None,
     ) -> None:
         self._url = parse_link_url(url) if isinstance(url, str) else url
-        self._codec = MavlinkCodec(system_id=system_id, component_id=component_id, signing=signing)
+        self._codec = MavlinkCodec(system_id=system_id, component_id=component_id,
+                                   signing=signing, signing_state=signing_state)
         self._on_packet = on_packet
         self._clock = clock
         self._backoff = backoff if backoff is not None else Backoff()

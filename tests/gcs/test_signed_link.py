@@ -15,6 +15,7 @@ import functools
 import json
 import math
 import re
+import socket
 import sys
 from pathlib import Path
 from typing import Any
@@ -23,9 +24,12 @@ import numpy as np
 import pytest
 
 from gcs.closed_loop_run import ClosedLoopResult, ClosedLoopSpec, read_truth_log, run_closed_loop
+from gcs.daemon import GcsDaemon
+from gcs.gcs_config import SigningSettings, gcs_settings
 from gcs.mavlink import MavlinkCodec, SigningConfig, dialect, key_from_passphrase, wall_clock_us
 from gcs.settings import load_map, load_settings
 from sim_bridge.closed_loop import run_scenario, trace_columns
+from tests.gcs.waiting import until
 
 M = dialect
 SEED = 4
@@ -172,3 +176,54 @@ def test_forged_camera_reports_to_the_daemon_do_not_move_the_track(
     for column in ("uav0_x", "uav0_y", "uav1_x", "uav1_y"):
         np.testing.assert_array_equal(truth[column], inproc[column], err_msg=column)
     assert counters["steps"] == int(DURATION) and counters["replacements"] == 0
+
+
+def _signed_vehicle(key: bytes) -> tuple[MavlinkCodec, socket.socket]:
+    """Vehicle 1's autopilot (1/1) on a loopback UDP socket, signing with ``key``."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    return MavlinkCodec(system_id=1, component_id=1, signing=SigningConfig(key)), sock
+
+
+def _plane_heartbeat(mode: int) -> Any:
+    return M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_SAFETY_ARMED, mode,
+        M.MAV_STATE_ACTIVE, 3)
+
+
+def test_a_frame_accepted_on_one_daemon_link_is_refused_on_the_other(tmp_path: Path) -> None:
+    """Two udpin links of one daemon: vehicle 1's LOITER heartbeat, captured on link A, is
+    replayed on link B seconds later, after the vehicle reported GUIDED. It must be refused
+    as a replay (one signing state for every link) and the daemon must keep GUIDED."""
+    key_file = tmp_path / "signing.key"
+    key_file.write_text(PASSPHRASE + "\n", encoding="utf-8")
+    settings = load_settings(None)
+    gcs = dataclasses.replace(
+        gcs_settings(settings), mavlink=("udpin:127.0.0.1:0", "udpin:127.0.0.1:0"),
+        vehicles=(1,), signing=SigningSettings(key_file=str(key_file)))
+    codec, sock = _signed_vehicle(key_from_passphrase(PASSPHRASE))
+
+    async def run() -> None:
+        async with GcsDaemon(load_map(settings.map), settings.planner, gcs,
+                             tlog_path=tmp_path / "g.tlog") as daemon:
+            link_a, link_b = (tuple(a)[:2] for a in daemon.local_addresses)
+            captured = codec.encode(_plane_heartbeat(12), now_us=wall_clock_us())  # LOITER
+            sock.sendto(captured, link_a)
+            await until(lambda: 1 in daemon.fleet.vehicles, "vehicle 1 discovered")
+            for _ in range(3):
+                sock.sendto(codec.encode(_plane_heartbeat(15), now_us=wall_clock_us()), link_a)
+                await asyncio.sleep(0.05)
+            await until(lambda: daemon.fleet.vehicles[1].custom_mode == 15, "GUIDED reported")
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as attacker:
+                attacker.sendto(captured, link_b)
+            stats_b = daemon._links[1]
+            await until(lambda: stats_b.stats.codec.bytes_received == len(captured),
+                        "the replay read on link B")
+            counters = daemon.status()["counters"]
+            assert counters["packets_rejected_by_reason"] == {"replayed": 1}
+            assert stats_b.stats.codec.messages_received == 0
+            assert daemon.fleet.vehicles[1].custom_mode == 15  # still GUIDED
+
+    with sock:
+        asyncio.run(run())
