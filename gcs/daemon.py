@@ -53,6 +53,8 @@ from .guidance_out import (
 )
 from .inputs import InputRejected, parse_detection, parse_operator_command
 from .mavlink import (
+    DEFAULT_COMPONENT_ID,
+    DEFAULT_SYSTEM_ID,
     Backoff,
     CommandFailed,
     CommandInFlight,
@@ -223,6 +225,7 @@ class _Counters:
     detections_expired: int = 0  # kept through steps without a ready vehicle, then too old
     status_write_errors: int = 0  # status-file writes that failed (retried each period)
     clock_resets: int = 0
+    uplinks_refused: int = 0  # times a vehicle stopped answering while its telemetry came
     mqtt_connects: int = 0
     mqtt_rejected: dict[str, int] = dataclasses.field(default_factory=dict)
     camera_rejected: dict[str, int] = dataclasses.field(default_factory=dict)
@@ -309,6 +312,11 @@ class GcsDaemon:
         self._tasks: list[asyncio.Task[Any]] = []
         self._reject_log = _RejectLog()
         self._last_cue: TargetCue | None = None
+        # The uplink probe (TIMESYNC): the ts1 values of our recent requests, and per vehicle
+        # the shell-clock time of its last answer and whether it is refusing our frames.
+        self._probes: deque[int] = deque(maxlen=16)
+        self._uplink_heard: dict[int, float] = {}
+        self._uplink_refused: set[int] = set()
         # Guided vehicles whose last state was on the ground (relative_alt <= 0): held,
         # out of the planned set until airborne again (_step).
         self._grounded: set[int] = set()
@@ -493,6 +501,8 @@ class GcsDaemon:
                 msg = event.msg
                 self._last_input = time.perf_counter()
                 sysid = int(msg.get_srcSystem())
+                if msg.get_type() == "TIMESYNC" and int(msg.ts1) in self._probes:
+                    self._uplink_answered(sysid, loop.time())
                 for fleet_event in self.fleet.receive(msg, now=loop.time()):
                     self._vehicle_link.setdefault(sysid, link)
                     self._on_fleet_event(fleet_event)
@@ -505,6 +515,7 @@ class GcsDaemon:
     def _on_fleet_event(self, event: FleetEvent) -> None:
         match event:
             case VehicleDiscovered(system_id=sysid, autopilot=autopilot, custom_mode=mode):
+                self._uplink_heard[sysid] = asyncio.get_running_loop().time()
                 # Greet a new vehicle at once: on a udpin link the periodic heartbeat had
                 # nowhere to go before the vehicle was first heard.
                 if (greet := self._vehicle_link.get(sysid)) is not None:
@@ -525,6 +536,7 @@ class GcsDaemon:
                                sysid, silent)
             case VehicleReturned(system_id=sysid, lost_s=lost):
                 self.counters.vehicles_returned += 1
+                self._uplink_heard[sysid] = asyncio.get_running_loop().time()
                 logger.warning("vehicle %d back after %.1f s; taken back into planning",
                                sysid, lost)
                 v = self.fleet.vehicles[sysid]
@@ -887,6 +899,7 @@ class GcsDaemon:
         """The GCS HEARTBEAT: MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, at ``heartbeat_hz``."""
         while not self._stop.is_set():
             self._send_heartbeat(self._links)
+            self._send_probe()
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(1.0 / self.gcs.heartbeat_hz):
                     await self._stop.wait()
@@ -899,12 +912,56 @@ class GcsDaemon:
             with contextlib.suppress(LinkClosed):
                 link.send(msg)
 
+    def _send_probe(self) -> None:
+        """TIMESYNC request (tc1 = 0, ts1 = our time, ns) on every link: each vehicle that
+        answers (ArduPilot's and PX4's handle_timesync echo ts1) shows that it still accepts
+        our frames, which telemetry alone cannot show."""
+        ts1 = time.time_ns()
+        self._probes.append(ts1)
+        msg = M.MAVLink_timesync_message(0, ts1)
+        for link in self._links:
+            with contextlib.suppress(LinkClosed):
+                link.send(msg)
+
+    def _uplink_answered(self, sysid: int, now: float) -> None:
+        self._uplink_heard[sysid] = now
+        if sysid in self._uplink_refused:
+            self._uplink_refused.discard(sysid)
+            logger.warning("vehicle %d accepts our frames again (it answers TIMESYNC)", sysid)
+
+    def _check_uplinks(self, now: float) -> None:
+        """A vehicle whose telemetry comes but which has answered no TIMESYNC for
+        ``link_timeout`` plus a heartbeat period refuses what we send: our setpoints and
+        commands are dropped while its status looks guided. Said loudly, once per episode,
+        in the log and in the status (``uplink``, ``uplinks_refused``). With signing, the
+        usual cause is a frame stamped ahead of our clock from our own (sysid, compid,
+        link id), e.g. another ground station using our system id: our timestamp follows the
+        vehicle's own signed frames past it (SigningState), which ends the lockout when the
+        vehicle's clock moved with it, as ArduPilot's does."""
+        limit = self.gcs.link_timeout + 1.0 / self.gcs.heartbeat_hz
+        for v in self.fleet.live():
+            sysid = v.system_id
+            heard = self._uplink_heard.get(sysid)
+            if heard is None or sysid in self._uplink_refused or now - heard <= limit:
+                continue
+            self._uplink_refused.add(sysid)
+            self.counters.uplinks_refused += 1
+            cause = (f"a frame from our ids ({DEFAULT_SYSTEM_ID}/{DEFAULT_COMPONENT_ID}) stamped "
+                     "ahead of our clock may have locked our signing stream (another ground "
+                     "station with our system id?); our timestamp follows the vehicle's"
+                     if self.signing is not None else
+                     "does the vehicle require signed frames? (gcs.signing.key_file)")
+            logger.error("vehicle %d REFUSES OUR FRAMES: telemetry arrives but no answer to "
+                         "TIMESYNC for %.1f s, so setpoints and commands are not acted on; %s",
+                         sysid, now - heard, cause)
+
     async def _watchdog(self) -> None:
         """Link loss, the step grace deadline and the tlog flush, every 50 ms."""
         loop = asyncio.get_running_loop()
         while not self._stop.is_set():
             for event in self.fleet.check_links(now=loop.time()):
                 self._on_fleet_event(event)
+            self._check_uplinks(loop.time())
             self._maybe_step(loop.time())
             if self._tlog is not None:
                 self._tlog.flush_if_due(time.time_ns() // 1000)
@@ -937,6 +994,7 @@ class GcsDaemon:
                 "x": _finite(v.x), "y": _finite(v.y), "z": _finite(v.z),
                 "heading_deg": _finite(math.degrees(v.psi)), "airspeed": v.airspeed,
                 "t": _finite(v.clock_t),
+                "uplink": "refused" if sysid in self._uplink_refused else "ok",
             })
         lat_ms = sorted(self.latencies_ms)
         links = [link.stats for link in self._links]

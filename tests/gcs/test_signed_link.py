@@ -10,10 +10,12 @@ packet must be counted as rejected, under the right reason, by the program it wa
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import functools
 import json
 import math
+import os
 import re
 import socket
 import sys
@@ -23,7 +25,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs.closed_loop_run import ClosedLoopResult, ClosedLoopSpec, read_truth_log, run_closed_loop
+from gcs.closed_loop_run import (
+    ClosedLoopResult,
+    ClosedLoopSpec,
+    gcs_command,
+    read_truth_log,
+    run_closed_loop,
+    sim_command,
+)
 from gcs.daemon import GcsDaemon
 from gcs.gcs_config import SigningSettings, gcs_settings
 from gcs.mavlink import MavlinkCodec, SigningConfig, dialect, key_from_passphrase, wall_clock_us
@@ -227,3 +236,83 @@ def test_a_frame_accepted_on_one_daemon_link_is_refused_on_the_other(tmp_path: P
 
     with sock:
         asyncio.run(run())
+
+
+FUTURE_US = 86_400_000_000  # one day ahead
+LOCKOUT_DURATION = 30.0
+
+
+def test_one_future_stamped_frame_with_the_daemons_ids_does_not_lock_it_out(
+        tmp_path: Path) -> None:
+    """The simulator listens (udpin) and the daemon sends to it (udpout). A correctly signed
+    frame from 255/190, link id 0 (the daemon's ids, and QGroundControl's default) stamped
+    one day ahead reaches the simulator's socket in the middle of the run. The vehicles then
+    sign from that stamp on (as ArduPilot does) and the daemon's timestamp follows theirs:
+    at most the frames already on their way are refused, and guidance goes on."""
+    key_file = tmp_path / "signing.key"
+    key_file.write_text(PASSPHRASE + "\n", encoding="utf-8")
+    port = _free_udp_port()
+    spec = ClosedLoopSpec(seed=SEED, duration=LOCKOUT_DURATION, lockstep=False, speed=2.0,
+                          extra_gcs=("--signing-key", str(key_file)),
+                          extra_sim=("--signing-key", str(key_file)))
+    status = tmp_path / "status.json"
+    other_gcs = MavlinkCodec(system_id=255, component_id=190,
+                             signing=SigningConfig(key_from_passphrase(PASSPHRASE)))
+    hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0,
+                                     M.MAV_STATE_ACTIVE, 3)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+    def counters() -> dict[str, Any]:
+        with contextlib.suppress(OSError, ValueError):
+            return dict(json.loads(status.read_text())["counters"])
+        return {}
+
+    async def run() -> tuple[str, dict[str, Any]]:
+        with (tmp_path / "sim.log").open("wb") as sim_log, \
+                (tmp_path / "gcs.log").open("wb") as gcs_log:
+            sim = await asyncio.create_subprocess_exec(
+                *sim_command(spec, mavlink=f"udpin:127.0.0.1:{port}",
+                             truth_log=tmp_path / "truth.csv"),
+                stdout=sim_log, stderr=asyncio.subprocess.STDOUT, env=env)
+            gcs = await asyncio.create_subprocess_exec(
+                *gcs_command(spec, mavlink=f"udpout:127.0.0.1:{port}",
+                             tlog=tmp_path / "gcs.tlog", status=status),
+                stdout=gcs_log, stderr=asyncio.subprocess.STDOUT, env=env)
+            try:
+                await until(lambda: counters().get("steps", 0) >= 5, "five planned steps",
+                            timeout=60.0)
+                frame = other_gcs.encode(hb, now_us=wall_clock_us() + FUTURE_US)
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                    sock.sendto(frame, ("127.0.0.1", port))
+                async with asyncio.timeout(60.0):
+                    assert await sim.wait() == 0  # its duration is over
+                await asyncio.sleep(1.5)  # the daemon's next status document
+                return (tmp_path / "sim.log").read_text(), json.loads(status.read_text())
+            finally:
+                for proc in (gcs, sim):
+                    if proc.returncode is None:
+                        proc.terminate()
+                        await proc.wait()
+
+    sim_log, final = asyncio.run(run())
+    rejected = re.search(r"(\d+) packets rejected", sim_log)
+    assert rejected is not None, sim_log[-2000:]
+    # The frames in flight when the future stamp came (a few); locked out, it was every
+    # setpoint and heartbeat of the rest of the run.
+    assert int(rejected.group(1)) <= 10
+    assert final["counters"]["commands_failed"] == 0
+    assert final["counters"]["uplinks_refused"] == 0
+
+
+def test_the_daemon_says_loudly_that_the_vehicles_refuse_its_frames(tmp_path: Path) -> None:
+    """The simulator requires signed frames, the daemon has no key: telemetry comes, but
+    every setpoint and command is dropped. The status and the log must say so."""
+    key_file = tmp_path / "signing.key"
+    key_file.write_text(PASSPHRASE + "\n", encoding="utf-8")
+    spec = ClosedLoopSpec(seed=SEED, duration=15.0, lockstep=False, speed=1.0,
+                          extra_sim=("--signing-key", str(key_file)))
+    result = asyncio.run(run_closed_loop(spec, tmp_path, timeout_s=120.0))
+    assert [u["uplink"] for u in result.final_status["uavs"]] == ["refused", "refused"]
+    assert result.final_status["counters"]["uplinks_refused"] == 2
+    gcs_log = (tmp_path / "gcs.log").read_text()
+    assert gcs_log.count("REFUSES OUR FRAMES") == 2, gcs_log[-3000:]

@@ -17,6 +17,8 @@ from typing import Any
 
 from gcs.mavlink import MavlinkCodec, MessageReceived, SigningConfig, key_from_passphrase
 from gcs.mavlink import dialect as M
+from gcs.mavlink._frame import signature_block
+from gcs.mavlink.signing import signing_timestamp
 
 from .conftest import WAIT_S
 
@@ -40,6 +42,7 @@ class Client:
                                   signing=SigningConfig(key, link_id=link_id))
         self.peer: Any = None
         self.received: list[Any] = []
+        self.stamps: dict[int, int] = {}  # id(message) -> its signing timestamp
 
     def pump(self) -> list[Any]:
         try:
@@ -48,7 +51,11 @@ class Client:
             return []
         self.peer = addr
         self.codec.receive_datagram(data, now_us=_now_us())
-        got = [ev.msg for ev in self.codec.events_received() if isinstance(ev, MessageReceived)]
+        got = []
+        for ev in self.codec.events_received():
+            if isinstance(ev, MessageReceived):
+                got.append(ev.msg)
+                self.stamps[id(ev.msg)] = signature_block(ev.raw)[1]
         self.received += got
         return got
 
@@ -139,4 +146,36 @@ def test_a_command_accepted_on_one_output_is_refused_when_replayed_on_the_other(
         later = b.received[since:]
         assert not [m for m in later if _is_ack(m)]
         assert {m.custom_mode for m in later if m.get_type() == "HEARTBEAT"} == {LOITER}
+        assert _rejected(proc, timeout=30.0) == 1
+
+
+def test_a_future_stamp_moves_the_vehicles_clock_and_older_frames_of_its_stream_are_refused(
+        tmp_path: Path) -> None:
+    """ArduPilot (the MAVLink C library's signature check): a frame is accepted only if its
+    timestamp is past the last one of its (sysid, compid, link id) stream, and the vehicle's
+    own timestamp is raised to every accepted one, so its signed frames carry it."""
+    day_us = 86_400_000_000
+    with _two_outputs(tmp_path, duration=40.0) as (a, _b, proc):
+        a.wait_for(_heartbeat_in(LOITER))  # the vehicle's stream, known before our clock jumps
+        future = _now_us() + day_us
+        a.send_raw(a.frame(_set_mode(GUIDED), now_us=future))
+        ack = a.wait_for(_is_ack)
+        assert ack.result == M.MAV_RESULT_ACCEPTED
+        assert a.stamps[id(ack)] > signing_timestamp(future)  # the vehicle signs from there
+        # Another ground station with the same ids and link id, on the wall clock: its
+        # frames are behind the stream's last timestamp, refused.
+        behind = Client(key_from_passphrase(PASSPHRASE))
+        try:
+            a.sock.sendto(behind.frame(_set_mode(LOITER)), a.peer)
+        finally:
+            behind.close()
+        since = len(a.received)
+        for _ in range(3):
+            a.wait_for(lambda m: m.get_type() == "HEARTBEAT")
+        later = a.received[since:]
+        assert not [m for m in later if _is_ack(m)]
+        assert {m.custom_mode for m in later if m.get_type() == "HEARTBEAT"} == {GUIDED}
+        # The first ground station, whose clock followed the vehicle's, is still obeyed.
+        a.send_raw(a.frame(_set_mode(LOITER)))
+        assert a.wait_for(_is_ack).result == M.MAV_RESULT_ACCEPTED
         assert _rejected(proc, timeout=30.0) == 1
