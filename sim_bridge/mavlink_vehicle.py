@@ -19,6 +19,7 @@ from __future__ import annotations
 import enum
 import math
 import struct
+from collections.abc import Collection
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -269,6 +270,11 @@ class SimVehicle:
             (the lockstep handshake) instead of as periodic streams.
         offboard_loss_s: PX4: a setpoint gap longer than this is offboard loss, s
             (``PX4_OFFBOARD_LOSS_S``; the lockstep simulator lengthens it by one step).
+        channels: the MAVLink channels (the simulator's outputs) that carry this vehicle.
+            Each has its own stream rates, as ArduPilot keeps them per channel (each
+            GCS_MAVLINK's stream rates and SRn_ parameters; MAV_CMD_SET_MESSAGE_INTERVAL
+            and REQUEST_DATA_STREAM change only the channel they came in on), so an observer
+            on one output cannot change what another receives.
     """
 
     def __init__(
@@ -283,6 +289,7 @@ class SimVehicle:
         loiter_xy: tuple[float, float] | None = None,
         lockstep: bool = False,
         offboard_loss_s: float = PX4_OFFBOARD_LOSS_S,
+        channels: Collection[int] = (0,),
     ) -> None:
         self.system_id = system_id
         self.component_id = int(M.MAV_COMP_ID_AUTOPILOT1)
@@ -302,10 +309,11 @@ class SimVehicle:
         self._queued: list[Any] = []
         self._lockstep = lockstep
         self.offboard_loss_s = offboard_loss_s
-        self._streams = _Intervals()
         intervals = (rates or StreamRates()).intervals()
-        for name, dt in intervals.items():
-            self._set_interval(name, dt, t=0.0)
+        self._streams = {channel: _Intervals() for channel in channels}
+        for channel in self._streams:
+            for name, dt in intervals.items():
+                self._set_interval(name, dt, t=0.0, channel=channel)
         self._defaults = dict(intervals)
         p = airframe.params
         self.params: dict[str, _Param] = {
@@ -448,18 +456,21 @@ class SimVehicle:
 
     # -- incoming messages -----------------------------------------------------------------
 
-    def handle(self, msg: Any, *, t: float) -> list[Any]:
+    def handle(self, msg: Any, *, t: float, channel: int = 0) -> list[Any]:
         """Act on one message addressed to us; return the replies (in order).
 
         Args:
             msg: a decoded pymavlink message whose target is this vehicle (or broadcast).
             t: simulated time since boot, s.
+            channel: the channel it came in on (stream-rate requests change that one).
         """
         match msg.get_type():
             case "COMMAND_LONG":
-                return [self._ack(msg, self._command_long(msg, t)), *self._after_command(msg)]
+                return [self._ack(msg, self._command_long(msg, t, channel)),
+                        *self._after_command(msg)]
             case "COMMAND_INT":
-                return [self._ack(msg, self._command_int(msg, t)), *self._after_command(msg)]
+                return [self._ack(msg, self._command_int(msg, t, channel)),
+                        *self._after_command(msg)]
             case "SET_MODE":
                 # GCS_MAVLINK::handle_set_mode(): _set_mode_common(), result discarded. 4.5
                 # sends no COMMAND_ACK for the message (older releases acked it with
@@ -490,7 +501,7 @@ class SimVehicle:
                 if msg.tc1 == 0:
                     return [M.MAVLink_timesync_message(int(t * 1e9), msg.ts1)]
             case "REQUEST_DATA_STREAM":
-                self._request_data_stream(msg, t)
+                self._request_data_stream(msg, t, channel)
         return []
 
     def _after_command(self, _msg: Any) -> list[Any]:
@@ -504,7 +515,7 @@ class SimVehicle:
 
     # -- commands --------------------------------------------------------------------------
 
-    def _command_long(self, msg: Any, t: float) -> int:
+    def _command_long(self, msg: Any, t: float, channel: int = 0) -> int:
         """COMMAND_LONG: run as COMMAND_INT, as GCS_MAVLINK::try_command_long_as_command_int.
 
         The frame is MAV_FRAME_GLOBAL_RELATIVE_ALT. A command whose param5/param6 carry a
@@ -533,9 +544,9 @@ class SimVehicle:
             msg.param1, msg.param2, msg.param3, msg.param4, as_int(msg.param5),
             as_int(msg.param6), msg.param7)
         converted._header = msg._header
-        return self._command_int(converted, t)
+        return self._command_int(converted, t, channel)
 
-    def _command_int(self, msg: Any, t: float) -> int:
+    def _command_int(self, msg: Any, t: float, channel: int = 0) -> int:
         c = int(msg.command)
         px4 = self.autopilot is Autopilot.PX4
         if c == M.MAV_CMD_DO_SET_MODE:
@@ -555,7 +566,7 @@ class SimVehicle:
             self._queued.append(self._build(_REQUESTABLE[msg_id], t))
             return int(M.MAV_RESULT_ACCEPTED)
         if c == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-            return self._set_message_interval(int(msg.param1), float(msg.param2), t)
+            return self._set_message_interval(int(msg.param1), float(msg.param2), t, channel)
         if c == M.MAV_CMD_GET_MESSAGE_INTERVAL:
             # handle_command_get_message_interval(): an unknown id is answered with
             # MESSAGE_INTERVAL(id, 0) "not available" and FAILED; a disabled one with -1.
@@ -563,7 +574,7 @@ class SimVehicle:
             if name is None:
                 self._queued.append(M.MAVLink_message_interval_message(int(msg.param1), 0))
                 return int(M.MAV_RESULT_FAILED)
-            dt = self._streams.interval[name]
+            dt = self._streams[self._known_channel(channel)].interval[name]
             us = -1 if math.isinf(dt) else round(dt * 1e6)
             self._queued.append(M.MAVLink_message_interval_message(int(msg.param1), us))
             return int(M.MAV_RESULT_ACCEPTED)
@@ -718,7 +729,8 @@ class SimVehicle:
             return int(M.MAV_RESULT_DENIED)
         return int(M.MAV_RESULT_ACCEPTED)
 
-    def _set_message_interval(self, msg_id: int, interval_us: float, t: float) -> int:
+    def _set_message_interval(self, msg_id: int, interval_us: float, t: float,
+                              channel: int = 0) -> int:
         """GCS_MAVLINK::set_message_interval(): param2 as int32 µs; -1 off, 0 default.
 
         A message id with no ap_message (here: one the simulator does not stream) is
@@ -735,21 +747,35 @@ class SimVehicle:
             dt = self._defaults[name]
         else:
             dt = min(max(us // 1000, 1), 60_000) * 1e-3
-        self._set_interval(name, dt, t=t)
+        self._set_interval(name, dt, t=t, channel=channel)
         return int(M.MAV_RESULT_ACCEPTED)
 
-    def _request_data_stream(self, msg: Any, t: float) -> None:
-        """REQUEST_DATA_STREAM (deprecated, still used by MAVProxy): a group's rate, Hz."""
+    def _request_data_stream(self, msg: Any, t: float, channel: int = 0) -> None:
+        """REQUEST_DATA_STREAM (deprecated, still used by MAVProxy): a group's rate, Hz, on
+        the channel it came in on (GCS_MAVLINK::handle_request_data_stream sets that
+        channel's stream rate)."""
         groups = _DATA_STREAMS if msg.req_stream_id == M.MAV_DATA_STREAM_ALL else {
             msg.req_stream_id: _DATA_STREAMS.get(msg.req_stream_id, ())}
         for names in groups.values():
             for name in names:
                 on = msg.start_stop and msg.req_message_rate > 0
-                self._set_interval(name, 1.0 / msg.req_message_rate if on else math.inf, t=t)
+                self._set_interval(name, 1.0 / msg.req_message_rate if on else math.inf, t=t,
+                                   channel=channel)
 
-    def _set_interval(self, name: str, dt: float, *, t: float) -> None:
-        self._streams.interval[name] = dt
-        self._streams.next_t[name] = t
+    @property
+    def channels(self) -> list[int]:
+        """The channels that carry this vehicle."""
+        return list(self._streams)
+
+    def _known_channel(self, channel: int) -> int:
+        """``channel`` if it carries this vehicle, else the first that does (a request
+        heard on a channel the vehicle is not on has nowhere else to apply)."""
+        return channel if channel in self._streams else next(iter(self._streams))
+
+    def _set_interval(self, name: str, dt: float, *, t: float, channel: int = 0) -> None:
+        streams = self._streams[self._known_channel(channel)]
+        streams.interval[name] = dt
+        streams.next_t[name] = t
 
     # -- setpoints ---------------------------------------------------------------------------
 
@@ -887,18 +913,23 @@ class SimVehicle:
 
     # -- outgoing telemetry -------------------------------------------------------------------
 
-    def telemetry_due(self, t: float) -> list[Any]:
-        """The periodic messages due at ``t`` (at most one of each per call)."""
+    def telemetry_due(self, t: float) -> list[tuple[int, Any]]:
+        """The periodic messages due at ``t`` on each channel, as ``(channel, message)``
+        (at most one of each per channel per call; a message due on several channels is
+        built once)."""
         out = []
-        st = self._streams
-        for name, dt in st.interval.items():
-            if math.isinf(dt) or t + 1e-9 < st.next_t[name]:
-                continue
-            if self._lockstep and name in ("GLOBAL_POSITION_INT", "ATTITUDE"):
-                continue
-            # Next due time on the stream's own grid, never bunching after a stall.
-            st.next_t[name] = max(st.next_t[name] + dt, t + 0.5 * dt)
-            out.append(self._build(name, t))
+        built: dict[str, Any] = {}
+        for channel, st in self._streams.items():
+            for name, dt in st.interval.items():
+                if math.isinf(dt) or t + 1e-9 < st.next_t[name]:
+                    continue
+                if self._lockstep and name in ("GLOBAL_POSITION_INT", "ATTITUDE"):
+                    continue
+                # Next due time on the stream's own grid, never bunching after a stall.
+                st.next_t[name] = max(st.next_t[name] + dt, t + 0.5 * dt)
+                if name not in built:
+                    built[name] = self._build(name, t)
+                out.append((channel, built[name]))
         return out
 
     def step_telemetry(self, t: float) -> list[Any]:

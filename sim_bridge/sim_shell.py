@@ -75,17 +75,20 @@ class SimOutput(asyncio.DatagramProtocol):
             for all its channels (GCS_Signing.cpp), and one signing timestamp, raised by
             every accepted frame: a frame accepted on one output is a replay on every other,
             and the vehicles' own timestamps follow the newest accepted one.
+        channel: this output's MAVLink channel: the vehicles keep stream rates per
+            channel, so what a client requests here changes only what this socket carries.
     """
 
     def __init__(
         self, url: str, uavs: Sequence[int], sim: Simulator, signing: SigningConfig | None,
-        *, signing_state: SigningState | None = None,
+        *, signing_state: SigningState | None = None, channel: int = 0,
     ) -> None:
         parsed = parse_link_url(url)
         if not isinstance(parsed, UdpInUrl | UdpOutUrl):
             raise ValueError(f"the simulator speaks UDP only, not {url!r}")
         self.url = parsed
         self.uavs = frozenset(uavs)
+        self.channel = channel
         self.sim = sim
         if signing is not None and signing_state is None:
             signing_state = SigningState(signing)
@@ -130,8 +133,8 @@ class SimOutput(asyncio.DatagramProtocol):
                 continue  # rejected (bad CRC, unsigned, bad signature): counted by the codec
             if isinstance(self.url, UdpInUrl):
                 self.peers[addr] = None
-            replies = self.sim.deliver(event.msg, uavs=self.uavs)
-            for i, reply in replies:
+            replies = self.sim.deliver(event.msg, uavs=self.uavs, channel=self.channel)
+            for i, reply, _ in replies:
                 self._send(i, reply, addr)
             if self.on_message is not None:
                 self.on_message()
@@ -366,9 +369,10 @@ async def run_simulator(
             ready.set()
 
         async def flush(messages: list[Outgoing]) -> None:
-            for i, msg in messages:
+            for i, msg, channel in messages:
                 for out in outputs:
-                    out.send(i, msg)
+                    if channel is None or channel == out.channel:
+                        out.send(i, msg)
             if writer is not None:
                 writer.writerows(sim.truth)
             sim.truth.clear()

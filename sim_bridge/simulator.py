@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Collection
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -145,8 +145,9 @@ class SimStats:
     dropped_link: int = 0
 
 
-Outgoing = tuple[int, Any]
-"""(UAV index, message): a message the shell sends from that vehicle to every output."""
+Outgoing = tuple[int, Any, int | None]
+"""(UAV index, message, channel): a message the shell sends from that vehicle on that
+output channel, or on every output that carries the vehicle when the channel is None."""
 
 
 class Simulator:
@@ -160,6 +161,8 @@ class Simulator:
         config: this run.
         faults: the fault schedule.
         boot_unix_us: Unix time at simulated t = 0, µs.
+        channels: per vehicle, the output channels that carry it (each keeps its own
+            stream rates, ``SimVehicle``); None: every vehicle on channel 0 alone.
     """
 
     def __init__(
@@ -172,6 +175,7 @@ class Simulator:
         *,
         faults: FaultSchedule | None = None,
         boot_unix_us: int = 0,
+        channels: Sequence[Collection[int]] | None = None,
     ) -> None:
         self.city = city
         self.config = config
@@ -209,7 +213,8 @@ class Simulator:
             SimVehicle(system_id=i + 1, airframe=FixedWing(s, vehicle), origin=city.origin,
                        autopilot=config.autopilot, rates=config.rates,
                        boot_unix_us=boot_unix_us, lockstep=config.lockstep,
-                       offboard_loss_s=loss_s)
+                       offboard_loss_s=loss_s,
+                       channels=channels[i] if channels is not None else (0,))
             for i, s in enumerate(starts)
         ]
         if config.initial_mode is not None:
@@ -239,13 +244,15 @@ class Simulator:
 
     # -- messages in -------------------------------------------------------------------------
 
-    def deliver(self, msg: Any, *, uavs: Collection[int] | None = None) -> list[Outgoing]:
+    def deliver(self, msg: Any, *, uavs: Collection[int] | None = None,
+                channel: int = 0) -> list[Outgoing]:
         """A message from the ground: route by target_system, return the replies.
 
         Args:
             msg: the decoded message.
             uavs: the vehicles that can hear it (those on the socket it came in on, as
                 separate SITL instances each hear only their own port); None: all.
+            channel: the output it came in on; the replies go back on it.
 
         Messages with no target, or target 0, go to every vehicle that hears them. Faults
         (uplink down, unresponsive) drop the message for that vehicle.
@@ -262,7 +269,7 @@ class Simulator:
             if self.faults.unresponsive(i, t):
                 self.stats.dropped_unresponsive += 1
                 continue
-            out += [(i, reply) for reply in v.handle(msg, t=t)]
+            out += [(i, reply, channel) for reply in v.handle(msg, t=t, channel=channel)]
         return out
 
     def sends(self, uav: int) -> bool:
@@ -301,28 +308,31 @@ class Simulator:
         ms = self.step_time_ms
         origin = self.city.origin
         if self.config.cue and self.k == 0:
-            out.append((0, _target_cue(origin, ts.x, ts.y, ts.vx, ts.vy, self.sigma, ms)))
+            out.append((0, _target_cue(origin, ts.x, ts.y, ts.vx, ts.vy, self.sigma, ms), None))
         for i, v in enumerate(self.vehicles):
             # Periodic messages due now (HEARTBEAT first) go before the step's camera frame,
             # so that a ground station discovers every vehicle within step 0 (the first
             # tick at t_k then finds them sent).
             due = v.telemetry_due(self.t)
-            out += [(i, m) for m in due]
+            out += [(i, m, channel) for channel, m in due]
             if self.config.lockstep:
-                out += [(i, m) for m in v.step_telemetry(self.t)]
+                out += [(i, m, None) for m in v.step_telemetry(self.t)]
             if self.faults.camera_off(i, self.t):
                 continue
             if not seen[i]:
                 if self.config.lockstep:
-                    out.append((i, _camera_idle()))
+                    out.append((i, _camera_idle(), None))
                 continue
-            if not self.config.lockstep and not {"GLOBAL_POSITION_INT", "ATTITUDE"} <= {
-                    m.get_type() for m in due}:
+            if not self.config.lockstep:
                 # CAMERA_TRACKING_GEO_STATUS has no time field: a ground station stamps a
                 # frame with the state report before it. In real time the requested streams
                 # need not fall on t_k, so a frame comes after the state of its own time, as
-                # in lockstep, not after a report up to a stream period older.
-                out += [(i, m) for m in v.step_telemetry(self.t)]
+                # in lockstep, not after a report up to a stream period older (on each
+                # channel whose streams did not just send it).
+                for channel in v.channels:
+                    if not {"GLOBAL_POSITION_INT", "ATTITUDE"} <= {
+                            m.get_type() for c, m in due if c == channel}:
+                        out += [(i, m, channel) for m in v.step_telemetry(self.t)]
             x, y = ts.x + eps[i, 0], ts.y + eps[i, 1]
             lat, lon, _ = origin.to_geodetic(x, y, 0.0)
             s = states[i]
@@ -335,7 +345,7 @@ class Simulator:
                 hdg=math.atan2(ts.vx, ts.vy) % (2 * math.pi),
             )
             self.reports.append(report)
-            out.append((i, _camera_active(report)))
+            out.append((i, _camera_active(report), None))
         return out
 
     def tick(self) -> list[Outgoing]:
@@ -346,7 +356,7 @@ class Simulator:
         t = self.t
         h = 1.0 / self.physics_hz
         for i, v in enumerate(self.vehicles):
-            out += [(i, m) for m in v.telemetry_due(t)]
+            out += [(i, m, channel) for channel, m in v.telemetry_due(t)]
             v.control(t)
             v.airframe.advance(h)
             v.after_advance()

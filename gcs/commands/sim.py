@@ -305,9 +305,12 @@ def run(args: argparse.Namespace) -> int:
                        camera=section.camera,
                        rates=section.rates)
     boot_unix_us = time.time_ns() // 1000
-    sim = Simulator(city, settings.planner, settings.vehicle, settings.scenario, config,
-                    faults=faults, boot_unix_us=boot_unix_us)
     spec = _outputs_spec(section, args)
+    # Output k is MAVLink channel k: each vehicle keeps stream rates per channel.
+    channels = [[k for k, (_, uavs) in enumerate(spec) if i in uavs]
+                for i in range(section.uavs)]
+    sim = Simulator(city, settings.planner, settings.vehicle, settings.scenario, config,
+                    faults=faults, boot_unix_us=boot_unix_us, channels=channels)
     publisher = _publisher(section.mqtt)
     if args.truth_log:
         _check_truth_log(args.truth_log)
@@ -317,8 +320,8 @@ def run(args: argparse.Namespace) -> int:
     async def main() -> int:
         # One signing state for every output: one replay table, one signing clock.
         state = SigningState(signing) if signing is not None else None
-        outputs = [SimOutput(url, uavs, sim, signing, signing_state=state)
-                   for url, uavs in spec]
+        outputs = [SimOutput(url, uavs, sim, signing, signing_state=state, channel=k)
+                   for k, (url, uavs) in enumerate(spec)]
         # SIGTERM (``docker stop``) and SIGINT (Ctrl-C) cancel the run, so the truth log is
         # flushed and closed, the MQTT publisher has its flush and the sockets are closed;
         # both log where the run stopped. A requested stop is a clean end: exit status 0, as

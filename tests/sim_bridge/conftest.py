@@ -236,7 +236,7 @@ class SimWorld:
 
     def _to_gcs(self, out: list[tuple[int, Any]]) -> list[Any]:
         got = []
-        for i, msg in out:
+        for i, msg, _channel in out:
             self.gcs.receive_datagram(self.tx[i].encode(msg, now_us=0), now_us=0)
             got += [ev.msg for ev in self.gcs.events_received()
                     if isinstance(ev, MessageReceived)]

@@ -226,3 +226,54 @@ def test_mavproxy_attaches_sees_mode_and_altitude_and_switches_to_guided(
     assert lock and abs(int(lock.group(1)) - 110) <= 2  # sysid 2 flies at 110 m
     assert "Got COMMAND_ACK: DO_SET_MODE: ACCEPTED" in text
     assert "Mode GUIDED" in text
+
+
+class _Listener:
+    """A ground station's socket receiving one simulator output (unsigned)."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.2)
+        self.port = int(self.sock.getsockname()[1])
+        self.codec = MavlinkCodec(system_id=255, component_id=190)
+        self.peer: Any = None
+
+    def attitude_rate(self, after_ms: int, span_ms: int = 10_000) -> tuple[float, int]:
+        """ATTITUDE of sysid 1 per simulated second, over ``span_ms`` of its time_boot_ms
+        from the first one later than ``after_ms``; and the last time_boot_ms read."""
+        times: list[int] = []
+        deadline = time.monotonic() + 60.0
+        while not times or times[-1] - times[0] < span_ms:
+            assert time.monotonic() < deadline, "no ATTITUDE stream"
+            with contextlib.suppress(TimeoutError):
+                data, self.peer = self.sock.recvfrom(65536)
+                self.codec.receive_datagram(data, now_us=time.time_ns() // 1000)
+                for ev in self.codec.events_received():
+                    m = getattr(ev, "msg", None)
+                    if (m is not None and m.get_type() == "ATTITUDE" and m.get_srcSystem() == 1
+                            and m.time_boot_ms > after_ms):
+                        times.append(int(m.time_boot_ms))
+        return 1000.0 * (len(times) - 1) / (times[-1] - times[0]), times[-1]
+
+    def send(self, msg: Any) -> None:
+        self.sock.sendto(self.codec.encode(msg, now_us=time.time_ns() // 1000), self.peer)
+
+
+def test_a_stream_request_on_one_output_leaves_the_others_rates_alone() -> None:
+    """As ArduPilot keeps stream rates per channel (SRn_): REQUEST_DATA_STREAM (what MAVProxy
+    sends on connect) for EXTRA1 at 1 Hz on output A cuts ATTITUDE there, not on output B."""
+    a, b = _Listener(), _Listener()
+    with a.sock, b.sock, sim_process("--uavs", "1", "--speed", "4", "--duration", "400",
+                                     "--mavlink", f"udpout:127.0.0.1:{a.port}",
+                                     "--mavlink", f"udpout:127.0.0.1:{b.port}"):
+        a_before, _ = a.attitude_rate(0)
+        b_before, now_ms = b.attitude_rate(0)  # b read after a: close to the present
+        a.send(M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_EXTRA1, 1, 1))
+        later = now_ms + 2000  # past the request, on the vehicle's clock
+        a_after, _ = a.attitude_rate(later)
+        b_after, _ = b.attitude_rate(later)
+    # The request took effect where it was sent: 4 Hz down to the 1 Hz stream, plus the
+    # state report before each camera frame that sees the target (real time, docs/simulator.md).
+    assert a_after / a_before < 0.75
+    assert 0.8 < b_after / b_before < 1.25

@@ -64,13 +64,13 @@ def test_active_camera_reports_the_target_with_noise(city: CityMap) -> None:
     for _ in range(60):
         out = sim.step_begin()
         row = sim.truth[-1]
-        for _i, m in out:
+        for _i, m, _ch in out:
             if m.get_type() == "CAMERA_TRACKING_GEO_STATUS" and m.tracking_status == 1:
                 x, y, _ = city.origin.to_enu(m.lat * 1e-7, m.lon * 1e-7, city.origin.alt_m)
                 errors.append(math.dist((float(x), float(y)), (row[1], row[2])))
                 active += 1
         n_visible = int(row[7]) + int(row[12])
-        assert sum(1 for _i, m in out if m.get_type() == "CAMERA_TRACKING_GEO_STATUS"
+        assert sum(1 for _i, m, _ch in out if m.get_type() == "CAMERA_TRACKING_GEO_STATUS"
                    and m.tracking_status == 1) == n_visible
         sim.step_end()
     assert active > 10
