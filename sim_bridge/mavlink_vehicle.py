@@ -131,6 +131,28 @@ _LOCATION_FRAMES = frozenset({
 LOCATION_ALT_MAX_M = 83000.0
 """AP_Common/Location.h: the largest |altitude| a Location holds (int32 cm, margin)."""
 
+# MAVLink FTP (FILE_TRANSFER_PROTOCOL payload) opcodes and error codes, MAVLink FTP spec.
+_FTP_PAYLOAD_LEN = 251
+_FTP_ACK, _FTP_NAK = 128, 129
+_FTP_RESET_SESSIONS = 2
+_FTP_FAIL, _FTP_INVALID_SESSION, _FTP_UNKNOWN_COMMAND, _FTP_FILE_NOT_FOUND = 1, 4, 7, 10
+_FTP_ERROR_OF = {
+    1: _FTP_INVALID_SESSION,  # TerminateSession
+    3: _FTP_FILE_NOT_FOUND,  # ListDirectory
+    4: _FTP_FILE_NOT_FOUND,  # OpenFileRO
+    5: _FTP_INVALID_SESSION,  # ReadFile
+    6: _FTP_FAIL,  # CreateFile
+    7: _FTP_INVALID_SESSION,  # WriteFile
+    8: _FTP_FILE_NOT_FOUND,  # RemoveFile
+    9: _FTP_FAIL,  # CreateDirectory
+    10: _FTP_FILE_NOT_FOUND,  # RemoveDirectory
+    11: _FTP_FAIL,  # OpenFileWO
+    12: _FTP_FILE_NOT_FOUND,  # TruncateFile
+    13: _FTP_FILE_NOT_FOUND,  # Rename
+    14: _FTP_FILE_NOT_FOUND,  # CalcFileCRC32
+    15: _FTP_INVALID_SESSION,  # BurstReadFile
+}
+
 # REQUEST_DATA_STREAM groups (GCS_Common.cpp handle_request_data_stream / SRn_ parameters).
 _DATA_STREAMS: dict[int, tuple[str, ...]] = {
     M.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT"),
@@ -502,7 +524,31 @@ class SimVehicle:
                     return [M.MAVLink_timesync_message(int(t * 1e9), msg.ts1)]
             case "REQUEST_DATA_STREAM":
                 self._request_data_stream(msg, t, channel)
+            case "FILE_TRANSFER_PROTOCOL":
+                return [self._ftp_reply(msg)]
         return []
+
+    def _ftp_reply(self, msg: Any) -> Any:
+        """MAVLink FTP with no file system: every request answered at once, as a server
+        whose storage is empty (MAVLink FTP spec): ResetSessions is ACKed (no session to
+        reset); requests that name a path are NAKed FileNotFound, those that write Fail,
+        those on a session InvalidSession (none is ever open), any other UnknownCommand.
+
+        The payload: seq_number (uint16), session, opcode, size, req_opcode, burst_complete,
+        padding, offset (uint32), data[239]. The reply carries seq_number + 1, the request's
+        session and, as req_opcode, its opcode.
+        """
+        payload = bytes(msg.payload)
+        seq, session, opcode = struct.unpack_from("<HBB", payload)
+        if opcode == _FTP_RESET_SESSIONS:
+            reply_opcode, data = _FTP_ACK, b""
+        else:
+            reply_opcode, data = _FTP_NAK, bytes((_FTP_ERROR_OF.get(opcode, _FTP_UNKNOWN_COMMAND),))
+        head = struct.pack("<HBBBBBBI", (seq + 1) % 65536, session, reply_opcode, len(data),
+                           opcode, 0, 0, 0)
+        body = (head + data).ljust(_FTP_PAYLOAD_LEN, b"\x00")
+        return M.MAVLink_file_transfer_protocol_message(
+            0, msg.get_srcSystem(), msg.get_srcComponent(), list(body))
 
     def _after_command(self, _msg: Any) -> list[Any]:
         """Messages queued by a command, sent after its ACK (GCS_Common's send_message)."""
@@ -964,8 +1010,12 @@ class SimVehicle:
                 sensors = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
                            | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | M.MAV_SYS_STATUS_SENSOR_GPS
                            | M.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE)
+                # GCS_MAVLINK::update_sensor_status_flags(): with no fence configured the
+                # GEOFENCE bit is neither present nor enabled, but healthy (the fence has not
+                # failed); a ground station reads a clear health bit as a breach.
+                health = sensors | M.MAV_SYS_STATUS_GEOFENCE
                 return M.MAVLink_sys_status_message(
-                    sensors, sensors, sensors, 200, 12600, 1000, 90, 0, 0, 0, 0, 0, 0)
+                    sensors, sensors, health, 200, 12600, 1000, 90, 0, 0, 0, 0, 0, 0)
             case "SYSTEM_TIME":
                 return M.MAVLink_system_time_message(self.boot_unix_us + round(t * 1e6), ms)
             case "GPS_RAW_INT":

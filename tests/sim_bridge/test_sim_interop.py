@@ -277,3 +277,40 @@ def test_a_stream_request_on_one_output_leaves_the_others_rates_alone() -> None:
     # state report before each camera frame that sees the target (real time, docs/simulator.md).
     assert a_after / a_before < 0.75
     assert 0.8 < b_after / b_before < 1.25
+
+
+def test_mavproxy_fetches_the_parameters_without_a_fence_or_ftp_alarm(tmp_path: Path) -> None:
+    """MAVProxy asks for the parameters over MAVLink FTP first: the NAK (no file) sends it to
+    PARAM_REQUEST_LIST at once, with no "FTP: request timed out"; and SYS_STATUS has the
+    absent fence healthy, so no "fence breach"."""
+    pytest.importorskip("MAVProxy")
+    mavproxy = Path(sys.executable).parent / "mavproxy.py"
+    port = free_udp_port()
+    seen: list[str] = []
+    with (sim_process("--uavs", "1", "--mavlink", f"udpout:127.0.0.1:{port}", "--speed", "2"),
+          subprocess.Popen([str(mavproxy), "--master", f"udp:127.0.0.1:{port}"], cwd=tmp_path,
+                           stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, text=True, bufsize=1) as proc):
+        assert proc.stdout is not None
+        deadline = time.monotonic() + 40.0
+        received = None
+        try:
+            with selectors.DefaultSelector() as sel:
+                sel.register(proc.stdout, selectors.EVENT_READ)
+                # Until five seconds (ten of SYS_STATUS at speed 2) after the parameters.
+                while time.monotonic() < deadline and (
+                        received is None or time.monotonic() - received < 5.0):
+                    if not sel.select(0.2):
+                        continue
+                    line = proc.stdout.readline()
+                    if not line:
+                        break
+                    seen.append(line.strip())
+                    if received is None and re.match(r"Received \d+ parameters", line):
+                        received = time.monotonic()
+        finally:
+            proc.kill()
+    text = "\n".join(seen)
+    assert received is not None, text[-2000:]
+    assert "fence breach" not in text
+    assert "FTP: request timed out" not in text

@@ -356,3 +356,43 @@ def test_px4_lockstep_step_answers_are_the_offboard_stream(world: World) -> None
     assert v.custom_mode == PX4_OFFBOARD
     w.sim.step_end()
     assert v.custom_mode == PX4_HOLD
+
+
+def _ftp(opcode: int, *, seq: int = 7, session: int = 0, data: bytes = b"") -> Any:
+    """A MAVLink FTP request to vehicle 1, built with pymavlink's own message class."""
+    head = struct.pack("<HBBBBBBI", seq, session, opcode, len(data), 0, 0, 0, 0)
+    return M.MAVLink_file_transfer_protocol_message(0, 1, 1, list((head + data).ljust(251, b"\0")))
+
+
+@pytest.mark.parametrize(("opcode", "data", "reply", "error"), [
+    (4, b"@PARAM/param.pck", 129, 10),  # OpenFileRO: NAK FileNotFound
+    (3, b"/", 129, 10),  # ListDirectory: NAK FileNotFound
+    (15, b"", 129, 4),  # BurstReadFile: NAK InvalidSession
+    (6, b"/x", 129, 1),  # CreateFile: NAK Fail
+    (99, b"", 129, 7),  # not an opcode: NAK UnknownCommand
+    (2, b"", 128, None),  # ResetSessions: ACK
+])
+def test_ftp_requests_are_answered_as_by_a_server_without_files(
+        world: World, opcode: int, data: bytes, reply: int, error: int | None) -> None:
+    w = world()
+    got = w.send(_ftp(opcode, seq=7, session=3, data=data))
+    [msg] = [m for m in got if m.get_type() == "FILE_TRANSFER_PROTOCOL"]
+    assert (msg.target_system, msg.target_component) == (255, 190)
+    payload = bytes(msg.payload)
+    seq, session, op, size, req_opcode = struct.unpack_from("<HBBBB", payload)
+    assert (seq, session, op, req_opcode) == (8, 3, reply, opcode)
+    if error is None:
+        assert size == 0
+    else:
+        assert (size, payload[12]) == (1, error)
+
+
+def test_sys_status_reports_the_absent_fence_healthy(world: World) -> None:
+    """GCS_MAVLINK::update_sensor_status_flags(): no fence, so GEOFENCE is neither present
+    nor enabled, and healthy (MAVProxy announces "fence breach" on a clear health bit)."""
+    w = world()
+    status = _last(w, w.run(2.0), "SYS_STATUS")
+    fence = M.MAV_SYS_STATUS_GEOFENCE
+    assert status.onboard_control_sensors_health & fence
+    assert not status.onboard_control_sensors_present & fence
+    assert not status.onboard_control_sensors_enabled & fence
