@@ -162,8 +162,8 @@ def add_parser(sub: Any) -> None:
                    help="scenario seed, the campaign's streams: the same seed and commands "
                         "give the campaign's truth (default sim.seed, 1)")
     p.add_argument("--mavlink", action="append", metavar="URL",
-                   help="udpout:HOST:PORT or udpin:HOST:PORT; repeat for more outputs "
-                        "(default udpout:127.0.0.1:14550)")
+                   help="udpout:HOST:PORT or udpin:HOST:PORT; repeat for more outputs, "
+                        "each with its own stream rates (default udpout:127.0.0.1:14550)")
     p.add_argument("--port-per-vehicle", type=int, metavar="BASE",
                    help="vehicle i on its own port BASE+10*i (scheme and host of --mavlink)")
     p.add_argument("--autopilot", choices=[a.value for a in Autopilot],
