@@ -19,6 +19,7 @@ from __future__ import annotations
 import enum
 import math
 import struct
+from collections.abc import Collection
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -130,6 +131,28 @@ _LOCATION_FRAMES = frozenset({
 """GCS_MAVLINK::mavlink_coordinate_frame_to_location_alt_frame(): frames with a Location."""
 LOCATION_ALT_MAX_M = 83000.0
 """AP_Common/Location.h: the largest |altitude| a Location holds (int32 cm, margin)."""
+
+# MAVLink FTP (FILE_TRANSFER_PROTOCOL payload) opcodes and error codes, MAVLink FTP spec.
+_FTP_PAYLOAD_LEN = 251
+_FTP_ACK, _FTP_NAK = 128, 129
+_FTP_RESET_SESSIONS = 2
+_FTP_FAIL, _FTP_INVALID_SESSION, _FTP_UNKNOWN_COMMAND, _FTP_FILE_NOT_FOUND = 1, 4, 7, 10
+_FTP_ERROR_OF = {
+    1: _FTP_INVALID_SESSION,  # TerminateSession
+    3: _FTP_FILE_NOT_FOUND,  # ListDirectory
+    4: _FTP_FILE_NOT_FOUND,  # OpenFileRO
+    5: _FTP_INVALID_SESSION,  # ReadFile
+    6: _FTP_FAIL,  # CreateFile
+    7: _FTP_INVALID_SESSION,  # WriteFile
+    8: _FTP_FILE_NOT_FOUND,  # RemoveFile
+    9: _FTP_FAIL,  # CreateDirectory
+    10: _FTP_FILE_NOT_FOUND,  # RemoveDirectory
+    11: _FTP_FAIL,  # OpenFileWO
+    12: _FTP_FILE_NOT_FOUND,  # TruncateFile
+    13: _FTP_FILE_NOT_FOUND,  # Rename
+    14: _FTP_FILE_NOT_FOUND,  # CalcFileCRC32
+    15: _FTP_INVALID_SESSION,  # BurstReadFile
+}
 
 # REQUEST_DATA_STREAM groups (GCS_Common.cpp handle_request_data_stream / SRn_ parameters).
 _DATA_STREAMS: dict[int, tuple[str, ...]] = {
@@ -271,6 +294,11 @@ class SimVehicle:
             (the lockstep handshake) instead of as periodic streams.
         offboard_loss_s: PX4: a setpoint gap longer than this is offboard loss, s
             (``PX4_OFFBOARD_LOSS_S``; the lockstep simulator lengthens it by one step).
+        channels: the MAVLink channels (the simulator's outputs) that carry this vehicle.
+            Each has its own stream rates, as ArduPilot keeps them per channel (each
+            GCS_MAVLINK's stream rates and SRn_ parameters; MAV_CMD_SET_MESSAGE_INTERVAL
+            and REQUEST_DATA_STREAM change only the channel they came in on), so an observer
+            on one output cannot change what another receives.
     """
 
     def __init__(
@@ -285,6 +313,7 @@ class SimVehicle:
         loiter_xy: tuple[float, float] | None = None,
         lockstep: bool = False,
         offboard_loss_s: float = PX4_OFFBOARD_LOSS_S,
+        channels: Collection[int] = (0,),
     ) -> None:
         self.system_id = system_id
         self.component_id = int(M.MAV_COMP_ID_AUTOPILOT1)
@@ -304,10 +333,11 @@ class SimVehicle:
         self._queued: list[Any] = []
         self._lockstep = lockstep
         self.offboard_loss_s = offboard_loss_s
-        self._streams = _Intervals()
         intervals = (rates or StreamRates()).intervals()
-        for name, dt in intervals.items():
-            self._set_interval(name, dt, t=0.0)
+        self._streams = {channel: _Intervals() for channel in channels}
+        for channel in self._streams:
+            for name, dt in intervals.items():
+                self._set_interval(name, dt, t=0.0, channel=channel)
         self._defaults = dict(intervals)
         p = airframe.params
         self.params: dict[str, _Param] = {
@@ -454,18 +484,21 @@ class SimVehicle:
 
     # -- incoming messages -----------------------------------------------------------------
 
-    def handle(self, msg: Any, *, t: float) -> list[Any]:
+    def handle(self, msg: Any, *, t: float, channel: int = 0) -> list[Any]:
         """Act on one message addressed to us; return the replies (in order).
 
         Args:
             msg: a decoded pymavlink message whose target is this vehicle (or broadcast).
             t: simulated time since boot, s.
+            channel: the channel it came in on (stream-rate requests change that one).
         """
         match msg.get_type():
             case "COMMAND_LONG":
-                return [self._ack(msg, self._command_long(msg, t)), *self._after_command(msg)]
+                return [self._ack(msg, self._command_long(msg, t, channel)),
+                        *self._after_command(msg)]
             case "COMMAND_INT":
-                return [self._ack(msg, self._command_int(msg, t)), *self._after_command(msg)]
+                return [self._ack(msg, self._command_int(msg, t, channel)),
+                        *self._after_command(msg)]
             case "SET_MODE":
                 # GCS_MAVLINK::handle_set_mode(): _set_mode_common(), result discarded. 4.5
                 # sends no COMMAND_ACK for the message (older releases acked it with
@@ -496,8 +529,32 @@ class SimVehicle:
                 if msg.tc1 == 0:
                     return [M.MAVLink_timesync_message(int(t * 1e9), msg.ts1)]
             case "REQUEST_DATA_STREAM":
-                self._request_data_stream(msg, t)
+                self._request_data_stream(msg, t, channel)
+            case "FILE_TRANSFER_PROTOCOL":
+                return [self._ftp_reply(msg)]
         return []
+
+    def _ftp_reply(self, msg: Any) -> Any:
+        """MAVLink FTP with no file system: every request answered at once, as a server
+        whose storage is empty (MAVLink FTP spec): ResetSessions is ACKed (no session to
+        reset); requests that name a path are NAKed FileNotFound, those that write Fail,
+        those on a session InvalidSession (none is ever open), any other UnknownCommand.
+
+        The payload: seq_number (uint16), session, opcode, size, req_opcode, burst_complete,
+        padding, offset (uint32), data[239]. The reply carries seq_number + 1, the request's
+        session and, as req_opcode, its opcode.
+        """
+        payload = bytes(msg.payload)
+        seq, session, opcode = struct.unpack_from("<HBB", payload)
+        if opcode == _FTP_RESET_SESSIONS:
+            reply_opcode, data = _FTP_ACK, b""
+        else:
+            reply_opcode, data = _FTP_NAK, bytes((_FTP_ERROR_OF.get(opcode, _FTP_UNKNOWN_COMMAND),))
+        head = struct.pack("<HBBBBBBI", (seq + 1) % 65536, session, reply_opcode, len(data),
+                           opcode, 0, 0, 0)
+        body = (head + data).ljust(_FTP_PAYLOAD_LEN, b"\x00")
+        return M.MAVLink_file_transfer_protocol_message(
+            0, msg.get_srcSystem(), msg.get_srcComponent(), list(body))
 
     def _after_command(self, _msg: Any) -> list[Any]:
         """Messages queued by a command, sent after its ACK (GCS_Common's send_message)."""
@@ -510,7 +567,7 @@ class SimVehicle:
 
     # -- commands --------------------------------------------------------------------------
 
-    def _command_long(self, msg: Any, t: float) -> int:
+    def _command_long(self, msg: Any, t: float, channel: int = 0) -> int:
         """COMMAND_LONG: run as COMMAND_INT, as GCS_MAVLINK::try_command_long_as_command_int.
 
         The frame is MAV_FRAME_GLOBAL_RELATIVE_ALT. A command whose param5/param6 carry a
@@ -539,9 +596,9 @@ class SimVehicle:
             msg.param1, msg.param2, msg.param3, msg.param4, as_int(msg.param5),
             as_int(msg.param6), msg.param7)
         converted._header = msg._header
-        return self._command_int(converted, t)
+        return self._command_int(converted, t, channel)
 
-    def _command_int(self, msg: Any, t: float) -> int:
+    def _command_int(self, msg: Any, t: float, channel: int = 0) -> int:
         c = int(msg.command)
         px4 = self.autopilot is Autopilot.PX4
         if c == M.MAV_CMD_DO_SET_MODE:
@@ -561,7 +618,7 @@ class SimVehicle:
             self._queued.append(self._build(_REQUESTABLE[msg_id], t))
             return int(M.MAV_RESULT_ACCEPTED)
         if c == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-            return self._set_message_interval(int(msg.param1), float(msg.param2), t)
+            return self._set_message_interval(int(msg.param1), float(msg.param2), t, channel)
         if c == M.MAV_CMD_GET_MESSAGE_INTERVAL:
             # handle_command_get_message_interval(): an unknown id is answered with
             # MESSAGE_INTERVAL(id, 0) "not available" and FAILED; a disabled one with -1.
@@ -569,7 +626,7 @@ class SimVehicle:
             if name is None:
                 self._queued.append(M.MAVLink_message_interval_message(int(msg.param1), 0))
                 return int(M.MAV_RESULT_FAILED)
-            dt = self._streams.interval[name]
+            dt = self._streams[self._known_channel(channel)].interval[name]
             us = -1 if math.isinf(dt) else round(dt * 1e6)
             self._queued.append(M.MAVLink_message_interval_message(int(msg.param1), us))
             return int(M.MAV_RESULT_ACCEPTED)
@@ -724,7 +781,8 @@ class SimVehicle:
             return int(M.MAV_RESULT_DENIED)
         return int(M.MAV_RESULT_ACCEPTED)
 
-    def _set_message_interval(self, msg_id: int, interval_us: float, t: float) -> int:
+    def _set_message_interval(self, msg_id: int, interval_us: float, t: float,
+                              channel: int = 0) -> int:
         """GCS_MAVLINK::set_message_interval(): param2 as int32 µs; -1 off, 0 default.
 
         A message id with no ap_message (here: one the simulator does not stream) is
@@ -741,21 +799,35 @@ class SimVehicle:
             dt = self._defaults[name]
         else:
             dt = min(max(us // 1000, 1), 60_000) * 1e-3
-        self._set_interval(name, dt, t=t)
+        self._set_interval(name, dt, t=t, channel=channel)
         return int(M.MAV_RESULT_ACCEPTED)
 
-    def _request_data_stream(self, msg: Any, t: float) -> None:
-        """REQUEST_DATA_STREAM (deprecated, still used by MAVProxy): a group's rate, Hz."""
+    def _request_data_stream(self, msg: Any, t: float, channel: int = 0) -> None:
+        """REQUEST_DATA_STREAM (deprecated, still used by MAVProxy): a group's rate, Hz, on
+        the channel it came in on (GCS_MAVLINK::handle_request_data_stream sets that
+        channel's stream rate)."""
         groups = _DATA_STREAMS if msg.req_stream_id == M.MAV_DATA_STREAM_ALL else {
             msg.req_stream_id: _DATA_STREAMS.get(msg.req_stream_id, ())}
         for names in groups.values():
             for name in names:
                 on = msg.start_stop and msg.req_message_rate > 0
-                self._set_interval(name, 1.0 / msg.req_message_rate if on else math.inf, t=t)
+                self._set_interval(name, 1.0 / msg.req_message_rate if on else math.inf, t=t,
+                                   channel=channel)
 
-    def _set_interval(self, name: str, dt: float, *, t: float) -> None:
-        self._streams.interval[name] = dt
-        self._streams.next_t[name] = t
+    @property
+    def channels(self) -> list[int]:
+        """The channels that carry this vehicle."""
+        return list(self._streams)
+
+    def _known_channel(self, channel: int) -> int:
+        """``channel`` if it carries this vehicle, else the first that does (a request
+        heard on a channel the vehicle is not on has nowhere else to apply)."""
+        return channel if channel in self._streams else next(iter(self._streams))
+
+    def _set_interval(self, name: str, dt: float, *, t: float, channel: int = 0) -> None:
+        streams = self._streams[self._known_channel(channel)]
+        streams.interval[name] = dt
+        streams.next_t[name] = t
 
     # -- setpoints ---------------------------------------------------------------------------
 
@@ -893,18 +965,23 @@ class SimVehicle:
 
     # -- outgoing telemetry -------------------------------------------------------------------
 
-    def telemetry_due(self, t: float) -> list[Any]:
-        """The periodic messages due at ``t`` (at most one of each per call)."""
+    def telemetry_due(self, t: float) -> list[tuple[int, Any]]:
+        """The periodic messages due at ``t`` on each channel, as ``(channel, message)``
+        (at most one of each per channel per call; a message due on several channels is
+        built once)."""
         out = []
-        st = self._streams
-        for name, dt in st.interval.items():
-            if math.isinf(dt) or t + 1e-9 < st.next_t[name]:
-                continue
-            if self._lockstep and name in ("GLOBAL_POSITION_INT", "ATTITUDE"):
-                continue
-            # Next due time on the stream's own grid, never bunching after a stall.
-            st.next_t[name] = max(st.next_t[name] + dt, t + 0.5 * dt)
-            out.append(self._build(name, t))
+        built: dict[str, Any] = {}
+        for channel, st in self._streams.items():
+            for name, dt in st.interval.items():
+                if math.isinf(dt) or t + 1e-9 < st.next_t[name]:
+                    continue
+                if self._lockstep and name in ("GLOBAL_POSITION_INT", "ATTITUDE"):
+                    continue
+                # Next due time on the stream's own grid, never bunching after a stall.
+                st.next_t[name] = max(st.next_t[name] + dt, t + 0.5 * dt)
+                if name not in built:
+                    built[name] = self._build(name, t)
+                out.append((channel, built[name]))
         return out
 
     def step_telemetry(self, t: float) -> list[Any]:
@@ -942,8 +1019,12 @@ class SimVehicle:
                 sensors = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
                            | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | M.MAV_SYS_STATUS_SENSOR_GPS
                            | M.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE)
+                # GCS_MAVLINK::update_sensor_status_flags(): with no fence configured the
+                # GEOFENCE bit is neither present nor enabled, but healthy (the fence has not
+                # failed); a ground station reads a clear health bit as a breach.
+                health = sensors | M.MAV_SYS_STATUS_GEOFENCE
                 return M.MAVLink_sys_status_message(
-                    sensors, sensors, sensors, 200, 12600, 1000, 90, 0, 0, 0, 0, 0, 0)
+                    sensors, sensors, health, 200, 12600, 1000, 90, 0, 0, 0, 0, 0, 0)
             case "SYSTEM_TIME":
                 return M.MAVLink_system_time_message(self.boot_unix_us + round(t * 1e6), ms)
             case "GPS_RAW_INT":

@@ -37,6 +37,7 @@ from gcs.mavlink import (
     MavlinkCodec,
     MessageReceived,
     SigningConfig,
+    SigningState,
     UdpInUrl,
     UdpOutUrl,
     parse_link_url,
@@ -69,21 +70,34 @@ class SimOutput(asyncio.DatagramProtocol):
         uavs: indices of the vehicles this socket carries.
         sim: the world.
         signing: the signing key and rules, None for an unsigned link.
+        signing_state: the simulator's one replay table and signing clock, shared by every
+            output (None: this output's own). ArduPilot keeps one ``signing_streams`` table
+            for all its channels (GCS_Signing.cpp), and one signing timestamp, raised by
+            every accepted frame: a frame accepted on one output is a replay on every other,
+            and the vehicles' own timestamps follow the newest accepted one.
+        channel: this output's MAVLink channel: the vehicles keep stream rates per
+            channel, so what a client requests here changes only what this socket carries.
     """
 
     def __init__(
-        self, url: str, uavs: Sequence[int], sim: Simulator, signing: SigningConfig | None
+        self, url: str, uavs: Sequence[int], sim: Simulator, signing: SigningConfig | None,
+        *, signing_state: SigningState | None = None, channel: int = 0,
     ) -> None:
         parsed = parse_link_url(url)
         if not isinstance(parsed, UdpInUrl | UdpOutUrl):
             raise ValueError(f"the simulator speaks UDP only, not {url!r}")
         self.url = parsed
         self.uavs = frozenset(uavs)
+        self.channel = channel
         self.sim = sim
-        self.rx = MavlinkCodec(system_id=255, component_id=0, signing=signing)
+        if signing is not None and signing_state is None:
+            signing_state = SigningState(signing)
+        self.rx = MavlinkCodec(system_id=255, component_id=0, signing=signing,
+                               signing_state=signing_state)
         self.tx = {
             i: MavlinkCodec(system_id=sim.vehicles[i].system_id,
-                            component_id=sim.vehicles[i].component_id, signing=signing)
+                            component_id=sim.vehicles[i].component_id, signing=signing,
+                            signing_state=signing_state)
             for i in uavs
         }
         self.transport: asyncio.DatagramTransport | None = None
@@ -119,8 +133,8 @@ class SimOutput(asyncio.DatagramProtocol):
                 continue  # rejected (bad CRC, unsigned, bad signature): counted by the codec
             if isinstance(self.url, UdpInUrl):
                 self.peers[addr] = None
-            replies = self.sim.deliver(event.msg, uavs=self.uavs)
-            for i, reply in replies:
+            replies = self.sim.deliver(event.msg, uavs=self.uavs, channel=self.channel)
+            for i, reply, _ in replies:
                 self._send(i, reply, addr)
             if self.on_message is not None:
                 self.on_message()
@@ -355,9 +369,10 @@ async def run_simulator(
             ready.set()
 
         async def flush(messages: list[Outgoing]) -> None:
-            for i, msg in messages:
+            for i, msg, channel in messages:
                 for out in outputs:
-                    out.send(i, msg)
+                    if channel is None or channel == out.channel:
+                        out.send(i, msg)
             if writer is not None:
                 writer.writerows(sim.truth)
                 # Every step reaches the file: a killed simulator loses none, and a

@@ -25,6 +25,7 @@ from gcs.mavlink import (
     LinkUrlError,
     SigningConfig,
     SigningKeyError,
+    SigningState,
     UdpInUrl,
     UdpOutUrl,
     parse_link_url,
@@ -163,9 +164,10 @@ def add_parser(sub: Any) -> None:
                    help="scenario seed, the campaign's streams: the same seed and commands "
                         "give the campaign's truth (default sim.seed, 1)")
     p.add_argument("--mavlink", action="append", metavar="URL",
-                   help="udpout:HOST:PORT or udpin:HOST:PORT; repeat for more outputs "
-                        "(default: udpout:127.0.0.1:14551, where persense gcs listens, and "
-                        "udpout:127.0.0.1:14550, where QGroundControl and MAVProxy listen)")
+                   help="udpout:HOST:PORT or udpin:HOST:PORT; repeat for more outputs, "
+                        "each with its own stream rates (default: udpout:127.0.0.1:14551, "
+                        "where persense gcs listens, and udpout:127.0.0.1:14550, where "
+                        "QGroundControl and MAVProxy listen)")
     p.add_argument("--port-per-vehicle", type=int, metavar="BASE",
                    help="vehicle i on its own port BASE+10*i (scheme and host of --mavlink)")
     p.add_argument("--autopilot", choices=[a.value for a in Autopilot],
@@ -307,9 +309,12 @@ def run(args: argparse.Namespace) -> int:
                        camera=section.camera,
                        rates=section.rates)
     boot_unix_us = time.time_ns() // 1000
-    sim = Simulator(city, settings.planner, settings.vehicle, settings.scenario, config,
-                    faults=faults, boot_unix_us=boot_unix_us)
     spec = _outputs_spec(section, args)
+    # Output k is MAVLink channel k: each vehicle keeps stream rates per channel.
+    channels = [[k for k, (_, uavs) in enumerate(spec) if i in uavs]
+                for i in range(section.uavs)]
+    sim = Simulator(city, settings.planner, settings.vehicle, settings.scenario, config,
+                    faults=faults, boot_unix_us=boot_unix_us, channels=channels)
     publisher = _publisher(section.mqtt)
     if args.truth_log:
         _check_truth_log(args.truth_log)
@@ -317,7 +322,10 @@ def run(args: argparse.Namespace) -> int:
         writable_file(args.done_file, option="--done-file")
 
     async def main() -> int:
-        outputs = [SimOutput(url, uavs, sim, signing) for url, uavs in spec]
+        # One signing state for every output: one replay table, one signing clock.
+        state = SigningState(signing) if signing is not None else None
+        outputs = [SimOutput(url, uavs, sim, signing, signing_state=state, channel=k)
+                   for k, (url, uavs) in enumerate(spec)]
         # SIGTERM (``docker stop``) and SIGINT (Ctrl-C) cancel the run, so the truth log is
         # flushed and closed, the MQTT publisher has its flush and the sockets are closed;
         # both log where the run stopped. A requested stop is a clean end: exit status 0, as
