@@ -11,7 +11,7 @@
 gcs:
   # Loopback: a MAVLink router or a radio's serial port (/dev/ttyUSB0,57600) on this host.
   # A link listening on another address is logged as unprotected at start-up.
-  mavlink: [udpin:127.0.0.1:14550]
+  mavlink: [udpin:127.0.0.1:14551]
   vehicles: [1, 2]
   detection_sources: [mavlink]   # the cameras' own reports, on signed links
   target_id: 1

@@ -18,7 +18,6 @@ import math
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Protocol, SupportsFloat, SupportsInt
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -36,7 +35,6 @@ __all__ = [
     "BehaviourHistory",
     "Passage",
     "PassageDetector",
-    "PassageLike",
     "RecordMeasures",
     "decelerating_accuracy",
     "high_turn_ratio_accuracy",
@@ -76,30 +74,6 @@ def manoeuvre_of(entry_dir: int, exit_dir: int) -> int:
     counter-clockwise 3 (left); directions are cardinal indices 0 N, 1 E, 2 S, 3 W.
     """
     return (0, 2, 1, 3)[(exit_dir - entry_dir) % 4]
-
-
-class PassageLike(Protocol):
-    """Anything with :class:`Passage`'s attributes (e.g. sim_bridge's IntersectionPassage);
-    numpy scalars are accepted and converted."""
-
-    @property
-    def t(self) -> SupportsFloat: ...
-    @property
-    def node(self) -> SupportsInt: ...
-    @property
-    def entry_dir(self) -> SupportsInt: ...
-    @property
-    def exit_dir(self) -> SupportsInt: ...
-    @property
-    def manoeuvre(self) -> SupportsInt: ...
-    @property
-    def approach_speed(self) -> SupportsFloat: ...
-    @property
-    def speed_at_node(self) -> SupportsFloat: ...
-    @property
-    def decelerated(self) -> bool | np.bool_: ...
-    @property
-    def legal(self) -> bool | np.bool_: ...
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -155,23 +129,6 @@ class Passage:
             if not (math.isfinite(v) and v >= 0.0):
                 raise BehaviourError(f"passage.{name}", f"must be a finite number >= 0, not {v!r}")
 
-    @classmethod
-    def of(cls, p: PassageLike) -> Passage:
-        """A :class:`Passage` with the attributes of ``p`` (converted to builtin types)."""
-        if isinstance(p, Passage):
-            return p
-        return cls(
-            t=float(p.t),
-            node=int(p.node),
-            entry_dir=int(p.entry_dir),
-            exit_dir=int(p.exit_dir),
-            manoeuvre=int(p.manoeuvre),
-            approach_speed=float(p.approach_speed),
-            speed_at_node=float(p.speed_at_node),
-            decelerated=bool(p.decelerated),
-            legal=bool(p.legal),
-        )
-
 
 @dataclass(frozen=True)
 class BehaviourHistory:
@@ -191,16 +148,16 @@ class BehaviourHistory:
                     f"passages[{i}]", f"t = {ts[i]} is earlier than the previous {ts[i - 1]}"
                 )
 
-    def with_passage(self, passage: PassageLike) -> BehaviourHistory:
+    def with_passage(self, passage: Passage) -> BehaviourHistory:
         """This record with ``passage`` appended.
 
         Raises:
             BehaviourError: the passage is invalid or earlier than the last one.
         """
-        return BehaviourHistory((*self.passages, Passage.of(passage)))
+        return BehaviourHistory((*self.passages, passage))
 
     @classmethod
-    def seeded(cls, record: Iterable[PassageLike]) -> BehaviourHistory:
+    def seeded(cls, record: Iterable[Passage]) -> BehaviourHistory:
         """The "initial behavioural record" of paper section 6: the target's passages before
         the track starts, oldest first and contiguous with the live track (the node of the
         last one is the last intersection the target passed before it was first seen).
@@ -208,7 +165,7 @@ class BehaviourHistory:
         Raises:
             BehaviourError: a passage is invalid or the record is out of time order.
         """
-        return cls(tuple(Passage.of(p) for p in record))
+        return cls(tuple(record))
 
 
 # --------------------------------------------------------------------------------------------

@@ -18,8 +18,8 @@ from numpy.typing import ArrayLike
 
 from .behaviour import (
     BehaviourHistory,
+    Passage,
     PassageDetector,
-    PassageLike,
     RecordMeasures,
     pattern_accuracies,
     record_measures,
@@ -110,7 +110,7 @@ class PlannerSession:
         config: PlannerConfig | None = None,
         *,
         seed: int | np.random.SeedSequence | np.random.Generator = 0,
-        initial_record: Iterable[PassageLike] = (),
+        initial_record: Iterable[Passage] = (),
         visibility: VisibilityModel | None = None,
         predictor: Predictor | None = None,
         track: TrackParams | None = None,

@@ -23,6 +23,7 @@ from gcs.resolution import (
     uav_state_at_wire_resolution,
 )
 from gcs.safety import Geofence
+from planner.behaviour import Passage
 from planner.citymap import CityMap
 from planner.config import PlannerConfig
 from planner.errors import ConfigError
@@ -35,7 +36,6 @@ from planner.visibility import VisibilityModel
 from .mavlink_vehicle import roll_from_attitude_target
 from .target import (
     BEHAVIOURS,
-    IntersectionPassage,
     TargetSimulator,
     TargetState,
     initial_behavioural_record,
@@ -152,7 +152,7 @@ class TargetTruth:
     city: CityMap
     key: tuple[object, ...]
     states: tuple[TargetState, ...]
-    record: tuple[IntersectionPassage, ...]
+    record: tuple[Passage, ...]
 
 
 def _truth_key(spec: ScenarioSpec, steps: int, dt: float, target_ss: np.random.SeedSequence,

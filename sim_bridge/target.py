@@ -42,7 +42,7 @@ from typing import TypeVar
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from planner.behaviour import STRAIGHT, TURNINGS, UTURN, manoeuvre_of
+from planner.behaviour import STRAIGHT, TURNINGS, UTURN, Passage, manoeuvre_of
 from planner.citymap import CityMap
 from planner.config import TargetParams
 from planner.errors import ConfigError
@@ -51,7 +51,6 @@ from ._target_legs import LegTable, safe_speeds
 
 __all__ = [
     "BEHAVIOURS",
-    "IntersectionPassage",
     "MidblockUTurn",
     "TargetDynamics",
     "TargetSimulator",
@@ -256,34 +255,6 @@ class TargetState:
 
 
 @dataclass(frozen=True)
-class IntersectionPassage:
-    """One intersection passed (truth).
-
-    Attributes:
-        t: time the target was at the node centre, s.
-        node: intersection row index.
-        entry_dir: cardinal it drove towards on arrival (0 N, 1 E, 2 S, 3 W).
-        exit_dir: cardinal of the exit it took.
-        manoeuvre: Eq. 22: 0 straight, 1 U-turn, 2 right, 3 left.
-        approach_speed: highest speed on the road leading to the node: over the last
-            ``approach_window`` m, but not before the previous intersection, m/s.
-        speed_at_node: m/s.
-        decelerated: ``approach_speed - speed_at_node >= deceleration_threshold``.
-        legal: the exit is allowed by d_M.
-    """
-
-    t: float
-    node: int
-    entry_dir: int
-    exit_dir: int
-    manoeuvre: int
-    approach_speed: float
-    speed_at_node: float
-    decelerated: bool
-    legal: bool
-
-
-@dataclass(frozen=True)
 class MidblockUTurn:
     """A U-turn between intersections (``random`` only; Eq. 24's off-intersection case).
 
@@ -298,7 +269,7 @@ class MidblockUTurn:
     speed: float
 
 
-_T = TypeVar("_T", IntersectionPassage, MidblockUTurn)
+_T = TypeVar("_T", Passage, MidblockUTurn)
 
 # One stretch of constant acceleration on one leg: the unit the trajectory is made of.
 # (t_start, duration, leg, s0, v0, a, odometer0)
@@ -379,7 +350,7 @@ class TargetSimulator:
         self._constraints: list[tuple[float, float]] | None = None  # (s of point, cap)
         self._n_decided = 0
         self._n_decided_turns = 0
-        self._passages: list[IntersectionPassage] = []
+        self._passages: list[Passage] = []
         self._uturns: list[MidblockUTurn] = []
         self._destinations: list[int] = []
         self._samples: deque[tuple[float, float]] = deque()  # (odometer, speed)
@@ -411,7 +382,7 @@ class TargetSimulator:
         return self._t
 
     @property
-    def passages(self) -> list[IntersectionPassage]:
+    def passages(self) -> list[Passage]:
         """Intersections passed up to now, oldest first (truth)."""
         return self._visible(self._passages)
 
@@ -798,16 +769,19 @@ class TargetSimulator:
         approach = self._fastest_since(max(self._odo - dyn.approach_window, self._last_manoeuvre))
         v = self._v
         self._passages.append(
-            IntersectionPassage(
-                t=t,
-                node=node,
-                entry_dir=arrive,
-                exit_dir=exit_dir,
+            # The truth of a passage is the planner's Passage: its approach_speed is the
+            # highest over the last approach_window m (not before the previous manoeuvre),
+            # and decelerated means a drop of deceleration_threshold m/s by the node.
+            Passage(
+                t=float(t),
+                node=int(node),
+                entry_dir=int(arrive),
+                exit_dir=int(exit_dir),
                 manoeuvre=manoeuvre_of(arrive, exit_dir),
-                approach_speed=approach,
-                speed_at_node=v,
-                decelerated=approach - v >= dyn.deceleration_threshold,
-                legal=legs.legal[node * 4 + exit_dir],
+                approach_speed=float(approach),
+                speed_at_node=float(v),
+                decelerated=bool(approach - v >= dyn.deceleration_threshold),
+                legal=bool(legs.legal[node * 4 + exit_dir]),
             )
         )
         self._leg = node * 4 + exit_dir
@@ -884,7 +858,7 @@ def initial_behavioural_record(
     n: int = 10,
     dynamics: TargetDynamics = TargetDynamics(),
     t_end: float = 0.0,
-) -> list[IntersectionPassage]:
+) -> list[Passage]:
     """Section 6's "initial behavioural record": ``n`` past passages true to the behaviour.
 
     The record is a drive of the same simulator on the same map, so every passage is as the

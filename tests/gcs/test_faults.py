@@ -37,7 +37,7 @@ from gcs.settings import load_map, load_settings
 from sim_bridge.closed_loop import run_scenario, trace_columns
 from tests.conftest import Broker
 from tests.gcs.plane import LoopbackPlane as _Vehicle
-from tests.gcs.waiting import until
+from tests.gcs.waiting import stop_processes, until
 
 M = dialect
 WAIT_S = 30.0
@@ -97,17 +97,7 @@ class Programs:
         return (self.out / f"{name}.log").read_text()
 
     async def stop_all(self) -> None:
-        for proc in self.procs:
-            if proc.returncode is None:
-                with contextlib.suppress(ProcessLookupError):
-                    proc.send_signal(signal.SIGTERM)
-        for proc in self.procs:
-            try:
-                async with asyncio.timeout(10.0):
-                    await proc.wait()
-            except TimeoutError:
-                proc.kill()
-                await proc.wait()
+        await stop_processes(*self.procs)
 
 
 async def _until(pred: Callable[[], bool], what: str, timeout: float = WAIT_S) -> None:

@@ -8,7 +8,6 @@ import json
 import logging
 import math
 import os
-import signal
 import socket
 import time
 from collections.abc import AsyncIterator, Callable
@@ -31,7 +30,7 @@ from gcs.closed_loop_run import (
 )
 from gcs.daemon import GcsDaemon
 from gcs.settings import load_map, load_settings
-from tests.gcs.waiting import broker_settings, until
+from tests.gcs.waiting import broker_settings, stop_processes, until
 
 ROOT = Path(__file__).resolve().parents[2]
 SCHEMAS = ROOT / "docs" / "schemas"
@@ -106,17 +105,7 @@ async def _daemon_and_simulator(tmp_path: Path, spec: ClosedLoopSpec, broker: st
             procs.append(sim)
             yield
         finally:
-            for proc in procs:
-                if proc.returncode is None:
-                    with contextlib.suppress(ProcessLookupError):
-                        proc.send_signal(signal.SIGTERM)
-            for proc in procs:
-                try:
-                    async with asyncio.timeout(10.0):
-                        await proc.wait()
-                except TimeoutError:
-                    proc.kill()
-                    await proc.wait()
+            await stop_processes(*procs)
 
 
 def _free_udp_port() -> int:

@@ -9,36 +9,23 @@ The daemon runs as its own process; what it received is read from its status fil
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import os
-import signal
 import ssl
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import aiomqtt
 import pytest
 
+from gcs.commands.keys import ACL as SHIPPED_ACL
 from tests.conftest import PAHO_REFUSED_TLS, Broker, TlsFiles, secured_broker
+from tests.gcs.waiting import status_file_until, stop_processes
 
 WAIT_S = 20.0
 USERS = {"persense-gcs": "gcs-secret", "vision": "vision-secret", "operator": "op-secret"}
-ACL = """\
-user persense-gcs
-topic read persense/detections/#
-topic read persense/cmd
-topic write persense/status
-
-user vision
-topic write persense/detections/#
-
-user operator
-topic write persense/cmd
-topic read persense/status
-"""
+ACL = SHIPPED_ACL  # the tests hold the ACL that `persense keys` ships
 
 
 def _detection(i: int) -> str:
@@ -52,17 +39,6 @@ def _client(b: Broker, tls: TlsFiles | None, user: str | None = None,
     return aiomqtt.Client(hostname=b.host, port=b.port, username=user,
                           password=password if password is not None else USERS.get(user or ""),
                           tls_params=params, timeout=5.0)
-
-
-async def _status_until(path: Path, pred: Callable[[dict[str, Any]], bool]) -> dict[str, Any]:
-    async with asyncio.timeout(WAIT_S):
-        while True:
-            if path.exists():
-                with contextlib.suppress(ValueError):
-                    doc: dict[str, Any] = json.loads(path.read_text())
-                    if pred(doc):
-                        return doc
-            await asyncio.sleep(0.1)
 
 
 async def _refused(client: aiomqtt.Client) -> str:
@@ -92,7 +68,7 @@ def test_tls_passwords_and_acls_keep_out_who_does_not_belong(
                 "--status-file", str(status), stderr=log,
                 env={**os.environ, "PYTHONUNBUFFERED": "1"})
         try:
-            await _status_until(status, lambda d: d["counters"]["mqtt_connects"] >= 1)
+            await status_file_until(status, lambda d: d["counters"]["mqtt_connects"] >= 1)
             # No credentials, a wrong password, or no TLS: the broker does not let them in.
             await _refused(_client(b, tls))
             await _refused(_client(b, tls, "vision", "guess"))
@@ -114,20 +90,13 @@ def test_tls_passwords_and_acls_keep_out_who_does_not_belong(
                 await operator.publish("persense/detections/1", _detection(9), qos=1)
                 await operator.publish("persense/cmd", json.dumps({"cmd": "level",
                                                                    "level": "road"}), qos=1)
-            doc = await _status_until(status, lambda d: d["level"] == "road")
+            doc = await status_file_until(status, lambda d: d["level"] == "road")
             counters = doc["counters"]
             assert counters["mqtt_rejected"] == {"no_clock": 5}  # the operator's is not there
             assert counters["detections_mqtt"] == 0
             assert counters["operator_commands"] == 1 and not doc["paused"]
         finally:
-            if daemon.returncode is None:
-                daemon.send_signal(signal.SIGTERM)
-            try:
-                async with asyncio.timeout(10.0):
-                    await daemon.wait()
-            except TimeoutError:
-                daemon.kill()
-                await daemon.wait()
+            await stop_processes(daemon)
         assert daemon.returncode == 0
 
     asyncio.run(main())

@@ -9,14 +9,12 @@ import contextlib
 import json
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import aiomqtt
 import pytest
@@ -24,6 +22,7 @@ import pytest
 from gcs.gcs_config import gcs_settings, unprotected_inputs
 from gcs.settings import load_settings
 from tests.conftest import PAHO_REFUSED_TLS
+from tests.gcs.waiting import status_file_until, stop_processes
 
 ROOT = Path(__file__).resolve().parents[2]
 WAIT_S = 20.0
@@ -77,29 +76,6 @@ def _mosquitto(conf: Path, port: int) -> Iterator[subprocess.Popen[bytes]]:
             proc.wait()
 
 
-async def _status_until(path: Path, pred: Callable[[dict[str, Any]], bool]) -> dict[str, Any]:
-    async with asyncio.timeout(WAIT_S):
-        while True:
-            if path.exists():
-                with contextlib.suppress(ValueError):
-                    doc: dict[str, Any] = json.loads(path.read_text())
-                    if pred(doc):
-                        return doc
-            await asyncio.sleep(0.1)
-
-
-async def _stop(proc: asyncio.subprocess.Process) -> None:
-    if proc.returncode is None:
-        with contextlib.suppress(ProcessLookupError):
-            proc.send_signal(signal.SIGTERM)
-    try:
-        async with asyncio.timeout(10.0):
-            await proc.wait()
-    except TimeoutError:
-        proc.kill()
-        await proc.wait()
-
-
 def _client(keys: Path, port: int, user: str | None, *, identifier: str | None = None,
             ) -> aiomqtt.Client:
     password = (keys / f"{user}.pass").read_text().strip() if user else None
@@ -128,7 +104,7 @@ def test_the_secure_configuration_starts_unwarned_and_no_account_can_take_its_cl
                 env={**os.environ, "PYTHONUNBUFFERED": "1",
                      "PYTHONPATH": str(ROOT)})
         try:
-            await _status_until(status, lambda d: d["counters"]["mqtt_connects"] >= 1)
+            await status_file_until(status, lambda d: d["counters"]["mqtt_connects"] >= 1)
             with pytest.raises(aiomqtt.MqttError):
                 async with _client(keys, port, None):
                     pass
@@ -140,11 +116,11 @@ def test_the_secure_configuration_starts_unwarned_and_no_account_can_take_its_cl
             async with _client(keys, port, "operator") as operator:
                 await operator.publish("persense/cmd", json.dumps({"cmd": "level",
                                                                    "level": "road"}), qos=1)
-            doc = await _status_until(status, lambda d: d["level"] == "road")
+            doc = await status_file_until(status, lambda d: d["level"] == "road")
             assert doc["counters"]["mqtt_connects"] == 1  # never disconnected
             assert not doc["paused"]  # the vision account cannot write commands
         finally:
-            await _stop(daemon)
+            await stop_processes(daemon)
         assert daemon.returncode == 0
 
     with _mosquitto(keys / "mosquitto.conf", port):
@@ -178,7 +154,7 @@ def test_the_demo_configuration_says_what_is_unprotected(
                 while not ready.exists():
                     await asyncio.sleep(0.05)
         finally:
-            await _stop(daemon)
+            await stop_processes(daemon)
 
     asyncio.run(main())
     lines = [line for line in log.read_text().splitlines() if "UNPROTECTED" in line]

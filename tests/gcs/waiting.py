@@ -1,11 +1,17 @@
-"""What the daemon tests share: a bounded wait on the event loop, and the daemon's default
-settings pointed at a loopback MAVLink listener and the test's broker."""
+"""What the daemon tests share: a bounded wait on the event loop, stopping the processes a
+test started, and the daemon's default settings pointed at a loopback MAVLink listener and
+the test's broker."""
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
+import json
+import signal
 from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 from gcs.gcs_config import GcsSettings, gcs_settings
 from gcs.settings import Settings, load_settings
@@ -20,6 +26,39 @@ async def until(pred: Callable[[], bool], what: str = "the condition", *,
                 await asyncio.sleep(poll)
     except TimeoutError:
         raise AssertionError(f"timed out waiting for {what}") from None
+
+
+async def stop_processes(*procs: asyncio.subprocess.Process, grace: float = 10.0) -> None:
+    """SIGTERM every process still running, then wait up to ``grace`` s for each to exit,
+    killing the ones that do not."""
+    for proc in procs:
+        if proc.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                proc.send_signal(signal.SIGTERM)
+    for proc in procs:
+        try:
+            async with asyncio.timeout(grace):
+                await proc.wait()
+        except TimeoutError:
+            proc.kill()
+            await proc.wait()
+
+
+async def status_file_until(path: Path, pred: Callable[[dict[str, Any]], bool], *,
+                            timeout: float = 20.0) -> dict[str, Any]:
+    """Read the daemon's ``--status-file`` until its document satisfies ``pred`` (a file
+    caught half-written is read again); AssertionError after ``timeout`` s."""
+    try:
+        async with asyncio.timeout(timeout):
+            while True:
+                if path.exists():
+                    with contextlib.suppress(ValueError):
+                        doc: dict[str, Any] = json.loads(path.read_text())
+                        if pred(doc):
+                            return doc
+                await asyncio.sleep(0.1)
+    except TimeoutError:
+        raise AssertionError(f"timed out waiting for the status in {path}") from None
 
 
 def broker_settings(host: str, port: int) -> tuple[Settings, GcsSettings]:

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner.behaviour import STRAIGHT, TURNINGS, UTURN, manoeuvre_of
+from planner.behaviour import STRAIGHT, TURNINGS, UTURN, Passage, manoeuvre_of
 from planner.citymap import CityMap, Intersection, Segment
 from planner.config import TargetParams
 from planner.errors import ConfigError
@@ -19,7 +19,6 @@ from planner.geodesy import GeodeticOrigin
 from planner.manhattan import ManhattanSpec, generate_manhattan
 from sim_bridge.target import (
     BEHAVIOURS,
-    IntersectionPassage,
     TargetDynamics,
     TargetSimulator,
     TargetState,
@@ -186,11 +185,10 @@ def test_constant_cruise_along_a_dead_end_corridor() -> None:
     s = sim.step(20.0)
     assert (s.x, s.vx) == pytest.approx((150.0, -10.0))
     (p,) = sim.passages
-    assert p == IntersectionPassage(
-        t=pytest.approx(120.0), node=1, entry_dir=E_, exit_dir=W_, manoeuvre=UTURN,
-        approach_speed=pytest.approx(10.0), speed_at_node=pytest.approx(10.0),
-        decelerated=False, legal=True,
-    )  # fmt: skip
+    assert type(p) is Passage  # the planner's own record type
+    assert (p.t, p.approach_speed, p.speed_at_node) == pytest.approx((120.0, 10.0, 10.0))
+    assert (p.node, p.entry_dir, p.exit_dir, p.manoeuvre, p.decelerated, p.legal) == (
+        1, E_, W_, UTURN, False, True)
     assert sim.odometer == pytest.approx(250.0)
 
 
@@ -462,7 +460,7 @@ def test_any_dt_sequence_lands_on_the_same_trajectory(dts: list[float]) -> None:
 # -- initial behavioural record ---------------------------------------------------------------
 
 
-def check_chain(city: CityMap, record: list[IntersectionPassage], t_end: float) -> None:
+def check_chain(city: CityMap, record: list[Passage], t_end: float) -> None:
     roads = city.roads
     assert len(record) == 10
     times = [p.t for p in record]
