@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import json
 import os
 import shutil
@@ -134,8 +135,11 @@ def test_the_demo_configuration_says_what_is_unprotected(
         tmp_path: Path, mosquitto: tuple[str, int]) -> None:
     shipped = gcs_settings(load_settings(ROOT / "configs" / "gcs.yaml"))
     warnings = unprotected_inputs(shipped)
-    assert len(warnings) == 2, warnings  # MQTT is off as shipped
-    assert "not signed" in warnings[0] and "udpin:0.0.0.0:14550" in warnings[1]
+    assert len(warnings) == 1, warnings  # MQTT is off as shipped; the link is loopback
+    assert "not signed" in warnings[0]
+    # A link on every interface is one more.
+    wide = dataclasses.replace(shipped, mavlink=("udpin:0.0.0.0:14551",))
+    assert [w for w in unprotected_inputs(wide) if "udpin:0.0.0.0:14551" in w]
     # The daemon says so at start-up, one line each; with a broker, two more lines.
     host, port = mosquitto
     ready = tmp_path / "ready.json"

@@ -32,11 +32,12 @@ def test_coordinate_descent_matches_the_exhaustive_optimum(
     _, recorded, vis, _ = _closed_loop(city, CONFIG, n_uavs, 80, 0, 3, record=80)
     assert len(recorded) >= 70
     g, previous, same = CONFIG.guidance, None, 0
+    sequential = dataclasses.replace(g, exhaustive_max_uavs=1)
     for rec in recorded:
         exhaustive = plan_guidance(rec.uavs, rec.prediction, vis, uav=CONFIG.uav, params=g,
                                    dt=CONFIG.dt)
-        coordinate = plan_guidance(rec.uavs, rec.prediction, vis, uav=CONFIG.uav, params=g,
-                                   dt=CONFIG.dt, previous=previous, exhaustive_max_uavs=0)
+        coordinate = plan_guidance(rec.uavs, rec.prediction, vis, uav=CONFIG.uav,
+                                   params=sequential, dt=CONFIG.dt, previous=previous)
         assert exhaustive.search == "exhaustive" and coordinate.search == "coordinate"
         assert coordinate.cost >= exhaustive.cost - 1e-9
         same += bool(np.array_equal(coordinate.choice, exhaustive.choice))
