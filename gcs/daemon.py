@@ -36,6 +36,7 @@ import numpy as np
 from planner.citymap import CityMap
 from planner.config import PlannerConfig
 from planner.errors import ConfigError, PlannerError
+from planner.seeds import ScenarioStreams
 from planner.session import PlannerSession, PlanStep
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel
@@ -113,9 +114,9 @@ system id 0 is the broadcast address, never a vehicle's."""
 class Evaluation:
     """Evaluation-only inputs, so that a run can be compared with the in-process campaign.
 
-    The planner seed and the initial behavioural record are drawn from the streams of
-    ``sim_bridge.closed_loop.run_scenario`` for ``seed`` (``SeedSequence(seed).spawn(5)``:
-    index 3 the planner, 4 the record), as the simulator draws the target from index 0.
+    The planner seed and the initial behavioural record are drawn from the scenario streams
+    of ``seed`` (:class:`planner.seeds.ScenarioStreams`: ``planner``, ``record``), as the
+    simulator draws the target from ``target``.
     """
 
     seed: int
@@ -364,10 +365,10 @@ class GcsDaemon:
         if self.evaluation is not None:
             from sim_bridge.target import initial_behavioural_record
 
-            streams = np.random.SeedSequence(self.evaluation.seed).spawn(5)
-            seed = streams[3]
+            streams = ScenarioStreams.of(self.evaluation.seed)
+            seed = streams.planner
             record = initial_behavioural_record(
-                self.city, self.evaluation.behaviour, np.random.default_rng(streams[4]),
+                self.city, self.evaluation.behaviour, np.random.default_rng(streams.record),
                 n=self.evaluation.record_length)
         return PlannerSession(self.city, config if config is not None else self.planner,
                               seed=seed, initial_record=record, visibility=self.visibility)

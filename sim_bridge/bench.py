@@ -46,6 +46,7 @@ from planner.prediction import (
     TargetEstimate,
     turn_election,
 )
+from planner.seeds import ScenarioStreams
 from planner.session import PlannerSession
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel, line_of_sight_reference
@@ -179,8 +180,9 @@ def _closed_loop(
     ``tables``: the visibility model and predictor of an earlier loop to fly with again (their
     rows and manoeuvre tables already filled), instead of fresh ones.
     """
-    ss = np.random.SeedSequence(seed)
-    target_ss, uav_ss, session_ss, record_ss = ss.spawn(4)
+    streams = ScenarioStreams.of(seed)
+    target_ss, uav_ss = streams.target, streams.uavs
+    session_ss, record_ss = streams.planner, streams.record
     if tables is not None:
         vis, pred = tables
         vis.log.clear()

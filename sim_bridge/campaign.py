@@ -42,6 +42,7 @@ from planner.config import INFORMATION_LEVELS, PLANNERS, PlannerConfig
 from planner.errors import ConfigError
 from planner.manhattan import ManhattanSpec, generate_manhattan
 from planner.prediction import Predictor, ProbabilityMap
+from planner.seeds import ScenarioStreams
 from planner.visibility import VisibilityModel
 
 from .closed_loop import ScenarioSpec, TargetTruth, run_scenario, simulate_target
@@ -72,8 +73,6 @@ MAP_MODES: tuple[str, ...] = ("per_scenario", "shared")
 ProgressFn = Callable[[int, int], None]
 TailFn = Callable[[tuple["RunOutcome", ...]], None]
 
-# run_scenario spawns five streams off the run's seed sequence; the map takes the sixth.
-_MAP_CHILD = 5
 _SCHEDULER_TIMEOUT_S = 10.0
 
 
@@ -147,8 +146,9 @@ def run_seed(seed: int, behaviour_index: int, index: int) -> np.random.SeedSeque
 
 
 def map_seed(seed: int, behaviour_index: int, index: int) -> np.random.SeedSequence:
-    """The generated city's seed sequence: the run's sixth child, beyond run_scenario's five."""
-    return run_seed(seed, behaviour_index, index).spawn(_MAP_CHILD + 1)[_MAP_CHILD]
+    """The generated city's seed sequence: the run's sixth child (ScenarioStreams.sixth),
+    beyond the five run_scenario draws from."""
+    return ScenarioStreams.of(run_seed(seed, behaviour_index, index)).sixth
 
 
 @dataclass(frozen=True)

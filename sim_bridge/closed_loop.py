@@ -29,6 +29,7 @@ from planner.config import PlannerConfig
 from planner.errors import ConfigError
 from planner.kinematics import UavState
 from planner.prediction import Predictor, ProbabilityMap
+from planner.seeds import ScenarioStreams
 from planner.session import PlannerSession
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel
@@ -169,10 +170,9 @@ def simulate_target(
     ``seed`` is not consumed: its streams are those ``run_scenario`` spawns from a fresh
     sequence of the same entropy and spawn key.
     """
-    fresh = np.random.SeedSequence(seed.entropy, spawn_key=seed.spawn_key,
-                                   pool_size=seed.pool_size)
-    target_ss, _, _, _, record_ss = fresh.spawn(5)
-    return _drive_target(city, spec, target_ss, record_ss, dt, round(spec.duration / dt))
+    streams = ScenarioStreams.of(seed)
+    return _drive_target(city, spec, streams.target, streams.record, dt,
+                         round(spec.duration / dt))
 
 
 def _drive_target(
@@ -244,7 +244,9 @@ def run_scenario(
     Raises:
         ValueError: ``truth`` belongs to another city, scenario, seed or ΔT.
     """
-    target_ss, uav_ss, noise_ss, planner_ss, record_ss = seed.spawn(5)
+    streams = ScenarioStreams.of(seed)
+    target_ss, uav_ss, noise_ss = streams.target, streams.uavs, streams.noise
+    planner_ss, record_ss = streams.planner, streams.record
     vp = vehicle or VehicleParams(airspeed=config.uav.speed, loiter_radius=config.uav.r_min)
     vis_model = visibility or VisibilityModel.for_map(city, sensor_range=config.sensor.range)
     steps = round(spec.duration / config.dt)

@@ -12,10 +12,10 @@ step; time only moves when the shell says so. One world step is ΔT (the camera 
    the airframe advances one physics step, periodic telemetry falls due;
 3. after the step's last tick the target advances ΔT.
 
-The seed streams are those of ``run_scenario`` (``SeedSequence(seed).spawn(5)``: target,
-UAV initial states, detection noise, planner, record) plus a sixth for the camera's
-altitude and velocity noise, so the truth matches the in-process campaign for the same
-seed, map, behaviour and commands.
+The seed streams are those of ``run_scenario`` (:class:`planner.seeds.ScenarioStreams`:
+target, UAV initial states, detection noise; the sixth child for the camera's altitude and
+velocity noise), so the truth matches the in-process campaign for the same seed, map,
+behaviour and commands.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from gcs.gcs_config import vehicle_altitude
 from planner.citymap import CityMap
 from planner.config import PlannerConfig
 from planner.errors import ConfigError
+from planner.seeds import ScenarioStreams
 from planner.visibility import VisibilityModel
 
 from .closed_loop import ScenarioSpec, initial_uav_states, trace_columns
@@ -187,8 +188,9 @@ class Simulator:
         self.sigma = cam.sigma if cam.sigma is not None else planner.sensor.sigma
         sensor_range = cam.range if cam.range is not None else planner.sensor.range
         self.visibility = VisibilityModel.for_map(city, sensor_range=sensor_range)
-        target_ss, uav_ss, noise_ss, _planner_ss, _record_ss, camera_ss = (
-            np.random.SeedSequence(config.seed).spawn(6))
+        streams = ScenarioStreams.of(config.seed)
+        target_ss, uav_ss, noise_ss = streams.target, streams.uavs, streams.noise
+        camera_ss = streams.sixth
         self.target = TargetSimulator(city, config.behaviour, np.random.default_rng(target_ss),
                                       t0=0.0)
         spec = ScenarioSpec(behaviour=config.behaviour, n_uavs=config.n_uavs,

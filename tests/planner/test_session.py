@@ -12,6 +12,7 @@ from planner.citymap import CityMap
 from planner.config import PLANNERS, GuidanceParams, PlannerConfig
 from planner.kinematics import UavState, step_uav
 from planner.modes import MODES, CooperativePlanner, PaperPlanner
+from planner.seeds import ScenarioStreams
 from planner.session import PlannerSession
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel
@@ -238,3 +239,16 @@ def test_cooperative_mode_predicts_with_its_refinements(table1_city: CityMap) ->
 
 def test_every_configurable_planner_name_is_a_mode() -> None:
     assert set(MODES) == set(PLANNERS)
+
+
+def test_scenario_streams_are_a_fresh_sequence_s_children_and_consume_nothing() -> None:
+    seq = np.random.SeedSequence([3, 1, 4])
+    streams = ScenarioStreams.of(seq)
+    assert seq.n_children_spawned == 0
+    fresh = np.random.SeedSequence([3, 1, 4]).spawn(6)
+    names = ("target", "uavs", "noise", "planner", "record", "sixth")
+    for name, child in zip(names, fresh, strict=True):
+        mine = getattr(streams, name)
+        assert mine.spawn_key == child.spawn_key
+        assert np.array_equal(mine.generate_state(4), child.generate_state(4))
+    assert ScenarioStreams.of(7).planner.spawn_key == (3,)
