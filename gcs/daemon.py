@@ -42,6 +42,7 @@ from planner.tracking import Detection
 from planner.visibility import VisibilityModel
 from sim_bridge.visibility_cache import VisibilityCache
 
+from .backoff import Backoff
 from .gcs_config import (
     GcsSettings,
     check_level_on_map,
@@ -62,7 +63,6 @@ from .inputs import InputRejected, parse_detection, parse_operator_command
 from .mavlink import (
     DEFAULT_COMPONENT_ID,
     DEFAULT_SYSTEM_ID,
-    Backoff,
     CommandFailed,
     CommandInFlight,
     CommandTimeout,
@@ -78,6 +78,7 @@ from .mavlink import (
     dialect,
     read_key_file,
 )
+from .mqtt_client import MqttSession
 from .resolution import TargetCue, ms_from_seconds, position_from_wire
 from .safety import Geofence
 from .vehicles import (
@@ -1217,46 +1218,38 @@ class GcsDaemon:
 
     # -- MQTT ------------------------------------------------------------------------------
 
-    def _mqtt_client(self) -> Any:
-        """An aiomqtt client for ``gcs.mqtt``: username/password and TLS when configured."""
-        import aiomqtt
-
-        cfg = self.gcs.mqtt
-        assert cfg.host is not None
-        return aiomqtt.Client(hostname=cfg.host, port=cfg.port, keepalive=10,
-                              **cfg.client_options("gcs.mqtt"))
-
     async def _mqtt_loop(self) -> None:
-        """Detections and operator commands in; reconnects with capped, jittered backoff."""
-        import aiomqtt
-
+        """Detections and operator commands in, through one :class:`MqttSession`
+        (username/password and TLS when configured; capped, jittered reconnects)."""
         cfg = self.gcs.mqtt
         assert cfg.host is not None
-        backoff = Backoff(initial_s=cfg.reconnect_initial, max_s=cfg.reconnect_max)
-        attempt = 0
+        session = MqttSession(
+            host=cfg.host, port=cfg.port, options=cfg.client_options("gcs.mqtt"),
+            backoff=Backoff(initial_s=cfg.reconnect_initial, max_s=cfg.reconnect_max),
+            rng=self._rng)
         detections = f"{cfg.prefix}/detections/{cfg.target}"
         commands = f"{cfg.prefix}/cmd"
-        while not self._stop.is_set():
-            try:
-                async with self._mqtt_client() as client:
-                    await client.subscribe(detections)
-                    await client.subscribe(commands)
-                    self._mqtt = client
-                    self.counters.mqtt_connects += 1
-                    attempt = 0
-                    logger.info("MQTT %s:%d%s: %s and %s", cfg.host, cfg.port,
-                                " (TLS)" if cfg.tls_ca else "", detections, commands)
-                    async for message in client.messages:
-                        self._on_mqtt_message(message)
-            except aiomqtt.MqttError as exc:
-                self._mqtt = None
-                delay = backoff.delay(attempt, self._rng)
-                attempt += 1
-                logger.warning("MQTT %s:%d: %s; retry in %.2f s", cfg.host, cfg.port, exc,
-                               delay)
-                with contextlib.suppress(TimeoutError):
-                    async with asyncio.timeout(delay):
-                        await self._stop.wait()
+
+        async def serve(client: Any) -> bool:
+            await client.subscribe(detections)
+            await client.subscribe(commands)
+            self._mqtt = client
+            self.counters.mqtt_connects += 1
+            logger.info("MQTT %s:%d%s: %s and %s", cfg.host, cfg.port,
+                        " (TLS)" if cfg.tls_ca else "", detections, commands)
+            async for message in client.messages:
+                self._on_mqtt_message(message)
+            return False
+
+        async def lost(exc: Exception, delay: float) -> bool:
+            self._mqtt = None
+            logger.warning("MQTT %s:%d: %s; retry in %.2f s", cfg.host, cfg.port, exc, delay)
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(delay):
+                    await self._stop.wait()
+            return True
+
+        await session.run(serve, stopped=self._stop.is_set, lost=lost)
         self._mqtt = None
 
     def _mqtt_reject(self, what: str, exc: InputRejected) -> None:

@@ -1,22 +1,83 @@
-"""A broker account's fields, checked once and turned into aiomqtt client options.
+"""A broker account's fields, checked once and turned into aiomqtt client options, and the
+one broker session that both MQTT clients keep up.
 
 The daemon (``gcs.mqtt``) and the simulator's detection publisher (``sim.mqtt``) connect to
 the same kind of broker: a username with a password read from a file, and TLS with a CA and
 optionally a client certificate (docs/security.md). Both check and build them here, so a
-misconfiguration gets the same error, naming the field, from either.
+misconfiguration gets the same error, naming the field, from either, and both reconnect
+through :class:`MqttSession`.
 """
 
 from __future__ import annotations
 
+import random
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from planner.errors import ConfigError
 
+from .backoff import Backoff
 from .files import read_regular_text
 
-__all__ = ["BrokerAccount", "check_topic_level", "read_password"]
+__all__ = ["BrokerAccount", "MqttSession", "check_topic_level", "read_password"]
+
+
+class MqttSession:
+    """One broker connection kept up for as long as its owner wants it.
+
+    Each attempt makes a fresh ``aiomqtt.Client`` (keepalive 10 s) and hands it to the
+    owner's ``serve``. When the broker goes away (``aiomqtt.MqttError``) the owner hears of it
+    with the delay before the next attempt: ``backoff``'s, capped and jittered, which starts
+    again from its first after a connection that was up.
+
+    Args:
+        host, port: the broker.
+        options: ``aiomqtt.Client`` keyword arguments (:meth:`BrokerAccount.client_options`).
+        backoff: the reconnect delays.
+        rng: the jitter's generator.
+    """
+
+    def __init__(self, *, host: str, port: int, options: dict[str, Any], backoff: Backoff,
+                 rng: random.Random) -> None:
+        self.host, self.port = host, port
+        self._options = options
+        self._backoff = backoff
+        self._rng = rng
+
+    def client(self) -> Any:
+        """A new, unconnected client (an async context manager)."""
+        import aiomqtt
+
+        return aiomqtt.Client(hostname=self.host, port=self.port, keepalive=10,
+                              **self._options)
+
+    async def run(self, serve: Callable[[Any], Awaitable[bool]], *,
+                  stopped: Callable[[], bool],
+                  lost: Callable[[Exception, float], Awaitable[bool]]) -> None:
+        """Connect and ``serve(client)`` until ``serve`` returns True or ``stopped()``.
+
+        Args:
+            serve: runs while connected; True: the owner is done.
+            stopped: checked before each attempt.
+            lost: told the error and the delay before the next attempt; it waits (or not)
+                and returns False to give up.
+        """
+        import aiomqtt
+
+        attempt = 0
+        while not stopped():
+            try:
+                async with self.client() as client:
+                    attempt = 0
+                    if await serve(client):
+                        return
+            except aiomqtt.MqttError as exc:
+                delay = self._backoff.delay(attempt, self._rng)
+                attempt += 1
+                if not await lost(exc, delay):
+                    return
 
 
 @dataclass(frozen=True, kw_only=True)

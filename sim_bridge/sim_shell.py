@@ -23,17 +23,15 @@ import contextlib
 import csv
 import json
 import logging
-import random
 import time
 import typing
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
 from gcs.mavlink import (
-    Backoff,
     MavlinkCodec,
     MessageReceived,
     SigningConfig,
@@ -42,6 +40,7 @@ from gcs.mavlink import (
     UdpOutUrl,
     parse_link_url,
 )
+from gcs.mqtt_client import MqttSession
 
 from .simulator import CameraReport, Outgoing, Simulator
 
@@ -197,32 +196,28 @@ class DetectionPublisher:
     """Publishes the camera's detections to a broker, whatever the broker does.
 
     :meth:`put` never waits: messages go into a queue of ``queue`` entries (the oldest is
-    dropped, and counted, when it is full); :meth:`run` connects, publishes the queue in
-    order and, when the connection fails, retries after ``backoff``'s delay. A message whose
-    publication failed stays at the head of the queue and goes first after reconnecting.
+    dropped, and counted, when it is full); :meth:`run` keeps ``session`` up, publishes the
+    queue in order and, when the connection fails, retries after the session's backoff. A
+    message whose publication failed stays at the head of the queue and goes first after
+    reconnecting.
 
     Args:
-        connect: makes a fresh ``aiomqtt.Client`` (an async context manager) per attempt.
+        session: the broker session (host, account, TLS, reconnect delays).
         label: how the broker is named in the log (``host:port``).
         qos: MQTT QoS of every message (0, 1 or 2).
         queue: messages kept while the broker is away.
-        backoff: reconnect delays.
-        rng: the jitter's generator.
     """
 
-    def __init__(self, connect: Callable[[], Any], *, label: str, qos: int = 0,
-                 queue: int = 1000, backoff: Backoff | None = None,
-                 rng: random.Random | None = None) -> None:
+    def __init__(self, session: MqttSession, *, label: str, qos: int = 0,
+                 queue: int = 1000) -> None:
         if qos not in (0, 1, 2):
             raise ValueError(f"qos must be 0, 1 or 2, not {qos}")
         if queue < 1:
             raise ValueError(f"queue must be >= 1, not {queue}")
-        self._connect = connect
+        self._session = session
         self.label = label
         self.qos = qos
         self._queue: deque[tuple[str, str]] = deque(maxlen=queue)
-        self._backoff = backoff or Backoff()
-        self._rng = rng or random.Random(0)
         self._wake = asyncio.Event()
         self._closing = False
         self.connected = False
@@ -247,45 +242,42 @@ class DetectionPublisher:
 
     async def run(self) -> None:
         """Connect, publish, reconnect; returns after :meth:`close` with an empty queue."""
+        await self._session.run(self._serve, stopped=lambda: False, lost=self._lost)
+
+    async def _serve(self, client: Any) -> bool:
         import aiomqtt
 
-        attempt = 0
-        while True:
-            try:
-                async with self._connect() as client:
-                    self.connected = True
-                    self.stats.connects += 1
-                    attempt = 0
-                    logger.info("MQTT %s: connected, publishing detections", self.label)
-                    # Nothing is subscribed: the message iterator ends only with the
-                    # connection (MqttError), which is noticed even while nothing is sent.
-                    watcher = asyncio.create_task(_until_disconnected(client))
-                    try:
-                        await self._publish_queue(client, watcher)
-                        return
-                    finally:
-                        watcher.cancel()
-                        with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
-                            await watcher
-            except aiomqtt.MqttError as exc:
-                self.stats.failures += 1
-                if self._closing:
-                    # Nothing more will come: what is queued cannot be delivered.
-                    self.stats.dropped += len(self._queue)
-                    self._queue.clear()
-                    return
-                delay = self._backoff.delay(attempt, self._rng)
-                attempt += 1
-                logger.warning("MQTT %s: %s; %d detections queued; retry in %.2f s",
-                               self.label, exc, len(self._queue), delay)
-                with contextlib.suppress(TimeoutError):
-                    async with asyncio.timeout(delay):
-                        while not self._closing:
-                            self._wake.clear()
-                            await self._wake.wait()
-            finally:
-                self.connected = False
+        self.connected = True
+        self.stats.connects += 1
+        logger.info("MQTT %s: connected, publishing detections", self.label)
+        # Nothing is subscribed: the message iterator ends only with the connection
+        # (MqttError), which is noticed even while nothing is sent.
+        watcher = asyncio.create_task(_until_disconnected(client))
+        try:
+            await self._publish_queue(client, watcher)
+            return True
+        finally:
+            self.connected = False
+            watcher.cancel()
+            with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
+                await watcher
 
+    async def _lost(self, exc: Exception, delay: float) -> bool:
+        self.connected = False
+        self.stats.failures += 1
+        if self._closing:
+            # Nothing more will come: what is queued cannot be delivered.
+            self.stats.dropped += len(self._queue)
+            self._queue.clear()
+            return False
+        logger.warning("MQTT %s: %s; %d detections queued; retry in %.2f s",
+                       self.label, exc, len(self._queue), delay)
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(delay):
+                while not self._closing:
+                    self._wake.clear()
+                    await self._wake.wait()
+        return True
 
     async def _publish_queue(self, client: Any, watcher: asyncio.Task[None]) -> None:
         """Publish the queue until :meth:`close` empties it; raises MqttError (from a

@@ -12,6 +12,7 @@ import dataclasses
 import json
 import logging
 import math
+import random
 import signal
 import sys
 import time
@@ -19,9 +20,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from gcs.backoff import Backoff
 from gcs.commands._args import host_port, writable_file
 from gcs.mavlink import (
-    Backoff,
     LinkUrlError,
     SigningConfig,
     SigningKeyError,
@@ -31,7 +32,7 @@ from gcs.mavlink import (
     parse_link_url,
     read_key_file,
 )
-from gcs.mqtt_client import BrokerAccount, check_topic_level
+from gcs.mqtt_client import BrokerAccount, MqttSession, check_topic_level
 from gcs.settings import load_map, load_settings, read_map_file
 from planner.config import dataclass_from_mapping
 from planner.errors import ConfigError
@@ -265,14 +266,13 @@ def _publisher(cfg: SimMqttSection) -> DetectionPublisher | None:
     the TLS files are read now, so that a wrong path stops the simulator before it flies."""
     if cfg.host is None:
         return None
-    import aiomqtt
-
-    host, port = cfg.host, cfg.port
-    options = cfg.client_options("sim.mqtt")
+    session = MqttSession(
+        host=cfg.host, port=cfg.port, options=cfg.client_options("sim.mqtt"),
+        backoff=Backoff(initial_s=cfg.reconnect_initial, max_s=cfg.reconnect_max),
+        rng=random.Random(0))
     return DetectionPublisher(
-        lambda: aiomqtt.Client(hostname=host, port=port, keepalive=10, **options),
-        label=f"{host}:{port}{' (TLS)' if cfg.tls_ca else ''}", qos=cfg.qos, queue=cfg.queue,
-        backoff=Backoff(initial_s=cfg.reconnect_initial, max_s=cfg.reconnect_max))
+        session, label=f"{cfg.host}:{cfg.port}{' (TLS)' if cfg.tls_ca else ''}", qos=cfg.qos,
+        queue=cfg.queue)
 
 
 def run(args: argparse.Namespace) -> int:

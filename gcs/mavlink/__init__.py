@@ -50,7 +50,6 @@ from gcs.mavlink.signing import (
 )
 from gcs.mavlink.tlog import TlogRecord, TlogWriter, read_tlog, segment_path, tlog_segments
 from gcs.mavlink.transport import (
-    Backoff,
     Clock,
     LinkStats,
     MavlinkLink,
@@ -70,7 +69,6 @@ from gcs.mavlink.urls import (
 __all__ = [
     "DEFAULT_COMPONENT_ID",
     "DEFAULT_SYSTEM_ID",
-    "Backoff",
     "Clock",
     "CodecStats",
     "CommandAck",

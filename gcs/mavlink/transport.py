@@ -28,6 +28,7 @@ from typing import Any, Protocol, TypeAlias, cast
 
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
+from gcs.backoff import Backoff
 from gcs.mavlink.codec import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID, CodecStats, MavlinkCodec
 from gcs.mavlink.commands import (
     CommandAck,
@@ -52,7 +53,6 @@ from gcs.mavlink.urls import (
 )
 
 __all__ = [
-    "Backoff",
     "Clock",
     "LinkStats",
     "MavlinkLink",
@@ -78,37 +78,6 @@ telemetry and commands are worthless once they are that late."""
 def wall_clock_us() -> int:
     """Unix time in microseconds."""
     return time.time_ns() // 1_000
-
-
-@dataclass(frozen=True, slots=True)
-class Backoff:
-    """Reconnect delays: exponential from ``initial_s``, capped at ``max_s``, jittered.
-
-    Attempt n waits ``min(max_s, initial_s * multiplier**n) * (1 - jitter * u)``, u uniform
-    in [0, 1), so peers that lost the same server do not return in lockstep.
-    """
-
-    initial_s: float = 0.5
-    max_s: float = 10.0
-    multiplier: float = 2.0
-    jitter: float = 0.5
-
-    def __post_init__(self) -> None:
-        if not 0 < self.initial_s <= self.max_s:
-            raise ValueError("Backoff needs 0 < initial_s <= max_s")
-        if self.multiplier < 1:
-            raise ValueError("Backoff multiplier must be >= 1")
-        if not 0 <= self.jitter <= 1:
-            raise ValueError("Backoff jitter must be within [0, 1]")
-
-    def delay(self, attempt: int, rng: random.Random) -> float:
-        """Seconds to wait before reconnect attempt ``attempt`` (0-based)."""
-        base = self.initial_s
-        for _ in range(max(0, attempt)):
-            base *= self.multiplier
-            if base >= self.max_s:
-                break
-        return min(base, self.max_s) * (1.0 - self.jitter * rng.random())
 
 
 @dataclass(frozen=True, slots=True)

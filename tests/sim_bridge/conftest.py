@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import dataclasses
 import math
+import random
 import socket
 import threading
 import time
@@ -23,7 +24,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from gcs.backoff import Backoff
 from gcs.mavlink import MavlinkCodec, MessageReceived, SigningConfig, dialect
+from gcs.mqtt_client import MqttSession
 from gcs.settings import load_map, load_settings
 from planner.citymap import CityMap
 from sim_bridge.faults import FaultSchedule
@@ -44,10 +47,9 @@ def _wall_us() -> int:
 
 
 def _publisher(host: str, port: int) -> DetectionPublisher:
-    import aiomqtt
-
-    return DetectionPublisher(lambda: aiomqtt.Client(hostname=host, port=port),
-                              label=f"{host}:{port}")
+    session = MqttSession(host=host, port=port, options={}, backoff=Backoff(),
+                          rng=random.Random(0))
+    return DetectionPublisher(session, label=f"{host}:{port}")
 
 
 class SimHarness:

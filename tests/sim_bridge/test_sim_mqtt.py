@@ -6,17 +6,20 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import random
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import aiomqtt
 import jsonschema
 import pytest
 
+from gcs.backoff import Backoff
 from gcs.cli import main
 from gcs.commands.sim import SimMqttSection, check_topic
-from gcs.mavlink import Backoff
+from gcs.mqtt_client import MqttSession
 from planner.errors import ConfigError
 from sim_bridge.sim_shell import DetectionPublisher
 from tests.conftest import PAHO_REFUSED_TLS, Broker, secured_broker
@@ -33,8 +36,10 @@ topic read persense/detections/#
 """
 
 
-def _fast() -> Backoff:
-    return Backoff(initial_s=0.05, max_s=0.2)
+def _session(host: str, port: int, **options: Any) -> MqttSession:
+    """A broker session that reconnects fast (0.05 s, capped at 0.2 s)."""
+    return MqttSession(host=host, port=port, options=options,
+                       backoff=Backoff(initial_s=0.05, max_s=0.2), rng=random.Random(0))
 
 
 async def _collect(client: aiomqtt.Client, n: int, last: str | None = None) -> list[bytes]:
@@ -95,8 +100,7 @@ def test_a_restarted_broker_gets_what_was_queued_while_it_was_down(
     b = broker()
 
     async def main_() -> None:
-        pub = DetectionPublisher(lambda: aiomqtt.Client(hostname=b.host, port=b.port),
-                                 label="test", qos=1, backoff=_fast())
+        pub = DetectionPublisher(_session(b.host, b.port), label="test", qos=1)
         running = asyncio.create_task(pub.run())
         async with aiomqtt.Client(hostname=b.host, port=b.port) as sub:
             await sub.subscribe("t/+", qos=1)
@@ -137,8 +141,7 @@ def test_a_restarted_broker_gets_what_was_queued_while_it_was_down(
 
 def test_a_full_queue_drops_its_oldest_and_counts_them() -> None:
     # Port 9 (discard) on loopback: nothing listens, every connection is refused.
-    pub = DetectionPublisher(lambda: aiomqtt.Client(hostname="127.0.0.1", port=9, timeout=1.0),
-                             label="nobody", queue=3, backoff=_fast())
+    pub = DetectionPublisher(_session("127.0.0.1", 9, timeout=1.0), label="nobody", queue=3)
 
     async def main_() -> None:
         running = asyncio.create_task(pub.run())

@@ -16,12 +16,13 @@ from typing import Any, TypeVar
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
+from gcs.backoff import Backoff
 from gcs.mavlink.codec import MavlinkCodec
 from gcs.mavlink.commands import RetryPolicy
 from gcs.mavlink.errors import CommandFailed, CommandTimeout, LinkClosed
 from gcs.mavlink.events import Direction, Event, MessageReceived, PacketRejected, RejectReason
 from gcs.mavlink.signing import SigningConfig, key_from_passphrase
-from gcs.mavlink.transport import Backoff, MavlinkLink, wall_clock_us
+from gcs.mavlink.transport import MavlinkLink, wall_clock_us
 
 from .helpers import NOW_US, heartbeat
 
