@@ -12,6 +12,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from gcs.version import persense_version
 from planner.errors import PlannerError
 
 __all__ = ["main"]
@@ -22,8 +23,6 @@ COMMANDS = ("demo", "campaign", "sim", "gcs", "bench", "keys")
 def version() -> str:
     """The installed distribution's version, else the source tree's pyproject.toml (the one
     rule the campaign's summary.json records too)."""
-    from sim_bridge.campaign_report import persense_version
-
     return persense_version()
 
 

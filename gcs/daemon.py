@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from gcs.visibility_cache import VisibilityCache
 from planner.citymap import CityMap
 from planner.config import PlannerConfig
 from planner.errors import ConfigError, PlannerError
@@ -40,7 +41,6 @@ from planner.seeds import ScenarioStreams
 from planner.session import PlannerSession, PlanStep
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel
-from sim_bridge.visibility_cache import VisibilityCache
 
 from .backoff import Backoff
 from .gcs_config import (
@@ -270,7 +270,7 @@ class GcsDaemon:
         status_path: also write each status document to this file (atomically).
         vehicle_bank_limit: the UAVs' bank limit, rad (the envelope's turn back).
         visibility_cache: where the map's visibility shadow-table rows are kept across
-            runs (sim_bridge.visibility_cache): loaded for the vehicles' altitudes at
+            runs (gcs.visibility_cache): loaded for the vehicles' altitudes at
             start-up, saved on exit; None to keep them in memory only.
     """
 

@@ -4,8 +4,8 @@ A configuration file has optional top-level sections; every program reads the on
 
 - ``map``: ``file`` (a persense map JSON) or ``manhattan`` (generator parameters) and ``seed``;
 - ``planner``: :class:`planner.config.PlannerConfig`;
-- ``vehicle``: :class:`sim_bridge.vehicle.VehicleParams`;
-- ``scenario``: :class:`sim_bridge.closed_loop.ScenarioSpec` fields.
+- ``vehicle``: :class:`VehicleParams` (the airframe, flown by sim_bridge.vehicle);
+- ``scenario``: :class:`ScenarioSpec` fields (one closed-loop run).
 
 Omitted sections and fields take the embedded defaults, which are the values in
 ``configs/paper.yaml``. Errors name the file and the dotted field.
@@ -14,6 +14,7 @@ Omitted sections and fields take the embedded defaults, which are the values in
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import stat
 from dataclasses import dataclass, field
@@ -28,14 +29,15 @@ from planner.config import PlannerConfig, dataclass_from_mapping
 from planner.errors import ConfigError, MapError
 from planner.manhattan import ManhattanSpec, generate_manhattan
 from planner.mapformat import MAX_EXTENT, map_from_json
-from sim_bridge.closed_loop import ScenarioSpec
-from sim_bridge.vehicle import VehicleParams
+from planner.patterns import BEHAVIOURS
 
 __all__ = [
     "MAX_CONFIG_BYTES",
     "MAX_MAP_BYTES",
     "MapSettings",
+    "ScenarioSpec",
     "Settings",
+    "VehicleParams",
     "load_map",
     "load_settings",
     "parse_yaml",
@@ -178,6 +180,76 @@ class MapSettings:
     file: str | None = None
     seed: int = 0
     manhattan: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, kw_only=True)
+class VehicleParams:
+    """Airframe and autopilot constants.
+
+    Attributes:
+        airspeed: constant airspeed, m/s (29, paper Table 1).
+        roll_tau: first-order roll time constant τ, s.
+        bank_limit_deg: |φ| limit, degrees (ArduPlane ROLL_LIMIT_DEG default 45).
+        physics_hz: integration rate, Hz (≥ 50).
+        climb_rate: maximum vertical speed, m/s.
+        loiter_radius: LOITER circle radius, m (Plane's WP_LOITER_RAD; R_min by default).
+    """
+
+    airspeed: float = 29.0
+    roll_tau: float = 0.5
+    bank_limit_deg: float = 45.0
+    physics_hz: float = 50.0
+    climb_rate: float = 5.0
+    loiter_radius: float = 100.0
+
+    @property
+    def bank_limit(self) -> float:
+        return math.radians(self.bank_limit_deg)
+
+
+# The initial behavioural record is driven before a run (about 0.5 ms a passage): a bound
+# keeps a typing slip (10**18) from a set-up that never ends.
+_MAX_RECORD = 10_000
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScenarioSpec:
+    """One closed-loop run.
+
+    Attributes:
+        behaviour: the target's behaviour set (sim_bridge.target.BEHAVIOURS).
+        duration: simulated seconds (300 by default, as in section 6).
+        n_uavs: number of UAVs (2, Table 1).
+        start_distance: the UAVs start this far from the target's start, m (uniform).
+        record_length: passages in the initial behavioural record (section 6).
+    """
+
+    behaviour: str = "traffic_rules"
+    duration: float = 300.0
+    n_uavs: int = 2
+    start_distance: tuple[float, float] = (150.0, 300.0)
+    record_length: int = 10
+
+    def __post_init__(self) -> None:
+        if self.behaviour not in BEHAVIOURS:
+            raise ConfigError("scenario.behaviour",
+                              f"one of {list(BEHAVIOURS)}, not {self.behaviour!r}")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ConfigError("scenario.duration",
+                              f"must be a finite number > 0, not {self.duration}")
+        if self.n_uavs < 1:
+            raise ConfigError("scenario.n_uavs", f"must be >= 1, not {self.n_uavs}")
+        if len(self.start_distance) != 2:
+            raise ConfigError("scenario.start_distance", "must be [low, high], m")
+        low, high = self.start_distance
+        if not (math.isfinite(low) and math.isfinite(high) and 0 <= low <= high):
+            raise ConfigError("scenario.start_distance",
+                              f"needs finite 0 <= low <= high, m, not [{low}, {high}]")
+        # The record is driven before the run (about 0.5 ms a passage): a bound keeps a
+        # typing slip (10**18) from a set-up that never ends.
+        if not 1 <= self.record_length <= _MAX_RECORD:
+            raise ConfigError("scenario.record_length",
+                              f"must be in 1..{_MAX_RECORD} passages, not {self.record_length}")
 
 
 @dataclass(frozen=True, kw_only=True)

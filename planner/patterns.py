@@ -8,9 +8,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["PATTERNS", "PatternAccuracies"]
+__all__ = ["BEHAVIOURS", "PATTERNS", "PatternAccuracies"]
 
 PATTERNS = ("traffic_rules", "shortest_path", "decelerating", "high_turn_ratio")
+BEHAVIOURS: tuple[str, ...] = ("random", "traffic_rules", "shortest_path", "high_turn_ratio",
+                               "decelerating")
+"""The target behaviour sets of paper section 6 (Table 2's rows): a random target and one
+per pattern, in the campaign's fixed order (its seeds use the index)."""
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -37,6 +37,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from gcs.visibility_cache import VisibilityCache
 from planner.citymap import CityMap
 from planner.config import INFORMATION_LEVELS, PLANNERS, PlannerConfig
 from planner.errors import ConfigError
@@ -48,7 +49,6 @@ from planner.visibility import VisibilityModel
 from .closed_loop import ScenarioSpec, TargetTruth, run_scenario, simulate_target
 from .target import BEHAVIOURS
 from .vehicle import VehicleParams
-from .visibility_cache import VisibilityCache
 
 __all__ = [
     "MAP_MODES",
@@ -180,7 +180,7 @@ class Campaign:
         city: the one map of every scenario, or None for a generated city per scenario.
         traces: record every run's trace (otherwise only the sample run's).
         cache_dir: a directory for the visibility shadow-table rows shared across runs,
-            processes and campaigns (sim_bridge.visibility_cache), or None to keep them in
+            processes and campaigns (gcs.visibility_cache), or None to keep them in
             memory only. The results are the same either way.
     """
 

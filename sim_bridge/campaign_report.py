@@ -7,12 +7,10 @@ The summary's ``table``, ``std`` and ``delta_pct`` are always nested planner fir
 from __future__ import annotations
 
 import csv
-import importlib.metadata
 import json
 import math
 import platform
 import threading
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +18,7 @@ import numpy as np
 import scipy
 from numpy.typing import NDArray
 
+from gcs.version import persense_version
 from planner.mapformat import map_to_json
 
 from .campaign import Campaign, CampaignResult, RunOutcome
@@ -32,7 +31,6 @@ __all__ = [
     "SampleFigures",
     "format_tables",
     "numerics_versions",
-    "persense_version",
     "summarise",
     "table_markdown",
     "write_outputs",
@@ -64,18 +62,6 @@ RUNS_COLUMNS: tuple[str, ...] = (
     "planner", "behaviour", "level", "scenario", "seed", "visibility_ratio", "steps",
     "uav_visibility", "plan_step_ms_median", "wall_s",
 )
-
-
-def persense_version() -> str:
-    """The installed distribution's version, else the source tree's pyproject.toml."""
-    try:
-        return importlib.metadata.version("persense")
-    except importlib.metadata.PackageNotFoundError:
-        pyproject = Path(__file__).resolve().parent.parent / "pyproject.toml"
-        try:
-            return str(tomllib.loads(pyproject.read_text(encoding="utf-8"))["project"]["version"])
-        except (OSError, KeyError, tomllib.TOMLDecodeError):
-            return "unknown"
 
 
 def numerics_versions() -> dict[str, str]:

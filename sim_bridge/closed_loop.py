@@ -23,10 +23,10 @@ from gcs.resolution import (
     uav_state_at_wire_resolution,
 )
 from gcs.safety import Geofence
+from gcs.settings import ScenarioSpec
 from planner.behaviour import Passage
 from planner.citymap import CityMap
 from planner.config import PlannerConfig
-from planner.errors import ConfigError
 from planner.kinematics import UavState
 from planner.prediction import Predictor, ProbabilityMap
 from planner.seeds import ScenarioStreams
@@ -36,7 +36,6 @@ from planner.visibility import VisibilityModel
 
 from .mavlink_vehicle import roll_from_attitude_target
 from .target import (
-    BEHAVIOURS,
     TargetSimulator,
     TargetState,
     initial_behavioural_record,
@@ -53,49 +52,6 @@ __all__ = [
     "trace_columns",
 ]
 
-
-# Passages in an initial behavioural record, at most (section 6 uses 10).
-_MAX_RECORD = 10_000
-
-
-@dataclass(frozen=True, kw_only=True)
-class ScenarioSpec:
-    """One closed-loop run.
-
-    Attributes:
-        behaviour: the target's behaviour set (sim_bridge.target.BEHAVIOURS).
-        duration: simulated seconds (300 by default, as in section 6).
-        n_uavs: number of UAVs (2, Table 1).
-        start_distance: the UAVs start this far from the target's start, m (uniform).
-        record_length: passages in the initial behavioural record (section 6).
-    """
-
-    behaviour: str = "traffic_rules"
-    duration: float = 300.0
-    n_uavs: int = 2
-    start_distance: tuple[float, float] = (150.0, 300.0)
-    record_length: int = 10
-
-    def __post_init__(self) -> None:
-        if self.behaviour not in BEHAVIOURS:
-            raise ConfigError("scenario.behaviour",
-                              f"one of {list(BEHAVIOURS)}, not {self.behaviour!r}")
-        if not (math.isfinite(self.duration) and self.duration > 0):
-            raise ConfigError("scenario.duration",
-                              f"must be a finite number > 0, not {self.duration}")
-        if self.n_uavs < 1:
-            raise ConfigError("scenario.n_uavs", f"must be >= 1, not {self.n_uavs}")
-        if len(self.start_distance) != 2:
-            raise ConfigError("scenario.start_distance", "must be [low, high], m")
-        low, high = self.start_distance
-        if not (math.isfinite(low) and math.isfinite(high) and 0 <= low <= high):
-            raise ConfigError("scenario.start_distance",
-                              f"needs finite 0 <= low <= high, m, not [{low}, {high}]")
-        # The record is driven before the run (about 0.5 ms a passage): a bound keeps a
-        # typing slip (10**18) from a set-up that never ends.
-        if not 1 <= self.record_length <= _MAX_RECORD:
-            raise ConfigError("scenario.record_length",
-                              f"must be in 1..{_MAX_RECORD} passages, not {self.record_length}")
 
 
 @dataclass(frozen=True, eq=False)

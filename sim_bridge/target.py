@@ -46,6 +46,7 @@ from planner.behaviour import STRAIGHT, TURNINGS, UTURN, Passage, manoeuvre_of
 from planner.citymap import CityMap
 from planner.config import TargetParams
 from planner.errors import ConfigError
+from planner.patterns import BEHAVIOURS
 
 from ._target_legs import LegTable, safe_speeds
 
@@ -59,13 +60,6 @@ __all__ = [
     "initial_behavioural_record",
 ]
 
-BEHAVIOURS: tuple[str, ...] = (
-    "random",
-    "traffic_rules",
-    "shortest_path",
-    "high_turn_ratio",
-    "decelerating",
-)
 
 _EPS_T = 1e-9  # s: two times closer than this are the same instant
 _STOP_TOLERANCE = 1e-3  # m: at rest this close to a planned stop point is "there"

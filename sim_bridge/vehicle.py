@@ -12,6 +12,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+from gcs.settings import VehicleParams
+
 __all__ = ["GRAVITY", "FixedWing", "VehicleParams", "VehicleState", "bank_for_turn_rate"]
 
 GRAVITY = 9.80665  # m/s²
@@ -20,31 +22,6 @@ GRAVITY = 9.80665  # m/s²
 def bank_for_turn_rate(speed: float, psi_rate: float) -> float:
     """Coordinated-turn bank angle φ = atan(v·ψ̇/g), rad (right turn positive)."""
     return math.atan(speed * psi_rate / GRAVITY)
-
-
-@dataclass(frozen=True, kw_only=True)
-class VehicleParams:
-    """Airframe and autopilot constants.
-
-    Attributes:
-        airspeed: constant airspeed, m/s (29, paper Table 1).
-        roll_tau: first-order roll time constant τ, s.
-        bank_limit_deg: |φ| limit, degrees (ArduPlane ROLL_LIMIT_DEG default 45).
-        physics_hz: integration rate, Hz (≥ 50).
-        climb_rate: maximum vertical speed, m/s.
-        loiter_radius: LOITER circle radius, m (Plane's WP_LOITER_RAD; R_min by default).
-    """
-
-    airspeed: float = 29.0
-    roll_tau: float = 0.5
-    bank_limit_deg: float = 45.0
-    physics_hz: float = 50.0
-    climb_rate: float = 5.0
-    loiter_radius: float = 100.0
-
-    @property
-    def bank_limit(self) -> float:
-        return math.radians(self.bank_limit_deg)
 
 
 @dataclass(frozen=True, kw_only=True)

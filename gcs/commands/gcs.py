@@ -25,9 +25,9 @@ from gcs.commands._args import host_port, writable_file
 from gcs.daemon import Evaluation, GcsDaemon
 from gcs.gcs_config import check_planner_level, gcs_settings
 from gcs.settings import load_map, load_settings, read_map_file
+from gcs.visibility_cache import VisibilityCache, default_cache_dir
 from planner.errors import ConfigError
 from sim_bridge.target import BEHAVIOURS
-from sim_bridge.visibility_cache import VisibilityCache, default_cache_dir
 
 __all__ = ["add_parser", "run"]
 

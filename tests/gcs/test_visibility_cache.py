@@ -8,16 +8,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gcs.settings import load_map, load_settings
+from gcs.visibility_cache import VisibilityCache, default_cache_dir
 from planner.citymap import CityMap
 from planner.config import PlannerConfig
 from planner.visibility import ShadowRows, VisibilityModel
 from sim_bridge.campaign import RunTask, execute_run
-from sim_bridge.visibility_cache import VisibilityCache, default_cache_dir
-
-from .test_campaign import _campaign
+from tests.sim_bridge.test_campaign import _campaign
 
 R_C = PlannerConfig().sensor.range
 ALTITUDES = (100.0, 110.0)
+
+
+@pytest.fixture(scope="module")
+def city() -> CityMap:
+    return load_map(load_settings(None).map)
 
 
 def _pairs(city: CityMap, z: float, seed: int = 4) -> tuple[np.ndarray, np.ndarray]:
@@ -110,7 +115,7 @@ def test_a_corrupt_file_is_ignored_with_a_log_line(
                          rows.exact_only)
         cache._write(model, bad)
     fresh = VisibilityModel.for_map(city, sensor_range=R_C)
-    with caplog.at_level(logging.WARNING, logger="sim_bridge.visibility_cache"):
+    with caplog.at_level(logging.WARNING, logger="gcs.visibility_cache"):
         loaded = VisibilityCache(tmp_path).load(fresh, ALTITUDES)
     assert loaded == len(model.shadow_rows()[1].cells)  # only the 110 m file is intact
     assert any(str(path) in r.getMessage() for r in caplog.records)
@@ -128,7 +133,7 @@ def test_an_unwritable_directory_is_logged_not_raised(
     blocker.write_text("not a directory")
     model = VisibilityModel.for_map(city, sensor_range=R_C)
     model.visible_pairs(*_pairs(city, 100.0))
-    with caplog.at_level(logging.WARNING, logger="sim_bridge.visibility_cache"):
+    with caplog.at_level(logging.WARNING, logger="gcs.visibility_cache"):
         assert VisibilityCache(blocker / "cache").save(model) == 0
     assert any("cannot write" in r.getMessage() for r in caplog.records)
 
