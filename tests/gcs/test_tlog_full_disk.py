@@ -10,7 +10,6 @@ is counted as dropped, and nothing else is missing.
 from __future__ import annotations
 
 import asyncio
-import itertools
 import json
 import re
 from pathlib import Path
@@ -94,11 +93,19 @@ def test_guidance_goes_on_while_the_tlog_disk_is_full_and_writing_resumes(
         assert missing, "the outage dropped setpoints"
         assert missing == list(range(missing[0], missing[-1] + 1000, 1000))
         assert ms[-1] == expected[-1]  # writing resumed to the end
-    # The memory kept the newest BUFFER bytes: the records after the dropped ones (the
-    # longest silence of the file's clock), up to the resumption, are at least that much
-    # but for one record.
-    gaps = [b.t_us - a.t_us for a, b in itertools.pairwise(records)]
-    after = gaps.index(max(gaps)) + 1
+        if sysid == 1:
+            missing_1 = missing
+    # The memory kept the newest BUFFER bytes: the records after the dropped ones, up to
+    # the resumption, are at least that much but for one record. The drop is the longest
+    # silence of the file's clock between the last setpoint kept before the missing ones
+    # and the first after them (a loaded machine may stall the daemon longer elsewhere).
+    setpoints = [i for i, r in enumerate(records)
+                 if r.message.get_type() == "SET_ATTITUDE_TARGET"
+                 and r.message.get_srcSystem() == 255 and r.message.target_system == 1]
+    lo = max(i for i in setpoints if records[i].message.time_boot_ms < missing_1[0])
+    hi = min(i for i in setpoints if records[i].message.time_boot_ms > missing_1[-1])
+    gaps = [records[k + 1].t_us - records[k].t_us for k in range(lo, hi)]
+    after = lo + gaps.index(max(gaps)) + 1
     t_back_us = seen["resumed"]["time_unix"] * 1e6
     kept = sum(len(r.message.get_msgbuf()) + 8 for r in records[after:] if r.t_us <= t_back_us)
     assert kept >= BUFFER - 300
