@@ -24,8 +24,7 @@ services:
       mosquitto: {condition: service_healthy}
     command: ["gcs", "--config", "/opt/persense/configs/docker.yaml",
               "--mavlink", "udpin:0.0.0.0:14551", "--tlog", "/var/lib/persense/gcs.tlog",
-              "--vehicles", "1,2", "--evaluation-seed", "1",
-              "--evaluation-behaviour", "traffic_rules",
+              "--vehicles", "1,2",
               "--status-file", "/var/lib/persense/status.json", "--mqtt", "mosquitto:1883"]
     volumes: ["persense-data:/var/lib/persense"]
     healthcheck:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -40,6 +41,7 @@ __all__ = [
     "read_truth_log",
     "run_closed_loop",
     "sim_command",
+    "write_scenario_record",
 ]
 
 
@@ -115,14 +117,20 @@ def _persense() -> list[str]:
 def gcs_command(
     spec: ClosedLoopSpec, *, mavlink: str, tlog: Path | str, status: Path | str | None = None,
     ready: Path | str | None = None, program: Sequence[str] | None = None,
+    record: Path | str | None = None, evaluation: bool = True,
 ) -> list[str]:
-    """The daemon's command line for ``spec``."""
+    """The daemon's command line for ``spec``: with ``evaluation``, the planner seeded as
+    the in-process campaign seeds scenario ``spec.seed``; with ``record``, the initial
+    behavioural record file :func:`write_scenario_record` wrote."""
     cmd = [*(program if program is not None else _persense()), "gcs"]
     if spec.config:
         cmd += ["--config", spec.config]
     cmd += ["--mavlink", mavlink, "--tlog", str(tlog),
-            "--vehicles", ",".join(str(i + 1) for i in range(spec.n_uavs)),
-            "--evaluation-seed", str(spec.seed), "--evaluation-behaviour", spec.behaviour]
+            "--vehicles", ",".join(str(i + 1) for i in range(spec.n_uavs))]
+    if evaluation:
+        cmd += ["--evaluation-seed", str(spec.seed)]
+    if record is not None:
+        cmd += ["--initial-record", str(record)]
     if status is not None:
         cmd += ["--status-file", str(status)]
     if ready is not None:
@@ -162,6 +170,22 @@ def sim_command(
     if done is not None:
         cmd += ["--done-file", str(done), "--hold"]
     return [*cmd, *spec.extra_sim]
+
+
+def write_scenario_record(spec: ClosedLoopSpec, path: Path) -> Path:
+    """Write the initial behavioural record the in-process campaign gives the planner for
+    ``spec`` (its map, behaviour and seed: ``sim_bridge.closed_loop.scenario_record``) to
+    ``path``, for the daemon's ``--initial-record``; returns ``path``."""
+    from gcs.settings import load_map, load_settings
+    from planner.behaviour import passages_to_json
+    from sim_bridge.closed_loop import scenario_record
+
+    settings = load_settings(spec.config)
+    scenario = dataclasses.replace(settings.scenario, behaviour=spec.behaviour,
+                                   n_uavs=spec.n_uavs)
+    passages = scenario_record(load_map(settings.map), scenario, spec.seed)
+    path.write_text(json.dumps(passages_to_json(passages), indent=1) + "\n", encoding="utf-8")
+    return path
 
 
 def read_truth_log(path: Path | str) -> dict[str, NDArray[np.float64]]:
@@ -227,6 +251,7 @@ async def run_closed_loop(
     tlog, truth, status, ready, done = (out / "gcs.tlog", out / "truth.csv",
                                         out / "status.json", out / "ready.json",
                                         out / "sim-done.json")
+    record = write_scenario_record(spec, out / "record.json")
     for stale in (ready, status, done):
         stale.unlink(missing_ok=True)
     environment = {**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1"}
@@ -234,7 +259,7 @@ async def run_closed_loop(
     with (out / "gcs.log").open("wb") as gcs_log, (out / "sim.log").open("wb") as sim_log:
         gcs = await asyncio.create_subprocess_exec(
             *gcs_command(spec, mavlink="udpin:127.0.0.1:0", tlog=tlog, status=status,
-                         ready=ready),
+                         ready=ready, record=record),
             stdout=gcs_log, stderr=asyncio.subprocess.STDOUT, env=environment)
         sim: asyncio.subprocess.Process | None = None
         try:

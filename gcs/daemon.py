@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from gcs.visibility_cache import VisibilityCache
+from planner.behaviour import Passage
 from planner.citymap import CityMap
 from planner.config import PlannerConfig
 from planner.errors import ConfigError, PlannerError
@@ -115,14 +116,14 @@ system id 0 is the broadcast address, never a vehicle's."""
 class Evaluation:
     """Evaluation-only inputs, so that a run can be compared with the in-process campaign.
 
-    The planner seed and the initial behavioural record are drawn from the scenario streams
-    of ``seed`` (:class:`planner.seeds.ScenarioStreams`: ``planner``, ``record``), as the
-    simulator draws the target from ``target``.
+    The planner seed is the scenario stream ``planner`` of ``seed``
+    (:class:`planner.seeds.ScenarioStreams`), as the simulator draws the target from
+    ``target``; the initial behavioural record the campaign draws from ``record`` comes in
+    as the daemon's ``initial_record`` (``persense gcs --initial-record``), written by
+    whoever drives the scenario: the daemon never runs the target simulator.
     """
 
     seed: int
-    behaviour: str
-    record_length: int = 10
 
 
 class OperatorCommandError(PlannerError, ValueError):
@@ -266,7 +267,9 @@ class GcsDaemon:
         planner: the planner configuration.
         gcs: the ``gcs:`` section.
         tlog_path: the run's telemetry log (first segment).
-        evaluation: evaluation-only inputs (planner seed and behavioural record).
+        evaluation: evaluation-only inputs (the planner seed).
+        initial_record: the target's passages before the track starts (paper section 6),
+            oldest first: every planner session of the daemon starts from them.
         status_path: also write each status document to this file (atomically).
         vehicle_bank_limit: the UAVs' bank limit, rad (the envelope's turn back).
         visibility_cache: where the map's visibility shadow-table rows are kept across
@@ -282,6 +285,7 @@ class GcsDaemon:
         *,
         tlog_path: str | Path,
         evaluation: Evaluation | None = None,
+        initial_record: Sequence[Passage] = (),
         status_path: str | Path | None = None,
         vehicle_bank_limit: float = math.radians(45.0),
         visibility_cache: VisibilityCache | None = None,
@@ -311,6 +315,7 @@ class GcsDaemon:
         # link is a replay on all the others.
         self.signing_state = SigningState(self.signing) if self.signing is not None else None
         self.evaluation = evaluation
+        self.initial_record = tuple(initial_record)
         self.session = self._new_session()
         self.tlog_path = Path(tlog_path)
         self.status_path = Path(status_path) if status_path is not None else None
@@ -362,17 +367,11 @@ class GcsDaemon:
         """A planner session as configured (and, for evaluation, as the campaign seeds it),
         with ``config`` instead of the start-up configuration when given."""
         seed: Any = self.gcs.planner_seed
-        record: Sequence[Any] = ()
         if self.evaluation is not None:
-            from sim_bridge.target import initial_behavioural_record
-
-            streams = ScenarioStreams.of(self.evaluation.seed)
-            seed = streams.planner
-            record = initial_behavioural_record(
-                self.city, self.evaluation.behaviour, np.random.default_rng(streams.record),
-                n=self.evaluation.record_length)
+            seed = ScenarioStreams.of(self.evaluation.seed).planner
         return PlannerSession(self.city, config if config is not None else self.planner,
-                              seed=seed, initial_record=record, visibility=self.visibility)
+                              seed=seed, initial_record=self.initial_record,
+                              visibility=self.visibility)
 
     # -- lifecycle -------------------------------------------------------------------------
 

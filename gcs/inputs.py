@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from planner.errors import PlannerError
+from planner.strict_json import DuplicateKeyError, unique_keys
 
 __all__ = [
     "MAX_CUE_SIGMA",
@@ -131,29 +132,12 @@ def _load(payload: bytes | str, max_bytes: int) -> Any:
     if len(raw) > max_bytes:
         raise InputRejected("too_large", f"{len(raw)} bytes > {max_bytes}")
     try:
-        return json.loads(raw.decode("utf-8"), object_pairs_hook=_unique_keys)
-    except _DuplicateKey as exc:
+        return json.loads(raw.decode("utf-8"), object_pairs_hook=unique_keys)
+    except DuplicateKeyError as exc:
         raise InputRejected("duplicate_key", f"key {exc.key[:40]!r} given twice in one "
                                              "object") from None
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise InputRejected("not_json", str(exc)[:120]) from None
-
-
-class _DuplicateKey(Exception):
-    def __init__(self, key: str) -> None:
-        super().__init__(key)
-        self.key = key
-
-
-def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    """``json.loads``' object hook: the object, unless a key comes twice (RFC 8259 4: "The
-    names within an object SHOULD be unique"; readers disagree on which one wins)."""
-    doc: dict[str, Any] = {}
-    for key, value in pairs:
-        if key in doc:
-            raise _DuplicateKey(key)
-        doc[key] = value
-    return doc
 
 
 def _fields(doc: Any, allowed: frozenset[str], where: str) -> dict[str, Any]:

@@ -14,6 +14,7 @@ Omitted sections and fields take the embedded defaults, which are the values in
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import stat
@@ -24,12 +25,19 @@ from typing import Any
 import numpy as np
 import yaml
 
+from planner.behaviour import (
+    BehaviourError,
+    BehaviourHistory,
+    Passage,
+    passages_from_json,
+)
 from planner.citymap import CityMap
 from planner.config import PlannerConfig, dataclass_from_mapping
 from planner.errors import ConfigError, MapError
 from planner.manhattan import ManhattanSpec, generate_manhattan
 from planner.mapformat import MAX_EXTENT, map_from_json
 from planner.patterns import BEHAVIOURS
+from planner.strict_json import DuplicateKeyError, unique_keys
 
 __all__ = [
     "MAX_CONFIG_BYTES",
@@ -41,6 +49,7 @@ __all__ = [
     "load_map",
     "load_settings",
     "parse_yaml",
+    "read_initial_record",
     "read_map_file",
     "read_text_file",
 ]
@@ -315,6 +324,32 @@ def load_settings(path: str | Path | None) -> Settings:
         map_settings = dataclasses.replace(map_settings, file=str(file))
     return Settings(path=str(path) if path else None, map=map_settings, planner=planner,
                     vehicle=vehicle, scenario=scenario, raw=raw)
+
+
+MAX_RECORD_BYTES = 4 * 1024 * 1024  # 10,000 passages of about 200 bytes, with room to spare
+
+
+def read_initial_record(path: str | Path, *, option: str = "--initial-record"
+                        ) -> tuple[Passage, ...]:
+    """An initial behavioural record (paper section 6) from a JSON file: a list of passages,
+    each with :class:`planner.behaviour.Passage`'s fields, oldest first
+    (:func:`planner.behaviour.passages_to_json` writes it).
+
+    Raises:
+        ConfigError: naming ``option`` (and the passage and field): unreadable, not JSON, a
+            key given twice, or a passage that is not one.
+    """
+    text = read_text_file(path, limit=MAX_RECORD_BYTES, error=ConfigError, name=option)
+    try:
+        doc = json.loads(text, object_pairs_hook=unique_keys)
+    except DuplicateKeyError as exc:
+        raise ConfigError(option, f"{path}: not valid JSON: {exc}") from None
+    except (ValueError, RecursionError) as exc:
+        raise ConfigError(option, f"{path}: not valid JSON: {str(exc)[:120]}") from None
+    try:
+        return BehaviourHistory.seeded(passages_from_json(doc)).passages
+    except BehaviourError as exc:
+        raise ConfigError(f"{option}: {path}: {exc.what}", exc.reason) from None
 
 
 def read_map_file(path: str | Path) -> CityMap:

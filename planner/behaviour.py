@@ -17,7 +17,8 @@ import itertools
 import math
 from collections import deque
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -39,6 +40,8 @@ __all__ = [
     "decelerating_accuracy",
     "high_turn_ratio_accuracy",
     "manoeuvre_of",
+    "passages_from_json",
+    "passages_to_json",
     "pattern_accuracies",
     "record_measures",
     "shortest_path_route",
@@ -128,6 +131,68 @@ class Passage:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise BehaviourError(f"passage.{name}", f"must be a finite number >= 0, not {v!r}")
+
+
+MAX_RECORD_PASSAGES = 10_000
+"""The most passages an initial behavioural record file may hold (section 6 uses 10)."""
+
+_PASSAGE_TYPES: dict[str, tuple[type, ...]] = {
+    "t": (int, float), "node": (int,), "entry_dir": (int,), "exit_dir": (int,),
+    "manoeuvre": (int,), "approach_speed": (int, float), "speed_at_node": (int, float),
+    "decelerated": (bool,), "legal": (bool,),
+}
+
+
+def passages_to_json(passages: Iterable[Passage]) -> list[dict[str, Any]]:
+    """A record as JSON-ready objects, one per passage with :class:`Passage`'s fields."""
+    return [asdict(p) for p in passages]
+
+
+def passages_from_json(doc: Any) -> tuple[Passage, ...]:
+    """A record from :func:`passages_to_json`'s form, every field checked.
+
+    Raises:
+        BehaviourError: naming ``passages[i].field``: not a list of objects, a field missing,
+            unknown or of the wrong type, a value out of range, or more than
+            :data:`MAX_RECORD_PASSAGES` passages.
+    """
+    if not isinstance(doc, list):
+        raise BehaviourError("passages", "must be a list of passages")
+    if len(doc) > MAX_RECORD_PASSAGES:
+        raise BehaviourError("passages", f"{len(doc)} passages, more than {MAX_RECORD_PASSAGES}")
+    names = {f.name for f in fields(Passage)}
+    out = []
+    for i, item in enumerate(doc):
+        where = f"passages[{i}]"
+        if not isinstance(item, dict):
+            raise BehaviourError(where, "must be an object")
+        for key in item:
+            if key not in names:
+                raise BehaviourError(f"{where}.{key}", f"unknown field; fields: {sorted(names)}")
+        for name, types in _PASSAGE_TYPES.items():
+            if name not in item:
+                raise BehaviourError(f"{where}.{name}", "is required")
+            value = item[name]
+            # bool is an int in Python: only the boolean fields take it.
+            if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+                raise BehaviourError(f"{where}.{name}",
+                                     f"must be {' or '.join(t.__name__ for t in types)}")
+            if isinstance(value, int | float) and not isinstance(value, bool):
+                try:
+                    float(value)
+                except OverflowError:
+                    raise BehaviourError(f"{where}.{name}", "does not fit a float") from None
+        try:
+            out.append(Passage(
+                t=float(item["t"]), node=item["node"], entry_dir=item["entry_dir"],
+                exit_dir=item["exit_dir"], manoeuvre=item["manoeuvre"],
+                approach_speed=float(item["approach_speed"]),
+                speed_at_node=float(item["speed_at_node"]),
+                decelerated=item["decelerated"], legal=item["legal"]))
+        except BehaviourError as exc:
+            raise BehaviourError(f"{where}.{exc.what.removeprefix('passage.')}",
+                                 exc.reason) from None
+    return tuple(out)
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from .citymap import Building, CityMap, Intersection, Segment, check_road_ids
 from .config import brief_repr, number_or_reason
 from .errors import MapError
 from .geodesy import GeodeticOrigin
+from .strict_json import DuplicateKeyError, unique_keys
 
 __all__ = [
     "FORMAT_NAME",
@@ -309,26 +310,15 @@ def map_from_json(text: str) -> CityMap:
     """Parse JSON text; invalid JSON is a :class:`MapError` too."""
     try:
         data = json.loads(text, parse_constant=lambda c: float(c),
-                          object_pairs_hook=_unique_keys)
+                          object_pairs_hook=unique_keys)
+    except DuplicateKeyError as exc:
+        raise MapError("map", f"not valid JSON: duplicate key {brief_repr(exc.key)} in an "
+                              f"object of keys {brief_repr(exc.keys)}") from None
     except json.JSONDecodeError as exc:
         raise MapError("map", f"not valid JSON: {exc}") from None
     except RecursionError:
         raise MapError("map", "not valid JSON: nested too deeply") from None
-    except MapError:
-        raise
     except ValueError as exc:  # an integer beyond Python's 4300-digit conversion limit
         raise MapError("map", f"not valid JSON: {str(exc).split(';')[0]}") from None
     return map_from_dict(data)
-
-
-def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    """A JSON object, refusing a key given twice (``json`` keeps the last silently, as
-    PyYAML does; the configuration loader refuses both the same way)."""
-    obj: dict[str, Any] = {}
-    for key, value in pairs:
-        if key in obj:
-            raise MapError("map", f"not valid JSON: duplicate key {brief_repr(key)} in an "
-                                  f"object of keys {brief_repr([k for k, _ in pairs])}")
-        obj[key] = value
-    return obj
 

@@ -48,6 +48,7 @@ __all__ = [
     "ScenarioSpec",
     "TargetTruth",
     "run_scenario",
+    "scenario_record",
     "simulate_target",
     "trace_columns",
 ]
@@ -131,14 +132,26 @@ def simulate_target(
                          round(spec.duration / dt))
 
 
+def scenario_record(
+    city: CityMap, spec: ScenarioSpec, seed: int | np.random.SeedSequence,
+) -> list[Passage]:
+    """The initial behavioural record :func:`run_scenario` gives the planner for ``seed``
+    (paper section 6), which the closed loop hands the daemon (``--initial-record``)."""
+    return _record(city, spec, ScenarioStreams.of(seed).record)
+
+
+def _record(city: CityMap, spec: ScenarioSpec,
+            record_ss: np.random.SeedSequence) -> list[Passage]:
+    return initial_behavioural_record(
+        city, spec.behaviour, np.random.default_rng(record_ss), n=spec.record_length)
+
+
 def _drive_target(
     city: CityMap, spec: ScenarioSpec, target_ss: np.random.SeedSequence,
     record_ss: np.random.SeedSequence, dt: float, steps: int,
 ) -> TargetTruth:
     target = TargetSimulator(city, spec.behaviour, np.random.default_rng(target_ss), t0=0.0)
-    record = initial_behavioural_record(
-        city, spec.behaviour, np.random.default_rng(record_ss), n=spec.record_length
-    )
+    record = _record(city, spec, record_ss)
     states = [target.state]
     for _ in range(steps):
         states.append(target.step(dt))

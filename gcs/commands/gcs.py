@@ -24,10 +24,9 @@ from typing import Any
 from gcs.commands._args import host_port, writable_file
 from gcs.daemon import Evaluation, GcsDaemon
 from gcs.gcs_config import check_planner_level, gcs_settings
-from gcs.settings import load_map, load_settings, read_map_file
+from gcs.settings import load_map, load_settings, read_initial_record, read_map_file
 from gcs.visibility_cache import VisibilityCache, default_cache_dir
 from planner.errors import ConfigError
-from sim_bridge.target import BEHAVIOURS
 
 __all__ = ["add_parser", "run"]
 
@@ -55,12 +54,12 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--ready-file", metavar="FILE",
                    help="write the links' local addresses here (JSON) once they are open")
     p.add_argument("--evaluation-seed", type=int, metavar="S",
-                   help="evaluation only: planner seed and behavioural record of scenario S")
-    p.add_argument("--evaluation-behaviour", choices=BEHAVIOURS, metavar="B",
-                   help="evaluation only, needs --evaluation-seed: the behaviour set the "
-                        "planner's initial behavioural record is drawn from, as the "
-                        "simulator's --behaviour (default traffic_rules; "
-                        f"{', '.join(BEHAVIOURS)})")
+                   help="evaluation only: the planner's seed stream of scenario S, as the "
+                        "in-process campaign seeds it")
+    p.add_argument("--initial-record", metavar="FILE",
+                   help="the target's passages before the track starts (paper section 6), "
+                        "JSON (docs/gcs.md); persense demo and the closed-loop runs write "
+                        "the campaign's for the scenario")
     cache = p.add_mutually_exclusive_group()
     cache.add_argument("--cache", metavar="DIR",
                        help="directory of the per-map visibility tables kept across runs "
@@ -74,9 +73,6 @@ def add_parser(sub: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="persense gcs: %(message)s", stream=sys.stderr)
-    if args.evaluation_behaviour is not None and args.evaluation_seed is None:
-        # Without a seed there is no evaluation: the behaviour would be ignored.
-        raise ConfigError("--evaluation-behaviour", "needs --evaluation-seed")
     settings = load_settings(args.config)
     gcs = gcs_settings(settings)
     if args.mavlink:
@@ -122,14 +118,15 @@ def run(args: argparse.Namespace) -> int:
     if args.evaluation_seed is not None:
         if args.evaluation_seed < 0:
             raise ConfigError("--evaluation-seed", f"{args.evaluation_seed} must be >= 0")
-        evaluation = Evaluation(seed=args.evaluation_seed,
-                                behaviour=args.evaluation_behaviour or "traffic_rules",
-                                record_length=settings.scenario.record_length)
+        evaluation = Evaluation(seed=args.evaluation_seed)
+    initial_record = (read_initial_record(args.initial_record)
+                      if args.initial_record is not None else ())
 
     async def main() -> int:
         loop = asyncio.get_running_loop()
         daemon = GcsDaemon(city, settings.planner, gcs, tlog_path=tlog,
-                           evaluation=evaluation, status_path=args.status_file,
+                           evaluation=evaluation, initial_record=initial_record,
+                           status_path=args.status_file,
                            vehicle_bank_limit=math.radians(settings.vehicle.bank_limit_deg),
                            visibility_cache=visibility_cache)
         async with contextlib.AsyncExitStack() as stack:

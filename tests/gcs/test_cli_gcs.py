@@ -31,10 +31,7 @@ def _lines(capsys: pytest.CaptureFixture[str]) -> list[str]:
     (["--tlog", "/proc/persense/x.tlog"], "", "--tlog: cannot write"),
     (["--status-file", "/proc/persense/status.json"], "", "--status-file: cannot write"),
     (["--evaluation-seed", "-1"], "", "--evaluation-seed"),
-    # Without a seed there is no evaluation: the behaviour was silently ignored. (The bad
-    # --status-file ends the run, should the behaviour be let through.)
-    (["--evaluation-behaviour", "random", "--status-file", "/proc/persense/s.json"], "",
-     "--evaluation-behaviour: needs --evaluation-seed"),
+    (["--initial-record", "/nonexistent/record.json"], "", "--initial-record: cannot read"),
     ([], "gcs: {tlog_max_bytes: 0}", "gcs.tlog_max_bytes"),
     ([], "gcs: {planner_seed: -1}", "gcs.planner_seed"),
     ([], "gcs: {mqtt: {prefix: 'a/#'}}", "gcs.mqtt.prefix"),

@@ -26,7 +26,8 @@ def test_compose_commands_are_the_closed_loop_commands() -> None:
     broker = ("--mqtt", "mosquitto:1883")
     assert services["gcs"]["command"] == [
         *gcs_command(spec, mavlink="udpin:0.0.0.0:14551", tlog="/var/lib/persense/gcs.tlog",
-                     status="/var/lib/persense/status.json", program=()), *broker]
+                     status="/var/lib/persense/status.json", program=(), evaluation=False),
+        *broker]
     # The simulator's second link is the observers' (QGroundControl, MAVProxy on the host).
     assert services["sim"]["command"] == [
         *sim_command(spec, mavlink="udpout:gcs:14551", truth_log="/var/lib/persense/truth.csv",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -140,3 +141,25 @@ def test_non_regular_and_oversized_inputs(tmp_path: Path) -> None:
         load_settings(big)
     with pytest.raises(MapError, match="NUL byte"):
         read_map_file("a\0b.json")
+
+
+def test_an_initial_record_file_is_read_and_a_bad_one_names_passage_and_field(
+        tmp_path: Path) -> None:
+    from gcs.settings import read_initial_record
+    from planner.behaviour import Passage, passages_to_json
+
+    record = (Passage(t=-9.0, node=3, entry_dir=1, exit_dir=1, manoeuvre=0,
+                      approach_speed=20.0, speed_at_node=19.0, decelerated=False, legal=True),)
+    good = tmp_path / "record.json"
+    good.write_text(json.dumps(passages_to_json(record)), encoding="utf-8")
+    assert read_initial_record(good) == record
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps([{**passages_to_json(record)[0], "exit_dir": 7}]),
+                   encoding="utf-8")
+    with pytest.raises(ConfigError) as info:
+        read_initial_record(bad)
+    assert info.value.field == f"--initial-record: {bad}: passages[0].exit_dir"
+    twice = tmp_path / "twice.json"
+    twice.write_text('[{"t": 1, "t": 2}]', encoding="utf-8")
+    with pytest.raises(ConfigError, match="duplicate key 't'"):
+        read_initial_record(twice)

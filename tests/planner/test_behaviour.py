@@ -4,6 +4,7 @@ on synthetic tracks driven through a Manhattan map."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from collections.abc import Callable, Sequence
 
@@ -18,6 +19,8 @@ from planner.behaviour import (
     Passage,
     PassageDetector,
     manoeuvre_of,
+    passages_from_json,
+    passages_to_json,
     pattern_accuracies,
     record_measures,
 )
@@ -592,3 +595,25 @@ def test_shortest_path_run_restarts_on_a_detour() -> None:
     assert (acc.shortest_path, acc.origin_node) == (0.0, 5)
     with pytest.raises(ValueError, match="shortest_path_min_legs"):
         PlannerConfig().replace(prediction=dataclasses.replace(PARAMS, shortest_path_min_legs=-1))
+
+
+def test_a_record_round_trips_through_json_and_bad_ones_name_the_field() -> None:
+    record = (passage(1, E, E, t=-30), passage(2, E, N, t=-26, legal=False))
+    assert passages_from_json(json.loads(json.dumps(passages_to_json(record)))) == record
+    good = passages_to_json(record)
+    cases = [
+        ({"not": "a list"}, "passages"),
+        ([good[0], 7], "passages[1]"),
+        ([{**good[0], "speed": 3.0}], "passages[0].speed"),
+        ([{k: v for k, v in good[0].items() if k != "legal"}], "passages[0].legal"),
+        ([{**good[0], "node": 1.5}], "passages[0].node"),
+        ([{**good[0], "legal": 1}], "passages[0].legal"),
+        ([{**good[0], "node": True}], "passages[0].node"),
+        ([{**good[0], "t": 10**400}], "passages[0].t"),
+        ([{**good[0], "manoeuvre": 2}], "passages[0].manoeuvre"),
+        ([{**good[0], "approach_speed": -1.0}], "passages[0].approach_speed"),
+    ]
+    for doc, field in cases:
+        with pytest.raises(BehaviourError) as info:
+            passages_from_json(doc)
+        assert info.value.what == field, (doc, info.value)
