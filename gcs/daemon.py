@@ -328,6 +328,7 @@ class GcsDaemon:
         # mode while it was guided and in contact) or "operator" (a pause of that vehicle
         # alone). The daemon never fights either.
         self._released: dict[int, str] = {}
+        self._exiting = False
         self._links: list[MavlinkLink] = []
         self._vehicle_link: dict[int, MavlinkLink] = {}
         self._outputs: dict[int, GuidanceOutput] = {}
@@ -351,7 +352,7 @@ class GcsDaemon:
         self._last_cue: TargetCue | None = None
         # (source sysid, frame time in ms) -> how it came ("mavlink", "mqtt"), for the
         # sightings of the last detection_max_age: one that comes both ways is fused once.
-        self._sightings: dict[tuple[int, int], str] = {}
+        self._sightings: dict[tuple[int, int], tuple[str, Detection | None]] = {}
         # The uplink probe (TIMESYNC): the ts1 values of our recent requests, and per vehicle
         # the shell-clock time of its last answer and whether it is refusing our frames.
         self._probes: deque[int] = deque(maxlen=16)
@@ -431,6 +432,7 @@ class GcsDaemon:
         tb: TracebackType | None,
     ) -> None:
         try:
+            self._exiting = True  # the LOITERs asked for now are the daemon's own
             await self._leave_safe("exit")
             self._write_status()
         finally:
@@ -583,7 +585,8 @@ class GcsDaemon:
                 msg = event.msg
                 self._last_input = time.perf_counter()
                 sysid = int(msg.get_srcSystem())
-                if msg.get_type() == "TIMESYNC" and int(msg.ts1) in self._probes:
+                if (msg.get_type() == "TIMESYNC" and int(msg.ts1) in self._probes
+                        and self._from_the_autopilot(msg, link)):
                     self._uplink_answered(sysid, loop.time())
                 for fleet_event in self.fleet.receive(msg, now=loop.time()):
                     self._vehicle_link.setdefault(sysid, link)
@@ -593,6 +596,15 @@ class GcsDaemon:
                     self._vehicle_link[sysid] = link
                     self._keepalive(sysid)
                 self._maybe_step(loop.time())
+
+    def _from_the_autopilot(self, msg: Any, link: MavlinkLink) -> bool:
+        """Whether ``msg`` comes from a known vehicle's autopilot component, on the link its
+        setpoints go out on: a companion computer of the same system (MAVSDK, mavros answer
+        TIMESYNC too), or the answer on another link, would hide an autopilot that refuses
+        what the daemon sends."""
+        v = self.fleet.vehicles.get(int(msg.get_srcSystem()))
+        return (v is not None and int(msg.get_srcComponent()) == v.component_id
+                and self._vehicle_link.get(v.system_id) is link)
 
     def _on_fleet_event(self, event: FleetEvent) -> None:
         match event:
@@ -630,19 +642,24 @@ class GcsDaemon:
                             mode_name(autopilot, new))
                 out = self._outputs.get(sysid)
                 v = self.fleet.vehicles[sysid]
-                if (out is not None and old == guidance_mode(out.profile) and v.live
-                        and not self.paused and sysid not in self._released):
-                    # Not the daemon's doing (its own LOITER comes with a pause): the daemon
-                    # does not fight whoever did it, and waits for an operator's resume.
-                    # (A mode changed while the link was lost, an autopilot failsafe, is
-                    # met by the GUIDED request that greets the vehicle's return.)
+                if (out is not None and new != guidance_mode(out.profile) and v.live
+                        and not self.paused and not self._exiting
+                        and sysid not in self._released):
+                    # Not the daemon's doing: it asks only for the guidance mode, and for
+                    # LOITER with a pause. Whether the vehicle was guided or not (a PX4
+                    # pilot going from POSCTL to ALTCTL before OFFBOARD was ever reached),
+                    # the daemon does not fight whoever did it, and waits for an operator's
+                    # resume. (A mode changed while the link was lost, an autopilot
+                    # failsafe, is met by the GUIDED request that greets the vehicle's
+                    # return: the vehicle is not live until then.)
                     self._released[sysid] = "pilot"
                     self.counters.vehicles_taken += 1
                     logger.warning("vehicle %d taken out of %s by another controller (now "
                                    "%s): out of planning until resumed", sysid,
                                    mode_name(autopilot, old), mode_name(autopilot, new))
                 if out is not None and new == guidance_mode(out.profile):
-                    if self._released.pop(sysid, None) is not None:
+                    if self._released.get(sysid) == "pilot":
+                        del self._released[sysid]
                         logger.info("vehicle %d put back in %s by another controller: "
                                     "taken back into planning", sysid,
                                     mode_name(autopilot, new))
@@ -684,7 +701,7 @@ class GcsDaemon:
             system_id=sysid, component_id=v.component_id, profile=profile,
             origin=self.city.origin, altitude=altitude, r_min=self.planner.uav.r_min,
             resend_s=self.gcs.setpoint_resend, stream_hz=self.gcs.px4_stream_hz,
-            fence=self.fence)
+            fence=self.fence, dt=self.planner.dt)
         self._spawn(self._request_streams(sysid), f"streams {sysid}")
         if not self.paused:
             self._request_guidance_mode(v)
@@ -1019,6 +1036,8 @@ class GcsDaemon:
         for v in self.fleet.live():
             if only is not None and v.system_id != only:
                 continue
+            if only is None and v.system_id in self._released:
+                continue  # a held vehicle is its pilot's (or its own pause already loiters it)
             out = self._outputs.get(v.system_id)
             if out is None:
                 continue
@@ -1311,28 +1330,38 @@ class GcsDaemon:
             self._mqtt_reject(f"detection on {topic[:80]}", exc)
             return
         self.counters.detections_mqtt += 1
-        if self._first_sighting(det, "mqtt"):
-            self._pending.append(dataclasses.replace(det, source=MQTT_SOURCE))
+        fused = dataclasses.replace(det, source=MQTT_SOURCE)
+        if self._first_sighting(det, "mqtt", pending=fused):
+            self._pending.append(fused)
         self._maybe_step(asyncio.get_running_loop().time())
 
-    def _first_sighting(self, det: Detection, way: str) -> bool:
-        """Whether ``det`` (its ``source`` the sysid it names) is not a sighting already
-        heard the other way: a camera that reports by CAMERA_TRACKING_GEO_STATUS and over
-        MQTT (``persense sim --mqtt``) would otherwise be fused twice, its σ² halved. The
-        same source and frame time (ms) is the same sighting. The first duplicate is logged
-        as a warning; each is counted in ``detections_duplicate``."""
+    def _first_sighting(self, det: Detection, way: str, *,
+                        pending: Detection | None = None) -> bool:
+        """Whether ``det`` (its ``source`` the sysid it names) is to be fused: not a
+        sighting already heard the other way. A camera that reports by
+        CAMERA_TRACKING_GEO_STATUS and over MQTT (``persense sim --mqtt``) would otherwise
+        be fused twice, its σ² halved. The same source and frame time (ms) is the same
+        sighting. The camera's own MAVLink report always wins: an MQTT copy heard first is
+        taken back from the pending detections (``pending``: the object queued for it), so
+        that a vision account publishing a camera's frame times with another position
+        cannot silence the camera. The first duplicate is logged as a warning; each is
+        counted in ``detections_duplicate``."""
         if len(self.gcs.detection_sources) < 2:
             return True
         key = (det.source, round(det.t * 1000))
         seen = self._sightings.get(key)
-        if seen is not None and seen != way:
+        if seen is not None and seen[0] != way:
             self.counters.detections_duplicate += 1
             if self.counters.detections_duplicate == 1:
                 logger.warning("vehicle %d's sighting of t=%.3f came by %s and by %s: fused "
-                               "once; list one of gcs.detection_sources (counted in "
-                               "detections_duplicate)", det.source, det.t, seen, way)
-            return False
-        self._sightings[key] = way
+                               "once, the MAVLink report; list one of "
+                               "gcs.detection_sources (counted in detections_duplicate)",
+                               det.source, det.t, seen[0], way)
+            if way != "mavlink":
+                return False
+            copy = seen[1]
+            self._pending = [d for d in self._pending if d is not copy]
+        self._sightings[key] = (way, pending)
         if len(self._sightings) > 4096:
             horizon = round((det.t - self.gcs.detection_max_age) * 1000)
             self._sightings = {k: v for k, v in self._sightings.items() if k[1] >= horizon}

@@ -199,6 +199,11 @@ class GuidanceOutput:
         px4_mode_retry_s: ask for OFFBOARD again only this long after the last request, s
             (a HEARTBEAT period: the accepted switch shows in the next HEARTBEAT).
         fence: the operating area every position setpoint is kept inside (None: unchecked).
+        dt: the planner's ΔT, s. ArduPlane's bank is re-sent (``hold``, ``keepalive``) only
+            over the horizon of the plan that chose it (its path's steps · ΔT), the stretch
+            the envelope checked; later, only the altitude-only marker goes, so ArduPlane
+            drops the roll override 3 s on and flies to its GUIDED point (where it entered
+            GUIDED, inside the fence) instead of circling on an old bank for ever.
         setpoint_moved: the last plan's position setpoint was moved inside the area.
     """
 
@@ -213,8 +218,10 @@ class GuidanceOutput:
     px4_prestream_s: float = 1.5
     px4_mode_retry_s: float = 1.0
     fence: Geofence | None = None
+    dt: float = 1.0
     setpoint_moved: bool = False
     _bank: float | None = None
+    _bank_until: float = math.inf
     _point: tuple[float, float] | None = None
     _sent_t: float = -math.inf
     _sent_ms: int = 0
@@ -236,6 +243,7 @@ class GuidanceOutput:
                 replacement path when it replaced the command).
         """
         self._bank = bank
+        self._bank_until = t + len(path) * self.dt
         x, y = point_ahead(position, path, 2.0 * self.r_min)
         self.setpoint_moved = False
         if self.fence is not None and self.profile is not Profile.ARDUPILOT:
@@ -250,17 +258,21 @@ class GuidanceOutput:
     def hold(self, t: float, time_boot_ms: int) -> list[Any]:
         """Answer a step without a new plan: the last setpoint again, or the altitude alone."""
         self._sent_ms = time_boot_ms
-        if self._bank is None and self.profile is not Profile.PX4:
+        if self.profile is not Profile.PX4 and (self._bank is None or self._bank_stale(t)):
             self._sent_t = t
             return [self._altitude_only()]
         return self._setpoint(t)
+
+    def _bank_stale(self, t: float) -> bool:
+        """ArduPlane's last bank is past the horizon of the plan that chose it."""
+        return self.profile is Profile.ARDUPILOT and t > self._bank_until + 1e-9
 
     def keepalive(self, t: float) -> list[Any]:
         """Messages due at vehicles' time ``t`` between plans (re-send, PX4 stream)."""
         interval = 1.0 / self.stream_hz if self.profile is Profile.PX4 else self.resend_s
         if t - self._sent_t < interval - 1e-9:
             return []
-        if self.profile is not Profile.PX4 and self._bank is None:
+        if self.profile is not Profile.PX4 and (self._bank is None or self._bank_stale(t)):
             return []
         return self._setpoint(t)
 

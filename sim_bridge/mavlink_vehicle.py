@@ -95,6 +95,16 @@ PX4_OFFBOARD_LOSS_S = 0.5
 """Setpoints must come faster than 2 Hz; a longer gap is offboard loss (failsafe: Hold)."""
 
 
+
+def _flyable(alt: float) -> float | None:
+    """An altitude target above home a vehicle of this model can fly to, m, or None.
+
+    A target that is not a finite number, or not above home, is refused (DENIED, or the
+    setpoint's altitude ignored): the model has no terrain to fly into, and one NaN from
+    any ground station on an unsigned output once ended the whole simulator.
+    """
+    return alt if math.isfinite(alt) and alt > 0.0 else None
+
 class Autopilot(enum.StrEnum):
     ARDUPILOT = "ardupilot"
     PX4 = "px4"
@@ -774,11 +784,14 @@ class SimVehicle:
         if msg.z in (-1.0, 0.0):
             return int(M.MAV_RESULT_DENIED)
         if msg.frame == M.MAV_FRAME_GLOBAL_RELATIVE_ALT:
-            self.guided.alt = float(msg.z)
+            alt = _flyable(float(msg.z))
         elif msg.frame == M.MAV_FRAME_GLOBAL:
-            self.guided.alt = float(msg.z) - self.origin.alt_m
+            alt = _flyable(float(msg.z) - self.origin.alt_m)
         else:
             return int(M.MAV_RESULT_DENIED)
+        if alt is None:
+            return int(M.MAV_RESULT_DENIED)
+        self.guided.alt = alt
         return int(M.MAV_RESULT_ACCEPTED)
 
     def _set_message_interval(self, msg_id: int, interval_us: float, t: float,
@@ -881,7 +894,8 @@ class SimVehicle:
             if not msg.type_mask & 0b111:
                 ob.target_xy = self._xy_of(msg.lat_int, msg.lon_int)
             if not msg.type_mask & 0b100:
-                ob.alt = self._alt_of(msg)
+                alt = self._alt_of(msg)
+                ob.alt = _flyable(alt) if alt is not None else None
             return
         if self.custom_mode != GUIDED:
             return
@@ -889,9 +903,13 @@ class SimVehicle:
         if msg.type_mask & 0b1111111111111011:
             f = msg.coordinate_frame
             if f in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
-                self.guided.alt = float(msg.alt) - self.origin.alt_m
+                alt = _flyable(float(msg.alt) - self.origin.alt_m)
             elif f in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT):
-                self.guided.alt = float(msg.alt)
+                alt = _flyable(float(msg.alt))
+            else:
+                alt = None
+            if alt is not None:
+                self.guided.alt = alt
             # Any other frame, GLOBAL_RELATIVE_ALT (3) and GLOBAL_TERRAIN_ALT (10) included:
             # "Invalid coord frame in SET_POSTION_TARGET_GLOBAL_INT", nothing changes.
 

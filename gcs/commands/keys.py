@@ -29,6 +29,8 @@ import base64
 import hashlib
 import ipaddress
 import os
+import pwd
+import re
 import secrets
 import shutil
 import subprocess
@@ -169,9 +171,36 @@ def _certificates(d: Path, host: str) -> None:
         (d / name).chmod(0o644)
 
 
+_HOSTNAME = re.compile(r"(?=.{1,253}$)([A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)"
+                       r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*")
+
+
+def _check_host(host: str) -> None:
+    """An IP address or a DNS host name (RFC 1123): the value goes into mosquitto.conf and
+    the certificate, so nothing else (a newline would add configuration lines) is let in."""
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        if not _HOSTNAME.fullmatch(host):
+            raise ConfigError("--host", f"{host[:60]!r} is neither an IP address nor a host "
+                                        "name") from None
+
+
+def _check_user(user: str | None) -> None:
+    if user is None:
+        return
+    try:
+        pwd.getpwnam(user)
+    except KeyError:
+        raise ConfigError("--broker-user", f"{user[:60]!r} is not a user of this "
+                                           "system") from None
+
+
 def run(args: argparse.Namespace) -> int:
     if not 1 <= args.port <= 65535:
         raise ConfigError("--port", f"{args.port} is not in 1..65535")
+    _check_host(args.host)
+    _check_user(args.broker_user)
     d = Path(args.out)
     try:
         d.mkdir(parents=True, exist_ok=True)
@@ -181,21 +210,27 @@ def run(args: argparse.Namespace) -> int:
     if taken:
         raise ConfigError("--out", f"{d} already holds {', '.join(taken)}; nothing was "
                                    "overwritten (remove them or choose another directory)")
-    _write_secret(d / "signing.key", secrets.token_urlsafe(32) + "\n")
-    lines = []
-    for user in USERS:
-        password = secrets.token_urlsafe(24)
-        _write_secret(d / f"{user}.pass", password + "\n")
-        lines.append(password_line(user, password))
-    _write_secret(d / "passwd", "\n".join(lines) + "\n")
-    (d / "acl").write_text(ACL, encoding="utf-8")
-    (d / "mosquitto.conf").write_text(
-        mosquitto_conf(d, host=args.host, port=args.port, user=args.broker_user),
-        encoding="utf-8")
-    _certificates(d, args.host)
-    if args.broker_user is not None and os.geteuid() == 0 and args.broker_user != "root":
-        for name in ("passwd", "acl", "server.key"):
-            shutil.chown(d / name, user=args.broker_user)
+    # Every file is made in a private directory beside --out and moved in at the end, so
+    # a failure (openssl missing or refusing) leaves nothing behind.
+    with tempfile.TemporaryDirectory(prefix=".persense-keys-", dir=d) as tmp:
+        staged = Path(tmp)
+        _write_secret(staged / "signing.key", secrets.token_urlsafe(32) + "\n")
+        lines = []
+        for user in USERS:
+            password = secrets.token_urlsafe(24)
+            _write_secret(staged / f"{user}.pass", password + "\n")
+            lines.append(password_line(user, password))
+        _write_secret(staged / "passwd", "\n".join(lines) + "\n")
+        (staged / "acl").write_text(ACL, encoding="utf-8")
+        (staged / "mosquitto.conf").write_text(
+            mosquitto_conf(d, host=args.host, port=args.port, user=args.broker_user),
+            encoding="utf-8")
+        _certificates(staged, args.host)
+        if args.broker_user is not None and os.geteuid() == 0 and args.broker_user != "root":
+            for name in ("passwd", "acl", "server.key"):
+                shutil.chown(staged / name, user=args.broker_user)
+        for name in _FILES:
+            os.replace(staged / name, d / name)
     print(f"persense keys: wrote {len(_FILES)} files to {d}; start the broker with "
           f"`mosquitto -c {d / 'mosquitto.conf'}` and the daemon with "
           "`persense gcs --config configs/gcs-secure.yaml` from the directory holding "

@@ -142,3 +142,22 @@ def test_safe_mode_is_loiter() -> None:
     assert safe_mode(Profile.PX4) == PX4_HOLD
     req = set_mode_request(Profile.ARDUPILOT, 12, "exit")
     assert req.params == (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 12.0)
+
+
+def test_ardupilot_holds_a_bank_only_over_the_horizon_the_envelope_checked() -> None:
+    # Re-sent for ever, a shallow bank is a wide circle the envelope never saw: past the
+    # plan's horizon (its path's steps · ΔT) only the altitude-only marker goes, and
+    # ArduPlane drops the roll override 3 s later for its GUIDED point.
+    out = output(Profile.ARDUPILOT)
+    horizon = len(STRAIGHT) * out.dt
+    out.plan(10.0, 10_000, bank=0.1, position=(0.0, 0.0), path=STRAIGHT)
+    resent = [t for t in np.arange(11.5, 10.0 + horizon + 0.01, 0.5) if out.keepalive(float(t))]
+    assert resent  # within the horizon the bank is kept alive
+    late = 10.0 + horizon + 0.5
+    assert out.keepalive(late) == [] and out.keepalive(late + 5.0) == []
+    (marker,) = [wire(m) for m in out.hold(late, round(late * 1000))]
+    assert marker.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"  # the altitude alone
+    # A new plan brings the bank back.
+    out.plan(late + 1.0, round((late + 1.0) * 1000), bank=0.1, position=(0.0, 0.0),
+             path=STRAIGHT)
+    assert [wire(m).get_type() for m in out.hold(late + 1.5, 0)] == ["SET_ATTITUDE_TARGET"]

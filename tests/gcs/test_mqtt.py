@@ -151,9 +151,10 @@ def _mode_of(doc: dict[str, Any]) -> dict[int, tuple[int, str | None]]:
 
 def test_a_vehicle_a_pilot_takes_is_left_to_them_until_handed_back_alone(
         tmp_path: Path, mosquitto: tuple[str, int]) -> None:
-    """A second ground station switches UAV 1 to LOITER; the daemon leaves it there and
-    guides UAV 2 on; `resume` for vehicle 1 alone hands it back, UAV 2 never leaving GUIDED.
-    A pause of UAV 2 alone then leaves UAV 1 guided."""
+    """A second ground station switches UAV 1 to RTL; the daemon leaves it there and guides
+    UAV 2 on, and a pause of every UAV loiters UAV 2 alone; `resume` for vehicle 1 alone
+    hands it back, UAV 2 never leaving GUIDED but for the pause. A pause of UAV 2 alone then
+    leaves UAV 1 guided, and another controller's GUIDED does not end that pause."""
     host, port = mosquitto
     config = tmp_path / "rt.yaml"
     config.write_text("gcs:\n  wait_for_camera: false\n", encoding="utf-8")
@@ -169,29 +170,42 @@ def test_a_vehicle_a_pilot_takes_is_left_to_them_until_handed_back_alone(
             return pred(doc)
         return await _status_until(client, record)
 
+    def pilot_sets(sysid: int, mode: int) -> None:
+        pilot = mavutil.mavlink_connection(f"udpout:127.0.0.1:{pilot_port}",
+                                           source_system=200, source_component=190)
+        try:
+            pilot.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0,
+                                     M.MAV_STATE_ACTIVE)
+            pilot.mav.command_long_send(sysid, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                        M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode,
+                                        0, 0, 0, 0, 0)
+        finally:
+            pilot.close()
+
     async def main() -> None:
         async with (_daemon_and_simulator(tmp_path, spec, f"{host}:{port}",
                                           sim_links=(f"udpin:127.0.0.1:{pilot_port}",)),
                     aiomqtt.Client(hostname=host, port=port) as client):
             await client.subscribe("persense/status")
             await status(client, lambda d: _mode_of(d) == {1: (15, None), 2: (15, None)})
-            seen.clear()  # from here on, UAV 2 must stay guided until its own pause
-            pilot = mavutil.mavlink_connection(f"udpout:127.0.0.1:{pilot_port}",
-                                               source_system=200, source_component=190)
-            try:
-                pilot.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0,
-                                         M.MAV_STATE_ACTIVE)
-                pilot.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0,
-                                            M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 12,
-                                            0, 0, 0, 0, 0)
-            finally:
-                pilot.close()
-            doc = await status(client, lambda d: _mode_of(d)[1] == (12, "pilot"))
+            seen.clear()  # from here on, UAV 2 stays guided but for the pause
+            pilot_sets(1, 11)  # RTL
+            doc = await status(client, lambda d: _mode_of(d)[1] == (11, "pilot"))
             steps = doc["counters"]["steps"]
             assert doc["counters"]["vehicles_taken"] == 1
             # Left alone: ten more planning steps, and UAV 1 is still the pilot's.
             doc = await status(client, lambda d: d["counters"]["steps"] >= steps + 10)
-            assert _mode_of(doc) == {1: (12, "pilot"), 2: (15, None)}
+            assert _mode_of(doc) == {1: (11, "pilot"), 2: (15, None)}
+            # A pause of every UAV loiters the daemon's own, not the pilot's.
+            await client.publish("persense/cmd", json.dumps({"cmd": "pause"}))
+            doc = await status(client, lambda d: d["paused"] and _mode_of(d)[2][0] == 12)
+            assert _mode_of(doc)[1] == (11, "pilot")
+            await client.publish("persense/cmd", json.dumps({"cmd": "resume"}))
+            await status(client, lambda d: _mode_of(d) == {1: (15, None), 2: (15, None)})
+            assert all(modes[1] == (11, "pilot") for modes in seen[1:-1])
+            seen.clear()
+            pilot_sets(1, 11)
+            await status(client, lambda d: _mode_of(d)[1] == (11, "pilot"))
             await client.publish("persense/cmd", json.dumps({"cmd": "resume",
                                                              "vehicle": 1}))
             await status(client, lambda d: _mode_of(d) == {1: (15, None), 2: (15, None)})
@@ -200,6 +214,9 @@ def test_a_vehicle_a_pilot_takes_is_left_to_them_until_handed_back_alone(
                                                              "vehicle": 2}))
             doc = await status(client, lambda d: _mode_of(d)[2] == (12, "operator"))
             assert _mode_of(doc)[1] == (15, None) and not doc["paused"]
+            pilot_sets(2, 15)  # someone else's GUIDED does not end the operator's pause
+            doc = await status(client, lambda d: _mode_of(d)[2][0] == 15)
+            assert _mode_of(doc)[2] == (15, "operator")
             await client.publish("persense/cmd", json.dumps({"cmd": "resume"}))
             await status(client, lambda d: _mode_of(d) == {1: (15, None), 2: (15, None)})
 

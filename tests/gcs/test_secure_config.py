@@ -165,3 +165,29 @@ def test_the_demo_configuration_says_what_is_unprotected(
     assert len(lines) == 3, lines
     assert "not signed" in lines[0]
     assert "anonymous" in lines[1] and "not encrypted" in lines[2]
+
+
+@pytest.mark.parametrize(("argv", "field"), [
+    (["--host", "127.0.0.1\nallow_anonymous true\nlistener 1883 0.0.0.0"], "--host"),
+    (["--host", "bad_host!"], "--host"),
+    (["--broker-user", "no-such-user-persense"], "--broker-user"),
+])
+def test_keys_refuses_bad_input_before_writing_anything(
+        tmp_path: Path, argv: list[str], field: str) -> None:
+    out = tmp_path / "keys"
+    ran = subprocess.run([sys.executable, "-m", "gcs.cli", "keys", "--out", str(out), *argv],
+                         capture_output=True, text=True, timeout=120, check=False)
+    assert ran.returncode == 2, ran.stderr
+    lines = ran.stderr.strip().splitlines()
+    assert len(lines) == 1 and field in lines[0], ran.stderr
+    assert not out.exists() or list(out.iterdir()) == []
+
+
+def test_keys_leaves_nothing_behind_when_openssl_fails(tmp_path: Path) -> None:
+    # No openssl on the PATH: the TLS files cannot be made, and no other file stays.
+    out = tmp_path / "keys"
+    ran = subprocess.run([sys.executable, "-m", "gcs.cli", "keys", "--out", str(out)],
+                         capture_output=True, text=True, timeout=120, check=False,
+                         env={**os.environ, "PATH": str(tmp_path)})
+    assert ran.returncode == 2 and "openssl" in ran.stderr, ran.stderr
+    assert list(out.iterdir()) == []

@@ -255,3 +255,21 @@ def test_timesync_autopilot_version_and_message_interval(harness: Make) -> None:
         M.MAV_RESULT_ACCEPTED
     h.collect(lambda m: False, 0.2)
     assert not h.collect(h.of("VFR_HUD"), 0.5)
+
+
+def test_an_altitude_that_cannot_be_flown_is_refused_and_the_simulator_flies_on(
+        harness: Make) -> None:
+    # One NaN from any ground station on an unsigned output used to end the simulator
+    # ("cannot convert float NaN to integer" when the next GLOBAL_POSITION_INT was built).
+    h = harness(speed=20.0)
+    assert h.set_mode(GUIDED) == M.MAV_RESULT_ACCEPTED
+    for z in (math.nan, math.inf, -100.0):
+        assert h.command_int(M.MAV_CMD_GUIDED_CHANGE_ALTITUDE, z=z) == M.MAV_RESULT_DENIED
+    lat, lon = _latlon(h, 0.0, 0.0)
+    for alt in (math.nan, -100.0):
+        h.send(M.MAVLink_set_position_target_global_int_message(
+            0, 1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000, lat, lon, alt,
+            0, 0, 0, 0, 0, 0, 0, 0))
+    tail = h.collect(h.of("GLOBAL_POSITION_INT"), 1.0)[-3:]
+    assert tail and all(m.relative_alt > 50_000 for m in tail)  # still at its altitude
+    assert h.sim.vehicles[0].guided.alt > 0.0
