@@ -15,7 +15,7 @@ import asyncio
 import tempfile
 from pathlib import Path
 
-from gcs.closed_loop_run import ClosedLoopSpec, run_closed_loop
+from sim_bridge.closed_loop_run import ClosedLoopSpec, run_closed_loop
 
 
 def main() -> None:

@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from gcs.commands._args import host_port, writable_file
+from gcs.commands.arguments import host_port, writable_file
 from gcs.daemon import Evaluation, GcsDaemon
 from gcs.gcs_config import check_planner_level, gcs_settings
 from gcs.settings import load_map, load_settings, read_initial_record, read_map_file

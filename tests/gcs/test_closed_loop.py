@@ -15,16 +15,16 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from gcs.closed_loop_run import (
+from gcs.mavlink import read_tlog
+from gcs.settings import load_map, load_settings
+from sim_bridge.closed_loop import run_scenario, trace_columns
+from sim_bridge.closed_loop_run import (
     ClosedLoopResult,
     ClosedLoopSpec,
     read_truth_log,
     run_closed_loop,
     sim_command,
 )
-from gcs.mavlink import read_tlog
-from gcs.settings import load_map, load_settings
-from sim_bridge.closed_loop import run_scenario, trace_columns
 
 SEED = 3
 

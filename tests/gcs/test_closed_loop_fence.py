@@ -16,13 +16,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs.closed_loop_run import ClosedLoopSpec, read_truth_log, run_closed_loop
 from gcs.guidance_out import POSITION_LATLON_ALT
 from gcs.mavlink import dialect
 from gcs.mavlink.tlog import read_tlog, tlog_segments
 from gcs.resolution import position_from_wire
 from gcs.safety import Geofence
 from gcs.settings import load_map, load_settings
+from sim_bridge.closed_loop_run import ClosedLoopSpec, read_truth_log, run_closed_loop
 
 M = dialect
 SEED = 1  # the target starts at (100, 0) m, 120 m from the city's corner

@@ -22,7 +22,6 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from gcs.closed_loop_run import ClosedLoopResult, ClosedLoopSpec, read_truth_log, run_closed_loop
 from gcs.guidance_out import (
     ARDUPLANE_GUIDED,
     POSITION_ALT_ONLY,
@@ -33,6 +32,12 @@ from gcs.guidance_out import (
 from gcs.mavlink import dialect
 from gcs.resolution import position_from_wire
 from gcs.settings import load_map, load_settings
+from sim_bridge.closed_loop_run import (
+    ClosedLoopResult,
+    ClosedLoopSpec,
+    read_truth_log,
+    run_closed_loop,
+)
 from sim_bridge.simulator import SimConfig, Simulator
 
 M = dialect

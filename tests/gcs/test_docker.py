@@ -12,8 +12,8 @@ from typing import Any
 
 import yaml
 
-from gcs.closed_loop_run import ClosedLoopSpec, gcs_command, sim_command
 from gcs.settings import load_settings
+from sim_bridge.closed_loop_run import ClosedLoopSpec, gcs_command, sim_command
 
 ROOT = Path(__file__).resolve().parents[2]
 

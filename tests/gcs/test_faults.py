@@ -23,18 +23,18 @@ from typing import Any
 
 import numpy as np
 
-from gcs.closed_loop_run import (
+from gcs.daemon import GcsDaemon
+from gcs.gcs_config import gcs_settings
+from gcs.mavlink import dialect, read_tlog
+from gcs.settings import load_map, load_settings
+from sim_bridge.closed_loop import run_scenario, trace_columns
+from sim_bridge.closed_loop_run import (
     ClosedLoopSpec,
     gcs_command,
     read_truth_log,
     run_closed_loop,
     sim_command,
 )
-from gcs.daemon import GcsDaemon
-from gcs.gcs_config import gcs_settings
-from gcs.mavlink import dialect, read_tlog
-from gcs.settings import load_map, load_settings
-from sim_bridge.closed_loop import run_scenario, trace_columns
 from tests.conftest import Broker
 from tests.gcs.plane import LoopbackPlane as _Vehicle
 from tests.gcs.waiting import stop_processes, until

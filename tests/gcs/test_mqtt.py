@@ -21,15 +21,15 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from gcs.closed_loop_run import (
+from gcs.daemon import GcsDaemon
+from gcs.settings import load_map, load_settings
+from sim_bridge.closed_loop_run import (
     ClosedLoopSpec,
     gcs_command,
     read_truth_log,
     run_closed_loop,
     sim_command,
 )
-from gcs.daemon import GcsDaemon
-from gcs.settings import load_map, load_settings
 from tests.gcs.waiting import broker_settings, stop_processes, until
 
 ROOT = Path(__file__).resolve().parents[2]

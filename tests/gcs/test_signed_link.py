@@ -25,7 +25,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs.closed_loop_run import (
+from gcs.daemon import GcsDaemon
+from gcs.gcs_config import SigningSettings, gcs_settings
+from gcs.mavlink import MavlinkCodec, SigningConfig, dialect, key_from_passphrase, wall_clock_us
+from gcs.settings import load_map, load_settings
+from sim_bridge.closed_loop import run_scenario, trace_columns
+from sim_bridge.closed_loop_run import (
     ClosedLoopResult,
     ClosedLoopSpec,
     gcs_command,
@@ -33,11 +38,6 @@ from gcs.closed_loop_run import (
     run_closed_loop,
     sim_command,
 )
-from gcs.daemon import GcsDaemon
-from gcs.gcs_config import SigningSettings, gcs_settings
-from gcs.mavlink import MavlinkCodec, SigningConfig, dialect, key_from_passphrase, wall_clock_us
-from gcs.settings import load_map, load_settings
-from sim_bridge.closed_loop import run_scenario, trace_columns
 from tests.gcs.waiting import until
 
 M = dialect

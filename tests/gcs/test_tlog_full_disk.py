@@ -15,8 +15,8 @@ import re
 from pathlib import Path
 from typing import Any
 
-from gcs.closed_loop_run import ClosedLoopSpec, run_closed_loop
 from gcs.mavlink.tlog import read_tlog, tlog_segments
+from sim_bridge.closed_loop_run import ClosedLoopSpec, run_closed_loop
 from tests.conftest import fill_disk
 
 DURATION = 200.0

@@ -17,8 +17,8 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 
-from gcs.closed_loop_run import ClosedLoopSpec, read_truth_log, run_closed_loop
 from gcs.mavlink import MavlinkCodec, MessageReceived, dialect, wall_clock_us
+from sim_bridge.closed_loop_run import ClosedLoopSpec, read_truth_log, run_closed_loop
 
 M = dialect
 DURATION = 60.0

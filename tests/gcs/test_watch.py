@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 from pymavlink import mavutil
 
-from gcs.commands.sim import SimSection
 from gcs.gcs_config import GcsSettings
+from sim_bridge.commands.sim import SimSection
 
 PERSENSE = [sys.executable, "-m", "gcs.cli"]
 QGC_PORT, DAEMON_PORT = 14550, 14551

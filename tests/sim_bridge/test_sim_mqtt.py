@@ -18,9 +18,9 @@ import pytest
 
 from gcs.backoff import Backoff
 from gcs.cli import main
-from gcs.commands.sim import SimMqttSection, check_topic
 from gcs.mqtt_client import MqttSession
 from planner.errors import ConfigError
+from sim_bridge.commands.sim import SimMqttSection, check_topic
 from sim_bridge.sim_shell import DetectionPublisher
 from tests.conftest import PAHO_REFUSED_TLS, Broker, secured_broker
 

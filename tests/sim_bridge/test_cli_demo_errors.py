@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from gcs.cli import main
-from gcs.closed_loop_run import read_truth_log
+from sim_bridge.closed_loop_run import read_truth_log
 
 
 def _fails(capsys: pytest.CaptureFixture[str], argv: list[str], field: str) -> None:

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from gcs.backoff import Backoff
-from gcs.commands._args import host_port, writable_file
+from gcs.commands.arguments import host_port, writable_file
 from gcs.mavlink import (
     LinkUrlError,
     SigningConfig,

@@ -18,12 +18,12 @@ import pytest
 import scipy
 
 from gcs.cli import main
-from gcs.commands.campaign import MAX_RUNS
 from planner.config import PLANNERS
 from planner.manhattan import ManhattanSpec, generate_manhattan
 from planner.mapformat import map_from_json, map_to_json
 from sim_bridge.campaign_report import RUNS_COLUMNS, SUMMARY_KEYS
 from sim_bridge.closed_loop import trace_columns
+from sim_bridge.commands.campaign import MAX_RUNS
 from sim_bridge.target import BEHAVIOURS
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

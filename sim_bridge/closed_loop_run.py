@@ -32,7 +32,11 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from .guidance_out import ARDUPLANE_GUIDED, PX4_OFFBOARD
+from gcs.guidance_out import ARDUPLANE_GUIDED, PX4_OFFBOARD
+from gcs.settings import load_map, load_settings
+from planner.behaviour import passages_to_json
+
+from .closed_loop import scenario_record
 
 __all__ = [
     "ClosedLoopResult",
@@ -176,10 +180,6 @@ def write_scenario_record(spec: ClosedLoopSpec, path: Path) -> Path:
     """Write the initial behavioural record the in-process campaign gives the planner for
     ``spec`` (its map, behaviour and seed: ``sim_bridge.closed_loop.scenario_record``) to
     ``path``, for the daemon's ``--initial-record``; returns ``path``."""
-    from gcs.settings import load_map, load_settings
-    from planner.behaviour import passages_to_json
-    from sim_bridge.closed_loop import scenario_record
-
     settings = load_settings(spec.config)
     scenario = dataclasses.replace(settings.scenario, behaviour=spec.behaviour,
                                    n_uavs=spec.n_uavs)

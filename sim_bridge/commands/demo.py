@@ -25,8 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gcs.closed_loop_run import ClosedLoopSpec, read_truth_log, run_closed_loop
-from gcs.commands._args import (
+from gcs.commands.arguments import (
     first_free_dir,
     human_lines,
     unused_dir,
@@ -36,6 +35,7 @@ from gcs.gcs_config import check_planner_level
 from gcs.settings import load_map, load_settings
 from planner.errors import ConfigError
 from sim_bridge.closed_loop import run_scenario, trace_columns
+from sim_bridge.closed_loop_run import ClosedLoopSpec, read_truth_log, run_closed_loop
 from sim_bridge.faults import load_fault_schedule
 from sim_bridge.target import BEHAVIOURS
 

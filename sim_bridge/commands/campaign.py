@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from gcs.commands._args import (
+from gcs.commands.arguments import (
     first_free_dir,
     human_lines,
     int_at_least,

@@ -14,7 +14,7 @@ import os
 import time
 from typing import Any
 
-from gcs.commands._args import int_at_least
+from gcs.commands.arguments import int_at_least
 from gcs.settings import load_settings
 from sim_bridge.bench import BenchSettings, run_bench
 from sim_bridge.campaign import Campaign, CampaignSettings, run_campaign
