@@ -34,6 +34,7 @@ from sim_bridge.closed_loop_run import (
     read_truth_log,
     run_closed_loop,
     sim_command,
+    write_scenario_record,
 )
 from tests.conftest import Broker
 from tests.gcs.plane import LoopbackPlane as _Vehicle
@@ -71,7 +72,8 @@ class Programs:
         """The daemon on udpin ``port``, then, a second later, the simulator sending to it
         (truth log ``truth.csv``); returns the daemon."""
         gcs = await self.start("gcs", gcs_command(
-            spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=tlog, status=status))
+            spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=tlog, status=status,
+            record=write_scenario_record(spec, self.out / "record.json")))
         await asyncio.sleep(1.0)
         await self.start("sim", sim_command(spec, mavlink=f"udpout:127.0.0.1:{port}",
                                             truth_log=self.out / "truth.csv"))
@@ -163,7 +165,8 @@ def test_sigkill_then_restart_resumes_guidance_and_the_tlog_survives(tmp_path: P
         programs = Programs(tmp_path)
         try:
             gcs = await programs.start("gcs1", gcs_command(
-                spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=first, status=status1))
+                spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=first, status=status1,
+                record=write_scenario_record(spec, tmp_path / "record.json")))
             await asyncio.sleep(1.0)
             await programs.start("sim", sim_command(spec, mavlink=f"udpout:127.0.0.1:{port}",
                                                     truth_log=tmp_path / "truth.csv"))
@@ -174,7 +177,8 @@ def test_sigkill_then_restart_resumes_guidance_and_the_tlog_survives(tmp_path: P
             gcs.kill()
             await gcs.wait()
             await programs.start("gcs2", gcs_command(
-                spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=second, status=status2))
+                spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=second, status=status2,
+                record=tmp_path / "record.json"))
             await _until(lambda: _steps(status2) >= 20, "20 steps after the restart")
         finally:
             await programs.stop_all()
@@ -213,7 +217,7 @@ def test_broker_outage_keeps_mavlink_detections_and_the_client_reconnects(
         try:
             await programs.start("gcs", gcs_command(
                 spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=tmp_path / "g.tlog",
-                status=status))
+                status=status, record=write_scenario_record(spec, tmp_path / "record.json")))
             await asyncio.sleep(1.0)
             await programs.start("sim", sim_command(spec, mavlink=f"udpout:127.0.0.1:{port}",
                                                     truth_log=tmp_path / "truth.csv"))
@@ -253,7 +257,8 @@ def test_the_simulator_restarts_and_the_daemon_flies_the_new_run(tmp_path: Path)
         programs = Programs(tmp_path)
         try:
             await programs.start("gcs", gcs_command(
-                spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=tlog, status=status))
+                spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=tlog, status=status,
+                record=write_scenario_record(spec, tmp_path / "record.json")))
             await asyncio.sleep(1.0)
             first = await programs.start("sim1", sim_command(
                 dataclasses.replace(spec, duration=600.0), mavlink=f"udpout:127.0.0.1:{port}",

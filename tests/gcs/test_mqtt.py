@@ -29,6 +29,7 @@ from sim_bridge.closed_loop_run import (
     read_truth_log,
     run_closed_loop,
     sim_command,
+    write_scenario_record,
 )
 from tests.gcs.waiting import broker_settings, stop_processes, until
 
@@ -90,7 +91,9 @@ async def _daemon_and_simulator(tmp_path: Path, spec: ClosedLoopSpec, broker: st
         try:
             gcs = await asyncio.create_subprocess_exec(
                 *gcs_command(spec, mavlink="udpin:127.0.0.1:0", tlog=tmp_path / "g.tlog",
-                             ready=ready), "--mqtt", broker,
+                             ready=ready,
+                             record=write_scenario_record(spec, tmp_path / "record.json")),
+                "--mqtt", broker,
                 stderr=gcs_log, env=env)
             procs.append(gcs)
             async with asyncio.timeout(WAIT_S):
@@ -319,7 +322,11 @@ def test_a_phantom_at_5_hz_far_from_the_target_does_not_move_the_track(
     # accepted was a camera's own report, and the track was never re-initialised.
     assert counters["detections_mqtt"] > 100
     rejected = counters["detections_rejected"]
-    assert rejected["gated"] + rejected["stale"] == counters["detections_mqtt"]
+    # (A phantom whose time falls on a camera frame's millisecond, claiming that camera, is
+    # the same sighting: the camera's report is fused and the phantom counted a duplicate.)
+    tracked = rejected["gated"] + rejected["stale"]
+    assert tracked <= counters["detections_mqtt"]
+    assert tracked + counters["detections_duplicate"] >= counters["detections_mqtt"]
     assert rejected["gated"] > 100
     assert counters["detections_accepted"] == counters["detections_mavlink"]
     assert counters["track_resets"] == 0

@@ -37,6 +37,7 @@ from sim_bridge.closed_loop_run import (
     read_truth_log,
     run_closed_loop,
     sim_command,
+    write_scenario_record,
 )
 from tests.gcs.waiting import until
 
@@ -276,7 +277,8 @@ def test_one_future_stamped_frame_with_the_daemons_ids_does_not_lock_it_out(
                 stdout=sim_log, stderr=asyncio.subprocess.STDOUT, env=env)
             gcs = await asyncio.create_subprocess_exec(
                 *gcs_command(spec, mavlink=f"udpout:127.0.0.1:{port}",
-                             tlog=tmp_path / "gcs.tlog", status=status),
+                             tlog=tmp_path / "gcs.tlog", status=status,
+                             record=write_scenario_record(spec, tmp_path / "record.json")),
                 stdout=gcs_log, stderr=asyncio.subprocess.STDOUT, env=env)
             try:
                 await until(lambda: counters().get("steps", 0) >= 5, "five planned steps",
