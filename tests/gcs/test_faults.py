@@ -67,14 +67,25 @@ class Programs:
         self.procs.append(proc)
         return proc
 
+    async def start_gcs(self, name: str, cmd: list[str]) -> asyncio.subprocess.Process:
+        """``persense gcs`` (``cmd``, without ``--ready-file``), returned once its links are
+        open: it writes its ready file then (a fixed sleep raced a slow start)."""
+        ready = self.out / f"{name}.ready.json"
+        ready.unlink(missing_ok=True)
+        proc = await self.start(name, [*cmd, "--ready-file", str(ready)])
+        async with asyncio.timeout(30.0):
+            while not ready.exists():
+                assert proc.returncode is None, (self.out / f"{name}.log").read_text()
+                await asyncio.sleep(0.02)
+        return proc
+
     async def start_pair(self, spec: ClosedLoopSpec, port: int, tlog: Path,
                          status: Path) -> asyncio.subprocess.Process:
         """The daemon on udpin ``port``, then, a second later, the simulator sending to it
         (truth log ``truth.csv``); returns the daemon."""
-        gcs = await self.start("gcs", gcs_command(
+        gcs = await self.start_gcs("gcs", gcs_command(
             spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=tlog, status=status,
             record=write_scenario_record(spec, self.out / "record.json")))
-        await asyncio.sleep(1.0)
         await self.start("sim", sim_command(spec, mavlink=f"udpout:127.0.0.1:{port}",
                                             truth_log=self.out / "truth.csv"))
         return gcs
@@ -164,10 +175,9 @@ def test_sigkill_then_restart_resumes_guidance_and_the_tlog_survives(tmp_path: P
     async def main() -> None:
         programs = Programs(tmp_path)
         try:
-            gcs = await programs.start("gcs1", gcs_command(
+            gcs = await programs.start_gcs("gcs1", gcs_command(
                 spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=first, status=status1,
                 record=write_scenario_record(spec, tmp_path / "record.json")))
-            await asyncio.sleep(1.0)
             await programs.start("sim", sim_command(spec, mavlink=f"udpout:127.0.0.1:{port}",
                                                     truth_log=tmp_path / "truth.csv"))
             await _until(lambda: _steps(status1) >= 30, "30 planned steps")
@@ -215,10 +225,9 @@ def test_broker_outage_keeps_mavlink_detections_and_the_client_reconnects(
     async def main() -> None:
         programs = Programs(tmp_path)
         try:
-            await programs.start("gcs", gcs_command(
+            await programs.start_gcs("gcs", gcs_command(
                 spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=tmp_path / "g.tlog",
                 status=status, record=write_scenario_record(spec, tmp_path / "record.json")))
-            await asyncio.sleep(1.0)
             await programs.start("sim", sim_command(spec, mavlink=f"udpout:127.0.0.1:{port}",
                                                     truth_log=tmp_path / "truth.csv"))
             await _until(lambda: counters().get("mqtt_connects", 0) >= 1
@@ -256,10 +265,9 @@ def test_the_simulator_restarts_and_the_daemon_flies_the_new_run(tmp_path: Path)
     async def main() -> None:
         programs = Programs(tmp_path)
         try:
-            await programs.start("gcs", gcs_command(
+            await programs.start_gcs("gcs", gcs_command(
                 spec, mavlink=f"udpin:127.0.0.1:{port}", tlog=tlog, status=status,
                 record=write_scenario_record(spec, tmp_path / "record.json")))
-            await asyncio.sleep(1.0)
             first = await programs.start("sim1", sim_command(
                 dataclasses.replace(spec, duration=600.0), mavlink=f"udpout:127.0.0.1:{port}",
                 truth_log=tmp_path / "truth1.csv"))
