@@ -23,7 +23,7 @@ import pytest
 from gcs.gcs_config import gcs_settings, unprotected_inputs
 from gcs.settings import load_settings
 from tests.conftest import PAHO_REFUSED_TLS
-from tests.gcs.waiting import status_file_until, stop_processes
+from tests.gcs.waiting import status_file_until, stop_processes, terminate
 
 ROOT = Path(__file__).resolve().parents[2]
 WAIT_S = 20.0
@@ -69,12 +69,7 @@ def _mosquitto(conf: Path, port: int) -> Iterator[subprocess.Popen[bytes]]:
             time.sleep(0.05)
         yield proc
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        terminate(proc, grace=5.0)
 
 
 def _client(keys: Path, port: int, user: str | None, *, identifier: str | None = None,

@@ -18,6 +18,7 @@ from pymavlink import mavutil
 
 from gcs.gcs_config import GcsSettings
 from sim_bridge.commands.sim import SimSection
+from tests.gcs.waiting import terminate
 
 PERSENSE = [sys.executable, "-m", "gcs.cli"]
 QGC_PORT, DAEMON_PORT = 14550, 14551
@@ -47,12 +48,7 @@ def _running(argv: list[str], log: Path) -> Iterator[subprocess.Popen[bytes]]:
         try:
             yield proc
         finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            terminate(proc, grace=15.0)
 
 
 def test_qgroundcontrol_s_port_sees_every_vehicle_the_daemon_guides(tmp_path: Path) -> None:

@@ -9,6 +9,7 @@ import contextlib
 import dataclasses
 import json
 import signal
+import subprocess
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -59,6 +60,17 @@ async def status_file_until(path: Path, pred: Callable[[dict[str, Any]], bool], 
                 await asyncio.sleep(0.1)
     except TimeoutError:
         raise AssertionError(f"timed out waiting for the status in {path}") from None
+
+
+def terminate(proc: subprocess.Popen[bytes], *, grace: float = 10.0) -> None:
+    """SIGTERM a process started with ``subprocess.Popen`` and wait up to ``grace`` s for it
+    to exit, killing it if it does not (the synchronous :func:`stop_processes`)."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=grace)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def broker_settings(host: str, port: int) -> tuple[Settings, GcsSettings]:
