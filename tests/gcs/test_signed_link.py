@@ -39,7 +39,7 @@ from sim_bridge.closed_loop_run import (
     sim_command,
     write_scenario_record,
 )
-from tests.gcs.waiting import until
+from tests.gcs.waiting import sim_link_open, until
 
 M = dialect
 SEED = 4
@@ -123,11 +123,7 @@ def forged_run(tmp_path_factory: pytest.TempPathFactory) -> ForgedRun:
     sent_to_gcs = {r: REPEAT * sum(1 for q, _ in to_gcs if q == r) for r, _ in to_gcs}
 
     async def forge(gcs_port: int) -> None:
-        sim_log = out / "sim.log"
-        async with asyncio.timeout(30.0):  # the simulator's udpin socket is open
-            while f"udpin:127.0.0.1:{sim_port} carries" not in (
-                    sim_log.read_text() if sim_log.exists() else ""):
-                await asyncio.sleep(0.02)
+        await sim_link_open(out / "sim.log", sim_port)
         frames = ([["127.0.0.1", sim_port, f.hex()] for _, f in to_sim]
                   + [["127.0.0.1", gcs_port, f.hex()] for _, f in to_gcs])
         plan = out / "frames.json"

@@ -19,6 +19,7 @@ import numpy as np
 
 from gcs.mavlink import MavlinkCodec, MessageReceived, dialect, wall_clock_us
 from sim_bridge.closed_loop_run import ClosedLoopSpec, read_truth_log, run_closed_loop
+from tests.gcs.waiting import sim_link_open
 
 M = dialect
 DURATION = 60.0
@@ -78,11 +79,7 @@ def test_a_uav_forced_down_in_flight_is_dropped_while_the_other_flies_on(
     answers: list[tuple[str, int]] = []
 
     async def operator(_gcs_port: int) -> None:
-        sim_log = out / "sim.log"
-        async with asyncio.timeout(30.0):  # the simulator's udpin socket is open
-            while f"udpin:127.0.0.1:{port} carries" not in (
-                    sim_log.read_text() if sim_log.exists() else ""):
-                await asyncio.sleep(0.02)
+        await sim_link_open(out / "sim.log", port)
         answers.extend(await asyncio.to_thread(_force_disarm, port))
 
     # The simulator must run to its end (exit status 0, or this raises) and the daemon too.

@@ -62,6 +62,18 @@ async def status_file_until(path: Path, pred: Callable[[dict[str, Any]], bool], 
         raise AssertionError(f"timed out waiting for the status in {path}") from None
 
 
+async def sim_link_open(sim_log: Path, port: int, *, timeout: float = 30.0) -> None:
+    """Until ``persense sim`` logs that its ``udpin:127.0.0.1:PORT`` link is open (its log
+    line "udpin:127.0.0.1:PORT carries ..."), so that what is sent to it is heard."""
+    try:
+        async with asyncio.timeout(timeout):
+            while f"udpin:127.0.0.1:{port} carries" not in (
+                    sim_log.read_text() if sim_log.exists() else ""):
+                await asyncio.sleep(0.02)
+    except TimeoutError:
+        raise AssertionError(f"the simulator's udpin port {port} did not open") from None
+
+
 def terminate(proc: subprocess.Popen[bytes], *, grace: float = 10.0) -> None:
     """SIGTERM a process started with ``subprocess.Popen`` and wait up to ``grace`` s for it
     to exit, killing it if it does not (the synchronous :func:`stop_processes`)."""

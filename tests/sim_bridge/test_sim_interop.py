@@ -188,6 +188,24 @@ def test_port_per_vehicle_gives_each_vehicle_its_own_socket() -> None:
                 and p != base + 10]
 
 
+def _read_lines(proc: subprocess.Popen[str], seen: list[str], deadline: float,
+                done: Callable[[], bool], on_line: Callable[[str], None] = lambda _: None
+                ) -> None:
+    """MAVProxy's output lines into ``seen`` until ``done()``, the ``deadline``
+    (time.monotonic) or the end of its output; ``on_line`` sees each as it comes."""
+    assert proc.stdout is not None
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        while time.monotonic() < deadline and not done():
+            if not sel.select(0.2):
+                continue
+            line = proc.stdout.readline()
+            if not line:
+                break
+            seen.append(line.strip())
+            on_line(line)
+
+
 def test_mavproxy_attaches_sees_mode_and_altitude_and_switches_to_guided(
         tmp_path: Path) -> None:
     pytest.importorskip("MAVProxy")
@@ -202,21 +220,16 @@ def test_mavproxy_attaches_sees_mode_and_altitude_and_switches_to_guided(
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                            bufsize=1) as proc):
         assert proc.stdin is not None and proc.stdout is not None
-        deadline = time.monotonic() + 20.0
+        stdin = proc.stdin
+
+        def discovered(line: str) -> None:
+            if line.startswith("Detected vehicle 2:1"):
+                stdin.write("mode GUIDED\n")
+                stdin.flush()
+
         try:
-            with selectors.DefaultSelector() as sel:
-                sel.register(proc.stdout, selectors.EVENT_READ)
-                while (time.monotonic() < deadline
-                       and not any("Mode GUIDED" in s for s in seen)):
-                    if not sel.select(0.2):
-                        continue
-                    line = proc.stdout.readline()
-                    if not line:
-                        break
-                    seen.append(line.strip())
-                    if line.startswith("Detected vehicle 2:1"):
-                        proc.stdin.write("mode GUIDED\n")
-                        proc.stdin.flush()
+            _read_lines(proc, seen, time.monotonic() + 20.0,
+                        lambda: any("Mode GUIDED" in s for s in seen), discovered)
         finally:
             proc.kill()  # MAVProxy does not exit promptly on SIGTERM; nothing left to save
     text = "\n".join(seen)
@@ -292,22 +305,18 @@ def test_mavproxy_fetches_the_parameters_without_a_fence_or_ftp_alarm(tmp_path: 
                            stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                            stderr=subprocess.STDOUT, text=True, bufsize=1) as proc):
         assert proc.stdout is not None
-        deadline = time.monotonic() + 40.0
-        received = None
+        received: float | None = None
+
+        def parameters(line: str) -> None:
+            nonlocal received
+            if received is None and re.match(r"Received \d+ parameters", line):
+                received = time.monotonic()
+
         try:
-            with selectors.DefaultSelector() as sel:
-                sel.register(proc.stdout, selectors.EVENT_READ)
-                # Until five seconds (ten of SYS_STATUS at speed 2) after the parameters.
-                while time.monotonic() < deadline and (
-                        received is None or time.monotonic() - received < 5.0):
-                    if not sel.select(0.2):
-                        continue
-                    line = proc.stdout.readline()
-                    if not line:
-                        break
-                    seen.append(line.strip())
-                    if received is None and re.match(r"Received \d+ parameters", line):
-                        received = time.monotonic()
+            # Until five seconds (ten of SYS_STATUS at speed 2) after the parameters.
+            _read_lines(proc, seen, time.monotonic() + 40.0,
+                        lambda: received is not None and time.monotonic() - received >= 5.0,
+                        parameters)
         finally:
             proc.kill()
     text = "\n".join(seen)
