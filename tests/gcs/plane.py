@@ -26,7 +26,7 @@ class LoopbackPlane:
         self.mav = M.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.parser = M.MAVLink(None)
         self.received: list[Any] = []
-        self.origin = daemon.city.origin
+        self.origin = daemon.station.city.origin
 
     def send(self, msg: Any) -> None:
         self.sock.sendto(msg.pack(self.mav), self.daemon_address)

@@ -376,7 +376,7 @@ def test_an_operator_level_and_planner_outlive_the_simulator_restart(tmp_path: P
 
     async def run() -> None:
         async with GcsDaemon(city, start, gcs, tlog_path=tmp_path / "g.tlog") as daemon:
-            c = daemon.counters
+            c = daemon.station.counters
             vehicle = _Vehicle(daemon)
             serving = asyncio.create_task(vehicle.serve())
             try:
@@ -385,7 +385,7 @@ def test_an_operator_level_and_planner_outlive_the_simulator_restart(tmp_path: P
                     await _until(lambda: c.steps == k, f"step {k}")  # noqa: B023
                 daemon.operator(json.dumps({"cmd": "level", "level": level}))
                 daemon.operator(json.dumps({"cmd": "planner", "planner": planner}))
-                before = daemon.session
+                before = daemon.station.session
                 # A new boot: the clock back to 1 s.
                 vehicle.state(1.0, cx, cy, 100.0)
                 await _until(lambda: c.clock_resets == 1, "the clock reset")
@@ -394,8 +394,8 @@ def test_an_operator_level_and_planner_outlive_the_simulator_restart(tmp_path: P
             finally:
                 serving.cancel()
                 vehicle.sock.close()
-            assert daemon.session is not before  # planning started afresh
-            config = daemon.session.config
+            assert daemon.station.session is not before  # planning started afresh
+            config = daemon.station.session.config
             assert (config.prediction.level, config.guidance.planner) == (level, planner)
             assert (daemon.status()["level"], daemon.status()["planner"]) == (level, planner)
             # Nothing else of the start-up configuration changed.

@@ -31,8 +31,8 @@ async def _fly(daemon: GcsDaemon, plane: LoopbackPlane, *, autopilot: int,
                modes: list[tuple[float, int]], seconds: float) -> None:
     """HEARTBEAT, GLOBAL_POSITION_INT and ATTITUDE at 10 Hz of real time from t = 1 s, in
     the mode of ``modes`` ((from t, custom_mode), in order) at each time."""
-    cx, cy = daemon.fence.centroid
-    w = position_to_wire(daemon.city.origin, cx, cy, 100.0)
+    cx, cy = daemon.station.fence.centroid
+    w = position_to_wire(daemon.station.city.origin, cx, cy, 100.0)
     for i in range(round(seconds * 10)):
         t = 1.0 + 0.1 * i
         mode = [m for start, m in modes if start <= t][-1]
@@ -65,7 +65,7 @@ def test_a_px4_pilot_who_never_gave_the_daemon_offboard_is_left_alone(tmp_path: 
                 offboard = [m for m in plane.received
                             if m.get_type() in ("COMMAND_LONG", "COMMAND_INT")
                             and m.command == M.MAV_CMD_DO_SET_MODE]
-                return len(offboard), daemon.counters.vehicles_taken, held
+                return len(offboard), daemon.station.counters.vehicles_taken, held
             finally:
                 serving.cancel()
                 plane.sock.close()
@@ -98,7 +98,7 @@ def test_a_companion_s_timesync_answer_does_not_hide_an_autopilot_that_refuses(
             try:
                 await _fly(daemon, plane, autopilot=M.MAV_AUTOPILOT_ARDUPILOTMEGA,
                            modes=[(0.0, ARDUPLANE_GUIDED)], seconds=8.0)
-                return daemon.status()["uavs"][0]["uplink"], daemon.counters.uplinks_refused
+                return daemon.status()["uavs"][0]["uplink"], daemon.station.counters.uplinks_refused
             finally:
                 answering.cancel()
                 plane.sock.close()

@@ -20,12 +20,12 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from gcs.daemon import detection_from_json
 from gcs.gcs_config import gcs_settings
 from gcs.inputs import REJECT_REASONS, InputRejected, parse_operator_command
 from gcs.mavlink import MavlinkCodec, MessageReceived, dialect
 from gcs.safety import Geofence
 from gcs.settings import load_settings, read_map_file
+from gcs.station import GroundStation, OperatorCommandError, detection_from_json
 from gcs.vehicles import CameraReport, CueReceived, Fleet
 from planner.errors import ConfigError, MapError
 from planner.geodesy import GeodeticOrigin
@@ -484,10 +484,9 @@ def test_a_mangled_map_file_fails_with_an_error_that_names_the_file(
         assert str(file) in str(exc)
 
 
-def test_a_cue_on_the_operating_area_boundary_is_refused(tmp_path: Path) -> None:
+def test_a_cue_on_the_operating_area_boundary_is_refused() -> None:
     import dataclasses
 
-    from gcs.daemon import GcsDaemon, OperatorCommandError
     from gcs.gcs_config import GeofenceSettings
     from gcs.resolution import position_from_wire
     from gcs.settings import load_map
@@ -502,10 +501,10 @@ def test_a_cue_on_the_operating_area_boundary_is_refused(tmp_path: Path) -> None
                (x, y + 1000.0))
     gcs = dataclasses.replace(gcs_settings(settings), geofence=GeofenceSettings(
         polygon=polygon, margin=0.0))
-    daemon = GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog")
+    station = GroundStation(city, settings.planner, gcs)
     with pytest.raises(OperatorCommandError, match="outside the operating area"):
-        daemon.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": lon}))
-    assert not daemon.session.tracker.initialised
+        station.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": lon}))
+    assert not station.session.tracker.initialised
     _, inside, _ = city.origin.to_geodetic(x + 5.0, y, 0.0)  # 5 m east: inside
-    daemon.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": inside}))
-    assert daemon.session.tracker.initialised
+    station.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": inside}))
+    assert station.session.tracker.initialised

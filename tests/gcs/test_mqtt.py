@@ -246,8 +246,8 @@ def test_no_payload_stops_the_daemon_and_retained_commands_are_ignored(
                                  retain=True)
         async with GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog"
                              ) as daemon:
-            await _until(lambda: daemon.counters.operator_retained == 1)
-            assert not daemon.paused
+            await _until(lambda: daemon.station.counters.operator_retained == 1)
+            assert not daemon.station.paused
             async with aiomqtt.Client(hostname=host, port=port) as client:
                 for hostile in ({"sigma": 1e200}, {"sigma": 1e308}, {"vn": 1e200},
                                 {"ve": 60.0, "vn": 0.0}):
@@ -255,15 +255,15 @@ def test_no_payload_stops_the_daemon_and_retained_commands_are_ignored(
                         {"cmd": "cue", "lat": lat, "lon": lon, **hostile}), qos=1)
                 await client.publish("persense/cmd", json.dumps(
                     {"cmd": "cue", "lat": lat, "lon": lon, "vn": 3.0, "sigma": 20.0}), qos=1)
-                c = daemon.counters
+                c = daemon.station.counters
                 await _until(lambda: c.operator_commands + c.operator_rejected == 5)
             assert (c.operator_rejected, c.operator_commands, c.mqtt_errors) == (4, 1, 0)
-            tracker = daemon.session.tracker
+            tracker = daemon.station.session.tracker
             assert tracker.initialised and tracker.velocity[1] == 3.0
             # The accepted cue is logged, like every other accepted command.
             assert sum("operator cue at" in r.getMessage() for r in caplog.records) == 1
             assert daemon.status()["counters"]["operator_retained"] == 1
-            assert not daemon.paused
+            assert not daemon.station.paused
 
     asyncio.run(main())
 
@@ -373,7 +373,7 @@ def test_an_empty_message_clearing_a_retained_command_is_ignored(
     async def main() -> None:
         async with GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog"
                              ) as daemon:
-            c = daemon.counters
+            c = daemon.station.counters
             await _until(lambda: c.mqtt_connects == 1)
             async with aiomqtt.Client(hostname=host, port=port) as client:
                 # The docs' advice for a command published with retain: clear it with an
@@ -387,6 +387,6 @@ def test_an_empty_message_clearing_a_retained_command_is_ignored(
             await _until(lambda: c.operator_commands == 2)
             assert c.mqtt_cleared == 2
             assert (c.operator_rejected, c.mqtt_rejected, c.mqtt_errors) == (0, {}, 0)
-            assert daemon.session.config.prediction.level == "road"
+            assert daemon.station.session.config.prediction.level == "road"
 
     asyncio.run(main())

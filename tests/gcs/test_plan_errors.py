@@ -145,7 +145,7 @@ def test_an_operator_road_level_on_a_map_without_roads_is_rejected(
 
     async def run() -> None:
         async with GcsDaemon(city, planner, gcs, tlog_path=tmp_path / "g.tlog") as daemon:
-            c = daemon.counters
+            c = daemon.station.counters
             await _until(lambda: c.mqtt_connects == 1, "the MQTT connection")
             async with aiomqtt.Client(hostname=host, port=port) as client:
                 for level in ("road", "all", "none"):
@@ -155,7 +155,7 @@ def test_an_operator_road_level_on_a_map_without_roads_is_rejected(
                 # rejected in the same call.
                 await _until(lambda: c.operator_commands == 3, "three commands handled")
             assert (c.operator_rejected, c.mqtt_errors) == (2, 0)
-            assert daemon.session.config.prediction.level == "none"
+            assert daemon.station.session.config.prediction.level == "none"
             assert daemon.status()["level"] == "none"
 
     asyncio.run(run())
@@ -175,7 +175,7 @@ def test_a_grounded_vehicle_is_held_and_the_airborne_one_is_planned(
     async def run() -> None:
         async with GcsDaemon(city, settings.planner, gcs, tlog_path=tmp_path / "g.tlog"
                              ) as daemon:
-            c = daemon.counters
+            c = daemon.station.counters
             flying, grounded = _Vehicle(daemon, 1), _Vehicle(daemon, 2)
             serving = [asyncio.create_task(v.serve()) for v in (flying, grounded)]
             try:
@@ -186,14 +186,14 @@ def test_a_grounded_vehicle_is_held_and_the_airborne_one_is_planned(
                     flying.state(float(k), cx, cy, 100.0)
                     grounded.state(float(k), cx + 300.0, cy, 0.0)
                     await _until(lambda: c.steps == k, f"planned step {k}")  # noqa: B023
-                    assert daemon._last_plan is not None
-                    assert len(daemon._last_plan.commands) == 1
+                    assert daemon.station.last_plan is not None
+                    assert len(daemon.station.last_plan.commands) == 1
                 # Airborne: planned with vehicle 1 from the next step.
                 for k in (4, 5):
                     flying.state(float(k), cx, cy, 100.0)
                     grounded.state(float(k), cx + 300.0, cy, 110.0)
                     await _until(lambda: c.steps == k, f"planned step {k}")  # noqa: B023
-                    assert len(daemon._last_plan.commands) == 2
+                    assert len(daemon.station.last_plan.commands) == 2
                 await asyncio.sleep(0.2)
             finally:
                 for task in serving:
@@ -257,7 +257,7 @@ def test_detections_while_no_vehicle_can_be_planned_wait_for_the_next_step(
     # from before detection_max_age is dropped and counted.
     async def run() -> None:
         async with _cued_plane(tmp_path) as (daemon, plane, city, cx, cy):
-            c = daemon.counters
+            c = daemon.station.counters
             for k in (0, 1, 2):  # grounded
                 plane.state(float(k), cx, cy, 0.0)
                 _sighting(plane, city, cx + 5.0 * k, cy)
@@ -267,7 +267,7 @@ def test_detections_while_no_vehicle_can_be_planned_wait_for_the_next_step(
             assert c.steps == 0
             plane.state(3.0, cx, cy, 100.0)
             await until(lambda: c.steps == 1, "the first planned step", timeout=WAIT_S)
-            plan = daemon._last_plan
+            plan = daemon.station.last_plan
             assert plan is not None
             # The sightings of t = 1 and 2, fused: the estimate is a fresh fix.
             assert [u.accepted for u in plan.detections] == [True, True]
@@ -282,7 +282,7 @@ def test_detections_during_a_pause_wait_and_expire(tmp_path: Path) -> None:
     # counted as they age, and the step after the resume fuses the last two.
     async def run() -> None:
         async with _cued_plane(tmp_path) as (daemon, plane, city, cx, cy):
-            c = daemon.counters
+            c = daemon.station.counters
             daemon.pause()
             for k in range(8):
                 plane.state(float(k), cx, cy, 100.0)
@@ -293,9 +293,9 @@ def test_detections_during_a_pause_wait_and_expire(tmp_path: Path) -> None:
             assert (c.steps, c.detections_expired) == (0, 6)
             daemon.resume()
             plane.state(8.0, cx, cy, 100.0)
-            await until(lambda: daemon._last_plan is not None
-                        and daemon._last_plan.t == 8.0, "the step of t = 8", timeout=WAIT_S)
-            plan = daemon._last_plan
+            await until(lambda: daemon.station.last_plan is not None
+                        and daemon.station.last_plan.t == 8.0, "the step of t = 8", timeout=WAIT_S)
+            plan = daemon.station.last_plan
             # The kept sightings were fused (the first step after the resume may be
             # t = 7 or 8): the estimate is a fix of then, not the cue of t = 0.
             assert plan.estimate is not None and plan.estimate.t >= 7.0

@@ -41,7 +41,7 @@ async def _run(tmp_path: Path, offset_ms: int) -> dict[str, object]:
         planes = [LoopbackPlane(daemon, sysid) for sysid in (1, 2)]
         serving = [asyncio.create_task(p.serve()) for p in planes]
         try:
-            cx, cy = daemon.fence.centroid
+            cx, cy = daemon.station.fence.centroid
             lat, lon, _ = city.origin.to_geodetic(cx, cy, 0.0)
             daemon.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": lon}))
             plat, plon, _ = city.origin.to_geodetic(cx + 600.0, cy, 0.0)
@@ -61,7 +61,7 @@ async def _run(tmp_path: Path, offset_ms: int) -> dict[str, object]:
                     p.send(M.MAVLink_camera_tracking_geo_status_message(
                         M.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, target.lat_e7, target.lon_e7,
                         0.0, 3.0, *([nan] * 8), 0))
-                await until(lambda k=k: daemon.counters.steps >= k, f"step {k}", timeout=10)
+                await until(lambda k=k: daemon.station.counters.steps >= k, f"step {k}", timeout=10)
             await until(lambda: daemon.status()["track"] is not None, "a track")
             status = daemon.status()
         finally:

@@ -216,11 +216,12 @@ def test_a_frame_accepted_on_one_daemon_link_is_refused_on_the_other(tmp_path: P
             link_a, link_b = (tuple(a)[:2] for a in daemon.local_addresses)
             captured = codec.encode(_plane_heartbeat(12), now_us=wall_clock_us())  # LOITER
             sock.sendto(captured, link_a)
-            await until(lambda: 1 in daemon.fleet.vehicles, "vehicle 1 discovered")
+            await until(lambda: 1 in daemon.station.fleet.vehicles, "vehicle 1 discovered")
             for _ in range(3):
                 sock.sendto(codec.encode(_plane_heartbeat(15), now_us=wall_clock_us()), link_a)
                 await asyncio.sleep(0.05)
-            await until(lambda: daemon.fleet.vehicles[1].custom_mode == 15, "GUIDED reported")
+            await until(lambda: daemon.station.fleet.vehicles[1].custom_mode == 15,
+                        "GUIDED reported")
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as attacker:
                 attacker.sendto(captured, link_b)
             stats_b = daemon._links[1]
@@ -229,7 +230,7 @@ def test_a_frame_accepted_on_one_daemon_link_is_refused_on_the_other(tmp_path: P
             counters = daemon.status()["counters"]
             assert counters["packets_rejected_by_reason"] == {"replayed": 1}
             assert stats_b.stats.codec.messages_received == 0
-            assert daemon.fleet.vehicles[1].custom_mode == 15  # still GUIDED
+            assert daemon.station.fleet.vehicles[1].custom_mode == 15  # still GUIDED
 
     with sock:
         asyncio.run(run())
