@@ -61,6 +61,7 @@ __all__ = [
     "CommandRequest",
     "GuidanceOutput",
     "Profile",
+    "command_message",
     "point_ahead",
     "profile_for",
     "safe_mode",
@@ -124,6 +125,26 @@ class CommandRequest:
     y: int = 0
     z: float = 0.0
     reason: str = ""
+
+
+def command_message(request: CommandRequest, target_system: int, target_component: int,
+                    confirmation: int = 0) -> Any:
+    """``request`` as the COMMAND_LONG (or COMMAND_INT) message to ``target_system``'s
+    ``target_component``; missing parameters are 0, ``confirmation`` counts the resends
+    (MAVLink "Command Protocol"; COMMAND_INT has none)."""
+    if request.as_int:
+        params = _padded(request.params, 4)
+        return M.MAVLink_command_int_message(target_system, target_component, request.frame,
+                                             request.command, 0, 0, *params, request.x,
+                                             request.y, request.z)
+    return M.MAVLink_command_long_message(target_system, target_component, request.command,
+                                          confirmation, *_padded(request.params, 7))
+
+
+def _padded(params: tuple[float, ...], count: int) -> list[float]:
+    if len(params) > count:
+        raise ValueError(f"at most {count} command parameters, got {len(params)}")
+    return [float(p) for p in params] + [0.0] * (count - len(params))
 
 
 def set_mode_request(profile: Profile, custom_mode: int, reason: str) -> CommandRequest:

@@ -1,10 +1,8 @@
 """What MAVLink's wire types do to the numbers the planner sees, in one place.
 
-The daemon decodes positions, headings and detections from MAVLink fields with the
-``*_from_wire`` functions here; the in-process campaign, run with
-``run_scenario(..., mavlink_resolution=True)``, passes its exact values through the same
-``*_to_wire`` then ``*_from_wire`` pair, so that both paths give the planner the very same
-floats. Wire types (MAVLink common.xml):
+The ground station decodes positions, headings and detections from MAVLink fields with the
+``*_from_wire`` functions here, and the simulator encodes them with the ``*_to_wire`` ones.
+Wire types (MAVLink common.xml):
 
 - GLOBAL_POSITION_INT, CAMERA_TRACKING_GEO_STATUS, FOLLOW_TARGET: ``lat``/``lon`` int32 degE7
   (about 1.1 cm); GLOBAL_POSITION_INT ``relative_alt`` int32 mm;
@@ -22,14 +20,10 @@ import struct
 from dataclasses import dataclass
 
 from planner.geodesy import GeodeticOrigin
-from planner.kinematics import UavState
-from planner.tracking import Detection
 
 __all__ = [
     "TargetCue",
     "WirePosition",
-    "cue_at_wire_resolution",
-    "detection_at_wire_resolution",
     "f32",
     "heading_from_attitude_yaw",
     "heading_to_attitude_yaw",
@@ -38,7 +32,6 @@ __all__ = [
     "position_to_wire",
     "roll_quaternion",
     "seconds_from_ms",
-    "uav_state_at_wire_resolution",
 ]
 
 _F32 = struct.Struct("<f")
@@ -133,38 +126,3 @@ class TargetCue:
     vx: float
     vy: float
     sigma: float
-
-
-def cue_at_wire_resolution(origin: GeodeticOrigin, cue: TargetCue) -> TargetCue:
-    """``cue`` as it arrives in a FOLLOW_TARGET: degE7 lat/lon, float32 NED velocity and σ²."""
-    lat, lon, _ = origin.to_geodetic(cue.x, cue.y, 0.0)
-    lat_e7, lon_e7 = round(float(lat) * 1e7), round(float(lon) * 1e7)
-    x, y, _ = position_from_wire(origin, lat_e7, lon_e7, 0)
-    return TargetCue(
-        t=seconds_from_ms(ms_from_seconds(cue.t)), x=x, y=y, vx=f32(cue.vx), vy=f32(cue.vy),
-        sigma=math.sqrt(f32(cue.sigma * cue.sigma)),
-    )
-
-
-def uav_state_at_wire_resolution(
-    origin: GeodeticOrigin, *, system_id: int, x: float, y: float, z: float, psi: float,
-    speed: float,
-) -> UavState:
-    """The UavState the daemon builds from GLOBAL_POSITION_INT, ATTITUDE and VFR_HUD for a
-    vehicle truly at (x, y, z) with heading ψ and airspeed ``speed``."""
-    wire = position_to_wire(origin, x, y, z)
-    wx, wy, wz = position_from_wire(origin, wire.lat_e7, wire.lon_e7, wire.relative_alt_mm)
-    return UavState(uav_id=system_id, x=wx, y=wy, z=wz,
-                    psi=heading_from_attitude_yaw(heading_to_attitude_yaw(psi)),
-                    speed=f32(speed))
-
-
-def detection_at_wire_resolution(
-    origin: GeodeticOrigin, *, t: float, x: float, y: float, sigma: float, system_id: int,
-) -> Detection:
-    """The Detection the daemon builds from a CAMERA_TRACKING_GEO_STATUS reporting the
-    ground point (x, y) with ``h_acc = sigma`` in the frame of vehicles' time ``t``."""
-    lat, lon, _ = origin.to_geodetic(x, y, 0.0)
-    wx, wy, _ = position_from_wire(origin, round(float(lat) * 1e7), round(float(lon) * 1e7), 0)
-    return Detection(t=seconds_from_ms(ms_from_seconds(t)), x=wx, y=wy, sigma=f32(sigma),
-                     source=system_id)

@@ -114,7 +114,7 @@ class Evaluation:
     whoever drives the scenario: the ground station never runs the target simulator.
     """
 
-    seed: int
+    seed: int | np.random.SeedSequence
 
 
 class OperatorCommandError(PlannerError, ValueError):

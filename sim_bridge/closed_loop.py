@@ -1,8 +1,11 @@
 """The in-process closed loop: true target, simulated UAVs and cameras, one planner session.
 
-This is the fast path for Monte Carlo campaigns (no MAVLink). Truth and knowledge stay
-separate: the planner only ever sees noisy detections, produced when a UAV's camera has line
-of sight within range (the planner's own Eq. 45 model, evaluated on the true positions).
+This is the fast path for Monte Carlo campaigns: no MAVLink and no ground-station policy, the
+planner's commands flown as they are. Truth and knowledge stay separate: the planner only
+ever sees noisy detections, produced when a UAV's camera has line of sight within range (the
+planner's own Eq. 45 model, evaluated on the true positions). The same scenario through the
+ground station's policy and the MAVLink wire is :func:`sim_bridge.memory_loop.run_in_memory`
+(in one process) or ``persense sim`` with ``persense gcs`` (two).
 """
 
 from __future__ import annotations
@@ -15,14 +18,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from gcs.resolution import (
-    TargetCue,
-    cue_at_wire_resolution,
-    detection_at_wire_resolution,
-    roll_quaternion,
-    uav_state_at_wire_resolution,
-)
-from gcs.safety import Geofence
 from gcs.settings import ScenarioSpec
 from planner.behaviour import Passage
 from planner.citymap import CityMap
@@ -34,7 +29,6 @@ from planner.session import PlannerSession
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel
 
-from .mavlink_vehicle import roll_from_attitude_target
 from .target import (
     TargetSimulator,
     TargetState,
@@ -186,8 +180,6 @@ def run_scenario(
     predictor: Predictor | None = None,
     record_trace: bool = False,
     snapshot_step: int | None = None,
-    mavlink_resolution: bool = False,
-    envelope: Geofence | None = None,
     truth: TargetTruth | None = None,
 ) -> ScenarioResult:
     """Fly one scenario in lockstep at ΔT = ``config.dt``.
@@ -195,16 +187,6 @@ def run_scenario(
     Common random numbers: the target's trajectory, the UAVs' initial states and the
     detection noise come from streams spawned off ``seed`` that do not depend on the planner
     or the information level, so the levels of one scenario face the same target.
-
-    With ``mavlink_resolution``, every number crosses the MAVLink wire types as it does in
-    the closed loop of ``persense sim`` and ``persense gcs`` (gcs.resolution): the cue as
-    FOLLOW_TARGET, UAV states as GLOBAL_POSITION_INT / ATTITUDE / VFR_HUD, detections as
-    CAMERA_TRACKING_GEO_STATUS, and each bank as SET_ATTITUDE_TARGET's float32 quaternion
-    decoded into ArduPlane's integer centidegrees; UAV ids are system ids (i + 1). The same
-    seed then gives that closed loop's trajectory.
-
-    With ``envelope``, every planned command passes ``Geofence.check_command`` as the
-    daemon passes it (``GcsDaemon._step``), and the replacement is what is flown.
 
     ``truth``: the target of this scenario already driven (:func:`simulate_target` of the
     same city, spec, seed and ΔT), shared by the runs of one scenario; the outcome is the
@@ -228,12 +210,7 @@ def run_scenario(
     session = PlannerSession(city, config, seed=planner_ss, initial_record=truth.record,
                              visibility=vis_model, predictor=predictor)
     t0 = truth_states[0]
-    wire = _WireResolution(city) if mavlink_resolution else None
-    if wire is not None:
-        cue = wire.cue(t0.x, t0.y, t0.vx, t0.vy, config.sensor.sigma)
-        session.cue(cue.t, (cue.x, cue.y), (cue.vx, cue.vy), sigma=cue.sigma)
-    else:
-        session.cue(0.0, (t0.x, t0.y), (t0.vx, t0.vy), sigma=config.sensor.sigma)
+    session.cue(0.0, (t0.x, t0.y), (t0.vx, t0.vy), sigma=config.sensor.sigma)
     uav_rng = np.random.default_rng(uav_ss)
     vehicles = [FixedWing(s, vp) for s in initial_uav_states(np.array([t0.x, t0.y]), spec,
                                                              config, uav_rng)]
@@ -268,9 +245,6 @@ def run_scenario(
         ]
         uavs = [UavState(uav_id=i, x=s.x, y=s.y, z=s.z, psi=s.psi, speed=vp.airspeed)
                 for i, s in enumerate(states)]
-        if wire is not None:
-            detections = [wire.detection(d) for d in detections]
-            uavs = [wire.uav(u) for u in uavs]
         started = time.perf_counter()
         plan = session.step(t, uavs, detections)
         plan_s[k] = time.perf_counter() - started
@@ -285,13 +259,7 @@ def run_scenario(
             trace[k] = [*row, float(seen.any())]
         for i, veh in enumerate(vehicles):
             if plan.commands:  # without a track the vehicles hold their last bank command
-                bank = plan.commands[i].bank_angle
-                if envelope is not None:
-                    here = states[i]
-                    bank = envelope.check_command(x=here.x, y=here.y, psi=here.psi, bank=bank,
-                                                  path=plan.commands[i].path,
-                                                  speed=uavs[i].speed, dt=config.dt).bank
-                veh.set_bank(wire.bank(bank) if wire is not None else bank)
+                veh.set_bank(plan.commands[i].bank_angle)
             veh.advance(config.dt)
     cols = trace_columns(n)
     return ScenarioResult(
@@ -301,28 +269,3 @@ def run_scenario(
         trace={c: trace[:, j] for j, c in enumerate(cols)} if trace is not None else None,
         snapshot=snapshot,
     )
-
-
-class _WireResolution:
-    """``run_scenario(mavlink_resolution=True)``: the daemon's decoders (gcs.resolution) on
-    the simulator's encodings, and ArduPlane's decoding of the roll (as the simulator's
-    autopilot does it)."""
-
-    def __init__(self, city: CityMap) -> None:
-        self.origin = city.origin
-
-    def cue(self, x: float, y: float, vx: float, vy: float, sigma: float) -> TargetCue:
-        return cue_at_wire_resolution(self.origin, TargetCue(t=0.0, x=x, y=y, vx=vx, vy=vy,
-                                                             sigma=sigma))
-
-    def uav(self, u: UavState) -> UavState:
-        return uav_state_at_wire_resolution(self.origin, system_id=u.uav_id + 1, x=u.x, y=u.y,
-                                            z=u.z, psi=u.psi, speed=u.speed)
-
-    def detection(self, d: Detection) -> Detection:
-        return detection_at_wire_resolution(self.origin, t=d.t, x=d.x, y=d.y, sigma=d.sigma,
-                                            system_id=d.source + 1)
-
-    @staticmethod
-    def bank(phi: float) -> float:
-        return roll_from_attitude_target(roll_quaternion(phi))

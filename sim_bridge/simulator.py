@@ -99,7 +99,7 @@ class SimConfig:
 
     n_uavs: int = 2
     behaviour: str = "traffic_rules"
-    seed: int = 1
+    seed: int | np.random.SeedSequence = 1
     autopilot: Autopilot = Autopilot.ARDUPILOT
     lockstep: bool = False
     initial_mode: int | None = None

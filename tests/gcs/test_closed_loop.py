@@ -26,6 +26,8 @@ from sim_bridge.closed_loop_run import (
     sim_command,
 )
 
+from .in_memory import in_memory_run
+
 SEED = 3
 
 
@@ -36,22 +38,40 @@ def short_run(tmp_path_factory: pytest.TempPathFactory) -> ClosedLoopResult:
     return asyncio.run(run_closed_loop(spec, out, timeout_s=120.0))
 
 
-def test_lockstep_closed_loop_equals_the_in_process_campaign(short_run: ClosedLoopResult) -> None:
+def test_lockstep_closed_loop_equals_the_in_memory_loop(short_run: ClosedLoopResult) -> None:
+    inproc = in_memory_run(SEED, 60.0)
+    truth = read_truth_log(short_run.truth_log)
+    assert short_run.steps == inproc.steps == 60 and inproc.lockstep_timeouts == 0
+    # Same seed, map and target, the same two cores (the simulator's and the ground
+    # station's), the same wire frames between them: the same trajectory, bit for bit.
+    for column in trace_columns(2):
+        np.testing.assert_array_equal(truth[column], inproc.truth[column], err_msg=column)
+    assert short_run.visibility == inproc.visibility_ratio
+    # The same policy decided the same: every counter but the transport's.
+    mine, theirs = inproc.status["counters"], short_run.final_status["counters"]
+    for name in ("steps", "steps_short", "detections_mavlink", "replacements",
+                 "detections_accepted", "track_resets", "vehicles_taken", "plan_errors"):
+        assert mine[name] == theirs[name], name
+    assert theirs["steps"] == 60 and theirs["replacements"] == 0
+    assert short_run.final_status["latency_ms"]["samples"] == 60
+
+
+def test_the_in_memory_loop_flies_the_in_process_campaign_s_trajectory() -> None:
+    # The campaign's fast path (no MAVLink, no ground-station policy) on the same scenario
+    # draws from the same seed streams: the same target throughout, the UAVs starting alike
+    # (the wire's rounding then lets the two trajectories part).
     s = load_settings(None)
     city = load_map(s.map)
     spec = dataclasses.replace(s.scenario, duration=60.0)
-    inproc = run_scenario(city, s.planner, spec, np.random.SeedSequence(SEED), vehicle=s.vehicle,
-                          record_trace=True, mavlink_resolution=True)
-    truth = read_truth_log(short_run.truth_log)
-    assert inproc.trace is not None and short_run.steps == inproc.steps == 60
-    # Same seed, map and target, the same planner session on the same wire-resolution
-    # inputs: the same trajectory, bit for bit, hence the same visibility ratio.
-    for column in trace_columns(2):
-        np.testing.assert_array_equal(truth[column], inproc.trace[column], err_msg=column)
-    assert short_run.visibility == inproc.visibility_ratio
-    status = short_run.final_status
-    assert status["counters"]["steps"] == 60 and status["counters"]["replacements"] == 0
-    assert status["latency_ms"]["samples"] == 60
+    fast = run_scenario(city, s.planner, spec, np.random.SeedSequence(SEED), vehicle=s.vehicle,
+                        record_trace=True)
+    wire = in_memory_run(SEED, 60.0)
+    assert fast.trace is not None
+    for column in ("target_x", "target_y"):
+        np.testing.assert_array_equal(fast.trace[column], wire.truth[column], err_msg=column)
+    for column in ("uav0_x", "uav0_y", "uav1_x", "uav1_y"):
+        np.testing.assert_allclose(fast.trace[column][:3], wire.truth[column][:3], atol=0.05)
+
 
 
 def test_a_run_ends_clean_with_every_uav_left_in_loiter(short_run: ClosedLoopResult) -> None:

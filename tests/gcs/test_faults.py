@@ -27,7 +27,7 @@ from gcs.daemon import GcsDaemon
 from gcs.gcs_config import gcs_settings
 from gcs.mavlink import dialect, read_tlog
 from gcs.settings import load_map, load_settings
-from sim_bridge.closed_loop import run_scenario, trace_columns
+from sim_bridge.closed_loop import trace_columns
 from sim_bridge.closed_loop_run import (
     ClosedLoopSpec,
     gcs_command,
@@ -39,6 +39,8 @@ from sim_bridge.closed_loop_run import (
 from tests.conftest import Broker
 from tests.gcs.plane import LoopbackPlane as _Vehicle
 from tests.gcs.waiting import stop_processes, until
+
+from .in_memory import in_memory_run
 
 M = dialect
 WAIT_S = 30.0
@@ -129,12 +131,7 @@ def _steps(path: Path) -> int:
 
 
 def _in_process(seed: int, duration: float) -> Any:
-    s = load_settings(None)
-    spec = dataclasses.replace(s.scenario, duration=duration)
-    run = run_scenario(load_map(s.map), s.planner, spec, np.random.SeedSequence(seed),
-                       vehicle=s.vehicle, record_trace=True, mavlink_resolution=True)
-    assert run.trace is not None
-    return run.trace
+    return in_memory_run(seed, duration).truth
 
 
 def test_sigterm_leaves_every_uav_in_loiter_and_flushes_the_logs(tmp_path: Path) -> None:

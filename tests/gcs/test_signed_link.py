@@ -12,7 +12,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
-import functools
 import json
 import math
 import os
@@ -29,7 +28,7 @@ from gcs.daemon import GcsDaemon
 from gcs.gcs_config import SigningSettings, gcs_settings
 from gcs.mavlink import MavlinkCodec, SigningConfig, dialect, key_from_passphrase, wall_clock_us
 from gcs.settings import load_map, load_settings
-from sim_bridge.closed_loop import run_scenario, trace_columns
+from sim_bridge.closed_loop import trace_columns
 from sim_bridge.closed_loop_run import (
     ClosedLoopResult,
     ClosedLoopSpec,
@@ -40,6 +39,8 @@ from sim_bridge.closed_loop_run import (
     write_scenario_record,
 )
 from tests.gcs.waiting import sim_link_open, until
+
+from .in_memory import in_memory_run
 
 M = dialect
 SEED = 4
@@ -140,14 +141,8 @@ def forged_run(tmp_path_factory: pytest.TempPathFactory) -> ForgedRun:
     return ForgedRun(result, sent_to_sim, sent_to_gcs, (out / "sim.log").read_text())
 
 
-@functools.cache
 def _in_process_truth(duration: float) -> Any:
-    s = load_settings(None)
-    spec = dataclasses.replace(s.scenario, duration=duration)
-    run = run_scenario(load_map(s.map), s.planner, spec, np.random.SeedSequence(SEED),
-                       vehicle=s.vehicle, record_trace=True, mavlink_resolution=True)
-    assert run.trace is not None
-    return run.trace
+    return in_memory_run(SEED, duration).truth
 
 
 def test_forged_mode_and_attitude_commands_to_the_vehicles_change_nothing(
