@@ -17,16 +17,21 @@ CHAIN = ("planner", "gcs", "sim_bridge")
 ALLOWED = {name: set(CHAIN[: i + 1]) for i, name in enumerate(CHAIN)}
 
 
-def project_imports(path: Path) -> set[str]:
-    """The top-level project packages ``path`` imports, at module level or inside a
-    function (a lazy import is an import all the same)."""
+def imported_modules(path: Path) -> set[str]:
+    """The top-level modules ``path`` imports, at module level or inside a function (a lazy
+    import is an import all the same)."""
     names: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
         if isinstance(node, ast.Import):
             names.update(alias.name.split(".")[0] for alias in node.names)
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names.add(node.module.split(".")[0])
-    return names & set(CHAIN)
+    return names
+
+
+def project_imports(path: Path) -> set[str]:
+    """The top-level project packages ``path`` imports."""
+    return imported_modules(path) & set(CHAIN)
 
 
 @pytest.mark.parametrize("package", CHAIN)
@@ -66,3 +71,22 @@ def test_every_subcommand_is_an_entry_point_of_the_project() -> None:
         package = module.split(".")[0]
         assert package in CHAIN and (ROOT / Path(*module.split("."))).with_suffix(".py").is_file()
         assert name in ("gcs", "keys") or package == "sim_bridge", name
+
+
+# The cores: state machines and policy with bytes, messages and times in and out. The shells
+# (gcs/daemon.py, sim_bridge/sim_shell.py, the commands) are the only ones that may touch
+# the event loop, a socket, a file or a clock.
+SANS_IO = ("gcs/station.py", "gcs/vehicles.py", "gcs/guidance_out.py", "gcs/safety.py",
+           "gcs/resolution.py", "gcs/inputs.py", "gcs/mavlink/codec.py",
+           "gcs/mavlink/commands.py", "sim_bridge/simulator.py",
+           "sim_bridge/mavlink_vehicle.py", "sim_bridge/memory_loop.py")
+IO = frozenset({"asyncio", "socket", "selectors", "threading", "subprocess", "os", "time",
+                "datetime", "aiomqtt", "pathlib", "shutil", "tempfile", "random"})
+
+
+@pytest.mark.parametrize("module", SANS_IO)
+def test_a_core_imports_no_event_loop_socket_file_or_clock(module: str) -> None:
+    # run_in_memory measures the station's work per step (a benchmark figure, never an
+    # input of the loop): time's perf_counter is its one clock.
+    allowed = {"time"} if module == "sim_bridge/memory_loop.py" else set()
+    assert imported_modules(ROOT / module) & IO - allowed == set()
