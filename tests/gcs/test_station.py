@@ -89,6 +89,15 @@ def _cue(station: GroundStation) -> None:
     station.operator(json.dumps({"cmd": "cue", "lat": lat, "lon": lon}))
 
 
+def _two_flying(world: tuple[Any, Any, Any]) -> tuple[GroundStation, _Plane, _Plane]:
+    """A station with a cue and vehicles 1 and 2 heard in GUIDED at t = 1 s."""
+    station = _station(world)
+    a, b = _Plane(station, 1), _Plane(station, 2)
+    _cue(station)
+    _fly(station, [a, b], 1.0)
+    return station, a, b
+
+
 def _setpoints(actions: list[Any], sysid: int) -> list[Any]:
     return [m for a in actions if isinstance(a, SendMessages) and a.system_id == sysid
             for m in a.messages if m.get_type() == "SET_ATTITUDE_TARGET"]
@@ -105,10 +114,7 @@ def test_a_new_vehicle_is_greeted_and_set_up(world: tuple[Any, Any, Any]) -> Non
 
 
 def test_a_step_waits_for_every_vehicle_then_answers_both(world: tuple[Any, Any, Any]) -> None:
-    station = _station(world)
-    a, b = _Plane(station, 1), _Plane(station, 2)
-    _cue(station)
-    _fly(station, [a, b], 1.0)
+    station, a, b = _two_flying(world)
     a.report(2.0)
     assert not any(isinstance(x, StepPlanned) for x in station.actions_to_do())
     b.report(2.0)
@@ -136,10 +142,7 @@ def test_a_missing_vehicle_is_waited_for_only_the_step_grace(
 
 
 def test_a_mode_change_nobody_asked_for_is_a_take_over(world: tuple[Any, Any, Any]) -> None:
-    station = _station(world)
-    a, b = _Plane(station, 1), _Plane(station, 2)
-    _cue(station)
-    _fly(station, [a, b], 1.0)
+    station, a, b = _two_flying(world)
     _fly(station, [a, b], 2.0)
     a.report(3.0, mode=LOITER)  # a pilot, a second ground station
     b.report(3.0)
@@ -159,10 +162,7 @@ def test_a_mode_change_nobody_asked_for_is_a_take_over(world: tuple[Any, Any, An
 
 def test_pause_asks_every_vehicle_for_loiter_and_stops_planning(
         world: tuple[Any, Any, Any]) -> None:
-    station = _station(world)
-    a, b = _Plane(station, 1), _Plane(station, 2)
-    _cue(station)
-    _fly(station, [a, b], 1.0)
+    station, a, b = _two_flying(world)
     station.operator(json.dumps({"cmd": "pause"}))
     (leave,) = [x for x in station.actions_to_do() if isinstance(x, LeaveSafe)]
     assert sorted(sysid for sysid, _, _ in leave.requests) == [1, 2]
@@ -176,10 +176,7 @@ def test_pause_asks_every_vehicle_for_loiter_and_stops_planning(
 
 def test_a_vehicle_on_the_ground_is_held_and_the_other_planned(
         world: tuple[Any, Any, Any]) -> None:
-    station = _station(world)
-    a, b = _Plane(station, 1), _Plane(station, 2)
-    _cue(station)
-    _fly(station, [a, b], 1.0)
+    station, a, b = _two_flying(world)
     a.report(2.0, z=0.0)
     b.report(2.0)
     actions = station.actions_to_do()
@@ -190,10 +187,7 @@ def test_a_vehicle_on_the_ground_is_held_and_the_other_planned(
 
 
 def test_a_silent_vehicle_is_lost_and_the_other_flies_on(world: tuple[Any, Any, Any]) -> None:
-    station = _station(world)
-    a, b = _Plane(station, 1), _Plane(station, 2)
-    _cue(station)
-    _fly(station, [a, b], 1.0)
+    station, a, b = _two_flying(world)
     t = 1.0
     for _ in range(6):  # vehicle 1 silent from t = 1
         t += 1.0
