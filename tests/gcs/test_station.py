@@ -187,7 +187,7 @@ def test_a_vehicle_on_the_ground_is_held_and_the_other_planned(
 
 
 def test_a_silent_vehicle_is_lost_and_the_other_flies_on(world: tuple[Any, Any, Any]) -> None:
-    station, a, b = _two_flying(world)
+    station, _, b = _two_flying(world)
     t = 1.0
     for _ in range(6):  # vehicle 1 silent from t = 1
         t += 1.0
