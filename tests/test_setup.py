@@ -7,6 +7,7 @@ import os
 import re
 import shutil
 import subprocess
+import tempfile
 import tomllib
 from pathlib import Path
 
@@ -80,9 +81,10 @@ def test_the_build_lock_satisfies_the_build_system() -> None:
     assert "pip" in build
 
 
-def run_script(*args: str, user: str | None = None) -> subprocess.CompletedProcess[str]:
+def run_script(*args: str, user: str | None = None,
+               script: Path = SCRIPT) -> subprocess.CompletedProcess[str]:
     prefix = ["runuser", "-u", user, "--"] if user else []
-    return subprocess.run([*prefix, "bash", str(SCRIPT), *args], capture_output=True,
+    return subprocess.run([*prefix, "bash", str(script), *args], capture_output=True,
                           text=True, timeout=60, stdin=subprocess.DEVNULL,
                           env={"PATH": "/usr/sbin:/usr/bin:/sbin:/bin"}, check=False)
 
@@ -95,10 +97,15 @@ def test_nothing_is_installed_when_every_program_is_there(tmp_path: Path) -> Non
 
 @pytest.mark.skipif(os.geteuid() != 0 or shutil.which("runuser") is None,
                     reason="needs root to run the script as an unprivileged user")
-def test_a_user_who_cannot_install_is_told_in_one_line_what_to_install(tmp_path: Path) -> None:
-    tmp_path.chmod(0o777)
-    ran = run_script(str(tmp_path / "apt.log"), "persense-missing=/nonexistent/bin/x",
-                     user="nobody")
+def test_a_user_who_cannot_install_is_told_in_one_line_what_to_install() -> None:
+    # The script and its log in a directory the unprivileged user can reach: the checkout
+    # and pytest's temporary directories may sit below ones only root may enter.
+    with tempfile.TemporaryDirectory(prefix="persense-setup-") as shared:
+        Path(shared).chmod(0o777)
+        script = Path(shared) / SCRIPT.name
+        shutil.copy(SCRIPT, script)
+        ran = run_script(str(Path(shared) / "apt.log"), "persense-missing=/nonexistent/bin/x",
+                         user="nobody", script=script)
     assert ran.returncode == 1
     lines = ran.stderr.splitlines()
     assert len(lines) == 1, ran.stderr
