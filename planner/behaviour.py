@@ -6,8 +6,10 @@ the four behavioural patterns of paper section 4.1.2 (Eq. 33-38).
 :func:`pattern_accuracies` measures how well the record matches each pattern, as the
 :class:`~planner.patterns.PatternAccuracies` the prediction consumes (Eq. 30-32).
 
-Frame: x east, y north, metres; speeds m/s. Cardinal directions 0 N, 1 E, 2 S, 3 W (the order
-of the paper's d_M). Manoeuvres are Eq. 22's: 0 straight, 1 U-turn, 2 right, 3 left.
+Frame: x east, y north, metres; speeds m/s; headings and bearings in degrees from north,
+clockwise. Manoeuvres are Eq. 22's: 0 straight, 1 U-turn, 2 right, 3 left, the class of the
+turn angle between the heading on arrival and the bearing of the road left by
+(:func:`planner.citymap.manoeuvre_class`).
 docs/behaviour.md gives every choice made where the paper leaves room, with its reason.
 """
 
@@ -16,14 +18,14 @@ from __future__ import annotations
 import itertools
 import math
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .citymap import CityMap, cardinal_of
+from .citymap import LEFT, RIGHT, STRAIGHT, UTURN, CityMap, manoeuvre_class, turn_angle
 from .config import PredictionParams, TargetParams
 from .errors import PlannerError
 from .patterns import PatternAccuracies
@@ -51,11 +53,9 @@ __all__ = [
 
 Float = NDArray[np.float64]
 
-STRAIGHT = 0
-UTURN = 1
 # "Turnings" (Eq. 37, 38) are right and left turns. A U-turn is not one: the paper keeps it a
 # manoeuvre apart (Eq. 21, 22) with its own speed limit V2 (section 4.1.1).
-TURNINGS = (2, 3)
+TURNINGS = (RIGHT, LEFT)
 
 
 class BehaviourError(PlannerError, ValueError):
@@ -70,13 +70,12 @@ class BehaviourError(PlannerError, ValueError):
         return f"invalid behaviour record: {self.what}: {self.reason}"
 
 
-def manoeuvre_of(entry_dir: int, exit_dir: int) -> int:
-    """Eq. 22's manoeuvre for a passage arriving heading ``entry_dir``, leaving ``exit_dir``.
-
-    Same direction 0 (straight), opposite 1 (U-turn), one step clockwise 2 (right), one step
-    counter-clockwise 3 (left); directions are cardinal indices 0 N, 1 E, 2 S, 3 W.
-    """
-    return (0, 2, 1, 3)[(exit_dir - entry_dir) % 4]
+def manoeuvre_of(entry_heading: float, exit_heading: float) -> int:
+    """Eq. 22's manoeuvre for a passage arriving at ``entry_heading``, leaving by a road of
+    bearing ``exit_heading`` (degrees): the class of the turn angle between them
+    (:func:`planner.citymap.manoeuvre_class`; on a grid the same heading is 0 straight, the
+    opposite 1 U-turn, 90° clockwise 2 right, 90° counter-clockwise 3 left)."""
+    return manoeuvre_class(turn_angle(entry_heading, exit_heading))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -86,10 +85,11 @@ class Passage:
     Attributes:
         t: time of the closest approach to the intersection's centre, s.
         node: row index of the intersection in the map's node arrays.
-        entry_dir: cardinal direction of travel when arriving (0 N, 1 E, 2 S, 3 W).
-        exit_dir: cardinal direction of the road it left by.
+        entry_heading: heading of travel when arriving, degrees in [0, 360) from north
+            (the bearing of the arrival road's last piece, driven towards the node).
+        exit_heading: bearing of the road it left by (its first piece), degrees in [0, 360).
         manoeuvre: Eq. 22 (0 straight, 1 U-turn, 2 right, 3 left); must agree with the pair
-            of directions (:func:`manoeuvre_of`).
+            of headings (:func:`manoeuvre_of`).
         approach_speed: cruise speed on the approach (the highest over the last ~100 m), m/s.
         speed_at_node: lowest speed in the intersection, m/s.
         decelerated: the target slowed down materially on the approach (by at least 10 % of
@@ -97,14 +97,14 @@ class Passage:
         legal: the exit was allowed by d_M (paper section 3.2).
 
     Raises:
-        BehaviourError: a direction or manoeuvre out of range or inconsistent, a negative
+        BehaviourError: a heading or manoeuvre out of range or inconsistent, a negative
             node, or a speed or time that is not a finite number (speeds >= 0).
     """
 
     t: float
     node: int
-    entry_dir: int
-    exit_dir: int
+    entry_heading: float
+    exit_heading: float
     manoeuvre: int
     approach_speed: float
     speed_at_node: float
@@ -112,16 +112,19 @@ class Passage:
     legal: bool
 
     def __post_init__(self) -> None:
-        for name in ("entry_dir", "exit_dir", "manoeuvre"):
+        for name in ("entry_heading", "exit_heading"):
             value = getattr(self, name)
-            if value not in (0, 1, 2, 3):
-                raise BehaviourError(f"passage.{name}", f"must be 0..3, not {value!r}")
-        expected = manoeuvre_of(self.entry_dir, self.exit_dir)
+            if not (math.isfinite(value) and 0.0 <= value < 360.0):
+                raise BehaviourError(f"passage.{name}",
+                                     f"must be a bearing in [0, 360) degrees, not {value!r}")
+        if self.manoeuvre not in (0, 1, 2, 3):
+            raise BehaviourError("passage.manoeuvre", f"must be 0..3, not {self.manoeuvre!r}")
+        expected = manoeuvre_of(self.entry_heading, self.exit_heading)
         if self.manoeuvre != expected:
             raise BehaviourError(
                 "passage.manoeuvre",
-                f"{self.manoeuvre} disagrees with entry {self.entry_dir} -> exit "
-                f"{self.exit_dir} (Eq. 22 gives {expected})",
+                f"{self.manoeuvre} disagrees with entry {self.entry_heading:g}° -> exit "
+                f"{self.exit_heading:g}° (Eq. 22 gives {expected})",
             )
         if self.node < 0:
             raise BehaviourError("passage.node", f"must be >= 0, not {self.node}")
@@ -137,7 +140,8 @@ MAX_RECORD_PASSAGES = 10_000
 """The most passages an initial behavioural record file may hold (section 6 uses 10)."""
 
 _PASSAGE_TYPES: dict[str, tuple[type, ...]] = {
-    "t": (int, float), "node": (int,), "entry_dir": (int,), "exit_dir": (int,),
+    "t": (int, float), "node": (int,), "entry_heading": (int, float),
+    "exit_heading": (int, float),
     "manoeuvre": (int,), "approach_speed": (int, float), "speed_at_node": (int, float),
     "decelerated": (bool,), "legal": (bool,),
 }
@@ -184,8 +188,9 @@ def passages_from_json(doc: Any) -> tuple[Passage, ...]:
                     raise BehaviourError(f"{where}.{name}", "does not fit a float") from None
         try:
             out.append(Passage(
-                t=float(item["t"]), node=item["node"], entry_dir=item["entry_dir"],
-                exit_dir=item["exit_dir"], manoeuvre=item["manoeuvre"],
+                t=float(item["t"]), node=item["node"],
+                entry_heading=float(item["entry_heading"]),
+                exit_heading=float(item["exit_heading"]), manoeuvre=item["manoeuvre"],
                 approach_speed=float(item["approach_speed"]),
                 speed_at_node=float(item["speed_at_node"]),
                 decelerated=item["decelerated"], legal=item["legal"]))
@@ -282,7 +287,8 @@ def shortest_path_route(
 
 
 def shortest_path_run(
-    passages: tuple[Passage, ...], road_distance: Float, node_xy: Float, *, tol: float = 1.0
+    passages: tuple[Passage, ...], road_distance: Float, node_xy: Float, *, tol: float = 1.0,
+    leg_length: Callable[[Passage, Passage], float] | None = None,
 ) -> tuple[int | None, int]:
     """The current shortest-route run: its origin and how many legs it has.
 
@@ -297,6 +303,9 @@ def shortest_path_run(
     accuracy of 1 that cuts every other exit to 5 %. A run of several legs that is exactly a
     shortest route is evidence a random target rarely produces.
 
+    ``leg_length(prev, cur)`` gives the length driven from one passage to the next, m
+    (default: the straight distance between the two nodes, a straight road's length).
+
     Returns:
         (origin node or None without passages, legs in the current run).
     """
@@ -306,7 +315,8 @@ def shortest_path_run(
     driven = 0.0
     legs = 0
     for prev, cur in itertools.pairwise(passages):
-        leg = float(np.hypot(*(node_xy[cur.node] - node_xy[prev.node])))
+        leg = (float(np.hypot(*(node_xy[cur.node] - node_xy[prev.node])))
+               if leg_length is None else leg_length(prev, cur))
         if abs(road_distance[origin, cur.node] - (driven + leg)) <= tol:
             driven += leg
             legs += 1
@@ -385,7 +395,8 @@ def record_measures(
     traffic = traffic_rules_accuracy(passages, gamma=params.gamma, restricted=restricted)
     if params.shortest_path_min_legs > 0:
         # Ours: Cond_SP needs a run of that many legs that is exactly a shortest route.
-        origin, legs = shortest_path_run(passages, roads.road_distance, roads.node_xy)
+        origin, legs = shortest_path_run(passages, roads.road_distance, roads.node_xy,
+                                         leg_length=lambda a, b: _leg_length(a, b, city))
         cond_sp = legs >= params.shortest_path_min_legs
     else:  # the paper's Eq. 34 as written
         origin, cond_sp = shortest_path_route(passages, roads.road_distance)
@@ -462,19 +473,45 @@ def pattern_accuracies(
     )
 
 
+def _leg_length(prev: Passage, cur: Passage, city: CityMap) -> float:
+    """m driven from ``prev`` to ``cur``: the length of the road ``prev`` left by when it
+    leads to ``cur``'s node, else (and on a straight road) the distance between the nodes."""
+    roads = city.roads
+    chord = float(np.hypot(*(roads.node_xy[cur.node] - roads.node_xy[prev.node])))
+    slot = roads.exit_slot(prev.node, prev.exit_heading)
+    seg = int(roads.exit_segment[prev.node, slot])
+    if seg < 0 or not roads.segments[seg].points or roads.exit_node[prev.node, slot] != cur.node:
+        return chord
+    return float(roads.seg_length[seg])
+
+
 def _driving_back(
     last: Passage, position: Float | None, velocity: Float, city: CityMap
 ) -> bool:
     """Eq. 34 between passages: on the road it left ``last`` by (within one road width of
     its centreline, room for the estimate's error; assumed when ``position`` is None), the
     target drives back towards that node (a mid-block U-turn), which brings it nearer the
-    route's origin."""
+    route's origin. On a polyline, "back" is against the road's direction on the piece
+    nearest the estimate (its first piece without a position)."""
     roads = city.roads
-    seg = int(roads.exit_segment[last.node, last.exit_dir])
+    slot = roads.exit_slot(last.node, last.exit_heading)
+    seg = int(roads.exit_segment[last.node, slot])
     if seg < 0:
         return False
+    if roads.segments[seg].points:
+        forward = roads.seg_nodes[seg, 0] == last.node  # the road leaves by its start
+        q = (roads.nearest_piece(seg, float(position[0]), float(position[1]))
+             if position is not None else
+             int(roads.seg_first_piece[seg]) + (0 if forward else len(roads.segments[seg].points)))
+        a = roads.piece_a[q]
+        ab = roads.piece_b[q] - a
+        if position is not None:
+            u = float(np.clip((position - a) @ ab / float(ab @ ab), 0.0, 1.0))
+            if float(np.hypot(*(position - a - u * ab))) > roads.seg_width[seg]:
+                return False
+        return float(velocity @ (ab if forward else -ab)) < 0.0
     a = roads.node_xy[last.node]
-    ab = roads.node_xy[roads.exit_node[last.node, last.exit_dir]] - a
+    ab = roads.node_xy[roads.exit_node[last.node, slot]] - a
     if position is not None:
         u = float(np.clip((position - a) @ ab / float(ab @ ab), 0.0, 1.0))
         if float(np.hypot(*(position - a - u * ab))) > roads.seg_width[seg]:
@@ -491,7 +528,7 @@ class _Visit:
     """The intersection the track is in now (mutable, owned by one PassageDetector)."""
 
     node: int
-    entry_dir: int | None  # None: the track began here, arriving from an unknown road
+    entry_heading: float | None  # None: the track began here, arriving from an unknown road
     approach_speed: float
     t_closest: float
     d_closest: float
@@ -587,10 +624,20 @@ class PassageDetector:
             shortest = float(roads.seg_length.min()) if len(roads.segments) else 0.0
             max_gap = shortest / float(target.v_max)
         self._max_gap = float(max_gap)
-        # (M, 4, 2) unit vector of each exit road, NaN where the node has none.
+        # (M, K, 2) unit vector of each exit road's first piece, NaN where the node has none.
         far = roads.exit_node
-        vec = self._xy[np.maximum(far, 0)] - self._xy[:, None]
+        if roads.is_straight:
+            vec = self._xy[np.maximum(far, 0)] - self._xy[:, None]
+        else:
+            d = np.maximum(roads.exit_directed, 0)
+            seg, back = d >> 1, (d & 1) == 1
+            first = roads.seg_first_piece[seg]
+            last = first + np.array([len(s.points) for s in roads.segments],
+                                    dtype=np.int64)[seg]
+            q = np.where(back, last, first)
+            vec = np.where(back[..., None], -1.0, 1.0) * (roads.piece_b[q] - roads.piece_a[q])
         vec = np.where((far >= 0)[..., None], vec, np.nan)
+        self._bearing: Float = roads.exit_bearing
         norm = np.linalg.norm(vec, axis=-1, keepdims=True)
         self._exit_unit: Float = vec / np.where(norm > 0, norm, np.nan)
         self._last: tuple[float, Float, float] | None = None  # t, position, speed
@@ -658,19 +705,23 @@ class PassageDetector:
             if speed >= self._v3:
                 back = self._road_towards(n, -v)
                 if float(self._exit_unit[n, back] @ (-v / speed)) >= math.sqrt(0.5):
-                    entry = (back + 2) % 4
+                    entry = self._arrival_heading(n, back)
             self._visit = _Visit(
                 n, entry, speed, t, float(d[n]), speed, [speed], speed < self._v3
             )
         self._last = (t, p, speed)
 
     def _road_towards(self, node: int, direction: Float) -> int:
-        """Cardinal index of the node's road nearest in bearing to ``direction``."""
+        """Exit slot of the node's road nearest in bearing to ``direction``."""
         norm = float(np.hypot(direction[0], direction[1]))
         cos = self._exit_unit[node] @ (direction / norm if norm > 0 else direction)
         if np.all(np.isnan(cos)):
-            return cardinal_of(float(direction[0]), float(direction[1]))
+            return 0
         return int(np.nanargmax(cos))
+
+    def _arrival_heading(self, node: int, slot: int) -> float:
+        """Heading of a target arriving at ``node`` by the road of exit ``slot``, degrees."""
+        return (float(self._bearing[node, slot]) + 180.0) % 360.0
 
     def _remember(self, speed: float, position: Float) -> None:
         """Keep the samples of the last ``approach_length`` metres driven (and one more)."""
@@ -684,7 +735,7 @@ class PassageDetector:
                 visit.near_speeds.append(speed)
             visit.stopped |= d <= self._exit_radius and speed < self._v3
 
-    def _enter(self, node: int, entry: int, t: float, d: float, speed: float) -> None:
+    def _enter(self, node: int, entry: float, t: float, d: float, speed: float) -> None:
         """Open a visit: the approach speed, and whether the final approach stopped."""
         start = self._length - self._approach_length
         window = [(length, s) for length, s, _ in self._recent if length >= start]
@@ -724,7 +775,7 @@ class PassageDetector:
                 continue
             if visit is not None:  # reached the next intersection before leaving this one
                 self._finish(visit, self._road_towards(visit.node, closest[n] - xy[visit.node]))
-            entry = (self._road_towards(node, p0 - xy[node]) + 2) % 4
+            entry = self._arrival_heading(node, self._road_towards(node, p0 - xy[node]))
             self._enter(node, entry, t_n, float(dist[n]), speed_n)
         visit = self._visit
         if visit is None:
@@ -746,10 +797,11 @@ class PassageDetector:
         shared = np.intersect1d(roads.seg_nodes[segs[0]], roads.seg_nodes[segs[1]])
         return np.asarray(shared[:1], dtype=np.int64)
 
-    def _finish(self, visit: _Visit, exit_dir: int) -> None:
+    def _finish(self, visit: _Visit, exit_slot: int) -> None:
         self._visit = None
-        if visit.entry_dir is None:
+        if visit.entry_heading is None:
             return
+        exit_heading = float(self._bearing[visit.node, exit_slot])
         at_node = float(np.median(visit.near_speeds)) if visit.near_speeds else (
             visit.speed_closest
         )
@@ -757,13 +809,13 @@ class PassageDetector:
             Passage(
                 t=visit.t_closest,
                 node=visit.node,
-                entry_dir=visit.entry_dir,
-                exit_dir=exit_dir,
-                manoeuvre=manoeuvre_of(visit.entry_dir, exit_dir),
+                entry_heading=visit.entry_heading,
+                exit_heading=exit_heading,
+                manoeuvre=manoeuvre_of(visit.entry_heading, exit_heading),
                 approach_speed=visit.approach_speed,
                 speed_at_node=at_node,
                 decelerated=visit.stopped
                 or at_node < (1.0 - self._decel_fraction) * visit.approach_speed,
-                legal=bool(self._roads.allowed[visit.node, exit_dir]),
+                legal=bool(self._roads.allowed[visit.node, exit_slot]),
             )
         )

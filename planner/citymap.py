@@ -1,17 +1,20 @@
 """The city model of paper section 3.2: building prisms, a one-way road network and cells.
 
-Frame: x east, y north, metres (see :mod:`planner.geodesy`). Cardinal directions are indexed
-as the paper's d_M vector is ordered: 0 = N, 1 = E, 2 = S, 3 = W.
+Frame: x east, y north, metres (see :mod:`planner.geodesy`); bearings in degrees from north,
+clockwise (Eq. 9's ψ).
 
-Every segment joins two intersections and leaves each of them in one cardinal direction (its
-bearing rounded to the nearest of N, E, S, W); an intersection has at most one segment per
-cardinal direction. That is what gives the paper's manoeuvres (straight, U-turn, right, left;
-Eq. 21) a meaning at every intersection of any map, not only of a Manhattan grid.
+The road network is general: an intersection may have any number of roads, and a road
+(segment) is a polyline. The paper's manoeuvres (straight, U-turn, right, left; Eq. 21-22)
+come from a grid; here they are classes of the turn angle between the heading on arrival
+and the bearing of the exit's first piece (:func:`manoeuvre_class`), which on a grid are
+exactly the paper's. Cardinal directions (0 = N, 1 = E, 2 = S, 3 = W, the order of the
+paper's d_M vector) remain only for the map format's optional ``d``.
 """
 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -27,15 +30,26 @@ from .geodesy import GeodeticOrigin
 __all__ = [
     "CARDINALS",
     "DIRECTION_VECTORS",
+    "LEFT",
+    "MANOEUVRES",
     "MAX_CELLS",
+    "MIN_EXIT_SEPARATION",
+    "RIGHT",
+    "STRAIGHT",
+    "STRAIGHT_BAND",
+    "UTURN",
+    "UTURN_BAND",
     "Building",
     "CellGrid",
     "CityMap",
     "Intersection",
     "RoadNetwork",
     "Segment",
+    "bearing_of",
     "cardinal_of",
     "check_road_ids",
+    "manoeuvre_class",
+    "turn_angle",
 ]
 
 Float = NDArray[np.float64]
@@ -92,13 +106,15 @@ class Intersection:
 
 @dataclass(frozen=True)
 class Segment:
-    """A straight road between two intersections.
+    """A road between two intersections: a polyline from ``start`` to ``end``.
 
     Attributes:
         id: unique id.
         start, end: intersection ids.
         width: road width, m.
         oneway: when true, traffic may only drive from ``start`` to ``end``.
+        points: the polyline's interior vertices ((x, y), m, map frame), in order from
+            ``start`` to ``end``, the two intersections excluded; empty for a straight road.
     """
 
     id: int
@@ -106,18 +122,71 @@ class Segment:
     end: int
     width: float
     oneway: bool = False
+    points: tuple[tuple[float, float], ...] = ()
+
+
+# Manoeuvres, the random variable X of Eq. 22, as classes of the turn angle.
+STRAIGHT, UTURN, RIGHT, LEFT = 0, 1, 2, 3
+MANOEUVRES = ("straight", "U-turn", "right", "left")
+STRAIGHT_BAND = 45.0
+"""|turn| <= this is straight, degrees."""
+UTURN_BAND = 135.0
+"""|turn| >= this is a U-turn, degrees; between the two bands right (turn > 0) or left."""
+MIN_EXIT_SEPARATION = 1.0
+"""Two roads leaving one intersection less than this apart in bearing (degrees) overlap
+there: the map is refused (docs/map-format.md)."""
+
+
+def bearing_of(dx: float, dy: float) -> float:
+    """Bearing of the vector (dx, dy), degrees in [0, 360), from north clockwise (Eq. 9's ψ)."""
+    return math.degrees(math.atan2(dx, dy)) % 360.0
+
+
+def turn_angle(heading: float, bearing: float) -> float:
+    """The turn from travelling at ``heading`` to leaving at ``bearing``, degrees in
+    [-180, 180): positive clockwise (to the right), ±180 back the way it came."""
+    return (bearing - heading + 180.0) % 360.0 - 180.0
+
+
+def manoeuvre_class(turn: float) -> int:
+    """Eq. 22's manoeuvre of a turn of ``turn`` degrees (:func:`turn_angle`).
+
+    The paper's manoeuvres come from a grid, where every turn is 0, ±90 or 180°. On any road
+    network a turn belongs to the manoeuvre nearest in angle: straight for |turn| <= 45°,
+    U-turn for |turn| >= 135°, else right (turn > 0, clockwise) or left. These are the
+    bands of the nearest grid manoeuvre, so a grid drawn slightly askew keeps its classes.
+    """
+    a = round(abs(turn), 6)  # a band's edge holds against rounding in the bearings
+    if a <= STRAIGHT_BAND:
+        return STRAIGHT
+    if a >= UTURN_BAND:
+        return UTURN
+    return RIGHT if turn > 0.0 else LEFT
 
 
 @dataclass(frozen=True, eq=False)
 class RoadNetwork:
     """Intersections and segments, with the arrays that routing and prediction index into.
 
-    Arrays (built once, read-only), with M intersections and S segments:
+    A segment's polyline is cut into straight *pieces* (one per pair of consecutive
+    vertices; a straight segment is one piece). A *directed segment* d = 2·k + 0 drives
+    segment k from its start to its end, d = 2·k + 1 back. An intersection's *exits* are the
+    directed segments that leave it, in ascending bearing of their first piece (on a grid:
+    N, E, S, W, the order of the paper's d_M).
+
+    Arrays (built once, read-only), with M intersections, S segments, Q pieces and K the
+    largest number of exits of an intersection:
         node_xy: (M, 2) intersection positions, m.
-        exit_segment: (M, 4) segment leaving node m towards N, E, S, W, or -1.
-        exit_node: (M, 4) node at the far end of that segment, or -1.
-        allowed: (M, 4) the paper's d_M: an exit exists and traffic rules allow it.
-        seg_length: (S,) m. seg_width: (S,) m.
+        exit_segment: (M, K) segment of each exit, or -1.
+        exit_node: (M, K) node at the far end of that exit, or -1.
+        exit_bearing: (M, K) bearing of the exit's first piece, degrees, NaN where none.
+        exit_directed: (M, K) directed segment of the exit, or -1.
+        allowed: (M, K) the paper's d_M: an exit exists and traffic rules allow it.
+        turn_exit: (2S, K) the exits (slots of the to-node) a target arriving by directed
+            segment d may leave by, in manoeuvre order (straight, U-turn, right, left), by
+            turn angle within a manoeuvre; -1 pads.
+        turn_class: (2S, K) the manoeuvre of each (Eq. 22, :func:`manoeuvre_class`), -1 pads.
+        seg_length: (S,) m along the polyline. seg_width: (S,) m.
         road_distance: (M, M) shortest legal driving distance (Dijkstra on the directed graph).
     """
 
@@ -137,12 +206,81 @@ class RoadNetwork:
     def seg_nodes(self) -> Int:
         """(S, 2) row indices of each segment's start and end."""
         idx = self.index_of
-        return np.array([[idx[s.start], idx[s.end]] for s in self.segments], dtype=np.int64)
+        return np.array([[idx[s.start], idx[s.end]] for s in self.segments],
+                        dtype=np.int64).reshape(-1, 2)
+
+    @cached_property
+    def is_straight(self) -> bool:
+        """Every segment is one straight piece (as on a grid)."""
+        return not any(s.points for s in self.segments)
+
+    def seg_polyline(self, k: int) -> Float:
+        """(P, 2) vertices of segment k from its start to its end, both included, m."""
+        a, b = self.seg_nodes[k]
+        inner = np.asarray(self.segments[k].points, dtype=float).reshape(-1, 2)
+        return np.concatenate([self.node_xy[a][None], inner, self.node_xy[b][None]])
+
+    @cached_property
+    def _pieces(self) -> tuple[Float, Float, Int, Int, Float, Float]:
+        """Piece start (Q, 2) and end (Q, 2), m; segment of each piece (Q,); each segment's
+        first piece (S,); length of each piece (Q,) and its distance from its segment's
+        start (Q,), m."""
+        if self.is_straight:
+            ends = self.node_xy[self.seg_nodes] if self.segments else np.zeros((0, 2, 2))
+            a, b = ends[:, 0], ends[:, 1]
+            seg = np.arange(len(self.segments), dtype=np.int64)
+            first = seg.copy()
+        else:
+            lines = [self.seg_polyline(k) for k in range(len(self.segments))]
+            a = np.concatenate([p[:-1] for p in lines])
+            b = np.concatenate([p[1:] for p in lines])
+            counts = np.array([len(p) - 1 for p in lines], dtype=np.int64)
+            seg = np.repeat(np.arange(len(lines), dtype=np.int64), counts)
+            first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        length = np.asarray(np.linalg.norm(b - a, axis=1), dtype=float)
+        if self.is_straight:
+            s0 = np.zeros(len(seg))
+        else:
+            start = np.cumsum(length) - length  # from the first segment's start
+            s0 = start - start[first][seg]
+        out = (a, b, seg, first, length, s0)
+        for arr in out:
+            arr.setflags(write=False)
+        return out
+
+    @property
+    def piece_a(self) -> Float:
+        return self._pieces[0]
+
+    @property
+    def piece_b(self) -> Float:
+        return self._pieces[1]
+
+    @property
+    def piece_seg(self) -> Int:
+        return self._pieces[2]
+
+    @property
+    def seg_first_piece(self) -> Int:
+        return self._pieces[3]
+
+    @property
+    def piece_length(self) -> Float:
+        return self._pieces[4]
+
+    @property
+    def piece_s0(self) -> Float:
+        """(Q,) distance along its segment from the segment's start to the piece's start, m."""
+        return self._pieces[5]
 
     @cached_property
     def seg_length(self) -> Float:
-        ends = self.node_xy[self.seg_nodes]
-        return np.asarray(np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1), dtype=float)
+        length = self.piece_length
+        if self.is_straight:
+            return length
+        out = np.add.reduceat(length, self.seg_first_piece) if len(length) else length
+        out.setflags(write=False)
+        return np.asarray(out, dtype=float)
 
     @cached_property
     def seg_width(self) -> Float:
@@ -153,29 +291,65 @@ class RoadNetwork:
         return np.array([s.oneway for s in self.segments], dtype=bool)
 
     @cached_property
-    def _exits(self) -> tuple[Int, Int, Bool]:
-        m = len(self.intersections)
-        exit_segment = np.full((m, 4), -1, dtype=np.int64)
-        exit_node = np.full((m, 4), -1, dtype=np.int64)
-        allowed = np.zeros((m, 4), dtype=bool)
-        xy = self.node_xy
-        for k, seg in enumerate(self.segments):
-            a, b = self.seg_nodes[k]
-            for here, there, legal in ((a, b, True), (b, a, not seg.oneway)):
-                d = cardinal_of(*(xy[there] - xy[here]))
-                if exit_segment[here, d] >= 0:
-                    other = int(exit_segment[here, d])
-                    raise MapError(
-                        f"segments[{k}]",
-                        f"leaves intersection {self.intersections[here].id} towards "
-                        f"{CARDINALS[d]}, as segments[{other}] does already",
-                    )
-                exit_segment[here, d] = k
-                exit_node[here, d] = there
-                allowed[here, d] = legal
-        for arr in (exit_segment, exit_node, allowed):
+    def directed_bearings(self) -> tuple[Float, Float]:
+        """(2S,) bearing of each directed segment where it leaves its from-node (its first
+        piece) and where it reaches its to-node (its last piece), degrees."""
+        a, b, _, first = self.piece_a, self.piece_b, self.piece_seg, self.seg_first_piece
+        last = np.append(first[1:], len(a)) - 1
+        n = len(self.segments)
+        depart = np.empty(2 * n)
+        arrive = np.empty(2 * n)
+        for k in range(n):
+            f, g = int(first[k]), int(last[k])
+            fwd_first = b[f] - a[f]
+            fwd_last = b[g] - a[g]
+            depart[2 * k] = bearing_of(float(fwd_first[0]), float(fwd_first[1]))
+            arrive[2 * k] = bearing_of(float(fwd_last[0]), float(fwd_last[1]))
+            depart[2 * k + 1] = bearing_of(float(-fwd_last[0]), float(-fwd_last[1]))
+            arrive[2 * k + 1] = bearing_of(float(-fwd_first[0]), float(-fwd_first[1]))
+        for arr in (depart, arrive):
             arr.setflags(write=False)
-        return exit_segment, exit_node, allowed
+        return depart, arrive
+
+    @cached_property
+    def _exits(self) -> tuple[Int, Int, Bool, Float, Int]:
+        m = len(self.intersections)
+        depart, _ = self.directed_bearings
+        leaving: list[list[tuple[float, int]]] = [[] for _ in range(m)]
+        for k in range(len(self.segments)):
+            a, b = self.seg_nodes[k]
+            leaving[int(a)].append((float(depart[2 * k]), 2 * k))
+            leaving[int(b)].append((float(depart[2 * k + 1]), 2 * k + 1))
+        width = max((len(x) for x in leaving), default=0)
+        width = max(width, 1)
+        exit_segment = np.full((m, width), -1, dtype=np.int64)
+        exit_node = np.full((m, width), -1, dtype=np.int64)
+        allowed = np.zeros((m, width), dtype=bool)
+        bearing = np.full((m, width), np.nan)
+        directed = np.full((m, width), -1, dtype=np.int64)
+        for here, items in enumerate(leaving):
+            items.sort()
+            for (b1, d1), (b2, d2) in itertools.combinations(items, 2):
+                gap = abs(turn_angle(b1, b2))
+                if gap < MIN_EXIT_SEPARATION:
+                    raise MapError(
+                        f"segments[{d2 >> 1}]",
+                        f"leaves intersection {self.intersections[here].id} at bearing "
+                        f"{b2:.6g}°, {gap:.3g}° from segments[{d1 >> 1}] (at {b1:.6g}°): "
+                        f"roads leaving one intersection must be at least "
+                        f"{MIN_EXIT_SEPARATION:g}° apart",
+                    )
+            for slot, (b, d) in enumerate(items):
+                k = d >> 1
+                exit_segment[here, slot] = k
+                exit_node[here, slot] = self.seg_nodes[k, 1 - (d & 1)]
+                allowed[here, slot] = (d & 1) == 0 or not self.segments[k].oneway
+                bearing[here, slot] = b
+                directed[here, slot] = d
+        out = (exit_segment, exit_node, allowed, bearing, directed)
+        for arr in out:
+            arr.setflags(write=False)
+        return out
 
     @property
     def exit_segment(self) -> Int:
@@ -188,6 +362,64 @@ class RoadNetwork:
     @property
     def allowed(self) -> Bool:
         return self._exits[2]
+
+    @property
+    def exit_bearing(self) -> Float:
+        return self._exits[3]
+
+    @property
+    def exit_directed(self) -> Int:
+        return self._exits[4]
+
+    def exit_slot(self, node: int, bearing: float) -> int:
+        """The slot of ``node``'s exit nearest in bearing to ``bearing`` (degrees)."""
+        gaps = [abs(turn_angle(bearing, float(b))) if b == b else math.inf
+                for b in self.exit_bearing[node]]
+        return int(np.argmin(gaps))
+
+    def directed_slot(self, d: int) -> int:
+        """The exit slot, at its from-node, of directed segment ``d``."""
+        node = int(self.seg_nodes[d >> 1, d & 1])
+        return int(np.flatnonzero(self.exit_directed[node] == d)[0])
+
+    @cached_property
+    def _turns(self) -> tuple[Int, Int, Float]:
+        n_dir = 2 * len(self.segments)
+        width = self.exit_segment.shape[1]
+        exit_slot = np.full((n_dir, width), -1, dtype=np.int64)
+        cls = np.full((n_dir, width), -1, dtype=np.int64)
+        angle = np.full((n_dir, width), np.nan)
+        _, arrive = self.directed_bearings
+        for d in range(n_dir):
+            node = int(self.seg_nodes[d >> 1, 1 - (d & 1)])
+            rows = []
+            for slot in range(width):
+                if self.exit_segment[node, slot] < 0:
+                    continue
+                turn = turn_angle(float(arrive[d]), float(self.exit_bearing[node, slot]))
+                if self.exit_directed[node, slot] == d ^ 1:
+                    turn = -180.0  # back the way it came, whatever the rounding
+                rows.append((manoeuvre_class(turn), abs(turn), turn, slot))
+            rows.sort()
+            for j, (c, _, turn, slot) in enumerate(rows):
+                exit_slot[d, j], cls[d, j], angle[d, j] = slot, c, turn
+        out = (exit_slot, cls, angle)
+        for arr in out:
+            arr.setflags(write=False)
+        return out
+
+    @property
+    def turn_exit(self) -> Int:
+        return self._turns[0]
+
+    @property
+    def turn_class(self) -> Int:
+        return self._turns[1]
+
+    @property
+    def turn_angle_deg(self) -> Float:
+        """(2S, K) the turn angle of each entry of :attr:`turn_exit`, degrees."""
+        return self._turns[2]
 
     def directed_graph(self, *, obey_oneway: bool = True) -> csr_matrix:
         """(M, M) sparse matrix of drivable moves weighted by segment length, m."""
@@ -231,19 +463,18 @@ class RoadNetwork:
 
     @cached_property
     def _centrelines(self) -> tuple[Float, Float, Float, Float, Float]:
-        """(S,) segment start x and y, start -> end vector x and y, and its squared length
+        """(Q,) piece start x and y, start -> end vector x and y, and its squared length
         (at least 1e-12), m: the constant part of point_to_segment_distance."""
-        ends = self.node_xy[self.seg_nodes]  # (S, 2, 2)
-        a = ends[:, 0]
-        ab = ends[:, 1] - ends[:, 0]
+        a = self.piece_a
+        ab = self.piece_b - self.piece_a
         denom = np.maximum(np.sum(ab * ab, axis=-1), 1e-12)
         out = (a[:, 0].copy(), a[:, 1].copy(), ab[:, 0].copy(), ab[:, 1].copy(), denom)
         for arr in out:
             arr.setflags(write=False)
         return out
 
-    def point_to_segment_distance(self, points: Float) -> Float:
-        """(P, S) distance from each point (P, 2) to each segment's centreline, m."""
+    def point_to_piece_distance(self, points: Float) -> Float:
+        """(P, Q) distance from each point (P, 2) to each straight piece, m."""
         ax, ay, abx, aby, denom = self._centrelines
         px, py = points[:, 0:1], points[:, 1:2]  # (P, 1)
         # The nearest point a + t·ab, t = clip((p − a)·ab / |ab|², 0, 1), coordinate by
@@ -254,16 +485,38 @@ class RoadNetwork:
         dy = py - (ay + t * aby)
         return np.asarray(np.sqrt(dx * dx + dy * dy), dtype=float)
 
-    def distances_from(self, x: float, y: float) -> Float:
-        """(S,) distance from the point (x, y), m, to each segment's centreline: row 0 of
-        :meth:`point_to_segment_distance` for that point (the same operations on (S,)
-        arrays)."""
+    def point_to_segment_distance(self, points: Float) -> Float:
+        """(P, S) distance from each point (P, 2) to each segment's centreline, m."""
+        dist = self.point_to_piece_distance(points)
+        if self.is_straight:
+            return dist
+        return np.asarray(np.minimum.reduceat(dist, self.seg_first_piece, axis=1))
+
+    def piece_distances_from(self, x: float, y: float) -> Float:
+        """(Q,) distance from the point (x, y), m, to each piece."""
         ax, ay, abx, aby, denom = self._centrelines
         t = ((x - ax) * abx + (y - ay) * aby) / denom
         t = np.minimum(np.maximum(t, 0.0), 1.0)
         dx = x - (ax + t * abx)
         dy = y - (ay + t * aby)
         return np.asarray(np.sqrt(dx * dx + dy * dy), dtype=float)
+
+    def distances_from(self, x: float, y: float) -> Float:
+        """(S,) distance from the point (x, y), m, to each segment's centreline: row 0 of
+        :meth:`point_to_segment_distance` for that point (the same operations on (S,)
+        arrays)."""
+        dist = self.piece_distances_from(x, y)
+        if self.is_straight:
+            return dist
+        return np.asarray(np.minimum.reduceat(dist, self.seg_first_piece))
+
+    def nearest_piece(self, seg: int, x: float, y: float) -> int:
+        """The piece of segment ``seg`` nearest to (x, y) (the first of equals)."""
+        first = int(self.seg_first_piece[seg])
+        if self.is_straight:
+            return first
+        end = first + len(self.segments[seg].points) + 1
+        return first + int(np.argmin(self.piece_distances_from(x, y)[first:end]))
 
 
 def check_road_ids(
@@ -387,11 +640,11 @@ class CityMap:
         """Assemble a map and derive its cell grid: the grid covers every building and road.
 
         A cell is a road cell when its centre lies on a road (within half a segment's width
-        of its centreline). Validation of the parts is :func:`planner.mapformat.validate_map`'s.
+        of its polyline). Validation of the parts is :func:`planner.mapformat.validate_map`'s.
         """
         check_road_ids(intersections, segments)
         roads = RoadNetwork(intersections, segments)
-        pts = [roads.node_xy] + [b.footprint for b in buildings]
+        pts = [roads.node_xy, roads.piece_a] + [b.footprint for b in buildings]
         allpts = np.concatenate([p for p in pts if len(p)], axis=0)
         pad = float(roads.seg_width.max(initial=0.0)) / 2.0
         lo = allpts.min(axis=0) - pad
@@ -407,18 +660,20 @@ class CityMap:
                            "intersection far from the others")
         centres = CellGrid(x0, y0, cell_size, nx, ny, np.zeros(nx * ny, dtype=bool)).centres
         is_road = np.zeros(nx * ny, dtype=bool)
-        # Per segment, test only the cells inside its bounding box grown by half its width.
-        ends = roads.node_xy[roads.seg_nodes] if segments else np.zeros((0, 2, 2))
-        for k in range(len(segments)):
-            half = roads.seg_width[k] / 2.0
-            lo_k = np.minimum(ends[k, 0], ends[k, 1]) - half
-            hi_k = np.maximum(ends[k, 0], ends[k, 1]) + half
+        # Per piece of each segment's polyline, test only the cells inside its bounding box
+        # grown by half the segment's width (a grid's segments are one piece each).
+        starts, ends_b, piece_seg = roads.piece_a, roads.piece_b, roads.piece_seg
+        for q in range(len(piece_seg)):
+            half = roads.seg_width[piece_seg[q]] / 2.0
+            a, b = starts[q], ends_b[q]
+            lo_k = np.minimum(a, b) - half
+            hi_k = np.maximum(a, b) + half
             ix0, iy0 = np.floor((lo_k - (x0, y0)) / cell_size).astype(int)
             ix1, iy1 = np.ceil((hi_k - (x0, y0)) / cell_size).astype(int)
             ix = np.arange(max(ix0, 0), min(ix1, nx))
             iy = np.arange(max(iy0, 0), min(iy1, ny))
             idx = (iy[:, None] * nx + ix[None, :]).ravel()
-            a, ab = ends[k, 0], ends[k, 1] - ends[k, 0]
+            ab = b - a
             pts = centres[idx]
             t = np.clip(((pts - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
             dist = np.linalg.norm(pts - (a + t[:, None] * ab), axis=1)

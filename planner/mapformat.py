@@ -7,12 +7,22 @@ job. :func:`map_from_dict` validates everything and names the offending element.
 from __future__ import annotations
 
 import json
+import math
 from typing import Any
 
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
-from .citymap import Building, CityMap, Intersection, Segment, check_road_ids
+from .citymap import (
+    Building,
+    CityMap,
+    Intersection,
+    RoadNetwork,
+    Segment,
+    cardinal_of,
+    check_road_ids,
+    turn_angle,
+)
 from .config import brief_repr, number_or_reason
 from .errors import MapError
 from .geodesy import GeodeticOrigin
@@ -23,6 +33,8 @@ __all__ = [
     "FORMAT_VERSION",
     "MAX_EXTENT",
     "MAX_FOOTPRINT_VERTICES",
+    "SUPPORTED_VERSIONS",
+    "cardinal_flags",
     "map_from_dict",
     "map_from_json",
     "map_to_dict",
@@ -32,7 +44,10 @@ __all__ = [
 ]
 
 FORMAT_NAME = "persense-map"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""The version the writer writes. Version 1 (straight segments only, no ``points``) still
+loads unchanged."""
+SUPPORTED_VERSIONS = (1, 2)
 # The longest side of a map's cell grid, m. The free-space test (planner._free_space) buckets
 # the whole extent in 20 m squares; 20 km (a 14 km square of 10 m cells is the cell cap,
 # citymap.MAX_CELLS) keeps that to a million buckets, where a map of 1e9 m cells, whose grid
@@ -89,8 +104,8 @@ def map_from_dict(data: Any) -> CityMap:
     _keys(data, "map", {"origin", "cell_size", "buildings", "roads"}, {"format", "version"})
     if data.get("format", FORMAT_NAME) != FORMAT_NAME:
         raise MapError("format", f"must be {FORMAT_NAME!r}, not {brief_repr(data['format'])}")
-    version = data.get("version", FORMAT_VERSION)
-    if isinstance(version, bool) or version != FORMAT_VERSION:  # true == 1 in Python
+    version = data.get("version", 1)
+    if isinstance(version, bool) or version not in SUPPORTED_VERSIONS:  # true == 1 in Python
         raise MapError("version", f"unsupported version {brief_repr(version)}")
     o = data["origin"]
     _keys(o, "origin", {"lat", "lon"}, {"alt"})
@@ -147,13 +162,14 @@ def map_from_dict(data: Any) -> CityMap:
     segments = []
     for i, s in enumerate(_list(roads["segments"], "roads.segments")):
         p = f"roads.segments[{i}]"
-        _keys(s, p, {"id", "from", "to", "width"}, {"oneway"})
+        _keys(s, p, {"id", "from", "to", "width"}, {"oneway", "points"})
         oneway = s.get("oneway", False)
         if not isinstance(oneway, bool):
             raise MapError(f"{p}.oneway", f"must be true or false, not {oneway!r}")
+        points = _polyline(s["points"], f"{p}.points", version) if "points" in s else ()
         segments.append(Segment(_int(s["id"], f"{p}.id"), _int(s["from"], f"{p}.from"),
                                 _int(s["to"], f"{p}.to"),
-                                _num(s["width"], f"{p}.width", positive=True), oneway))
+                                _num(s["width"], f"{p}.width", positive=True), oneway, points))
     city = CityMap.build(tuple(buildings), tuple(intersections), tuple(segments),
                          cell_size=cell_size, origin=origin)
     x0, y0, x1, y1 = city.extent
@@ -164,11 +180,49 @@ def map_from_dict(data: Any) -> CityMap:
                                     "building or intersection far from the others")
     validate_map(city)
     for i, d in given_d.items():
-        derived = [int(v) for v in city.roads.allowed[i]]
+        derived = cardinal_flags(city.roads, i)
+        if derived is None:
+            raise MapError(f"roads.intersections[{i}].d",
+                           "is defined only where every road leaves towards a different one of "
+                           "N, E, S, W (bearing rounded to the nearest); leave it out here")
         if d != derived:
             raise MapError(f"roads.intersections[{i}].d",
                            f"says {d} but the segments allow {derived} ([N, E, S, W])")
     return city
+
+
+def _polyline(value: Any, path: str, version: Any) -> tuple[tuple[float, float], ...]:
+    """A segment's ``points``: interior vertices [x, y] of its polyline (version 2)."""
+    if version == 1:
+        raise MapError(path, "needs version 2 (version 1 segments are straight)")
+    pts = _list(value, path)
+    if len(pts) > MAX_FOOTPRINT_VERTICES:
+        raise MapError(path, f"has {len(pts)} vertices, more than {MAX_FOOTPRINT_VERTICES}")
+    out = []
+    for j, xy in enumerate(pts):
+        q = f"{path}[{j}]"
+        if not isinstance(xy, list) or len(xy) != 2:
+            raise MapError(q, "must be a pair [x, y]")
+        out.append((_num(xy[0], f"{q}[0]"), _num(xy[1], f"{q}[1]")))
+    return tuple(out)
+
+
+def cardinal_flags(roads: RoadNetwork, node: int, *, within: float = 180.0) -> list[int] | None:
+    """The paper's d_M of intersection row ``node`` as four 0/1 flags [N, E, S, W], or None
+    where it has no meaning: two roads leave towards the same cardinal (bearing rounded to
+    the nearest), or a road leaves more than ``within`` degrees off its cardinal."""
+    flags = [0, 0, 0, 0]
+    seen: set[int] = set()
+    for slot, bearing in enumerate(roads.exit_bearing[node].tolist()):
+        if roads.exit_segment[node, slot] < 0:
+            continue
+        rad = math.radians(bearing)
+        c = cardinal_of(math.sin(rad), math.cos(rad))
+        if c in seen or abs(turn_angle(90.0 * c, bearing)) > within:
+            return None
+        seen.add(c)
+        flags[c] = int(roads.allowed[node, slot])
+    return flags
 
 
 def _segments_cross(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
@@ -222,32 +276,41 @@ def validate_map(city: CityMap) -> None:
     """Check what the parts alone cannot: ids, geometry and the road graph.
 
     Raises:
-        MapError: a duplicate id, a dangling or zero-length segment, two segments leaving one
-            intersection in the same cardinal direction, a road running through a building,
+        MapError: a duplicate id, a dangling or zero-length segment (or two consecutive
+            vertices of a polyline at one place), two segments leaving one intersection
+            less than MIN_EXIT_SEPARATION degrees apart, a road running through a building,
             or a road graph that legal driving cannot traverse (not strongly connected).
     """
     roads = city.roads
     check_road_ids(roads.intersections, roads.segments)
+    short = roads.piece_length <= 1e-6
+    if np.any(short):
+        q = int(np.argmax(short))
+        k = int(roads.piece_seg[q])
+        if not roads.segments[k].points:
+            raise MapError(f"roads.segments[{k}]", "has zero length")
+        j = q - int(roads.seg_first_piece[k])
+        raise MapError(f"roads.segments[{k}].points",
+                       f"vertices {j} and {j + 1} of its polyline (from, points..., to) are "
+                       "at the same place")
     try:
         _ = roads.allowed
     except MapError as exc:
         raise MapError("roads." + exc.element, exc.reason) from None
-    if np.any(roads.seg_length <= 1e-6):
-        k = int(np.argmax(roads.seg_length <= 1e-6))
-        raise MapError(f"roads.segments[{k}]", "has zero length")
-    xy = roads.node_xy
-    ends = xy[roads.seg_nodes] if roads.segments else np.zeros((0, 2, 2))
-    half_w = roads.seg_width / 2.0
-    seg_lo = np.minimum(ends[:, 0], ends[:, 1]) - half_w[:, None]
-    seg_hi = np.maximum(ends[:, 0], ends[:, 1]) + half_w[:, None]
+    # Every straight piece of every polyline, widened to its road's width, clear of every
+    # footprint (a grid's segments are one piece each).
+    starts, ends_b, piece_seg = roads.piece_a, roads.piece_b, roads.piece_seg
+    half_w = roads.seg_width[piece_seg] / 2.0
+    seg_lo = np.minimum(starts, ends_b) - half_w[:, None]
+    seg_hi = np.maximum(starts, ends_b) + half_w[:, None]
     for bi, b in enumerate(city.buildings):
         fp = b.footprint
         q1, q2 = fp, np.roll(fp, -1, axis=0)
         lo, hi = fp.min(axis=0), fp.max(axis=0)
         near = np.flatnonzero(np.all(seg_lo <= hi, axis=1) & np.all(seg_hi >= lo, axis=1))
-        for k in near.tolist():
-            half = half_w[k]
-            a, c = ends[k, 0], ends[k, 1]
+        for q in near.tolist():
+            half = half_w[q]
+            a, c = starts[q], ends_b[q]
             hit = bool(_segments_cross(a, c, q1, q2).any())
             if not hit:
                 dmin = min(
@@ -258,7 +321,7 @@ def validate_map(city: CityMap) -> None:
                 mid = (a + c)[None] / 2.0
                 hit = dmin < half - 1e-6 or bool(point_in_polygon(mid, fp)[0])
             if hit:
-                raise MapError(f"roads.segments[{k}]",
+                raise MapError(f"roads.segments[{int(piece_seg[q])}]",
                                f"runs through buildings[{bi}] (road width {2 * half:g} m)")
     if not roads.is_strongly_connected():
         _, labels = connected_components(roads.directed_graph(), directed=True,
@@ -287,18 +350,28 @@ def map_to_dict(city: CityMap) -> dict[str, Any]:
             for b in city.buildings
         ],
         "roads": {
-            "intersections": [
-                {"id": n.id, "x": float(n.x), "y": float(n.y),
-                 "d": [int(v) for v in roads.allowed[i]]}
-                for i, n in enumerate(roads.intersections)
-            ],
+            "intersections": [_intersection_dict(roads, i)
+                              for i in range(len(roads.intersections))],
             "segments": [
                 {"id": s.id, "from": s.start, "to": s.end, "width": float(s.width),
-                 "oneway": s.oneway}
+                 "oneway": s.oneway,
+                 **({"points": [[float(x), float(y)] for x, y in s.points]} if s.points else {})}
                 for s in roads.segments
             ],
         },
     }
+
+
+def _intersection_dict(roads: RoadNetwork, i: int) -> dict[str, Any]:
+    """One intersection as the writer writes it: ``d`` where every road leaves within 1° of
+    a different cardinal direction (a grid junction), where the paper's d_M means what it
+    says; elsewhere the exits' legality is the segments' alone."""
+    n = roads.intersections[i]
+    out: dict[str, Any] = {"id": n.id, "x": float(n.x), "y": float(n.y)}
+    flags = cardinal_flags(roads, i, within=1.0)
+    if flags is not None:
+        out["d"] = flags
+    return out
 
 
 def map_to_json(city: CityMap, *, indent: int | None = None) -> str:

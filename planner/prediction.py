@@ -343,7 +343,7 @@ def turn_election(p_sel: ArrayLike, pmf: ArrayLike) -> Int:
     tail = np.cumsum(f[..., ::-1], axis=-1)[..., ::-1]  # Σ_{y >= x} f_X(y)
     # F_X(x) for x = 0..2, as +inf where nothing of mass follows x: p_sel can pass it only
     # through rounding.
-    bounds = np.where(tail[..., 1:] > 0.0, cdf[..., :3], np.inf)
+    bounds = np.where(tail[..., 1:] > 0.0, cdf[..., :-1], np.inf)
     return np.asarray(np.sum(bounds <= p[..., None], axis=-1), dtype=np.int64)
 
 
@@ -394,7 +394,7 @@ class Predictor:
         # the map and the key, so predictions do not depend on what was predicted before.
         self._contexts: dict[tuple[object, ...], _Context] = {}
         # The parts of a context that no pattern accuracy changes: the index tables of every
-        # directed segment and (node, arrival heading), built on first use, and the PMFs
+        # directed segment (mid-block and as an arrival), built on first use, and the PMFs
         # before any pattern refines them, per (level, speed class, prior).
         self._full: _FullTables | None = None
         self._base_pmfs: dict[tuple[object, ...], Float] = {}
@@ -684,8 +684,10 @@ def _drive(ctx: _Context, d: Int, s: Float, seg_len: Float, ds: Float,
 
 @dataclass(frozen=True, eq=False)
 class _FullTables:
-    """Index tables of every directed segment (row 2·seg + 0 forward, 1 backward) and of
-    every arrival (row 4·node + heading), for the manoeuvre tables of the contexts."""
+    """Index tables of every directed segment (row 2·seg + 0 forward, 1 backward): driven
+    mid-block, and as the arrival at the node it drives to, for the manoeuvre tables of the
+    contexts. An arrival's columns are its exits (RoadNetwork.turn_exit: in manoeuvre order,
+    -1 padded to the most exits of any node, K)."""
 
     seg_all: Int
     fwd_all: Bool
@@ -693,42 +695,40 @@ class _FullTables:
     mid_from_node: Int
     mid_legal: Bool  # driving the directed segment is legal
     mid_legal_back: Bool  # driving it the other way is legal
-    node_all: Int
-    heading_all: Int
-    cards: Int  # (4M, 4) exit cardinal of each manoeuvre
-    exists: Bool  # (4M, 4) that exit exists
-    allowed: Bool  # (4M, 4) traffic rules allow it (d_M)
-    exit_node: Int  # (4M, 4) the node it leads to
-    int_exit: Int  # (4M, 4) the segment it leaves by
-    int_exit_d: Int  # (4M, 4) the directed segment it leaves by (-1: none, never elected)
+    arrival_all: Int  # (2S,) every arrival, by its directed segment
+    node_all: Int  # (2S,) the node it arrives at
+    slots: Int  # (2S, K) exit slot of the node per column (-1: none)
+    classes: Int  # (2S, K) the manoeuvre of each column (Eq. 22; -1: none)
+    exists: Bool  # (2S, K) that exit exists
+    allowed: Bool  # (2S, K) traffic rules allow it (d_M)
+    exit_node: Int  # (2S, K) the node it leads to
+    int_exit_d: Int  # (2S, K) the directed segment it leaves by (-1: none, never elected)
     d_length: Float  # (2S,) m
-    d_row: Int  # (2S,) arrival row at the node the directed segment drives to
+    d_row: Int  # (2S,) arrival row of the directed segment (itself)
 
     @staticmethod
     def of(roads: RoadTables) -> _FullTables:
-        n_seg, n_node = roads.seg_nodes.shape[0], roads.node_xy.shape[0]
+        n_seg = roads.seg_nodes.shape[0]
         seg_all = np.repeat(np.arange(n_seg, dtype=np.int64), 2)
         fwd_all = np.tile(np.array([True, False]), n_seg)
-        node_all = np.repeat(np.arange(n_node, dtype=np.int64), 4)
-        heading_all = np.tile(np.arange(4, dtype=np.int64), n_node)
-        cards = (heading_all[:, None] + MANOEUVRE_CARDINAL_SHIFT[None, :]) % 4
-        int_exit = np.asarray(roads.exit_segment[node_all[:, None], cards])
-        leaves_end = roads.seg_nodes[np.maximum(int_exit, 0), 0] != node_all[:, None]
-        to_node = np.asarray(roads.seg_nodes[:, ::-1]).reshape(-1)
-        arrival = np.asarray(roads.arrive_card).reshape(-1)
+        arrival_all = np.arange(2 * n_seg, dtype=np.int64)
+        node_all = np.asarray(roads.seg_nodes[:, ::-1]).reshape(-1)  # to-node of each
+        slots = roads.turn_exit
+        exists = slots >= 0
+        at = (node_all[:, None], np.maximum(slots, 0))
         tables = _FullTables(
             seg_all=seg_all, fwd_all=fwd_all,
             mid_to_node=roads.to_node(seg_all, fwd_all),
             mid_from_node=roads.from_node(seg_all, fwd_all),
             mid_legal=roads.legal(seg_all, fwd_all),
             mid_legal_back=roads.legal(seg_all, ~fwd_all),
-            node_all=node_all, heading_all=heading_all, cards=cards, exists=int_exit >= 0,
-            allowed=roads.allowed[node_all[:, None], cards],
-            exit_node=roads.exit_node[node_all[:, None], cards],
-            int_exit=int_exit,
-            int_exit_d=np.where(int_exit >= 0, 2 * int_exit + leaves_end, -1),
+            arrival_all=arrival_all, node_all=node_all, slots=slots,
+            classes=roads.turn_class, exists=exists,
+            allowed=roads.allowed[at] & exists,
+            exit_node=np.where(exists, roads.exit_node[at], -1),
+            int_exit_d=np.where(exists, roads.exit_directed[at], -1),
             d_length=np.repeat(roads.seg_length, 2),
-            d_row=4 * to_node + arrival,
+            d_row=arrival_all.copy(),
         )
         for field in dataclasses.fields(tables):
             getattr(tables, field.name).setflags(write=False)
@@ -736,17 +736,17 @@ class _FullTables:
 
 
 def _election_bounds(pmf: Float) -> Float:
-    """(N, 3) the bounds TURN_ELECTION compares p_sel with, per PMF row (N, 4)."""
+    """(N, K - 1) the bounds TURN_ELECTION compares p_sel with, per PMF row (N, K)."""
     cdf = np.cumsum(pmf, axis=-1)
     tail = np.cumsum(pmf[..., ::-1], axis=-1)[..., ::-1]
-    return np.ascontiguousarray(np.where(tail[..., 1:] > 0.0, cdf[..., :3], np.inf))
+    return np.ascontiguousarray(np.where(tail[..., 1:] > 0.0, cdf[..., :-1], np.inf))
 
 
 def _elect(p_sel: Float, bounds: Float) -> Int:
-    """:func:`turn_election` given the bounds of each draw's PMF: (N,) and (N, 3)."""
-    x = (bounds[:, 0] <= p_sel).astype(np.int64)
-    x += bounds[:, 1] <= p_sel
-    x += bounds[:, 2] <= p_sel
+    """:func:`turn_election` given the bounds of each draw's PMF: (N,) and (N, K - 1)."""
+    x = np.zeros(p_sel.shape[0], dtype=np.int64)
+    for j in range(bounds.shape[1]):
+        x += bounds[:, j] <= p_sel
     return x
 
 
@@ -777,16 +777,16 @@ class _Context:
             if level == "all" and float(getattr(acc, name)) > 0.0
             and (name != "shortest_path" or origin is not None)
         ]
-        # The PMFs of every directed segment (mid-block) and of every (node, arrival
-        # heading) (intersection), with their TURN_ELECTION bounds: the per-step work is
-        # then a look-up. Row of a directed segment: 2·seg + (0 forward, 1 backward); of an
-        # arrival: 4·node + heading.
+        # The PMFs of every directed segment, mid-block and as the arrival at its to-node
+        # (intersection), with their TURN_ELECTION bounds: the per-step work is then a
+        # look-up. Row of a directed segment, and of its arrival: 2·seg + (0 forward, 1
+        # backward).
         full = predictor._full_tables()
         self._full = full
         self._base_pmfs = predictor._base_pmfs
         self.mid_bounds = _election_bounds(self.midblock_pmf(full.seg_all, full.fwd_all))
-        node_all, heading_all = full.node_all, full.heading_all
-        pmf, _ = self.intersection_pmf(node_all, heading_all)
+        arrival_all = full.arrival_all
+        pmf, _ = self.intersection_pmf(arrival_all)
         self.int_bounds = _election_bounds(pmf)
         if braking:
             # Ours (cooperative mode): the tables of the slower arrival-speed classes the
@@ -794,7 +794,7 @@ class _Context:
             t = self.target
             speeds = (t.v2, t.v1, t.v1 + 1.0)  # Eq. 27 depends on v only through Eq. 28
             self.class_bounds = np.stack([
-                _election_bounds(self.intersection_pmf(node_all, heading_all, speed=v)[0])
+                _election_bounds(self.intersection_pmf(arrival_all, speed=v)[0])
                 for v in speeds
             ])  # (3, 4M, 3)
             # decelerating_ahead: the tables of the later intersections, without the
@@ -806,7 +806,7 @@ class _Context:
                 self.ahead_limited = not acc.slowing_down
                 self.later_bounds = np.stack([
                     _election_bounds(self.intersection_pmf(
-                        node_all, heading_all, speed=v, skip="decelerating")[0])
+                        arrival_all, speed=v, skip="decelerating")[0])
                     for v in speeds
                 ])
         self.d_length = full.d_length
@@ -816,7 +816,9 @@ class _Context:
         # b_straight <= p < b_uturn).
         self.mid_b0 = np.ascontiguousarray(self.mid_bounds[:, 0])
         self.mid_b1 = np.ascontiguousarray(self.mid_bounds[:, 1])
-        self.int_b = [np.ascontiguousarray(self.int_bounds[:, j]) for j in range(3)]
+        self.int_b = [np.ascontiguousarray(self.int_bounds[:, j])
+                      for j in range(self.int_bounds.shape[1])]
+        self.n_columns = self.int_bounds.shape[1] + 1  # K
         # Without patterns that depend on the road (levels road and dynamics, and the
         # patterns decelerating and high_turn_ratio) every directed segment has the same
         # mid-block bounds: a draw is then compared with two numbers instead of gathered ones.
@@ -824,7 +826,8 @@ class _Context:
         self.mid_uniform: tuple[float, float] | None = None
         if b0.size and bool(np.all(b0 == b0[0])) and bool(np.all(b1 == b1[0])):
             self.mid_uniform = (float(b0[0]), float(b1[0]))
-        # int_exit_d flattened: the exit of manoeuvre x at arrival row r is entry 4·r + x.
+        self.int_classes = full.classes
+        # int_exit_d flattened: the exit of column x at arrival row r is entry K·r + x.
         self.int_exit_flat = np.ascontiguousarray(self.int_exit_d).reshape(-1)
         self.radius = self.params.intersection_radius
         t = self.target
@@ -923,16 +926,15 @@ class _Context:
         over = (s >= length).nonzero()[0]
         if over.size == 0:
             return
-        b0, b1, b2 = self.int_b
+        int_b, n_columns = self.int_b, self.n_columns
         d_row, d_length, exit_flat = self.d_row, self.d_length, self.int_exit_flat
         for _ in range(_MAX_HOPS):
             row = d_row[d[over]]
             p = rng.random(over.size)  # Eq. 26
             # Alg. 1, as _elect, on the flat index of (row, x).
-            flat = row << 2
-            flat += b0[row] <= p
-            flat += b1[row] <= p
-            flat += b2[row] <= p
+            flat = row * n_columns
+            for b in int_b:
+                flat += b[row] <= p
             length_over = length[over]
             s_over = s[over] - length_over  # carry the leftover distance
             s[over] = s_over
@@ -971,26 +973,35 @@ class _Context:
     # At an intersection (E_I = 1) -------------------------------------------------------------
 
     def intersection_pmf(
-        self, node: Int, heading: Int, *, speed: float | None = None, skip: str | None = None
+        self, arrival: Int, *, speed: float | None = None, skip: str | None = None
     ) -> tuple[Float, Int]:
-        """PMF over the manoeuvres of samples reaching ``node`` (N,) with ``heading`` (N,)
-        (at ``speed``, m/s; default the context's).
+        """PMF over the exits of samples arriving by the directed segments ``arrival`` (N,)
+        at the node they drive to (at ``speed``, m/s; default the context's).
+
+        Columns are the arrival's exits in manoeuvre order (RoadNetwork.turn_exit). Each
+        manoeuvre's probability (Eq. 24 or Eq. 27) is shared equally among the exits of its
+        class there (docs/prediction.md: on a grid every class has at most one exit, and
+        the PMF is the paper's). A manoeuvre with no exit has zero mass (the rest
+        renormalised, or every existing exit alike if nothing is left), before any pattern
+        refines the PMF.
 
         Returns:
-            ``(pmf (N, 4), exit cardinal (N, 4))``: a manoeuvre whose exit does not exist has
-            zero mass (the rest renormalised, or every existing exit alike if nothing is
-            left), before any pattern refines the PMF.
+            ``(pmf (N, K), exit slot of the node per column (N, K), -1 where none)``.
         """
         roads = self.roads
         full = self._full
-        whole = full is not None and node is full.node_all and heading is full.heading_all
+        whole = full is not None and arrival is full.arrival_all
         v = self.speed if speed is None else speed
         if whole:
             assert full is not None
-            cards, exists = full.cards, full.exists
+            slots, classes, exists = full.slots, full.classes, full.exists
+            node = full.node_all
         else:
-            cards = (heading[:, None] + MANOEUVRE_CARDINAL_SHIFT[None, :]) % 4  # (N, 4)
-            exists = roads.exit_segment[node[:, None], cards] >= 0
+            slots = roads.turn_exit[arrival]
+            classes = roads.turn_class[arrival]
+            exists = slots >= 0
+            node = roads.seg_nodes[arrival >> 1, 1 - (arrival & 1)]
+        cls = np.maximum(classes, 0)
         key = ("int", *self._speed_class(v))
         pmf = self._base_pmfs.get(key) if whole else None
         if pmf is None:
@@ -998,7 +1009,10 @@ class _Context:
                 base = turn_pmf_road(True)  # Eq. 24, E_I = 1
             else:
                 base = turn_pmf_dynamics(v, True, self.target)  # Eq. 27, E_I = 1
-            pmf = base[None, :] * exists
+            # Ours: a class's probability shared equally among its exits (one on a grid).
+            same = (classes[:, :, None] == classes[:, None, :]) & exists[:, None, :]
+            share = same.sum(axis=2).astype(float)  # exits of each column's class
+            pmf = np.where(exists, base[cls] / np.maximum(share, 1.0), 0.0)
             total = pmf.sum(axis=1)
             none_left = total <= 0.0
             pmf[none_left] = exists[none_left]
@@ -1011,17 +1025,17 @@ class _Context:
             if name == "traffic_rules":
                 # d_M of the intersection
                 allowed = (full.allowed if whole and full is not None
-                           else roads.allowed[node[:, None], cards])
+                           else roads.allowed[node[:, None], np.maximum(slots, 0)] & exists)
             elif name == "shortest_path":
                 d = self.origin_distance
                 assert d is not None
                 nxt = (full.exit_node if whole and full is not None
-                       else roads.exit_node[node[:, None], cards])
+                       else roads.exit_node[node[:, None], np.maximum(slots, 0)])
                 allowed = exists & (d[np.maximum(nxt, 0)] > d[node][:, None])
             else:
-                allowed = np.broadcast_to(self._turn_pattern_mask(name), pmf.shape)
+                allowed = self._turn_pattern_mask(name)[cls] & exists
             pmf = refine_pmf(pmf, allowed, a, self.params.k_reduction)
-        return pmf, cards
+        return pmf, slots
 
     def cross_intersections(
         self, d: Int, s: Float, length: Float, rng: np.random.Generator,
@@ -1042,7 +1056,7 @@ class _Context:
         v_all = speeds if speeds is not None or brake_from is None else np.full(
             d.size, self.speed)
         over = (s >= length).nonzero()[0]
-        b0, b1, b2 = self.int_b
+        int_b = self.int_b
         for _ in range(_MAX_HOPS):
             if over.size == 0:
                 return
@@ -1050,9 +1064,9 @@ class _Context:
             length_over = length[over]
             if brake_from is None:
                 p = rng.random(over.size)  # Eq. 26
-                x = (b0[row] <= p).astype(np.int64)  # Alg. 1, as _elect
-                x += b1[row] <= p
-                x += b2[row] <= p
+                x = np.zeros(over.size, dtype=np.int64)  # Alg. 1, as _elect
+                for b in int_b:
+                    x += b[row] <= p
                 s_over = s[over] - length_over  # carry the leftover distance
             else:
                 # m of road to brake in; brake_from < 0 marks a sample past its first node
@@ -1076,7 +1090,7 @@ class _Context:
                 s_over = s[over] - length_over  # carry the leftover distance
                 # The lag may exceed the leftover: the sample then waits at the node (s < 0
                 # is drawn at the node) until it has made up for it.
-                s_over -= self._manoeuvre_lag(x, v)
+                s_over -= self._manoeuvre_lag(self.int_classes[row, x], v)
                 brake_from[over] = -1.0  # brakes from the node (0), past its first node
             s[over] = s_over
             new_d = self.int_exit_d[row, x]

@@ -299,12 +299,12 @@ def reference_predict(
             p = rng.random(len(over))
             for q, i in enumerate(over):
                 node = int(roads.to_node(np.array([seg[i]]), np.array([fwd[i]]))[0])
-                heading = roads.heading_on_arrival(np.array([seg[i]]), np.array([fwd[i]]))
-                pmf, cards = ctx.intersection_pmf(np.array([node]), heading)
+                arrival = np.array([2 * seg[i] + (0 if fwd[i] else 1)])
+                pmf, slots = ctx.intersection_pmf(arrival)
                 x = int(turn_election(p[q : q + 1], pmf)[0])
-                new = int(roads.exit_segment[node, cards[0, x]])
+                new = int(roads.exit_directed[node, slots[0, x]])
                 s[i] -= float(roads.seg_length[seg[i]])
-                seg[i], fwd[i] = new, bool(roads.seg_nodes[new, 0] == node)
+                seg[i], fwd[i] = new >> 1, new & 1 == 0
         for i in range(n):
             s[i] = min(s[i], float(np.nextafter(roads.seg_length[seg[i]], 0.0)))
 

@@ -83,13 +83,17 @@ def plot_visibility_bars(summary: dict[str, Any], path: Path) -> None:
 def _draw_city(ax: Axes, city: CityMap) -> None:
     roads = city.roads
     if len(roads.segments):
-        ends = roads.node_xy[roads.seg_nodes]
-        ax.add_collection(LineCollection(list(ends), colors="#e6e6e6",
+        lines = [roads.seg_polyline(k) for k in range(len(roads.segments))]
+        ax.add_collection(LineCollection(lines, colors="#e6e6e6",
                                          linewidths=2.0, zorder=0))
         oneway = roads.seg_oneway
         if oneway.any():
-            mid = ends[oneway].mean(axis=1)
-            d = ends[oneway, 1] - ends[oneway, 0]
+            # An arrow on the middle piece of each one-way polyline, pointing from -> to.
+            mids = [(line[(len(line) - 1) // 2], line[(len(line) - 1) // 2 + 1])
+                    for line, one in zip(lines, oneway, strict=True) if one]
+            ends = np.array(mids)
+            mid = ends.mean(axis=1)
+            d = ends[:, 1] - ends[:, 0]
             d = d / np.linalg.norm(d, axis=1, keepdims=True)
             ax.quiver(mid[:, 0], mid[:, 1], d[:, 0], d[:, 1], color="#b0b0b0", width=0.002,
                       scale=60, zorder=1)

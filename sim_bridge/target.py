@@ -42,7 +42,7 @@ from typing import TypeVar
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from planner.behaviour import STRAIGHT, TURNINGS, UTURN, Passage, manoeuvre_of
+from planner.behaviour import STRAIGHT, TURNINGS, UTURN, Passage
 from planner.citymap import CityMap
 from planner.config import TargetParams
 from planner.errors import ConfigError
@@ -269,7 +269,7 @@ _T = TypeVar("_T", Passage, MidblockUTurn)
 # (t_start, duration, leg, s0, v0, a, odometer0)
 _Piece = tuple[float, float, int, float, float, float, float]
 
-_NODE, _DECIDE, _UTURN_POINT, _REST = 1, 2, 3, 4
+_NODE, _DECIDE, _UTURN_POINT, _REST, _VERTEX = 1, 2, 3, 4, 5
 
 
 class TargetSimulator:
@@ -309,7 +309,7 @@ class TargetSimulator:
         self.behaviour = behaviour
         self.dynamics = dynamics
         self._rng = rng
-        legs = LegTable.of(city)
+        legs = LegTable.of(city, lateral_accel=dynamics.lateral_accel_max)
         self._legs = legs
         obey = behaviour in ("traffic_rules", "shortest_path")
         self._permitted = legs.permitted(obey_oneway=obey)
@@ -357,7 +357,7 @@ class TargetSimulator:
         else:
             options = self._permitted[start]
             exit_dir = options[int(rng.integers(len(options)))]
-        self._leg = start * 4 + exit_dir
+        self._leg = start * legs.width + exit_dir
         self._enter_leg(initial=True)
         self._samples.append((0.0, self._v))
         self._pieces: list[_Piece] = [(self._t0, 0.0, self._leg, 0.0, self._v, 0.0, 0.0)]
@@ -439,8 +439,11 @@ class TargetSimulator:
     def _state_at(self, t: float) -> TargetState:
         leg, s, v, _ = self._evaluate(t)
         lg = self._legs
-        ux, uy = lg.ux[leg], lg.uy[leg]
-        return TargetState(t, lg.x0[leg] + s * ux, lg.y0[leg] + s * uy, v * ux, v * uy)
+        if lg.pieces[leg] is None:
+            ux, uy = lg.ux[leg], lg.uy[leg]
+            return TargetState(t, lg.x0[leg] + s * ux, lg.y0[leg] + s * uy, v * ux, v * uy)
+        x, y, ux, uy = lg.at(leg, s)
+        return TargetState(t, x, y, v * ux, v * uy)
 
     # -- set-up and planning --------------------------------------------------------------
 
@@ -481,7 +484,7 @@ class TargetSimulator:
         self._destinations.append(destination)
 
     def _push_exit(self, node: int, exit_dir: int) -> None:
-        leg = node * 4 + exit_dir
+        leg = node * self._legs.width + exit_dir
         self._plan.append(exit_dir)
         self._plan_length += self._legs.length[leg]
         self._plan_end = self._legs.to[leg]
@@ -489,7 +492,7 @@ class TargetSimulator:
 
     def _pop_exit(self, node: int) -> int:
         exit_dir = self._plan.popleft()
-        self._plan_length -= self._legs.length[node * 4 + exit_dir]
+        self._plan_length -= self._legs.length[node * self._legs.width + exit_dir]
         if not self._plan:
             self._plan_length = 0.0
         return exit_dir
@@ -538,9 +541,11 @@ class TargetSimulator:
                 self._uturn_at = float(rng.uniform(dyn.stop_clearance, hi))
 
     def _effective_cap(self, node: int, arrive: int, exit_dir: int) -> float:
-        """Speed cap at ``node`` for taking ``exit_dir``, including what lies beyond it."""
+        """Speed cap at ``node``, reached by leg ``arrive``, for taking exit ``exit_dir``,
+        including what lies beyond it."""
         return min(
-            self._caps[manoeuvre_of(arrive, exit_dir)], self._safe_entry[node * 4 + exit_dir]
+            self._caps[self._legs.turn[arrive][exit_dir]],
+            self._safe_entry[node * self._legs.width + exit_dir],
         )
 
     def _build_constraints(self) -> list[tuple[float, float]]:
@@ -549,25 +554,29 @@ class TargetSimulator:
         cons: list[tuple[float, float]] = []
         if self._stop_at is not None:
             cons.append((self._stop_at, 0.0))
+        # The curves of this leg still ahead (before a planned U-turn), lateral
+        # acceleration bound; the vertex reached is an event that rebuilds the list.
+        end = self._uturn_at if self._uturn_at is not None else math.inf
+        cons.extend((s_j, cap) for s_j, cap in legs.curves[leg] if self._s + 1e-9 < s_j < end)
         if self._uturn_at is not None:
-            # After the U-turn the leg's start node lies s_u ahead, arriving reversed.
+            # After the U-turn the leg's start node lies s_u ahead, reached by the reverse leg.
             s_u = self._uturn_at
-            node, arrive = leg // 4, (leg % 4 + 2) % 4
-            beyond = self._best[node * 4 + arrive]
+            beyond = self._best[legs.reverse[leg]]
             c = min(self._caps[UTURN], math.sqrt(beyond**2 + 2.0 * self.dynamics.decel_max * s_u))
             cons.append((s_u, c))
             return cons
         dist = legs.length[leg]
-        node, arrive = legs.to[leg], legs.arrive[leg]
+        node, arrive = legs.to[leg], leg
         limit = dist + self._brake_max
         for exit_dir in self._plan:
             cons.append((dist, self._effective_cap(node, arrive, exit_dir)))
-            nxt = node * 4 + exit_dir
+            nxt = node * legs.width + exit_dir
+            cons.extend((dist + s_j, cap) for s_j, cap in legs.curves[nxt])
             dist += legs.length[nxt]
-            node, arrive = legs.to[nxt], legs.arrive[nxt]
+            node, arrive = legs.to[nxt], nxt
             if dist > limit:
                 return cons
-        cons.append((dist, self._best[node * 4 + arrive]))
+        cons.append((dist, self._best[arrive]))
         return cons
 
     def _constraint_list(self) -> list[tuple[float, float]]:
@@ -589,7 +598,8 @@ class TargetSimulator:
     def _decide(self) -> None:
         """Commit to the manoeuvre at the end of the current leg (section 6's behaviours)."""
         legs, dyn, rng = self._legs, self.dynamics, self._rng
-        node, arrive = legs.to[self._leg], legs.arrive[self._leg]
+        node, arrive = legs.to[self._leg], self._leg
+        turn = legs.turn[arrive]
         dist = legs.length[self._leg] - self._s
         v = self._v
         options = self._permitted[node]
@@ -599,15 +609,15 @@ class TargetSimulator:
             feasible = [max(options, key=lambda e: self._effective_cap(node, arrive, e))]
         pool = feasible
         if self.behaviour == "high_turn_ratio":
-            turns = [e for e in feasible if manoeuvre_of(arrive, e) in TURNINGS]
-            others = [e for e in feasible if manoeuvre_of(arrive, e) not in TURNINGS]
+            turns = [e for e in feasible if turn[e] in TURNINGS]
+            others = [e for e in feasible if turn[e] not in TURNINGS]
             if turns and others:
                 may_go_on = self._n_decided_turns / (self._n_decided + 1) >= dyn.min_turn_ratio
                 go_on = may_go_on and rng.random() >= dyn.turn_probability
                 pool = others if go_on else turns
         elif self.behaviour == "decelerating":
-            onward = [e for e in feasible if manoeuvre_of(arrive, e) == STRAIGHT]
-            others = [e for e in feasible if manoeuvre_of(arrive, e) != STRAIGHT]
+            onward = [e for e in feasible if turn[e] == STRAIGHT]
+            others = [e for e in feasible if turn[e] != STRAIGHT]
             # Go on only where it need not brake for what lies beyond (a short dead end, on
             # a hand-made map): it never slows down before a straight.
             cruise = max(v, self._v_des)
@@ -615,7 +625,7 @@ class TargetSimulator:
                 pool = others
         exit_dir = pool[int(rng.integers(len(pool)))] if len(pool) > 1 else pool[0]
         self._n_decided += 1
-        self._n_decided_turns += manoeuvre_of(arrive, exit_dir) in TURNINGS
+        self._n_decided_turns += turn[exit_dir] in TURNINGS
         self._push_exit(node, exit_dir)
 
     def _fastest_since(self, start: float) -> float:
@@ -717,6 +727,10 @@ class TargetSimulator:
         )
         if pending and length - dyn.decision_distance > s:
             point, kind = min((point, kind), (length - dyn.decision_distance, _DECIDE))
+        if legs.curves[self._leg]:
+            vertex = legs.next_vertex(self._leg, s)
+            if vertex is not None and vertex < point:
+                point, kind = vertex, _VERTEX
         tau, event = rem, 0
         if a < 0.0 and v + a * rem <= 0.0:
             tau, event = v / -a, _REST
@@ -733,7 +747,7 @@ class TargetSimulator:
 
         pieces.append((t, tau, self._leg, s, v, a, self._odo))
         ds = v * tau + 0.5 * a * tau * tau
-        if event in (_NODE, _UTURN_POINT, _DECIDE):
+        if event in (_NODE, _UTURN_POINT, _DECIDE, _VERTEX):
             ds = point - s
         self._s = s + ds
         self._odo += ds
@@ -747,6 +761,8 @@ class TargetSimulator:
             self._midblock_uturn(t_event)
         elif event == _REST:
             self._maybe_begin_stop(t_event)
+        elif event == _VERTEX:
+            self._constraints = None  # the curve is behind
         return tau
 
     def _maybe_begin_stop(self, t: float) -> None:
@@ -757,8 +773,9 @@ class TargetSimulator:
 
     def _cross_node(self, t: float) -> None:
         legs, dyn = self._legs, self.dynamics
-        node, arrive = legs.to[self._leg], legs.arrive[self._leg]
+        node, arrive = legs.to[self._leg], self._leg
         exit_dir = self._pop_exit(node)
+        leg = node * legs.width + exit_dir
         # The approach is the road leading here: the window stops at the previous manoeuvre.
         approach = self._fastest_since(max(self._odo - dyn.approach_window, self._last_manoeuvre))
         v = self._v
@@ -769,30 +786,27 @@ class TargetSimulator:
             Passage(
                 t=float(t),
                 node=int(node),
-                entry_dir=int(arrive),
-                exit_dir=int(exit_dir),
-                manoeuvre=manoeuvre_of(arrive, exit_dir),
+                entry_heading=legs.arrive_bearing[arrive],
+                exit_heading=legs.bearing[leg],
+                manoeuvre=legs.turn[arrive][exit_dir],
                 approach_speed=float(approach),
                 speed_at_node=float(v),
                 decelerated=bool(approach - v >= dyn.deceleration_threshold),
-                legal=bool(legs.legal[node * 4 + exit_dir]),
+                legal=bool(legs.legal[leg]),
             )
         )
-        self._leg = node * 4 + exit_dir
+        self._leg = leg
         self._last_manoeuvre = self._odo
         self._enter_leg()
 
     def _midblock_uturn(self, t: float) -> None:
         legs = self._legs
         leg = self._leg
-        far = legs.to[leg]
-        back = next(e for e in range(4) if legs.seg[far * 4 + e] == legs.seg[leg])
-        x = legs.x0[leg] + self._s * legs.ux[leg]
-        y = legs.y0[leg] + self._s * legs.uy[leg]
+        x, y, _, _ = legs.at(leg, self._s)
         self._uturns.append(MidblockUTurn(t, legs.seg[leg], x, y, self._v))
         self._last_manoeuvre = self._odo
         s_back = legs.length[leg] - self._s
-        self._leg = far * 4 + back
+        self._leg = legs.reverse[leg]
         self._uturn_at = None
         self._constraints = None
         self._s = s_back
