@@ -148,17 +148,17 @@ def test_an_initial_record_file_is_read_and_a_bad_one_names_passage_and_field(
     from gcs.settings import read_initial_record
     from planner.behaviour import Passage, passages_to_json
 
-    record = (Passage(t=-9.0, node=3, entry_dir=1, exit_dir=1, manoeuvre=0,
+    record = (Passage(t=-9.0, node=3, entry_heading=90.0, exit_heading=90.0, manoeuvre=0,
                       approach_speed=20.0, speed_at_node=19.0, decelerated=False, legal=True),)
     good = tmp_path / "record.json"
     good.write_text(json.dumps(passages_to_json(record)), encoding="utf-8")
     assert read_initial_record(good) == record
     bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps([{**passages_to_json(record)[0], "exit_dir": 7}]),
+    bad.write_text(json.dumps([{**passages_to_json(record)[0], "exit_heading": 400.0}]),
                    encoding="utf-8")
     with pytest.raises(ConfigError) as info:
         read_initial_record(bad)
-    assert info.value.field == f"--initial-record: {bad}: passages[0].exit_dir"
+    assert info.value.field == f"--initial-record: {bad}: passages[0].exit_heading"
     twice = tmp_path / "twice.json"
     twice.write_text('[{"t": 1, "t": 2}]', encoding="utf-8")
     with pytest.raises(ConfigError, match="duplicate key 't'"):

@@ -31,7 +31,7 @@ from planner.manhattan import ManhattanSpec, generate_manhattan
 from planner.patterns import PatternAccuracies
 from planner.tracking import Detection, TrackEstimator
 
-N, E, S, W = 0, 1, 2, 3
+N, E, S, W = 0.0, 90.0, 180.0, 270.0
 PARAMS = PredictionParams()
 TARGET = TargetParams()  # V1 = 22, V2 = 18, V3 = 4, v_max = 25
 CRUISE = np.array([25.0, 0.0])  # a velocity above V1, heading east
@@ -55,9 +55,9 @@ def grid3() -> CityMap:
 GRID3 = grid3()
 
 
-def passage(node: int, entry: int, exit_: int, *, t: float = 0.0, approach: float = 25.0,
+def passage(node: int, entry: float, exit_: float, *, t: float = 0.0, approach: float = 25.0,
             at: float = 25.0, decelerated: bool = False, legal: bool = True) -> Passage:
-    return Passage(t=t, node=node, entry_dir=entry, exit_dir=exit_,
+    return Passage(t=t, node=node, entry_heading=entry, exit_heading=exit_,
                    manoeuvre=manoeuvre_of(entry, exit_), approach_speed=approach,
                    speed_at_node=at, decelerated=decelerated, legal=legal)
 
@@ -237,8 +237,8 @@ def test_bad_records_are_refused() -> None:
         dataclasses.replace(passage(1, E, E), manoeuvre=2)
     with pytest.raises(BehaviourError, match="earlier"):
         BehaviourHistory.seeded([passage(1, E, E, t=5), passage(2, E, E, t=4)])
-    with pytest.raises(BehaviourError, match="entry_dir"):
-        passage(1, 4, E)
+    with pytest.raises(BehaviourError, match="entry_heading"):
+        passage(1, 400.0, E)
     with pytest.raises(BehaviourError, match="node"):
         accuracies([passage(9, E, E)])
 
@@ -337,11 +337,11 @@ def test_straight_drive_passes_every_intersection(speed: float, phase: float) ->
     # Along y = 200 from x = 30 to x = 370: nodes 11, 12, 13 at x = 100, 200, 300.
     trip = drive([(30, 200), (370, 200)], lambda s: speed, node_s=[70, 170, 270], phase=phase)
     found = run(detector(), trip.samples)
-    assert [(p.node, p.entry_dir, p.exit_dir, p.manoeuvre) for p in found] == [
+    assert [(p.node, p.entry_heading, p.exit_heading, p.manoeuvre) for p in found] == [
         (n, E, E, 0) for n in (11, 12, 13)]
     for p, t in zip(found, trip.node_times, strict=True):
         assert p.t == pytest.approx(t, abs=0.05)
-        assert p.legal == MANHATTAN.roads.allowed[p.node, E]
+        assert p.legal == MANHATTAN.roads.allowed[p.node, MANHATTAN.roads.exit_slot(p.node, E)]
         assert p.approach_speed == pytest.approx(speed) and not p.decelerated
 
 
@@ -358,7 +358,7 @@ def test_jump_across_the_radius_is_a_passage() -> None:
     [(2, S, (200, 130), 15.0), (3, N, (200, 270), 15.0), (1, W, (130, 200), 5.0)],
 )
 def test_turns_at_an_intersection(
-    manoeuvre: int, exit_dir: int, end: tuple[float, float], v_node: float
+    manoeuvre: int, exit_dir: float, end: tuple[float, float], v_node: float
 ) -> None:
     # Cruise east at 25 m/s along y = 200 through node 11, then brake for node 12 (200, 200).
     way = [(30, 200), (200, 200), end]
@@ -366,8 +366,8 @@ def test_turns_at_an_intersection(
     found = run(detector(), trip.samples)
     assert [(p.node, p.manoeuvre) for p in found] == [(11, 0), (12, manoeuvre)]
     turn = found[1]
-    assert (turn.entry_dir, turn.exit_dir) == (E, exit_dir)
-    assert turn.legal == MANHATTAN.roads.allowed[12, exit_dir]
+    assert (turn.entry_heading, turn.exit_heading) == (E, exit_dir)
+    assert turn.legal == MANHATTAN.roads.allowed[12, MANHATTAN.roads.exit_slot(12, exit_dir)]
     assert turn.decelerated
     # The median speed over the last 100 m driven; braking for a U-turn at 3 m/s² from 25 m/s
     # takes all of them.
@@ -383,9 +383,10 @@ def test_random_routes_are_read_back(data: st.DataObject) -> None:
     cruise = data.draw(st.floats(20.0, 25.0))
     phase = data.draw(st.floats(0.0, 25.0))
     # Start heading east into node 6 (100, 100) of the 4 x 4 blocks; stay off the border.
-    node, heading = 6, E
+    # Interior nodes have all four roads, so their exit slots are the cardinals 0 N .. 3 W.
+    node, heading = 6, 1
     nodes: list[int] = []
-    dirs: list[tuple[int, int]] = []
+    dirs: list[tuple[float, float]] = []
     manoeuvres: list[int] = []
     for _ in range(data.draw(st.integers(1, 6))):
         exits = {m: (heading + QUARTER_TURNS[m]) % 4 for m in (0, 1, 2, 3)}
@@ -393,7 +394,7 @@ def test_random_routes_are_read_back(data: st.DataObject) -> None:
                    if _interior(int(MANHATTAN.roads.exit_node[node, d]))]
         m = data.draw(st.sampled_from(options))
         nodes.append(node)
-        dirs.append((heading, exits[m]))
+        dirs.append((90.0 * heading, 90.0 * exits[m]))
         manoeuvres.append(m)
         heading = exits[m]
         node = int(MANHATTAN.roads.exit_node[node, heading])
@@ -403,11 +404,12 @@ def test_random_routes_are_read_back(data: st.DataObject) -> None:
     slow = [(s, 15.0 if m in (2, 3) else 6.0) for s, m in zip(node_s, manoeuvres, strict=True) if m]
     trip = drive(way, braking_profile(cruise, slow), node_s=node_s, phase=phase)
     found = run(detector(), trip.samples)
-    assert [(p.node, p.entry_dir, p.exit_dir, p.manoeuvre) for p in found] == [
+    assert [(p.node, p.entry_heading, p.exit_heading, p.manoeuvre) for p in found] == [
         (n, a, b, m) for n, (a, b), m in zip(nodes, dirs, manoeuvres, strict=True)]
     for k, (p, t, m) in enumerate(zip(found, trip.node_times, manoeuvres, strict=True)):
         assert p.t == pytest.approx(t, abs=1.0)
-        assert p.legal == MANHATTAN.roads.allowed[p.node, p.exit_dir]
+        slot = MANHATTAN.roads.exit_slot(p.node, p.exit_heading)
+        assert p.legal == MANHATTAN.roads.allowed[p.node, slot]
         # Straights never read as decelerated; a manoeuvre does when the target had cruised
         # into it (after two manoeuvres a block apart it never reaches a steady cruise).
         if m == 0:
@@ -477,7 +479,7 @@ def test_stopped_near_the_stop_line_is_one_passage(short: float) -> None:
         samples += [(36.0 + k, np.array([200.0, y0 + 12.0 * k]), np.array([0.0, 12.0]))
                     for k in range(1, 6)]
         found = run(detector(), samples)
-        assert [(p.node, p.entry_dir, p.exit_dir) for p in found] == [(12, N, N)], seed
+        assert [(p.node, p.entry_heading, p.exit_heading) for p in found] == [(12, N, N)], seed
         # Stopped outside the radius, the stop still shows as a deceleration on the approach.
         assert found[0].decelerated and found[0].approach_speed == pytest.approx(13.0)
         if short <= PARAMS.intersection_radius:
@@ -493,7 +495,8 @@ def test_overshooting_estimate_in_a_turn() -> None:
                (4.0, np.array([214.0, 207.0]), east), (5.0, np.array([230.0, 202.0]), east),
                (6.0, np.array([245.0, 200.0]), east)]
     found = run(detector(), samples)
-    assert [(p.node, p.entry_dir, p.exit_dir, p.manoeuvre) for p in found] == [(12, N, E, 2)]
+    assert [(p.node, p.entry_heading, p.exit_heading, p.manoeuvre)
+            for p in found] == [(12, N, E, 2)]
 
 
 def test_corner_cut_between_sparse_samples() -> None:
@@ -503,7 +506,8 @@ def test_corner_cut_between_sparse_samples() -> None:
     samples = [(0.0, np.array([140.0, 200.0]), east), (2.0, np.array([180.0, 200.0]), east),
                (4.0, np.array([200.0, 180.0]), south), (6.0, np.array([200.0, 140.0]), south)]
     found = run(detector(), samples)
-    assert [(p.node, p.entry_dir, p.exit_dir, p.manoeuvre) for p in found] == [(12, E, S, 2)]
+    assert [(p.node, p.entry_heading, p.exit_heading, p.manoeuvre)
+            for p in found] == [(12, E, S, 2)]
 
 
 def test_track_discontinuity_restarts_without_a_passage() -> None:
@@ -536,7 +540,8 @@ def test_track_starting_inside_an_intersection() -> None:
     # Moving east 5 m before node 12's centre: it came along the road from the west.
     east = np.array([15.0, 0.0])
     samples = [(float(k), np.array([195.0 + 15.0 * k, 200.0]), east) for k in range(4)]
-    assert [(p.node, p.entry_dir, p.exit_dir) for p in run(detector(), samples)] == [(12, E, E)]
+    found = run(detector(), samples)
+    assert [(p.node, p.entry_heading, p.exit_heading) for p in found] == [(12, E, E)]
     # Stopped there, or at node 10 (0, 200) heading east with no road to the west of it: the
     # road it came by is unknown, and no passage is made up.
     stopped = [(0.0, np.array([195.0, 200.0]), np.zeros(2)),
@@ -557,7 +562,7 @@ def test_crawling_out_of_an_intersection() -> None:
     done = [(k, p) for k, p in enumerate(out) if p is not None]
     assert len(done) == 1
     k, p = done[0]
-    assert (p.node, p.entry_dir, p.exit_dir) == (12, E, E)
+    assert (p.node, p.entry_heading, p.exit_heading) == (12, E, E)
     assert samples[k][1][0] > 240.0 >= samples[k - 1][1][0]
 
 

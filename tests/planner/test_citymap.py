@@ -47,10 +47,12 @@ def test_d_m_follows_one_way(table1_city: CityMap) -> None:
         a, b = roads.seg_nodes[k]
         d_ab = cardinal_of(*(roads.node_xy[b] - roads.node_xy[a]))
         d_ba = (d_ab + 2) % 4
-        assert roads.allowed[a, d_ab]
-        assert roads.allowed[b, d_ba] == (not seg.oneway)
-    # Corner (0, 0) has exits only N and E.
+        assert roads.allowed[a, roads.exit_slot(a, 90.0 * d_ab)]
+        assert roads.allowed[b, roads.exit_slot(b, 90.0 * d_ba)] == (not seg.oneway)
+        assert map_to_dict(table1_city)["roads"]["intersections"][a]["d"][d_ab] == 1
+    # Corner (0, 0) has exits only N and E, in ascending bearing.
     assert list(roads.exit_segment[0] >= 0) == [True, True, False, False]
+    assert list(roads.exit_bearing[0, :2]) == [0.0, 90.0]
 
 
 def test_road_distance_is_dijkstra(table1_city: CityMap) -> None:

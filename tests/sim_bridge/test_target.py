@@ -28,7 +28,7 @@ from sim_bridge.target import (
 
 DYN = TargetDynamics()
 V1, V2, VMAX = DYN.v1, DYN.v2, DYN.v_max
-N_, E_, S_, W_ = 0, 1, 2, 3
+N_, E_, S_, W_ = 0.0, 90.0, 180.0, 270.0  # headings, degrees
 RIGHT, LEFT = TURNINGS
 
 
@@ -187,7 +187,7 @@ def test_constant_cruise_along_a_dead_end_corridor() -> None:
     (p,) = sim.passages
     assert type(p) is Passage  # the planner's own record type
     assert (p.t, p.approach_speed, p.speed_at_node) == pytest.approx((120.0, 10.0, 10.0))
-    assert (p.node, p.entry_dir, p.exit_dir, p.manoeuvre, p.decelerated, p.legal) == (
+    assert (p.node, p.entry_heading, p.exit_heading, p.manoeuvre, p.decelerated, p.legal) == (
         1, E_, W_, UTURN, False, True)
     assert sim.odometer == pytest.approx(250.0)
 
@@ -227,7 +227,7 @@ def test_traffic_rules_never_drives_against_a_one_way(city: CityMap) -> None:
     assert len(passages) > 1000
     assert all(p.legal for p in passages)
     for p in passages:  # the segment taken at every intersection, against start -> end
-        k = roads.exit_segment[p.node, p.exit_dir]
+        k = roads.exit_segment[p.node, roads.exit_slot(p.node, p.exit_heading)]
         if roads.seg_oneway[k]:
             assert roads.seg_nodes[k, 0] == p.node
 
@@ -285,7 +285,7 @@ def test_decelerating_never_brakes_for_a_straight() -> None:
         drive(sim, 300, 1.0)
         passages = sim.passages
         first = next(p for p in passages if p.node == 0)
-        assert first.entry_dir == E_
+        assert first.entry_heading == E_
         assert first.manoeuvre in TURNINGS
         for p in passages:
             if p.manoeuvre == STRAIGHT:
@@ -325,7 +325,7 @@ def test_shortest_path_drives_dijkstra_routes_between_destinations(city: CityMap
     here, k, driven, done = 0, 0, 0.0, 0
     for p in passages:
         assert roads.exit_node[here].tolist().count(p.node) >= 1
-        seg = roads.exit_segment[p.node, (p.entry_dir + 2) % 4]
+        seg = roads.exit_segment[p.node, roads.exit_slot(p.node, (p.entry_heading + 180.0) % 360.0)]
         driven += float(roads.seg_length[seg])
         here = p.node
         if p.node == dests[k]:
@@ -467,12 +467,12 @@ def check_chain(city: CityMap, record: list[Passage], t_end: float) -> None:
     assert times == sorted(times)
     assert times[-1] < t_end
     for p, q in itertools.pairwise(record):
-        assert roads.exit_node[p.node, p.exit_dir] == q.node
-        assert q.entry_dir == p.exit_dir  # straight grid roads keep their cardinal
+        assert roads.exit_node[p.node, roads.exit_slot(p.node, p.exit_heading)] == q.node
+        assert q.entry_heading == p.exit_heading  # straight grid roads keep their cardinal
     for p in record:
-        assert p.manoeuvre == manoeuvre_of(p.entry_dir, p.exit_dir)
-        assert roads.exit_segment[p.node, p.exit_dir] >= 0
-        assert p.legal == bool(roads.allowed[p.node, p.exit_dir])
+        assert p.manoeuvre == manoeuvre_of(p.entry_heading, p.exit_heading)
+        assert roads.exit_segment[p.node, roads.exit_slot(p.node, p.exit_heading)] >= 0
+        assert p.legal == bool(roads.allowed[p.node, roads.exit_slot(p.node, p.exit_heading)])
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -493,8 +493,11 @@ def test_initial_record_is_true_to_each_behaviour(city: CityMap, seed: int) -> N
         if p.manoeuvre != STRAIGHT:
             assert p.speed_at_node <= V1 < p.approach_speed
     sp = records["shortest_path"]
-    origin = int(roads.exit_node[sp[0].node, (sp[0].entry_dir + 2) % 4])
-    reached = [origin] + [p.node for p in sp] + [int(roads.exit_node[sp[-1].node, sp[-1].exit_dir])]
+    first, last = sp[0], sp[-1]
+    back = roads.exit_slot(first.node, (first.entry_heading + 180.0) % 360.0)
+    origin = int(roads.exit_node[first.node, back])
+    ahead = int(roads.exit_node[last.node, roads.exit_slot(last.node, last.exit_heading)])
+    reached = [origin] + [p.node for p in sp] + [ahead]
     distance = roads.road_distance[origin, reached]
     assert np.all(np.diff(distance) > 0)  # Cond_SP (Eq. 34) at every intersection
 
