@@ -129,9 +129,10 @@ class Segment:
 STRAIGHT, UTURN, RIGHT, LEFT = 0, 1, 2, 3
 MANOEUVRES = ("straight", "U-turn", "right", "left")
 STRAIGHT_BAND = 45.0
-"""|turn| <= this is straight, degrees."""
+"""|turn| < this is straight, degrees."""
 UTURN_BAND = 135.0
-"""|turn| >= this is a U-turn, degrees; between the two bands right (turn > 0) or left."""
+"""|turn| > this is a U-turn, degrees; from one band to the other (both edges included) a
+right turn (turn > 0, clockwise) or a left one."""
 MIN_EXIT_SEPARATION = 1.0
 """Two roads leaving one intersection less than this apart in bearing (degrees) overlap
 there: the map is refused (docs/map-format.md)."""
@@ -152,14 +153,16 @@ def manoeuvre_class(turn: float) -> int:
     """Eq. 22's manoeuvre of a turn of ``turn`` degrees (:func:`turn_angle`).
 
     The paper's manoeuvres come from a grid, where every turn is 0, ±90 or 180°. On any road
-    network a turn belongs to the manoeuvre nearest in angle: straight for |turn| <= 45°,
-    U-turn for |turn| >= 135°, else right (turn > 0, clockwise) or left. These are the
-    bands of the nearest grid manoeuvre, so a grid drawn slightly askew keeps its classes.
+    network a turn belongs to the manoeuvre nearest in angle: straight for |turn| < 45°,
+    U-turn for |turn| > 135°, else right (turn > 0, clockwise) or left, edges included.
+    These are the bands of the nearest grid manoeuvre, so a grid drawn slightly askew keeps
+    its classes. At an edge (a 45° fork, a 135° sharp turn) the turn is a turn: a driver
+    "bears" or "turns sharp" left or right there, and must slow down as for a turn.
     """
     a = round(abs(turn), 6)  # a band's edge holds against rounding in the bearings
-    if a <= STRAIGHT_BAND:
+    if a < STRAIGHT_BAND:
         return STRAIGHT
-    if a >= UTURN_BAND:
+    if a > UTURN_BAND:
         return UTURN
     return RIGHT if turn > 0.0 else LEFT
 
