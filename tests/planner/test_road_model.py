@@ -308,3 +308,28 @@ def test_d_is_checked_where_it_means_something() -> None:
     doc["roads"]["intersections"][2]["d"] = [0, 0, 0, 0]
     with pytest.raises(MapError, match=r"intersections\[2\].d: says"):
         map_from_dict(doc)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_a_lost_target_prediction_carries_on_the_polylines(name: str) -> None:
+    city = CITIES[name]
+    roads = city.roads
+    pred = Predictor(city, params=PredictionParams(level="all", n_sim=300, carry_after=0.0),
+                     target=TARGET, dt=1.0)
+    acc = PatternAccuracies(traffic_rules=0.8, shortest_path=1.0, high_turn_ratio=0.3,
+                            origin_node=3)
+    k = max(range(len(roads.segments)), key=lambda i: len(roads.segments[i].points))
+    line = roads.seg_polyline(k)
+    start = line[len(line) // 2]
+    v = 10.0 * (line[-1] - line[0]) / np.linalg.norm(line[-1] - line[0])
+    rng = np.random.default_rng(2)
+    carry = None
+    previous = None
+    for lost in range(4):
+        est = TargetEstimate(t=0.0, position=start, velocity=v, lost_for=float(lost))
+        pm = pred.predict(est, rng, accuracies=acc, carry=carry)
+        if previous is not None:  # Eq. 15's steps 2..k* of the previous map, one step on
+            np.testing.assert_array_equal(pm.samples[:-1], previous.samples[1:])
+        off = roads.point_to_segment_distance(pm.samples.reshape(-1, 2)).min(axis=1)
+        assert np.all(off <= roads.seg_width.max() / 2.0 + 1e-6)
+        carry, previous = pm.carry, pm

@@ -12,14 +12,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from planner.behaviour import TURNINGS, manoeuvre_of
+from planner.behaviour import TURNINGS, BehaviourHistory, manoeuvre_of, record_measures
 from planner.citymap import CityMap
 from planner.config import PlannerConfig
 from planner.mapformat import map_from_dict
 from planner.patterns import BEHAVIOURS
 from sim_bridge._target_legs import LegTable
 from sim_bridge.closed_loop import ScenarioSpec, run_scenario
-from sim_bridge.target import TargetDynamics, TargetSimulator
+from sim_bridge.target import TargetDynamics, TargetSimulator, initial_behavioural_record
 
 MAPS = Path(__file__).parents[1] / "data" / "maps"
 NAMES = ("irregular", "diagonal", "curved")
@@ -99,3 +99,20 @@ def test_both_planners_fly_the_in_process_loop(name: str, planner: str) -> None:
     assert result.steps == 15
     assert 0.0 <= result.visibility_ratio <= 1.0
     assert np.all(np.isfinite(result.plan_step_s))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_a_shortest_path_record_is_recognised_on_curved_and_diagonal_roads(name: str) -> None:
+    city = CITIES[name]
+    config = PlannerConfig()
+    strict = dataclasses.replace(config.prediction, shortest_path_min_legs=9)  # all of it
+    hits = 0
+    for seed in range(8):
+        record = initial_behavioural_record(city, "shortest_path", np.random.default_rng(seed))
+        for params in (config.prediction, strict):
+            # Cond_SP: Eq. 34, and ours, a run of legs that is exactly a shortest route (the
+            # polyline's length driven, not the distance between the nodes).
+            measures = record_measures(BehaviourHistory(tuple(record)), city=city,
+                                       params=params, target=config.target)
+            hits += measures.cond_sp
+    assert hits == 16
