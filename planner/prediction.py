@@ -12,7 +12,8 @@ What each information level uses (docs/prediction.md has the full account):
   v_T,max·(m·dt + lost_for) at step m; draws in a building or off the map are redrawn. Each
   sample goes to the closest cell, road or not. Velocity, roads and patterns are unused.
 * ``road``: Alg. 3 with Eq. 24-25 on the road graph, one-way flags ignored. At an
-  intersection any existing exit, uniformly (Eq. 24 with E_I = 1); between intersections a
+  intersection any manoeuvre that has an exit, uniformly (Eq. 24 with E_I = 1), a
+  manoeuvre's share split equally among its exits (docs/prediction.md); between intersections a
   U-turn with probability ``midblock_uturn_prob`` per step, else straight on. Samples go to
   the nearest road cell.
 * ``dynamics``: as ``road`` with Eq. 27-29 in place of Eq. 24.
