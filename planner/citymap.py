@@ -49,7 +49,9 @@ __all__ = [
     "cardinal_of",
     "check_road_ids",
     "manoeuvre_class",
+    "manoeuvre_classes",
     "turn_angle",
+    "turn_angles",
 ]
 
 Float = NDArray[np.float64]
@@ -143,10 +145,20 @@ def bearing_of(dx: float, dy: float) -> float:
     return math.degrees(math.atan2(dx, dy)) % 360.0
 
 
+def _bearings(vectors: Float) -> Float:
+    """(N,) :func:`bearing_of` of each vector (N, 2)."""
+    return np.asarray(np.degrees(np.arctan2(vectors[:, 0], vectors[:, 1])) % 360.0)
+
+
 def turn_angle(heading: float, bearing: float) -> float:
     """The turn from travelling at ``heading`` to leaving at ``bearing``, degrees in
     [-180, 180): positive clockwise (to the right), ±180 back the way it came."""
-    return (bearing - heading + 180.0) % 360.0 - 180.0
+    return float(turn_angles(np.array([heading]), np.array([bearing]))[0])
+
+
+def turn_angles(heading: Float, bearing: Float) -> Float:
+    """:func:`turn_angle` elementwise (broadcasting), degrees."""
+    return np.asarray(np.remainder(bearing - heading + 180.0, 360.0) - 180.0)
 
 
 def manoeuvre_class(turn: float) -> int:
@@ -159,12 +171,16 @@ def manoeuvre_class(turn: float) -> int:
     its classes. At an edge (a 45° fork, a 135° sharp turn) the turn is a turn: a driver
     "bears" or "turns sharp" left or right there, and must slow down as for a turn.
     """
-    a = round(abs(turn), 6)  # a band's edge holds against rounding in the bearings
-    if a < STRAIGHT_BAND:
-        return STRAIGHT
-    if a > UTURN_BAND:
-        return UTURN
-    return RIGHT if turn > 0.0 else LEFT
+    return int(manoeuvre_classes(np.array([turn]))[0])
+
+
+def manoeuvre_classes(turn: Float) -> Int:
+    """:func:`manoeuvre_class` elementwise: the one definition the tables, the simulated
+    target and the recognition share."""
+    a = np.round(np.abs(turn), 6)  # a band's edge holds against rounding in the bearings
+    side = np.where(np.asarray(turn) > 0.0, RIGHT, LEFT)
+    return np.asarray(np.where(a < STRAIGHT_BAND, STRAIGHT,
+                               np.where(a > UTURN_BAND, UTURN, side)), dtype=np.int64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -297,19 +313,17 @@ class RoadNetwork:
     def directed_bearings(self) -> tuple[Float, Float]:
         """(2S,) bearing of each directed segment where it leaves its from-node (its first
         piece) and where it reaches its to-node (its last piece), degrees."""
-        a, b, _, first = self.piece_a, self.piece_b, self.piece_seg, self.seg_first_piece
+        a, b, first = self.piece_a, self.piece_b, self.seg_first_piece
         last = np.append(first[1:], len(a)) - 1
         n = len(self.segments)
+        v_first = (b - a)[first].reshape(-1, 2)
+        v_last = (b - a)[last].reshape(-1, 2)
         depart = np.empty(2 * n)
         arrive = np.empty(2 * n)
-        for k in range(n):
-            f, g = int(first[k]), int(last[k])
-            fwd_first = b[f] - a[f]
-            fwd_last = b[g] - a[g]
-            depart[2 * k] = bearing_of(float(fwd_first[0]), float(fwd_first[1]))
-            arrive[2 * k] = bearing_of(float(fwd_last[0]), float(fwd_last[1]))
-            depart[2 * k + 1] = bearing_of(float(-fwd_last[0]), float(-fwd_last[1]))
-            arrive[2 * k + 1] = bearing_of(float(-fwd_first[0]), float(-fwd_first[1]))
+        depart[0::2] = _bearings(v_first)
+        arrive[0::2] = _bearings(v_last)
+        depart[1::2] = _bearings(-v_last)
+        arrive[1::2] = _bearings(-v_first)
         for arr in (depart, arrive):
             arr.setflags(write=False)
         return depart, arrive
@@ -317,42 +331,59 @@ class RoadNetwork:
     @cached_property
     def _exits(self) -> tuple[Int, Int, Bool, Float, Int]:
         m = len(self.intersections)
+        n_dir = 2 * len(self.segments)
         depart, _ = self.directed_bearings
-        leaving: list[list[tuple[float, int]]] = [[] for _ in range(m)]
-        for k in range(len(self.segments)):
-            a, b = self.seg_nodes[k]
-            leaving[int(a)].append((float(depart[2 * k]), 2 * k))
-            leaving[int(b)].append((float(depart[2 * k + 1]), 2 * k + 1))
-        width = max((len(x) for x in leaving), default=0)
-        width = max(width, 1)
+        d_all = np.arange(n_dir, dtype=np.int64)
+        from_node = self.seg_nodes.reshape(-1)  # directed 2k leaves the start, 2k + 1 the end
+        order = np.lexsort((depart, from_node))  # by node, then ascending bearing
+        node_sorted = from_node[order]
+        counts = np.bincount(from_node, minlength=m)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        slot = np.arange(n_dir) - starts[node_sorted]
+        width = max(int(counts.max(initial=0)), 1)
         exit_segment = np.full((m, width), -1, dtype=np.int64)
         exit_node = np.full((m, width), -1, dtype=np.int64)
         allowed = np.zeros((m, width), dtype=bool)
         bearing = np.full((m, width), np.nan)
         directed = np.full((m, width), -1, dtype=np.int64)
-        for here, items in enumerate(leaving):
-            items.sort()
-            for (b1, d1), (b2, d2) in itertools.combinations(items, 2):
-                gap = abs(turn_angle(b1, b2))
-                if gap < MIN_EXIT_SEPARATION:
-                    raise MapError(
-                        f"segments[{d2 >> 1}]",
-                        f"leaves intersection {self.intersections[here].id} at bearing "
-                        f"{b2:.6g}°, {gap:.3g}° from segments[{d1 >> 1}] (at {b1:.6g}°): "
-                        f"roads leaving one intersection must be at least "
-                        f"{MIN_EXIT_SEPARATION:g}° apart",
-                    )
-            for slot, (b, d) in enumerate(items):
-                k = d >> 1
-                exit_segment[here, slot] = k
-                exit_node[here, slot] = self.seg_nodes[k, 1 - (d & 1)]
-                allowed[here, slot] = (d & 1) == 0 or not self.segments[k].oneway
-                bearing[here, slot] = b
-                directed[here, slot] = d
+        d = d_all[order]
+        k = d >> 1
+        backward = (d & 1) == 1
+        exit_segment[node_sorted, slot] = k
+        exit_node[node_sorted, slot] = self.seg_nodes[k, np.where(backward, 0, 1)]
+        allowed[node_sorted, slot] = ~backward | ~self.seg_oneway[k]
+        bearing[node_sorted, slot] = depart[d]
+        directed[node_sorted, slot] = d
+        # Neighbours in bearing, the last and the first included, closer than the minimum.
+        nxt = np.roll(bearing, -1, axis=1)
+        last_slot = counts - 1
+        rows = np.arange(m)
+        nxt[rows, np.maximum(last_slot, 0)] = bearing[rows, 0] + 360.0
+        gap = np.where((slot_ok := exit_segment >= 0) & (counts >= 2)[:, None],
+                       nxt - bearing, np.inf)
+        gap[~slot_ok] = np.inf
+        if np.any(gap < MIN_EXIT_SEPARATION):
+            self._separation_error(int(np.flatnonzero((gap < MIN_EXIT_SEPARATION).any(1))[0]),
+                                   bearing, directed)
         out = (exit_segment, exit_node, allowed, bearing, directed)
         for arr in out:
             arr.setflags(write=False)
         return out
+
+    def _separation_error(self, here: int, bearing: Float, directed: Int) -> None:
+        """Raise the MapError of two roads leaving node ``here`` less than the minimum apart."""
+        items = [(float(b), int(d)) for b, d in zip(bearing[here], directed[here], strict=True)
+                 if d >= 0]
+        for (b1, d1), (b2, d2) in itertools.combinations(items, 2):
+            gap = abs(turn_angle(b1, b2))
+            if gap < MIN_EXIT_SEPARATION:
+                raise MapError(
+                    f"segments[{d2 >> 1}]",
+                    f"leaves intersection {self.intersections[here].id} at bearing "
+                    f"{b2:.6g}°, {gap:.3g}° from segments[{d1 >> 1}] (at {b1:.6g}°): "
+                    f"roads leaving one intersection must be at least "
+                    f"{MIN_EXIT_SEPARATION:g}° apart",
+                )
 
     @property
     def exit_segment(self) -> Int:
@@ -389,24 +420,23 @@ class RoadNetwork:
     def _turns(self) -> tuple[Int, Int, Float]:
         n_dir = 2 * len(self.segments)
         width = self.exit_segment.shape[1]
-        exit_slot = np.full((n_dir, width), -1, dtype=np.int64)
-        cls = np.full((n_dir, width), -1, dtype=np.int64)
-        angle = np.full((n_dir, width), np.nan)
         _, arrive = self.directed_bearings
-        for d in range(n_dir):
-            node = int(self.seg_nodes[d >> 1, 1 - (d & 1)])
-            rows = []
-            for slot in range(width):
-                if self.exit_segment[node, slot] < 0:
-                    continue
-                turn = turn_angle(float(arrive[d]), float(self.exit_bearing[node, slot]))
-                if self.exit_directed[node, slot] == d ^ 1:
-                    turn = -180.0  # back the way it came, whatever the rounding
-                rows.append((manoeuvre_class(turn), abs(turn), turn, slot))
-            rows.sort()
-            for j, (c, _, turn, slot) in enumerate(rows):
-                exit_slot[d, j], cls[d, j], angle[d, j] = slot, c, turn
-        out = (exit_slot, cls, angle)
+        d_all = np.arange(n_dir, dtype=np.int64)
+        to_node = self.seg_nodes[:, ::-1].reshape(-1)  # directed 2k drives to the end
+        exists = self.exit_segment[to_node] >= 0  # (2S, K)
+        turn = turn_angles(arrive[:, None], self.exit_bearing[to_node])
+        # Back the way it came, whatever the rounding: the road arrived by.
+        turn = np.where(self.exit_directed[to_node] == (d_all ^ 1)[:, None], -180.0, turn)
+        cls = np.where(exists, manoeuvre_classes(np.where(exists, turn, 0.0)), 99)
+        slots = np.broadcast_to(np.arange(width), (n_dir, width))
+        # Per arrival: by manoeuvre, then by |turn|, then clockwise first, then slot.
+        order = np.lexsort((slots, turn, np.abs(turn), cls), axis=-1)
+        exit_slot = np.where(np.take_along_axis(exists, order, 1), order, -1)
+        classes = np.take_along_axis(cls, order, 1)
+        angle = np.take_along_axis(np.where(exists, turn, np.nan), order, 1)
+        classes = np.where(exit_slot >= 0, classes, -1)
+        out = (np.ascontiguousarray(exit_slot, dtype=np.int64),
+               np.ascontiguousarray(classes, dtype=np.int64), np.ascontiguousarray(angle))
         for arr in out:
             arr.setflags(write=False)
         return out

@@ -17,6 +17,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 from planner.citymap import CityMap
 
 __all__ = ["LegTable", "curve_speed_cap", "safe_speeds"]
@@ -88,68 +90,59 @@ class LegTable:
         k_width = roads.exit_segment.shape[1]
         m = len(roads.intersections)
         n = m * k_width
-        ex_seg = roads.exit_segment.tolist()
-        ex_node = roads.exit_node.tolist()
-        ex_dir = roads.exit_directed.tolist()
-        ex_bearing = roads.exit_bearing.tolist()
-        allowed = roads.allowed.tolist()
+        flat_dir = roads.exit_directed.reshape(-1)
+        has = flat_dir >= 0
+        seg = roads.exit_segment.reshape(-1).tolist()
+        to = roads.exit_node.reshape(-1).tolist()
+        legal = roads.allowed.reshape(-1).tolist()
+        bearing = roads.exit_bearing.reshape(-1).tolist()
         _, arrive_b = roads.directed_bearings
-        seg, to, rev = [-1] * n, [-1] * n, [-1] * n
-        length, x0, y0 = [0.0] * n, [0.0] * n, [0.0] * n
-        ux, uy, legal = [0.0] * n, [0.0] * n, [False] * n
-        bearing, arrive = [math.nan] * n, [math.nan] * n
+        arrive = np.where(has, arrive_b[np.maximum(flat_dir, 0)], np.nan).tolist()
+        node_xy = np.repeat(roads.node_xy, k_width, axis=0)
+        x0, y0 = node_xy[:, 0].tolist(), node_xy[:, 1].tolist()
+        leg_of = np.full(max(2 * len(roads.segments), 1), -1, dtype=np.int64)
+        leg_of[flat_dir[has]] = np.flatnonzero(has)
+        rev = np.where(has, leg_of[np.maximum(flat_dir, 0) ^ 1], -1).tolist()
+        # The manoeuvre of each exit slot after each arrival, by directed segment.
+        n_dir = roads.turn_exit.shape[0]
+        by_slot = np.full((n_dir + 1, k_width), -1, dtype=np.int64)
+        rows, cols = np.nonzero(roads.turn_exit >= 0)
+        by_slot[rows, roads.turn_exit[rows, cols]] = roads.turn_class[rows, cols]
+        turn_rows = [tuple(r) for r in by_slot.tolist()]
+        turn = [turn_rows[d] if d >= 0 else () for d in flat_dir.tolist()]
+        length, ux, uy = [0.0] * n, [0.0] * n, [0.0] * n
         pieces: list[tuple[tuple[float, float, float, float, float], ...] | None] = [None] * n
         curves: list[tuple[tuple[float, float], ...]] = [()] * n
-        turn: list[tuple[int, ...]] = [()] * n
-        leg_of_directed = {}
         xy = roads.node_xy
-        for node in range(m):
-            for e in range(k_width):
-                k = ex_seg[node][e]
-                if k < 0:
-                    continue
-                far = ex_node[node][e]
-                i = node * k_width + e
-                d = ex_dir[node][e]
-                leg_of_directed[d] = i
-                seg[i], to[i], legal[i] = k, far, bool(allowed[node][e])
-                bearing[i], arrive[i] = float(ex_bearing[node][e]), float(arrive_b[d])
-                x0[i], y0[i] = float(xy[node, 0]), float(xy[node, 1])
-                if not roads.segments[k].points:
-                    dx = float(xy[far, 0] - xy[node, 0])
-                    dy = float(xy[far, 1] - xy[node, 1])
-                    length[i] = math.hypot(dx, dy)
-                    ux[i], uy[i] = dx / length[i], dy / length[i]
-                    continue
-                line = roads.seg_polyline(k).tolist()
-                if d & 1:
-                    line = line[::-1]
-                parts, s = [], 0.0
-                for (ax, ay), (bx, by) in itertools.pairwise(line):
-                    piece = math.hypot(bx - ax, by - ay)
-                    parts.append((s, ax, ay, (bx - ax) / piece, (by - ay) / piece, piece))
-                    s += piece
-                length[i] = s
-                ux[i], uy[i] = parts[0][3], parts[0][4]
-                pieces[i] = tuple(p[:5] for p in parts)
-                bends = []
-                for p, q in itertools.pairwise(parts):
-                    cross = p[3] * q[4] - p[4] * q[3]
-                    dot = p[3] * q[3] + p[4] * q[4]
-                    angle = math.degrees(math.atan2(cross, dot))
-                    cap = curve_speed_cap(angle, p[5], q[5], lateral_accel=lateral_accel)
-                    if math.isfinite(cap):
-                        bends.append((q[0], cap))
-                curves[i] = tuple(bends)
-        turn_exit = roads.turn_exit.tolist()
-        turn_class = roads.turn_class.tolist()
-        for d, i in leg_of_directed.items():
-            rev[i] = leg_of_directed[d ^ 1]
-            classes = [-1] * k_width
-            for slot, c in zip(turn_exit[d], turn_class[d], strict=True):
-                if slot >= 0:
-                    classes[slot] = c
-            turn[i] = tuple(classes)
+        straight = roads.is_straight
+        for i in np.flatnonzero(has).tolist():
+            k, far, node = seg[i], to[i], i // k_width
+            if straight or not roads.segments[k].points:
+                dx = float(xy[far, 0] - xy[node, 0])
+                dy = float(xy[far, 1] - xy[node, 1])
+                length[i] = math.hypot(dx, dy)
+                ux[i], uy[i] = dx / length[i], dy / length[i]
+                continue
+            line = roads.seg_polyline(k).tolist()
+            if flat_dir[i] & 1:
+                line = line[::-1]
+            parts, s = [], 0.0
+            for (ax, ay), (bx, by) in itertools.pairwise(line):
+                piece = math.hypot(bx - ax, by - ay)
+                parts.append((s, ax, ay, (bx - ax) / piece, (by - ay) / piece, piece))
+                s += piece
+            length[i] = s
+            ux[i], uy[i] = parts[0][3], parts[0][4]
+            pieces[i] = tuple(p[:5] for p in parts)
+            bends = []
+            for p, q in itertools.pairwise(parts):
+                cross = p[3] * q[4] - p[4] * q[3]
+                dot = p[3] * q[3] + p[4] * q[4]
+                angle = math.degrees(math.atan2(cross, dot))
+                cap = curve_speed_cap(angle, p[5], q[5], lateral_accel=lateral_accel)
+                if math.isfinite(cap):
+                    bends.append((q[0], cap))
+            curves[i] = tuple(bends)
         return LegTable(m, k_width, seg, to, length, x0, y0, ux, uy, pieces, curves, bearing,
                         arrive, turn, rev, legal)
 
