@@ -157,9 +157,9 @@ def plot_map(drawing: MapDrawing, path: Path, *, title: str = "") -> None:
                                     "mutation_scale": 7}, zorder=5)
     if len(drawing.junctions):
         dead = drawing.degree == 1
-        ax.scatter(drawing.junctions[~dead, 0], drawing.junctions[~dead, 1], s=6, c="#1f3a93", zorder=4,
-                   label="junction")
-        ax.scatter(drawing.junctions[dead, 0], drawing.junctions[dead, 1], s=10, c="white", edgecolors="#1f3a93",
+        xy = drawing.junctions
+        ax.scatter(xy[~dead, 0], xy[~dead, 1], s=6, c="#1f3a93", zorder=4, label="junction")
+        ax.scatter(xy[dead, 0], xy[dead, 1], s=10, c="white", edgecolors="#1f3a93",
                    linewidths=0.6, zorder=4, label="dead end")
     ax.plot([], [], color="#c0392b", marker=">", lw=0.8, label="one-way (direction)")
     ax.legend(loc="upper left", bbox_to_anchor=(1.0, 0.12), fontsize=8, frameon=False)

@@ -803,7 +803,7 @@ def import_map(path: str | Path, options: ImportOptions | None = None) -> Import
     is_part: list[bool] = []
     for b in src.buildings:
         summary.building_features += 1
-        part = b.tags.get("building", "no") == "no"
+        part = b.tags.get("building:part", "no") != "no"
         summary.building_parts += part
         g = b.shape if b.shape.is_valid else shapely.make_valid(b.shape)
         if not clip.contains(g):
@@ -816,7 +816,13 @@ def import_map(path: str | Path, options: ImportOptions | None = None) -> Import
                                          default_height=opts.default_height)
         summary.height_sources[source] += 1
         summary.bad_heights += bad
-        shapes.append(shapely.transform(MultiPolygon(polygons), project))
+        g = shapely.transform(MultiPolygon(polygons), project)
+        if g.area < opts.min_building_area:
+            # Before the overlaps are resolved: a spire dropped later would leave a hole in
+            # the roof below it.
+            summary.slivers_dropped += 1
+            continue
+        shapes.append(g)
         heights.append(h)
         is_part.append(part)
     # Simple 3D Buildings: where an outline has building:part pieces, the parts give the
