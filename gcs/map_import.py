@@ -15,6 +15,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import textwrap
 from collections import Counter, defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -101,14 +102,14 @@ class ImportOptions:
     min_building_area: float = 2.0
 
     def __post_init__(self) -> None:
-        for name, low in (("storey_height", 0.0), ("default_height", 0.0),
-                          ("cell_size", 0.0), ("min_road_width", 0.0),
-                          ("merge_distance", -1.0), ("min_building_area", -1.0)):
+        for name, least in (("storey_height", None), ("default_height", None),
+                            ("cell_size", None), ("min_road_width", None),
+                            ("merge_distance", 0.0), ("min_building_area", 0.0)):
             v = getattr(self, name)
-            if not math.isfinite(v) or v <= low or (low < 0.0 and v < 0.0):
+            if not math.isfinite(v) or (v <= 0.0 if least is None else v < least):
                 raise ConfigError(f"--{name.replace('_', '-')}",
-                                  f"must be a finite number {'>= 0' if low < 0 else '> 0'}, "
-                                  f"not {v!r}")
+                                  f"must be a finite number {'> 0' if least is None else '>= 0'}"
+                                  f", not {v!r}")
         unknown = sorted(self.highways - HIGHWAY_WIDTHS.keys())
         if unknown or not self.highways:
             raise ConfigError("--highways", f"unknown class(es) {unknown}; known: "
@@ -173,33 +174,43 @@ class ImportSummary:
                             " km)" for c in sorted(self.segments_by_class,
                                                    key=lambda c: -self.length_by_class[c]))
         degrees = ", ".join(f"{d}: {k}" for d, k in sorted(self.degrees.items()))
-        return [
+        kept = sum(self.length_by_class.values())
+        lines = [
             f"source      {self.source}",
             f"box         S {s:.6f} W {w:.6f} N {n:.6f} E {e:.6f}; origin "
             f"{self.origin[0]:.6f}, {self.origin[1]:.6f}",
-            f"extent      {x1 - x0:.0f} m x {y1 - y0:.0f} m; {self.cells[0]} x {self.cells[1]} "
+            f"extent      {x1 - x0:.0f} m x {y1 - y0:.0f} m: {self.cells[0]} x {self.cells[1]} "
             f"= {self.cells[0] * self.cells[1]} cells of {self.cell_size:g} m",
-            f"buildings   {self.building_features} read ({self.building_parts} building:part),"
-            f" {self.buildings_outside} outside the box",
-            f"  height    from height {hs['height']}, from building:levels {hs['levels']}, "
-            f"default {hs['default']}; {self.bad_heights} unreadable value(s) skipped",
-            f"  written   {self.footprints} footprints (overlaps resolved, "
-            f"{self.courtyard_splits} courtyard building(s) split, "
-            f"{self.buildings_cut_by_roads} cut back from a road, {self.slivers_dropped} "
-            "sliver(s) dropped)",
-            f"roads       {self.ways_drivable} drivable ways; not kept: {dropped}; "
-            f"{self.ways_outside} outside the box, cut at the box edge {self.cut_at_box} time(s)",
-            f"  widths    {self.bad_widths} unreadable width(s) skipped; {self.narrowed} "
-            "segment(s) narrowed to clear a building",
-            f"  junctions {self.merged_nodes} node(s) merged into complex junctions; by "
-            f"degree {degrees}",
+            f"buildings   {self.building_features} read ({self.building_parts} building:part), "
+            f"{self.buildings_outside} outside the box",
+            f"  heights   {hs['height']} from height, {hs['levels']} from building:levels, "
+            f"{hs['default']} default; {self.bad_heights} unreadable value(s) skipped",
+            f"  written   {self.footprints} footprints; {self.courtyard_splits} courtyard "
+            f"building(s) split, {self.buildings_cut_by_roads} cut back from a road, "
+            f"{self.slivers_dropped} too small",
+            f"roads       {self.ways_drivable} drivable ways ({self.bad_widths} unreadable "
+            f"width(s)); not kept: {dropped}",
+            f"  box       {self.ways_outside} way(s) outside the box, {self.cut_at_box} cut at "
+            "its edge",
+            f"  junctions {sum(self.degrees.values())}, by degree {degrees}; "
+            f"{self.merged_nodes} node(s) merged into complex junctions",
             f"  segments  {sum(self.segments_by_class.values())} ({self.oneway_segments} "
-            f"one-way): {classes}",
+            f"one-way), {kept / 1e3:.2f} km; {self.narrowed} narrowed to clear a building",
+            *textwrap.wrap(classes, 100, initial_indent="  classes   ",
+                           subsequent_indent=" " * 12),
             f"  dropped   {self.dropped_segments} segment(s) ({self.dropped_length / 1e3:.2f} km)"
-            f" and {self.dropped_intersections} junction(s) outside the largest strongly "
-            f"connected component; {self.loops_dropped} degenerate loop(s); "
-            f"{self.missing_nodes} node(s) missing from the file",
+            f", {self.dropped_intersections} junction(s): not in the largest strongly connected"
+            " component",
+            f"            {self.loops_dropped} degenerate loop(s); {self.missing_nodes} node "
+            "reference(s) missing from the file",
         ]
+        if self.dropped_length > 0.25 * (kept + self.dropped_length):
+            lines += textwrap.wrap(
+                f"{self.dropped_length / (kept + self.dropped_length):.0%} of the road length is"
+                " not strongly connected to the rest (one-way streets cut at the box edge have "
+                "no way back): a larger --bbox keeps more", 100, initial_indent="note        ",
+                subsequent_indent=" " * 12)
+        return lines
 
 
 @dataclass(frozen=True)

@@ -475,7 +475,7 @@ def test_import_command_prints_the_summary_and_writes_the_map(
     assert main(["map", "import", str(HELSINKI), "--out", str(out)]) == 0
     text = capsys.readouterr().out
     check_v2_contract(json.loads(out.read_text()))
-    assert "from height 34, from building:levels 232, default 306" in text
+    assert "34 from height, 232 from building:levels, 306 default" in text
     assert "© OpenStreetMap contributors" in text or "(c) OpenStreetMap contributors" in text
     assert len(text.splitlines()) <= 24
     assert [p.name for p in tmp_path.iterdir()] == ["city.json"]
@@ -511,6 +511,8 @@ def test_a_truncated_or_corrupt_file_is_one_line_and_exit_2(
     ("unknown oneway", "features[1]: oneway='maybe' is not one of"),
     ("unknown class", "--highways: unknown class(es) ['runway']"),
     ("not geojson", "cannot read it as GeoJSON"),
+    ("bad cell size", "--cell-size: must be a finite number > 0, not 0.0"),
+    ("bad box", "--bbox: '1,2,3' is not 4 comma-separated numbers"),
 ])
 def test_bad_input_is_one_line_and_exit_2(case: str, words: str, tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
@@ -526,6 +528,10 @@ def test_bad_input_is_one_line_and_exit_2(case: str, words: str, tmp_path: Path,
         data["features"][1]["properties"]["oneway"] = "maybe"
     elif case == "unknown class":
         args = ["--highways", "primary,runway"]
+    elif case == "bad cell size":
+        args = ["--cell-size", "0"]
+    elif case == "bad box":
+        args = ["--bbox", "1,2,3"]
     else:
         data = '{"type": "FeatureCollection", "features": ['
     src = _write(tmp_path, data)
