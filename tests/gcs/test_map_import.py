@@ -113,13 +113,14 @@ def check_v2_contract(m: dict[str, Any]) -> None:
         assert _simple(fp), b
         feet.append(fp)
     # No road's centreline, widened to its width, meets a footprint.
+    fmin = np.array([fp.min(axis=0) for fp in feet]).reshape(-1, 2)
+    fmax = np.array([fp.max(axis=0) for fp in feet]).reshape(-1, 2)
     for line, s in zip(lines, segs, strict=True):
         half = s["width"] / 2.0
         for a, c in itertools.pairwise(line):
             lo, hi = np.minimum(a, c) - half, np.maximum(a, c) + half
-            for fp in feet:
-                if np.any(fp.max(axis=0) < lo) or np.any(fp.min(axis=0) > hi):
-                    continue
+            near = np.flatnonzero(np.all(fmax >= lo, axis=1) & np.all(fmin <= hi, axis=1))
+            for fp in (feet[k] for k in near):
                 q1, q2 = fp, np.roll(fp, -1, axis=0)
                 d = min(_point_to_segments(a, q1, q2).min(), _point_to_segments(c, q1, q2).min(),
                         _point_to_segments(q1, a, c).min())
@@ -195,6 +196,27 @@ def test_helsinki_import_keeps_the_v2_contract(helsinki: Any) -> None:
     degrees = helsinki.summary.degrees
     assert degrees[3] > 30 and degrees[4] > 10  # a real city: T and X junctions
     assert any(len(s.get("points", [])) > 3 for s in helsinki.map["roads"]["segments"])
+
+
+def test_the_contract_check_finds_what_the_loader_refuses(helsinki: Any) -> None:
+    def broken(change: Any) -> dict[str, Any]:
+        m = json.loads(json.dumps(helsinki.map))
+        change(m)
+        return m
+
+    def wide(m: dict[str, Any]) -> None:
+        m["roads"]["segments"][0]["width"] = 80.0
+
+    def one_way_everywhere(m: dict[str, Any]) -> None:
+        for seg in m["roads"]["segments"]:
+            seg["oneway"] = True
+
+    def bow_tie(m: dict[str, Any]) -> None:
+        m["buildings"][0]["footprint"] = [[0, 0], [10, 10], [10, 0], [0, 10]]
+
+    for change in (wide, one_way_everywhere, bow_tie):
+        with pytest.raises(AssertionError):
+            check_v2_contract(broken(change))
 
 
 def test_helsinki_heights_come_from_height_then_levels_then_the_default(
@@ -470,11 +492,11 @@ def test_oneway_values() -> None:
 # --- the command line: summary, atomic output, bad input ---------------------------------------
 
 def test_import_command_prints_the_summary_and_writes_the_map(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        helsinki: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "city.json"
     assert main(["map", "import", str(HELSINKI), "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    check_v2_contract(json.loads(out.read_text()))
+    assert json.loads(out.read_text()) == helsinki.map
     assert "34 from height, 232 from building:levels, 306 default" in text
     assert "© OpenStreetMap contributors" in text or "(c) OpenStreetMap contributors" in text
     assert len(text.splitlines()) <= 24
