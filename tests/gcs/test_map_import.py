@@ -458,6 +458,71 @@ def test_roads_are_cleared_of_buildings(tmp_path: Path) -> None:
     assert widths[6.0] > 0 and 7.0 < min(w for w in widths if w != 6.0) < 8.0
 
 
+def _line(pts: list[tuple[float, float]], **props: Any) -> dict[str, Any]:
+    return {"type": "Feature", "properties": {"highway": "residential", **props},
+            "geometry": {"type": "LineString", "coordinates": [_lonlat(*p) for p in pts]}}
+
+
+def test_a_roundabout_is_one_way_and_a_tunnel_is_dropped(tmp_path: Path) -> None:
+    # A roundabout (radius 15 m, drawn counter-clockwise) on the middle street's north end,
+    # and a tunnel under the block.
+    ring = [(100 + 15 * math.sin(a), 215 - 15 * math.cos(a))
+            for a in np.linspace(0, 2 * math.pi, 13)]
+    ring[-1] = ring[0]
+    roundabout = _line(ring, junction="roundabout")
+    tunnel = _line([(0, 100), (100, 100)], tunnel="yes")
+    result = import_map(_write(tmp_path, _town([roundabout, tunnel])))
+    m = result.map
+    check_v2_contract(m)
+    assert result.summary.ways_dropped["tunnels"] == 1
+    o = m["origin"]
+    x, y, _ = GeodeticOrigin(o["lat"], o["lon"]).to_enu(*reversed(_lonlat(50, 100)))
+    lines = _polylines(m)
+    assert min(_point_to_segments(np.array([x, y]), line[:-1], line[1:]).min()
+               for line in lines) > 20.0  # nothing where the tunnel ran
+    cx, cy, _ = GeodeticOrigin(o["lat"], o["lon"]).to_enu(*reversed(_lonlat(100, 215)))
+    on_ring = [(line, seg) for line, seg in zip(lines, m["roads"]["segments"], strict=True)
+               if np.all(np.abs(np.hypot(line[:, 0] - cx, line[:, 1] - cy) - 15.0) < 1.0)]
+    assert len(on_ring) >= 3
+    for line, seg in on_ring:  # one way, counter-clockwise as drawn
+        r = line[:-1] - (cx, cy)
+        d = np.diff(line, axis=0)
+        assert seg["oneway"] and np.all(r[:, 0] * d[:, 1] - r[:, 1] * d[:, 0] > 0)
+
+
+def test_nodes_of_a_complex_junction_merge_within_the_distance(tmp_path: Path) -> None:
+    # A dual carriageway (two one-way roads 8 m apart) crossing the middle street at y = 100.
+    dual = [_line([(0, 96), (100, 96), (200, 96)], oneway="yes", highway="primary"),
+            _line([(200, 104), (100, 104), (0, 104)], oneway="yes", highway="primary")]
+    data = _town(dual)
+    # The middle street and both sides cross the two carriageways (x = 100, 0, 200).
+    crossing = {(100, 0): (0, 96, 104, 150, 200), (0, 200): (200, 150, 104, 96, 0),
+                (200, 0): (0, 96, 104, 200)}
+    for f in data["features"]:
+        coords = f["geometry"]["coordinates"]
+        for (x, y0), ys in crossing.items():
+            if coords[0] == _lonlat(x, y0) and coords[-1][0] == _lonlat(x, 0)[0]:
+                f["geometry"]["coordinates"] = [_lonlat(x, y) for y in ys]
+    src = _write(tmp_path, data)
+    apart = import_map(src, ImportOptions(merge_distance=0.0))
+    merged = import_map(src, ImportOptions(merge_distance=10.0))
+    for r in (apart, merged):
+        check_v2_contract(r.map)
+    assert apart.summary.merged_nodes == 0
+    # Each of the three crossings' two nodes, 8 m apart, become one junction.
+    assert merged.summary.merged_nodes == 3
+    assert (len(merged.map["roads"]["intersections"])
+            == len(apart.map["roads"]["intersections"]) - 3)
+    # Apart, the carriageways are four one-way roads; merged, the two between the same
+    # junctions become one two-way road, and the middle street crosses it at one junction.
+    def carriageways(r: Any) -> list[bool]:
+        return sorted(seg["oneway"] for seg in r.map["roads"]["segments"]
+                      if seg["width"] == 10.0)
+
+    assert carriageways(apart) == [True] * 4 and apart.summary.degrees[4] == 2
+    assert carriageways(merged) == [False] * 2 and merged.summary.degrees[4] == 1
+
+
 # --- tags ------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize(("text", "metres"), [
