@@ -53,9 +53,10 @@ def add_parser(sub: Any) -> None:
     imp.add_argument("--origin", metavar="LAT,LON",
                      help="the map frame's origin, degrees (default: the box's centre)")
     imp.add_argument("--highways", metavar="CLASSES",
-                     help="comma-separated drivable highway classes to keep (default "
-                          f"{','.join(DEFAULT_HIGHWAYS)}; known: {','.join(HIGHWAY_WIDTHS)}); "
-                          "a leading + adds to the default (+service)")
+                     help="comma-separated drivable highway classes to keep, of "
+                          f"{', '.join(HIGHWAY_WIDTHS)} (default: all but "
+                          f"{', '.join(sorted(HIGHWAY_WIDTHS.keys() - set(DEFAULT_HIGHWAYS)))}"
+                          "); a leading + adds to the default (+service)")
     imp.add_argument("--storey-height", type=float, default=3.0, metavar="M",
                      help="height of one building:levels storey, m (default 3)")
     imp.add_argument("--default-height", type=float, default=9.0, metavar="M",

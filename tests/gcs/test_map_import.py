@@ -647,3 +647,17 @@ def test_map_show_draws_a_png(helsinki: Any, tmp_path: Path,
     err = capsys.readouterr().err.strip()
     assert "roads.segments[0].from: no intersection has id 3" in err
     assert not (tmp_path / "bad.png").exists()
+
+
+def test_every_map_option_has_a_help_text() -> None:
+    import argparse
+
+    from gcs.cli import build_parser
+
+    def subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+        action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        return dict(action.choices)
+
+    for name, parser in subparsers(subparsers(build_parser("map"))["map"]).items():
+        bare = [a.option_strings or a.dest for a in parser._actions if not a.help]
+        assert bare == [], f"persense map {name}: without help: {bare}"
