@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gcs.guidance_out import ARDUPLANE_GUIDED, PX4_OFFBOARD
-from gcs.settings import load_map, load_settings
+from gcs.settings import load_map, load_settings, read_map_file
 from planner.behaviour import passages_to_json
 
 from .closed_loop import scenario_record
@@ -65,6 +65,8 @@ class ClosedLoopSpec:
             behavioural record through ``--evaluation-seed``).
         behaviour: the target's behaviour. n_uavs: vehicles. duration: simulated s.
         config: a configuration file both programs read (None: embedded defaults).
+        map: a persense map JSON both programs fly (their ``--map``; None: the
+            configuration's map).
         faults: a simulator fault schedule (YAML), or None.
         lockstep: lockstep clock, else real time at ``speed``.
         autopilot: the simulator's ``--autopilot`` (``ardupilot`` or ``px4``); None: the
@@ -82,6 +84,7 @@ class ClosedLoopSpec:
     n_uavs: int = 2
     duration: float = 300.0
     config: str | None = None
+    map: str | None = None
     faults: str | None = None
     lockstep: bool = True
     speed: float = 1.0
@@ -129,6 +132,8 @@ def gcs_command(
     cmd = [*(program if program is not None else _persense()), "gcs"]
     if spec.config:
         cmd += ["--config", spec.config]
+    if spec.map:
+        cmd += ["--map", spec.map]
     cmd += ["--mavlink", mavlink, "--tlog", str(tlog),
             "--vehicles", ",".join(str(i + 1) for i in range(spec.n_uavs))]
     if evaluation:
@@ -160,6 +165,8 @@ def sim_command(
     cmd = [*(program if program is not None else _persense()), "sim"]
     if spec.config:
         cmd += ["--config", spec.config]
+    if spec.map:
+        cmd += ["--map", spec.map]
     cmd += ["--uavs", str(spec.n_uavs), "--behaviour", spec.behaviour, "--seed", str(spec.seed),
             "--duration", _number(spec.duration), "--mavlink", mavlink,
             "--truth-log", str(truth_log)]
@@ -183,7 +190,8 @@ def write_scenario_record(spec: ClosedLoopSpec, path: Path) -> Path:
     settings = load_settings(spec.config)
     scenario = dataclasses.replace(settings.scenario, behaviour=spec.behaviour,
                                    n_uavs=spec.n_uavs)
-    passages = scenario_record(load_map(settings.map), scenario, spec.seed)
+    city = read_map_file(spec.map) if spec.map else load_map(settings.map)
+    passages = scenario_record(city, scenario, spec.seed)
     path.write_text(json.dumps(passages_to_json(passages), indent=1) + "\n", encoding="utf-8")
     return path
 

@@ -6,7 +6,8 @@ over MAVLink, so no broker is needed), and prints the visibility ratio measured 
 simulator's truth log. The tlog, the truth log and a trajectory PNG go to ``--out DIR``
 (default ``runs/<timestamp>/``). ``--in-process`` runs the same scenario in one process
 without MAVLink (``sim_bridge.closed_loop.run_scenario``); with ``--out`` its trace goes
-there as ``truth.csv``, with the trajectory PNG.
+there as ``truth.csv``, with the trajectory PNG. ``--map FILE`` flies a persense map (for
+example a town from ``persense map import``) instead of the configured one, in both modes.
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ from gcs.commands.arguments import (
     writable_dir,
 )
 from gcs.gcs_config import check_planner_level
-from gcs.settings import load_map, load_settings
+from gcs.settings import Settings, load_map, load_settings, read_map_file
+from planner.citymap import CityMap
 from planner.errors import ConfigError
 from sim_bridge.closed_loop import run_scenario, trace_columns
 from sim_bridge.closed_loop_run import ClosedLoopSpec, read_truth_log, run_closed_loop
@@ -45,6 +47,9 @@ __all__ = ["add_parser", "run"]
 def add_parser(sub: Any) -> None:
     p = sub.add_parser("demo", help="the MAVLink closed loop (simulator + daemon) on defaults")
     p.add_argument("--config", help="configuration file (default: embedded paper defaults)")
+    p.add_argument("--map", metavar="FILE",
+                   help="persense map JSON to fly, e.g. from persense map import (default: "
+                        "the configured map); both programs are given it")
     p.add_argument("--behaviour", default="traffic_rules", choices=BEHAVIOURS,
                    help="the target's behaviour (default traffic_rules)")
     p.add_argument("--duration", type=_positive, default=300.0, metavar="S",
@@ -92,8 +97,8 @@ def run(args: argparse.Namespace) -> int:
     # What the two processes would refuse is checked here first: a bad value is then one
     # line naming it, not a process that failed.
     settings = load_settings(args.config)
-    city = load_map(settings.map)
-    check_planner_level(settings, city, settings.map.file)
+    city = _city(args, settings)
+    check_planner_level(settings, city, args.map or settings.map.file)
     if args.seed < 0:
         raise ConfigError("--seed", f"must be >= 0, not {args.seed}")
     if args.in_process:
@@ -102,16 +107,17 @@ def run(args: argparse.Namespace) -> int:
             # has none of: accepting it would run a different experiment than asked.
             raise ConfigError("--faults", "needs the two-process demo; --in-process has no "
                               "MAVLink links to fault")
-        return _run_in_process(args)
+        return _run_in_process(args, settings, city)
     if args.faults:
         load_fault_schedule(args.faults, n_uavs=args.uavs)
     out = writable_dir(_output_folder(args.out))
     say = human_lines(json_out=args.json)
     spec = ClosedLoopSpec(seed=args.seed, behaviour=args.behaviour, n_uavs=args.uavs,
-                          duration=args.duration, config=args.config, faults=args.faults)
+                          duration=args.duration, config=args.config, map=args.map,
+                          faults=args.faults)
     say(f"closed loop: persense sim + persense gcs over loopback UDP, lockstep; "
-        f"{args.behaviour}, {args.uavs} UAVs, {args.duration:g} s, seed {args.seed}; "
-        f"output {out}/")
+        f"{args.behaviour}, {args.uavs} UAVs, {args.duration:g} s, seed {args.seed}"
+        f"{_on_map(args)}; output {out}/")
     result = asyncio.run(run_closed_loop(spec, out))
     from sim_bridge.figures import plot_trajectory
 
@@ -133,6 +139,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _city(args: argparse.Namespace, settings: Settings) -> CityMap:
+    """The map to fly: ``--map``, else the configuration's (a file or a generated city)."""
+    return read_map_file(args.map) if args.map else load_map(settings.map)
+
+
+def _on_map(args: argparse.Namespace) -> str:
+    return f", on the map {args.map}" if args.map else ""
+
+
 def _ms(value: Any) -> str:
     return f"{value:.1f} ms" if isinstance(value, int | float) else "n/a"
 
@@ -147,13 +162,11 @@ def _write_truth_log(path: Path, trace: dict[str, NDArray[np.float64]], n_uavs: 
         w.writerows(np.column_stack([trace[c] for c in cols]).tolist())
 
 
-def _run_in_process(args: argparse.Namespace) -> int:
+def _run_in_process(args: argparse.Namespace, settings: Settings, city: CityMap) -> int:
     """``run_scenario`` on the demo's scenario. With ``--out``, the files of the MAVLink
     demo that exist without MAVLink go there: ``truth.csv`` (the run's trace, which is its
     truth) and ``trajectory.png``; there is no tlog, status or process log. Without
     ``--out`` nothing is written: the in-process run is the quick check of a scenario."""
-    settings = load_settings(args.config)
-    city = load_map(settings.map)
     out = writable_dir(_output_folder(args.out)) if args.out is not None else None
     spec = dataclasses.replace(settings.scenario, behaviour=args.behaviour,
                                duration=args.duration, n_uavs=args.uavs)
@@ -165,7 +178,8 @@ def _run_in_process(args: argparse.Namespace) -> int:
     ms = float(np.median(result.plan_step_s) * 1e3)
     say = human_lines(json_out=args.json)
     say(f"behaviour {args.behaviour}, {args.uavs} UAVs, {result.steps} steps of "
-        f"{settings.planner.dt:g} s, level {settings.planner.prediction.level} (in process)")
+        f"{settings.planner.dt:g} s, level {settings.planner.prediction.level}{_on_map(args)} "
+        f"(in process)")
     say(f"visibility ratio {result.visibility_ratio:.3f}  "
         f"(median planning step {ms:.2f} ms, wall {wall:.1f} s)")
     files: dict[str, str] = {}
