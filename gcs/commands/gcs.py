@@ -21,11 +21,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from gcs.commands.arguments import host_port, writable_file
 from gcs.daemon import Evaluation, GcsDaemon
-from gcs.gcs_config import check_planner_level, gcs_settings
+from gcs.gcs_config import GcsSettings, check_planner_level, gcs_settings
 from gcs.settings import load_map, load_settings, read_initial_record, read_map_file
 from gcs.visibility_cache import VisibilityCache, default_cache_dir
+from planner.citymap import CityMap
 from planner.errors import ConfigError
 
 __all__ = ["add_parser", "run"]
@@ -139,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
             loop.add_signal_handler(signal.SIGUSR1, daemon.pause)
             loop.add_signal_handler(signal.SIGUSR2, daemon.resume)
             logging.info("tlog %s", daemon.tlog_path)
+            _log_operating_area(daemon, city, gcs)
             if args.ready_file:
                 addresses = [list(a)[:2] if a else None for a in daemon.local_addresses]
                 ready = Path(args.ready_file)
@@ -155,6 +159,20 @@ def run(args: argparse.Namespace) -> int:
         return 0
 
     return asyncio.run(main())
+
+
+def _log_operating_area(daemon: GcsDaemon, city: CityMap, gcs: GcsSettings) -> None:
+    """Where the daemon will fly, in the map frame and in WGS-84 (the map's origin), so that
+    an operator can check it against the chart before the first command."""
+    poly = daemon.station.fence.polygon
+    lat, lon, _ = city.origin.to_geodetic(poly[:, 0], poly[:, 1], 0.0)
+    source = ("gcs.geofence.polygon" if gcs.geofence.polygon is not None else
+              f"the map's extent grown by gcs.geofence.margin {gcs.geofence.margin:g} m")
+    (x0, y0), (x1, y1) = poly.min(axis=0), poly.max(axis=0)
+    logging.info("operating area: %s, %d vertices, x %.1f..%.1f m, y %.1f..%.1f m; "
+                 "lat %.6f..%.6f, lon %.6f..%.6f", source, len(poly), x0, x1, y0, y1,
+                 float(np.min(lat)), float(np.max(lat)), float(np.min(lon)),
+                 float(np.max(lon)))
 
 
 def _as_option(exc: ConfigError, args: argparse.Namespace) -> ConfigError:
