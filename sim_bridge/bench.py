@@ -8,6 +8,12 @@ tracking, patterns). The reference re-plans recorded steps from the same inputs 
 state with per-sample Python loops for Alg. 3, per-ray ``line_of_sight_reference`` for Eq. 45
 and the exhaustive A^N joint search (N <= 3), and must choose the same commands.
 
+A real map (:class:`RealCity`, e.g. the imported Helsinki extract) is measured beside the
+Table 1 city in the same run: the time and memory of its visibility and prediction tables
+built in full, a round trip of its shadow-table rows through the disk cache
+(``gcs.visibility_cache``), and its planning step for the same UAV counts, with the ratio to
+the Table 1 city's.
+
 A benchmark, not a test: the figures are medians of a noisy, shared machine; compare ratios
 measured in one run.
 """
@@ -17,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -25,6 +32,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gcs.visibility_cache import VisibilityCache
 from planner.citymap import CityMap
 from planner.config import GuidanceParams, PlannerConfig, UavParams
 from planner.errors import ConfigError
@@ -53,7 +61,10 @@ from planner.visibility import VisibilityModel, line_of_sight_reference
 
 from .target import TargetSimulator, initial_behavioural_record
 
-__all__ = ["BenchSettings", "StepTimes", "reference_guidance", "reference_predict", "run_bench"]
+__all__ = [
+    "BenchSettings", "RealCity", "StepTimes", "reference_guidance", "reference_predict",
+    "run_bench",
+]
 
 Float = NDArray[np.float64]
 
@@ -69,6 +80,10 @@ class BenchSettings:
         reference_uavs: UAV counts compared with the reference (exhaustive A^N: N <= 3).
         reference_steps: recorded steps re-planned by the reference, per UAV count.
         seed: seed of every city, target and session.
+        real_uavs: UAV counts flown on the real map (each one of ``uav_counts``, whose
+            Table 1 figure it is compared with).
+        real_build_uavs: fleets whose tables are built in full on the real map (the rows of
+            every road cell at each UAV's altitude).
     """
 
     steps: int = 150
@@ -79,6 +94,8 @@ class BenchSettings:
     reference_uavs: tuple[int, ...] = (2, 3)
     reference_steps: int = 6
     seed: int = 1
+    real_uavs: tuple[int, ...] = (2, 16)
+    real_build_uavs: tuple[int, ...] = (2, 16)
 
     def __post_init__(self) -> None:
         if self.steps < 1:
@@ -89,6 +106,24 @@ class BenchSettings:
         if self.reference_steps < 1:
             raise ConfigError("reference_steps",
                               f"must be >= 1, not {self.reference_steps}")
+        if not set(self.real_uavs) <= set(self.uav_counts):
+            raise ConfigError("real_uavs", f"must be among uav_counts {self.uav_counts}, "
+                                           f"not {self.real_uavs}")
+        if any(n < 1 for n in self.real_build_uavs):
+            raise ConfigError("real_build_uavs", f"must be >= 1, not {self.real_build_uavs}")
+
+
+@dataclass(frozen=True)
+class RealCity:
+    """A real map measured beside the Table 1 city.
+
+    Attributes:
+        name: what the report calls it (a file name).
+        city: the map.
+    """
+
+    name: str
+    city: CityMap
 
 
 @dataclass(frozen=True)
@@ -458,11 +493,158 @@ def _compare(
     }
 
 
+# --- a real map beside the Table 1 city -----------------------------------------------------
+
+
+def _array_bytes(obj: Any, seen: set[int]) -> int:
+    """nbytes of the numpy arrays reachable from ``obj`` (attributes, dicts, sequences),
+    each buffer once; the map and references back to a whole model are not followed."""
+    if isinstance(obj, np.ndarray):
+        owner = obj
+        while isinstance(owner.base, np.ndarray):
+            owner = owner.base
+        if id(owner) in seen:
+            return 0
+        seen.add(id(owner))
+        return int(owner.nbytes)
+    if id(obj) in seen or isinstance(obj, (CityMap, Predictor, VisibilityModel)):
+        return 0
+    seen.add(id(obj))
+    if isinstance(obj, dict):
+        return sum(_array_bytes(v, seen) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(_array_bytes(v, seen) for v in obj)
+    fields = getattr(obj, "__dict__", None)
+    if fields is None and hasattr(obj, "__slots__"):
+        fields = {n: getattr(obj, n) for n in obj.__slots__ if hasattr(obj, n)}
+    return sum(_array_bytes(v, seen) for v in (fields or {}).values())
+
+
+def _build_tables(
+    city: CityMap, config: PlannerConfig, n_uavs: int,
+) -> tuple[dict[str, Any], VisibilityModel]:
+    """Build the tables a flight of ``n_uavs`` at level ``all`` uses, in full, timed.
+
+    Visibility: :meth:`VisibilityModel.for_map`, then the shadow-table row of every road cell
+    (where level ``all`` puts probability) at each UAV's altitude. Prediction: the
+    :class:`Predictor`, its directed-segment tables and the manoeuvre tables of level ``all``
+    for the three speed classes (Eq. 28) with no pattern recognised. Memory is the arrays'
+    ``nbytes`` (allocated, so the shadow tables' reserve is included).
+    """
+    road = city.cells.road_cells
+    altitudes = np.array([config.uav.altitude(i) for i in range(n_uavs)])
+    started = time.perf_counter()
+    vis = VisibilityModel.for_map(city, sensor_range=config.sensor.range)
+    store = vis._shadow
+    slots = store.slots(altitudes, create=True)
+    vis._fill(np.repeat(slots, road.size), np.tile(road, n_uavs))
+    vis_s = time.perf_counter() - started
+    started = time.perf_counter()
+    pred = Predictor(city, params=config.prediction, target=config.target, dt=config.dt)
+    pred._full_tables()
+    t = config.target
+    for speed in (0.5 * t.v1, 0.5 * (t.v1 + t.v2), t.v2 + 1.0):  # one per speed class
+        pred._context("all", PatternAccuracies(), speed)
+    pred_s = time.perf_counter() - started
+    shadow = store.lo.nbytes + store.hi.nbytes + store.row_of.nbytes + store.base.nbytes
+    used = 1 + store.n_rows  # with the filler row
+    per_altitude = (used * store.n_bins * 16 + store.row_of.nbytes + store.base.nbytes) \
+        / len(store.altitudes)
+    return {
+        "uavs": n_uavs,
+        "altitudes": len(store.altitudes),
+        "rows": store.n_rows,
+        "visibility_s": vis_s,
+        "prediction_s": pred_s,
+        "visibility_mb": shadow / 1e6,
+        "visibility_mb_per_altitude": per_altitude / 1e6,
+        "prediction_mb": _array_bytes(vars(pred), set()) / 1e6,
+    }, vis
+
+
+def _cache_round_trip(vis: VisibilityModel) -> dict[str, Any]:
+    """Save ``vis``'s rows with the daemon's disk cache, load them into a fresh model."""
+    with tempfile.TemporaryDirectory(prefix="persense-bench-") as directory:
+        cache = VisibilityCache(directory)
+        started = time.perf_counter()
+        files = cache.save(vis)
+        save_s = time.perf_counter() - started
+        size = sum(f.stat().st_size for f in cache.directory.iterdir())
+        fresh = VisibilityModel.for_map(vis.city, sensor_range=vis.sensor_range,
+                                        shadow_bins=vis.shadow_bins)
+        started = time.perf_counter()
+        added = cache.load(fresh, vis._shadow.altitudes.tolist())
+        load_s = time.perf_counter() - started
+    same = all(a.altitude == b.altitude and np.array_equal(a.cells, b.cells)
+               and np.array_equal(a.lo, b.lo) and np.array_equal(a.hi, b.hi)
+               and np.array_equal(a.exact_only, b.exact_only)
+               for a, b in zip(vis.shadow_rows(), fresh.shadow_rows(), strict=True))
+    return {"files": files, "mb": size / 1e6, "save_s": save_s, "load_s": load_s,
+            "rows_loaded": added, "same_rows": same}
+
+
+def _real_city_bench(
+    settings: BenchSettings, config: PlannerConfig, real: RealCity, table1: dict[str, Any],
+    log: Callable[[str], None],
+) -> dict[str, Any]:
+    """The real map's figures; ``table1``: run_bench's figures of the Table 1 city so far."""
+    city = real.city
+    out: dict[str, Any] = {
+        "name": real.name, "cells": city.cells.n_cells,
+        "road_cells": int(city.cells.road_cells.size), "buildings": len(city.buildings),
+        "segments": len(city.roads.segments), "junctions": len(city.roads.intersections),
+        "builds": [], "steps": [],
+    }
+    log(f"real map {real.name}: {out['cells']} cells ({out['road_cells']} road), "
+        f"{out['buildings']} buildings, {out['segments']} segments, "
+        f"{out['junctions']} junctions")
+    for n in settings.real_build_uavs:
+        build, vis = _build_tables(city, config, n)
+        out["builds"].append(build)
+        log(f"{'':15s}{n:>2} UAVs  tables built in full: visibility {build['visibility_s']:.2f} s"
+            f" ({build['altitudes']} altitudes, {build['rows']} rows, "
+            f"{build['visibility_mb']:.1f} MB; {build['visibility_mb_per_altitude']:.1f} MB "
+            f"per altitude), prediction {build['prediction_s']:.2f} s "
+            f"({build['prediction_mb']:.1f} MB)")
+    if out["builds"]:
+        cache = _cache_round_trip(vis)
+        out["cache"] = cache
+        log(f"{'':15s}disk cache of the last build: {cache['files']} files, "
+            f"{cache['mb']:.1f} MB, saved in {cache['save_s']:.2f} s, loaded in "
+            f"{cache['load_s']:.2f} s ({cache['rows_loaded']} rows); same rows: "
+            f"{cache['same_rows']}")
+    horizon = settings.horizons[0]
+    cfg = config.replace(prediction=dataclasses.replace(config.prediction, horizon=horizon))
+    for n in settings.real_uavs:
+        cold, _, vis_n, pred_n = _closed_loop(city, cfg, n, settings.steps, settings.warmup,
+                                              settings.seed)
+        warm, *_ = _closed_loop(city, cfg, n, settings.steps, settings.warmup, settings.seed,
+                                tables=(vis_n, pred_n))
+        c, w = cold.summary(), warm.summary()
+        row: dict[str, Any] = {"uavs": n, "horizon": horizon}
+        for name, s, suffix in (("", c, ""), ("warm ", w, "_warm")):
+            base = table1[f"plan_step_ms_median_{n}uav{suffix}"]
+            row[f"total_median_ms{suffix}"] = s["total_median_ms"]
+            row[f"total_p99_ms{suffix}"] = s["total_p99_ms"]
+            row[f"visibility_median_ms{suffix}"] = s["visibility_median_ms"]
+            row[f"prediction_median_ms{suffix}"] = s["prediction_median_ms"]
+            row[f"table1_median_ms{suffix}"] = base
+            row[f"ratio{suffix}"] = s["total_median_ms"] / base
+            log(f"{'':15s}{n:>2} UAVs  t* {horizon:>2}  {name + 'tables:':13s}step median "
+                f"{s['total_median_ms']:6.2f} ms  p99 {s['total_p99_ms']:6.2f}  | prediction "
+                f"{s['prediction_median_ms']:5.2f}  visibility {s['visibility_median_ms']:5.2f}"
+                f"  rest {s['rest_median_ms']:5.2f}  | {row[f'ratio{suffix}']:.1f}x the "
+                f"Table 1 city ({base:.2f} ms)")
+        out["steps"].append(row)
+    return out
+
+
 def run_bench(
     settings: BenchSettings,
     config: PlannerConfig,
     *,
     campaign_wall: Callable[[], tuple[float, str]] | None = None,
+    real: RealCity | None = None,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Measure everything ``persense bench`` reports; ``log`` gets one line per figure.
@@ -471,6 +653,7 @@ def run_bench(
         settings: sizes.
         config: planner parameters (the paper's by default); level ``all`` is used.
         campaign_wall: measures the full Table 2 campaign: (wall s, how it was obtained).
+        real: a real map measured beside the Table 1 city (figures under ``real_city``).
 
     Returns:
         The figures, keyed as ``persense bench --json`` prints them.
@@ -544,6 +727,8 @@ def run_bench(
         f"{out['reference_speedup']:.0f}x; same commands: {out['reference_same_commands']}, "
         f"same samples: {out['reference_same_samples']}; coordinate descent = exhaustive in "
         f"{out['coordinate_matches_exhaustive']:.0%} of these steps")
+    if real is not None:  # after every Table 1 figure, which it leaves as they were
+        out["real_city"] = _real_city_bench(settings, config, real, out, log)
     if campaign_wall is not None:
         wall, how = campaign_wall()
         out["campaign_full_wall_s"] = wall

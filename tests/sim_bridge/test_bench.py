@@ -3,18 +3,27 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from gcs.settings import read_map_file
 from planner.citymap import CityMap
 from planner.config import PlannerConfig
 from planner.errors import ConfigError
 from planner.guidance import plan_guidance
 from planner.manhattan import ManhattanSpec, generate_manhattan
-from sim_bridge.bench import BenchSettings, _closed_loop, reference_predict
+from sim_bridge.bench import (
+    BenchSettings,
+    RealCity,
+    _closed_loop,
+    _real_city_bench,
+    reference_predict,
+)
 
 CONFIG = PlannerConfig().with_level("all")
+MAPS = Path(__file__).parents[1] / "data" / "maps"
 
 
 @pytest.fixture(scope="module")
@@ -74,3 +83,31 @@ def test_bench_settings_without_a_timed_step_are_refused(
     with pytest.raises(ConfigError) as exc:
         BenchSettings(**fields)
     assert exc.value.field == name
+
+
+def test_a_real_map_is_measured_beside_the_table_1_city() -> None:
+    # The hand-made askew city stands in for a real one: its tables are built for every road
+    # cell at each UAV's altitude, survive the daemon's disk cache unchanged, and its steps
+    # are compared with the Table 1 figures given.
+    real = RealCity("irregular.json", read_map_file(MAPS / "irregular.json"))
+    settings = BenchSettings(steps=4, warmup=1, uav_counts=(2, 3), real_uavs=(2, 3),
+                             real_build_uavs=(3,))
+    table1 = {f"plan_step_ms_median_{n}uav{s}": 1.0 for n in (2, 3) for s in ("", "_warm")}
+    lines: list[str] = []
+    out = _real_city_bench(settings, CONFIG, real, table1, lines.append)
+    roads = int(real.city.cells.road_cells.size)
+    (build,) = out["builds"]
+    assert build["altitudes"] == 3
+    assert build["visibility_mb"] > 0.0 and build["prediction_mb"] > 0.0
+    assert out["cache"]["rows_loaded"] == 3 * roads  # every road cell, each altitude
+    assert out["cache"]["same_rows"] is True
+    assert [row["uavs"] for row in out["steps"]] == [2, 3]
+    for row in out["steps"]:
+        assert row["ratio"] == row["total_median_ms"] and row["table1_median_ms"] == 1.0
+    assert any("irregular.json" in line for line in lines)
+
+
+def test_real_map_uav_counts_must_have_a_table_1_figure() -> None:
+    with pytest.raises(ConfigError) as exc:
+        BenchSettings(uav_counts=(2, 16), real_uavs=(2, 4))
+    assert exc.value.field == "real_uavs"

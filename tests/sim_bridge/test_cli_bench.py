@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 
@@ -35,6 +36,24 @@ def test_quick_bench_reports_figures_and_agrees_with_the_reference(
     assert {(c["uavs"], c["horizon"], c["blocks"]) for c in figures["configs"]} == {
         (2, 7, 10), (16, 7, 10)}
     assert any("speed-up" in line for line in out[:-1])
+    # The Helsinki extract of the source tree, imported and measured beside the 10x10 city.
+    real = figures["real_city"]
+    assert real["name"] == "helsinki.osm.pbf" and real["buildings"] > 400
+    assert [b["uavs"] for b in real["builds"]] == [2]
+    assert real["cache"]["same_rows"] is True
+    assert real["cache"]["rows_loaded"] == 2 * real["road_cells"]
+    for row in real["steps"]:
+        assert row["table1_median_ms"] == figures[f"plan_step_ms_median_{row['uavs']}uav"]
+    assert [row["uavs"] for row in real["steps"]] == [2, 16]
+
+
+def test_a_map_that_cannot_be_read_exits_2_naming_the_file(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path,
+) -> None:
+    bad = tmp_path / "city.json"
+    bad.write_text('{"format": "persense-map"')
+    assert main(["bench", "--quick", "--map", str(bad)]) == 2
+    assert str(bad) in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(("argv", "message"), [
