@@ -42,6 +42,7 @@ import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from fractions import Fraction
 
 import numpy as np
 from numpy.typing import NDArray
@@ -56,13 +57,16 @@ Bool = NDArray[np.bool_]
 
 # The construction's version: rows kept outside the process (a disk cache) are valid only for
 # the version that built them. Raise it whenever a change to this module changes any row.
-SHADOW_TABLE_VERSION = 1
+SHADOW_TABLE_VERSION = 2
 
 # Each bin is widened by this much on both sides, rad, so that a direction rounded into the
 # neighbouring bin is still covered (atan2 and the bin arithmetic err by ~1e-15 rad).
 _WIDEN = 1e-9
 # A cell centre this close to a bounding box (m) is decided by the exact kernel only.
 _NEAR = 1e-6
+# The convex pieces of a non-convex footprint kept for ``hi``, the largest first: each piece
+# adds an entry per near cell to the construction, and the small ones rarely cover a bin.
+_MAX_PIECES = 4
 # Entries (cell, building, bin) per vectorised pass: bounds the temporaries to a few MiB.
 _CHUNK = 2**15
 
@@ -77,6 +81,13 @@ class ShadowGeometry:
         height: (B,) m.
         convex: (B,) the footprint is convex (only those bound ``hi``).
         is_box: (B,) the footprint is an axis-aligned rectangle.
+        n_vertices: (B,) the footprint's own vertex count (the rest of ``vertices`` pads).
+        hi_only: (B,) the row is a convex piece of a non-convex footprint
+            (:func:`_convex_pieces`), appended after the footprints: it bounds ``hi`` only.
+
+    The pieces of a non-convex footprint lie inside it, so a ray that enters a piece's
+    interior has entered the footprint's by then: a_b(θ) <= a_piece(θ), and a piece's upper
+    bound on a_piece over a bin is one on a_b (with the footprint's height, the same s_b).
     """
 
     vertices: Float
@@ -84,10 +95,21 @@ class ShadowGeometry:
     height: Float
     convex: Bool
     is_box: Bool
+    n_vertices: Int
+    hi_only: Bool
 
     @staticmethod
     def of(city: CityMap) -> ShadowGeometry:
         fps = [np.asarray(b.footprint, dtype=float) for b in city.buildings]
+        heights = [b.height for b in city.buildings]
+        n_real = len(fps)
+        for i in range(n_real):
+            if not _is_convex(fps[i]):
+                pieces = _convex_pieces(fps[i])
+                pieces.sort(key=_area, reverse=True)
+                del pieces[_MAX_PIECES:]
+                fps.extend(pieces)
+                heights.extend([heights[i]] * len(pieces))
         k = max((len(fp) for fp in fps), default=3)
         vertices = np.zeros((len(fps), k, 2))
         for i, fp in enumerate(fps):
@@ -96,13 +118,15 @@ class ShadowGeometry:
         box = np.array(
             [[*fp.min(axis=0), *fp.max(axis=0)] for fp in fps], dtype=float
         ).reshape(-1, 4)
-        height = np.array([b.height for b in city.buildings], dtype=float)
-        convex = np.array([_is_convex(fp) for fp in fps], dtype=bool)
+        height = np.array(heights, dtype=float)
+        hi_only = np.arange(len(fps)) >= n_real
+        convex = np.array([_is_convex(fp) for fp in fps], dtype=bool) | hi_only
         is_box = np.array(
             [len(fp) == 4 and np.all(np.sum(fp == np.roll(fp, -1, axis=0), axis=1) == 1)
              for fp in fps], dtype=bool,
         )
-        return ShadowGeometry(vertices, box, height, convex, is_box)
+        n_vertices = np.array([len(fp) for fp in fps], dtype=np.int64)
+        return ShadowGeometry(vertices, box, height, convex, is_box, n_vertices, hi_only)
 
 
 def _is_convex(fp: Float) -> bool:
@@ -110,6 +134,112 @@ def _is_convex(fp: Float) -> bool:
     e = np.roll(fp, -1, axis=0) - fp
     cross = e[:, 0] * np.roll(e[:, 1], -1) - e[:, 1] * np.roll(e[:, 0], -1)
     return bool(np.all(cross >= 0.0) or np.all(cross <= 0.0))
+
+
+# Shewchuk's error bound for the floating-point 2-D orientation determinant: when |det| is
+# above it, its sign is the exact one (J. R. Shewchuk, Adaptive precision floating-point
+# arithmetic and fast robust geometric predicates, 1997, ccwerrboundA).
+_ORIENT_BOUND = (3.0 + 16.0 * 2.0**-53) * 2.0**-53
+
+
+def _orient(a: tuple[float, float], b: tuple[float, float], c: tuple[float, float]) -> int:
+    """The exact sign of (b − a) × (c − a): 1 for a left turn, −1 right, 0 collinear."""
+    left = (b[0] - a[0]) * (c[1] - a[1])
+    right = (b[1] - a[1]) * (c[0] - a[0])
+    det = left - right
+    if abs(det) > _ORIENT_BOUND * (abs(left) + abs(right)):
+        return 1 if det > 0.0 else -1
+    fa = [Fraction(v) for v in a]
+    exact = (Fraction(b[0]) - fa[0]) * (Fraction(c[1]) - fa[1]) - (
+        Fraction(b[1]) - fa[1]) * (Fraction(c[0]) - fa[0])
+    return (exact > 0) - (exact < 0)
+
+
+def _convex_pieces(fp: Float) -> list[Float]:
+    """Convex polygons (each (k, 2), counter-clockwise) with disjoint interiors inside the
+    simple polygon ``fp`` (K, 2), made of its own vertices: a triangulation by ear clipping
+    whose adjacent pieces are then merged while the union stays convex (Hertel and
+    Mehlhorn). Every predicate is an exact orientation sign (:func:`_orient`), so every
+    piece lies in the footprint whatever the rounding; where no ear is found (a degenerate
+    outline) the part left is not covered, which only leaves ``hi`` looser there.
+    """
+    pts = [(float(x), float(y)) for x, y in fp]
+    # The winding from the exact shoelace sum: a wrong sign would clip outside the outline.
+    exact = [(Fraction(x), Fraction(y)) for x, y in pts]
+    area = sum(p[0] * q[1] - p[1] * q[0] for p, q in zip(exact, exact[1:] + exact[:1],
+                                                         strict=True))
+    order = list(range(len(pts))) if area > 0 else list(range(len(pts)))[::-1]
+    triangles: list[list[int]] = []
+    diagonals: list[tuple[int, int]] = []  # (a, c): the edge c -> a of an ear, a -> c after
+    while len(order) > 3:
+        m = len(order)
+        for i in range(m):
+            a, b, c = order[i - 1], order[i], order[(i + 1) % m]
+            if _orient(pts[a], pts[b], pts[c]) <= 0:
+                continue  # not a strictly convex corner
+            # An ear: no other vertex in the closed triangle (for a simple polygon the
+            # diagonal a-c is then inside it, and so is the triangle). The bounding-box test
+            # is exact too and spares most orientations.
+            x0, x1 = min(pts[a][0], pts[b][0], pts[c][0]), max(pts[a][0], pts[b][0], pts[c][0])
+            y0, y1 = min(pts[a][1], pts[b][1], pts[c][1]), max(pts[a][1], pts[b][1], pts[c][1])
+            if any(
+                x0 <= pts[p][0] <= x1 and y0 <= pts[p][1] <= y1
+                and _orient(pts[a], pts[b], pts[p]) >= 0 and _orient(pts[b], pts[c], pts[p]) >= 0
+                and _orient(pts[c], pts[a], pts[p]) >= 0
+                for p in order if p not in (a, b, c)
+            ):
+                continue
+            triangles.append([a, b, c])
+            diagonals.append((a, c))
+            del order[i]
+            break
+        else:
+            break  # no ear (collinear runs): leave the rest uncovered
+    if len(order) == 3 and _orient(pts[order[0]], pts[order[1]], pts[order[2]]) > 0:
+        triangles.append(order)
+    # Hertel-Mehlhorn: drop each diagonal whose two pieces form a convex union.
+    pieces: list[list[int] | None] = list(triangles)
+    owner: dict[tuple[int, int], int] = {}
+    for i, piece in enumerate(triangles):
+        for k in range(len(piece)):
+            owner[piece[k], piece[(k + 1) % len(piece)]] = i
+    for a, c in diagonals:
+        pi, qi = owner.get((c, a)), owner.get((a, c))
+        if pi is None or qi is None or pi == qi:
+            continue
+        p, q = pieces[pi], pieces[qi]
+        union = None if p is None or q is None else _merge_at(pts, p, q, c, a)
+        if union is None:
+            continue
+        pieces[pi], pieces[qi] = union, None
+        del owner[c, a], owner[a, c]
+        for k in range(len(union)):
+            owner[union[k], union[(k + 1) % len(union)]] = pi
+    return [np.array([pts[v] for v in piece]) for piece in pieces if piece is not None]
+
+
+def _area(polygon: Float) -> float:
+    """The area of a simple polygon (k, 2), m² (shoelace)."""
+    x, y = polygon[:, 0], polygon[:, 1]
+    return abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))) / 2.0
+
+
+def _merge_at(
+    pts: list[tuple[float, float]], p: list[int], q: list[int], u: int, v: int
+) -> list[int] | None:
+    """The union of the counter-clockwise convex pieces p (with the edge u -> v) and q (with
+    v -> u) when it is convex (turns >= 0 at u and v, the only corners that change)."""
+    s = p.index(v)
+    pv = p[s:] + p[:s]  # v ... u
+    t = q.index(u)
+    qu = q[t:] + q[:t]  # u ... v
+    union = pv + qu[1:-1]
+    n = len(union)
+    ends = (len(pv) - 1, 0)  # u and v in the union
+    if all(_orient(pts[union[k - 1]], pts[union[k]], pts[union[(k + 1) % n]]) >= 0
+           for k in ends):
+        return union
+    return None
 
 
 def _box_distance(points: Float, box: Float) -> Float:
@@ -261,9 +391,18 @@ def shadow_bounds_bands(
             near[sel], first[sel], crosses[sel] = _ray_entry_box(
                 x0, x1, y0, y1, dx[sel], dy[sel]
             )
-        sel = np.flatnonzero(~ray_boxed)
-        es = ent[sel]
-        near[sel], first[sel], crosses[sel] = _ray_entry_polygon(v[es], e[es], dx[sel], dy[sel])
+        # By vertex count, rounded up to a power of two: the edges past a footprint's own
+        # are its padding, of length 0, which no ray meets; the closing edge is the last.
+        k_all = v.shape[1]
+        width_of = np.minimum(2 ** np.ceil(np.log2(geometry.n_vertices[bld])), k_all - 1)
+        ray_width = width_of.astype(np.int64)[ent]
+        for k in np.unique(ray_width[~ray_boxed]).tolist():
+            sel = np.flatnonzero(~ray_boxed & (ray_width == k))
+            es = ent[sel]
+            keep = np.r_[0:k, k_all - 1]
+            near[sel], first[sel], crosses[sel] = _ray_entry_polygon(
+                v[es][:, keep], e[es][:, keep], dx[sel], dy[sel]
+            )
     # Per bin row: its two boundary rays, rays r and r + 1 of the same entry. The pairwise
     # minimum, maximum and conjunction are taken over every adjacent pair of rays at once
     # (the pairs that straddle two entries are left out by the gather).
@@ -296,6 +435,8 @@ def shadow_bounds_bands(
             np.minimum.at(lo_c, row, dist_r)
             if into_hi:
                 np.maximum.at(hi_c, row, dist_r)
+    if geometry.hi_only.any():  # a piece's entry into it bounds a_b from above only
+        lo_c[np.repeat(geometry.hi_only[bld], count)] = np.inf
     col = np.repeat(j0 - bin_start, count) + np.arange(len(row_ent))  # the same integers
     col %= n_bins
     results = []
