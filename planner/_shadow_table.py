@@ -21,6 +21,8 @@ for every altitude of the band:
   ray between them), the largest of a_b on the two rays and |v − T| for the vertices in the
   bin, divided by the smallest s_b of the band; ∞ when no single convex footprint covers
   the bin. a_b is then continuous and convex between vertices, so this bounds it from above.
+  A non-convex footprint bounds ``hi`` through its largest convex pieces (ShadowGeometry):
+  a piece lies inside the footprint, so a_b(θ) <= a_piece(θ) and the piece's bound holds.
 
 A pair with ρ ≤ lo is seen (range permitting), one with ρ > hi is hidden, and one in between
 (a shadow's edge crosses the bin) goes to the exact kernel: the look-up never changes an
