@@ -47,6 +47,7 @@ from pymavlink.dialects.v20 import ardupilotmega as dialect
 
 from planner.geodesy import GeodeticOrigin
 
+from .mavlink.commands import command_params
 from .resolution import f32, position_to_wire, roll_quaternion
 from .safety import Geofence
 
@@ -133,18 +134,12 @@ def command_message(request: CommandRequest, target_system: int, target_componen
     ``target_component``; missing parameters are 0, ``confirmation`` counts the resends
     (MAVLink "Command Protocol"; COMMAND_INT has none)."""
     if request.as_int:
-        params = _padded(request.params, 4)
+        params = command_params(request.params, 4)
         return M.MAVLink_command_int_message(target_system, target_component, request.frame,
                                              request.command, 0, 0, *params, request.x,
                                              request.y, request.z)
     return M.MAVLink_command_long_message(target_system, target_component, request.command,
-                                          confirmation, *_padded(request.params, 7))
-
-
-def _padded(params: tuple[float, ...], count: int) -> list[float]:
-    if len(params) > count:
-        raise ValueError(f"at most {count} command parameters, got {len(params)}")
-    return [float(p) for p in params] + [0.0] * (count - len(params))
+                                          confirmation, *command_params(request.params, 7))
 
 
 def set_mode_request(profile: Profile, custom_mode: int, reason: str) -> CommandRequest:

@@ -18,6 +18,7 @@ Rules followed (MAVLink devguide, "Command Protocol"):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, TypeAlias
 
@@ -34,6 +35,7 @@ __all__ = [
     "Resend",
     "RetryPolicy",
     "Wait",
+    "command_params",
 ]
 
 _IN_PROGRESS = int(dialect.MAV_RESULT_IN_PROGRESS)
@@ -204,3 +206,15 @@ class PendingCommands:
     def finish(self, key: CommandKey) -> None:
         """Forget ``key`` (answered, expired or abandoned). Unknown keys are ignored."""
         self._pending.pop(key, None)
+
+
+def command_params(params: Sequence[float], count: int) -> list[float]:
+    """``params`` as the ``count`` float parameters of COMMAND_LONG (7) or COMMAND_INT (4):
+    the missing ones are 0.
+
+    Raises:
+        ValueError: more parameters than the message has.
+    """
+    if len(params) > count:
+        raise ValueError(f"at most {count} command parameters, got {len(params)}")
+    return [float(p) for p in params] + [0.0] * (count - len(params))

@@ -38,6 +38,7 @@ from gcs.mavlink.commands import (
     Resend,
     RetryPolicy,
     Wait,
+    command_params,
 )
 from gcs.mavlink.errors import CommandFailed, CommandTimeout, LinkClosed
 from gcs.mavlink.events import Direction, Event, MessageReceived, PacketRejected
@@ -812,7 +813,7 @@ class MavlinkLink:
             CommandInFlight: the same command to the same component is already pending.
             LinkClosed: the link closed while waiting.
         """
-        values = _command_params(params, 7)
+        values = command_params(params, 7)
 
         def build(confirmation: int) -> Any:
             return dialect.MAVLink_command_long_message(
@@ -841,7 +842,7 @@ class MavlinkLink:
         return value and errors as :meth:`command_long`; ``frame`` is a MAV_FRAME and
         ``params`` are param1..param4.
         """
-        values = _command_params(params, 4)
+        values = command_params(params, 4)
 
         def build(confirmation: int) -> Any:
             return dialect.MAVLink_command_int_message(
@@ -881,12 +882,6 @@ class MavlinkLink:
         finally:
             self._commands.finish(key)
             del self._waiters[key]
-
-
-def _command_params(params: Sequence[float], count: int) -> list[float]:
-    if len(params) > count:
-        raise ValueError(f"at most {count} command parameters, got {len(params)}")
-    return [float(p) for p in params] + [0.0] * (count - len(params))
 
 
 def _accepted_or_raise(ack: CommandAck) -> CommandAck:
