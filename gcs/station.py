@@ -45,7 +45,7 @@ from planner.config import PlannerConfig
 from planner.errors import ConfigError, PlannerError
 from planner.seeds import ScenarioStreams
 from planner.session import PlannerSession, PlanStep
-from planner.tracking import Detection
+from planner.tracking import Detection, TrackUpdate
 from planner.visibility import VisibilityModel
 
 from .gcs_config import GcsSettings, check_level_on_map, envelope_for, vehicle_altitude
@@ -60,6 +60,7 @@ from .guidance_out import (
 )
 from .inputs import InputRejected, parse_detection, parse_operator_command
 from .mavlink import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID, dialect
+from .plan_view import plan_view
 from .resolution import TargetCue, ms_from_seconds, position_from_wire
 from .safety import Geofence
 from .vehicles import (
@@ -333,6 +334,8 @@ class GroundStation:
         self.counters = Counters()
         self.paused = False
         self.last_plan: PlanStep | None = None
+        self._last_view: tuple[tuple[int, ...], Any, tuple[tuple[Detection, TrackUpdate],
+                                                          ...]] | None = None
         # Vehicles kept out of guidance until an operator resumes them: "pilot" (another
         # controller, a second ground station, an RC pilot or the autopilot, changed its
         # mode while it was guided and in contact) or "operator" (a pause of that vehicle
@@ -883,6 +886,7 @@ class GroundStation:
         self._next_k = None
         self._step_reached = None
         self.last_plan = None
+        self._last_view = None
         cue = self._last_cue
         if cue is not None and abs(cue.t - clock) <= self.gcs.detection_max_age:
             logger.info("target cue at t=%.1f: (%.1f, %.1f) m", cue.t, cue.x, cue.y)
@@ -1021,6 +1025,12 @@ class GroundStation:
                 self._send(v.system_id, self._outputs[v.system_id].hold(t_step, ms))
             return
         self.last_plan = plan
+        self._last_view = (tuple(v.system_id for v in ready),
+                           (self.session.tracker.position_covariance
+                            if self.session.tracker.initialised else None),
+                           # The session fuses them in time order (a stable sort).
+                           tuple(zip(sorted(detections, key=lambda d: d.t), plan.detections,
+                                     strict=True)))
         self.counters.steps += 1
         for i, v in enumerate(ready):
             out = self._outputs[v.system_id]
@@ -1079,6 +1089,16 @@ class GroundStation:
         return airborne
 
     # -- status ------------------------------------------------------------------------------
+
+    def plan_view(self) -> dict[str, Any] | None:
+        """The last planning step for the console and the flight record
+        (:func:`gcs.plan_view.plan_view`), or None before the first."""
+        if self.last_plan is None or self._last_view is None:
+            return None
+        vehicles, cov, detections = self._last_view
+        return plan_view(self.last_plan, vehicles=vehicles, covariance=cov,
+                         detections=detections, cell_size=self.city.cell_size,
+                         dt=self.planner.dt)
 
     def status(self) -> dict[str, Any]:
         """The policy's part of the status document (docs/schemas/status.schema.json): the

@@ -264,6 +264,12 @@ class TrackEstimator:
         return self._x[2:].copy()
 
     @property
+    def position_covariance(self) -> Float:
+        """The (2, 2) position block of the state covariance, m²."""
+        assert self._p is not None
+        return self._p[:2, :2].copy()
+
+    @property
     def position_sigma(self) -> float:
         """RMS 1σ of the position, m."""
         assert self._p is not None

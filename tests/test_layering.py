@@ -77,8 +77,8 @@ def test_every_subcommand_is_an_entry_point_of_the_project() -> None:
 # The cores: state machines and policy with bytes, messages and times in and out. The shells
 # (gcs/daemon.py, sim_bridge/sim_shell.py, the commands) are the only ones that may touch
 # the event loop, a socket, a file or a clock.
-SANS_IO = ("gcs/station.py", "gcs/vehicles.py", "gcs/guidance_out.py", "gcs/safety.py",
-           "gcs/resolution.py", "gcs/inputs.py", "gcs/mavlink/codec.py",
+SANS_IO = ("gcs/station.py", "gcs/plan_view.py", "gcs/vehicles.py", "gcs/guidance_out.py",
+           "gcs/safety.py", "gcs/resolution.py", "gcs/inputs.py", "gcs/mavlink/codec.py",
            "gcs/mavlink/commands.py", "sim_bridge/simulator.py",
            "sim_bridge/mavlink_vehicle.py", "sim_bridge/memory_loop.py")
 IO = frozenset({"asyncio", "socket", "selectors", "threading", "subprocess", "os", "time",

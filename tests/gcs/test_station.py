@@ -245,3 +245,33 @@ def test_a_failed_altitude_command_is_asked_again(world: tuple[Any, Any, Any]) -
     again = [r for x in station.actions_to_do() if isinstance(x, RunCommands)
              for r in x.requests if r.command == M.MAV_CMD_GUIDED_CHANGE_ALTITUDE]
     assert len(again) == 1
+
+
+def test_the_plan_view_shows_the_step_the_station_just_planned(
+        world: tuple[Any, Any, Any]) -> None:
+    station, a, b = _two_flying(world)
+    cx, cy = station.fence.centroid
+    lat, lon, _ = station.city.origin.to_geodetic(cx + 5.0, cy, 0.0)
+    a.report(2.0)
+    a.send(M.MAVLink_camera_tracking_geo_status_message(  # vehicle 1 sees the target
+        M.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, round(lat * 1e7), round(lon * 1e7), 0.0, 3.0,
+        1.0, 0.0, 0.0, 0.0, 1.0, 100.0, 0.0, float("nan"), 0), 2.0)
+    b.report(2.0)
+    station.actions_to_do()
+    view = station.plan_view()
+    assert view is not None and view["t"] == 2.0
+    # Round-trips as JSON with nothing lost: no NaN, no numpy types.
+    assert json.loads(json.dumps(view, allow_nan=False)) == view
+    sxx, sxy, syy = view["estimate"]["cov"]
+    assert sxx > 0 and syy > 0 and sxx * syy - sxy * sxy > 0  # positive definite
+    assert [(d["source"], d["accepted"]) for d in view["detections"]] == [(1, True)]
+    assert view["detections"][0]["x"] == pytest.approx(cx + 5.0, abs=0.5)
+    assert sorted(view["paths"]) == ["1", "2"]
+    horizon = len(view["prediction"]["steps"])
+    assert horizon > 1 and all(len(p) == horizon for p in view["paths"].values())
+    # The cells left out hold little: each step keeps nearly all of its probability.
+    assert all(0.9 <= sum(c[2] for c in step) <= 1.0 + 1e-3
+               for step in view["prediction"]["steps"])
+    assert station.last_plan is not None and station.last_plan.guidance is not None
+    assert view["predicted_visibility"] == pytest.approx(
+        station.last_plan.guidance.predicted_visibility, abs=1e-4)
