@@ -13,8 +13,9 @@ PIP := $(BIN)/python -m pip --disable-pip-version-check
 LOCKS := requirements
 # The resolver `make lock` runs (uv's `pip compile --universal`: one lock for every platform).
 UV := uv==0.13.15
-# Debian packages the tests need, each with the program that shows it is there.
-SYSTEM_PACKAGES := mosquitto=/usr/sbin/mosquitto
+# Debian packages the tests need, each with the program that shows it is there (chromium:
+# the console's browser tests drive it with Playwright, never a browser Playwright downloads).
+SYSTEM_PACKAGES := mosquitto=/usr/sbin/mosquitto chromium=/usr/bin/chromium
 LATEST := .venv-latest
 
 .PHONY: demo test test-latest check lint typecheck bench campaign system-packages lock clean

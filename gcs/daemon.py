@@ -160,6 +160,7 @@ class GcsDaemon:
         self._rng = random.Random()
         self._stack = contextlib.AsyncExitStack()
         self._tasks: list[asyncio.Task[Any]] = []
+        self.console: Any = None  # the operator's console (gcs.console), when gcs.http.bind
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -191,6 +192,7 @@ class GcsDaemon:
                 except OSError as exc:
                     raise ConfigError(f"gcs.mavlink[{i}]", f"cannot open {url}: "
                                                            f"{exc.strerror or exc}") from None
+            await self._open_console(stack)
         except BaseException:
             await stack.aclose()
             self._tlog.close()
@@ -210,7 +212,37 @@ class GcsDaemon:
         self._start(self._status_loop(), "status")
         if self.gcs.mqtt.host is not None:
             self._start(self._mqtt_loop(), "mqtt")
+        if self.console is not None:
+            self._start(self.console.push(), "console push")
         return self
+
+    async def _open_console(self, stack: contextlib.AsyncExitStack) -> None:
+        """The operator's console on ``gcs.http.bind``, if set (its token read or made).
+
+        Raises:
+            ConfigError: the token file cannot be read, or the address cannot be bound.
+        """
+        address = self.gcs.http.address()
+        if address is None:
+            return
+        from .console.live import DaemonSource
+        from .console.server import ConsoleServer, console_token
+
+        token, made = console_token(self.gcs.http.token_file)
+        server = ConsoleServer(DaemonSource(self), host=address[0], port=address[1],
+                               token=token, push_hz=self.gcs.http.push_hz)
+        try:
+            self.console = await stack.enter_async_context(server)
+        except OSError as exc:
+            raise ConfigError("gcs.http.bind", f"cannot listen on {self.gcs.http.bind}: "
+                                               f"{exc.strerror or exc}") from None
+        if made:
+            # Once, like Jupyter's: whoever reads this log can command the UAVs.
+            logger.info("console: %s (a token made for this run; gcs.http.token_file sets "
+                        "one)", self.console.url(with_token=True))
+        else:
+            logger.info("console: %s (token from gcs.http.token_file)",
+                        self.console.url(with_token=False))
 
     async def __aexit__(
         self,
@@ -422,6 +454,16 @@ class GcsDaemon:
             "tlog_pending_bytes": tlog.pending_bytes if tlog is not None else 0,
             "tlog_records_dropped": tlog.records_dropped if tlog is not None else 0,
         })
+        if self.console is not None:
+            console = self.console.counters()
+            doc["counters"].update({
+                "console_pages": console["pages"],
+                "console_frames_sent": console["frames_sent"],
+                "console_frames_dropped": console["frames_dropped"],
+                "console_commands": console["commands"],
+                # Refused console requests by reason: no_token, bad_token, origin, ...
+                "console_rejected": console["rejected"],
+            })
         return {
             "time_unix": time.time(),
             **doc,

@@ -29,6 +29,7 @@ __all__ = [
     "ROAD_LEVELS",
     "GcsSettings",
     "GeofenceSettings",
+    "HttpSettings",
     "MqttSettings",
     "SigningSettings",
     "StreamRequest",
@@ -94,6 +95,39 @@ class SigningSettings:
 
 
 @dataclass(frozen=True, kw_only=True)
+class HttpSettings:
+    """The operator's console (docs/gcs.md, "The operator's console"; docs/security.md).
+
+    Attributes:
+        bind: ``HOST:PORT`` to serve the console on (a bare ``PORT`` is 127.0.0.1's; port 0:
+            one the system picks, written to ``--ready-file``); None: no console.
+        token_file: a file whose first line is the token the page and every API request
+            must present (16 or more of ``A-Z a-z 0-9 . _ ~ -``); None: a random token made
+            at start and logged once in the console's URL. Required to bind an address other
+            than loopback.
+        push_hz: how often the page is sent the state, Hz (5..60).
+    """
+
+    bind: str | None = None
+    token_file: str | None = None
+    push_hz: float = 10.0
+
+    def address(self) -> tuple[str, int] | None:
+        """``bind`` as (host, port), or None without a console.
+
+        Raises:
+            ConfigError: ``bind`` is not ``HOST:PORT`` (or ``PORT``) with a port 0..65535.
+        """
+        if self.bind is None:
+            return None
+        host, sep, port = self.bind.rpartition(":")
+        if not port.isdigit() or not 0 <= int(port) <= 65535 or (sep and not host):
+            raise ConfigError("gcs.http.bind", f"{self.bind!r} is not HOST:PORT (or PORT) "
+                                               f"with a port in 0..65535")
+        return host.strip("[]") if sep else "127.0.0.1", int(port)
+
+
+@dataclass(frozen=True, kw_only=True)
 class GeofenceSettings:
     """The operating area: ``polygon`` [[x, y], ...] in the map frame (m), or, when null,
     the map's extent grown by ``margin`` m; the minimum altitude above home, m; and the
@@ -141,6 +175,7 @@ class GcsSettings:
         tlog_dir: where the run's tlog goes (``--tlog`` overrides); tlog_max_bytes: segment
             size; tlog_buffer_bytes: the newest records kept in memory while the tlog cannot
             be written (disk full), bytes; older ones are dropped and counted.
+        http: the operator's console (:class:`HttpSettings`; off unless ``bind`` is set).
     """
 
     # Loopback only, and not 14550, the port QGroundControl and MAVProxy take on the same
@@ -169,6 +204,7 @@ class GcsSettings:
     mqtt: MqttSettings = field(default_factory=MqttSettings)
     geofence: GeofenceSettings = field(default_factory=GeofenceSettings)
     signing: SigningSettings = field(default_factory=SigningSettings)
+    http: HttpSettings = field(default_factory=HttpSettings)
 
     def __post_init__(self) -> None:
         if not self.mavlink:
@@ -216,6 +252,7 @@ class GcsSettings:
         if self.planner_seed < 0:
             raise ConfigError("gcs.planner_seed", "must be >= 0 (a numpy SeedSequence seed)")
         _check_geofence(self.geofence)
+        _check_http(self.http)
         check_topic_level(self.mqtt.prefix, "gcs.mqtt.prefix", levels=True)
         if self.mqtt.target != "+":
             check_topic_level(self.mqtt.target, "gcs.mqtt.target", levels=False)
@@ -227,6 +264,18 @@ class GcsSettings:
         if not self.detection_sources or len(set(self.detection_sources)) != len(
                 self.detection_sources):
             raise ConfigError("gcs.detection_sources", "needs mavlink, mqtt or both, once each")
+
+
+def _check_http(http: HttpSettings) -> None:
+    address = http.address()
+    if not (math.isfinite(http.push_hz) and 5.0 <= http.push_hz <= 60.0):
+        raise ConfigError("gcs.http.push_hz", "must be 5..60 Hz (the page is live at 5 Hz "
+                                              "and more)")
+    if address is not None and not _loopback(address[0]) and http.token_file is None:
+        # A token made at start is shown in the log only: fine for the operator at this
+        # machine, not for a console other hosts can reach (docs/security.md).
+        raise ConfigError("gcs.http.token_file", f"needed to serve the console on "
+                                                 f"{address[0]}, which is not loopback")
 
 
 def _loopback(host: str) -> bool:
@@ -263,6 +312,10 @@ def unprotected_inputs(gcs: GcsSettings) -> list[str]:
         if isinstance(link, UdpInUrl | TcpInUrl) and not _loopback(link.host):
             out.append(f"gcs.mavlink[{i}] {url} listens on a non-loopback address: any host "
                        "that can reach it is heard")
+    address = gcs.http.address()
+    if address is not None and not _loopback(address[0]):
+        out.append(f"the console on {address[0]}:{address[1]} is plain HTTP: its token and "
+                   "commands cross in clear unless a TLS proxy is in front (docs/security.md)")
     return out
 
 

@@ -80,9 +80,10 @@ def test_every_subcommand_is_an_entry_point_of_the_project() -> None:
 SANS_IO = ("gcs/station.py", "gcs/plan_view.py", "gcs/vehicles.py", "gcs/guidance_out.py",
            "gcs/safety.py", "gcs/resolution.py", "gcs/inputs.py", "gcs/mavlink/codec.py",
            "gcs/mavlink/commands.py", "sim_bridge/simulator.py",
-           "sim_bridge/mavlink_vehicle.py", "sim_bridge/memory_loop.py")
+           "sim_bridge/mavlink_vehicle.py", "sim_bridge/memory_loop.py",
+           "gcs/console/model.py")
 IO = frozenset({"asyncio", "socket", "selectors", "threading", "subprocess", "os", "time",
-                "datetime", "aiomqtt", "pathlib", "shutil", "tempfile", "random"})
+                "datetime", "aiomqtt", "aiohttp", "pathlib", "shutil", "tempfile", "random"})
 
 
 @pytest.mark.parametrize("module", SANS_IO)

@@ -48,6 +48,10 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--vehicles", metavar="IDS", help="expected system ids, e.g. 1,2 "
                                                      "(replaces gcs.vehicles)")
     p.add_argument("--mqtt", metavar="HOST:PORT", help="broker (replaces gcs.mqtt host/port)")
+    p.add_argument("--http", metavar="HOST:PORT",
+                   help="serve the operator's console here (replaces gcs.http.bind; PORT "
+                        "alone is 127.0.0.1's, 0 picks a free one); the page's address, "
+                        "with its token, is logged at start")
     p.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing passphrase file, first line (replaces "
                         "gcs.signing.key_file); unsigned packets are then refused")
@@ -97,6 +101,11 @@ def run(args: argparse.Namespace) -> int:
     if args.mqtt:
         host, port = host_port(args.mqtt)
         gcs = dataclasses.replace(gcs, mqtt=dataclasses.replace(gcs.mqtt, host=host, port=port))
+    if args.http:
+        try:
+            gcs = dataclasses.replace(gcs, http=dataclasses.replace(gcs.http, bind=args.http))
+        except ConfigError as exc:
+            raise ConfigError("--http", exc.reason) from None
     if args.signing_key:
         gcs = dataclasses.replace(gcs, signing=dataclasses.replace(gcs.signing,
                                                                    key_file=args.signing_key))
@@ -145,12 +154,15 @@ def run(args: argparse.Namespace) -> int:
             _log_operating_area(daemon, city, gcs)
             if args.ready_file:
                 addresses = [list(a)[:2] if a else None for a in daemon.local_addresses]
+                ready_doc: dict[str, Any] = {"mavlink": addresses}
+                if daemon.console is not None:
+                    ready_doc["http"] = list(daemon.console.address)
                 ready = Path(args.ready_file)
                 tmp = ready.with_name(ready.name + ".tmp")
                 try:
                     # Renamed into place: whoever waits for the file never reads it half
                     # written (an empty file between its creation and the write).
-                    tmp.write_text(json.dumps({"mavlink": addresses}), encoding="utf-8")
+                    tmp.write_text(json.dumps(ready_doc), encoding="utf-8")
                     os.replace(tmp, ready)
                 except OSError as exc:  # e.g. an existing read-only file, which the check passes
                     raise ConfigError("--ready-file", f"cannot write {args.ready_file}: "
