@@ -54,7 +54,7 @@
       x0 = Math.min(x0, p.x); y0 = Math.min(y0, p.y); x1 = Math.max(x1, p.x); y1 = Math.max(y1, p.y);
     }
     const r = svg.getBoundingClientRect();
-    const pad = 0.04 * Math.max(x1 - x0, y1 - y0);
+    const pad = 0.08 * Math.max(x1 - x0, y1 - y0) + 150;  // room for the loiter circles
     let w = x1 - x0 + 2 * pad, h = y1 - y0 + 2 * pad;
     const aspect = r.width / Math.max(r.height, 1);
     if (w / h < aspect) w = h * aspect; else h = w / aspect;
@@ -113,8 +113,8 @@
   // -- the city ---------------------------------------------------------------------------
   function heightColour(h, hmax) {
     const t = Math.max(0, Math.min(1, h / Math.max(hmax, 1)));
-    // Light slate (low) to deep blue-violet (tall).
-    const a = [88, 104, 124], b = [44, 58, 150], c = [150, 70, 190];
+    // Dark slate (low) through steel blue to pale blue-grey (tall).
+    const a = [52, 66, 84], b = [64, 104, 156], c = [178, 196, 222];
     const mix = (p, q, u) => p.map((v, i) => Math.round(v + (q[i] - v) * u));
     const rgb = t < 0.6 ? mix(a, b, t / 0.6) : mix(b, c, (t - 0.6) / 0.4);
     return `rgb(${rgb.join(",")})`;
@@ -224,6 +224,9 @@
           id: "estimate", "data-x": e.x, "data-y": e.y }, ge);
         const s = mpp();
         el("circle", { cx: e.x, cy: -e.y, r: 3.5 * s, fill: "#ff7ab6" }, ge);
+        // A ring of fixed size on screen: the estimate stays visible at any zoom.
+        el("circle", { cx: e.x, cy: -e.y, r: 9 * s, fill: "none", stroke: "#ffffff",
+          "stroke-width": 1.5, "stroke-opacity": 0.8, "vector-effect": "non-scaling-stroke" }, ge);
         if (e.vx !== null && (e.vx || e.vy)) {
           el("line", { x1: e.x, y1: -e.y, x2: e.x + e.vx * 5, y2: -(e.y + e.vy * 5),
             stroke: "#ff7ab6", "stroke-width": 1.5, "vector-effect": "non-scaling-stroke" }, ge);

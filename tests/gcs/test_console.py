@@ -1,0 +1,231 @@
+"""The operator's console in a real browser: ``persense sim`` and ``persense gcs --http`` as
+processes, Chromium from the distribution driven by Playwright, and what the page shows and
+does checked from the page itself (its SVG and the ``window.persense`` state it exposes),
+the simulator's own HEARTBEATs and the daemon's status and log."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pymavlink import mavutil
+
+from tests.gcs.waiting import terminate
+
+CHROMIUM = Path("/usr/bin/chromium")
+# No Playwright-downloaded browser: the distribution's, with everything that phones home off
+# (this network refuses those connections, and a test must not depend on them).
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                 "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync"]
+PERSENSE = [sys.executable, "-m", "gcs.cli"]
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+TOKEN = "console-test-token-0123456789"
+LOITER = 12
+WAIT_S = 40.0
+
+needs_chromium = pytest.mark.skipif(
+    not CHROMIUM.exists(), reason="/usr/bin/chromium is missing (make test installs the "
+                                  "Debian package chromium: make system-packages)")
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait(pred: Callable[[], Any], what: str, timeout: float = WAIT_S) -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def artefacts_dir() -> Path:
+    """Where screenshots go: ``$PERSENSE_ARTEFACTS``, else ``artefacts/`` (gitignored)."""
+    out = Path(os.environ.get("PERSENSE_ARTEFACTS", Path(__file__).parents[2] / "artefacts"))
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+@contextlib.contextmanager
+def _process(argv: list[str], log: Path) -> Iterator[subprocess.Popen[bytes]]:
+    with log.open("wb") as out:
+        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, env=ENV)
+        try:
+            yield proc
+        finally:
+            terminate(proc, grace=15.0)
+
+
+@contextlib.contextmanager
+def console_daemon(out: Path, *, mavlink_port: int,
+                   extra: tuple[str, ...] = ()) -> Iterator[tuple[str, Path]]:
+    """``persense gcs --http 127.0.0.1:0`` with the token file ``TOKEN``; yields the page's
+    base URL once the daemon is ready, and its status file."""
+    token_file = out / "console.token"
+    token_file.write_text(TOKEN + "\n", encoding="utf-8")
+    config = out / "console.yaml"
+    config.write_text(f"gcs:\n  mqtt:\n    status_hz: 5\n  http:\n    token_file: {token_file}\n",
+                      encoding="utf-8")
+    ready, status = out / "gcs.ready.json", out / "status.json"
+    with _process([*PERSENSE, "gcs", "--config", str(config), "--no-cache",
+                   "--mavlink", f"udpin:127.0.0.1:{mavlink_port}", "--vehicles", "1,2",
+                   "--http", "127.0.0.1:0", "--tlog", str(out / "gcs.tlog"),
+                   "--status-file", str(status), "--ready-file", str(ready), *extra],
+                  out / "gcs.log") as gcs:
+        def is_ready() -> bool:
+            assert gcs.poll() is None, (out / "gcs.log").read_text()
+            return ready.exists()
+        _wait(is_ready, "the daemon's ready file")
+        host, port = json.loads(ready.read_text())["http"]
+        yield f"http://{host}:{port}", status
+
+
+def _status(path: Path) -> dict[str, Any]:
+    with contextlib.suppress(OSError, ValueError):
+        doc: dict[str, Any] = json.loads(path.read_text())
+        return doc
+    return {}
+
+
+@contextlib.contextmanager
+def _browser() -> Iterator[Any]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+        context = pw.chromium.launch_persistent_context(
+            profile, executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True,
+            viewport={"width": 1500, "height": 900})
+        try:
+            yield context
+        finally:
+            context.close()
+
+
+def _until_page(page: Any, expr: str, what: str, timeout: float = WAIT_S) -> None:
+    """Poll the page's ``expr`` until it is true. (Playwright's wait_for_function evaluates a
+    string the page's Content-Security-Policy forbids; evaluate() is the browser's own.)"""
+    _wait(lambda: page.evaluate(expr), what, timeout)
+
+
+def _sim_modes(watcher: Any, modes: dict[int, int], until: float) -> dict[int, int]:
+    """The simulator's HEARTBEATs read until ``until`` (monotonic): its vehicles' modes."""
+    while time.monotonic() < until:
+        msg = watcher.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+        if msg is not None and msg.get_srcSystem() in (1, 2):
+            modes[msg.get_srcSystem()] = msg.custom_mode
+    return modes
+
+
+@needs_chromium
+def test_the_console_shows_the_flight_and_its_commands_reach_the_uavs(tmp_path: Path) -> None:
+    port, watch_port = _free_udp_port(), _free_udp_port()
+    # The simulator also sends to the test's own port: its HEARTBEATs are the vehicles' word.
+    watcher = mavutil.mavlink_connection(f"udpin:127.0.0.1:{watch_port}", source_system=250)
+    try:
+        with console_daemon(tmp_path, mavlink_port=port) as (url, status), _process(
+                [*PERSENSE, "sim", "--duration", "300", "--speed", "2", "--seed", "3",
+                 "--initial-mode", "15", "--cue", "--mavlink", f"udpout:127.0.0.1:{port}",
+                 "--mavlink", f"udpout:127.0.0.1:{watch_port}",
+                 "--truth-log", str(tmp_path / "truth.csv")], tmp_path / "sim.log"), \
+                _browser() as browser:
+            page = browser.new_page()
+            errors: list[str] = []
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+            page.goto(f"{url}/#token={TOKEN}")
+            js = page.evaluate
+
+            # The UAV markers move.
+            _until_page(page, "persense.frames > 3 && document.querySelectorAll("
+                                   "'#l-uavs .uav').length == 2", "two UAV markers")
+            first = js("[...document.querySelectorAll('#l-uavs .uav')].map("
+                       "u => [+u.dataset.x, +u.dataset.y])")
+            page.wait_for_timeout(1500)
+            then = js("[...document.querySelectorAll('#l-uavs .uav')].map("
+                      "u => [+u.dataset.x, +u.dataset.y])")
+            assert all(math.dist(a, b) > 5.0 for a, b in zip(first, then, strict=True))
+            assert js("Object.values(persense.trails).every(t => t.length > 2)")
+
+            # The track and the probability layer appear once the target is seen.
+            _until_page(
+                page,
+                "persense.plan && persense.plan.detections.length > 0 && "
+                "document.querySelector('#estimate') && "
+                "document.querySelectorAll('#l-heat rect.heat').length > 0 && "
+                "document.querySelectorAll('#l-paths .path').length == 2",
+                "the track, the probability layer and both planned paths")
+            estimate = js("[+document.querySelector('#estimate').dataset.x, "
+                          "+document.querySelector('#estimate').dataset.y]")
+            assert js("persense.state.track !== null")
+            page.fill("#horizon-step", "4")
+            page.dispatch_event("#horizon-step", "input")
+            assert "m = 4 of" in (page.text_content("#horizon-label") or "")
+            assert js("persense.visibility.length > 0")
+
+            flight = artefacts_dir() / "console-flight.png"
+            page.screenshot(path=str(flight))
+            print(f"console screenshot: {flight}")
+
+            # A click on the map cues the planner there.
+            cue = (estimate[0] + 150.0, estimate[1] - 120.0)
+            page.click("#cue-arm")
+            cx, cy = js(f"persense.toClient({cue[0]}, {cue[1]})")
+            page.mouse.click(cx, cy)
+            _until_page(page, "persense.commands.length == 1 && persense.commands[0].ok !== null",
+                        "the cue's answer", 10.0)
+            assert js("persense.commands[0]") ["ok"] is True, js("persense.commands[0]")
+            clicked = js("persense.lastCue")
+            line = _wait(lambda: re.search(r"operator cue at t=[\d.]+: \(([-\d.]+), ([-\d.]+)\) m",
+                                           (tmp_path / "gcs.log").read_text()),
+                         "the daemon's log of the cue", timeout=10.0)
+            got = (float(line.group(1)), float(line.group(2)))
+            # The page's WGS-84 conversion is the daemon's: the cue lands where clicked.
+            assert math.dist(got, (clicked["x"], clicked["y"])) < 0.5
+            # The planner's next step starts from it (σ 30 m; the target, 190 m away, is
+            # gated out of the track for a while).
+            _until_page(page, f"persense.plan.estimate && Math.hypot(persense.plan.estimate.x"
+                              f" - {got[0]}, persense.plan.estimate.y - {got[1]}) < 45",
+                        "a plan from the cue", 10.0)
+            assert _wait(lambda: _status(status).get("counters", {}).get(
+                "console_commands") == 1, "the status's console command count", timeout=10.0)
+
+            # Pause: both vehicles in LOITER, which the simulator itself confirms.
+            assert _sim_modes(watcher, {}, time.monotonic() + 2.0) == {1: 15, 2: 15}
+            page.click("#pause-all")
+            _until_page(page, "persense.commands.length == 2 && persense.commands[1].ok === true",
+                        "the pause's answer", 10.0)
+            modes: dict[int, int] = {}
+            deadline = time.monotonic() + 15.0
+            while time.monotonic() < deadline and modes != {1: LOITER, 2: LOITER}:
+                modes = _sim_modes(watcher, modes, time.monotonic() + 0.5)
+            assert modes == {1: LOITER, 2: LOITER}
+            _until_page(page, "[...document.querySelectorAll('#uavs td[data-mode]')].every("
+                              "td => td.dataset.mode.startsWith('LOITER')) && "
+                              "persense.state.paused", "LOITER on the page", 10.0)
+            assert page.inner_text("#guidance") == "PAUSED"
+            shot = artefacts_dir() / "console.png"
+            page.screenshot(path=str(shot))
+            print(f"console screenshot: {shot}")
+            assert errors == []
+            final = _status(status)
+            assert final["paused"] is True and final["counters"]["console_rejected"] == {}
+    finally:
+        watcher.close()
