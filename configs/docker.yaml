@@ -8,3 +8,5 @@ gcs:
   mqtt:
     host: mosquitto
     port: 1883
+  http:
+    token_file: /run/secrets/console_token   # compose's secret console_token (docker/console.token)

@@ -7,6 +7,13 @@
 # server 127.0.0.1:14560) or `mavproxy.py --master=udpout:127.0.0.1:14560`. The tlog, the
 # truth log and the status file stay in the volume persense-data across `docker compose down`
 # (`docker compose down -v` deletes them).
+#
+# The operator's console on http://127.0.0.1:8080/ (docs/gcs.md): the daemon serves it on
+# the container's address, which needs a token file (docs/security.md). Make it first, readable
+# by the image's user (uid 10001):
+#   python3 -c 'import secrets; print(secrets.token_urlsafe(24))' > docker/console.token
+#   chmod 644 docker/console.token
+# then open http://127.0.0.1:8080/ and give the page that token.
 services:
   mosquitto:
     image: eclipse-mosquitto:2
@@ -25,7 +32,10 @@ services:
     command: ["gcs", "--config", "/opt/persense/configs/docker.yaml",
               "--mavlink", "udpin:0.0.0.0:14551", "--tlog", "/var/lib/persense/gcs.tlog",
               "--vehicles", "1,2",
-              "--status-file", "/var/lib/persense/status.json", "--mqtt", "mosquitto:1883"]
+              "--status-file", "/var/lib/persense/status.json", "--mqtt", "mosquitto:1883",
+              "--http", "0.0.0.0:8080"]
+    ports: ["127.0.0.1:8080:8080"]  # the console, on the host's loopback only
+    secrets: [console_token]
     volumes: ["persense-data:/var/lib/persense"]
     healthcheck:
       # Healthy while the daemon rewrites its status file (once a second).
@@ -53,3 +63,6 @@ services:
       retries: 6
 volumes:
   persense-data:
+secrets:
+  console_token:
+    file: ./console.token  # docker/console.token, made as above (gitignored)

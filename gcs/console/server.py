@@ -33,6 +33,7 @@ import json
 import logging
 import re
 import secrets
+import socket
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -60,6 +61,8 @@ logger = logging.getLogger("persense.console")
 MAX_REQUEST_BYTES = 4096
 #: How long one frame may take to reach a page before the page is dropped, s.
 SEND_TIMEOUT_S = 10.0
+#: The kernel's send buffer for each page's socket, bytes.
+PAGE_SEND_BUFFER = 64 * 1024
 SUBPROTOCOL = "persense.v1"
 _TOKEN_PROTOCOL = "persense.token."
 _TOKEN = re.compile(r"[A-Za-z0-9._~-]{16,256}")
@@ -435,6 +438,12 @@ class ConsoleServer:
         self._authorise(request, websocket=True)
         ws = web.WebSocketResponse(protocols=(SUBPROTOCOL,), heartbeat=10.0,
                                    max_msg_size=MAX_REQUEST_BYTES)
+        sock = request.transport.get_extra_info("socket") if request.transport else None
+        if sock is not None:
+            # A small kernel send buffer per page: a page that stops reading is found within
+            # seconds (its frames then dropped), and holds at most this much memory there.
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, PAGE_SEND_BUFFER)
         await ws.prepare(request)
         page = _Page(ws)
         writer = asyncio.create_task(self._first_then_write(page), name="console page")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -27,7 +28,7 @@ def test_compose_commands_are_the_closed_loop_commands() -> None:
     assert services["gcs"]["command"] == [
         *gcs_command(spec, mavlink="udpin:0.0.0.0:14551", tlog="/var/lib/persense/gcs.tlog",
                      status="/var/lib/persense/status.json", program=(), evaluation=False),
-        *broker]
+        *broker, "--http", "0.0.0.0:8080"]
     # The simulator's second link is the observers' (QGroundControl, MAVProxy on the host).
     assert services["sim"]["command"] == [
         *sim_command(spec, mavlink="udpout:gcs:14551", truth_log="/var/lib/persense/truth.csv",
@@ -44,7 +45,11 @@ def test_compose_publishes_mqtt_and_the_observer_link_on_the_host_s_loopback() -
     assert services["mosquitto"]["ports"] == ["127.0.0.1:1883:1883"]
     assert services["sim"]["ports"] == ["127.0.0.1:14560:14560/udp"]
     assert "udpin:0.0.0.0:14560" in services["sim"]["command"]
-    assert "ports" not in services["gcs"]  # the daemon's MAVLink input stays inside
+    # The daemon's MAVLink input stays inside; its console is on the host's loopback, with
+    # the token file compose mounts as a secret (a console bound to 0.0.0.0 needs one).
+    assert services["gcs"]["ports"] == ["127.0.0.1:8080:8080"]
+    assert services["gcs"]["secrets"] == ["console_token"]
+    assert _compose()["secrets"]["console_token"] == {"file": "./console.token"}
 
 
 def test_compose_keeps_the_recordings_in_a_volume() -> None:
@@ -118,6 +123,10 @@ def test_the_compose_configuration_parses_and_routes_detections_over_mqtt() -> N
 
     gcs = gcs_settings(load_settings(ROOT / "configs" / "docker.yaml"))
     assert gcs.detection_sources == ("mqtt",) and gcs.mqtt.host == "mosquitto"
+    assert gcs.http.token_file == "/run/secrets/console_token"
+    # The compose command's --http on the container's address passes the daemon's check.
+    assert dataclasses.replace(gcs, http=dataclasses.replace(
+        gcs.http, bind="0.0.0.0:8080")).http.address() == ("0.0.0.0", 8080)
     sim = load_settings(ROOT / "configs" / "docker.yaml").section("sim")
     assert sim["mqtt"]["topic"].format(target_id=1) == f"{gcs.mqtt.prefix}/detections/1"
 

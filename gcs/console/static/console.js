@@ -168,33 +168,52 @@
   // -- dynamic layers ---------------------------------------------------------------------
   const colourOf = (sysid) => UAV_COLOURS[(sysid - 1) % UAV_COLOURS.length];
 
+  // Markers and trails are kept and moved (not rebuilt) at every frame: the page stays light
+  // on the machine that also runs the daemon.
+  const marks = {};
   function drawUavs() {
-    const g = L("uavs");
-    g.replaceChildren();
     const st = P.state;
     if (!st) return;
+    const g = L("uavs");
     const s = mpp();
+    const present = new Set();
     for (const u of st.uavs) {
       if (u.x === null || u.y === null) continue;
-      const c = colourOf(u.sysid);
-      const t = el("g", { class: "uav", "data-sysid": u.sysid, "data-x": u.x, "data-y": u.y,
-        transform: `translate(${u.x} ${-u.y}) rotate(${u.heading_deg || 0}) scale(${s})` }, g);
-      el("path", { d: "M 0 -11 L 8 9 L 0 4 L -8 9 Z", fill: u.live ? c : "#59626d",
-        stroke: "#0b1015", "stroke-width": 1.5 }, t);
-      const label = el("text", { x: u.x + 12 * s, y: -u.y - 10 * s, fill: c,
-        "font-size": 12 * s, "font-weight": 600 }, g);
-      label.textContent = `${u.sysid} ${u.mode_name || ""}`;
+      present.add(String(u.sysid));
+      let m = marks[u.sysid];
+      if (!m) {
+        const c = colourOf(u.sysid);
+        const body = el("g", { class: "uav", "data-sysid": u.sysid }, g);
+        const shape = el("path", { d: "M 0 -11 L 8 9 L 0 4 L -8 9 Z", stroke: "#0b1015",
+          "stroke-width": 1.5 }, body);
+        const label = el("text", { fill: c, "font-weight": 600 }, g);
+        m = marks[u.sysid] = { body, shape, label, colour: c };
+      }
+      m.body.setAttribute("transform",
+        `translate(${u.x} ${-u.y}) rotate(${u.heading_deg || 0}) scale(${s})`);
+      m.body.dataset.x = u.x; m.body.dataset.y = u.y;
+      m.shape.setAttribute("fill", u.live ? m.colour : "#59626d");
+      m.label.setAttribute("x", u.x + 12 * s); m.label.setAttribute("y", -u.y - 10 * s);
+      m.label.setAttribute("font-size", 12 * s);
+      const text = `${u.sysid} ${u.mode_name || ""}`;
+      if (m.label.textContent !== text) m.label.textContent = text;
+    }
+    for (const k in marks) {
+      if (!present.has(k)) { marks[k].body.remove(); marks[k].label.remove(); delete marks[k]; }
     }
   }
+  const trailLines = {};
   function drawTrails() {
     const g = L("trails");
-    g.replaceChildren();
     for (const sysid in P.trails) {
       const tr = P.trails[sysid];
-      if (tr.length < 2) continue;
-      el("polyline", { points: tr.map((p) => p[1] + "," + (-p[2])).join(" "), fill: "none",
-        stroke: colourOf(+sysid), "stroke-opacity": 0.55, "stroke-width": 1.6,
-        "vector-effect": "non-scaling-stroke", class: "trail", "data-sysid": sysid }, g);
+      let line = trailLines[sysid];
+      if (!line) {
+        line = trailLines[sysid] = el("polyline", { fill: "none", stroke: colourOf(+sysid),
+          "stroke-opacity": 0.55, "stroke-width": 1.6, "vector-effect": "non-scaling-stroke",
+          class: "trail", "data-sysid": sysid }, g);
+      }
+      line.setAttribute("points", tr.map((p) => p[1] + "," + (-p[2])).join(" "));
     }
   }
   function drawPlan() {
@@ -267,6 +286,7 @@
     if (!name) return "";
     return /GUIDED|OFFBOARD/.test(name) ? "mode-guided" : /LOITER|HOLD/.test(name) ? "mode-loiter" : "";
   }
+  const rows = {};
   function drawPanels() {
     const st = P.state;
     if (!st) return;
@@ -276,42 +296,48 @@
     gd.className = "badge " + (st.paused ? "warn" : "ok");
     if (document.activeElement !== $("level")) $("level").value = st.level;
     if (document.activeElement !== $("planner")) $("planner").value = st.planner;
+    // Rows are kept per vehicle and their cells updated: a button under the pointer is never
+    // replaced between the press and the release.
     const tb = $("uavs").tBodies[0];
-    tb.replaceChildren();
+    const seen = new Set();
     for (const u of st.uavs) {
-      const tr = document.createElement("tr");
-      tr.dataset.sysid = u.sysid;
+      seen.add(String(u.sysid));
+      let row = rows[u.sysid];
+      if (!row) {
+        const tr = document.createElement("tr");
+        tr.dataset.sysid = u.sysid;
+        const cells = [0, 1, 2, 3, 4, 5].map(() => tr.appendChild(document.createElement("td")));
+        cells[0].textContent = String(u.sysid);
+        cells[0].style.color = colourOf(u.sysid);
+        const mode = document.createElement("span");
+        const held = document.createElement("span");
+        held.className = "badge warn";
+        cells[1].append(mode, " ", held);
+        const link = document.createElement("span");
+        cells[2].appendChild(link);
+        const btn = document.createElement("button");
+        btn.className = "small";
+        btn.addEventListener("click", () => send({ cmd: btn.dataset.action, vehicle: u.sysid }));
+        cells[5].appendChild(btn);
+        tb.appendChild(tr);
+        row = rows[u.sysid] = { tr, cells, mode, held, link, btn };
+      }
       const link = !u.live ? ["lost", "bad"] : u.uplink !== "ok" ? ["refused", "bad"]
         : u.dropped ? [u.dropped, "warn"] : ["ok", "ok"];
-      const td = (text, cls) => {
-        const c = document.createElement("td");
-        if (text !== null) c.textContent = text;
-        if (cls) c.className = cls;
-        tr.appendChild(c);
-        return c;
-      };
-      td(String(u.sysid)).style.color = colourOf(u.sysid);
-      const mode = td(u.mode_name || "–", modeClass(u.mode_name));
-      mode.dataset.mode = u.mode_name || "";
-      if (u.held) {
-        const b = document.createElement("span");
-        b.className = "badge warn"; b.textContent = u.held;
-        mode.append(" ", b);
-      }
-      const lk = document.createElement("span");
-      lk.className = "badge " + link[1]; lk.textContent = link[0];
-      td(null).appendChild(lk);
-      td(fmt(u.z, 0)); td(fmt(u.heading_deg, 0) + "°");
-      const act = td(null);
-      const btn = document.createElement("button");
-      btn.className = "small";
+      row.mode.textContent = u.mode_name || "–";
+      row.cells[1].className = modeClass(u.mode_name);
+      row.cells[1].dataset.mode = u.mode_name || "";
+      row.held.textContent = u.held || "";
+      row.held.hidden = !u.held;
+      row.link.className = "badge " + link[1];
+      row.link.textContent = link[0];
+      row.cells[3].textContent = fmt(u.z, 0);
+      row.cells[4].textContent = fmt(u.heading_deg, 0) + "°";
       const paused = u.held === "operator";
-      btn.textContent = paused ? "Resume" : "Pause";
-      btn.dataset.action = paused ? "resume" : "pause";
-      btn.addEventListener("click", () => send({ cmd: btn.dataset.action, vehicle: u.sysid }));
-      act.appendChild(btn);
-      tb.appendChild(tr);
+      row.btn.textContent = paused ? "Resume" : "Pause";
+      row.btn.dataset.action = paused ? "resume" : "pause";
     }
+    for (const k in rows) if (!seen.has(k)) { rows[k].tr.remove(); delete rows[k]; }
     const t = st.track;
     $("t-pos").textContent = t ? `${fmt(t.x, 0)}, ${fmt(t.y, 0)} m` : "no track";
     $("t-sigma").textContent = t ? `${fmt(t.sigma, 1)} m` : "–";
@@ -469,7 +495,6 @@
     P.state = msg.status;
     if (msg.console) P.console = msg.console;
     P.frames += 1;
-    const t = P.state.vehicles_t;
     for (const u of P.state.uavs) {
       if (u.t === null || u.x === null) continue;
       const tr = P.trails[u.sysid] || (P.trails[u.sysid] = []);
@@ -478,8 +503,18 @@
       while (tr.length && tr[0][0] < u.t - P.trailS) tr.shift();
     }
     if (msg.timeline) showTimeline(msg.timeline);
-    drawUavs(); drawTrails(); drawPanels();
-    if (t !== null && P.frames % 5 === 0) drawVisPlot();
+    if (!renderDue) { renderDue = true; requestAnimationFrame(render); }
+  }
+  // At most one render per display frame; the tables and the plot four times a second.
+  let renderDue = false, panelsAt = 0;
+  function render(now) {
+    renderDue = false;
+    drawUavs(); drawTrails();
+    if (now - panelsAt >= 250) {
+      panelsAt = now;
+      drawPanels();
+      if (P.state && P.state.vehicles_t !== null) drawVisPlot();
+    }
   }
   function onPlan(msg) {
     P.plan = msg.plan;
@@ -510,6 +545,7 @@
         break;
       case "snapshot":
         P.trails = {};
+        for (const k in trailLines) trailLines[k].setAttribute("points", "");
         for (const k in msg.trails) P.trails[k] = msg.trails[k];
         P.trailS = msg.trail_s; P.historyS = msg.history_s;
         P.visibility = msg.visibility;
