@@ -194,4 +194,6 @@ def _as_option(exc: ConfigError, args: argparse.Namespace) -> ConfigError:
         return ConfigError("--tlog" if args.tlog else "gcs.tlog_dir", exc.reason)
     if args.mavlink and exc.field.startswith("gcs.mavlink["):
         return ConfigError("--mavlink", exc.reason)  # the reason names the URL
+    if args.http and exc.field == "gcs.http.bind":
+        return ConfigError("--http", exc.reason)
     return exc

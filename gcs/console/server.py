@@ -187,6 +187,7 @@ class ConsoleServer:
         commands: operator commands the source accepted.
         frames_sent, frames_dropped: state frames written to pages, and replaced before a
             slow page took them.
+        errors: frames that failed to be made (logged; the push goes on).
     """
 
     def __init__(self, source: ConsoleSource, *, host: str, port: int, token: str,
@@ -199,6 +200,7 @@ class ConsoleServer:
         self.commands = 0
         self.frames_sent = 0
         self.frames_dropped = 0
+        self.errors = 0
         self._pages: set[_Page] = set()
         self._plan_seq = -1
         self._plan_text = ""
@@ -264,9 +266,20 @@ class ConsoleServer:
         """Bring the model up to date and hand every page the new frame, for ever: ``push_hz``
         times a second while a page is connected, twice a second otherwise (the trails keep
         growing for the next page). Never awaits a page."""
+        loop = asyncio.get_running_loop()
+        due = loop.time()
         while True:
-            self.push_once()
-            await asyncio.sleep(1.0 / self.push_hz if self._pages else 0.5)
+            try:
+                self.push_once()
+            except Exception:
+                # The console is a view of the daemon, never a reason to stop guiding.
+                self.errors += 1
+                if self.errors <= 10 or self.errors % 1000 == 0:
+                    logger.exception("console frame #%d failed; the next one is tried",
+                                     self.errors)
+            # On a fixed schedule (push_hz frames a second, not push_hz plus the work).
+            due = max(due + (1.0 / self.push_hz if self._pages else 0.5), loop.time())
+            await asyncio.sleep(due - loop.time())
 
     def push_once(self) -> None:
         """One frame: the model updated, encoded once, put in every page's slot."""
@@ -295,7 +308,9 @@ class ConsoleServer:
                 "rejected": dict(self.rejected)}
 
     def resnapshot(self) -> None:
-        """Every page gets a new snapshot before its next frame (after a seek)."""
+        """Every page gets a new snapshot before its next frame (after a seek: the source's
+        model may be a new one, whose ``plan_seq`` starts again)."""
+        self._plan_seq, self._plan_text = -1, ""
         for page in self._pages:
             page.snapshot_due = True
             page.wake.set()
@@ -316,7 +331,7 @@ class ConsoleServer:
                         snapshot["timeline"] = self.source.timeline()
                     page.plan_seq = model.plan_seq
                     await ws.send_str(json.dumps(snapshot, separators=(",", ":")))
-                if page.plan_seq != self._plan_seq and self._plan_text:
+                if page.plan_seq < self._plan_seq and self._plan_text:
                     page.plan_seq = self._plan_seq
                     await ws.send_str(self._plan_text)
                 text, page.pending = page.pending, None
@@ -467,4 +482,5 @@ class ConsoleServer:
             await self._write(page)
         except (TimeoutError, ConnectionError) as exc:
             logger.warning("console page dropped: %s", type(exc).__name__)
-            await page.ws.close(code=1008, message=b"too slow")
+            with contextlib.suppress(Exception):
+                await page.ws.close(code=1008, message=b"too slow")

@@ -47,6 +47,14 @@ def _lines(capsys: pytest.CaptureFixture[str]) -> list[str]:
     ([], "gcs: {mqtt: {host: 127.0.0.1, username: u, password_file: FIFO}}",
      "gcs.mqtt.password_file: cannot read"),
     ([], "gcs: {mqtt: {port: 1883}}\ngcs: {}\n", "duplicate key 'gcs'"),
+    # The console: an exposed one needs a token file; its address must be bindable.
+    (["--http", "0.0.0.0:8080"], "", "--http: needed to serve the console on 0.0.0.0"),
+    (["--http", "nope"], "", "--http: 'nope' is not HOST:PORT"),
+    (["--http", "10.255.255.1:8080"], "gcs: {http: {token_file: TOKEN}}",
+     "--http: cannot listen on 10.255.255.1:8080"),
+    ([], "gcs: {http: {bind: '127.0.0.1:0', push_hz: 1}}", "gcs.http.push_hz: must be 5..60"),
+    ([], "gcs: {http: {bind: '127.0.0.1:0', token_file: FIFO}}",
+     "gcs.http.token_file: cannot read"),
 ])
 def test_start_up_errors_are_one_line_and_exit_2(
         tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], config: str,
@@ -55,6 +63,9 @@ def test_start_up_errors_are_one_line_and_exit_2(
     if "FIFO" in config:
         os.mkfifo(tmp_path / "fifo")
         config = config.replace("FIFO", str(tmp_path / "fifo"))
+    if "TOKEN" in config:
+        (tmp_path / "token").write_text("a-console-token-0123456789\n", encoding="utf-8")
+        config = config.replace("TOKEN", str(tmp_path / "token"))
     cfg.write_text(config or "gcs: {}\n", encoding="utf-8")
     link = [] if "--mavlink" in args else ["--mavlink", "udpin:127.0.0.1:0"]
     argv = ["gcs", "--config", str(cfg), "--no-cache", *link, "--tlog",

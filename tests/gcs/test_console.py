@@ -163,6 +163,7 @@ def test_the_console_shows_the_flight_and_its_commands_reach_the_uavs(tmp_path: 
                       "u => [+u.dataset.x, +u.dataset.y])")
             assert all(math.dist(a, b) > 5.0 for a, b in zip(first, then, strict=True))
             assert js("Object.values(persense.trails).every(t => t.length > 2)")
+            assert page.is_hidden("#timeline")  # live: no time slider
 
             # The track and the probability layer appear once the target is seen.
             _until_page(

@@ -541,6 +541,7 @@
     switch (msg.type) {
       case "map":
         P.live = msg.live;
+        $("conn").textContent = P.live ? "live" : "replay";
         if (!P.map) { P.map = msg.map; drawMap(); fitView(); }
         break;
       case "snapshot":
@@ -567,7 +568,7 @@
     let opened = false;
     ws.onopen = () => {
       opened = true; backoff = 500; P.connected = true;
-      $("conn").textContent = P.live ? "live" : "replay"; $("conn").className = "badge on";
+      $("conn").textContent = "connected"; $("conn").className = "badge on";
     };
     ws.onmessage = onMessage;
     ws.onclose = () => {
