@@ -27,3 +27,7 @@ gcs:
     tls_ca: keys/ca.crt
     tls_cert: keys/client.crt
     tls_key: keys/client.key
+  http:
+    # The console's token (persense gcs --config configs/gcs-secure.yaml --http 8080); behind
+    # a TLS proxy to reach it from another host (docs/security.md, "The operator's console").
+    token_file: keys/console.token

@@ -62,3 +62,7 @@ gcs:
     accept_unsigned: false     # with a key, also act on unsigned packets
     unsigned_message_ids: []   # accepted unsigned anyway, e.g. [109] for SiK RADIO_STATUS
     link_id: 0                 # the link id in our signatures
+  http:                        # the operator's console in the browser (docs/gcs.md)
+    bind: null                 # HOST:PORT (or PORT, on 127.0.0.1); null: no console; --http sets it
+    token_file: null           # token file (first line); null: a token made at start, logged once
+    push_hz: 10.0              # state frames per second to each page (5..60)

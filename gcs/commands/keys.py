@@ -9,6 +9,7 @@ relative to the directory the daemon is started from):
 ``persense-gcs.pass``,      the broker accounts' passwords, one per file (gcs.mqtt.password_file,
 ``vision.pass``,            ``persense sim --mqtt-password-file``)
 ``operator.pass``
+``console.token``           the operator's console token (gcs.http.token_file)
 ``passwd``                  mosquitto's password file (PBKDF2-SHA512, ``mosquitto_passwd``'s
                             ``$7$`` format)
 ``acl``                     who writes what: :data:`ACL`
@@ -64,8 +65,9 @@ topic read persense/status
 # mosquitto_passwd's $7$ hashes: PBKDF2-SHA512, 101 iterations, a 12-byte salt.
 _PBKDF2_ITERATIONS = 101
 _SALT_BYTES = 12
-_FILES = ("signing.key", *(f"{u}.pass" for u in USERS), "passwd", "acl", "mosquitto.conf",
-          "ca.crt", "ca.key", "server.crt", "server.key", "client.crt", "client.key")
+_FILES = ("signing.key", *(f"{u}.pass" for u in USERS), "console.token", "passwd", "acl",
+          "mosquitto.conf", "ca.crt", "ca.key", "server.crt", "server.key", "client.crt",
+          "client.key")
 
 
 def password_line(user: str, password: str, *, salt: bytes | None = None) -> str:
@@ -220,6 +222,7 @@ def run(args: argparse.Namespace) -> int:
             password = secrets.token_urlsafe(24)
             _write_secret(staged / f"{user}.pass", password + "\n")
             lines.append(password_line(user, password))
+        _write_secret(staged / "console.token", secrets.token_urlsafe(24) + "\n")
         _write_secret(staged / "passwd", "\n".join(lines) + "\n")
         (staged / "acl").write_text(ACL, encoding="utf-8")
         (staged / "mosquitto.conf").write_text(

@@ -85,8 +85,9 @@ def test_the_secure_configuration_starts_unwarned_and_no_account_can_take_its_cl
         tmp_path: Path) -> None:
     port = _free_port()
     keys = _keys(tmp_path, port)
-    assert all((keys / f"{u}.pass").stat().st_mode & 0o077 == 0
-               for u in ("persense-gcs", "vision", "operator"))
+    assert all((keys / name).stat().st_mode & 0o077 == 0
+               for name in ("persense-gcs.pass", "vision.pass", "operator.pass",
+                            "console.token"))
     status = tmp_path / "status.json"
     log = tmp_path / "gcs.log"
 
@@ -96,7 +97,8 @@ def test_the_secure_configuration_starts_unwarned_and_no_account_can_take_its_cl
                 sys.executable, "-m", "gcs.cli", "gcs", "--config",
                 str(ROOT / "configs" / "gcs-secure.yaml"), "--mavlink", "udpin:127.0.0.1:0",
                 "--mqtt", f"127.0.0.1:{port}", "--tlog", str(tmp_path / "g.tlog"),
-                "--status-file", str(status), "--no-cache", stderr=err, cwd=tmp_path,
+                "--status-file", str(status), "--no-cache", "--http", "127.0.0.1:0",
+                stderr=err, cwd=tmp_path,
                 env={**os.environ, "PYTHONUNBUFFERED": "1",
                      "PYTHONPATH": str(ROOT)})
         try:
@@ -123,6 +125,8 @@ def test_the_secure_configuration_starts_unwarned_and_no_account_can_take_its_cl
         asyncio.run(main())
     text = log.read_text()
     assert "MQTT 127.0.0.1" in text and "signed" in text
+    # The console takes its token from keys/console.token, which is then not logged.
+    assert "(token from gcs.http.token_file)" in text and "#token=" not in text
     assert "UNPROTECTED" not in text, text
 
 
