@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import aiohttp
+import jsonschema
 import pytest
 
 from gcs.console.server import console_token
@@ -25,6 +26,7 @@ from gcs.settings import load_map, load_settings
 from planner.errors import ConfigError
 
 TOKEN = "security-test-token-0123456789"
+DOCS = Path(__file__).parents[2] / "docs"
 
 
 @pytest.fixture(scope="module")
@@ -88,6 +90,8 @@ def test_a_request_without_the_right_token_gets_a_clear_error_and_changes_nothin
                 assert refused.value.status == want
             # Nothing changed.
             doc = daemon.status()
+            jsonschema.validate(json.loads(json.dumps(doc)), json.loads(
+                (DOCS / "schemas" / "status.schema.json").read_text(encoding="utf-8")))
             assert doc["paused"] is False and doc["counters"]["operator_commands"] == 0
             assert doc["counters"]["console_rejected"] == {
                 "no_token": 4, "bad_token": 2, "origin": 2, "too_large": 1}
