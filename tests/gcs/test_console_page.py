@@ -1,6 +1,8 @@
-"""A console source with a timeline (what a tlog replay is): the page shows a time slider,
-seeking rebuilds what it draws, and commands get the source's refusal. The source here
-replays status and plan documents kept in memory through the same ConsoleModel."""
+"""The console's page against a source in this process, in Chromium: a source with a
+timeline (what a tlog replay is) gets a time slider, seeking rebuilds what the page draws,
+commands get the source's refusal; a page with a wrong token shows the 401 and asks for the
+token. The source here plays status and plan documents kept in memory through the same
+ConsoleModel."""
 
 from __future__ import annotations
 
@@ -139,3 +141,21 @@ def test_a_seek_outside_the_recording_or_malformed_is_refused(body: str) -> None
     source = RecordedSource(_recording(10))
     with _serving(source) as url:
         asyncio.run(main(url))
+
+
+@needs_chromium
+def test_a_page_with_a_wrong_token_shows_the_refusal_and_asks_for_the_token() -> None:
+    source = RecordedSource(_recording(20))
+    with _serving(source) as url, _browser() as browser:
+        page = browser.new_page()
+        page.goto(f"{url}/#token=not-the-token-0123456789")
+        assert page.evaluate("persense.frames") == 0
+        page.click("#pause-all")
+        _until_page(page, "persense.commands.length == 1 && persense.commands[0].ok === false",
+                    "the refusal", 10.0)
+        assert page.evaluate("persense.commands[0].result") == "401: wrong token"
+        assert page.is_visible("#login") and page.evaluate("persense.frames") == 0
+        page.fill("#login-token", TOKEN)
+        page.click("#login button")
+        _until_page(page, "persense.frames > 0", "frames with the right token", 20.0)
+        assert page.is_hidden("#login")
