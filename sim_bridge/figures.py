@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib import patheffects
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection, PolyCollection
@@ -175,7 +176,7 @@ def plot_trajectory(
 def plot_probability_map(
     city: CityMap, snapshot: ProbabilityMap, trace: dict[str, NDArray[np.float64]],
     step: int, n_uavs: int, path: Path,
-) -> None:
+) -> Figure:
     """Fig. 5: the probability map P(c, m) of one planning step, summed over the horizon.
 
     Each horizon step's map sums to 1, so the sum over m = 1..k* divided by k* is the
@@ -189,6 +190,9 @@ def plot_probability_map(
         step: the step the prediction was made at.
         n_uavs: UAVs in the trace.
         path: the PNG to write.
+
+    Returns:
+        the figure (saved to ``path``).
     """
     cells = city.cells
     grid = np.zeros(cells.nx * cells.ny)
@@ -205,8 +209,10 @@ def plot_probability_map(
     fig.colorbar(im, ax=ax, label="P(c, m), mean over the horizon")
     k = min(step, len(trace["t"]) - 1)
     future = slice(k + 1, min(k + 1 + snapshot.horizon, len(trace["t"])))
-    ax.plot(trace["target_x"][future], trace["target_y"][future], "w.-", ms=6, lw=1,
-            label="true target, next k* steps", zorder=5)
+    # White with a black outline: seen on the dark heat layer and on the white legend alike.
+    ax.plot(trace["target_x"][future], trace["target_y"][future], "o-", color="white",
+            mec="black", mew=0.7, ms=4, lw=1.2, label="true target, next k* steps", zorder=5,
+            path_effects=[patheffects.withStroke(linewidth=2.4, foreground="black")])
     ax.plot(trace["target_x"][k], trace["target_y"][k], "r*", ms=12, label="true target",
             zorder=6)
     for i in range(n_uavs):
@@ -224,3 +230,4 @@ def plot_probability_map(
                  f"k* = {snapshot.horizon}", fontsize=10)
     ax.legend(loc="best", fontsize=8)
     _save(fig, path)
+    return fig

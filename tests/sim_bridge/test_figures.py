@@ -4,13 +4,16 @@ their MAVLink system ids."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from matplotlib.colors import to_rgba
 from matplotlib.image import imread
 
 from planner.manhattan import ManhattanSpec, generate_manhattan
+from planner.prediction import ProbabilityMap
 from sim_bridge.closed_loop import trace_columns
-from sim_bridge.figures import plot_trajectory
+from sim_bridge.figures import plot_probability_map, plot_trajectory
 
 
 def _trace(n_uavs: int, steps: int = 40) -> dict[str, np.ndarray]:
@@ -40,3 +43,31 @@ def test_trajectory_names_uavs_by_system_id_and_keeps_everything_in_the_image(
     border = np.concatenate([image[:3].reshape(-1, 4), image[-3:].reshape(-1, 4),
                              image[:, :3].reshape(-1, 4), image[:, -3:].reshape(-1, 4)])
     assert np.all(border[:, :3] > 0.99)
+
+
+def _colours(handle: Any) -> list[tuple[float, ...]]:
+    """Every colour a legend entry is drawn in: line, marker face and edge, outline stroke."""
+    colours = [to_rgba(c) for c in (handle.get_color(), handle.get_markerfacecolor(),
+                                    handle.get_markeredgecolor())]
+    for effect in handle.get_path_effects():
+        foreground = getattr(effect, "_gc", {}).get("foreground")
+        if foreground is not None:
+            colours.append(to_rgba(foreground))
+    return colours
+
+
+def test_every_entry_of_the_probability_map_legend_shows_on_the_legend(
+        tmp_path: Path) -> None:
+    city = generate_manhattan(ManhattanSpec(blocks_x=4, blocks_y=4), np.random.default_rng(1))
+    k, n = 3, 5
+    xy = np.tile(np.array([[[50.0, 50.0]]]), (k, n, 1))
+    cells = np.tile(city.cells.cell_of(xy[0, :1]), (k, 1))
+    snapshot = ProbabilityMap(samples=xy, cells=cells, prob=np.ones((k, 1)),
+                              cell_xy=xy[:, :1], level="dynamics")
+    fig = plot_probability_map(city, snapshot, _trace(2), 10, 2, tmp_path / "fig5.png")
+    (legend,) = [a.get_legend() for a in fig.axes if a.get_legend() is not None]
+    background = to_rgba(legend.get_frame().get_facecolor())
+    for handle, text in zip(legend.legend_handles, legend.get_texts(), strict=True):
+        # An entry drawn only in the legend's own colour is invisible there.
+        assert any(max(abs(a - b) for a, b in zip(c[:3], background[:3], strict=True)) > 0.3
+                   for c in _colours(handle) if c[3] > 0), text.get_text()
