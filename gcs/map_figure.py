@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from planner.errors import MapError
+from planner.mapformat import attribution_of
 
 __all__ = ["MapDrawing", "drawing_of", "plot_map"]
 
@@ -40,6 +41,7 @@ class MapDrawing:
     oneway: list[bool]
     junctions: Float
     degree: NDArray[np.int64]
+    attribution: str = ""
 
 
 def _pair(value: Any, element: str) -> tuple[float, float]:
@@ -102,7 +104,8 @@ def drawing_of(data: Any) -> MapDrawing:
         oneway.append(s.get("oneway") is True)
     return MapDrawing(footprints, heights, lines, widths, oneway,
                       np.array(list(xy.values()), dtype=float).reshape(-1, 2),
-                      np.array(list(degree.values()), dtype=np.int64))
+                      np.array(list(degree.values()), dtype=np.int64),
+                      attribution_of(data.get("attribution", "")))
 
 
 def _arrow_at_middle(line: Float) -> tuple[Float, Float]:
@@ -173,5 +176,9 @@ def plot_map(drawing: MapDrawing, path: Path, *, title: str = "") -> None:
                            f"{len(drawing.junctions)} junctions"))
     fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=ax, shrink=0.6,
                  label="building height, m")
+    if drawing.attribution:  # the data's licence asks for it wherever the map is shown
+        ax.text(0.995, 0.005, drawing.attribution, transform=ax.transAxes, ha="right",
+                va="bottom", fontsize=7, color="#333333",
+                bbox={"facecolor": "white", "alpha": 0.7, "edgecolor": "none", "pad": 1.5})
     FigureCanvasAgg(fig)
     fig.savefig(path, dpi=120)

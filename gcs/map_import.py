@@ -40,12 +40,18 @@ from gcs.osm_tags import (
     road_width,
 )
 from planner.citymap import MAX_CELLS
-from planner.errors import ConfigError, PlannerError
+from planner.errors import ConfigError, MapError, PlannerError
 from planner.geodesy import GeodeticOrigin
-from planner.mapformat import FORMAT_NAME, MAX_EXTENT, MAX_FOOTPRINT_VERTICES
+from planner.mapformat import (
+    FORMAT_NAME,
+    MAX_EXTENT,
+    MAX_FOOTPRINT_VERTICES,
+    attribution_of,
+)
 
 __all__ = [
     "MAP_VERSION",
+    "OSM_ATTRIBUTION",
     "ImportOptions",
     "ImportResult",
     "ImportSummary",
@@ -54,6 +60,8 @@ __all__ = [
 ]
 
 MAP_VERSION = 2
+#: The credit the ODbL asks for wherever an OpenStreetMap-derived map is shown.
+OSM_ATTRIBUTION = "© OpenStreetMap contributors, ODbL 1.0 (openstreetmap.org/copyright)"
 # Coordinates are written to the centimetre: far below the 10 m cells, and short JSON.
 _GRID = 0.01
 # Clearance kept between a road's corridor and a building it was narrowed or cut for, m:
@@ -89,6 +97,9 @@ class ImportOptions:
         min_road_width: m; a road is never narrowed below it to clear a building (the
             building is cut back instead).
         min_building_area: m²; smaller footprint pieces (slivers) are dropped.
+        attribution: the map's credit line (docs/map-format.md); None: OpenStreetMap's
+            (:data:`OSM_ATTRIBUTION`) for OSM input, none for GeoJSON, whose source the
+            importer cannot know.
     """
 
     bbox: tuple[float, float, float, float] | None = None
@@ -100,6 +111,7 @@ class ImportOptions:
     cell_size: float = 10.0
     min_road_width: float = 3.0
     min_building_area: float = 2.0
+    attribution: str | None = None
 
     def __post_init__(self) -> None:
         for name, least in (("storey_height", None), ("default_height", None),
@@ -110,6 +122,11 @@ class ImportOptions:
                 raise ConfigError(f"--{name.replace('_', '-')}",
                                   f"must be a finite number {'> 0' if least is None else '>= 0'}"
                                   f", not {v!r}")
+        if self.attribution is not None:
+            try:
+                attribution_of(self.attribution)
+            except MapError as exc:
+                raise ConfigError("--attribution", exc.reason) from None
         unknown = sorted(self.highways - HIGHWAY_WIDTHS.keys())
         if unknown or not self.highways:
             raise ConfigError("--highways", f"unknown class(es) {unknown}; known: "
@@ -918,8 +935,12 @@ def import_map(path: str | Path, options: ImportOptions | None = None) -> Import
     if not footprints:
         raise MapImportError(str(path), "no building footprint left in the box")
     summary.footprints = len(footprints)
-    return ImportResult(_map_dict(origin, opts.cell_size, footprints, edges, nodes, summary),
-                        summary)
+    attribution = (opts.attribution if opts.attribution is not None
+                   else OSM_ATTRIBUTION if kind == "osm" else "")
+    doc = _map_dict(origin, opts.cell_size, footprints, edges, nodes, summary)
+    if attribution:
+        doc["attribution"] = attribution
+    return ImportResult(doc, summary)
 
 
 def _final_clearance(footprints: list[tuple[Polygon, float]], edges: list[_Edge],

@@ -633,12 +633,17 @@ class CellGrid:
 
 @dataclass(frozen=True, eq=False)
 class CityMap:
-    """Buildings, roads and cells in one local frame tied to a geodetic origin."""
+    """Buildings, roads and cells in one local frame tied to a geodetic origin.
+
+    ``attribution`` is the credit its data's licence asks for wherever the map is shown
+    (an OpenStreetMap import: "© OpenStreetMap contributors", ODbL); empty for none.
+    """
 
     buildings: tuple[Building, ...]
     roads: RoadNetwork
     cells: CellGrid
     origin: GeodeticOrigin
+    attribution: str = ""
 
     @property
     def cell_size(self) -> float:
@@ -669,6 +674,7 @@ class CityMap:
         *,
         cell_size: float,
         origin: GeodeticOrigin,
+        attribution: str = "",
     ) -> CityMap:
         """Assemble a map and derive its cell grid: the grid covers every building and road.
 
@@ -713,4 +719,4 @@ class CityMap:
             is_road[idx[dist <= half + 1e-9]] = True
         is_road.setflags(write=False)
         grid = CellGrid(x0, y0, cell_size, nx, ny, is_road)
-        return CityMap(tuple(buildings), roads, grid, origin)
+        return CityMap(tuple(buildings), roads, grid, origin, attribution)

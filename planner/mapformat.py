@@ -34,6 +34,7 @@ __all__ = [
     "MAX_EXTENT",
     "MAX_FOOTPRINT_VERTICES",
     "SUPPORTED_VERSIONS",
+    "attribution_of",
     "cardinal_flags",
     "map_from_dict",
     "map_from_json",
@@ -95,13 +96,34 @@ def _list(value: Any, path: str) -> list[Any]:
     return value
 
 
+#: The longest ``attribution`` a map may carry, characters.
+MAX_ATTRIBUTION = 500
+
+
+def attribution_of(value: Any) -> str:
+    """A map's ``attribution``, checked: one line of printable text, at most
+    :data:`MAX_ATTRIBUTION` characters.
+
+    Raises:
+        MapError: naming ``attribution``.
+    """
+    if not isinstance(value, str):
+        raise MapError("attribution", f"must be a string, not {brief_repr(value)}")
+    if len(value) > MAX_ATTRIBUTION:
+        raise MapError("attribution", f"{len(value)} characters, more than {MAX_ATTRIBUTION}")
+    if not value.isprintable():
+        raise MapError("attribution", "must be one line of printable text")
+    return value
+
+
 def map_from_dict(data: Any) -> CityMap:
     """Parse and validate a map in the persense map format.
 
     Raises:
         MapError: naming the offending element, for any schema or consistency violation.
     """
-    _keys(data, "map", {"origin", "cell_size", "buildings", "roads"}, {"format", "version"})
+    _keys(data, "map", {"origin", "cell_size", "buildings", "roads"},
+          {"format", "version", "attribution"})
     if data.get("format", FORMAT_NAME) != FORMAT_NAME:
         raise MapError("format", f"must be {FORMAT_NAME!r}, not {brief_repr(data['format'])}")
     version = data.get("version", 1)
@@ -171,7 +193,8 @@ def map_from_dict(data: Any) -> CityMap:
                                 _int(s["to"], f"{p}.to"),
                                 _num(s["width"], f"{p}.width", positive=True), oneway, points))
     city = CityMap.build(tuple(buildings), tuple(intersections), tuple(segments),
-                         cell_size=cell_size, origin=origin)
+                         cell_size=cell_size, origin=origin,
+                         attribution=attribution_of(data.get("attribution", "")))
     x0, y0, x1, y1 = city.extent
     if max(x1 - x0, y1 - y0) > MAX_EXTENT:
         raise MapError("cell_size", f"the cell grid of {cell_size:g} m cells spans "
@@ -343,6 +366,7 @@ def map_to_dict(city: CityMap) -> dict[str, Any]:
         "version": FORMAT_VERSION,
         "origin": {"lat": city.origin.lat_deg, "lon": city.origin.lon_deg,
                    "alt": city.origin.alt_m},
+        **({"attribution": city.attribution} if city.attribution else {}),
         "cell_size": city.cells.size,
         "buildings": [
             {"footprint": [[float(x), float(y)] for x, y in b.footprint],

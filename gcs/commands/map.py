@@ -45,6 +45,9 @@ def add_parser(sub: Any) -> None:
                     "(c) OpenStreetMap contributors, ODbL: credit it wherever the map is "
                     "shown or published (docs/map-import.md).")
     imp.add_argument("input", help="the .osm, .osm.bz2, .osm.pbf or .geojson file")
+    imp.add_argument("--attribution", metavar="TEXT",
+                     help="the credit line the map carries and every view of it shows "
+                          "(default: OpenStreetMap's for OSM input, none for GeoJSON)")
     imp.add_argument("--out", required=True, metavar="FILE",
                      help="the map JSON to write (whole or not at all)")
     imp.add_argument("--bbox", metavar="S,W,N,E",
@@ -101,7 +104,8 @@ def _options(args: argparse.Namespace) -> Any:
         bbox=bbox, origin=origin, highways=frozenset(highways),
         storey_height=args.storey_height, default_height=args.default_height,
         merge_distance=args.merge_distance, cell_size=args.cell_size,
-        min_road_width=args.min_road_width, min_building_area=args.min_building_area)
+        min_road_width=args.min_road_width, min_building_area=args.min_building_area,
+        attribution=args.attribution)
 
 
 def run_import(args: argparse.Namespace) -> int:
@@ -118,8 +122,9 @@ def run_import(args: argparse.Namespace) -> int:
         raise ConfigError("--out", f"cannot write {out}: {exc.strerror or exc}") from None
     for line in result.summary.lines():
         print(line)
+    credit = result.map.get("attribution")
     print(f"wrote       {out} ({len(text) / 1e3:.0f} kB) in {time.perf_counter() - started:.1f} "
-          "s; OpenStreetMap data: (c) OpenStreetMap contributors, ODbL")
+          f"s{'; credit: ' + credit if credit else ''}")
     return 0
 
 

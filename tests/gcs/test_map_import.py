@@ -21,7 +21,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from gcs.cli import main
-from gcs.map_import import ImportOptions, import_map
+from gcs.map_import import OSM_ATTRIBUTION, ImportOptions, import_map
 from gcs.osm_tags import (
     DEFAULT_HIGHWAYS,
     TagError,
@@ -29,8 +29,9 @@ from gcs.osm_tags import (
     oneway_direction,
     parse_length,
 )
+from planner.errors import ConfigError, MapError
 from planner.geodesy import GeodeticOrigin
-from planner.mapformat import MAX_FOOTPRINT_VERTICES
+from planner.mapformat import MAX_FOOTPRINT_VERTICES, map_from_dict, map_to_dict
 
 HELSINKI = Path(__file__).resolve().parents[1] / "data" / "osm" / "helsinki.osm.pbf"
 
@@ -81,7 +82,8 @@ def _polylines(m: dict[str, Any]) -> list[np.ndarray]:
 
 def check_v2_contract(m: dict[str, Any]) -> None:
     """Every rule of the version 2 map format that an imported map must keep."""
-    assert set(m) == {"format", "version", "origin", "cell_size", "buildings", "roads"}
+    assert set(m) - {"attribution"} == {"format", "version", "origin", "cell_size",
+                                         "buildings", "roads"}
     assert (m["format"], m["version"]) == ("persense-map", 2)
     assert set(m["origin"]) == {"lat", "lon", "alt"} and m["cell_size"] > 0
     nodes, segs = m["roads"]["intersections"], m["roads"]["segments"]
@@ -563,9 +565,28 @@ def test_import_command_prints_the_summary_and_writes_the_map(
     text = capsys.readouterr().out
     assert json.loads(out.read_text()) == helsinki.map
     assert "34 from height, 232 from building:levels, 306 default" in text
-    assert "© OpenStreetMap contributors" in text or "(c) OpenStreetMap contributors" in text
+    assert f"credit: {OSM_ATTRIBUTION}" in text
     assert len(text.splitlines()) <= 24
     assert [p.name for p in tmp_path.iterdir()] == ["city.json"]
+
+
+def test_the_map_carries_its_credit_and_the_loader_keeps_it(
+        helsinki: Any, tmp_path: Path) -> None:
+    assert helsinki.map["attribution"] == OSM_ATTRIBUTION
+    city = map_from_dict(helsinki.map)
+    assert city.attribution == OSM_ATTRIBUTION
+    assert map_to_dict(city)["attribution"] == OSM_ATTRIBUTION
+    # GeoJSON says nothing of its source: no credit unless one is given.
+    src = _write(tmp_path, _town())
+    assert "attribution" not in import_map(src).map
+    given = import_map(src, ImportOptions(attribution="© the town's survey office"))
+    assert map_from_dict(given.map).attribution == "© the town's survey office"
+    for bad, words in ((7, "must be a string"), ("a\nb", "one line of printable text"),
+                       ("x" * 501, "more than 500")):
+        with pytest.raises(MapError, match=f"attribution: .*{words}"):
+            map_from_dict({**helsinki.map, "attribution": bad})
+    with pytest.raises(ConfigError, match="--attribution: must be one line"):
+        ImportOptions(attribution="a\tb")
 
 
 BAD = {
