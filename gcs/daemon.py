@@ -73,6 +73,10 @@ __all__ = ["Evaluation", "GcsDaemon", "OperatorCommandError", "detection_from_js
 
 logger = logging.getLogger("persense.gcs")
 
+STATUS_MIN_GAP_S = 0.1
+"""The shortest time between two status documents, s (those an operator command brings
+forward included)."""
+
 
 def signing_config(gcs: GcsSettings) -> SigningConfig | None:
     """The links' signing configuration from ``gcs.signing`` (reads the key file).
@@ -152,6 +156,7 @@ class GcsDaemon:
         self._links: list[MavlinkLink] = []
         self._last_input: float = 0.0  # perf_counter of the newest input
         self._stop = asyncio.Event()
+        self._status_due = asyncio.Event()  # publish the status now, not at the period
         self._tlog: TlogWriter | None = None
         self._group: asyncio.TaskGroup | None = None
         self._mqtt: Any = None
@@ -460,8 +465,12 @@ class GcsDaemon:
             self._status_error = None
 
     async def _status_loop(self) -> None:
+        """The status every period, and at once after an operator command (whoever sent
+        it waits for its outcome), at most every :data:`STATUS_MIN_GAP_S`."""
+        loop = asyncio.get_running_loop()
         period = 1.0 / self.gcs.mqtt.status_hz
         while not self._stop.is_set():
+            sent = loop.time()
             self._write_status()
             if self._mqtt is not None:
                 with contextlib.suppress(Exception):
@@ -469,7 +478,10 @@ class GcsDaemon:
                                              json.dumps(self.status()), qos=0, retain=True)
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(period):
-                    await self._stop.wait()
+                    await self._status_due.wait()  # __aexit__ cancels this task
+            self._status_due.clear()
+            # A flood of commands is not a flood of status documents.
+            await asyncio.sleep(max(0.0, sent + STATUS_MIN_GAP_S - loop.time()))
 
     # -- MQTT ------------------------------------------------------------------------------
 
@@ -517,6 +529,8 @@ class GcsDaemon:
         self.station.mqtt_received(topic, payload, retained=retained,
                                    now=asyncio.get_running_loop().time())
         self._act()
+        if topic == f"{self.gcs.mqtt.prefix}/cmd":
+            self._status_due.set()
 
 
 def _by_reason(links: list[Any]) -> dict[str, int]:

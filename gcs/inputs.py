@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -37,6 +38,7 @@ from planner.errors import PlannerError
 from planner.strict_json import DuplicateKeyError, unique_keys
 
 __all__ = [
+    "COMMAND_ID",
     "MAX_CUE_SIGMA",
     "MAX_CUE_SPEED",
     "MIN_H_ACC",
@@ -44,6 +46,7 @@ __all__ = [
     "DetectionDoc",
     "InputRejected",
     "OperatorCommand",
+    "operator_command_id",
     "parse_detection",
     "parse_operator_command",
 ]
@@ -59,12 +62,15 @@ _DETECTION_FIELDS = frozenset({"target_id", "time_unix_us", "time_boot_ms", "lat
 _VELOCITY_FIELDS = frozenset({"north", "east", "down"})
 _SOURCE_FIELDS = frozenset({"sysid", "compid"})
 _COMMAND_FIELDS: dict[str, frozenset[str]] = {
-    "pause": frozenset({"cmd", "vehicle"}),
-    "resume": frozenset({"cmd", "vehicle"}),
-    "level": frozenset({"cmd", "level"}),
-    "planner": frozenset({"cmd", "planner"}),
-    "cue": frozenset({"cmd", "lat", "lon", "vn", "ve", "sigma"}),
+    "pause": frozenset({"cmd", "id", "vehicle"}),
+    "resume": frozenset({"cmd", "id", "vehicle"}),
+    "level": frozenset({"cmd", "id", "level"}),
+    "planner": frozenset({"cmd", "id", "planner"}),
+    "cue": frozenset({"cmd", "id", "lat", "lon", "vn", "ve", "sigma"}),
 }
+COMMAND_ID = re.compile(r"[A-Za-z0-9._:-]{1,64}")
+"""A command's ``id`` (also the schema's pattern): chosen by the client, echoed in the status's
+``last_commands``; letters, digits and ``. _ : -`` only, as it goes into logs."""
 _MAX_UINT64 = 2**64 - 1
 MAX_CUE_SIGMA = 100_000.0
 """The largest cue ``sigma`` or detection ``h_acc`` any map admits, m (also the schemas')."""
@@ -114,10 +120,12 @@ class OperatorCommand:
 
     ``value`` is the ``level`` or ``planner`` name; ``vehicle`` the MAVLink system id a
     ``pause`` or ``resume`` is for (None: every vehicle); ``lat``/``lon`` (degrees),
-    ``vn``/``ve`` (m/s) and ``sigma`` (m) belong to ``cue``.
+    ``vn``/``ve`` (m/s) and ``sigma`` (m) belong to ``cue``; ``id`` is the client's name
+    for the command (:data:`COMMAND_ID`), or None.
     """
 
     cmd: Literal["pause", "resume", "level", "planner", "cue"]
+    id: str | None = None
     value: str | None = None
     vehicle: int | None = None
     lat: float = 0.0
@@ -257,23 +265,26 @@ def parse_operator_command(payload: bytes | str, *, max_bytes: int = 4096,
     if cmd not in _COMMAND_FIELDS:
         raise InputRejected("schema", f"unknown cmd {cmd[:40]!r}")
     _fields(doc, _COMMAND_FIELDS[cmd], f"cmd {cmd}")
+    command_id = _command_id(doc)
+    if "id" in doc and command_id is None:
+        raise InputRejected("schema", "id must be 1 to 64 letters, digits or . _ : -")
     match cmd:
         case "pause" | "resume":
             vehicle = doc.get("vehicle")
             if vehicle is not None and (isinstance(vehicle, bool) or not isinstance(vehicle, int)
                                         or not 1 <= vehicle <= 255):
                 raise InputRejected("schema", "vehicle must be a MAVLink system id, 1 to 255")
-            return OperatorCommand(cmd, vehicle=vehicle)
+            return OperatorCommand(cmd, id=command_id, vehicle=vehicle)
         case "level":
             level = doc.get("level")
             if level not in LEVELS:
                 raise InputRejected("schema", f"level must be one of {list(LEVELS)}")
-            return OperatorCommand("level", value=str(level))
+            return OperatorCommand("level", id=command_id, value=str(level))
         case "planner":
             name = doc.get("planner")
             if not isinstance(name, str) or not name or len(name) > 64:
                 raise InputRejected("schema", "planner must be a name")
-            return OperatorCommand("planner", value=name)
+            return OperatorCommand("planner", id=command_id, value=name)
         case _:
             lat, lon = _lat_lon(doc)
             sigma = _number(doc, "sigma")
@@ -290,5 +301,21 @@ def parse_operator_command(payload: bytes | str, *, max_bytes: int = 4096,
             if math.hypot(vn, ve) > max_speed:
                 raise InputRejected("out_of_range", f"speed {math.hypot(vn, ve):g} m/s > "
                                                     f"{max_speed:g} m/s")
-            return OperatorCommand("cue", lat=lat, lon=lon, vn=vn, ve=ve,
+            return OperatorCommand("cue", id=command_id, lat=lat, lon=lon, vn=vn, ve=ve,
                                    sigma=sigma if sigma is not None else 10.0)
+
+
+def _command_id(doc: dict[str, Any]) -> str | None:
+    value = doc.get("id")
+    return value if isinstance(value, str) and COMMAND_ID.fullmatch(value) else None
+
+
+def operator_command_id(payload: bytes | str, *, max_bytes: int = 4096) -> str | None:
+    """The ``id`` of an operator command, when it has a valid one, whatever else is wrong
+    with it: a refusal is reported under the id the client chose. None when the payload is
+    not a JSON object or its id is missing or invalid."""
+    try:
+        doc = _load(payload, max_bytes)
+    except InputRejected:
+        return None
+    return _command_id(doc) if isinstance(doc, dict) else None

@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, TypeAlias
@@ -58,7 +59,13 @@ from .guidance_out import (
     safe_mode,
     set_mode_request,
 )
-from .inputs import InputRejected, parse_detection, parse_operator_command
+from .inputs import (
+    InputRejected,
+    OperatorCommand,
+    operator_command_id,
+    parse_detection,
+    parse_operator_command,
+)
 from .mavlink import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID, dialect
 from .resolution import TargetCue, ms_from_seconds, position_from_wire
 from .safety import Geofence
@@ -286,6 +293,10 @@ class Counters:
     camera_rejected: dict[str, int] = dataclasses.field(default_factory=dict)
 
 
+LAST_COMMANDS = 8
+"""How many operator commands' outcomes the status keeps (``last_commands``)."""
+
+
 class GroundStation:
     """The ground station's policy (sans-I/O): see the module docstring.
 
@@ -362,6 +373,9 @@ class GroundStation:
         self._grounded: set[int] = set()
         # Vehicles dropped from planning, with why (VehicleSession.down).
         self._down: dict[int, str] = {}
+        # The outcomes of the newest operator commands, oldest first (status last_commands):
+        # how a client (persense cmd) learns whether its command took, and if not why.
+        self.last_commands: deque[dict[str, Any]] = deque(maxlen=LAST_COMMANDS)
 
     def _new_session(self, config: PlannerConfig | None = None) -> PlannerSession:
         """A planner session as configured (and, for evaluation, as the campaign seeds it),
@@ -722,7 +736,8 @@ class GroundStation:
 
     def operator(self, payload: bytes | str) -> None:
         """Apply one operator command: ``{"cmd": "pause" | "resume" | "level" | "planner" |
-        "cue", ...}`` (docs/schemas/cmd.schema.json).
+        "cue", ...}`` (docs/schemas/cmd.schema.json). Its outcome, accepted or refused with
+        why, is kept for the status (``last_commands``) under the command's ``id``.
 
         Raises:
             OperatorCommandError: malformed or unknown command, or an invalid value.
@@ -732,8 +747,34 @@ class GroundStation:
                                              max_sigma=self.cue_max_sigma,
                                              max_speed=self.cue_max_speed)
         except InputRejected as exc:
-            raise OperatorCommandError(str(exc)) from None
+            error = OperatorCommandError(str(exc))
+            self._outcome(operator_command_id(payload, max_bytes=self.gcs.mqtt.max_payload),
+                          None, error.reason)
+            raise error from None
         self.counters.operator_commands += 1
+        try:
+            t = self._apply(command)
+        except OperatorCommandError as exc:
+            self._outcome(command.id, command.cmd, exc.reason)
+            raise
+        self._outcome(command.id, command.cmd, None, t=t)
+
+    def _outcome(self, command_id: str | None, cmd: str | None, refused: str | None, *,
+                 t: float | None = None) -> None:
+        """One operator command's outcome to ``last_commands``: ``t`` the vehicles' clock
+        it took effect at (now, unless given)."""
+        self.last_commands.append({
+            "id": command_id, "cmd": cmd, "ok": refused is None, "reason": refused,
+            "t": t if t is not None else _finite(self.fleet.clock_t()),
+        })
+
+    def _apply(self, command: OperatorCommand) -> float | None:
+        """Carry out a command that passed its schema; a cue's time (vehicles' clock), else
+        None.
+
+        Raises:
+            OperatorCommandError: an invalid value for the station's state.
+        """
         try:
             match command.cmd:
                 case "pause":
@@ -762,8 +803,10 @@ class GroundStation:
                     logger.info("operator cue at t=%.1f: (%.1f, %.1f) m, velocity (%.1f, "
                                 "%.1f) m/s, sigma %.1f m", cue.t, cue.x, cue.y, cue.vx,
                                 cue.vy, cue.sigma)
+                    return cue.t
         except ConfigError as exc:
             raise OperatorCommandError(str(exc)) from None
+        return None
 
     # -- MQTT in -----------------------------------------------------------------------------
 
@@ -803,6 +846,10 @@ class GroundStation:
                 self.counters.operator_retained += 1
                 self._reject_log(f"operator command on {topic}", "retained",
                                  "retained commands are ignored; publish without retain")
+                self._outcome(operator_command_id(payload,
+                                                  max_bytes=self.gcs.mqtt.max_payload),
+                              None, "retained: retained commands are ignored; publish "
+                                    "without retain")
                 return
             try:
                 self.operator(payload)
@@ -1123,6 +1170,7 @@ class GroundStation:
             "predicted_visibility": (plan.guidance.predicted_visibility
                                      if plan is not None and plan.guidance is not None else None),
             "uavs": uavs,
+            "last_commands": list(self.last_commands),
             "counters": {
                 **dataclasses.asdict(self.counters),
                 "detections_accepted": tracker.accepted,

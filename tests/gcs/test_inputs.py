@@ -225,6 +225,12 @@ CMD_CASES = [
     ({"cmd": "cue", "lat": 0, "lon": 0, "ve": "1"}, False),
     ({"cmd": "cue", "lat": 0, "lon": 0, "extra": 1}, False),
     ({"cmd": "rm -rf"}, False), ({"cmd": 1}, False), ({}, False), ([], False),
+    ({"cmd": "pause", "id": "cli-1f3a.2:x_y"}, True),
+    ({"cmd": "cue", "lat": 0, "lon": 0, "id": "i" * 64}, True),
+    ({"cmd": "level", "level": "road", "id": "i" * 65}, False),
+    ({"cmd": "resume", "id": ""}, False), ({"cmd": "resume", "id": 7}, False),
+    ({"cmd": "planner", "planner": "cooperative", "id": "a b"}, False),
+    ({"cmd": "pause", "id": "\u001b[2J"}, False),
 ]
 
 

@@ -209,6 +209,33 @@ def test_a_retained_command_is_not_obeyed(world: tuple[Any, Any, Any]) -> None:
     assert station.paused
 
 
+def test_each_operator_command_s_outcome_is_in_the_status_under_its_id(
+        world: tuple[Any, Any, Any]) -> None:
+    """Accepted, refused by the schema (its id still read), refused for the station's state,
+    and a retained one ignored: each under the id its client chose, with why."""
+    station = _station(world)
+    _fly(station, [_Plane(station, 1)], 1.0)
+    cmd = "persense/cmd"
+    station.mqtt_received(cmd, b'{"cmd": "level", "level": "road", "id": "a1"}', now=1.0)
+    station.mqtt_received(cmd, b'{"cmd": "level", "level": "most", "id": "a2"}', now=1.0)
+    station.mqtt_received(cmd, b'{"cmd": "cue", "lat": 0, "lon": 0, "id": "a3"}', now=1.0)
+    station.mqtt_received(cmd, b'{"cmd": "pause", "id": "a4"}', retained=True, now=1.0)
+    station.mqtt_received(cmd, b'{"cmd": "pause", "id": "bad id"}', now=1.0)
+    outcomes = {o["id"]: o for o in station.status()["last_commands"]}
+    assert outcomes["a1"] == {"id": "a1", "cmd": "level", "ok": True, "reason": None,
+                              "t": 1.0}
+    assert not outcomes["a2"]["ok"] and "level must be one of" in outcomes["a2"]["reason"]
+    assert outcomes["a3"]["cmd"] == "cue" and not outcomes["a3"]["ok"]
+    assert "outside the operating area" in outcomes["a3"]["reason"]
+    assert not outcomes["a4"]["ok"] and outcomes["a4"]["reason"].startswith("retained")
+    assert not outcomes[None]["ok"] and "id must be" in outcomes[None]["reason"]
+    assert station.session.config.prediction.level == "road" and not station.paused
+    for i in range(20):
+        station.operator(json.dumps({"cmd": "resume", "id": f"r{i}"}))
+    assert [o["id"] for o in station.status()["last_commands"]] == [f"r{i}" for i in
+                                                                   range(12, 20)]
+
+
 def test_an_mqtt_copy_of_a_camera_sighting_is_fused_once(world: tuple[Any, Any, Any]) -> None:
     station = _station(world, detection_sources=("mavlink", "mqtt"))
     a = _Plane(station, 1)
