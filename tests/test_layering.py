@@ -57,7 +57,7 @@ def _modules_loaded_by(argv: list[str]) -> set[str]:
 
 
 def test_the_entry_point_loads_only_the_command_it_runs() -> None:
-    for command in ("gcs", "keys", "map"):
+    for command in ("gcs", "cmd", "keys", "map"):
         loaded = _modules_loaded_by([command, "--help"])
         assert not loaded & {"sim_bridge", "matplotlib", "dask", "distributed", "osmium",
                              "shapely"}, command
@@ -67,11 +67,12 @@ def test_the_entry_point_loads_only_the_command_it_runs() -> None:
 def test_every_subcommand_is_an_entry_point_of_the_project() -> None:
     from gcs.cli import commands
 
-    assert set(commands()) == {"gcs", "keys", "map", "sim", "campaign", "bench", "demo"}
+    assert set(commands()) == {"gcs", "cmd", "keys", "map", "sim", "campaign", "bench",
+                               "demo"}
     for name, module in commands().items():
         package = module.split(".")[0]
         assert package in CHAIN and (ROOT / Path(*module.split("."))).with_suffix(".py").is_file()
-        assert name in ("gcs", "keys", "map") or package == "sim_bridge", name
+        assert name in ("gcs", "cmd", "keys", "map") or package == "sim_bridge", name
 
 
 # The cores: state machines and policy with bytes, messages and times in and out. The shells
