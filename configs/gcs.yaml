@@ -9,6 +9,9 @@
 
 gcs:
   mavlink: [udpin:127.0.0.1:14551]   # `persense sim` sends here; 14550 stays QGroundControl's
+  forward: []                  # other ground stations, e.g. [udpout:127.0.0.1:14550]: they get
+                               # the vehicles' frames and their commands go to the vehicles
+  forward_rate: 50.0           # frames/s a forward may send to the vehicles; more are dropped
   profile: auto                # auto (from HEARTBEAT.autopilot) | ardupilot | px4 | position
   vehicles: [1, 2]             # expected sysids; the i-th flies at planner.uav.altitudes[i]
   link_timeout: 3.0            # s without a message: out of planning (logged)

@@ -5,8 +5,10 @@ changes) is :class:`gcs.station.GroundStation`, sans-I/O. :class:`GcsDaemon` onl
 bytes and time in and out of it: it owns the MAVLink links (:class:`gcs.mavlink.MavlinkLink`,
 every packet to one tlog), the MQTT session (:class:`gcs.mqtt_client.MqttSession`), the
 status file and the clocks. Its loops run in one ``asyncio.TaskGroup`` with named tasks: a
-receiver per link, the GCS heartbeat and uplink probe, the watchdog (link loss, step grace,
-tlog flush), MQTT in, status out, and the commands awaiting their COMMAND_ACK.
+receiver per link (the vehicle links, and the forward links of other ground stations, routed
+by :class:`gcs.forwarding.ForwardRouter`), the GCS heartbeat and uplink probe, the watchdog
+(link loss, step grace, tlog flush), MQTT in, status out, and the commands awaiting their
+COMMAND_ACK.
 
 Only this module reads clocks: ``loop.time()`` is the station's ``now``, ``time.time_ns()``
 stamps the TIMESYNC probe, ``time.perf_counter()`` measures the latency from the newest
@@ -38,12 +40,14 @@ from planner.config import PlannerConfig
 from planner.errors import ConfigError
 
 from .backoff import Backoff
+from .forwarding import ForwardRefusal, ForwardRouter, Refused, Routed
 from .gcs_config import GcsSettings, unprotected_inputs, vehicle_altitude
 from .guidance_out import CommandRequest
 from .mavlink import (
     CommandFailed,
     CommandInFlight,
     CommandTimeout,
+    Direction,
     LinkClosed,
     MavlinkLink,
     MessageReceived,
@@ -54,6 +58,7 @@ from .mavlink import (
     SigningState,
     TlogWriter,
     read_key_file,
+    wall_clock_us,
 )
 from .mqtt_client import MqttSession
 from .station import (
@@ -72,6 +77,10 @@ __all__ = ["Evaluation", "GcsDaemon", "OperatorCommandError", "detection_from_js
            "signing_config"]
 
 logger = logging.getLogger("persense.gcs")
+
+FORWARD_QUEUE_EVENTS = 512
+"""Frames of a forward peer waiting for the daemon; beyond that the oldest are dropped and
+counted (``forward_refused_by_reason.overflow``): a flooding peer costs memory no more."""
 
 
 def signing_config(gcs: GcsSettings) -> SigningConfig | None:
@@ -150,6 +159,10 @@ class GcsDaemon:
         self._status_error: str | None = None  # the last status-file write's failure
         self.latencies_ms: deque[float] = deque(maxlen=100_000)
         self._links: list[MavlinkLink] = []
+        self._forwards: list[MavlinkLink] = []  # other ground stations (gcs.forward)
+        self.router = ForwardRouter(peers=len(gcs.forward), vehicle_links=len(gcs.mavlink),
+                                    rate=gcs.forward_rate)
+        self._forward_logged: set[tuple[int, str]] = set()  # (forward link, what) said once
         self._last_input: float = 0.0  # perf_counter of the newest input
         self._stop = asyncio.Event()
         self._tlog: TlogWriter | None = None
@@ -191,6 +204,17 @@ class GcsDaemon:
                 except OSError as exc:
                     raise ConfigError(f"gcs.mavlink[{i}]", f"cannot open {url}: "
                                                            f"{exc.strerror or exc}") from None
+            for i, url in enumerate(self.gcs.forward):
+                # No tlog hook: a peer's frames are written by _receive_forward once routed
+                # (a refused one, e.g. with the daemon's own id, would read as the daemon's).
+                # The signing rules are the vehicle links': with a key, a peer must sign.
+                link = MavlinkLink(url, signing=self.signing, signing_state=self.signing_state,
+                                   max_queued_events=FORWARD_QUEUE_EVENTS)
+                try:
+                    self._forwards.append(await stack.enter_async_context(link))
+                except OSError as exc:
+                    raise ConfigError(f"gcs.forward[{i}]", f"cannot open {url}: "
+                                                           f"{exc.strerror or exc}") from None
         except BaseException:
             await stack.aclose()
             self._tlog.close()
@@ -203,6 +227,11 @@ class GcsDaemon:
             self._start(self._receive(i, link), f"mavlink rx {link.url}")
             logger.info("link %d: %s (local %s), %s", i, link.url, link.local_address,
                         "signed" if self.signing is not None else "unsigned")
+        for i, link in enumerate(self._forwards):
+            self._start(self._receive_forward(i, link), f"forward rx {link.url}")
+            logger.info("forward %d: %s (local %s): every vehicle frame goes there; its "
+                        "frames go on to the vehicles, its system id must not be %d",
+                        i, link.url, link.local_address, self.router.own_system_id)
         for warning in unprotected_inputs(self.gcs):
             logger.warning("UNPROTECTED: %s", warning)
         self._start(self._heartbeat(), "gcs heartbeat")
@@ -376,8 +405,75 @@ class GcsDaemon:
                 if not isinstance(event, MessageReceived):
                     continue
                 self._last_input = time.perf_counter()
+                if self._forwards:
+                    self._forward_to_peers(index, event)
                 self.station.receive(event.msg, link=index, now=loop.time())
                 self._act()
+
+    def _forward_to_peers(self, index: int, event: MessageReceived) -> None:
+        """A vehicle link's accepted frame to every forward peer, byte for byte (its MAVLink
+        2 signature stays valid), and its source learnt for routing the peers' frames."""
+        self.router.vehicle_heard(int(event.msg.get_srcSystem()), index)
+        reached = 0
+        for link in self._forwards:
+            with contextlib.suppress(LinkClosed):
+                reached += link.send_frame(event.raw)
+        self.router.sent_to_peers(reached)
+
+    async def _receive_forward(self, index: int, link: MavlinkLink) -> None:
+        """A forward peer's frames: routed on to the vehicle links, unchanged, and written
+        to the tlog; never given to the station (a second ground station's HEARTBEAT is not
+        a vehicle). The vehicles' answers come back on the vehicle links, and so to every
+        peer."""
+        loop = asyncio.get_running_loop()
+        with contextlib.suppress(LinkClosed):
+            while True:
+                event = await link.recv()
+                if isinstance(event, PacketRejected):
+                    # Malformed, unsigned or replayed: counted by the codec, reported in
+                    # forward_refused_by_reason (status), logged once per reason.
+                    self._forward_log_once(index, str(event.reason), logging.INFO,
+                                           "forward %s: refused %s: %s (further ones "
+                                           "counted)", link.url, event.reason, event.detail)
+                    continue
+                if not isinstance(event, MessageReceived):
+                    continue
+                match self.router.from_peer(index, event.msg, now=loop.time()):
+                    case Refused(reason=ForwardRefusal.OWN_SYSTEM_ID, detail=detail):
+                        self._forward_log_once(
+                            index, "own_system_id", logging.WARNING,
+                            "forward %s: refused %s: the peer uses the daemon's system id "
+                            "%d; give that ground station another one (QGroundControl: "
+                            "Application Settings > MAVLink > MAVLink system ID 254; "
+                            "MAVProxy: --source-system 254). Further ones counted",
+                            link.url, detail, self.router.own_system_id)
+                    case Refused(reason=reason, detail=detail):
+                        self._forward_log_once(index, str(reason), logging.INFO,
+                                               "forward %s: refused %s: %s (further ones "
+                                               "counted)", link.url, detail, reason)
+                    case Routed(links=links, target_system=target):
+                        if self._tlog is not None:
+                            self._tlog.on_packet(Direction.RX, event.raw, wall_clock_us())
+                        for i in links:
+                            with contextlib.suppress(LinkClosed):
+                                self._links[i].send_frame(event.raw, target_system=target)
+
+    def _forward_log_once(self, index: int, what: str, level: int, fmt: str,
+                          *args: Any) -> None:
+        if (index, what) not in self._forward_logged:
+            self._forward_logged.add((index, what))
+            logger.log(level, fmt, *args)
+
+    def _check_forward_sends(self) -> None:
+        """A dead peer (nobody listening: ECONNREFUSED) never slows guidance, datagrams
+        are not queued for it; said once per forward link, counted in forward_send_errors."""
+        for i, link in enumerate(self._forwards):
+            stats = link.stats
+            if stats.send_errors + stats.tx_dropped:
+                self._forward_log_once(i, "send", logging.WARNING,
+                                       "forward %s: frames cannot reach the peer (nobody "
+                                       "listening?); the vehicles are guided as before, "
+                                       "errors counted in forward_send_errors", link.url)
 
     async def _heartbeat(self) -> None:
         """The GCS HEARTBEAT at ``heartbeat_hz`` and the uplink probe (TIMESYNC) on every
@@ -396,6 +492,7 @@ class GcsDaemon:
         while not self._stop.is_set():
             self.station.tick(loop.time())
             self._act()
+            self._check_forward_sends()
             if self._tlog is not None:
                 self._tlog.flush_if_due(time.time_ns() // 1000)
             with contextlib.suppress(TimeoutError):
@@ -421,6 +518,7 @@ class GcsDaemon:
             "tlog_write_errors": tlog.write_errors if tlog is not None else 0,
             "tlog_pending_bytes": tlog.pending_bytes if tlog is not None else 0,
             "tlog_records_dropped": tlog.records_dropped if tlog is not None else 0,
+            **self._forward_counters(),
         })
         return {
             "time_unix": time.time(),
@@ -432,6 +530,22 @@ class GcsDaemon:
             },
             "tlog": str(self.tlog_path),
             "tlog_error": tlog.error if tlog is not None else None,
+        }
+
+    def _forward_counters(self) -> dict[str, Any]:
+        """The forward links' figures (docs/gcs.md, "Watching alongside the daemon")."""
+        stats = [link.stats for link in self._forwards]
+        refused: dict[str, int] = dict(self.router.refused)
+        for reason, n in _by_reason(stats).items():
+            refused[reason] = refused.get(reason, 0) + n
+        overflow = sum(s.events_dropped for s in stats)
+        if overflow:
+            refused["overflow"] = overflow
+        return {
+            "forward_packets_out": self.router.packets_out,
+            "forward_packets_in": self.router.packets_in,
+            "forward_refused_by_reason": refused,
+            "forward_send_errors": sum(s.send_errors + s.tx_dropped for s in stats),
         }
 
     def _write_status(self) -> None:

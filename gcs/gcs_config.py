@@ -19,7 +19,7 @@ from planner.config import PlannerConfig, dataclass_from_mapping
 from planner.errors import ConfigError
 
 from .mavlink import parse_link_url
-from .mavlink.urls import TcpInUrl, UdpInUrl
+from .mavlink.urls import LinkUrl, SerialUrl, TcpInUrl, UdpInUrl
 from .mqtt_client import BrokerAccount, check_topic_level
 from .safety import Geofence
 from .settings import Settings
@@ -114,6 +114,12 @@ class GcsSettings:
 
     Attributes:
         mavlink: link URLs (``udpin:0.0.0.0:14550``, ``udpout:H:P``, ``tcp:H:P``, serial).
+        forward: link URLs of other ground stations (QGroundControl, MAVProxy) that get
+            every vehicle frame, and whose frames go on to the vehicles by MAVLink routing
+            (docs/gcs.md, "Watching alongside the daemon"); none by default.
+        forward_rate: frames per second each forward link may send on to the vehicles
+            (a burst of one second's worth); beyond that they are dropped and counted, so
+            that a flooding peer cannot fill the vehicles' uplink.
         profile: ``auto`` (from HEARTBEAT.autopilot), ``ardupilot``, ``px4`` or ``position``.
         vehicles: system ids expected; the i-th flies at ``planner.uav.altitudes[i]``.
             Unlisted vehicles are taken in as heard, after the listed ones.
@@ -146,6 +152,8 @@ class GcsSettings:
     # Loopback only, and not 14550, the port QGroundControl and MAVProxy take on the same
     # machine: the simulator sends to both (docs/gcs.md, "Watching alongside the daemon").
     mavlink: tuple[str, ...] = ("udpin:127.0.0.1:14551",)
+    forward: tuple[str, ...] = ()
+    forward_rate: float = 50.0
     profile: Literal["auto", "ardupilot", "px4", "position"] = "auto"
     vehicles: tuple[int, ...] = ()
     link_timeout: float = 3.0
@@ -178,8 +186,10 @@ class GcsSettings:
                 parse_link_url(url)
             except ValueError as exc:
                 raise ConfigError(f"gcs.mavlink[{i}]", str(exc)) from None
-        for name in ("link_timeout", "heartbeat_hz", "step_grace", "setpoint_resend",
-                     "command_timeout", "detection_max_age", "detection_max_future"):
+        _check_forward(self.mavlink, self.forward)
+        for name in ("forward_rate", "link_timeout", "heartbeat_hz", "step_grace",
+                     "setpoint_resend", "command_timeout", "detection_max_age",
+                     "detection_max_future"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"gcs.{name}", "must be a number > 0")
@@ -229,6 +239,37 @@ class GcsSettings:
             raise ConfigError("gcs.detection_sources", "needs mavlink, mqtt or both, once each")
 
 
+def _endpoint(url: LinkUrl) -> tuple[str, object] | None:
+    """What two links must not share: a serial device, or a network host and port (None
+    for port 0, which the OS picks afresh for each socket)."""
+    if isinstance(url, SerialUrl):
+        return ("serial", url.device)
+    return ("net", (url.host.lower(), url.port)) if url.port else None
+
+
+def _check_forward(mavlink: tuple[str, ...], forward: tuple[str, ...]) -> None:
+    """Each ``gcs.forward`` URL parses, and none is a vehicle link's address or another
+    forward's: a forward that points at a vehicle link would send the vehicles' frames back
+    into the daemon, which would forward them again, for ever."""
+    vehicles = {_endpoint(parse_link_url(url)) for url in mavlink}
+    seen: set[tuple[str, object] | None] = set()
+    for i, url in enumerate(forward):
+        try:
+            parsed = parse_link_url(url)
+        except ValueError as exc:
+            raise ConfigError(f"gcs.forward[{i}]", str(exc)) from None
+        endpoint = _endpoint(parsed)
+        if endpoint is None:
+            continue
+        if endpoint in vehicles:
+            raise ConfigError(f"gcs.forward[{i}]", f"{url} is a vehicle link's address "
+                                                   "(gcs.mavlink): give the other ground "
+                                                   "station's own port")
+        if endpoint in seen:
+            raise ConfigError(f"gcs.forward[{i}]", f"{url} is given twice")
+        seen.add(endpoint)
+
+
 def _loopback(host: str) -> bool:
     if host == "localhost":
         return True
@@ -263,6 +304,11 @@ def unprotected_inputs(gcs: GcsSettings) -> list[str]:
         if isinstance(link, UdpInUrl | TcpInUrl) and not _loopback(link.host):
             out.append(f"gcs.mavlink[{i}] {url} listens on a non-loopback address: any host "
                        "that can reach it is heard")
+    for i, url in enumerate(gcs.forward):
+        link = parse_link_url(url)
+        if isinstance(link, UdpInUrl | TcpInUrl) and not _loopback(link.host):
+            out.append(f"gcs.forward[{i}] {url} listens on a non-loopback address: any host "
+                       "that can reach it can command the vehicles")
     return out
 
 

@@ -1,5 +1,8 @@
 """``persense gcs``: the ground-control daemon (docs/gcs.md).
 
+``--forward URL`` hands the vehicles' traffic to other ground stations and their commands
+back (MAVProxy's ``--out``), for an operator on a single telemetry radio.
+
 Signals: SIGTERM / SIGINT leave every UAV in LOITER and exit; SIGUSR1 pauses (the UAVs
 loiter where they are), SIGUSR2 resumes. The same controls, and the information level and
 planner, come over MQTT on ``{prefix}/cmd``.
@@ -42,6 +45,12 @@ def add_parser(sub: Any) -> None:
                    help="link URL (udpin:127.0.0.1:14551, the default; udpout:H:P, tcp:H:P, "
                         "/dev/ttyUSB0,57600)"
                         "; repeat for more links; replaces gcs.mavlink")
+    p.add_argument("--forward", action="append", metavar="URL",
+                   help="another ground station (QGroundControl, MAVProxy), e.g. "
+                        "udpout:127.0.0.1:14550: it gets every vehicle frame and its "
+                        "commands go to the vehicles; give it a system id other than 255 "
+                        "(254); same URL forms as --mavlink; repeat for more; replaces "
+                        "gcs.forward")
     p.add_argument("--profile", choices=("auto", "ardupilot", "px4", "position"),
                    help="guidance output per autopilot (replaces gcs.profile; auto picks by "
                         "HEARTBEAT.autopilot)")
@@ -83,6 +92,11 @@ def run(args: argparse.Namespace) -> int:
             gcs = dataclasses.replace(gcs, mavlink=tuple(args.mavlink))
         except ConfigError as exc:
             raise ConfigError("--mavlink", exc.reason) from None  # the reason names the URL
+    if args.forward:
+        try:
+            gcs = dataclasses.replace(gcs, forward=tuple(args.forward))
+        except ConfigError as exc:
+            raise ConfigError("--forward", exc.reason) from None  # the reason names the URL
     if args.vehicles:
         try:
             ids = tuple(int(v) for v in args.vehicles.split(","))
@@ -182,4 +196,6 @@ def _as_option(exc: ConfigError, args: argparse.Namespace) -> ConfigError:
         return ConfigError("--tlog" if args.tlog else "gcs.tlog_dir", exc.reason)
     if args.mavlink and exc.field.startswith("gcs.mavlink["):
         return ConfigError("--mavlink", exc.reason)  # the reason names the URL
+    if args.forward and exc.field.startswith("gcs.forward["):
+        return ConfigError("--forward", exc.reason)
     return exc

@@ -91,6 +91,8 @@ class LinkStats:
         events_dropped: events discarded, oldest first, because nobody consumed them.
         connections: TCP/serial connections established (reconnects included).
         hook_errors: exceptions raised by the ``on_packet`` hook (logged, not raised).
+        send_errors: errors the socket reported for datagrams sent (ECONNREFUSED: nobody
+            listens at a udpout address); the datagrams keep going.
     """
 
     codec: CodecStats
@@ -98,6 +100,7 @@ class LinkStats:
     events_dropped: int
     connections: int
     hook_errors: int
+    send_errors: int = 0
 
 
 class _Port(Protocol):
@@ -121,6 +124,14 @@ def _grow_receive_buffer(transport: asyncio.BaseTransport) -> None:
     if sock is not None:
         with contextlib.suppress(OSError):
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER)
+
+
+def _backlogged(transport: asyncio.DatagramTransport) -> bool:
+    """True when the datagrams waiting for the socket exceed the high-water mark (asyncio
+    queues them without bound when the kernel's send buffer is full)."""
+    # The selector and proactor datagram transports have it; the DatagramTransport ABC not.
+    size = getattr(transport, "get_write_buffer_size", None)
+    return callable(size) and int(size()) > _WRITE_HIGH_WATER
 
 
 class _UdpInPort(asyncio.DatagramProtocol):
@@ -154,6 +165,7 @@ class _UdpInPort(asyncio.DatagramProtocol):
             self._link._set_ready(True)
 
     def error_received(self, exc: Exception) -> None:
+        self._link._send_errors += 1
         logger.debug("%s: %s", self._link.url, exc)
 
     def destinations(self, target_system: int) -> list[Any]:
@@ -171,7 +183,7 @@ class _UdpInPort(asyncio.DatagramProtocol):
 
     def write(self, frame: bytes, target_system: int) -> bool:
         destinations = self.destinations(target_system)
-        if self.transport is None or not destinations:
+        if self.transport is None or not destinations or _backlogged(self.transport):
             return False
         for address in destinations:
             self.transport.sendto(frame, address)
@@ -199,13 +211,14 @@ class _UdpOutPort(asyncio.DatagramProtocol):
 
     def error_received(self, exc: Exception) -> None:
         # ECONNREFUSED: nobody listens at the remote port (yet); datagrams keep going.
+        self._link._send_errors += 1
         logger.debug("%s: %s", self._link.url, exc)
 
     def ready(self, target_system: int) -> bool:
         return self.transport is not None
 
     def write(self, frame: bytes, target_system: int) -> bool:
-        if self.transport is None:
+        if self.transport is None or _backlogged(self.transport):
             return False
         self.transport.sendto(frame)
         return True
@@ -485,6 +498,7 @@ class MavlinkLink:
         self._events_dropped = 0
         self._connections = 0
         self._hook_errors = 0
+        self._send_errors = 0
 
     # -- properties --
 
@@ -504,6 +518,7 @@ class MavlinkLink:
             events_dropped=self._events_dropped,
             connections=self._connections,
             hook_errors=self._hook_errors,
+            send_errors=self._send_errors,
         )
 
     @property
@@ -774,6 +789,33 @@ class MavlinkLink:
             self._call_hook(Direction.TX, frame, now)
         else:
             self._tx_dropped += 1
+
+    def send_frame(self, frame: bytes, *, target_system: int = 0) -> bool:
+        """Send a frame another system encoded, byte for byte (MAVLink routing: a forwarded
+        message is not re-packed, so its sequence number and MAVLink 2 signature stay
+        valid); never blocks.
+
+        ``target_system`` routes it as :meth:`send` routes a message. The ``on_packet`` hook
+        is not called: the frame was recorded where it was received.
+
+        Returns:
+            True if it went to at least one peer; False (counted in
+            :attr:`LinkStats.tx_dropped`) when nobody can receive it.
+
+        Raises:
+            LinkClosed: the link is not open.
+        """
+        if not self._open or self._port is None:
+            raise LinkClosed(f"{self._url} is not open")
+        sent = False
+        if self._port.ready(target_system):
+            try:
+                sent = self._port.write(frame, target_system)
+            except OSError as exc:
+                logger.debug("%s: send failed: %s", self._url, exc)
+        if not sent:
+            self._tx_dropped += 1
+        return sent
 
     # -- commands --
 
