@@ -39,6 +39,11 @@ def _lines(capsys: pytest.CaptureFixture[str]) -> list[str]:
     # Checked when the command line replaced the field: named as the option given.
     (["--vehicles", "1,1"], "", "--vehicles: system ids must be distinct"),
     (["--mavlink", "udpin:0.0.0.0:99999"], "", "--mavlink: bad MAVLink link URL"),
+    (["--forward", "udpout:127.0.0.1"], "", "--forward: bad MAVLink link URL"),
+    (["--mavlink", "udpin:127.0.0.1:14999", "--forward", "udpout:127.0.0.1:14999"], "",
+     "--forward: udpout:127.0.0.1:14999 is a vehicle link's address"),
+    ([], "gcs: {forward: [tcpx:127.0.0.1:1]}", "gcs.forward[0]: bad MAVLink link URL"),
+    (["--forward", "udpin:10.255.255.1:14550"], "", "--forward: cannot open"),
     # Read by the daemon's MQTT task, a missing password file was a traceback (exit 1).
     ([], "gcs: {mqtt: {host: 127.0.0.1, username: u, password_file: /no/such/pw}}",
      "gcs.mqtt.password_file: cannot read /no/such/pw"),
