@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import jsonschema
 import pytest
 
 from gcs.daemon import GcsDaemon
@@ -37,6 +38,7 @@ from tests.gcs.waiting import until
 
 M = dialect
 PASSPHRASE = "forward test passphrase"
+SCHEMA = Path(__file__).parents[2] / "docs" / "schemas" / "status.schema.json"
 FORCE_DISARM = (M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 21196.0)  # never the daemon's own
 
 
@@ -316,12 +318,14 @@ def test_a_dead_peer_does_not_stop_guidance(tmp_path: Path,
                 await until(lambda: 5000 in plane.times("SET_ATTITUDE_TARGET"),
                             "the last step's setpoint")
                 await asyncio.sleep(0.2)  # a watchdog period: the send errors noticed
-                return plane.times("SET_ATTITUDE_TARGET"), daemon.status()["counters"]
+                return plane.times("SET_ATTITUDE_TARGET"), daemon.status()
             finally:
                 serving.cancel()
                 plane.sock.close()
 
-    times, counters = asyncio.run(run())
+    times, status = asyncio.run(run())
+    jsonschema.validate(status, json.loads(SCHEMA.read_text(encoding="utf-8")))
+    counters = status["counters"]
     assert {1000, 2000, 3000, 4000, 5000} <= times
     assert counters["forward_send_errors"] > 0
     warned = [r for r in caplog.records if "cannot reach the peer" in r.getMessage()]
