@@ -61,6 +61,7 @@ from .mavlink import (
     wall_clock_us,
 )
 from .mqtt_client import MqttSession
+from .plan_record import PlanRecordWriter, header_record, side_path
 from .station import (
     Evaluation,
     GroundStation,
@@ -171,6 +172,8 @@ class GcsDaemon:
         self._stop = asyncio.Event()
         self._status_due = asyncio.Event()  # publish the status now, not at the period
         self._tlog: TlogWriter | None = None
+        self._plan_record: PlanRecordWriter | None = None
+        self._city = city
         self._group: asyncio.TaskGroup | None = None
         self._mqtt: Any = None
         self._policy = RetryPolicy(timeout_us=round(gcs.command_timeout * 1e6),
@@ -198,6 +201,14 @@ class GcsDaemon:
             raise ConfigError("tlog", f"cannot create {self.tlog_path}: "
                                       f"{exc.strerror or exc}") from None
         self.tlog_path = self._tlog.base
+        # The planner's side record, beside each tlog segment (docs/gcs.md, "Telemetry
+        # log"): nothing is opened before the first step.
+        self._plan_record = PlanRecordWriter(
+            self.tlog_path,
+            header_record(self._city, self.station.planner, vehicles=self.gcs.vehicles,
+                          t_unix=time.time(), tlog=self.tlog_path.name, segment=0,
+                          link_timeout=self.gcs.link_timeout),
+            max_pending_bytes=self.gcs.tlog_buffer_bytes)
         stack = self._stack
         try:
             for i, url in enumerate(self.gcs.mavlink):
@@ -273,6 +284,13 @@ class GcsDaemon:
                     logger.info("tlog %s: %d records, %d of them dropped, %d failed writes",
                                 self.tlog_path, tlog.records_written, tlog.records_dropped,
                                 tlog.write_errors)
+                if self._plan_record is not None:
+                    plan = self._plan_record
+                    plan.close()
+                    logger.info("plan record %s: %d steps (%d bytes), %d records dropped, "
+                                "%d failed writes", side_path(self.tlog_path),
+                                plan.steps_written, plan.bytes_written, plan.records_dropped,
+                                plan.write_errors)
                 if self.visibility_cache is not None:
                     self.visibility_cache.save(self.station.visibility)
 
@@ -333,6 +351,16 @@ class GcsDaemon:
                     self._spawn(self._leave_safe(action), why)
                 case StepPlanned():
                     self.latencies_ms.append((time.perf_counter() - self._last_input) * 1e3)
+                    self._record_step()
+
+    def _record_step(self) -> None:
+        """The step just planned to the side record: the status and the plan view, beside
+        the tlog segment being written (so that they rotate together)."""
+        if self._plan_record is None or self._tlog is None or self._plan_record.closed:
+            return
+        self._plan_record.write_step(t_unix=time.time(), status=self.station.status(),
+                                     plan=self.station.plan_view(),
+                                     segment=self._tlog.tail_segment)
 
     def _send(self, link: int, messages: Sequence[Any]) -> None:
         for msg in messages:
@@ -498,8 +526,11 @@ class GcsDaemon:
             self.station.tick(loop.time())
             self._act()
             self._check_forward_sends()
+            now_us = time.time_ns() // 1000
             if self._tlog is not None:
-                self._tlog.flush_if_due(time.time_ns() // 1000)
+                self._tlog.flush_if_due(now_us)
+            if self._plan_record is not None:
+                self._plan_record.flush_if_due(now_us)
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(0.05):
                     await self._stop.wait()
@@ -513,6 +544,7 @@ class GcsDaemon:
         lat_ms = sorted(self.latencies_ms)
         links = [link.stats for link in self._links]
         tlog = self._tlog
+        plan = self._plan_record
         doc["counters"].update({
             "packets_received": sum(s.codec.messages_received for s in links),
             "packets_rejected": sum(s.codec.rejected_total for s in links),
@@ -524,6 +556,10 @@ class GcsDaemon:
             "tlog_pending_bytes": tlog.pending_bytes if tlog is not None else 0,
             "tlog_records_dropped": tlog.records_dropped if tlog is not None else 0,
             **self._forward_counters(),
+            # The planner's side record, under the same discipline.
+            "plan_record_write_errors": plan.write_errors if plan is not None else 0,
+            "plan_record_pending_bytes": plan.pending_bytes if plan is not None else 0,
+            "plan_records_dropped": plan.records_dropped if plan is not None else 0,
         })
         return {
             "time_unix": time.time(),
@@ -535,6 +571,7 @@ class GcsDaemon:
             },
             "tlog": str(self.tlog_path),
             "tlog_error": tlog.error if tlog is not None else None,
+            "plan_record_error": plan.error if plan is not None else None,
         }
 
     def _forward_counters(self) -> dict[str, Any]:

@@ -50,8 +50,11 @@ __all__ = [
     "DEFAULT_MAX_BYTES",
     "DEFAULT_MAX_PENDING_BYTES",
     "MAX_RUN_NAMES",
+    "SegmentedRecordLog",
+    "TlogParse",
     "TlogRecord",
     "TlogWriter",
+    "parse_tlog",
     "read_tlog",
     "run_path",
     "segment_path",
@@ -98,7 +101,220 @@ def tlog_segments(path: str | Path) -> list[Path]:
     return head + [p for _, p in sorted(numbered)]
 
 
-class TlogWriter:
+class SegmentedRecordLog:
+    """Records appended to numbered segment files, with the discipline of a telemetry log.
+
+    The part :class:`TlogWriter` and the planner's side record
+    (:class:`gcs.plan_record.PlanRecordWriter`) share: records wait in memory and are
+    written at each flush; a file that cannot be written never raises (the error is logged
+    once per reason and counted, the records wait, the next flush tries again); memory
+    holds the newest ``max_pending_bytes`` of records, older ones are dropped, counted and
+    logged, except those appended with ``keep=True`` (a segment's header); a record is never
+    split across segments, and one partly written when the disk filled is completed first.
+    Each record is given the number of the segment it belongs to: segments are opened in
+    that order, each once, with exclusive creation, the previous one fsync'ed and closed.
+
+    Args:
+        flush_interval_us: flush when a record's time is this far past the last flush.
+        max_pending_bytes: records kept in memory while the log cannot be written, bytes
+            (>= 1).
+        what: how log messages name this log ("telemetry log").
+    """
+
+    def __init__(self, *, flush_interval_us: int, max_pending_bytes: int,
+                 what: str = "log") -> None:
+        if max_pending_bytes < 1:
+            raise ValueError(f"max_pending_bytes must be >= 1, got {max_pending_bytes}")
+        if flush_interval_us < 0:
+            raise ValueError(f"flush_interval_us must be >= 0, got {flush_interval_us}")
+        self._max_pending = max_pending_bytes
+        self._flush_interval_us = flush_interval_us
+        self._what = what
+        self._index = 0
+        self._file: IO[bytes] | None = None
+        self._last_flush_us: int | None = None
+        self._records = 0
+        self._closed = False
+        # Records not yet (wholly) in the file, oldest first, each with the number of the
+        # segment it belongs to (that of the file open, or a later one) and whether it may
+        # be dropped. The first may be partly written already: ``_head_done`` bytes of it.
+        self._pending: deque[tuple[int, bytes, bool]] = deque()
+        self._pending_bytes = 0
+        self._head_done = 0
+        self._file_segment = 0  # the segment number of the records in the open file
+        self._dropped = 0
+        self._write_errors = 0
+        self._error: str | None = None  # the last write's failure, until one succeeds
+
+    def segment_file(self, index: int) -> Path:
+        """The path of segment ``index``."""
+        raise NotImplementedError
+
+    @property
+    def path(self) -> Path:
+        """The segment being written."""
+        return self.segment_file(self._index)
+
+    @property
+    def records_written(self) -> int:
+        """Records given to the log (in the file, waiting, or dropped)."""
+        return self._records
+
+    @property
+    def records_dropped(self) -> int:
+        """Records lost: beyond ``max_pending_bytes`` while the log could not be written,
+        or still waiting when it was closed."""
+        return self._dropped
+
+    @property
+    def write_errors(self) -> int:
+        """Writes (and segment opens) that failed; each is tried again at the next flush."""
+        return self._write_errors
+
+    @property
+    def pending_bytes(self) -> int:
+        """Bytes of records waiting to be written."""
+        return self._pending_bytes - self._head_done
+
+    @property
+    def error(self) -> str | None:
+        """Why the last write failed, until a write succeeds again (None: writing)."""
+        return self._error
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _open(self, index: int) -> IO[bytes]:
+        # Unbuffered: the records wait in ``_pending``, which knows what reached the file.
+        return open(self.segment_file(index), "xb", buffering=0)
+
+    def _append(self, record: bytes, *, segment: int, keep: bool = False) -> None:
+        """Queue one record of segment ``segment`` (>= that of every record before it)."""
+        self._pending.append((segment, record, keep))
+        self._pending_bytes += len(record)
+        self._records += 1
+        self._bound()
+
+    def flush_if_due(self, now_us: int) -> bool:
+        """Flush if ``flush_interval_us`` has passed since the last flush (or time went back).
+
+        A quiet link writes no records, so a shell that must bound data loss on a silent link
+        calls this from a timer. Returns True if it flushed.
+        """
+        if self._closed:
+            return False
+        last = self._last_flush_us
+        if last is not None and last <= now_us < last + self._flush_interval_us:
+            return False
+        self._last_flush_us = now_us
+        self._drain()
+        return True
+
+    def _bound(self) -> None:
+        """Keep at most ``max_pending_bytes`` waiting: write them now if the log is being
+        written, else drop the oldest (never the one partly written, which must be
+        completed for the file to stay whole records, nor the newest, nor a kept one)."""
+        if self.pending_bytes <= self._max_pending:
+            return
+        if self._error is None and self._drain():
+            return  # written early, not dropped; while failing, tried at each flush only
+        i = 1 if self._head_done else 0
+        dropped = 0
+        while self.pending_bytes > self._max_pending and i < len(self._pending) - 1:
+            _, record, keep = self._pending[i]
+            if keep:
+                i += 1
+                continue
+            del self._pending[i]
+            self._pending_bytes -= len(record)
+            dropped += 1
+        if dropped:
+            before = self._dropped
+            self._dropped += dropped
+            if before == 0 or before // 1000 != self._dropped // 1000:
+                logger.warning("%s %s: %d records dropped so far (more than %d "
+                               "bytes waiting to be written)", self._what, self.path,
+                               self._dropped, self._max_pending)
+
+    def _drain(self) -> bool:
+        """Write what waits; False (logged, counted) if the file system refused."""
+        try:
+            while self._pending:
+                segment = self._pending[0][0]
+                if self._file is None:  # not opened yet, or its open failed
+                    self._file = self._open(segment)
+                    self._index = segment
+                    self._file_segment = segment
+                elif segment != self._file_segment:
+                    done, self._file = self._file, None
+                    _close_durably(done)
+                    continue
+                chunk: list[bytes] = []
+                size = -self._head_done
+                for seg, record, _ in self._pending:
+                    if seg != segment or (chunk and size + len(record) > _CHUNK):
+                        break
+                    chunk.append(record)
+                    size += len(record)
+                data = memoryview(b"".join(chunk))[self._head_done:]
+                n = self._file.write(data) or 0
+                if n == 0:
+                    raise OSError(errno.EIO, "the file took no bytes")
+                self._advance(n)
+        except OSError as exc:
+            self._write_errors += 1
+            reason = f"{type(exc).__name__}: {exc.strerror or exc}"
+            if reason != self._error:
+                logger.warning("%s %s: cannot write it (%s); %d bytes wait in "
+                               "memory (at most %d), tried again at every flush", self._what,
+                               self.path, reason, self.pending_bytes, self._max_pending)
+            self._error = reason
+            return False
+        if self._error is not None:
+            logger.info("%s %s: written again (%d records dropped meanwhile)",
+                        self._what, self.path, self._dropped)
+            self._error = None
+        return True
+
+    def _advance(self, n: int) -> None:
+        """``n`` more bytes of the waiting records reached the file."""
+        while n > 0:
+            record = self._pending[0][1]
+            left = len(record) - self._head_done
+            if n < left:
+                self._head_done += n
+                return
+            n -= left
+            self._pending.popleft()
+            self._pending_bytes -= len(record)
+            self._head_done = 0
+
+    def close(self) -> None:
+        """Write what waits, fsync and close the current segment. Idempotent. Never raises:
+        records that still cannot be written are counted as dropped and logged."""
+        if self._closed:
+            return
+        self._drain()
+        self._closed = True
+        if self._pending:
+            lost = len(self._pending)
+            self._dropped += lost
+            logger.error("%s %s: %d records (%d bytes) could not be written and "
+                         "are lost (%s)", self._what, self.path, lost, self.pending_bytes,
+                         self._error)
+            self._pending.clear()
+            self._pending_bytes = self._head_done = 0
+        if self._file is not None:
+            done, self._file = self._file, None
+            try:
+                _close_durably(done)
+            except OSError as exc:
+                logger.error("%s %s: closing it failed: %s", self._what, self.path,
+                             exc.strerror or exc)
+
+
+class TlogWriter(SegmentedRecordLog):
     """Writes one run's telemetry log; use as a context manager or call :meth:`close`.
 
     Args:
@@ -131,16 +347,10 @@ class TlogWriter:
     ) -> None:
         if max_bytes < 1:
             raise ValueError(f"max_bytes must be >= 1, got {max_bytes}")
-        if max_pending_bytes < 1:
-            raise ValueError(f"max_pending_bytes must be >= 1, got {max_pending_bytes}")
-        self._max_pending = max_pending_bytes
-        if flush_interval_us < 0:
-            raise ValueError(f"flush_interval_us must be >= 0, got {flush_interval_us}")
+        super().__init__(flush_interval_us=flush_interval_us,
+                         max_pending_bytes=max_pending_bytes, what="telemetry log")
         self._max_bytes = max_bytes
-        self._flush_interval_us = flush_interval_us
         self._keep_signatures = keep_signatures
-        self._index = 0
-        self._file: IO[bytes] | None = None
         for n in range(MAX_RUN_NAMES if unique else 1):
             self._base = run_path(path, n)
             existing = tlog_segments(self._base)
@@ -160,21 +370,11 @@ class TlogWriter:
                                   f"{run_path(path, MAX_RUN_NAMES - 1).name} is taken")
         if self._base != Path(path):
             logger.info("telemetry log %s exists; this run is %s", path, self._base)
-        self._last_flush_us: int | None = None
-        self._records = 0
-        self._closed = False
-        # Records not yet (wholly) in the file, oldest first, each with the number of the
-        # segment it belongs to (that of the file open, or a later one). The first may be
-        # partly written already: ``_head_done`` bytes of it.
-        self._pending: deque[tuple[int, bytes]] = deque()
-        self._pending_bytes = 0
-        self._head_done = 0
-        self._file_segment = 0  # the segment number of the records in the open file
         self._tail_segment = 0  # the segment the next record goes to, and its size so far
         self._tail_size = 0
-        self._dropped = 0
-        self._write_errors = 0
-        self._error: str | None = None  # the last write's failure, until one succeeds
+
+    def segment_file(self, index: int) -> Path:
+        return segment_path(self._base, index)
 
     @property
     def base(self) -> Path:
@@ -182,48 +382,15 @@ class TlogWriter:
         return self._base
 
     @property
-    def path(self) -> Path:
-        """The segment being written."""
-        return segment_path(self._base, self._index)
-
-    @property
     def segments(self) -> list[Path]:
         """Every segment written so far, in order."""
         return [segment_path(self._base, i) for i in range(self._index + 1)]
 
     @property
-    def records_written(self) -> int:
-        """Records given to :meth:`write` (in the file, waiting, or dropped)."""
-        return self._records
-
-    @property
-    def records_dropped(self) -> int:
-        """Records lost: beyond ``max_pending_bytes`` while the log could not be written,
-        or still waiting when it was closed."""
-        return self._dropped
-
-    @property
-    def write_errors(self) -> int:
-        """Writes (and segment opens) that failed; each is tried again at the next flush."""
-        return self._write_errors
-
-    @property
-    def pending_bytes(self) -> int:
-        """Bytes of records waiting to be written."""
-        return self._pending_bytes - self._head_done
-
-    @property
-    def error(self) -> str | None:
-        """Why the last write failed, until a write succeeds again (None: writing)."""
-        return self._error
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
-    def _open(self, index: int) -> IO[bytes]:
-        # Unbuffered: the records wait in ``_pending``, which knows what reached the file.
-        return open(segment_path(self._base, index), "xb", buffering=0)
+    def tail_segment(self) -> int:
+        """The number of the segment the records given so far end in (it may still wait to
+        be opened while the disk is full): a side record of now belongs beside it."""
+        return self._tail_segment
 
     def write(self, raw: bytes, *, t_us: int) -> None:
         """Append one frame received or sent at Unix time ``t_us`` (µs).
@@ -241,11 +408,8 @@ class TlogWriter:
         if rotate:
             self._tail_segment += 1
             self._tail_size = 0
-        self._pending.append((self._tail_segment, record))
-        self._pending_bytes += len(record)
         self._tail_size += len(record)
-        self._records += 1
-        self._bound()
+        self._append(record, segment=self._tail_segment)
         if rotate:
             self._drain()  # the full segment closed, the next one opened, as they fill
         self.flush_if_due(t_us)
@@ -257,119 +421,6 @@ class TlogWriter:
         and component tell them apart.
         """
         self.write(raw, t_us=t_us)
-
-    def flush_if_due(self, now_us: int) -> bool:
-        """Flush if ``flush_interval_us`` has passed since the last flush (or time went back).
-
-        A quiet link writes no records, so a shell that must bound data loss on a silent link
-        calls this from a timer. Returns True if it flushed.
-        """
-        if self._closed:
-            return False
-        last = self._last_flush_us
-        if last is not None and last <= now_us < last + self._flush_interval_us:
-            return False
-        self._last_flush_us = now_us
-        self._drain()
-        return True
-
-    def _bound(self) -> None:
-        """Keep at most ``max_pending_bytes`` waiting: write them now if the log is being
-        written, else drop the oldest (never the one partly written, which must be
-        completed for the file to stay whole records)."""
-        if self.pending_bytes <= self._max_pending:
-            return
-        if self._error is None and self._drain():
-            return  # written early, not dropped; while failing, tried at each flush only
-        first = 1 if self._head_done else 0
-        dropped = 0
-        while self.pending_bytes > self._max_pending and len(self._pending) > first + 1:
-            _, record = self._pending[first]
-            del self._pending[first]
-            self._pending_bytes -= len(record)
-            dropped += 1
-        if dropped:
-            before = self._dropped
-            self._dropped += dropped
-            if before == 0 or before // 1000 != self._dropped // 1000:
-                logger.warning("telemetry log %s: %d records dropped so far (more than %d "
-                               "bytes waiting to be written)", self.path, self._dropped,
-                               self._max_pending)
-
-    def _drain(self) -> bool:
-        """Write what waits; False (logged, counted) if the file system refused."""
-        try:
-            while self._pending:
-                segment = self._pending[0][0]
-                if self._file is None:  # a rotation whose new segment could not be opened
-                    self._file = self._open(self._index + 1)
-                    self._index += 1
-                    self._file_segment = segment
-                elif segment != self._file_segment:
-                    done, self._file = self._file, None
-                    _close_durably(done)
-                    continue
-                chunk: list[bytes] = []
-                size = -self._head_done
-                for seg, record in self._pending:
-                    if seg != segment or (chunk and size + len(record) > _CHUNK):
-                        break
-                    chunk.append(record)
-                    size += len(record)
-                data = memoryview(b"".join(chunk))[self._head_done:]
-                n = self._file.write(data) or 0
-                if n == 0:
-                    raise OSError(errno.EIO, "the file took no bytes")
-                self._advance(n)
-        except OSError as exc:
-            self._write_errors += 1
-            reason = f"{type(exc).__name__}: {exc.strerror or exc}"
-            if reason != self._error:
-                logger.warning("telemetry log %s: cannot write it (%s); %d bytes wait in "
-                               "memory (at most %d), tried again at every flush", self.path,
-                               reason, self.pending_bytes, self._max_pending)
-            self._error = reason
-            return False
-        if self._error is not None:
-            logger.info("telemetry log %s: written again (%d records dropped meanwhile)",
-                        self.path, self._dropped)
-            self._error = None
-        return True
-
-    def _advance(self, n: int) -> None:
-        """``n`` more bytes of the waiting records reached the file."""
-        while n > 0:
-            _, record = self._pending[0]
-            left = len(record) - self._head_done
-            if n < left:
-                self._head_done += n
-                return
-            n -= left
-            self._pending.popleft()
-            self._pending_bytes -= len(record)
-            self._head_done = 0
-
-    def close(self) -> None:
-        """Write what waits, fsync and close the current segment. Idempotent. Never raises:
-        records that still cannot be written are counted as dropped and logged."""
-        if self._closed:
-            return
-        self._drain()
-        self._closed = True
-        if self._pending:
-            lost = len(self._pending)
-            self._dropped += lost
-            logger.error("telemetry log %s: %d records (%d bytes) could not be written and "
-                         "are lost (%s)", self.path, lost, self.pending_bytes, self._error)
-            self._pending.clear()
-            self._pending_bytes = self._head_done = 0
-        if self._file is not None:
-            done, self._file = self._file, None
-            try:
-                _close_durably(done)
-            except OSError as exc:
-                logger.error("telemetry log %s: closing it failed: %s", self.path,
-                             exc.strerror or exc)
 
     def __enter__(self) -> TlogWriter:
         return self
@@ -407,42 +458,66 @@ class TlogRecord(NamedTuple):
     message: Any
 
 
-def read_tlog(path: str | Path) -> Iterator[TlogRecord]:
-    """Yield the records of one tlog segment in file order.
+class TlogParse(NamedTuple):
+    """What :func:`parse_tlog` found in one segment's bytes.
 
-    Frames that fail their CRC or do not decode are skipped (logged at debug level); frames
-    of message ids unknown to the dialect are yielded as pymavlink's ``UNKNOWN_<id>``
-    messages, as mavutil does. The iteration ends cleanly at a truncated last record, as a
-    log cut short by a crash or power loss has, and at bytes that are not a record (a tail
-    zero-filled by the filesystem), logging a warning with the offset.
+    Attributes:
+        records: the decoded records, in file order.
+        skipped: frames that failed their CRC or did not decode.
+        stopped: why the parse ended before the last byte (``truncated record at offset N``,
+            ``no MAVLink frame at offset N``), None when it read every byte.
+    """
+
+    records: list[TlogRecord]
+    skipped: int
+    stopped: str | None
+
+
+def parse_tlog(data: bytes | bytearray | memoryview) -> TlogParse:
+    """The records of one tlog segment given as bytes (sans-I/O: :func:`read_tlog` reads
+    the file).
+
+    Frames that fail their CRC or do not decode are skipped and counted; frames of message
+    ids unknown to the dialect are kept as pymavlink's ``UNKNOWN_<id>`` messages, as mavutil
+    does. The parse ends cleanly at a truncated last record, as a log cut short by a crash
+    or power loss has, and at bytes that are not a record (a tail zero-filled by the
+    filesystem), saying where in ``stopped``.
     """
     parser: Any = dialect.MAVLink(None)
-    with open(path, "rb") as file:
-        offset = 0
-        while True:
-            stamp = file.read(_STAMP.size)
-            if not stamp:
-                return
-            head = file.read(3)
-            if len(stamp) < _STAMP.size or len(head) < 3:
-                logger.warning("%s: truncated record at offset %d", path, offset)
-                return
-            if head[0] not in (_frame.STX_V1, _frame.STX_V2):
-                logger.warning("%s: no MAVLink frame at offset %d", path, offset)
-                return
-            length = _frame.frame_length(head)
-            assert length is not None  # 3 bytes always tell the length
-            rest = file.read(length - len(head))
-            if len(rest) < length - len(head):
-                logger.warning("%s: truncated record at offset %d", path, offset)
-                return
-            frame = head + rest
-            offset += _STAMP.size + length
-            message = _decode_logged(parser, frame)
-            if message is None:
-                logger.debug("%s: skipped an undecodable frame before offset %d", path, offset)
-                continue
-            yield TlogRecord(_STAMP.unpack(stamp)[0], message)
+    view = memoryview(data)
+    records: list[TlogRecord] = []
+    skipped = 0
+    offset = 0
+    while offset < len(view):
+        head = bytes(view[offset + _STAMP.size:offset + _STAMP.size + 3])
+        if len(head) < 3:
+            return TlogParse(records, skipped, f"truncated record at offset {offset}")
+        if head[0] not in (_frame.STX_V1, _frame.STX_V2):
+            return TlogParse(records, skipped, f"no MAVLink frame at offset {offset}")
+        length = _frame.frame_length(head)
+        assert length is not None  # 3 bytes always tell the length
+        end = offset + _STAMP.size + length
+        if end > len(view):
+            return TlogParse(records, skipped, f"truncated record at offset {offset}")
+        message = _decode_logged(parser, bytes(view[offset + _STAMP.size:end]))
+        if message is None:
+            skipped += 1
+        else:
+            records.append(TlogRecord(_STAMP.unpack_from(view, offset)[0], message))
+        offset = end
+    return TlogParse(records, skipped, None)
+
+
+def read_tlog(path: str | Path) -> Iterator[TlogRecord]:
+    """Yield the records of one tlog segment in file order (:func:`parse_tlog` of the
+    file's bytes): undecodable frames are skipped (logged at debug level), a truncated or
+    garbled tail ends the iteration with a warning giving the offset."""
+    parse = parse_tlog(Path(path).read_bytes())
+    if parse.skipped:
+        logger.debug("%s: skipped %d undecodable frames", path, parse.skipped)
+    if parse.stopped is not None:
+        logger.warning("%s: %s", path, parse.stopped)
+    yield from parse.records
 
 
 def _decode_logged(parser: Any, frame: bytes) -> Any:
