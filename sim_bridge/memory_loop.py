@@ -68,6 +68,8 @@ class InMemoryRun:
         steps: simulated steps. lockstep_timeouts: steps left unanswered.
         plan_step_s: (steps planned,) wall time of the station's work for each step, s.
         snapshot: the probability map of the step asked for, when asked for.
+        plan_views: the station's plan view (gcs.plan_view) after each step asked for, by
+            step.
     """
 
     truth: dict[str, np.ndarray]
@@ -76,6 +78,7 @@ class InMemoryRun:
     lockstep_timeouts: int
     plan_step_s: np.ndarray
     snapshot: ProbabilityMap | None = None
+    plan_views: dict[int, dict[str, Any]] = dataclasses.field(default_factory=dict)
 
     @property
     def visibility_ratio(self) -> float:
@@ -194,6 +197,7 @@ def run_in_memory(
     rates: StreamRates | None = None,
     visibility: VisibilityModel | None = None,
     snapshot_step: int | None = None,
+    plan_view_steps: Sequence[int] = (),
 ) -> InMemoryRun:
     """Fly scenario ``seed`` in lockstep, the vehicles starting in their guidance mode.
 
@@ -212,6 +216,7 @@ def run_in_memory(
         camera, rates: the simulator's camera model and stream rates (default: its own).
         visibility: the map's visibility model, shared across runs (a memo of the map).
         snapshot_step: keep the probability map the station planned with at this step.
+        plan_view_steps: keep the station's plan view after these steps.
     """
     initial_mode = PX4_OFFBOARD if autopilot is Autopilot.PX4 else ARDUPLANE_GUIDED
     config = SimConfig(n_uavs=spec.n_uavs, behaviour=spec.behaviour, seed=seed,
@@ -232,6 +237,7 @@ def run_in_memory(
     timeouts = 0
     snapshot: ProbabilityMap | None = None
     waited = 0.0  # the step graces waited out so far, s
+    plan_views: dict[int, dict[str, Any]] = {}
     while sim.stats.steps < steps:
         loop.now = sim.t + waited
         if loop.now >= next_beat - 1e-9:
@@ -249,10 +255,12 @@ def run_in_memory(
         if snapshot_step == k and station.last_plan is not None:
             plan = station.last_plan.prediction
             snapshot = None if plan is None else dataclasses.replace(plan, carry=None)
+        if k in plan_view_steps and (view := station.plan_view()) is not None:
+            plan_views[k] = view
         loop.to_station(sim.step_end())
     columns = sim.columns
     rows = np.array(sim.truth, dtype=float).reshape(-1, len(columns))
     return InMemoryRun(
         truth={c: rows[:, j] for j, c in enumerate(columns)},
         status=station.status(), steps=sim.stats.steps, lockstep_timeouts=timeouts,
-        plan_step_s=np.array(loop.step_s), snapshot=snapshot)
+        plan_step_s=np.array(loop.step_s), snapshot=snapshot, plan_views=plan_views)

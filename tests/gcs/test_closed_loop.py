@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +17,8 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
+from gcs.cli import main
+from gcs.flight_record import load_flight_record
 from gcs.mavlink import read_tlog
 from gcs.settings import load_map, load_settings
 from sim_bridge.closed_loop import run_scenario, trace_columns
@@ -29,6 +33,7 @@ from sim_bridge.closed_loop_run import (
 from .in_memory import in_memory_run
 
 SEED = 3
+PLAN_VIEW_STEPS = (20, 59)  # steps whose plan view the in-memory loop keeps
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +44,7 @@ def short_run(tmp_path_factory: pytest.TempPathFactory) -> ClosedLoopResult:
 
 
 def test_lockstep_closed_loop_equals_the_in_memory_loop(short_run: ClosedLoopResult) -> None:
-    inproc = in_memory_run(SEED, 60.0)
+    inproc = in_memory_run(SEED, 60.0, PLAN_VIEW_STEPS)
     truth = read_truth_log(short_run.truth_log)
     assert short_run.steps == inproc.steps == 60 and inproc.lockstep_timeouts == 0
     # Same seed, map and target, the same two cores (the simulator's and the ground
@@ -181,3 +186,53 @@ def test_the_simulator_is_asked_for_exactly_the_spec_s_duration_and_speed() -> N
     cmd = sim_command(spec, mavlink="udpout:127.0.0.1:9", truth_log="t.csv", program=())
     assert cmd[cmd.index("--duration") + 1] == "1234567"
     assert cmd[cmd.index("--speed") + 1] == "2.5"
+
+
+def test_replay_gives_back_the_flight_the_daemon_flew_and_what_it_planned(
+        short_run: ClosedLoopResult) -> None:
+    record = load_flight_record(short_run.tlog)
+    assert record.has_plan and record.notes == [] and record.skipped == 0
+    truth = read_truth_log(short_run.truth_log)
+    # The UAVs where the simulator put them (its truth log), at every step's report.
+    for i, sysid in enumerate(record.vehicles):
+        by_t = {s.t_vehicle: s for s in record.samples_between(sysid, -math.inf, math.inf)}
+        for k, t in enumerate(truth["t"]):
+            s = by_t[t]
+            assert s.x is not None and s.y is not None and s.live
+            assert math.hypot(s.x - truth[f"uav{i}_x"][k], s.y - truth[f"uav{i}_y"][k]) < 0.05
+    assert record.vehicles == [1, 2]
+    # The commands the daemon sent and the detections its cameras reported.
+    sent = {r.t_us / 1e6 for r in read_tlog(short_run.tlog)
+            if r.message.get_type() == "SET_ATTITUDE_TARGET"}
+    assert {c.t for c in record.commands if c.type == "SET_ATTITUDE_TARGET"} == sent
+    counters = short_run.final_status["counters"]
+    assert len(record.detections) == counters["detections_mavlink"] > 0
+    # What the daemon planned: the plan view of the same step of the in-memory loop, which
+    # flies the same trajectory bit for bit (above).
+    inproc = in_memory_run(SEED, 60.0, PLAN_VIEW_STEPS)
+    assert len(record.steps) == counters["steps"] == 60
+    for k in PLAN_VIEW_STEPS:
+        step = next(s for s in record.steps if s.plan is not None and s.plan["t"] == k)
+        assert step.plan == inproc.plan_views[k]
+        assert record.plan_at(step.t) == step.plan
+        assert record.status_at(step.t)["track"] == step.status["track"]
+    assert record.header is not None and record.header["vehicles"] == [1, 2]
+
+
+def test_persense_replay_prints_the_summary_and_the_state_at_a_time(
+        short_run: ClosedLoopResult, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["replay", str(short_run.tlog), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["steps"] == 60 and doc["commands"]["SET_ATTITUDE_TARGET"] == 120
+    assert [m["mode_name"] for m in doc["mode_changes"]][:2] == ["GUIDED (15)"] * 2
+    assert 0.0 < doc["measured_visibility"] <= 1.0
+    assert main(["replay", str(short_run.tlog)]) == 0
+    text = capsys.readouterr().out
+    assert "planning steps: 60" in text and "120  SET_ATTITUDE_TARGET" in text
+    half = doc["duration_s"] / 2
+    assert main(["replay", str(short_run.tlog), "--at", f"{half}"]) == 0
+    state = json.loads(capsys.readouterr().out)
+    assert {u["sysid"] for u in state["status"]["uavs"]} == {1, 2}
+    assert state["plan"] is not None and state["plan"]["version"] == 1
+    assert main(["replay", str(short_run.tlog), "--at", "-1"]) == 2
+    assert "--at: -1 s is not within the log's" in capsys.readouterr().err

@@ -4,7 +4,8 @@
 on a small tmpfs that a filler file leaves 32 KiB of, its status file elsewhere. The test
 watches the status: the tlog's writes fail while steps go on being planned; then the filler
 is deleted, and the writes resume. What could not be kept within ``gcs.tlog_buffer_bytes``
-is counted as dropped, and nothing else is missing.
+is counted as dropped, and nothing else is missing. The planner's side record, on the same
+disk, follows the same discipline.
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ import re
 from pathlib import Path
 from typing import Any
 
+from gcs.flight_record import load_flight_record
 from gcs.mavlink.tlog import read_tlog, tlog_segments
+from gcs.plan_record import side_path
 from sim_bridge.closed_loop_run import ClosedLoopSpec, run_closed_loop
 from tests.conftest import fill_disk
 
@@ -109,3 +112,23 @@ def test_guidance_goes_on_while_the_tlog_disk_is_full_and_writing_resumes(
     t_back_us = seen["resumed"]["time_unix"] * 1e6
     kept = sum(len(r.message.get_msgbuf()) + 8 for r in records[after:] if r.t_us <= t_back_us)
     assert kept >= BUFFER - 300
+
+    # The side record shared the full disk: its writes failed and were counted while
+    # guidance went on, it resumed, and the steps it holds are all but the dropped ones,
+    # whole records (the one the disk cut completed first), the missing ones consecutive.
+    assert still["counters"]["plan_record_write_errors"] > 0
+    assert still["plan_record_error"] is not None and "No space left" in still[
+        "plan_record_error"]
+    assert final["plan_record_error"] is None
+    plan_dropped = counters["plan_records_dropped"]
+    assert plan_dropped > 0  # 20 steps of plan records are more than the 16 KiB kept
+    assert side_path(tlog).exists()
+    replay = load_flight_record(tlog)
+    assert replay.skipped == 0 and replay.header is not None
+    step_ts = [s.plan["t"] for s in replay.steps if s.plan is not None]
+    assert len(replay.steps) == counters["steps"] - plan_dropped
+    gaps = sorted(set(range(round(DURATION))) - {round(t) for t in step_ts})
+    assert gaps == list(range(gaps[0], gaps[-1] + 1)) and len(gaps) == plan_dropped
+    m = re.search(r"plan record \S+: (\d+) steps \(\d+ bytes\), (\d+) records dropped", log)
+    assert m is not None and (int(m.group(1)), int(m.group(2))) == (counters["steps"],
+                                                                    plan_dropped)
