@@ -19,7 +19,7 @@ any Unix time ``t`` of the flight:
 console's model can be fed from a replay as from the daemon. A tlog without a side record
 (an older run, another ground station) still replays the UAVs, the commands and the
 detections; the plan layers are then absent and :attr:`FlightRecord.notes` says so.
-:func:`load_flight_record` is the thin loader that reads a run's files.
+:func:`gcs.flight_files.load_flight_record` is the thin loader that reads a run's files.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ import math
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as M
@@ -39,8 +38,8 @@ from planner.citymap import CityMap
 from planner.errors import MapError, PlannerError
 from planner.mapformat import map_from_dict, map_to_dict
 
-from .mavlink.tlog import TlogRecord, parse_tlog, tlog_segments
-from .plan_record import FORMAT, VERSION, decode_members, side_path
+from .mavlink.tlog import TlogRecord, parse_tlog
+from .plan_record import FORMAT, VERSION, decode_members
 from .plan_view import VIEW_VERSION
 from .resolution import position_from_wire
 from .vehicles import (
@@ -61,7 +60,6 @@ __all__ = [
     "ModeChange",
     "PlanStepRecord",
     "UavSample",
-    "load_flight_record",
     "summary",
 ]
 
@@ -564,33 +562,3 @@ def summary(record: FlightRecord) -> dict[str, Any]:
         doc.update({"measured_visibility": None, "predicted_visibility_mean": None,
                     "track_losses": None, "track_lost_longest_s": None})
     return doc
-
-
-# -- the loader (the only I/O) ---------------------------------------------------------------
-
-
-def load_flight_record(path: str | Path, *, city: CityMap | None = None) -> FlightRecord:
-    """Read a run's tlog segments (``NAME.tlog``, ``NAME.1.tlog``, ...) and the side records
-    beside them, and parse them (:meth:`FlightRecord.parse`).
-
-    Raises:
-        FlightRecordError: a file cannot be read, or :meth:`FlightRecord.parse` refuses it.
-    """
-    path = Path(path)
-    if path.is_dir():
-        raise FlightRecordError(str(path), "is a directory (give the run's first .tlog)")
-    segments = tlog_segments(path)
-    if not segments:
-        raise FlightRecordError(str(path), "no such file")
-    tlogs: list[tuple[str, bytes]] = []
-    sides: list[tuple[str, bytes]] = []
-    try:
-        for segment in segments:
-            tlogs.append((segment.name, segment.read_bytes()))
-            side = side_path(segment)
-            if side.exists():
-                sides.append((side.name, side.read_bytes()))
-    except OSError as exc:
-        raise FlightRecordError(str(exc.filename or path),
-                                f"cannot read it: {exc.strerror or exc}") from None
-    return FlightRecord.parse(tlogs, sides, city=city)

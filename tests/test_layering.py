@@ -57,7 +57,7 @@ def _modules_loaded_by(argv: list[str]) -> set[str]:
 
 
 def test_the_entry_point_loads_only_the_command_it_runs() -> None:
-    for command in ("gcs", "cmd", "keys", "map"):
+    for command in ("gcs", "cmd", "keys", "map", "replay"):
         loaded = _modules_loaded_by([command, "--help"])
         assert not loaded & {"sim_bridge", "matplotlib", "dask", "distributed", "osmium",
                              "shapely"}, command
@@ -67,18 +67,19 @@ def test_the_entry_point_loads_only_the_command_it_runs() -> None:
 def test_every_subcommand_is_an_entry_point_of_the_project() -> None:
     from gcs.cli import commands
 
-    assert set(commands()) == {"gcs", "cmd", "keys", "map", "sim", "campaign", "bench",
-                               "demo"}
+    assert set(commands()) == {"gcs", "cmd", "keys", "map", "replay", "sim", "campaign",
+                               "bench", "demo"}
     for name, module in commands().items():
         package = module.split(".")[0]
         assert package in CHAIN and (ROOT / Path(*module.split("."))).with_suffix(".py").is_file()
-        assert name in ("gcs", "cmd", "keys", "map") or package == "sim_bridge", name
+        assert name in ("gcs", "cmd", "keys", "map", "replay") or package == "sim_bridge", name
 
 
 # The cores: state machines and policy with bytes, messages and times in and out. The shells
 # (gcs/daemon.py, sim_bridge/sim_shell.py, the commands) are the only ones that may touch
 # the event loop, a socket, a file or a clock.
-SANS_IO = ("gcs/station.py", "gcs/plan_view.py", "gcs/vehicles.py", "gcs/guidance_out.py",
+SANS_IO = ("gcs/station.py", "gcs/plan_view.py", "gcs/flight_record.py", "gcs/vehicles.py",
+           "gcs/guidance_out.py",
            "gcs/safety.py", "gcs/resolution.py", "gcs/inputs.py", "gcs/mavlink/codec.py",
            "gcs/mavlink/commands.py", "sim_bridge/simulator.py",
            "sim_bridge/mavlink_vehicle.py", "sim_bridge/memory_loop.py")

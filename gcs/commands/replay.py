@@ -93,7 +93,8 @@ def _text(doc: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gcs.flight_record import load_flight_record, summary
+    from gcs.flight_files import load_flight_record
+    from gcs.flight_record import summary
     from gcs.plan_record import side_path
     from gcs.settings import load_map, load_settings, read_map_file
 

@@ -18,7 +18,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from gcs.cli import main
-from gcs.flight_record import load_flight_record
+from gcs.flight_files import load_flight_record
 from gcs.mavlink import read_tlog
 from gcs.settings import load_map, load_settings
 from sim_bridge.closed_loop import run_scenario, trace_columns

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from gcs.flight_record import FlightRecord, FlightRecordError, load_flight_record, summary
+from gcs.flight_files import load_flight_record
+from gcs.flight_record import FlightRecord, FlightRecordError, summary
 from gcs.plan_record import PlanRecordWriter, encode_record, header_record, side_path
 from gcs.settings import load_map, load_settings
 from planner.citymap import CityMap

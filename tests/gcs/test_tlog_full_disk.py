@@ -16,7 +16,7 @@ import re
 from pathlib import Path
 from typing import Any
 
-from gcs.flight_record import load_flight_record
+from gcs.flight_files import load_flight_record
 from gcs.mavlink.tlog import read_tlog, tlog_segments
 from gcs.plan_record import side_path
 from sim_bridge.closed_loop_run import ClosedLoopSpec, run_closed_loop
