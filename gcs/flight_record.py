@@ -38,6 +38,7 @@ from planner.citymap import CityMap
 from planner.errors import MapError, PlannerError
 from planner.mapformat import map_from_dict, map_to_dict
 
+from .mavlink.codec import DEFAULT_SYSTEM_ID
 from .mavlink.tlog import TlogRecord, parse_tlog
 from .plan_record import FORMAT, VERSION, decode_members
 from .plan_view import VIEW_VERSION
@@ -282,6 +283,12 @@ class FlightRecord:
         return sorted(self._samples)
 
     @property
+    def gcs_system_id(self) -> int:
+        """The ground station's system id: the side record's, else MAVLink's usual 255."""
+        sysid = self.header.get("gcs_system_id") if self.header is not None else None
+        return sysid if isinstance(sysid, int) else DEFAULT_SYSTEM_ID
+
+    @property
     def has_plan(self) -> bool:
         """Whether the side record's layers are there."""
         return self.header is not None
@@ -522,8 +529,12 @@ def summary(record: FlightRecord) -> dict[str, Any]:
     by type, detections, steps, measured and predicted visibility, track losses."""
     t0 = record.t_start
     by_type: Counter[str] = Counter()
+    others: dict[str, Counter[str]] = {}  # a forward peer's (docs/gcs.md), by its system id
     for c in record.commands:
-        by_type[c.command_name or c.type] += 1
+        if c.source == record.gcs_system_id:
+            by_type[c.command_name or c.type] += 1
+        else:
+            others.setdefault(str(c.source), Counter())[c.command_name or c.type] += 1
     detections: Counter[int] = Counter(d.sysid for d in record.detections)
     vehicles = []
     for sysid in record.vehicles:
@@ -537,6 +548,7 @@ def summary(record: FlightRecord) -> dict[str, Any]:
         "mode_changes": [{"t": round(m.t - t0, 3), "sysid": m.sysid, "mode_name": m.mode_name}
                          for m in record.mode_changes],
         "commands": dict(sorted(by_type.items())),
+        "commands_of_others": {k: dict(sorted(v.items())) for k, v in sorted(others.items())},
         "detections": {"total": sum(detections.values()),
                        "by_sysid": {str(k): v for k, v in sorted(detections.items())}},
         "plan_record": record.has_plan,

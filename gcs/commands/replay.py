@@ -77,6 +77,9 @@ def _text(doc: dict[str, Any]) -> str:
               for m in doc["mode_changes"]] or ["  none"]
     lines.append("commands sent:")
     lines += [f"  {n:6d}  {name}" for name, n in doc["commands"].items()] or ["  none"]
+    for source, kinds in doc["commands_of_others"].items():
+        lines.append(f"commands of system {source} (a forward's peer):")
+        lines += [f"  {n:6d}  {name}" for name, n in kinds.items()]
     det = doc["detections"]
     lines.append(f"detections: {det['total']}"
                  + "".join(f", vehicle {k}: {n}" for k, n in det["by_sysid"].items()))

@@ -69,6 +69,8 @@ def _flight(city: CityMap = CITY, seconds: int = 10) -> tuple[bytes, list[tuple[
             k * 1000, 1, 1, 0b11000110, q, 0.0, 0.0, 0.0, 0.5), 255)))
     out.append(_stamp(T0 + 0.06, _pack(M.MAVLink_command_long_message(
         1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 15, 0, 0, 0, 0, 0), 255)))
+    out.append(_stamp(T0 + 0.07, _pack(M.MAVLink_command_long_message(  # a forward's peer
+        1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 12, 0, 0, 0, 0, 0), 250)))
     out.sort(key=lambda r: struct.unpack(">Q", r[:8])[0])
     return b"".join(out), truth
 
@@ -116,10 +118,11 @@ def test_a_tlog_and_its_side_record_give_the_flight_at_any_time() -> None:
         (0.1, "GUIDED (15)"), (6.1, "LOITER (12)")]
     # The commands the ground station sent, in both directions' log.
     sent = r.commands_between(-math.inf, T0 + 3.0)
-    assert [c.command_name or c.type for c in sent] == [
-        "MAV_CMD_DO_SET_MODE", "SET_ATTITUDE_TARGET", "SET_ATTITUDE_TARGET",
-        "SET_ATTITUDE_TARGET"]
-    assert sent[1].fields["type_mask"] == 0b11000110 and sent[1].target_system == 1
+    assert [(c.source, c.command_name or c.type) for c in sent] == [
+        (255, "MAV_CMD_DO_SET_MODE"), (250, "MAV_CMD_DO_SET_MODE"),
+        (255, "SET_ATTITUDE_TARGET"), (255, "SET_ATTITUDE_TARGET"),
+        (255, "SET_ATTITUDE_TARGET")]
+    assert sent[2].fields["type_mask"] == 0b11000110 and sent[2].target_system == 1
     dets = r.detections
     assert [d.t_vehicle for d in dets] == [1.0, 3.0, 5.0, 7.0, 9.0]
     assert (dets[0].x, dets[0].y) == pytest.approx((truth[1][0] + 30.0, 10.0), abs=0.02)
@@ -139,6 +142,7 @@ def test_a_tlog_and_its_side_record_give_the_flight_at_any_time() -> None:
     assert doc["steps"] == 10 and doc["measured_visibility"] == pytest.approx(0.7)
     assert doc["track_losses"] == 3 and doc["track_lost_longest_s"] == 1.0
     assert doc["commands"] == {"MAV_CMD_DO_SET_MODE": 1, "SET_ATTITUDE_TARGET": 10}
+    assert doc["commands_of_others"] == {"250": {"MAV_CMD_DO_SET_MODE": 1}}
     assert doc["detections"] == {"total": 5, "by_sysid": {"1": 5}}
 
 
