@@ -33,6 +33,8 @@ sim:
     sigma_alt: 2.0             # m
     sigma_vel: 0.5             # m/s per axis
     range: null                # null: planner.sensor.range (m)
+    fov_deg: null              # null: sees all around (the paper's camera); degrees: a cone
+                               # about the mount's line of sight (the ROI, else straight down)
   rates:                       # Hz; ArduPlane-like SRn_ stream rates
     HEARTBEAT: 1.0
     SYS_STATUS: 1.0
@@ -43,3 +45,4 @@ sim:
     VFR_HUD: 2.0
     HOME_POSITION: 0.2
     EXTENDED_SYS_STATE: 1.0
+    GIMBAL_DEVICE_ATTITUDE_STATUS: 1.0   # the camera mount's pointing (ROI, else nadir)

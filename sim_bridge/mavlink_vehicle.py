@@ -120,6 +120,7 @@ _STREAMABLE = {
     "GLOBAL_POSITION_INT": M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
     "VFR_HUD": M.MAVLINK_MSG_ID_VFR_HUD,
     "HOME_POSITION": M.MAVLINK_MSG_ID_HOME_POSITION,
+    "GIMBAL_DEVICE_ATTITUDE_STATUS": M.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS,
 }
 _NAME_OF_ID = {v: k for k, v in _STREAMABLE.items()}
 _REQUESTABLE = {**_NAME_OF_ID, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: "AUTOPILOT_VERSION"}
@@ -170,8 +171,11 @@ _DATA_STREAMS: dict[int, tuple[str, ...]] = {
     M.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT",),
     M.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
     M.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
-    M.MAV_DATA_STREAM_EXTRA3: ("SYSTEM_TIME",),
+    M.MAV_DATA_STREAM_EXTRA3: ("SYSTEM_TIME", "GIMBAL_DEVICE_ATTITUDE_STATUS"),
 }
+_ROI_COMMANDS = frozenset({M.MAV_CMD_DO_SET_ROI_LOCATION, M.MAV_CMD_DO_SET_ROI_NONE})
+GIMBAL_DEVICE_ID = 1
+"""The camera's gimbal: AP_Mount instance 0, reported as gimbal_device_id 1 (_instance + 1)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -187,6 +191,7 @@ class StreamRates:
     VFR_HUD: float = 2.0
     HOME_POSITION: float = 0.2
     EXTENDED_SYS_STATE: float = 1.0
+    GIMBAL_DEVICE_ATTITUDE_STATUS: float = 1.0  # the camera mount (SR_EXTRA3's rate)
 
     def intervals(self) -> dict[str, float]:
         """Message name -> interval, s (inf when disabled)."""
@@ -216,6 +221,15 @@ def euler_from_quaternion(q: Any) -> tuple[float, float, float]:
     pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
     yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     return roll, pitch, yaw
+
+
+def _quaternion(roll: float, pitch: float, yaw: float) -> list[float]:
+    """(w, x, y, z) of the ZYX Euler angles, rad (Quaternion::from_euler)."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
 
 
 def centidegrees(angle: float) -> int:
@@ -339,6 +353,9 @@ class SimVehicle:
         self.offboard = _Offboard()
         self.last_setpoint_ms: int | None = None
         """time_boot_ms of the newest SET_ATTITUDE_TARGET / SET_POSITION_TARGET_GLOBAL_INT."""
+        self.roi: tuple[float, float, float] | None = None
+        """The camera mount's region of interest (MAV_CMD_DO_SET_ROI_LOCATION): map frame x,
+        y and height above home, m; None: the mount's default, straight down."""
         self.throttle = 50.0
         self._queued: list[Any] = []
         self._lockstep = lockstep
@@ -382,6 +399,60 @@ class SimVehicle:
         if self.autopilot is Autopilot.PX4:
             return self.custom_mode == PX4_OFFBOARD
         return self.custom_mode == GUIDED
+
+    def boresight(self) -> tuple[float, float, float]:
+        """The camera's line of sight, a unit vector in the map frame (x east, y north, z up).
+
+        With a region of interest, the mount points at it (AP_Mount GPS_POINT: the angles to
+        the ROI, applied at once: the model has no gimbal slew); without one, straight down,
+        the mount's neutral with MNTx_NEUTRAL_P = -90 (a surveillance camera's stowed view,
+        and the centre of the paper's all-round camera). A ROI at the camera itself gives no
+        direction: straight down too.
+        """
+        if self.roi is not None:
+            s = self.airframe.state
+            d = (self.roi[0] - s.x, self.roi[1] - s.y, self.roi[2] - s.z)
+            norm = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+            if norm > 1e-6:
+                return d[0] / norm, d[1] / norm, d[2] / norm
+        return 0.0, 0.0, -1.0
+
+    def _set_roi(self, msg: Any) -> int:
+        """MAV_CMD_DO_SET_ROI_LOCATION and MAV_CMD_DO_SET_ROI_NONE (COMMAND_INT, or a
+        COMMAND_LONG converted), as GCS_MAVLINK::handle_command_do_set_roi_location().
+
+        param1 is the gimbal device id: infinite is DENIED; 0 or NaN is every mount, 1 ours;
+        any other names no gimbal of this vehicle: FAILED. ROI_LOCATION: lat/lon out of
+        range, a frame without a Location, or z NaN or beyond LOCATION_ALT_MAX_M is DENIED
+        (location_from_command_t); a location with lat, lon and alt all 0 is no location
+        (Location::initialised()) and clears the ROI, as ROI_NONE does (clear_roi_target():
+        the mount back to its default mode). ArduPlane takes z by the frame (GLOBAL above
+        mean sea level; relative and terrain frames above home, the terrain flat at home's
+        height). PX4's navigator takes param7 as the altitude above mean sea level whatever
+        the frame, and does not check lat/lon; the simulated PX4 denies what ArduPilot
+        denies (a NaN would otherwise reach the camera model).
+        """
+        gimbal = float(msg.param1)
+        if math.isinf(gimbal):
+            return int(M.MAV_RESULT_DENIED)
+        if not (math.isnan(gimbal) or gimbal == 0.0 or gimbal == GIMBAL_DEVICE_ID):
+            return int(M.MAV_RESULT_FAILED)
+        if int(msg.command) == M.MAV_CMD_DO_SET_ROI_NONE:
+            self.roi = None
+            return int(M.MAV_RESULT_ACCEPTED)
+        if not (-900_000_000 <= msg.x <= 900_000_000 and -1_800_000_000 <= msg.y <= 1_800_000_000):
+            return int(M.MAV_RESULT_DENIED)
+        z = float(msg.z)
+        if msg.frame not in _LOCATION_FRAMES or not math.isfinite(z) or abs(z) > LOCATION_ALT_MAX_M:
+            return int(M.MAV_RESULT_DENIED)
+        if msg.x == 0 and msg.y == 0 and z == 0.0:
+            self.roi = None
+            return int(M.MAV_RESULT_ACCEPTED)
+        amsl = self.autopilot is Autopilot.PX4 or msg.frame in (M.MAV_FRAME_GLOBAL,
+                                                                 M.MAV_FRAME_GLOBAL_INT)
+        x, y = self._xy_of(msg.x, msg.y)
+        self.roi = (x, y, z - self.origin.alt_m if amsl else z)
+        return int(M.MAV_RESULT_ACCEPTED)
 
     def _enter_mode(self, mode: int, t: float) -> None:
         s = self.airframe.state
@@ -599,6 +670,8 @@ class SimVehicle:
             # convert_COMMAND_LONG_loc_param(): float to int32 truncates toward zero.
             if math.isnan(v):
                 return 0
+            if math.isinf(v):
+                return 2**31 - 1 if v > 0 else -(2**31)  # saturated, never a Python error
             return int(v * 1e7) if stores_location else int(v)
 
         converted = M.MAVLink_command_int_message(
@@ -640,6 +713,10 @@ class SimVehicle:
             us = -1 if math.isinf(dt) else round(dt * 1e6)
             self._queued.append(M.MAVLink_message_interval_message(int(msg.param1), us))
             return int(M.MAV_RESULT_ACCEPTED)
+        if c in _ROI_COMMANDS:
+            # ArduPlane: GCS_MAVLINK::handle_command_int_packet() in any mode; PX4: the
+            # navigator's handle_vehicle_command (Commander leaves them to it), any mode.
+            return self._set_roi(msg)
         if px4:
             if c == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
                 self._enter_mode(px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_RTL), t)
@@ -1074,6 +1151,21 @@ class SimVehicle:
                 return M.MAVLink_home_position_message(
                     round(o.lat_deg * 1e7), round(o.lon_deg * 1e7), round(o.alt_m * 1000),
                     0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.boot_unix_us)
+            case "GIMBAL_DEVICE_ATTITUDE_STATUS":
+                # AP_Mount_Backend::send_gimbal_device_attitude_status(): the mount's
+                # attitude, roll and pitch in the earth frame; here yaw too
+                # (YAW_IN_EARTH_FRAME, from north), with delta_yaw the yaw relative to the
+                # vehicle's heading. No roll axis: the camera is level.
+                e, n, u = self.boresight()
+                pitch = math.atan2(u, math.hypot(e, n))
+                yaw = math.atan2(e, n) if math.hypot(e, n) > 1e-9 else s.psi
+                flags = (M.GIMBAL_DEVICE_FLAGS_ROLL_LOCK | M.GIMBAL_DEVICE_FLAGS_PITCH_LOCK
+                         | M.GIMBAL_DEVICE_FLAGS_YAW_LOCK
+                         | M.GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME)
+                delta = (yaw - s.psi + math.pi) % (2 * math.pi) - math.pi
+                return M.MAVLink_gimbal_device_attitude_status_message(
+                    0, 0, ms, flags, _quaternion(0.0, pitch, yaw), math.nan, math.nan,
+                    math.nan, 0, delta, math.nan, GIMBAL_DEVICE_ID)
             case "AUTOPILOT_VERSION":
                 caps = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
                         | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT

@@ -56,6 +56,10 @@ class CameraParams:
         sigma_alt: altitude noise, 1σ, m.
         sigma_vel: velocity noise, 1σ per axis, m/s.
         range: sensing range R_C, m; None: ``planner.sensor.range``.
+        fov_deg: the field of view, the full angle of a cone about the mount's line of
+            sight (``SimVehicle.boresight``: at the region of interest a ground station set,
+            else straight down), degrees, in (0, 360]; None: all around, the paper's camera
+            (Eq. 45: line of sight within R_C, whatever the direction).
     """
 
     rate_hz: float | None = None
@@ -63,6 +67,7 @@ class CameraParams:
     sigma_alt: float = 2.0
     sigma_vel: float = 0.5
     range: float | None = None
+    fov_deg: float | None = None
 
     def __post_init__(self) -> None:
         # A zero noise is a perfect camera; a zero rate or range is no camera at all.
@@ -75,6 +80,12 @@ class CameraParams:
                 raise ConfigError(f"sim.camera.{name}",
                                   f"must be a finite number {'>=' if low_ok else '>'} 0, "
                                   f"not {value}")
+        fov = self.fov_deg
+        if fov is not None and (isinstance(fov, bool) or not (math.isfinite(fov)
+                                                               and 0.0 < fov <= 360.0)):
+            raise ConfigError("sim.camera.fov_deg",
+                              f"must be a full cone angle in (0, 360] degrees, or null for "
+                              f"all around, not {fov}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -303,6 +314,8 @@ class Simulator:
         if up.any():
             seen[up] = self.visibility.visible(uav_xyz[up],
                                                np.broadcast_to([ts.x, ts.y], (int(up.sum()), 2)))
+        if self.config.camera.fov_deg is not None:
+            seen &= self._in_view(uav_xyz, ts.x, ts.y)
         # Drawn for every UAV at every step, seen or not, as run_scenario does.
         eps = self._noise.normal(0.0, self.sigma, size=(n, 2))
         cam = self.config.camera
@@ -354,6 +367,27 @@ class Simulator:
             )
             self.reports.append(report)
             out.append((i, _camera_active(report), None))
+        return out
+
+    def _in_view(self, uav_xyz: np.ndarray, x: float, y: float) -> np.ndarray:
+        """(n,) bool: the target at (x, y, 0) lies within each camera's field of view, the
+        angle between the mount's line of sight and the line to the target at most
+        ``fov_deg / 2`` (with Eq. 45's line of sight and range, what the camera sees).
+
+        Args:
+            uav_xyz: (n, 3) the cameras' positions, map frame, m.
+        """
+        assert self.config.camera.fov_deg is not None
+        half = math.radians(self.config.camera.fov_deg) / 2.0
+        out = np.zeros(len(self.vehicles), dtype=bool)
+        for i, v in enumerate(self.vehicles):
+            d = np.array([x, y, 0.0]) - uav_xyz[i]
+            norm = float(np.linalg.norm(d))
+            if norm <= 1e-9:
+                out[i] = True
+                continue
+            cos = float(np.dot(v.boresight(), d)) / norm
+            out[i] = math.acos(max(-1.0, min(1.0, cos))) <= half + 1e-12
         return out
 
     def tick(self) -> list[Outgoing]:

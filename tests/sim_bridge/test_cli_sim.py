@@ -62,6 +62,9 @@ def test_bad_option_is_one_line_naming_it(
     ("camera: {rate_hz: 0}", "sim.camera.rate_hz"),
     ("camera: {sigma_alt: -1}", "sim.camera.sigma_alt"),
     ("camera: {range: 0}", "sim.camera.range"),
+    ("camera: {fov_deg: 0}", "sim.camera.fov_deg"),
+    ("camera: {fov_deg: 400}", "sim.camera.fov_deg"),
+    ("camera: {fov_deg: .nan}", "sim.camera.fov_deg"),
 ])
 def test_bad_sim_section_is_one_line_naming_the_field(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, section: str, field: str,
