@@ -35,6 +35,7 @@ gcs:
                                # (both: a sighting sent both ways is fused once, counted)
   target_id: 1                 # the one target tracked; MQTT detections of others are refused
   safe_mode: loiter            # on exit and pause
+  point_camera: true           # camera mount at the target estimate (DO_SET_ROI_LOCATION)
   planner_seed: 0
   tlog_dir: runs               # gcs-<time>.tlog; a taken name becomes gcs-<time>-1.tlog, ...
   tlog_max_bytes: 67108864     # 64 MiB per segment

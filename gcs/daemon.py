@@ -265,9 +265,17 @@ class GcsDaemon:
     ) -> None:
         try:
             self.station.exit()
+            clears = []
             for action in self.station.actions_to_do():
                 if isinstance(action, LeaveSafe):
                     await self._leave_safe(action)  # waited for: the LOITERs go before exit
+                elif isinstance(action, RunCommands):
+                    clears.append(self._run_commands(action))  # the camera mounts' ROIs
+            if clears:
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(self.gcs.command_timeout
+                                               * self.gcs.command_attempts + 1.0):
+                        await asyncio.gather(*clears)
             self._write_status()
         finally:
             self._stop.set()

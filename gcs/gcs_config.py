@@ -143,6 +143,9 @@ class GcsSettings:
         target_id: the one target the daemon tracks; MQTT detections of another
             ``target_id`` are refused (``other_target``).
         safe_mode: what UAVs are left in on exit or pause (LOITER).
+        point_camera: point each guided UAV's camera mount at the target estimate
+            (MAV_CMD_DO_SET_ROI_LOCATION), cleared with MAV_CMD_DO_SET_ROI_NONE when the
+            UAV is paused, taken over or left on exit.
         planner_seed: the planner session's seed.
         tlog_dir: where the run's tlog goes (``--tlog`` overrides); tlog_max_bytes: segment
             size; tlog_buffer_bytes: the newest records kept in memory while the tlog cannot
@@ -170,6 +173,7 @@ class GcsSettings:
     detection_sources: tuple[Literal["mavlink", "mqtt"], ...] = ("mavlink",)
     target_id: int = 1
     safe_mode: Literal["loiter"] = "loiter"
+    point_camera: bool = True
     planner_seed: int = 0
     tlog_dir: str = "runs"
     tlog_max_bytes: int = 64 * 1024 * 1024

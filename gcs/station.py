@@ -68,7 +68,7 @@ from .inputs import (
 )
 from .mavlink import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID, dialect
 from .plan_view import plan_view
-from .resolution import TargetCue, ms_from_seconds, position_from_wire
+from .resolution import TargetCue, ms_from_seconds, position_from_wire, position_to_wire
 from .safety import Geofence
 from .vehicles import (
     REBOOT_S,
@@ -102,6 +102,12 @@ __all__ = [
 logger = logging.getLogger("persense.gcs")
 M = dialect
 _EPS = 1e-6
+ROI_MOVE_M = 10.0
+"""The camera's region of interest is asked for again once the estimate moved this far, m."""
+ROI_REFRESH_S = 10.0
+"""... or this long after the last request (vehicles' clock, s), and no sooner after a
+refusal, so that an autopilot without a mount is asked once every ROI_REFRESH_S."""
+_ROI_COMMANDS = frozenset({int(M.MAV_CMD_DO_SET_ROI_LOCATION), int(M.MAV_CMD_DO_SET_ROI_NONE)})
 MQTT_SOURCE = 0
 """The track estimator's source id of every MQTT detection. MQTT does not tell a subscriber
 who published a message, so a detection's ``source.sysid`` is only what its publisher
@@ -241,6 +247,16 @@ def detection_from_json(
     return Detection(t=t, x=x, y=y, sigma=sigma, vx=vx, vy=vy, source=doc.sysid)
 
 
+@dataclass
+class _Pointing:
+    """The last region of interest asked of a vehicle's camera mount."""
+
+    x: float  # map frame, m
+    y: float
+    t: float  # vehicles' clock, s
+    refused: bool = False
+
+
 class _RejectLog:
     """Logs rejected input with its reason: the first few of each reason, then every
     ``every``-th, so that a flood cannot fill the disk while every reason is still seen."""
@@ -290,6 +306,8 @@ class Counters:
     clock_resets: int = 0
     uplinks_refused: int = 0  # times a vehicle stopped answering while its telemetry came
     mqtt_connects: int = 0
+    roi_ok: int = 0  # camera-pointing commands (DO_SET_ROI_LOCATION / _NONE) accepted
+    roi_refused: int = 0  # ... refused or unanswered: guidance goes on, the camera unpointed
     mqtt_rejected: dict[str, int] = dataclasses.field(default_factory=dict)
     camera_rejected: dict[str, int] = dataclasses.field(default_factory=dict)
 
@@ -379,6 +397,10 @@ class GroundStation:
         # The outcomes of the newest operator commands, oldest first (status last_commands):
         # how a client (persense cmd) learns whether its command took, and if not why.
         self.last_commands: deque[dict[str, Any]] = deque(maxlen=LAST_COMMANDS)
+        # Vehicles whose camera mount we pointed: the last ROI asked for (map frame x, y,
+        # m; vehicles' time, s; refused), and those whose refusal was logged.
+        self._pointing: dict[int, _Pointing] = {}
+        self._roi_refusal_logged: set[int] = set()
 
     def _new_session(self, config: PlannerConfig | None = None) -> PlannerSession:
         """A planner session as configured (and, for evaluation, as the campaign seeds it),
@@ -422,6 +444,9 @@ class GroundStation:
         COMMAND_ACK, in flight elsewhere); ``sent`` False: never sent (no link, link closed),
         counted as neither."""
         self._in_flight.discard((sysid, request.command))
+        if request.command in _ROI_COMMANDS:
+            self._roi_finished(sysid, request, error=error, sent=sent)
+            return
         if not sent:
             return
         if error is None:
@@ -433,6 +458,77 @@ class GroundStation:
             out = self._outputs.get(sysid)
             if out is not None:
                 out.altitude_lost()
+
+    # -- camera pointing ---------------------------------------------------------------------
+
+    def _point_camera(self, v: VehicleSession, plan: PlanStep, t: float) -> bool:
+        """Point ``v``'s camera mount at the track estimate (``gcs.point_camera``): ask for
+        MAV_CMD_DO_SET_ROI_LOCATION when the estimate moved over ROI_MOVE_M from the last
+        one asked for, or ROI_REFRESH_S after it, never while one is in flight. Returns
+        whether it was asked for."""
+        e = plan.estimate
+        sysid = v.system_id
+        if (not self.gcs.point_camera or e is None
+                or (sysid, int(M.MAV_CMD_DO_SET_ROI_LOCATION)) in self._in_flight):
+            return False
+        x, y = float(e.position[0]), float(e.position[1])
+        last = self._pointing.get(sysid)
+        if last is not None:
+            due = t - last.t >= ROI_REFRESH_S - _EPS
+            if not due and (last.refused or math.hypot(x - last.x, y - last.y) <= ROI_MOVE_M):
+                return False
+        self._pointing[sysid] = _Pointing(x, y, t)
+        self._command(sysid, self._roi_request(x, y))
+        return True
+
+    def _roi_request(self, x: float, y: float) -> CommandRequest:
+        """MAV_CMD_DO_SET_ROI_LOCATION at map point (x, y) on the ground, as COMMAND_INT:
+        param1 0 (every gimbal of the vehicle), lat/lon degE7 in x/y, z the altitude above
+        mean sea level in MAV_FRAME_GLOBAL, home's (the map is flat at its origin's height).
+        ArduPilot takes any Location frame (location_from_command_t); PX4's navigator reads
+        the altitude as above mean sea level whatever the frame: GLOBAL means the same to
+        both."""
+        wire = position_to_wire(self.city.origin, x, y, 0.0)
+        return CommandRequest(int(M.MAV_CMD_DO_SET_ROI_LOCATION), (0.0, 0.0, 0.0, 0.0),
+                              as_int=True, frame=int(M.MAV_FRAME_GLOBAL), x=wire.lat_e7,
+                              y=wire.lon_e7, z=float(self.city.origin.alt_m),
+                              reason="camera at the target estimate")
+
+    def _clear_roi(self, only: int | None = None) -> None:
+        """MAV_CMD_DO_SET_ROI_NONE to each live vehicle whose mount we pointed (or only to
+        ``only``). ArduPilot's mount stays on its last ROI (MAV_MOUNT_MODE_GPS_POINT, no
+        timeout) until cleared, and a mount in GPS_POINT ignores the pilot's RC gimbal
+        input: clearing it puts the mount back in its default mode (RC targeting) for
+        whoever flies the UAV next. PX4's navigator clears its vehicle_roi alike."""
+        for v in self.fleet.live():
+            sysid = v.system_id
+            if (only is not None and sysid != only) or self._pointing.pop(sysid, None) is None:
+                continue
+            self._command(sysid, CommandRequest(int(M.MAV_CMD_DO_SET_ROI_NONE), (0.0,),
+                                                as_int=True, frame=int(M.MAV_FRAME_GLOBAL),
+                                                reason="camera back to its default"))
+
+    def _roi_finished(self, sysid: int, request: CommandRequest, *, error: str | None,
+                      sent: bool) -> None:
+        """A camera-pointing command's result: counted (``roi_ok``, ``roi_refused``), the
+        first refusal of each vehicle logged. Guidance never depends on it."""
+        pointing = self._pointing.get(sysid)
+        locate = request.command == M.MAV_CMD_DO_SET_ROI_LOCATION
+        if not sent:
+            if locate and pointing is not None:
+                del self._pointing[sysid]  # never went out: asked again at the next step
+            return
+        if error is None:
+            self.counters.roi_ok += 1
+            return
+        self.counters.roi_refused += 1
+        if locate and pointing is not None:
+            pointing.refused = True
+        if sysid not in self._roi_refusal_logged:
+            self._roi_refusal_logged.add(sysid)
+            logger.warning("vehicle %d: %s: %s; guidance goes on without camera pointing (asked "
+                           "again every %.0f s, refusals counted in roi_refused)", sysid,
+                           request.reason, error, ROI_REFRESH_S)
 
     # -- MAVLink in --------------------------------------------------------------------------
 
@@ -541,6 +637,7 @@ class GroundStation:
             # that greets the vehicle's return: the vehicle is not live until then.)
             self._released[sysid] = "pilot"
             self.counters.vehicles_taken += 1
+            self._clear_roi(only=sysid)
             logger.warning("vehicle %d taken out of %s by another controller (now %s): out "
                            "of planning until resumed", sysid, mode_name(autopilot, old),
                            mode_name(autopilot, new))
@@ -561,6 +658,7 @@ class GroundStation:
         altitude = vehicle_altitude(self.planner, self._order.index(sysid))
         self.fence.check_altitude(altitude, f"vehicle {sysid}")
         profile = profile_for(self.gcs.profile, v.autopilot)
+        self._pointing.pop(sysid, None)  # a new boot's mount is in its default mode
         self._outputs[sysid] = GuidanceOutput(
             system_id=sysid, component_id=v.component_id, profile=profile,
             origin=self.city.origin, altitude=altitude, r_min=self.planner.uav.r_min,
@@ -674,12 +772,14 @@ class GroundStation:
             logger.info("vehicle %d paused: to %s, out of planning", vehicle,
                         self.gcs.safe_mode.upper())
             self._leave_safe("pause", only=vehicle)
+            self._clear_roi(only=vehicle)
             return
         if self.paused:
             return
         self.paused = True
         logger.info("paused: UAVs to %s", self.gcs.safe_mode.upper())
         self._leave_safe("pause")
+        self._clear_roi()
 
     def resume(self, vehicle: int | None = None) -> None:
         """Guide again: every UAV (a pause ends, and vehicles another controller took or that
@@ -714,6 +814,7 @@ class GroundStation:
         (the LOITERs asked for from now on are the station's own, not a take-over)."""
         self._exiting = True
         self._leave_safe("exit")
+        self._clear_roi()
 
     def _leave_safe(self, why: str, *, only: int | None = None) -> None:
         """Every live vehicle (or only the vehicle ``only``) to the safe mode (LOITER)."""
@@ -1081,6 +1182,9 @@ class GroundStation:
         self.counters.steps += 1
         for i, v in enumerate(ready):
             out = self._outputs[v.system_id]
+            # Asked for before the step's setpoint, which goes after it: a lockstep
+            # simulator points the camera before the step the setpoint releases.
+            pointed = self._point_camera(v, plan, t_step)
             if plan.commands:
                 cmd = plan.commands[i]
                 safe = self.fence.check_command(x=v.x, y=v.y, psi=v.psi, bank=cmd.bank_angle,
@@ -1103,7 +1207,7 @@ class GroundStation:
                 messages, commands = out.hold(t_step, ms), []
             for request in commands:
                 self._command(v.system_id, request)
-            self._send(v.system_id, messages, after_commands=bool(commands))
+            self._send(v.system_id, messages, after_commands=bool(commands) or pointed)
         self._actions.append(StepPlanned(t_step))
 
     def _airborne(self, ready: list[VehicleSession], t_step: float,

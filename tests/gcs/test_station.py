@@ -11,6 +11,7 @@ import dataclasses
 import json
 from typing import Any
 
+import numpy as np
 import pytest
 
 from gcs.gcs_config import gcs_settings
@@ -148,7 +149,10 @@ def test_a_mode_change_nobody_asked_for_is_a_take_over(world: tuple[Any, Any, An
     b.report(3.0)
     actions = station.actions_to_do()
     assert not _setpoints(actions, 1) and _setpoints(actions, 2)
-    assert not any(isinstance(x, RunCommands) and x.system_id == 1 for x in actions)
+    # Nothing that flies it: its camera mount is only let go of (DO_SET_ROI_NONE, so that
+    # the pilot's gimbal sticks work again).
+    assert [r.command for x in actions if isinstance(x, RunCommands) and x.system_id == 1
+            for r in x.requests] == [M.MAV_CMD_DO_SET_ROI_NONE]
     uav = station.status()["uavs"][0]
     assert (uav["held"], uav["planned"]) == ("pilot", False)
     assert station.counters.vehicles_taken == 1
@@ -302,3 +306,122 @@ def test_the_plan_view_shows_the_step_the_station_just_planned(
     assert station.last_plan is not None and station.last_plan.guidance is not None
     assert view["predicted_visibility"] == pytest.approx(
         station.last_plan.guidance.predicted_visibility, abs=1e-4)
+
+
+# -- camera pointing (MAV_CMD_DO_SET_ROI_LOCATION) --------------------------------------------
+
+PX4_OFFBOARD = 6 << 16
+
+
+def _requests(actions: list[Any], command: int) -> list[tuple[int, Any]]:
+    return [(x.system_id, r) for x in actions if isinstance(x, RunCommands)
+            for r in x.requests if r.command == command]
+
+
+def _guided_pair(world: tuple[Any, Any, Any], profile: str = "ardupilot",
+                 **gcs: Any) -> tuple[GroundStation, list[_Plane], int]:
+    station = _station(world, profile=profile, **gcs)
+    planes = [_Plane(station, 1), _Plane(station, 2)]
+    _cue(station)
+    mode = PX4_OFFBOARD if profile == "px4" else ARDUPLANE_GUIDED
+    return station, planes, mode
+
+
+@pytest.mark.parametrize("profile", ["ardupilot", "position", "px4"])
+def test_each_guided_camera_is_pointed_at_the_estimate(world: tuple[Any, Any, Any],
+                                                       profile: str) -> None:
+    station, planes, mode = _guided_pair(world, profile)
+    actions = _fly(station, planes, 1.0, mode=mode)
+    assert station.last_plan is not None and station.last_plan.estimate is not None
+    ex, ey = station.last_plan.estimate.position
+    wire = position_to_wire(station.city.origin, float(ex), float(ey), 0.0)
+    rois = _requests(actions, M.MAV_CMD_DO_SET_ROI_LOCATION)
+    assert sorted(sysid for sysid, _ in rois) == [1, 2]
+    for sysid, r in rois:
+        # COMMAND_INT, degE7 in x/y, the ground at home's height above mean sea level.
+        assert (r.as_int, r.frame, r.x, r.y) == (True, M.MAV_FRAME_GLOBAL, wire.lat_e7,
+                                                 wire.lon_e7)
+        assert r.z == pytest.approx(station.city.origin.alt_m) and r.params[0] == 0.0
+        # The step's setpoint goes after it: a lockstep simulator points first.
+        (send,) = [x for x in actions if isinstance(x, SendMessages) and x.system_id == sysid
+                   and x.after_commands]
+        assert send.messages
+
+
+def test_the_roi_is_asked_again_only_when_the_estimate_moves(
+        world: tuple[Any, Any, Any]) -> None:
+    station, planes, mode = _guided_pair(world)
+    rois = _requests(_fly(station, planes, 1.0), M.MAV_CMD_DO_SET_ROI_LOCATION)
+    # In flight: not asked again, whatever the estimate does.
+    assert not _requests(_fly(station, planes, 2.0), M.MAV_CMD_DO_SET_ROI_LOCATION)
+    for sysid, r in rois:
+        station.command_finished(sysid, r)
+    assert station.counters.roi_ok == 2 and station.counters.commands_ok == 0
+    # A target standing still (the cue's velocity is 0): the estimate stays, no request.
+    assert not _requests(_fly(station, planes, 3.0), M.MAV_CMD_DO_SET_ROI_LOCATION)
+    # A sighting 40 m east moves the estimate: both cameras follow it.
+    assert station.last_plan is not None and station.last_plan.estimate is not None
+    before = station.last_plan.estimate.position.copy()
+    cx, cy = station.fence.centroid
+    lat, lon, _ = station.city.origin.to_geodetic(cx + 40.0, cy, 0.0)
+    planes[0].send(M.MAVLink_camera_tracking_geo_status_message(
+        M.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, round(lat * 1e7), round(lon * 1e7), 0.0, 3.0,
+        1.0, 0.0, 0.0, 0.0, 1.0, 100.0, 0.0, float("nan"), 0), 3.5)
+    again = _requests(_fly(station, planes, 4.0), M.MAV_CMD_DO_SET_ROI_LOCATION)
+    after = station.last_plan.estimate.position
+    assert float(np.hypot(*(after - before))) > 10.0
+    assert sorted(sysid for sysid, _ in again) == [1, 2]
+    assert again[0][1].x != rois[0][1].x or again[0][1].y != rois[0][1].y
+
+
+def test_pause_and_exit_let_the_camera_go(world: tuple[Any, Any, Any]) -> None:
+    station, planes, mode = _guided_pair(world)
+    for sysid, r in _requests(_fly(station, planes, 1.0), M.MAV_CMD_DO_SET_ROI_LOCATION):
+        station.command_finished(sysid, r)
+    cleared = []
+    station.pause(1)
+    cleared += _requests(station.actions_to_do(), M.MAV_CMD_DO_SET_ROI_NONE)
+    assert [s for s, _ in cleared] == [1]
+    station.pause()
+    cleared += _requests(station.actions_to_do(), M.MAV_CMD_DO_SET_ROI_NONE)
+    assert [s for s, _ in cleared] == [1, 2]
+    for sysid, r in cleared:
+        station.command_finished(sysid, r)
+    station.resume()
+    actions = _fly(station, planes, 2.0)
+    assert sorted(s for s, _ in _requests(actions, M.MAV_CMD_DO_SET_ROI_LOCATION)) == [1, 2]
+    station.exit()
+    assert sorted(s for s, _ in _requests(station.actions_to_do(),
+                                          M.MAV_CMD_DO_SET_ROI_NONE)) == [1, 2]
+
+
+def test_a_refused_roi_is_counted_logged_once_and_guidance_goes_on(
+        world: tuple[Any, Any, Any], caplog: pytest.LogCaptureFixture) -> None:
+    from gcs.station import ROI_REFRESH_S
+
+    station, planes, mode = _guided_pair(world)
+    (_, first), _ = _requests(_fly(station, planes, 1.0), M.MAV_CMD_DO_SET_ROI_LOCATION)
+    station.command_finished(1, first, error="refused with MAV_RESULT 3")
+    t, asked = 1.0, []
+    while t < 1.0 + ROI_REFRESH_S + 1.0:
+        t += 1.0
+        actions = _fly(station, planes, t)
+        assert [m.time_boot_ms for m in _setpoints(actions, 1)] == [round(t * 1000)]
+        for sysid, r in _requests(actions, M.MAV_CMD_DO_SET_ROI_LOCATION):
+            if sysid == 1:
+                asked.append(t)
+                station.command_finished(1, r, error="no COMMAND_ACK")
+    # Asked again only after ROI_REFRESH_S; each refusal counted, the first one logged.
+    assert asked == [1.0 + ROI_REFRESH_S]
+    assert station.counters.roi_refused == 2 and station.counters.commands_failed == 0
+    assert sum("camera at the target estimate" in r.message for r in caplog.records) == 1
+    assert station.status()["counters"]["roi_refused"] == 2
+
+
+def test_pointing_off_sends_no_roi(world: tuple[Any, Any, Any]) -> None:
+    station, planes, mode = _guided_pair(world, point_camera=False)
+    actions = _fly(station, planes, 1.0) + _fly(station, planes, 2.0)
+    assert any(isinstance(x, StepPlanned) for x in actions)
+    assert not _requests(actions, M.MAV_CMD_DO_SET_ROI_LOCATION)
+    station.pause()
+    assert not _requests(station.actions_to_do(), M.MAV_CMD_DO_SET_ROI_NONE)
