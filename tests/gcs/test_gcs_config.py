@@ -61,6 +61,8 @@ def test_configs_gcs_yaml_lists_every_field_with_its_default() -> None:
     ("target_id: -1", "gcs.target_id"),
     ("detection_sources: []", "gcs.detection_sources"),
     ("detection_sources: [mqtt, mqtt]", "gcs.detection_sources"),
+    ("point_camera: 1", "gcs.point_camera"),
+    ("point_camera: 'yes'", "gcs.point_camera"),
 ])
 def test_each_out_of_range_field_is_named(tmp_path: Path, text: str, field: str) -> None:
     file = tmp_path / "bad.yaml"

@@ -350,7 +350,7 @@ def test_each_guided_camera_is_pointed_at_the_estimate(world: tuple[Any, Any, An
 
 def test_the_roi_is_asked_again_only_when_the_estimate_moves(
         world: tuple[Any, Any, Any]) -> None:
-    station, planes, mode = _guided_pair(world)
+    station, planes, _ = _guided_pair(world)
     rois = _requests(_fly(station, planes, 1.0), M.MAV_CMD_DO_SET_ROI_LOCATION)
     # In flight: not asked again, whatever the estimate does.
     assert not _requests(_fly(station, planes, 2.0), M.MAV_CMD_DO_SET_ROI_LOCATION)
@@ -375,7 +375,7 @@ def test_the_roi_is_asked_again_only_when_the_estimate_moves(
 
 
 def test_pause_and_exit_let_the_camera_go(world: tuple[Any, Any, Any]) -> None:
-    station, planes, mode = _guided_pair(world)
+    station, planes, _ = _guided_pair(world)
     for sysid, r in _requests(_fly(station, planes, 1.0), M.MAV_CMD_DO_SET_ROI_LOCATION):
         station.command_finished(sysid, r)
     cleared = []
@@ -399,7 +399,7 @@ def test_a_refused_roi_is_counted_logged_once_and_guidance_goes_on(
         world: tuple[Any, Any, Any], caplog: pytest.LogCaptureFixture) -> None:
     from gcs.station import ROI_REFRESH_S
 
-    station, planes, mode = _guided_pair(world)
+    station, planes, _ = _guided_pair(world)
     (_, first), _ = _requests(_fly(station, planes, 1.0), M.MAV_CMD_DO_SET_ROI_LOCATION)
     station.command_finished(1, first, error="refused with MAV_RESULT 3")
     t, asked = 1.0, []
@@ -419,7 +419,7 @@ def test_a_refused_roi_is_counted_logged_once_and_guidance_goes_on(
 
 
 def test_pointing_off_sends_no_roi(world: tuple[Any, Any, Any]) -> None:
-    station, planes, mode = _guided_pair(world, point_camera=False)
+    station, planes, _ = _guided_pair(world, point_camera=False)
     actions = _fly(station, planes, 1.0) + _fly(station, planes, 2.0)
     assert any(isinstance(x, StepPlanned) for x in actions)
     assert not _requests(actions, M.MAV_CMD_DO_SET_ROI_LOCATION)
