@@ -182,9 +182,16 @@ def test_position_profile_repositions_arduplane_every_step(
         to_uav = [m for m in msgs if m.get_srcSystem() == GCS_SYSID
                   and getattr(m, "target_system", 0) == sysid
                   and m.get_type() in ("COMMAND_INT", "SET_POSITION_TARGET_GLOBAL_INT")]
-        kinds = [m.get_type() for m in to_uav]
+        # The camera's DO_SET_ROI_LOCATION (gcs.point_camera) goes before a step's marker
+        # too, and only on some steps: it is left out here.
+        steps = [m for m in to_uav if m.get_type() != "COMMAND_INT"
+                 or m.command == M.MAV_CMD_DO_REPOSITION]
+        kinds = [m.get_type() for m in steps]
         assert kinds == ["COMMAND_INT", "SET_POSITION_TARGET_GLOBAL_INT"] * STEPS
-        assert [m.time_boot_ms for m in to_uav[1::2]] == list(range(0, STEPS * 1000, 1000))
+        assert [m.time_boot_ms for m in steps[1::2]] == list(range(0, STEPS * 1000, 1000))
+        # ... and its DO_SET_ROI_NONE at the daemon's exit.
+        assert {m.command for m in to_uav if m.get_type() == "COMMAND_INT"} == {
+            M.MAV_CMD_DO_REPOSITION, M.MAV_CMD_DO_SET_ROI_LOCATION, M.MAV_CMD_DO_SET_ROI_NONE}
     assert position.visibility > loiter_visibility + 0.3
 
 
