@@ -40,8 +40,9 @@ def test_every_option_has_a_help_text(command: str) -> None:
 
 
 # Where each command's synopsis stands: the code block line that starts `persense COMMAND`.
-SYNOPSES = {"gcs": "docs/gcs.md", "demo": "docs/gcs.md", "sim": "docs/simulator.md",
-            "campaign": "docs/campaign.md", "bench": "docs/performance.md"}
+SYNOPSES = {"gcs": "docs/gcs.md", "cmd": "docs/gcs.md", "demo": "docs/gcs.md",
+            "sim": "docs/simulator.md", "campaign": "docs/campaign.md",
+            "bench": "docs/performance.md"}
 
 
 def synopsis_options(doc: Path, command: str) -> set[str]:
@@ -61,8 +62,11 @@ def synopsis_options(doc: Path, command: str) -> set[str]:
 def test_the_docs_synopsis_lists_every_option_of_the_command(command: str) -> None:
     sub = next(a for a in build_parser()._actions
                if isinstance(a, argparse._SubParsersAction))
-    parser = sub.choices[command]
-    actions = [set(a.option_strings) for a in parser._actions
+    parsers = [sub.choices[command]]
+    for p in parsers:  # the command's own subcommands too (persense cmd pause --vehicle N)
+        parsers += [c for a in p._actions if isinstance(a, argparse._SubParsersAction)
+                    for c in a.choices.values()]
+    actions = [set(a.option_strings) for p in parsers for a in p._actions
                if a.option_strings and "--help" not in a.option_strings]
     documented = synopsis_options(Path(__file__).parents[2] / SYNOPSES[command], command)
     missing = sorted(min(names) for names in actions if not names & documented)

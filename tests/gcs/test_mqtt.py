@@ -203,9 +203,11 @@ def test_a_vehicle_a_pilot_takes_is_left_to_them_until_handed_back_alone(
             await client.publish("persense/cmd", json.dumps({"cmd": "pause"}))
             doc = await status(client, lambda d: d["paused"] and _mode_of(d)[2][0] == 12)
             assert _mode_of(doc)[1] == (11, "pilot")
+            # Until the operator's resume, UAV 1 stayed the pilot's (the status published
+            # at once after the resume may show it handed back and not yet in GUIDED).
+            assert all(modes[1] == (11, "pilot") for modes in seen[1:])
             await client.publish("persense/cmd", json.dumps({"cmd": "resume"}))
             await status(client, lambda d: _mode_of(d) == {1: (15, None), 2: (15, None)})
-            assert all(modes[1] == (11, "pilot") for modes in seen[1:-1])
             seen.clear()
             pilot_sets(1, 11)
             await status(client, lambda d: _mode_of(d)[1] == (11, "pilot"))
