@@ -48,11 +48,14 @@ system-packages:
 test: $(VENV)/.test system-packages
 	@$(MAKE) --no-print-directory check
 
-# The whole suite with the interpreter in $(BIN): lint, types, tests.
+# The whole suite with the interpreter in $(BIN): lint, types, tests. The tests run in
+# TEST_WORKERS processes (pytest-xdist), a test file to a process: most of the suite's time is
+# closed loops waiting on their programs, so two workers halve it on a two-core machine.
+TEST_WORKERS ?= 2
 check:
 	$(BIN)/ruff check planner gcs sim_bridge tests
 	$(BIN)/mypy
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # The suite against today's newest releases, without the locks, in its own venv: how drift
 # in numpy, scipy, pymavlink, ... is found before a user finds it. Not part of .ci/run.
