@@ -9,6 +9,9 @@
 
 gcs:
   mavlink: [udpin:127.0.0.1:14551]   # `persense sim` sends here; 14550 stays QGroundControl's
+  forward: []                  # other ground stations, e.g. [udpout:127.0.0.1:14550]: they get
+                               # the vehicles' frames and their commands go to the vehicles
+  forward_rate: 50.0           # frames/s a forward may send to the vehicles; more are dropped
   profile: auto                # auto (from HEARTBEAT.autopilot) | ardupilot | px4 | position
   vehicles: [1, 2]             # expected sysids; the i-th flies at planner.uav.altitudes[i]
   link_timeout: 3.0            # s without a message: out of planning (logged)
@@ -32,6 +35,7 @@ gcs:
                                # (both: a sighting sent both ways is fused once, counted)
   target_id: 1                 # the one target tracked; MQTT detections of others are refused
   safe_mode: loiter            # on exit and pause
+  point_camera: true           # camera mount at the target estimate (DO_SET_ROI_LOCATION)
   planner_seed: 0
   tlog_dir: runs               # gcs-<time>.tlog; a taken name becomes gcs-<time>-1.tlog, ...
   tlog_max_bytes: 67108864     # 64 MiB per segment

@@ -5,8 +5,10 @@ changes) is :class:`gcs.station.GroundStation`, sans-I/O. :class:`GcsDaemon` onl
 bytes and time in and out of it: it owns the MAVLink links (:class:`gcs.mavlink.MavlinkLink`,
 every packet to one tlog), the MQTT session (:class:`gcs.mqtt_client.MqttSession`), the
 status file and the clocks. Its loops run in one ``asyncio.TaskGroup`` with named tasks: a
-receiver per link, the GCS heartbeat and uplink probe, the watchdog (link loss, step grace,
-tlog flush), MQTT in, status out, and the commands awaiting their COMMAND_ACK.
+receiver per link (the vehicle links, and the forward links of other ground stations, routed
+by :class:`gcs.forwarding.ForwardRouter`), the GCS heartbeat and uplink probe, the watchdog
+(link loss, step grace, tlog flush), MQTT in, status out, and the commands awaiting their
+COMMAND_ACK.
 
 Only this module reads clocks: ``loop.time()`` is the station's ``now``, ``time.time_ns()``
 stamps the TIMESYNC probe, ``time.perf_counter()`` measures the latency from the newest
@@ -38,12 +40,14 @@ from planner.config import PlannerConfig
 from planner.errors import ConfigError
 
 from .backoff import Backoff
+from .forwarding import ForwardRefusal, ForwardRouter, Refused, Routed
 from .gcs_config import GcsSettings, unprotected_inputs, vehicle_altitude
 from .guidance_out import CommandRequest
 from .mavlink import (
     CommandFailed,
     CommandInFlight,
     CommandTimeout,
+    Direction,
     LinkClosed,
     MavlinkLink,
     MessageReceived,
@@ -54,8 +58,10 @@ from .mavlink import (
     SigningState,
     TlogWriter,
     read_key_file,
+    wall_clock_us,
 )
 from .mqtt_client import MqttSession
+from .plan_record import PlanRecordWriter, header_record, side_path
 from .station import (
     Evaluation,
     GroundStation,
@@ -72,6 +78,14 @@ __all__ = ["Evaluation", "GcsDaemon", "OperatorCommandError", "detection_from_js
            "signing_config"]
 
 logger = logging.getLogger("persense.gcs")
+
+STATUS_MIN_GAP_S = 0.1
+"""The shortest time between two status documents, s (those an operator command brings
+forward included)."""
+
+FORWARD_QUEUE_EVENTS = 512
+"""Frames of a forward peer waiting for the daemon; beyond that the oldest are dropped and
+counted (``forward_refused_by_reason.overflow``): a flooding peer costs memory no more."""
 
 
 def signing_config(gcs: GcsSettings) -> SigningConfig | None:
@@ -150,9 +164,16 @@ class GcsDaemon:
         self._status_error: str | None = None  # the last status-file write's failure
         self.latencies_ms: deque[float] = deque(maxlen=100_000)
         self._links: list[MavlinkLink] = []
+        self._forwards: list[MavlinkLink] = []  # other ground stations (gcs.forward)
+        self.router = ForwardRouter(peers=len(gcs.forward), vehicle_links=len(gcs.mavlink),
+                                    rate=gcs.forward_rate)
+        self._forward_logged: set[tuple[int, str]] = set()  # (forward link, what) said once
         self._last_input: float = 0.0  # perf_counter of the newest input
         self._stop = asyncio.Event()
+        self._status_due = asyncio.Event()  # publish the status now, not at the period
         self._tlog: TlogWriter | None = None
+        self._plan_record: PlanRecordWriter | None = None
+        self._city = city
         self._group: asyncio.TaskGroup | None = None
         self._mqtt: Any = None
         self._policy = RetryPolicy(timeout_us=round(gcs.command_timeout * 1e6),
@@ -181,6 +202,14 @@ class GcsDaemon:
             raise ConfigError("tlog", f"cannot create {self.tlog_path}: "
                                       f"{exc.strerror or exc}") from None
         self.tlog_path = self._tlog.base
+        # The planner's side record, beside each tlog segment (docs/gcs.md, "Telemetry
+        # log"): nothing is opened before the first step.
+        self._plan_record = PlanRecordWriter(
+            self.tlog_path,
+            header_record(self._city, self.station.planner, vehicles=self.gcs.vehicles,
+                          t_unix=time.time(), tlog=self.tlog_path.name, segment=0,
+                          link_timeout=self.gcs.link_timeout),
+            max_pending_bytes=self.gcs.tlog_buffer_bytes)
         stack = self._stack
         try:
             for i, url in enumerate(self.gcs.mavlink):
@@ -191,6 +220,17 @@ class GcsDaemon:
                     self._links.append(await stack.enter_async_context(link))
                 except OSError as exc:
                     raise ConfigError(f"gcs.mavlink[{i}]", f"cannot open {url}: "
+                                                           f"{exc.strerror or exc}") from None
+            for i, url in enumerate(self.gcs.forward):
+                # No tlog hook: a peer's frames are written by _receive_forward once routed
+                # (a refused one, e.g. with the daemon's own id, would read as the daemon's).
+                # The signing rules are the vehicle links': with a key, a peer must sign.
+                link = MavlinkLink(url, signing=self.signing, signing_state=self.signing_state,
+                                   max_queued_events=FORWARD_QUEUE_EVENTS)
+                try:
+                    self._forwards.append(await stack.enter_async_context(link))
+                except OSError as exc:
+                    raise ConfigError(f"gcs.forward[{i}]", f"cannot open {url}: "
                                                            f"{exc.strerror or exc}") from None
             await self._open_console(stack)
         except BaseException:
@@ -205,6 +245,11 @@ class GcsDaemon:
             self._start(self._receive(i, link), f"mavlink rx {link.url}")
             logger.info("link %d: %s (local %s), %s", i, link.url, link.local_address,
                         "signed" if self.signing is not None else "unsigned")
+        for i, link in enumerate(self._forwards):
+            self._start(self._receive_forward(i, link), f"forward rx {link.url}")
+            logger.info("forward %d: %s (local %s): every vehicle frame goes there; its "
+                        "frames go on to the vehicles, its system id must not be %d",
+                        i, link.url, link.local_address, self.router.own_system_id)
         for warning in unprotected_inputs(self.gcs):
             logger.warning("UNPROTECTED: %s", warning)
         self._start(self._heartbeat(), "gcs heartbeat")
@@ -252,9 +297,17 @@ class GcsDaemon:
     ) -> None:
         try:
             self.station.exit()
+            clears = []
             for action in self.station.actions_to_do():
                 if isinstance(action, LeaveSafe):
                     await self._leave_safe(action)  # waited for: the LOITERs go before exit
+                elif isinstance(action, RunCommands):
+                    clears.append(self._run_commands(action))  # the camera mounts' ROIs
+            if clears:
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(self.gcs.command_timeout
+                                               * self.gcs.command_attempts + 1.0):
+                        await asyncio.gather(*clears)
             self._write_status()
         finally:
             self._stop.set()
@@ -271,6 +324,13 @@ class GcsDaemon:
                     logger.info("tlog %s: %d records, %d of them dropped, %d failed writes",
                                 self.tlog_path, tlog.records_written, tlog.records_dropped,
                                 tlog.write_errors)
+                if self._plan_record is not None:
+                    plan = self._plan_record
+                    plan.close()
+                    logger.info("plan record %s: %d steps (%d bytes), %d records dropped, "
+                                "%d failed writes", side_path(self.tlog_path),
+                                plan.steps_written, plan.bytes_written, plan.records_dropped,
+                                plan.write_errors)
                 if self.visibility_cache is not None:
                     self.visibility_cache.save(self.station.visibility)
 
@@ -331,6 +391,16 @@ class GcsDaemon:
                     self._spawn(self._leave_safe(action), why)
                 case StepPlanned():
                     self.latencies_ms.append((time.perf_counter() - self._last_input) * 1e3)
+                    self._record_step()
+
+    def _record_step(self) -> None:
+        """The step just planned to the side record: the status and the plan view, beside
+        the tlog segment being written (so that they rotate together)."""
+        if self._plan_record is None or self._tlog is None or self._plan_record.closed:
+            return
+        self._plan_record.write_step(t_unix=time.time(), status=self.station.status(),
+                                     plan=self.station.plan_view(),
+                                     segment=self._tlog.tail_segment)
 
     def _send(self, link: int, messages: Sequence[Any]) -> None:
         for msg in messages:
@@ -408,8 +478,75 @@ class GcsDaemon:
                 if not isinstance(event, MessageReceived):
                     continue
                 self._last_input = time.perf_counter()
+                if self._forwards:
+                    self._forward_to_peers(index, event)
                 self.station.receive(event.msg, link=index, now=loop.time())
                 self._act()
+
+    def _forward_to_peers(self, index: int, event: MessageReceived) -> None:
+        """A vehicle link's accepted frame to every forward peer, byte for byte (its MAVLink
+        2 signature stays valid), and its source learnt for routing the peers' frames."""
+        self.router.vehicle_heard(int(event.msg.get_srcSystem()), index)
+        reached = 0
+        for link in self._forwards:
+            with contextlib.suppress(LinkClosed):
+                reached += link.send_frame(event.raw)
+        self.router.sent_to_peers(reached)
+
+    async def _receive_forward(self, index: int, link: MavlinkLink) -> None:
+        """A forward peer's frames: routed on to the vehicle links, unchanged, and written
+        to the tlog; never given to the station (a second ground station's HEARTBEAT is not
+        a vehicle). The vehicles' answers come back on the vehicle links, and so to every
+        peer."""
+        loop = asyncio.get_running_loop()
+        with contextlib.suppress(LinkClosed):
+            while True:
+                event = await link.recv()
+                if isinstance(event, PacketRejected):
+                    # Malformed, unsigned or replayed: counted by the codec, reported in
+                    # forward_refused_by_reason (status), logged once per reason.
+                    self._forward_log_once(index, str(event.reason), logging.INFO,
+                                           "forward %s: refused %s: %s (further ones "
+                                           "counted)", link.url, event.reason, event.detail)
+                    continue
+                if not isinstance(event, MessageReceived):
+                    continue
+                match self.router.from_peer(index, event.msg, now=loop.time()):
+                    case Refused(reason=ForwardRefusal.OWN_SYSTEM_ID, detail=detail):
+                        self._forward_log_once(
+                            index, "own_system_id", logging.WARNING,
+                            "forward %s: refused %s: the peer uses the daemon's system id "
+                            "%d; give that ground station another one (QGroundControl: "
+                            "Application Settings > MAVLink > MAVLink system ID 254; "
+                            "MAVProxy: --source-system 254). Further ones counted",
+                            link.url, detail, self.router.own_system_id)
+                    case Refused(reason=reason, detail=detail):
+                        self._forward_log_once(index, str(reason), logging.INFO,
+                                               "forward %s: refused %s: %s (further ones "
+                                               "counted)", link.url, detail, reason)
+                    case Routed(links=links, target_system=target):
+                        if self._tlog is not None:
+                            self._tlog.on_packet(Direction.RX, event.raw, wall_clock_us())
+                        for i in links:
+                            with contextlib.suppress(LinkClosed):
+                                self._links[i].send_frame(event.raw, target_system=target)
+
+    def _forward_log_once(self, index: int, what: str, level: int, fmt: str,
+                          *args: Any) -> None:
+        if (index, what) not in self._forward_logged:
+            self._forward_logged.add((index, what))
+            logger.log(level, fmt, *args)
+
+    def _check_forward_sends(self) -> None:
+        """A dead peer (nobody listening: ECONNREFUSED) never slows guidance, datagrams
+        are not queued for it; said once per forward link, counted in forward_send_errors."""
+        for i, link in enumerate(self._forwards):
+            stats = link.stats
+            if stats.send_errors + stats.tx_dropped:
+                self._forward_log_once(i, "send", logging.WARNING,
+                                       "forward %s: frames cannot reach the peer (nobody "
+                                       "listening?); the vehicles are guided as before, "
+                                       "errors counted in forward_send_errors", link.url)
 
     async def _heartbeat(self) -> None:
         """The GCS HEARTBEAT at ``heartbeat_hz`` and the uplink probe (TIMESYNC) on every
@@ -428,8 +565,12 @@ class GcsDaemon:
         while not self._stop.is_set():
             self.station.tick(loop.time())
             self._act()
+            self._check_forward_sends()
+            now_us = time.time_ns() // 1000
             if self._tlog is not None:
-                self._tlog.flush_if_due(time.time_ns() // 1000)
+                self._tlog.flush_if_due(now_us)
+            if self._plan_record is not None:
+                self._plan_record.flush_if_due(now_us)
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(0.05):
                     await self._stop.wait()
@@ -443,6 +584,7 @@ class GcsDaemon:
         lat_ms = sorted(self.latencies_ms)
         links = [link.stats for link in self._links]
         tlog = self._tlog
+        plan = self._plan_record
         doc["counters"].update({
             "packets_received": sum(s.codec.messages_received for s in links),
             "packets_rejected": sum(s.codec.rejected_total for s in links),
@@ -453,6 +595,11 @@ class GcsDaemon:
             "tlog_write_errors": tlog.write_errors if tlog is not None else 0,
             "tlog_pending_bytes": tlog.pending_bytes if tlog is not None else 0,
             "tlog_records_dropped": tlog.records_dropped if tlog is not None else 0,
+            **self._forward_counters(),
+            # The planner's side record, under the same discipline.
+            "plan_record_write_errors": plan.write_errors if plan is not None else 0,
+            "plan_record_pending_bytes": plan.pending_bytes if plan is not None else 0,
+            "plan_records_dropped": plan.records_dropped if plan is not None else 0,
         })
         if self.console is not None:
             console = self.console.counters()
@@ -474,6 +621,23 @@ class GcsDaemon:
             },
             "tlog": str(self.tlog_path),
             "tlog_error": tlog.error if tlog is not None else None,
+            "plan_record_error": plan.error if plan is not None else None,
+        }
+
+    def _forward_counters(self) -> dict[str, Any]:
+        """The forward links' figures (docs/gcs.md, "Watching alongside the daemon")."""
+        stats = [link.stats for link in self._forwards]
+        refused: dict[str, int] = dict(self.router.refused)
+        for reason, n in _by_reason(stats).items():
+            refused[reason] = refused.get(reason, 0) + n
+        overflow = sum(s.events_dropped for s in stats)
+        if overflow:
+            refused["overflow"] = overflow
+        return {
+            "forward_packets_out": self.router.packets_out,
+            "forward_packets_in": self.router.packets_in,
+            "forward_refused_by_reason": refused,
+            "forward_send_errors": sum(s.send_errors + s.tx_dropped for s in stats),
         }
 
     def _write_status(self) -> None:
@@ -502,8 +666,12 @@ class GcsDaemon:
             self._status_error = None
 
     async def _status_loop(self) -> None:
+        """The status every period, and at once after an operator command (whoever sent
+        it waits for its outcome), at most every :data:`STATUS_MIN_GAP_S`."""
+        loop = asyncio.get_running_loop()
         period = 1.0 / self.gcs.mqtt.status_hz
         while not self._stop.is_set():
+            sent = loop.time()
             self._write_status()
             if self._mqtt is not None:
                 with contextlib.suppress(Exception):
@@ -511,7 +679,10 @@ class GcsDaemon:
                                              json.dumps(self.status()), qos=0, retain=True)
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(period):
-                    await self._stop.wait()
+                    await self._status_due.wait()  # __aexit__ cancels this task
+            self._status_due.clear()
+            # A flood of commands is not a flood of status documents.
+            await asyncio.sleep(max(0.0, sent + STATUS_MIN_GAP_S - loop.time()))
 
     # -- MQTT ------------------------------------------------------------------------------
 
@@ -559,6 +730,8 @@ class GcsDaemon:
         self.station.mqtt_received(topic, payload, retained=retained,
                                    now=asyncio.get_running_loop().time())
         self._act()
+        if topic == f"{self.gcs.mqtt.prefix}/cmd":
+            self._status_due.set()
 
 
 def _by_reason(links: list[Any]) -> dict[str, int]:

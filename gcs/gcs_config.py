@@ -19,7 +19,7 @@ from planner.config import PlannerConfig, dataclass_from_mapping
 from planner.errors import ConfigError
 
 from .mavlink import parse_link_url
-from .mavlink.urls import TcpInUrl, UdpInUrl
+from .mavlink.urls import LinkUrl, SerialUrl, TcpInUrl, UdpInUrl
 from .mqtt_client import BrokerAccount, check_topic_level
 from .safety import Geofence
 from .settings import Settings
@@ -148,6 +148,12 @@ class GcsSettings:
 
     Attributes:
         mavlink: link URLs (``udpin:0.0.0.0:14550``, ``udpout:H:P``, ``tcp:H:P``, serial).
+        forward: link URLs of other ground stations (QGroundControl, MAVProxy) that get
+            every vehicle frame, and whose frames go on to the vehicles by MAVLink routing
+            (docs/gcs.md, "Watching alongside the daemon"); none by default.
+        forward_rate: frames per second each forward link may send on to the vehicles
+            (a burst of one second's worth); beyond that they are dropped and counted, so
+            that a flooding peer cannot fill the vehicles' uplink.
         profile: ``auto`` (from HEARTBEAT.autopilot), ``ardupilot``, ``px4`` or ``position``.
         vehicles: system ids expected; the i-th flies at ``planner.uav.altitudes[i]``.
             Unlisted vehicles are taken in as heard, after the listed ones.
@@ -171,6 +177,9 @@ class GcsSettings:
         target_id: the one target the daemon tracks; MQTT detections of another
             ``target_id`` are refused (``other_target``).
         safe_mode: what UAVs are left in on exit or pause (LOITER).
+        point_camera: point each guided UAV's camera mount at the target estimate
+            (MAV_CMD_DO_SET_ROI_LOCATION), cleared with MAV_CMD_DO_SET_ROI_NONE when the
+            UAV is paused, taken over or left on exit.
         planner_seed: the planner session's seed.
         tlog_dir: where the run's tlog goes (``--tlog`` overrides); tlog_max_bytes: segment
             size; tlog_buffer_bytes: the newest records kept in memory while the tlog cannot
@@ -181,6 +190,8 @@ class GcsSettings:
     # Loopback only, and not 14550, the port QGroundControl and MAVProxy take on the same
     # machine: the simulator sends to both (docs/gcs.md, "Watching alongside the daemon").
     mavlink: tuple[str, ...] = ("udpin:127.0.0.1:14551",)
+    forward: tuple[str, ...] = ()
+    forward_rate: float = 50.0
     profile: Literal["auto", "ardupilot", "px4", "position"] = "auto"
     vehicles: tuple[int, ...] = ()
     link_timeout: float = 3.0
@@ -197,6 +208,7 @@ class GcsSettings:
     detection_sources: tuple[Literal["mavlink", "mqtt"], ...] = ("mavlink",)
     target_id: int = 1
     safe_mode: Literal["loiter"] = "loiter"
+    point_camera: bool = True
     planner_seed: int = 0
     tlog_dir: str = "runs"
     tlog_max_bytes: int = 64 * 1024 * 1024
@@ -214,8 +226,10 @@ class GcsSettings:
                 parse_link_url(url)
             except ValueError as exc:
                 raise ConfigError(f"gcs.mavlink[{i}]", str(exc)) from None
-        for name in ("link_timeout", "heartbeat_hz", "step_grace", "setpoint_resend",
-                     "command_timeout", "detection_max_age", "detection_max_future"):
+        _check_forward(self.mavlink, self.forward)
+        for name in ("forward_rate", "link_timeout", "heartbeat_hz", "step_grace",
+                     "setpoint_resend", "command_timeout", "detection_max_age",
+                     "detection_max_future"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"gcs.{name}", "must be a number > 0")
@@ -278,6 +292,37 @@ def _check_http(http: HttpSettings) -> None:
                                                  f"{address[0]}, which is not loopback")
 
 
+def _endpoint(url: LinkUrl) -> tuple[str, object] | None:
+    """What two links must not share: a serial device, or a network host and port (None
+    for port 0, which the OS picks afresh for each socket)."""
+    if isinstance(url, SerialUrl):
+        return ("serial", url.device)
+    return ("net", (url.host.lower(), url.port)) if url.port else None
+
+
+def _check_forward(mavlink: tuple[str, ...], forward: tuple[str, ...]) -> None:
+    """Each ``gcs.forward`` URL parses, and none is a vehicle link's address or another
+    forward's: a forward that points at a vehicle link would send the vehicles' frames back
+    into the daemon, which would forward them again, for ever."""
+    vehicles = {_endpoint(parse_link_url(url)) for url in mavlink}
+    seen: set[tuple[str, object] | None] = set()
+    for i, url in enumerate(forward):
+        try:
+            parsed = parse_link_url(url)
+        except ValueError as exc:
+            raise ConfigError(f"gcs.forward[{i}]", str(exc)) from None
+        endpoint = _endpoint(parsed)
+        if endpoint is None:
+            continue
+        if endpoint in vehicles:
+            raise ConfigError(f"gcs.forward[{i}]", f"{url} is a vehicle link's address "
+                                                   "(gcs.mavlink): give the other ground "
+                                                   "station's own port")
+        if endpoint in seen:
+            raise ConfigError(f"gcs.forward[{i}]", f"{url} is given twice")
+        seen.add(endpoint)
+
+
 def _loopback(host: str) -> bool:
     if host == "localhost":
         return True
@@ -316,6 +361,11 @@ def unprotected_inputs(gcs: GcsSettings) -> list[str]:
     if address is not None and not _loopback(address[0]):
         out.append(f"the console on {address[0]}:{address[1]} is plain HTTP: its token and "
                    "commands cross in clear unless a TLS proxy is in front (docs/security.md)")
+    for i, url in enumerate(gcs.forward):
+        link = parse_link_url(url)
+        if isinstance(link, UdpInUrl | TcpInUrl) and not _loopback(link.host):
+            out.append(f"gcs.forward[{i}] {url} listens on a non-loopback address: any host "
+                       "that can reach it can command the vehicles")
     return out
 
 
