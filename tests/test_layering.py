@@ -83,7 +83,7 @@ SANS_IO = ("gcs/station.py", "gcs/plan_view.py", "gcs/flight_record.py", "gcs/ve
            "gcs/safety.py", "gcs/resolution.py", "gcs/inputs.py", "gcs/mavlink/codec.py",
            "gcs/mavlink/commands.py", "sim_bridge/simulator.py",
            "sim_bridge/mavlink_vehicle.py", "sim_bridge/memory_loop.py",
-           "gcs/console/model.py")
+           "gcs/console/model.py", "gcs/console/source.py", "gcs/console/replay.py")
 IO = frozenset({"asyncio", "socket", "selectors", "threading", "subprocess", "os", "time",
                 "datetime", "aiomqtt", "aiohttp", "pathlib", "shutil", "tempfile", "random"})
 

@@ -101,15 +101,27 @@ def run(args: argparse.Namespace) -> int:
     from gcs.plan_record import side_path
     from gcs.settings import load_map, load_settings, read_map_file
 
+    http = None
     if args.http is not None:
-        raise ConfigError("--http", "the operator's console is not part of this build yet: "
-                                    "use the summary or --at")
+        from gcs.gcs_config import GcsSettings, HttpSettings, gcs_settings
+
+        # The daemon's console settings (the token file of --config's gcs.http) and checks:
+        # the address, and no address but loopback without a token file.
+        configured = gcs_settings(load_settings(args.config)).http
+        try:
+            http = HttpSettings(bind=args.http, token_file=configured.token_file,
+                                push_hz=configured.push_hz)
+            GcsSettings(http=http)
+        except ConfigError as exc:
+            raise ConfigError("--http", exc.reason) from None
     city = None
     if args.map is not None:
         city = read_map_file(args.map)
     elif not side_path(args.tlog).exists():
         city = load_map(load_settings(args.config).map)  # a tlog alone: the configured map
     record = load_flight_record(args.tlog, city=city)
+    if http is not None:
+        return _serve(record, http)
     if args.at is not None:
         if not math.isfinite(args.at) or not 0.0 <= args.at <= record.t_end - record.t_start:
             raise ConfigError("--at", f"{args.at:g} s is not within the log's "
@@ -119,3 +131,44 @@ def run(args: argparse.Namespace) -> int:
     doc = summary(record)
     print(json.dumps(doc, indent=1) if args.json else _text(doc))
     return 0
+
+
+def _serve(record: Any, http: Any) -> int:
+    """The operator's console over ``record`` until SIGINT or SIGTERM."""
+    import asyncio
+    import contextlib
+    import logging
+    import signal
+    import sys
+
+    from gcs.console.replay import ReplaySource
+    from gcs.console.server import ConsoleServer, console_token
+
+    logging.basicConfig(level=logging.INFO, format="persense replay: %(message)s",
+                        stream=sys.stderr)
+    host, port = http.address()
+    token, made = console_token(http.token_file)
+
+    async def main() -> int:
+        server = ConsoleServer(ReplaySource(record), host=host, port=port, token=token,
+                               push_hz=http.push_hz)
+        async with contextlib.AsyncExitStack() as stack:
+            try:
+                await stack.enter_async_context(server)
+            except OSError as exc:
+                raise ConfigError("--http", f"cannot listen on {host}:{port}: "
+                                            f"{exc.strerror or exc}") from None
+            stop = asyncio.Event()
+            loop = asyncio.get_running_loop()
+            loop.add_signal_handler(signal.SIGTERM, stop.set)
+            loop.add_signal_handler(signal.SIGINT, stop.set)
+            logging.info("console: %s%s", server.url(with_token=made),
+                         " (a token made for this run)" if made
+                         else " (token from gcs.http.token_file)")
+            async with asyncio.TaskGroup() as group:
+                push = group.create_task(server.push(), name="console push")
+                await stop.wait()
+                push.cancel()
+        return 0
+
+    return asyncio.run(main())

@@ -7,7 +7,7 @@ from typing import Any, Protocol
 
 from ..station import GroundStation, OperatorCommandError
 from .model import ConsoleModel, map_document
-from .server import CommandRefused
+from .source import CommandRefused
 
 __all__ = ["DaemonSource"]
 

@@ -230,3 +230,42 @@ def test_the_console_shows_the_flight_and_its_commands_reach_the_uavs(tmp_path: 
             assert final["paused"] is True and final["counters"]["console_rejected"] == {}
     finally:
         watcher.close()
+    _the_replay_shows_the_same_flight(tmp_path, paused_at=final["vehicles_t"])
+
+
+def _the_replay_shows_the_same_flight(out: Path, *, paused_at: float) -> None:
+    """``persense replay gcs.tlog --http`` serves the flight just flown on the same page,
+    with a time slider."""
+    with _process([*PERSENSE, "replay", str(out / "gcs.tlog"), "--http", "127.0.0.1:0"],
+                  out / "replay.log") as replay, _browser() as browser:
+        def url() -> str | None:
+            assert replay.poll() is None, (out / "replay.log").read_text()
+            found = re.search(r"console: (http://127\.0\.0\.1:\d+/#token=\S+)",
+                              (out / "replay.log").read_text())
+            return found.group(1) if found else None
+        page = browser.new_page()
+        page.goto(_wait(url, "the replay's console address"))
+        _until_page(page, "persense.frames > 0 && persense.timeline !== null && "
+                          "document.querySelectorAll('#l-uavs .uav').length == 2",
+                    "the replay's frames")
+        assert page.is_visible("#timeline") and page.is_hidden("#pause-all")
+        # At the end of the recording: the UAVs loiter (the tlog's HEARTBEATs; the record's
+        # steps end at the pause), and the plan layers are there.
+        modes = page.evaluate("persense.state.uavs.map(u => u.mode_name)")
+        assert all(m.startswith("LOITER") for m in modes), modes
+        assert page.evaluate("persense.state.vehicles_t") >= paused_at
+        steps_at_end = page.evaluate("persense.visibility.length")
+        assert steps_at_end > 5
+        assert page.evaluate("!!document.querySelector('#estimate')")
+        shot = artefacts_dir() / "console-replay.png"
+        page.screenshot(path=str(shot))
+        print(f"console screenshot: {shot}")
+        # Back to 6 s into the recording (the tlog's clock; the simulator ran at 2x): guided
+        # then, with a shorter history.
+        page.fill("#timeline-t", "6")
+        page.dispatch_event("#timeline-t", "change")
+        _until_page(page, "persense.timeline.t == 6", "the replay at 6 s", 10.0)
+        assert page.evaluate("persense.visibility.length") < steps_at_end
+        assert page.evaluate("persense.state.vehicles_t") < paused_at
+        modes = page.evaluate("persense.state.uavs.map(u => u.mode_name)")
+        assert all(m.startswith("GUIDED") for m in modes), modes

@@ -120,8 +120,9 @@ def test_the_page_shows_a_time_slider_for_a_timeline_and_seeks_with_it() -> None
         # The trail and the visibility plot start again from the recording's first 5 s.
         assert page.evaluate("persense.trails[1].length") == 6
         assert page.evaluate("persense.visibility.length") == 6
-        # Commands get the source's reason, shown on the page.
-        page.click("#pause-all")
+        # A replay has no command controls; a command sent anyway gets the source's reason.
+        assert page.is_hidden("#pause-all") and page.is_hidden("#cue-arm")
+        page.evaluate("persense.send({cmd: 'pause'})")
         _until_page(page, "persense.commands.length == 1 && persense.commands[0].ok === false",
                     "the refusal", 10.0)
         assert "a replay takes no commands" in page.evaluate("persense.commands[0].result")

@@ -192,3 +192,16 @@ def test_the_token_file_is_read_as_the_broker_password_file_is(tmp_path: Path) -
         with pytest.raises(ConfigError) as refused:
             console_token(str(path))
         assert refused.value.field == "gcs.http.token_file" and why in refused.value.reason
+
+
+@pytest.mark.parametrize(("bind", "named"), [
+    ("0.0.0.0:8080", "--http: needed to serve the console on 0.0.0.0"),
+    ("nope", "--http: 'nope' is not HOST:PORT"),
+])
+def test_the_replay_s_console_is_refused_where_the_daemon_s_would_be(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], bind: str, named: str) -> None:
+    from gcs.cli import main
+
+    assert main(["replay", str(tmp_path / "gcs.tlog"), "--http", bind]) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if "invalid" in line]
+    assert len(lines) == 1 and named in lines[0], lines

@@ -542,6 +542,8 @@
       case "map":
         P.live = msg.live;
         $("conn").textContent = P.live ? "live" : "replay";
+        // A replay shows a recorded flight: no command controls.
+        document.body.classList.toggle("replay", !P.live);
         if (!P.map) { P.map = msg.map; drawMap(); fitView(); }
         break;
       case "snapshot":
