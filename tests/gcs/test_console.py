@@ -13,55 +13,25 @@ import re
 import socket
 import subprocess
 import sys
-import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import pytest
 from pymavlink import mavutil
 
+from tests.gcs.browser import artefacts_dir, chromium, needs_chromium, until_page, wait_for
 from tests.gcs.waiting import terminate
 
-CHROMIUM = Path("/usr/bin/chromium")
-# No Playwright-downloaded browser: the distribution's, with everything that phones home off
-# (this network refuses those connections, and a test must not depend on them).
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                 "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync"]
 PERSENSE = [sys.executable, "-m", "gcs.cli"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 TOKEN = "console-test-token-0123456789"
 LOITER = 12
 WAIT_S = 40.0
-
-needs_chromium = pytest.mark.skipif(
-    not CHROMIUM.exists(), reason="/usr/bin/chromium is missing (make test installs the "
-                                  "Debian package chromium: make system-packages)")
-
-
 def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-def _wait(pred: Callable[[], Any], what: str, timeout: float = WAIT_S) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-def artefacts_dir() -> Path:
-    """Where screenshots go: ``$PERSENSE_ARTEFACTS``, else ``artefacts/`` (gitignored)."""
-    out = Path(os.environ.get("PERSENSE_ARTEFACTS", Path(__file__).parents[2] / "artefacts"))
-    out.mkdir(parents=True, exist_ok=True)
-    return out
 
 
 @contextlib.contextmanager
@@ -94,7 +64,7 @@ def console_daemon(out: Path, *, mavlink_port: int,
         def is_ready() -> bool:
             assert gcs.poll() is None, (out / "gcs.log").read_text()
             return ready.exists()
-        _wait(is_ready, "the daemon's ready file")
+        wait_for(is_ready, "the daemon's ready file")
         host, port = json.loads(ready.read_text())["http"]
         yield f"http://{host}:{port}", status
 
@@ -104,26 +74,6 @@ def _status(path: Path) -> dict[str, Any]:
         doc: dict[str, Any] = json.loads(path.read_text())
         return doc
     return {}
-
-
-@contextlib.contextmanager
-def _browser() -> Iterator[Any]:
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
-        context = pw.chromium.launch_persistent_context(
-            profile, executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True,
-            viewport={"width": 1500, "height": 900})
-        try:
-            yield context
-        finally:
-            context.close()
-
-
-def _until_page(page: Any, expr: str, what: str, timeout: float = WAIT_S) -> None:
-    """Poll the page's ``expr`` until it is true. (Playwright's wait_for_function evaluates a
-    string the page's Content-Security-Policy forbids; evaluate() is the browser's own.)"""
-    _wait(lambda: page.evaluate(expr), what, timeout)
 
 
 def _sim_modes(watcher: Any, modes: dict[int, int], until: float) -> dict[int, int]:
@@ -146,7 +96,7 @@ def test_the_console_shows_the_flight_and_its_commands_reach_the_uavs(tmp_path: 
                  "--initial-mode", "15", "--cue", "--mavlink", f"udpout:127.0.0.1:{port}",
                  "--mavlink", f"udpout:127.0.0.1:{watch_port}",
                  "--truth-log", str(tmp_path / "truth.csv")], tmp_path / "sim.log"), \
-                _browser() as browser:
+                chromium() as browser:
             page = browser.new_page()
             errors: list[str] = []
             page.on("pageerror", lambda exc: errors.append(str(exc)))
@@ -154,7 +104,7 @@ def test_the_console_shows_the_flight_and_its_commands_reach_the_uavs(tmp_path: 
             js = page.evaluate
 
             # The UAV markers move.
-            _until_page(page, "persense.frames > 3 && document.querySelectorAll("
+            until_page(page, "persense.frames > 3 && document.querySelectorAll("
                                    "'#l-uavs .uav').length == 2", "two UAV markers")
             first = js("[...document.querySelectorAll('#l-uavs .uav')].map("
                        "u => [+u.dataset.x, +u.dataset.y])")
@@ -166,7 +116,7 @@ def test_the_console_shows_the_flight_and_its_commands_reach_the_uavs(tmp_path: 
             assert page.is_hidden("#timeline")  # live: no time slider
 
             # The track and the probability layer appear once the target is seen.
-            _until_page(
+            until_page(
                 page,
                 "persense.plan && persense.plan.detections.length > 0 && "
                 "document.querySelector('#estimate') && "
@@ -190,35 +140,35 @@ def test_the_console_shows_the_flight_and_its_commands_reach_the_uavs(tmp_path: 
             page.click("#cue-arm")
             cx, cy = js(f"persense.toClient({cue[0]}, {cue[1]})")
             page.mouse.click(cx, cy)
-            _until_page(page, "persense.commands.length == 1 && persense.commands[0].ok !== null",
+            until_page(page, "persense.commands.length == 1 && persense.commands[0].ok !== null",
                         "the cue's answer", 10.0)
-            assert js("persense.commands[0]") ["ok"] is True, js("persense.commands[0]")
+            assert js("persense.commands[0]")["ok"] is True, js("persense.commands[0]")
             clicked = js("persense.lastCue")
-            line = _wait(lambda: re.search(r"operator cue at t=[\d.]+: \(([-\d.]+), ([-\d.]+)\) m",
-                                           (tmp_path / "gcs.log").read_text()),
-                         "the daemon's log of the cue", timeout=10.0)
+            cue_line = re.compile(r"operator cue at t=[\d.]+: \(([-\d.]+), ([-\d.]+)\) m")
+            line = wait_for(lambda: cue_line.search((tmp_path / "gcs.log").read_text()),
+                            "the daemon's log of the cue", timeout=10.0)
             got = (float(line.group(1)), float(line.group(2)))
             # The page's WGS-84 conversion is the daemon's: the cue lands where clicked.
             assert math.dist(got, (clicked["x"], clicked["y"])) < 0.5
             # The planner's next step starts from it (σ 30 m; the target, 190 m away, is
             # gated out of the track for a while).
-            _until_page(page, f"persense.plan.estimate && Math.hypot(persense.plan.estimate.x"
+            until_page(page, f"persense.plan.estimate && Math.hypot(persense.plan.estimate.x"
                               f" - {got[0]}, persense.plan.estimate.y - {got[1]}) < 45",
                         "a plan from the cue", 10.0)
-            assert _wait(lambda: _status(status).get("counters", {}).get(
+            assert wait_for(lambda: _status(status).get("counters", {}).get(
                 "console_commands") == 1, "the status's console command count", timeout=10.0)
 
             # Pause: both vehicles in LOITER, which the simulator itself confirms.
             assert _sim_modes(watcher, {}, time.monotonic() + 2.0) == {1: 15, 2: 15}
             page.click("#pause-all")
-            _until_page(page, "persense.commands.length == 2 && persense.commands[1].ok === true",
+            until_page(page, "persense.commands.length == 2 && persense.commands[1].ok === true",
                         "the pause's answer", 10.0)
             modes: dict[int, int] = {}
             deadline = time.monotonic() + 15.0
             while time.monotonic() < deadline and modes != {1: LOITER, 2: LOITER}:
                 modes = _sim_modes(watcher, modes, time.monotonic() + 0.5)
             assert modes == {1: LOITER, 2: LOITER}
-            _until_page(page, "[...document.querySelectorAll('#uavs td[data-mode]')].every("
+            until_page(page, "[...document.querySelectorAll('#uavs td[data-mode]')].every("
                               "td => td.dataset.mode.startsWith('LOITER')) && "
                               "persense.state.paused", "LOITER on the page", 10.0)
             assert page.inner_text("#guidance") == "PAUSED"
@@ -237,15 +187,15 @@ def _the_replay_shows_the_same_flight(out: Path, *, paused_at: float) -> None:
     """``persense replay gcs.tlog --http`` serves the flight just flown on the same page,
     with a time slider."""
     with _process([*PERSENSE, "replay", str(out / "gcs.tlog"), "--http", "127.0.0.1:0"],
-                  out / "replay.log") as replay, _browser() as browser:
+                  out / "replay.log") as replay, chromium() as browser:
         def url() -> str | None:
             assert replay.poll() is None, (out / "replay.log").read_text()
             found = re.search(r"console: (http://127\.0\.0\.1:\d+/#token=\S+)",
                               (out / "replay.log").read_text())
             return found.group(1) if found else None
         page = browser.new_page()
-        page.goto(_wait(url, "the replay's console address"))
-        _until_page(page, "persense.frames > 0 && persense.timeline !== null && "
+        page.goto(wait_for(url, "the replay's console address"))
+        until_page(page, "persense.frames > 0 && persense.timeline !== null && "
                           "document.querySelectorAll('#l-uavs .uav').length == 2",
                     "the replay's frames")
         assert page.is_visible("#timeline") and page.is_hidden("#pause-all")
@@ -264,7 +214,7 @@ def _the_replay_shows_the_same_flight(out: Path, *, paused_at: float) -> None:
         # then, with a shorter history.
         page.fill("#timeline-t", "6")
         page.dispatch_event("#timeline-t", "change")
-        _until_page(page, "persense.timeline.t == 6", "the replay at 6 s", 10.0)
+        until_page(page, "persense.timeline.t == 6", "the replay at 6 s", 10.0)
         assert page.evaluate("persense.visibility.length") < steps_at_end
         assert page.evaluate("persense.state.vehicles_t") < paused_at
         modes = page.evaluate("persense.state.uavs.map(u => u.mode_name)")

@@ -17,7 +17,7 @@ import pytest
 from gcs.console.model import ConsoleModel, map_document
 from gcs.console.server import CommandRefused, ConsoleServer, TimelineSource
 from gcs.settings import load_map, load_settings
-from tests.gcs.test_console import _browser, _until_page, needs_chromium
+from tests.gcs.browser import chromium, needs_chromium, until_page
 
 TOKEN = "timeline-test-token-0123456789"
 
@@ -105,10 +105,10 @@ def test_a_recorded_source_is_a_console_source_with_a_timeline() -> None:
 @needs_chromium
 def test_the_page_shows_a_time_slider_for_a_timeline_and_seeks_with_it() -> None:
     source = RecordedSource(_recording(600))
-    with _serving(source) as url, _browser() as browser:
+    with _serving(source) as url, chromium() as browser:
         page = browser.new_page()
         page.goto(f"{url}/#token={TOKEN}")
-        _until_page(page, "persense.frames > 3 && persense.timeline !== null", "replay frames")
+        until_page(page, "persense.frames > 3 && persense.timeline !== null", "replay frames")
         assert page.evaluate("persense.trails[1].length") == 61  # the last 60 s of 600
         assert page.is_visible("#timeline")
         assert page.get_attribute("#timeline-t", "max") == "599"
@@ -116,14 +116,14 @@ def test_the_page_shows_a_time_slider_for_a_timeline_and_seeks_with_it() -> None
         # Seek back to t = 5 s: the page gets a new snapshot from there.
         page.fill("#timeline-t", "5")
         page.dispatch_event("#timeline-t", "change")
-        _until_page(page, "persense.state.vehicles_t == 5", "the page at the sought time", 10.0)
+        until_page(page, "persense.state.vehicles_t == 5", "the page at the sought time", 10.0)
         # The trail and the visibility plot start again from the recording's first 5 s.
         assert page.evaluate("persense.trails[1].length") == 6
         assert page.evaluate("persense.visibility.length") == 6
         # A replay has no command controls; a command sent anyway gets the source's reason.
         assert page.is_hidden("#pause-all") and page.is_hidden("#cue-arm")
         page.evaluate("persense.send({cmd: 'pause'})")
-        _until_page(page, "persense.commands.length == 1 && persense.commands[0].ok === false",
+        until_page(page, "persense.commands.length == 1 && persense.commands[0].ok === false",
                     "the refusal", 10.0)
         assert "a replay takes no commands" in page.evaluate("persense.commands[0].result")
 
@@ -147,16 +147,16 @@ def test_a_seek_outside_the_recording_or_malformed_is_refused(body: str) -> None
 @needs_chromium
 def test_a_page_with_a_wrong_token_shows_the_refusal_and_asks_for_the_token() -> None:
     source = RecordedSource(_recording(20))
-    with _serving(source) as url, _browser() as browser:
+    with _serving(source) as url, chromium() as browser:
         page = browser.new_page()
         page.goto(f"{url}/#token=not-the-token-0123456789")
         assert page.evaluate("persense.frames") == 0
         page.click("#pause-all")
-        _until_page(page, "persense.commands.length == 1 && persense.commands[0].ok === false",
+        until_page(page, "persense.commands.length == 1 && persense.commands[0].ok === false",
                     "the refusal", 10.0)
         assert page.evaluate("persense.commands[0].result") == "401: wrong token"
         assert page.is_visible("#login") and page.evaluate("persense.frames") == 0
         page.fill("#login-token", TOKEN)
         page.click("#login button")
-        _until_page(page, "persense.frames > 0", "frames with the right token", 20.0)
+        until_page(page, "persense.frames > 0", "frames with the right token", 20.0)
         assert page.is_hidden("#login")
