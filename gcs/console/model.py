@@ -171,8 +171,9 @@ def map_document(city: CityMap) -> dict[str, Any]:
 
     Returns:
         ``{"version", "origin": {lat, lon, alt}, "bounds": [xmin, ymin, xmax, ymax],
-        "cell_size", "max_height", "buildings": [{"height", "footprint": [[x, y], ...]}],
-        "roads": [{"id", "width", "oneway", "points": [[x, y], ...]}]}`` (a one-way road
+        "cell_size", "max_height", "attribution", "buildings": [{"height", "footprint":
+        [[x, y], ...]}], "roads": [{"id", "width", "oneway", "points": [[x, y], ...]}]}``
+        (``attribution``: the credit the map's data asks for wherever it is shown; a one-way road
         is driven from its first point to its last). The origin is WGS-84 (the page turns a
         click into the latitude and longitude of a cue with the map's own ENU conversion,
         :class:`planner.geodesy.GeodeticOrigin`).
@@ -185,6 +186,7 @@ def map_document(city: CityMap) -> dict[str, Any]:
         "bounds": [_r(v) for v in city.extent],
         "cell_size": city.cell_size,
         "max_height": _r(city.max_building_height),
+        "attribution": city.attribution,
         "buildings": [{"height": _r(b.height),
                        "footprint": [[_r(x), _r(y)] for x, y in b.footprint]}
                       for b in city.buildings],

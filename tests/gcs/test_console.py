@@ -20,6 +20,7 @@ from typing import Any
 
 from pymavlink import mavutil
 
+from gcs.flight_files import load_flight_record
 from tests.gcs.browser import artefacts_dir, chromium, needs_chromium, until_page, wait_for
 from tests.gcs.waiting import terminate
 
@@ -210,12 +211,15 @@ def _the_replay_shows_the_same_flight(out: Path, *, paused_at: float) -> None:
         shot = artefacts_dir() / "console-replay.png"
         page.screenshot(path=str(shot))
         print(f"console screenshot: {shot}")
-        # Back to 6 s into the recording (the tlog's clock; the simulator ran at 2x): guided
-        # then, with a shorter history.
-        page.fill("#timeline-t", "6")
+        # Back to the middle planning step of the recording (the tlog's clock): guided then,
+        # with a shorter history. Where it falls depends on how soon the flight started.
+        record = load_flight_record(out / "gcs.tlog")
+        middle = record.steps[len(record.steps) // 2]
+        at = f"{math.ceil((middle.t - record.t_start) * 10) / 10:.1f}"  # the slider's 0.1 s
+        page.fill("#timeline-t", at)
         page.dispatch_event("#timeline-t", "change")
-        until_page(page, "persense.timeline.t == 6", "the replay at 6 s", 10.0)
-        assert page.evaluate("persense.visibility.length") < steps_at_end
+        until_page(page, f"persense.timeline.t == {at}", f"the replay at {at} s", 10.0)
+        assert 0 < page.evaluate("persense.visibility.length") < steps_at_end
         assert page.evaluate("persense.state.vehicles_t") < paused_at
         modes = page.evaluate("persense.state.uavs.map(u => u.mode_name)")
         assert all(m.startswith("GUIDED") for m in modes), modes

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from typing import Any
 
@@ -108,4 +109,8 @@ def test_the_map_document_holds_buildings_roads_origin_and_bounds() -> None:
                        "points": [[0.0, 0.0], [400.0, 0.0]]}
     assert bent["oneway"] is False and bent["width"] == 8.0
     assert bent["points"] == [[400.0, 0.0], [420.0, 150.0], [400.0, 300.0]]
+    # The credit the map's data asks for wherever it is shown travels to the page.
+    assert doc["attribution"] == ""
+    credited = dataclasses.replace(city, attribution="© OpenStreetMap contributors")
+    assert map_document(credited)["attribution"] == "© OpenStreetMap contributors"
 

@@ -105,10 +105,13 @@ def test_a_recorded_source_is_a_console_source_with_a_timeline() -> None:
 @needs_chromium
 def test_the_page_shows_a_time_slider_for_a_timeline_and_seeks_with_it() -> None:
     source = RecordedSource(_recording(600))
+    source.city_doc = {**source.city_doc, "attribution": "© the survey office"}
     with _serving(source) as url, chromium() as browser:
         page = browser.new_page()
         page.goto(f"{url}/#token={TOKEN}")
         until_page(page, "persense.frames > 3 && persense.timeline !== null", "replay frames")
+        assert page.is_visible("#attribution")  # the map's credit, in its corner
+        assert page.text_content("#attribution") == "© the survey office"
         assert page.evaluate("persense.trails[1].length") == 61  # the last 60 s of 600
         assert page.is_visible("#timeline")
         assert page.get_attribute("#timeline-t", "max") == "599"

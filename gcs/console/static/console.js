@@ -121,6 +121,9 @@
   }
   function drawMap() {
     const m = P.map;
+    // The credit the map's data asks for wherever it is shown (an OpenStreetMap import's).
+    $("attribution").textContent = m.attribution || "";
+    $("attribution").hidden = !m.attribution;
     const hmax = m.max_height || 1;
     for (const b of m.buildings) {
       el("polygon", { points: pts(b.footprint), fill: heightColour(b.height, hmax),
