@@ -389,17 +389,21 @@ class GcsDaemon:
                                 f"command {requests[0].command} to {sysid}")
                 case LeaveSafe(why=why):
                     self._spawn(self._leave_safe(action), why)
+                    # A pause plans no step: its state goes to the side record on its own
+                    # (no plan view), so that a replay shows the pause.
+                    self._record_step(plan=False)
                 case StepPlanned():
                     self.latencies_ms.append((time.perf_counter() - self._last_input) * 1e3)
                     self._record_step()
 
-    def _record_step(self) -> None:
-        """The step just planned to the side record: the status and the plan view, beside
-        the tlog segment being written (so that they rotate together)."""
+    def _record_step(self, *, plan: bool = True) -> None:
+        """The step just planned to the side record: the status and the plan view (or the
+        status alone, ``plan`` false), beside the tlog segment being written (so that they
+        rotate together)."""
         if self._plan_record is None or self._tlog is None or self._plan_record.closed:
             return
         self._plan_record.write_step(t_unix=time.time(), status=self.station.status(),
-                                     plan=self.station.plan_view(),
+                                     plan=self.station.plan_view() if plan else None,
                                      segment=self._tlog.tail_segment)
 
     def _send(self, link: int, messages: Sequence[Any]) -> None:

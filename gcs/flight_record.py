@@ -340,9 +340,12 @@ class FlightRecord:
         return self.steps[i - 1] if i else None
 
     def plan_at(self, t: float) -> dict[str, Any] | None:
-        """The plan view (gcs.plan_view) of the last step at or before ``t``, or None."""
-        step = self.step_at(t)
-        return step.plan if step is not None else None
+        """The plan view (gcs.plan_view) of the last step at or before ``t`` that has one
+        (a pause is recorded as the status alone), or None."""
+        i = bisect.bisect_right(self._step_t, t)
+        while i > 0 and self.steps[i - 1].plan is None:
+            i -= 1
+        return self.steps[i - 1].plan if i else None
 
     def status_at(self, t: float) -> dict[str, Any]:
         """A status document at ``t`` (docs/schemas/status.schema.json's keys): the UAVs
@@ -552,7 +555,7 @@ def summary(record: FlightRecord) -> dict[str, Any]:
         "detections": {"total": sum(detections.values()),
                        "by_sysid": {str(k): v for k, v in sorted(detections.items())}},
         "plan_record": record.has_plan,
-        "steps": len(record.steps),
+        "steps": sum(1 for s in record.steps if s.plan is not None),
         "skipped": record.skipped,
         "notes": list(record.notes),
     }

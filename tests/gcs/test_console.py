@@ -204,6 +204,7 @@ def _the_replay_shows_the_same_flight(out: Path, *, paused_at: float) -> None:
         # steps end at the pause), and the plan layers are there.
         modes = page.evaluate("persense.state.uavs.map(u => u.mode_name)")
         assert all(m.startswith("LOITER") for m in modes), modes
+        assert page.inner_text("#guidance") == "PAUSED"  # the pause is in the side record
         assert page.evaluate("persense.state.vehicles_t") >= paused_at
         steps_at_end = page.evaluate("persense.visibility.length")
         assert steps_at_end > 5
