@@ -60,6 +60,7 @@ gcs:
     margin: 1000.0             # m
     min_altitude: 60.0         # m above home
     min_separation: 10.0       # m; each UAV flies its own altitude at least this far apart
+    building_clearance: 10.0   # m; each UAV's altitude at least this far above the tallest building
     buffer: null               # m a planned path stays inside the boundary; null: 2 R_min
   signing:                     # MAVLink 2 signing of every link (docs/security.md)
     key_file: null             # passphrase file (first line); null: unsigned links

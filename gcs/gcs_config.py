@@ -132,13 +132,16 @@ class GeofenceSettings:
     """The operating area: ``polygon`` [[x, y], ...] in the map frame (m), or, when null,
     the map's extent grown by ``margin`` m; the minimum altitude above home, m; and the
     minimum separation between UAVs, m, kept by giving each its own altitude at least that
-    far from every other's (checked at start-up); ``buffer``: how far inside the boundary a
-    planned path must stay, m (None: 2·``planner.uav.r_min``, room for the turn back)."""
+    far from every other's (checked at start-up); ``building_clearance``: how far above the
+    map's tallest building every UAV's altitude must be, m (checked at start-up: the UAVs fly
+    level over the whole town); ``buffer``: how far inside the boundary a planned path must
+    stay, m (None: 2·``planner.uav.r_min``, room for the turn back)."""
 
     polygon: tuple[tuple[float, ...], ...] | None = None
     margin: float = 1000.0
     min_altitude: float = 60.0
     min_separation: float = 10.0
+    building_clearance: float = 10.0
     buffer: float | None = None
 
 
@@ -493,6 +496,8 @@ def _check_geofence(g: GeofenceSettings) -> None:
         raise ConfigError("gcs.geofence.min_altitude", "must be a number >= 0 (m above home)")
     if not (math.isfinite(g.min_separation) and g.min_separation >= 0):
         raise ConfigError("gcs.geofence.min_separation", "must be a number >= 0")
+    if not (math.isfinite(g.building_clearance) and g.building_clearance >= 0):
+        raise ConfigError("gcs.geofence.building_clearance", "must be a number >= 0 (m)")
     if g.buffer is not None and not (math.isfinite(g.buffer) and g.buffer >= 0):
         raise ConfigError("gcs.geofence.buffer", "must be a number >= 0")
 
@@ -512,8 +517,17 @@ def geofence_for(gcs: GcsSettings, city: CityMap, planner: PlannerConfig) -> Geo
         poly = np.array([[x0 - m, y0 - m], [x1 + m, y0 - m], [x1 + m, y1 + m], [x0 - m, y1 + m]])
     fence = Geofence(poly, min_altitude=g.min_altitude)
     n = max(len(gcs.vehicles), len(planner.uav.altitudes))
+    tallest = city.max_building_height
     for i in range(n):
-        fence.check_altitude(vehicle_altitude(planner, i), f"planner.uav.altitudes[{i}]")
+        altitude = vehicle_altitude(planner, i)
+        fence.check_altitude(altitude, f"planner.uav.altitudes[{i}]")
+        # The UAVs fly level over the whole town (paper section 3: constant altitude), so
+        # each must clear its tallest building, with room for the height data's error.
+        if altitude - tallest < g.building_clearance:
+            raise ConfigError(f"planner.uav.altitudes[{i}]",
+                              f"{altitude:g} m clears the map's tallest building "
+                              f"({tallest:g} m) by {altitude - tallest:g} m, less than "
+                              f"gcs.geofence.building_clearance {g.building_clearance:g} m")
     if not (math.isfinite(g.min_separation) and g.min_separation >= 0):
         raise ConfigError("gcs.geofence.min_separation", "must be a number >= 0")
     alts = [vehicle_altitude(planner, i) for i in range(max(n, 2))]

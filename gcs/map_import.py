@@ -158,6 +158,7 @@ class ImportSummary:
     height_sources: Counter[str] = field(default_factory=Counter)
     bad_heights: int = 0
     footprints: int = 0
+    tallest: float = 0.0
     courtyard_splits: int = 0
     buildings_cut_by_roads: int = 0
     slivers_dropped: int = 0
@@ -201,7 +202,8 @@ class ImportSummary:
             f"buildings   {self.building_features} read ({self.building_parts} building:part), "
             f"{self.buildings_outside} outside the box",
             f"  heights   {hs['height']} from height, {hs['levels']} from building:levels, "
-            f"{hs['default']} default; {self.bad_heights} unreadable value(s) skipped",
+            f"{hs['default']} default, tallest {self.tallest:.1f} m; {self.bad_heights} "
+            "unreadable value(s) skipped",
             f"  written   {self.footprints} footprints; {self.courtyard_splits} courtyard "
             f"building(s) split, {self.buildings_cut_by_roads} cut back from a road, "
             f"{self.slivers_dropped} too small",
@@ -935,6 +937,7 @@ def import_map(path: str | Path, options: ImportOptions | None = None) -> Import
     if not footprints:
         raise MapImportError(str(path), "no building footprint left in the box")
     summary.footprints = len(footprints)
+    summary.tallest = max(h for _, h in footprints)
     attribution = (opts.attribution if opts.attribution is not None
                    else OSM_ATTRIBUTION if kind == "osm" else "")
     doc = _map_dict(origin, opts.cell_size, footprints, edges, nodes, summary)

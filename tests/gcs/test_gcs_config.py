@@ -11,8 +11,8 @@ from typing import Any
 import pytest
 import yaml
 
-from gcs.gcs_config import MAX_FENCE_VERTICES, GcsSettings, gcs_settings
-from gcs.settings import load_settings
+from gcs.gcs_config import MAX_FENCE_VERTICES, GcsSettings, gcs_settings, geofence_for
+from gcs.settings import load_map, load_settings
 from planner.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -43,6 +43,7 @@ def test_configs_gcs_yaml_lists_every_field_with_its_default() -> None:
     ("geofence: {margin: .inf}", "gcs.geofence.margin"),
     ("geofence: {min_altitude: -1}", "gcs.geofence.min_altitude"),
     ("geofence: {min_separation: -1}", "gcs.geofence.min_separation"),
+    ("geofence: {building_clearance: -1}", "gcs.geofence.building_clearance"),
     ("geofence: {buffer: -1}", "gcs.geofence.buffer"),
     ("geofence: {polygon: [[0, 0], [100, 100], [100, 0], [0, 100]]}", "gcs.geofence.polygon"),
     ("geofence: {polygon: [[0, 0], [100, 0]]}", "gcs.geofence.polygon"),
@@ -100,3 +101,19 @@ def test_large_fences_are_checked_and_bounded(tmp_path: Path) -> None:
                     encoding="utf-8")
     with pytest.raises(ConfigError, match=f"has 10001 vertices, more than {MAX_FENCE_VERTICES}"):
         gcs_settings(load_settings(file))
+
+
+def test_an_altitude_that_does_not_clear_the_tallest_building_is_refused() -> None:
+    s = load_settings(None)
+    city = load_map(s.map)
+    gcs = gcs_settings(s)
+    tallest = city.max_building_height
+    low = dataclasses.replace(s.planner, uav=dataclasses.replace(
+        s.planner.uav, altitudes=(tallest + 30.0, tallest + 15.0)))
+    geofence_for(gcs, city, low)  # 15 m above it: more than the default 10 m
+    strict = dataclasses.replace(gcs, geofence=dataclasses.replace(gcs.geofence,
+                                                                   building_clearance=20.0))
+    with pytest.raises(ConfigError, match=rf"planner.uav.altitudes\[1\]: {tallest + 15:g} m "
+                                          rf"clears the map's tallest building \({tallest:g} "
+                                          r"m\) by 15 m, less than gcs.geofence.building_"):
+        geofence_for(strict, city, low)

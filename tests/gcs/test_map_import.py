@@ -565,6 +565,8 @@ def test_import_command_prints_the_summary_and_writes_the_map(
     text = capsys.readouterr().out
     assert json.loads(out.read_text()) == helsinki.map
     assert "34 from height, 232 from building:levels, 306 default" in text
+    tallest = max(b["height"] for b in helsinki.map["buildings"])
+    assert f"tallest {tallest:.1f} m" in text
     assert f"credit: {OSM_ATTRIBUTION}" in text
     assert len(text.splitlines()) <= 24
     assert [p.name for p in tmp_path.iterdir()] == ["city.json"]
