@@ -41,7 +41,7 @@ from planner.mapformat import map_from_dict, map_to_dict
 from .mavlink.codec import DEFAULT_SYSTEM_ID
 from .mavlink.tlog import TlogRecord, parse_tlog
 from .plan_record import FORMAT, VERSION, decode_members
-from .plan_view import VIEW_VERSION
+from .plan_view import VIEW_VERSION, step_seen
 from .resolution import position_from_wire
 from .vehicles import (
     CameraReport,
@@ -561,7 +561,7 @@ def summary(record: FlightRecord) -> dict[str, Any]:
     }
     if record.has_plan:
         plans = [s.plan for s in record.steps if s.plan is not None]
-        seen = [any(d.get("accepted") for d in p.get("detections", [])) for p in plans]
+        seen = [step_seen(p) for p in plans]
         predicted = [p["predicted_visibility"] for p in plans
                      if isinstance(p.get("predicted_visibility"), int | float)]
         lost = [p["estimate"]["lost_for"] for p in plans if isinstance(p.get("estimate"), dict)

@@ -29,7 +29,7 @@ import numpy as np
 from planner.session import PlanStep
 from planner.tracking import Detection, TrackUpdate
 
-__all__ = ["VIEW_VERSION", "plan_view"]
+__all__ = ["VIEW_VERSION", "plan_view", "step_seen"]
 
 #: Bumped when a key changes meaning; a replay refuses a side record of another version.
 VIEW_VERSION = 1
@@ -99,3 +99,10 @@ def plan_view(plan: PlanStep, *, vehicles: Sequence[int],
         doc["prediction"] = {"level": pm.level, "dt": dt, "cell_size": cell_size,
                              "steps": steps}
     return doc
+
+
+def step_seen(view: dict[str, Any]) -> bool:
+    """Whether a camera reported the target in the step of ``view``: its detections, fused
+    or not (the paper's visibility is a camera's sighting, not the track filter's verdict).
+    The measured visibility of the console and of ``persense replay`` alike."""
+    return bool(view.get("detections"))

@@ -3,8 +3,8 @@
 Reads the run's tlog segments and the planner's side record beside them
 (:mod:`gcs.flight_record`). Without options it prints a summary: the duration, the vehicles,
 the mode changes by time, the commands sent by type, the detections, the planning steps,
-the measured visibility (the fraction of steps with an accepted detection), the mean
-predicted visibility and the track losses. ``--at T`` prints the state T seconds into the
+the measured visibility (the fraction of steps in which a camera reported the target), the
+mean predicted visibility and the track losses. ``--at T`` prints the state T seconds into the
 log as JSON (the status document, the plan view, the last minute's commands and
 detections); ``--json`` prints the summary as JSON. ``--http HOST:PORT`` serves the
 operator's console over the record, with a time slider.
@@ -86,7 +86,7 @@ def _text(doc: dict[str, Any]) -> str:
     if doc["plan_record"]:
         lines.append(f"planning steps: {doc['steps']}")
         lines.append(f"measured visibility {num(doc['measured_visibility'], '.3f')} (steps "
-                     f"with an accepted detection), predicted visibility mean "
+                     f"in which a camera reported the target), predicted visibility mean "
                      f"{num(doc['predicted_visibility_mean'], '.3f')}")
         lines.append(f"track losses: {doc['track_losses']}, the longest "
                      f"{num(doc['track_lost_longest_s'], '.1f')} s")

@@ -20,6 +20,8 @@ from typing import Any
 
 from planner.citymap import CityMap
 
+from ..plan_view import step_seen
+
 __all__ = ["MAP_VERSION", "ConsoleModel", "map_document"]
 
 #: Bumped when a key of :func:`map_document` changes meaning.
@@ -100,10 +102,8 @@ class ConsoleModel:
             self._visibility.pop()  # the clock went back
         while self._detections and self._detections[-1]["t"] > t:
             self._detections.pop()
-        # Measured visibility of the step: some UAV's camera reported the target in it
-        # (its detections, fused or not; the paper's "seen" is a camera's, not the track's).
         detections = plan.get("detections") or []
-        seen = bool(detections)
+        seen = step_seen(plan)
         self._visibility.append((t, seen, plan.get("predicted_visibility")))
         self._detections.extend(detections)
         self.plan = {**plan, "seen": seen}

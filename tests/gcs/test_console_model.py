@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from gcs.console.model import PLAN_HISTORY_TAIL, ConsoleModel, map_document
+from gcs.plan_view import step_seen
 from planner.citymap import Building, CityMap, Intersection, Segment
 from planner.geodesy import GeodeticOrigin
 
@@ -114,3 +115,15 @@ def test_the_map_document_holds_buildings_roads_origin_and_bounds() -> None:
     credited = dataclasses.replace(city, attribution="© OpenStreetMap contributors")
     assert map_document(credited)["attribution"] == "© OpenStreetMap contributors"
 
+
+
+def test_a_sighting_the_track_filter_refused_is_still_a_sighting() -> None:
+    # The console and persense replay's summary count a step as seen alike (step_seen):
+    # when a camera reported the target, whatever the track filter did with the report.
+    gated = _plan(1.0, seen=True)
+    gated["detections"][0].update(accepted=False, reason="gated")
+    model = ConsoleModel()
+    model.update(_status(1.0, {}), gated)
+    model.update(_status(2.0, {}), _plan(2.0, seen=False))
+    assert step_seen(gated) and not step_seen(_plan(2.0, seen=False))
+    assert model.measured_visibility() == 0.5
