@@ -30,7 +30,7 @@ MAP_VERSION = 1
 # The status keys the page shows; the rest of the status document (tlog paths, wall clock)
 # stays out of the frames pushed several times a second.
 _STATUS_KEYS = ("vehicles_t", "paused", "level", "planner", "track", "predicted_visibility",
-                "uavs", "latency_ms", "counters")
+                "uavs", "latency_ms", "counters", "last_commands")
 _UAV_KEYS = ("sysid", "live", "mode", "mode_name", "armed", "held", "profile", "x", "y", "z",
              "heading_deg", "airspeed", "t", "planned", "dropped", "uplink")
 #: How many of the newest visibility points each plan message repeats, so that a page that

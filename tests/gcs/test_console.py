@@ -173,6 +173,11 @@ def test_the_console_shows_the_flight_and_its_commands_reach_the_uavs(tmp_path: 
                               "td => td.dataset.mode.startsWith('LOITER')) && "
                               "persense.state.paused", "LOITER on the page", 10.0)
             assert page.inner_text("#guidance") == "PAUSED"
+            # The daemon's own record of the commands (status last_commands), newest first.
+            until_page(page, "document.querySelectorAll('#log-all li').length == 2",
+                        "the daemon's record of the two commands", 10.0)
+            assert [t.split("\n")[1:] for t in page.locator("#log-all li").all_inner_texts()
+                    ] == [["pause", "ok"], ["cue", "ok"]]
             shot = artefacts_dir() / "console.png"
             page.screenshot(path=str(shot))
             print(f"console screenshot: {shot}")

@@ -75,9 +75,12 @@ def test_the_state_message_is_the_status_the_page_shows_and_no_more() -> None:
     model = ConsoleModel()
     status = _status(4.0, {1: (1.0, 2.0)})
     status["uavs"][0]["system_status"] = 4
+    status["last_commands"] = [{"id": "a1", "cmd": "pause", "ok": True, "reason": None,
+                                "t": 3.5}]
     model.update(status)
     msg = model.state_message()
     assert msg["type"] == "state" and msg["plan_seq"] == 0
+    assert msg["status"]["last_commands"] == status["last_commands"]  # every operator's
     assert "tlog" not in msg["status"] and "time_unix" not in msg["status"]
     assert msg["status"]["uavs"][0]["x"] == 1.0 and "system_status" not in msg["status"]["uavs"][0]
     snapshot = model.snapshot()

@@ -290,9 +290,32 @@
     return /GUIDED|OFFBOARD/.test(name) ? "mode-guided" : /LOITER|HOLD/.test(name) ? "mode-loiter" : "";
   }
   const rows = {};
+  // The daemon's record of the newest operator commands (status last_commands), whoever sent
+  // them: this page, persense cmd, another console, a script over MQTT.
+  let lastCommandsKey = "";
+  function drawLastCommands(list) {
+    const key = JSON.stringify(list);
+    if (key === lastCommandsKey) return;
+    lastCommandsKey = key;
+    const ol = $("log-all");
+    ol.replaceChildren();
+    for (const c of [...list].reverse()) {
+      const li = document.createElement("li");
+      const when = document.createElement("span"); when.className = "when";
+      when.textContent = c.t === null || c.t === undefined ? "–" : `${fmt(c.t, 1)} s`;
+      const what = document.createElement("span"); what.className = "what";
+      what.textContent = (c.cmd || "?") + (c.id ? ` (${c.id})` : "");
+      const res = document.createElement("span"); res.className = "res " + (c.ok ? "ok" : "bad");
+      res.textContent = c.ok ? "ok" : (c.reason || "refused");
+      li.append(when, what, res);
+      ol.append(li);
+    }
+  }
+
   function drawPanels() {
     const st = P.state;
     if (!st) return;
+    drawLastCommands(st.last_commands || []);
     $("clock").textContent = st.vehicles_t === null ? "–" : `${fmt(st.vehicles_t, 1)} s`;
     const gd = $("guidance");
     gd.textContent = st.paused ? "PAUSED" : "guiding";
