@@ -11,7 +11,6 @@ import math
 import os
 import re
 import socket
-import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -22,7 +21,7 @@ from pymavlink import mavutil
 
 from gcs.flight_files import load_flight_record
 from tests.gcs.browser import artefacts_dir, chromium, needs_chromium, until_page, wait_for
-from tests.gcs.waiting import terminate
+from tests.gcs.waiting import running
 
 PERSENSE = [sys.executable, "-m", "gcs.cli"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -36,17 +35,6 @@ def _free_udp_port() -> int:
 
 
 @contextlib.contextmanager
-def _process(argv: list[str], log: Path) -> Iterator[subprocess.Popen[bytes]]:
-    with log.open("wb") as out:
-        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env=ENV)
-        try:
-            yield proc
-        finally:
-            terminate(proc, grace=15.0)
-
-
-@contextlib.contextmanager
 def console_daemon(out: Path, *, mavlink_port: int,
                    extra: tuple[str, ...] = ()) -> Iterator[tuple[str, Path]]:
     """``persense gcs --http 127.0.0.1:0`` with the token file ``TOKEN``; yields the page's
@@ -57,11 +45,11 @@ def console_daemon(out: Path, *, mavlink_port: int,
     config.write_text(f"gcs:\n  mqtt:\n    status_hz: 5\n  http:\n    token_file: {token_file}\n",
                       encoding="utf-8")
     ready, status = out / "gcs.ready.json", out / "status.json"
-    with _process([*PERSENSE, "gcs", "--config", str(config), "--no-cache",
-                   "--mavlink", f"udpin:127.0.0.1:{mavlink_port}", "--vehicles", "1,2",
-                   "--http", "127.0.0.1:0", "--tlog", str(out / "gcs.tlog"),
-                   "--status-file", str(status), "--ready-file", str(ready), *extra],
-                  out / "gcs.log") as gcs:
+    with running([*PERSENSE, "gcs", "--config", str(config), "--no-cache",
+                  "--mavlink", f"udpin:127.0.0.1:{mavlink_port}", "--vehicles", "1,2",
+                  "--http", "127.0.0.1:0", "--tlog", str(out / "gcs.tlog"),
+                  "--status-file", str(status), "--ready-file", str(ready), *extra],
+                 out / "gcs.log", env=ENV) as gcs:
         def is_ready() -> bool:
             assert gcs.poll() is None, (out / "gcs.log").read_text()
             return ready.exists()
@@ -92,11 +80,12 @@ def test_the_console_shows_the_flight_and_its_commands_reach_the_uavs(tmp_path: 
     # The simulator also sends to the test's own port: its HEARTBEATs are the vehicles' word.
     watcher = mavutil.mavlink_connection(f"udpin:127.0.0.1:{watch_port}", source_system=250)
     try:
-        with console_daemon(tmp_path, mavlink_port=port) as (url, status), _process(
+        with console_daemon(tmp_path, mavlink_port=port) as (url, status), running(
                 [*PERSENSE, "sim", "--duration", "300", "--speed", "2", "--seed", "3",
                  "--initial-mode", "15", "--cue", "--mavlink", f"udpout:127.0.0.1:{port}",
                  "--mavlink", f"udpout:127.0.0.1:{watch_port}",
-                 "--truth-log", str(tmp_path / "truth.csv")], tmp_path / "sim.log"), \
+                 "--truth-log", str(tmp_path / "truth.csv")], tmp_path / "sim.log",
+                env=ENV), \
                 chromium() as browser:
             page = browser.new_page()
             errors: list[str] = []
@@ -192,8 +181,8 @@ def test_the_console_shows_the_flight_and_its_commands_reach_the_uavs(tmp_path: 
 def _the_replay_shows_the_same_flight(out: Path, *, paused_at: float) -> None:
     """``persense replay gcs.tlog --http`` serves the flight just flown on the same page,
     with a time slider."""
-    with _process([*PERSENSE, "replay", str(out / "gcs.tlog"), "--http", "127.0.0.1:0"],
-                  out / "replay.log") as replay, chromium() as browser:
+    with running([*PERSENSE, "replay", str(out / "gcs.tlog"), "--http", "127.0.0.1:0"],
+                 out / "replay.log", env=ENV) as replay, chromium() as browser:
         def url() -> str | None:
             assert replay.poll() is None, (out / "replay.log").read_text()
             found = re.search(r"console: (http://127\.0\.0\.1:\d+/#token=\S+)",

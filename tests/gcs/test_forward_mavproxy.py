@@ -11,7 +11,6 @@ import selectors
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -19,24 +18,13 @@ import pytest
 
 from gcs.mavlink import dialect as M
 from gcs.mavlink import read_tlog
-from tests.gcs.waiting import terminate
+from tests.gcs.waiting import running
 from tests.sim_bridge.conftest import free_udp_port
 
 PERSENSE = [sys.executable, "-m", "gcs.cli"]
 GUIDED, FBWA = 15, 5
 DO_SET_MODE = int(M.MAV_CMD_DO_SET_MODE)
 WAIT_S = 60.0
-
-
-@contextlib.contextmanager
-def _running(argv: list[str], log: Path) -> Iterator[subprocess.Popen[bytes]]:
-    with log.open("wb") as out:
-        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL)
-        try:
-            yield proc
-        finally:
-            terminate(proc, grace=15.0)
 
 
 def _status(path: Path) -> dict[str, Any] | None:
@@ -54,7 +42,7 @@ def test_a_pilot_on_mavproxy_through_the_forward_takes_one_vehicle_the_daemon_ho
     status, ready = tmp_path / "status.json", tmp_path / "ready.json"
     gcs_log = tmp_path / "gcs.log"
     seen: list[str] = []
-    with _running([*PERSENSE, "gcs", "--no-cache", "--vehicles", "1,2",
+    with running([*PERSENSE, "gcs", "--no-cache", "--vehicles", "1,2",
                    "--mavlink", f"udpin:127.0.0.1:{daemon_port}",
                    "--forward", f"udpout:127.0.0.1:{forward_port}",
                    "--tlog", str(tmp_path / "gcs.tlog"), "--status-file", str(status),
@@ -65,7 +53,7 @@ def test_a_pilot_on_mavproxy_through_the_forward_takes_one_vehicle_the_daemon_ho
             time.sleep(0.05)
         # MAVProxy interactive (stdin a pipe) so that the pilot's command follows the
         # discovery; its own id 254, not the daemon's 255; cwd takes its mav.tlog.
-        with (_running([*PERSENSE, "sim", "--uavs", "2", "--duration", "300", "--speed", "2",
+        with (running([*PERSENSE, "sim", "--uavs", "2", "--duration", "300", "--speed", "2",
                         "--initial-mode", str(GUIDED), "--cue",
                         "--mavlink", f"udpout:127.0.0.1:{daemon_port}",
                         "--truth-log", str(tmp_path / "truth.csv")], tmp_path / "sim.log"),

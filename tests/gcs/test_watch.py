@@ -7,10 +7,8 @@ from __future__ import annotations
 import contextlib
 import json
 import socket
-import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -18,7 +16,7 @@ from pymavlink import mavutil
 
 from gcs.gcs_config import GcsSettings
 from sim_bridge.commands.sim import SimSection
-from tests.gcs.waiting import terminate
+from tests.gcs.waiting import running
 
 PERSENSE = [sys.executable, "-m", "gcs.cli"]
 QGC_PORT, DAEMON_PORT = 14550, 14551
@@ -40,17 +38,6 @@ def _port_free(port: int) -> bool:
     return True
 
 
-@contextlib.contextmanager
-def _running(argv: list[str], log: Path) -> Iterator[subprocess.Popen[bytes]]:
-    with log.open("wb") as out:
-        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL)
-        try:
-            yield proc
-        finally:
-            terminate(proc, grace=15.0)
-
-
 def test_qgroundcontrol_s_port_sees_every_vehicle_the_daemon_guides(tmp_path: Path) -> None:
     if not (_port_free(QGC_PORT) and _port_free(DAEMON_PORT)):
         pytest.skip(f"UDP {QGC_PORT} or {DAEMON_PORT} is taken on this machine")
@@ -58,14 +45,14 @@ def test_qgroundcontrol_s_port_sees_every_vehicle_the_daemon_guides(tmp_path: Pa
     status = tmp_path / "status.json"
     ready = tmp_path / "ready.json"
     try:
-        with _running([*PERSENSE, "gcs", "--tlog", str(tmp_path / "gcs.tlog"),
+        with running([*PERSENSE, "gcs", "--tlog", str(tmp_path / "gcs.tlog"),
                        "--status-file", str(status), "--ready-file", str(ready)],
                       tmp_path / "gcs.log"):
             deadline = time.monotonic() + WAIT_S
             while not ready.exists():
                 assert time.monotonic() < deadline, (tmp_path / "gcs.log").read_text()
                 time.sleep(0.05)
-            with _running([*PERSENSE, "sim", "--duration", "120", "--speed", "2",
+            with running([*PERSENSE, "sim", "--duration", "120", "--speed", "2",
                            "--initial-mode", "15", "--cue",
                            "--truth-log", str(tmp_path / "truth.csv")], tmp_path / "sim.log"):
                 seen: set[int] = set()

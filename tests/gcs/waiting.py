@@ -10,7 +10,7 @@ import dataclasses
 import json
 import signal
 import subprocess
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +83,20 @@ def terminate(proc: subprocess.Popen[bytes], *, grace: float = 10.0) -> None:
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
+
+
+@contextlib.contextmanager
+def running(argv: list[str], log: Path, *,
+            env: dict[str, str] | None = None) -> Iterator[subprocess.Popen[bytes]]:
+    """A program started with its output (stdout and stderr) in ``log`` and no stdin,
+    stopped with :func:`terminate` (15 s of grace) when the block ends."""
+    with log.open("wb") as out:
+        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, env=env)
+        try:
+            yield proc
+        finally:
+            terminate(proc, grace=15.0)
 
 
 def broker_settings(host: str, port: int) -> tuple[Settings, GcsSettings]:
