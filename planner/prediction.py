@@ -10,7 +10,8 @@ What each information level uses (docs/prediction.md has the full account):
 
 * ``none``: Eq. 16-20. A uniform disk around the last estimate, radius
   v_T,max·(m·dt + lost_for) at step m; draws in a building or off the map are redrawn. Each
-  sample goes to the closest cell, road or not. Velocity, roads and patterns are unused.
+  sample goes to the closest road cell (section 4, after Eq. 20; the cell holding it on a map
+  without road cells). Velocity, the road graph and patterns are unused.
 * ``road``: Alg. 3 with Eq. 24-25 on the road graph, one-way flags ignored. At an
   intersection any manoeuvre that has an exit, uniformly (Eq. 24 with E_I = 1), a
   manoeuvre's share split equally among its exits (docs/prediction.md); between intersections a
@@ -463,7 +464,12 @@ class Predictor:
                 samples = np.concatenate((start.samples[1:], last))
             else:
                 samples = self._sample_disk(estimate, rng)
-            cells = self.city.cells.cell_of(samples)  # closest cell, any cell (Eq. 15)
+            cells = self.city.cells.cell_of(samples)
+            if self._nearest_road_cell[0] >= 0:
+                # Section 4, after Eq. 20: "all p_T,t are associated with the closest road
+                # cells" when the map is known; a map without road cells keeps the cell
+                # that holds the sample.
+                cells = self._nearest_road_cell[cells]
         else:
             if self._roads.seg_nodes.shape[0] == 0 or self._nearest_road_cell[0] < 0:
                 raise PredictionError("level", f"{lv!r} needs a map with roads")

@@ -634,8 +634,15 @@ def test_probability_map_counts_samples_per_cell(table1_predictor: Predictor,
                                                  table1_city: CityMap) -> None:
     est = _estimate(502.0, 430.0, 0.0, 12.0, position_sigma=3.0)
     m = table1_predictor.predict(est, np.random.default_rng(20), level="none")
+    road = table1_city.cells.road_cells
     for row in range(m.horizon):
-        cells = table1_city.cells.cell_of(m.samples[row])
+        # Each sample counts in its closest road cell (section 4, after Eq. 20).
+        held = table1_city.cells.cell_of(m.samples[row])
+        centres = table1_city.cells.centres
+        cells = table1_predictor._nearest_road_cell[held]
+        d = np.linalg.norm(centres[held][:, None, :] - centres[road][None, :, :], axis=2)
+        np.testing.assert_allclose(np.linalg.norm(centres[held] - centres[cells], axis=1),
+                                   d.min(axis=1), atol=1e-9)  # a closest one, among ties
         counts = np.bincount(cells, minlength=table1_city.cells.n_cells)
         real = m.cells[row][m.cells[row] >= 0]
         np.testing.assert_array_equal(np.flatnonzero(counts), real)
@@ -654,8 +661,9 @@ def test_every_step_sums_to_one_and_road_samples_sit_on_road_cells(
     m = table1_predictor.predict(est, np.random.default_rng(seed), accuracies=acc, level=level)
     assert m.level == level and m.horizon == 7
     _check_map_structure(m, table1_city, 100)
+    # Every level's samples go to road cells, none's too (section 4, after Eq. 20).
+    assert np.all(table1_city.cells.is_road[m.cells[m.cells >= 0]])
     if level != "none":
-        assert np.all(table1_city.cells.is_road[m.cells[m.cells >= 0]])
         # Every sample is on a road: within half the width of a centreline.
         dist = table1_city.roads.point_to_segment_distance(m.samples.reshape(-1, 2))
         assert np.all(dist.min(axis=1) <= 10.0 + 1e-9)
