@@ -52,6 +52,7 @@ __all__ = [
     "read_initial_record",
     "read_map_file",
     "read_text_file",
+    "settings_from_mapping",
 ]
 
 SECTIONS = ("map", "planner", "vehicle", "scenario", "campaign", "gcs", "sim")
@@ -294,6 +295,17 @@ def load_settings(path: str | Path | None) -> Settings:
             raw = parse_yaml(text) or {}
         except ValueError as exc:
             raise ConfigError(where, str(exc)) from None
+    return settings_from_mapping(raw, path)
+
+
+def settings_from_mapping(raw: Any, path: str | Path | None = None) -> Settings:
+    """Validate a parsed configuration (the mapping of sections a file holds); ``path`` is
+    the file it came from (errors name it; a relative ``map.file`` is resolved against it).
+
+    Raises:
+        ConfigError: a section or field is invalid; the message names the file and field.
+    """
+    where = str(path) if path is not None else "<defaults>"
     if not isinstance(raw, dict):
         raise ConfigError(where, "must hold a mapping of sections")
     unknown = sorted(set(raw) - set(SECTIONS))

@@ -28,7 +28,7 @@ from gcs.commands.arguments import (
 )
 from gcs.gcs_config import ROAD_LEVELS, check_level_on_map
 from gcs.progress import ProgressBar, format_duration
-from gcs.settings import load_map, load_settings, read_map_file
+from gcs.settings import Settings, load_map, load_settings, read_map_file, settings_from_mapping
 from planner.config import INFORMATION_LEVELS, PLANNERS, dataclass_from_mapping
 from planner.errors import ConfigError, MapError
 from planner.manhattan import ManhattanSpec
@@ -47,6 +47,7 @@ from sim_bridge.campaign_report import (
     write_outputs,
     write_runs_csv,
 )
+from sim_bridge.sweep import SweepSpec, format_sweep, parse_sweep, summarise_sweep, with_value
 from sim_bridge.target import BEHAVIOURS
 
 __all__ = ["MAX_RUNS", "add_parser", "run"]
@@ -80,6 +81,13 @@ def _scheduler(text: str) -> str:
     if not 1 <= int(m["port"]) <= 65535:
         raise argparse.ArgumentTypeError(f"port {m['port']} is not in 1..65535")
     return text
+
+
+def _sweep(text: str) -> SweepSpec:
+    try:
+        return parse_sweep(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_parser(sub: Any) -> None:
@@ -118,6 +126,13 @@ def add_parser(sub: Any) -> None:
                         "(default: runs/campaign, or the first free runs/campaign-N)")
     p.add_argument("--traces", action="store_true",
                    help="also write every run's trace CSV and the maps they ran on")
+    p.add_argument("--sweep", type=_sweep, metavar="KEY=V1,V2,...",
+                   help="a sensitivity study: run the campaign once per value of the "
+                        "configuration field KEY (planner.guidance.w2=0.1,0.01; lists in "
+                        "brackets: scenario.target.cruise_speed_range=[5,25],[8,20]) on the "
+                        "same seeds, and print per level each value's mean and its paired "
+                        "difference to the first value with its standard error; writes "
+                        "sweep.md, sweep.json and runs-J.csv per value to --out")
     p.add_argument("--json", action="store_true",
                    help="print summary.json's content as the last line of stdout")
     cache = p.add_mutually_exclusive_group()
@@ -160,7 +175,7 @@ def _cache_dir(args: argparse.Namespace) -> str | None:
 
 
 # What a campaign leaves in its folder; a folder holding one of them is never written again.
-CAMPAIGN_RESULTS = ("summary.json", "runs.csv", "runs.partial.csv", "table2.md")
+CAMPAIGN_RESULTS = ("summary.json", "runs.csv", "runs.partial.csv", "table2.md", "sweep.json")
 
 
 def _output_dir(args: argparse.Namespace, cs: CampaignSettings, section: Any,
@@ -238,6 +253,8 @@ def run(args: argparse.Namespace) -> int:
         if exc.field != "--out":
             raise
         return _error("--out", exc.reason)
+    if args.sweep is not None:
+        return _run_sweep(args, settings, cs, scenario, city, out)
     manhattan = dataclass_from_mapping(ManhattanSpec, settings.map.manhattan, "map.manhattan")
     campaign = Campaign(
         config=settings.planner, vehicle=settings.vehicle, scenario=scenario,
@@ -284,4 +301,48 @@ def run(args: argparse.Namespace) -> int:
         + (f" and {traces} traces to {out / 'traces'}" if traces else ""))
     if args.json:
         print(json.dumps(json.loads((out / "summary.json").read_text(encoding="utf-8"))))
+    return 0
+
+
+def _run_sweep(args: argparse.Namespace, settings: Settings, cs: CampaignSettings,
+               scenario: Any, city: Any, out: Path) -> int:
+    """``--sweep``: one campaign per value on the same seeds, then the paired table."""
+    spec: SweepSpec = args.sweep
+    where = settings.path or "<defaults>"
+    if spec.key.startswith("map.") and (args.map is not None or settings.map.file is not None):
+        return _error("--sweep", f"{spec.key} has no effect: the campaign runs on a map file")
+    say = human_lines(json_out=args.json)
+    results = []
+    for j, value in enumerate(spec.values):
+        try:
+            swept = settings_from_mapping(with_value(settings.raw, spec.key, value),
+                                          settings.path)
+        except ConfigError as exc:
+            return _error("--sweep", f"{spec.key}={spec.texts[j]}: {exc}")
+        run_scenario_spec = dataclasses.replace(swept.scenario, duration=scenario.duration)
+        run_city = city
+        if city is not None and settings.map.file is None and args.map is None:
+            run_city = load_map(swept.map)  # campaign.maps shared: the swept city
+        manhattan = dataclass_from_mapping(ManhattanSpec, swept.map.manhattan, "map.manhattan")
+        campaign = Campaign(
+            config=swept.planner, vehicle=swept.vehicle, scenario=run_scenario_spec,
+            behaviours=cs.behaviours, levels=cs.levels, planners=cs.planners,
+            scenarios=cs.scenarios, seed=cs.seed, first=args.first, manhattan=manhattan,
+            city=run_city, cache_dir=_cache_dir(args),
+        )
+        say(f"sweep {spec.key}={spec.texts[j]} ({j + 1}/{len(spec.values)}): "
+            f"{campaign.n_runs} runs, {campaign.steps} steps each, seed {cs.seed} ({where})")
+        result = run_campaign(campaign, workers=args.workers, scheduler=args.scheduler,
+                              progress=ProgressBar(sys.stderr))
+        write_runs_csv(out / f"runs-{j}.csv", result)
+        results.append(result)
+    summary = summarise_sweep(spec, results)
+    text = format_sweep(summary)
+    (out / "sweep.md").write_text(text, encoding="utf-8")
+    (out / "sweep.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    say("")
+    say(text.rstrip())
+    say(f"wrote sweep.md, sweep.json and {len(results)} runs-J.csv to {out}")
+    if args.json:
+        print(json.dumps(summary))
     return 0
