@@ -88,3 +88,25 @@ scenario:
   n_uavs: 2                    # paper: 2 UAVs
   start_distance: [150.0, 300.0]  # ours: UAVs start 150-300 m from the target
   record_length: 10            # ours: passages in the initial behavioural record
+  target:                      # the SIMULATED target (truth); planner.target is the planner's model of it
+    v1: 22.0                   # paper: no turn above V1
+    v2: 18.0                   # paper: no U-turn above V2
+    v3: 4.0                    # paper: V3
+    r_min: 10.0                # ours: R_min^T
+    v_max: 25.0                # ours: top speed; must not exceed planner.target.v_max
+    accel_max: 3.0             # ours: m/s^2; must not exceed planner.target.accel_max
+    decel_max: 3.0             # ours: braking, m/s^2; likewise
+    lateral_accel_max: 48.4    # ours: V1^2 / R_min^T
+    manoeuvre_speed_margin: 1.0  # ours: turns planned this far below V1 / V2, m/s
+    cruise_speed_range: [5.0, 25.0]       # ours: every behaviour but decelerating, m/s, drawn per block
+    fast_cruise_speed_range: [23.5, 25.0] # ours: decelerating's one cruise speed, above V1
+    decision_distance: 40.0    # ours: m before an intersection the manoeuvre is chosen
+    approach_window: 50.0      # ours: m over which the approach speed is measured
+    deceleration_threshold: 1.0  # ours: m/s slower at the node than approaching = decelerated
+    stop_probability: 0.05     # ours: per block, every behaviour but decelerating
+    stop_duration_range: [2.0, 15.0]  # ours: s
+    stop_clearance: 10.0       # ours: stops keep this far from the block's ends, m
+    midblock_uturn_probability: 0.1   # ours: per block, random only
+    turn_probability: 0.95     # ours: high_turn_ratio turns where it may go on
+    min_turn_ratio: 0.9        # ours: high_turn_ratio's floor
+    integration_step: 0.05     # ours: s, <= 0.1

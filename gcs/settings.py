@@ -39,6 +39,8 @@ from planner.mapformat import MAX_EXTENT, map_from_json
 from planner.patterns import BEHAVIOURS
 from planner.strict_json import DuplicateKeyError, unique_keys
 
+from .target_dynamics import TargetDynamics, check_target_models
+
 __all__ = [
     "MAX_CONFIG_BYTES",
     "MAX_MAP_BYTES",
@@ -232,6 +234,10 @@ class ScenarioSpec:
         n_uavs: number of UAVs (2, Table 1).
         start_distance: the UAVs start this far from the target's start, m (uniform).
         record_length: passages in the initial behavioural record (section 6).
+        target: the simulated target's dynamics (:class:`gcs.target_dynamics.TargetDynamics`:
+            cruise speeds, accelerations, stops, decision distance), the truth it drives;
+            the planner's model of it is ``planner.target``, which must not rule out what
+            this one does (:func:`gcs.target_dynamics.check_target_models`).
     """
 
     behaviour: str = "traffic_rules"
@@ -239,6 +245,7 @@ class ScenarioSpec:
     n_uavs: int = 2
     start_distance: tuple[float, float] = (150.0, 300.0)
     record_length: int = 10
+    target: TargetDynamics = field(default_factory=TargetDynamics)
 
     def __post_init__(self) -> None:
         if self.behaviour not in BEHAVIOURS:
@@ -327,6 +334,7 @@ def settings_from_mapping(raw: Any, path: str | Path | None = None) -> Settings:
         planner = dataclass_from_mapping(PlannerConfig, raw.get("planner") or {}, "planner")
         vehicle = dataclass_from_mapping(VehicleParams, raw.get("vehicle") or {}, "vehicle")
         scenario = dataclass_from_mapping(ScenarioSpec, raw.get("scenario") or {}, "scenario")
+        check_target_models(planner.target, scenario.target)
     except ConfigError as exc:
         raise ConfigError(f"{where}: {exc.field}", exc.reason) from None
     if map_settings.file is not None and path is not None:

@@ -95,8 +95,8 @@ class TargetTruth:
 
     Attributes:
         city: the map it drives on (``run_scenario`` requires the same object).
-        key: (behaviour, steps, ΔT, record length, the target and record streams' entropy
-            and spawn keys); ``run_scenario`` checks it against its own.
+        key: (behaviour, simulated dynamics, steps, ΔT, record length, the target and
+            record streams' entropy and spawn keys); ``run_scenario`` checks it against its own.
         states: the state at t = k·ΔT for k = 0..steps (the last one is never observed).
         record: the initial behavioural record (section 6).
     """
@@ -109,7 +109,7 @@ class TargetTruth:
 
 def _truth_key(spec: ScenarioSpec, steps: int, dt: float, target_ss: np.random.SeedSequence,
                record_ss: np.random.SeedSequence) -> tuple[object, ...]:
-    return (spec.behaviour, steps, dt, spec.record_length, target_ss.entropy,
+    return (spec.behaviour, spec.target, steps, dt, spec.record_length, target_ss.entropy,
             target_ss.spawn_key, record_ss.entropy, record_ss.spawn_key)
 
 
@@ -137,14 +137,16 @@ def scenario_record(
 def _record(city: CityMap, spec: ScenarioSpec,
             record_ss: np.random.SeedSequence) -> list[Passage]:
     return initial_behavioural_record(
-        city, spec.behaviour, np.random.default_rng(record_ss), n=spec.record_length)
+        city, spec.behaviour, np.random.default_rng(record_ss), n=spec.record_length,
+        dynamics=spec.target)
 
 
 def _drive_target(
     city: CityMap, spec: ScenarioSpec, target_ss: np.random.SeedSequence,
     record_ss: np.random.SeedSequence, dt: float, steps: int,
 ) -> TargetTruth:
-    target = TargetSimulator(city, spec.behaviour, np.random.default_rng(target_ss), t0=0.0)
+    target = TargetSimulator(city, spec.behaviour, np.random.default_rng(target_ss), t0=0.0,
+                             dynamics=spec.target)
     record = _record(city, spec, record_ss)
     states = [target.state]
     for _ in range(steps):

@@ -158,7 +158,8 @@ class Simulator:
         city: the map.
         planner: ΔT, UAV altitudes and speed, the sensor's range and σ.
         vehicle: the airframe constants.
-        scenario: start distances (``n_uavs`` and ``behaviour`` come from ``config``).
+        scenario: start distances and the target's dynamics (``n_uavs`` and ``behaviour``
+            come from ``config``).
         config: this run.
         faults: the fault schedule.
         boot_unix_us: Unix time at simulated t = 0, µs.
@@ -192,9 +193,9 @@ class Simulator:
         target_ss, uav_ss, noise_ss = streams.target, streams.uavs, streams.noise
         camera_ss = streams.sixth
         self.target = TargetSimulator(city, config.behaviour, np.random.default_rng(target_ss),
-                                      t0=0.0)
+                                      t0=0.0, dynamics=scenario.target)
         spec = ScenarioSpec(behaviour=config.behaviour, n_uavs=config.n_uavs,
-                            start_distance=scenario.start_distance)
+                            start_distance=scenario.start_distance, target=scenario.target)
         t0 = self.target.state
         starts = initial_uav_states(np.array([t0.x, t0.y]), spec, planner,
                                     np.random.default_rng(uav_ss))

@@ -36,15 +36,15 @@ from __future__ import annotations
 import itertools
 import math
 from collections import deque
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from typing import TypeVar
 
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
+from gcs.target_dynamics import TargetDynamics
 from planner.behaviour import STRAIGHT, TURNINGS, UTURN, Passage
 from planner.citymap import CityMap
-from planner.config import TargetParams
 from planner.errors import ConfigError
 from planner.patterns import BEHAVIOURS
 
@@ -61,6 +61,7 @@ __all__ = [
 ]
 
 
+DEFAULT_DYNAMICS = TargetDynamics()  # scenario.target's defaults (frozen, so shareable)
 _EPS_T = 1e-9  # s: two times closer than this are the same instant
 _STOP_TOLERANCE = 1e-3  # m: at rest this close to a planned stop point is "there"
 
@@ -79,152 +80,6 @@ class UnknownBehaviourError(ConfigError):
 def _check_behaviour(behaviour: str) -> None:
     if behaviour not in BEHAVIOURS:
         raise UnknownBehaviourError(behaviour)
-
-
-@dataclass(frozen=True, kw_only=True)
-class TargetDynamics:
-    """Dynamic limits and behaviour parameters of the simulated target.
-
-    Defaults are the paper's (Table 1, sections 3.4 and 4.1.1) where it gives one; the rest
-    are ours, chosen for a Table 1 city of 100-m blocks.
-
-    Attributes:
-        v1: V1, m/s: no left or right turn above it (paper: 22).
-        v2: V2, m/s: no U-turn above it (paper: 18).
-        v3: V3, m/s: below it a target is "slow" and the predictor assumes V3
-            (paper: 4). The simulator itself may really stop.
-        r_min: R_min^T, m (paper: 10).
-        v_max: v_T,max, m/s (ours: 25).
-        accel_max: m/s² (ours: 3).
-        decel_max: m/s², the braking the envelope plans with (ours: 3).
-        lateral_accel_max: m/s²: a manoeuvre at the node also needs v²/R_min^T <= this
-            (ours: 48.4 = V1²/R_min^T, the value the paper's V1 and R_min^T imply; lower it
-            for a more cautious driver).
-        manoeuvre_speed_margin: m/s: the target plans turns and U-turns this far below their
-            limits, so that "below V1" holds with room for estimation noise (ours: 1).
-        cruise_speed_range: (lo, hi), m/s: a new cruise speed is drawn uniformly at every
-            block and after every stop (ours: 5 to 25).
-        fast_cruise_speed_range: (lo, hi), m/s: ``decelerating`` draws its one cruise speed
-            from it at the start; lo must exceed V1 (ours: 23.5 to 25).
-        decision_distance: m before an intersection at which the target commits to its
-            manoeuvre (ours: 40, under 2 s at top speed; from 25 m/s a turn is then still
-            feasible, a U-turn is not).
-        approach_window: m before an intersection over which ``approach_speed`` is measured,
-            cut short at the previous intersection (ours: 50).
-        deceleration_threshold: m/s: a passage is ``decelerated`` when the speed at the node
-            is at least this much below the approach speed (ours: 1).
-        stop_probability: per block, for every behaviour but ``decelerating`` (ours: 0.05).
-        stop_duration_range: (lo, hi), s (ours: 2 to 15).
-        stop_clearance: m: stops and mid-block U-turns keep this far from either end of the
-            block (ours: 10, half the Table 1 road width: outside the intersection).
-        midblock_uturn_probability: per block, ``random`` only, and only when both its speed
-            entering the block and its cruise speed allow a U-turn (ours: 0.1).
-        turn_probability: ``high_turn_ratio``: chance of turning where it may go on (ours: 0.95).
-        min_turn_ratio: ``high_turn_ratio`` never lets its turn ratio fall below this
-            (ours: 0.9; the paper's pattern fires at 0.85, Eq. 38).
-        integration_step: s, the fixed grid the motion is integrated on, <= 0.1 (ours: 0.05).
-    """
-
-    v1: float = 22.0
-    v2: float = 18.0
-    v3: float = 4.0
-    r_min: float = 10.0
-    v_max: float = 25.0
-    accel_max: float = 3.0
-    decel_max: float = 3.0
-    lateral_accel_max: float = 48.4
-    manoeuvre_speed_margin: float = 1.0
-    cruise_speed_range: tuple[float, float] = (5.0, 25.0)
-    fast_cruise_speed_range: tuple[float, float] = (23.5, 25.0)
-    decision_distance: float = 40.0
-    approach_window: float = 50.0
-    deceleration_threshold: float = 1.0
-    stop_probability: float = 0.05
-    stop_duration_range: tuple[float, float] = (2.0, 15.0)
-    stop_clearance: float = 10.0
-    midblock_uturn_probability: float = 0.1
-    turn_probability: float = 0.95
-    min_turn_ratio: float = 0.9
-    integration_step: float = 0.05
-
-    def __post_init__(self) -> None:
-        def bad(name: str, reason: str) -> ConfigError:
-            return ConfigError(f"target.{name}", reason)
-
-        for f in fields(self):
-            value = getattr(self, f.name)
-            values = value if isinstance(value, tuple) else (value,)
-            if not all(isinstance(v, int | float) and math.isfinite(v) for v in values):
-                raise bad(f.name, f"must be finite number(s), not {value!r}")
-        positive = (
-            "v1", "v2", "v3", "r_min", "v_max",
-            "accel_max", "decel_max", "lateral_accel_max", "decision_distance",
-            "approach_window", "integration_step",
-        )  # fmt: skip
-        for name in positive:
-            if getattr(self, name) <= 0.0:
-                raise bad(name, f"must be > 0, not {getattr(self, name)!r}")
-        for name in ("manoeuvre_speed_margin", "deceleration_threshold", "stop_clearance"):
-            if getattr(self, name) < 0.0:
-                raise bad(name, f"must be >= 0, not {getattr(self, name)!r}")
-        if not self.v3 < self.v2 <= self.v1 <= self.v_max:
-            raise bad("v1", "need v3 < V2 <= V1 <= v_max")
-        if self.integration_step > 0.1:
-            raise bad("integration_step", f"must be <= 0.1 s, not {self.integration_step!r}")
-        for name in ("stop_probability", "midblock_uturn_probability", "turn_probability",
-                     "min_turn_ratio"):  # fmt: skip
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise bad(name, f"must be in [0, 1], not {getattr(self, name)!r}")
-        for name in ("cruise_speed_range", "fast_cruise_speed_range", "stop_duration_range"):
-            lo, hi = getattr(self, name)
-            if not 0.0 < lo <= hi:
-                raise bad(name, f"must be (lo, hi) with 0 < lo <= hi, not {(lo, hi)!r}")
-        for name in ("cruise_speed_range", "fast_cruise_speed_range"):
-            if getattr(self, name)[1] > self.v_max:
-                raise bad(name, f"must not exceed v_max {self.v_max}")
-        if self.fast_cruise_speed_range[0] <= self.v1:
-            raise bad("fast_cruise_speed_range", "must lie above v1 (V1)")
-        if self.uturn_speed_cap <= 0.0:
-            raise bad("manoeuvre_speed_margin", "leaves no speed at which to U-turn")
-
-    @classmethod
-    def from_params(cls, params: TargetParams) -> TargetDynamics:
-        """The truth matching the predictor's model of the target (``planner.config``).
-
-        V1, V2, V3, v_T,max, R_min^T and the acceleration bound (for both acceleration and
-        braking) come from ``params``; the cruise ranges scale with them (the defaults' rule:
-        any speed from 5 m/s up, and for ``decelerating`` the upper half of (V1, v_T,max]);
-        everything else keeps its default. ``dataclasses.replace`` adjusts the rest.
-        """
-        return cls(
-            v1=params.v1,
-            v2=params.v2,
-            v3=params.v3,
-            v_max=params.v_max,
-            r_min=params.r_min,
-            accel_max=params.accel_max,
-            decel_max=params.accel_max,
-            lateral_accel_max=params.v1**2 / params.r_min,
-            cruise_speed_range=(min(5.0, params.v_max), params.v_max),
-            fast_cruise_speed_range=((params.v1 + params.v_max) / 2.0, params.v_max),
-        )
-
-    @property
-    def turn_speed_cap(self) -> float:
-        """Highest planned speed at a left or right turn, m/s."""
-        limit = min(self.v1, math.sqrt(self.lateral_accel_max * self.r_min))
-        return limit - self.manoeuvre_speed_margin
-
-    @property
-    def uturn_speed_cap(self) -> float:
-        """Highest planned speed at a U-turn, m/s."""
-        limit = min(self.v2, math.sqrt(self.lateral_accel_max * self.r_min))
-        return limit - self.manoeuvre_speed_margin
-
-    @property
-    def manoeuvre_caps(self) -> tuple[float, float, float, float]:
-        """Highest planned speed at the node per manoeuvre of Eq. 22, m/s."""
-        return (self.v_max, self.uturn_speed_cap, self.turn_speed_cap, self.turn_speed_cap)
 
 
 @dataclass(frozen=True)
@@ -298,7 +153,7 @@ class TargetSimulator:
         behaviour: str,
         rng: np.random.Generator,
         *,
-        dynamics: TargetDynamics = TargetDynamics(),
+        dynamics: TargetDynamics = DEFAULT_DYNAMICS,
         start_node: int | None = None,
         t0: float = 0.0,
     ) -> None:
@@ -864,7 +719,7 @@ def initial_behavioural_record(
     rng: np.random.Generator,
     *,
     n: int = 10,
-    dynamics: TargetDynamics = TargetDynamics(),
+    dynamics: TargetDynamics = DEFAULT_DYNAMICS,
     t_end: float = 0.0,
 ) -> list[Passage]:
     """Section 6's "initial behavioural record": ``n`` past passages true to the behaviour.

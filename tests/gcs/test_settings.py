@@ -120,10 +120,10 @@ def test_yaml_bounds_and_one_line_errors(tmp_path: Path, text: str, reason: str)
 
 def test_yaml_merge_keys_may_be_overridden(tmp_path: Path) -> None:
     f = tmp_path / "merge.yaml"
-    f.write_text("planner:\n  uav: &u {speed: 25.0, r_min: 90.0}\n  target:\n    <<: {v1: 21.0}\n"
-                 "    v1: 20.0\n")
+    f.write_text("planner:\n  uav: &u {speed: 25.0, r_min: 90.0}\n  target:\n"
+                 "    <<: {v_max: 27.0}\n    v_max: 26.0\n")
     s = load_settings(f)
-    assert s.planner.uav.speed == 25.0 and s.planner.target.v1 == 20.0
+    assert s.planner.uav.speed == 25.0 and s.planner.target.v_max == 26.0
 
 
 def test_non_regular_and_oversized_inputs(tmp_path: Path) -> None:
@@ -163,3 +163,49 @@ def test_an_initial_record_file_is_read_and_a_bad_one_names_passage_and_field(
     twice.write_text('[{"t": 1, "t": 2}]', encoding="utf-8")
     with pytest.raises(ConfigError, match="duplicate key 't'"):
         read_initial_record(twice)
+
+
+def test_the_simulated_target_has_its_own_section(tmp_path: Path) -> None:
+    f = tmp_path / "target.yaml"
+    f.write_text("scenario:\n  target:\n    cruise_speed_range: [8.0, 20.0]\n"
+                 "    decision_distance: 30.0\n")
+    s = load_settings(f)
+    assert s.scenario.target.cruise_speed_range == (8.0, 20.0)
+    assert s.scenario.target.decision_distance == 30.0
+    assert s.planner.target == PlannerConfig().target  # the planner's model is apart
+
+
+@pytest.mark.parametrize(("text", "field", "reason"), [
+    ("scenario:\n  target:\n    cruise_speed_range: [5.0, 30.0]\n",
+     "scenario.target.cruise_speed_range", "must not exceed v_max 25"),
+    ("scenario:\n  target:\n    cruise_speed_range: [5.0]\n",
+     "scenario.target.cruise_speed_range", "must be [lo, hi]"),
+    ("scenario:\n  target:\n    top_speed: 20\n", "scenario.target.top_speed", "unknown field"),
+    ("scenario:\n  target:\n    stop_probability: 2\n",
+     "scenario.target.stop_probability", "must be in [0, 1]"),
+])
+def test_a_bad_simulated_target_names_the_field(tmp_path: Path, text: str, field: str,
+                                                reason: str) -> None:
+    f, message = _refused(tmp_path, text)
+    assert f"{f}: {field}: " in message and reason in message
+
+
+@pytest.mark.parametrize(("text", "field"), [
+    # The planner's model slower than the simulated target (whose v_max is 25 by default).
+    ("planner:\n  target:\n    v_max: 20.0\n    v1: 18.0\n    v2: 14.0\n",
+     "scenario.target.v_max"),
+    ("planner:\n  target:\n    accel_max: 2.0\n", "scenario.target.accel_max"),
+    ("planner:\n  target:\n    v1: 20.0\n    v2: 16.0\n", "scenario.target.v1"),
+])
+def test_a_planner_model_the_simulated_target_contradicts_is_refused(
+        tmp_path: Path, text: str, field: str) -> None:
+    f, message = _refused(tmp_path, text)
+    assert f"{f}: {field}: " in message and "exceeds planner.target." in message
+
+
+def test_a_planner_model_looser_than_the_target_is_allowed(tmp_path: Path) -> None:
+    f = tmp_path / "loose.yaml"
+    f.write_text("planner:\n  target:\n    v_max: 30.0\n"
+                 "scenario:\n  target:\n    v_max: 23.0\n    cruise_speed_range: [5.0, 20.0]\n"
+                 "    fast_cruise_speed_range: [22.5, 23.0]\n")
+    assert load_settings(f).scenario.target.v_max == 23.0

@@ -37,7 +37,7 @@ from sim_bridge.campaign_report import (
     write_outputs,
 )
 from sim_bridge.closed_loop import ScenarioSpec, run_scenario, simulate_target, trace_columns
-from sim_bridge.target import BEHAVIOURS
+from sim_bridge.target import BEHAVIOURS, TargetDynamics
 from sim_bridge.vehicle import VehicleParams
 
 
@@ -351,3 +351,18 @@ def test_summary_of_a_real_campaign_is_identical_when_run_again() -> None:
     other = summarise(run_campaign(dataclasses.replace(c, seed=4), workers=1))
     assert first["table"] == again["table"]
     assert first["table"] != other["table"]
+
+
+def test_the_campaign_drives_the_configured_simulated_target() -> None:
+    # scenario.target is the truth the campaign drives; planner.target stays the model.
+    slow = TargetDynamics(cruise_speed_range=(6.0, 6.0), stop_probability=0.0)
+    speeds = {}
+    for name, dyn in (("slow", slow), ("default", TargetDynamics())):
+        campaign = _campaign(scenario=ScenarioSpec(duration=60.0, target=dyn),
+                             behaviours=("random",), levels=("none",), traces=True)
+        (outcome,) = run_campaign(campaign, workers=1).outcomes
+        assert outcome.trace is not None
+        xy = np.column_stack((outcome.trace["target_x"], outcome.trace["target_y"]))
+        speeds[name] = float(np.linalg.norm(np.diff(xy, axis=0), axis=1).max())  # m per 1 s
+    assert speeds["slow"] <= 6.0 + 1e-6  # a chord is never longer than the road driven
+    assert speeds["default"] > 10.0

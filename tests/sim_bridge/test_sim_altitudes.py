@@ -1,8 +1,10 @@
-"""The simulator starts each UAV at the altitude the daemon assigns it."""
+"""The simulator starts each UAV at the altitude the daemon assigns it, and drives the
+configured target."""
 
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 
@@ -30,3 +32,15 @@ def test_three_altitudes_stack_by_their_span(city: CityMap) -> None:
                                                   altitudes=(80.0, 90.0, 120.0)))
     sim = Simulator(city, planner, settings.vehicle, settings.scenario, SimConfig(n_uavs=5))
     assert [v.airframe.state.z for v in sim.vehicles] == [80.0, 90.0, 120.0, 130.0, 140.0]
+
+
+def test_persense_sim_drives_the_configured_simulated_target(city: CityMap,
+                                                             tmp_path: Path) -> None:
+    config = tmp_path / "slow.yaml"
+    config.write_text("scenario:\n  target:\n    cruise_speed_range: [6.0, 6.0]\n"
+                      "    stop_probability: 0.0\n")
+    settings = load_settings(config)
+    sim = Simulator(city, settings.planner, settings.vehicle, settings.scenario, SimConfig())
+    assert sim.target.dynamics == settings.scenario.target
+    assert sim.target.dynamics.cruise_speed_range == (6.0, 6.0)
+    assert sim.target.state.speed == pytest.approx(6.0)  # it starts at its cruise speed
