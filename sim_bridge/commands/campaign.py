@@ -312,13 +312,15 @@ def _run_sweep(args: argparse.Namespace, settings: Settings, cs: CampaignSetting
     if spec.key.startswith("map.") and (args.map is not None or settings.map.file is not None):
         return _error("--sweep", f"{spec.key} has no effect: the campaign runs on a map file")
     say = human_lines(json_out=args.json)
-    results = []
-    for j, value in enumerate(spec.values):
+    every = []
+    for j, value in enumerate(spec.values):  # every value checked before the first run
         try:
-            swept = settings_from_mapping(with_value(settings.raw, spec.key, value),
-                                          settings.path)
+            every.append(settings_from_mapping(with_value(settings.raw, spec.key, value),
+                                               settings.path))
         except ConfigError as exc:
             return _error("--sweep", f"{spec.key}={spec.texts[j]}: {exc}")
+    results = []
+    for j, swept in enumerate(every):
         run_scenario_spec = dataclasses.replace(swept.scenario, duration=scenario.duration)
         run_city = city
         if city is not None and settings.map.file is None and args.map is None:
