@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,7 +26,7 @@ from planner.config import PlannerConfig
 from planner.kinematics import UavState
 from planner.prediction import Predictor, ProbabilityMap
 from planner.seeds import ScenarioStreams
-from planner.session import PlannerSession
+from planner.session import PlannerSession, PlanStep
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel
 
@@ -183,6 +184,7 @@ def run_scenario(
     record_trace: bool = False,
     snapshot_step: int | None = None,
     truth: TargetTruth | None = None,
+    observe: Callable[[int, PlanStep], None] | None = None,
 ) -> ScenarioResult:
     """Fly one scenario in lockstep at ΔT = ``config.dt``.
 
@@ -193,6 +195,10 @@ def run_scenario(
     ``truth``: the target of this scenario already driven (:func:`simulate_target` of the
     same city, spec, seed and ΔT), shared by the runs of one scenario; the outcome is the
     same as without it.
+
+    ``observe``: called with (step index k, the planner's step) after every planning step,
+    for measurements of the planner's internals (benchmarks/prediction_accuracy.py); it
+    must not change what it is given.
 
     Raises:
         ValueError: ``truth`` belongs to another city, scenario, seed or ΔT.
@@ -250,6 +256,8 @@ def run_scenario(
         started = time.perf_counter()
         plan = session.step(t, uavs, detections)
         plan_s[k] = time.perf_counter() - started
+        if observe is not None:
+            observe(k, plan)
         if snapshot_step is not None and k == snapshot_step:
             # The map alone: its carry (the samples' state) is the planner's, not the figure's.
             snapshot = (None if plan.prediction is None

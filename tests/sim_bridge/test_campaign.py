@@ -170,6 +170,9 @@ def test_a_target_driven_in_advance_flies_the_same_run() -> None:
                         dataclasses.replace(spec, behaviour="traffic_rules"), city),
                        (np.random.SeedSequence([3, b, 0]),
                         dataclasses.replace(spec, duration=20.0), city),
+                       (np.random.SeedSequence([3, b, 0]),  # another simulated target
+                        dataclasses.replace(spec, target=TargetDynamics(stop_probability=0.0)),
+                        city),
                        (np.random.SeedSequence([3, b, 0]), spec,
                         generate_manhattan(ManhattanSpec(), np.random.default_rng(1)))):
         with pytest.raises(ValueError, match="truth"):
@@ -366,3 +369,16 @@ def test_the_campaign_drives_the_configured_simulated_target() -> None:
         speeds[name] = float(np.linalg.norm(np.diff(xy, axis=0), axis=1).max())  # m per 1 s
     assert speeds["slow"] <= 6.0 + 1e-6  # a chord is never longer than the road driven
     assert speeds["default"] > 10.0
+
+
+def test_observe_sees_every_planning_step_and_changes_nothing() -> None:
+    b = BEHAVIOURS.index("random")
+    city = generate_manhattan(ManhattanSpec(), np.random.default_rng(map_seed(3, b, 0)))
+    spec = ScenarioSpec(behaviour="random", duration=15.0)
+    config = PlannerConfig().with_level("dynamics")
+    seen: list[tuple[int, float]] = []
+    watched = run_scenario(city, config, spec, np.random.SeedSequence([3, b, 0]),
+                           observe=lambda k, plan: seen.append((k, plan.t)))
+    plain = run_scenario(city, config, spec, np.random.SeedSequence([3, b, 0]))
+    assert seen == [(k, float(k)) for k in range(15)]
+    assert np.array_equal(watched.visible, plain.visible)
