@@ -12,7 +12,7 @@ map:
     road_width: 20.0           # paper: R_W = 20 m
     building_density: 0.6      # paper: rho_b = 60 %
     building_height: 50.0      # paper: 50 m
-    occupancy: 0.8             # paper: F_b = 80 %
+    occupancy: 0.64            # paper: F_b = 80 %, read as 80 % of the lot's side (0.8^2 of its area); calibrated, docs/defaults.md
     cell_size: 10.0            # paper: 10 m
     oneway_fraction: 0.3       # ours: 30 % one-way, graph kept strongly connected
 
@@ -54,7 +54,7 @@ planner:
     planner: paper
     rate_fractions: [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]  # paper: Eq. 49
     w1: 1.0                    # ours: visibility loss weight
-    w2: 0.1                    # ours: control effort, normalised by u_max^2
+    w2: 0.01                   # ours: control effort, normalised by u_max^2; calibrated against Table 2, docs/defaults.md
     w3: 10.0                   # ours: collision penalty weight
     d_min: 50.0                # ours: Eq. 54 d_min
     delta_d: 40.0              # ours: Eq. 54 delta d

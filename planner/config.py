@@ -264,7 +264,10 @@ class GuidanceParams:
             joint objective over command sequences of ``cooperative``.
         rate_fractions: the heading-rate set of Eq. 49 as fractions of ψ̇_max.
         w1, w2, w3: weights of visibility loss (Eq. 51), control effort (Eq. 52, normalised
-            by u_max²) and collision penalty (Eq. 54) (ours: 1, 0.1, 10).
+            by u_max²) and collision penalty (Eq. 54) (ours: 1, 0.01, 10; the paper gives
+            no weights for Eq. 42. W2 is calibrated against Table 2, docs/defaults.md: at
+            0.1 the effort term outweighed the spread of a wide map's predicted loss and
+            the UAVs flew straight away from a lost target).
         d_min, delta_d: collision-penalty distance and width of Eq. 54, m (ours: 50, 40).
         tie_break: add the distance-to-prediction term that breaks ties when no candidate
             sees any predicted position (ours: true; false is the strict paper).
@@ -279,7 +282,7 @@ class GuidanceParams:
     planner: PlannerName = "paper"
     rate_fractions: tuple[float, ...] = _EQ49
     w1: float = 1.0
-    w2: float = 0.1
+    w2: float = 0.01
     w3: float = 10.0
     d_min: float = 50.0
     delta_d: float = 40.0

@@ -27,7 +27,10 @@ class ManhattanSpec:
         road_width: m (paper: 20).
         building_density: fraction of lots with a building (paper: 0.6).
         building_height: m (paper: 50).
-        occupancy: fraction of the lot's area the building covers, centred (paper: 0.8).
+        occupancy: fraction of the lot's area the building covers, centred (paper: F_b =
+            80 %, read as 80 % of the lot's side, so 0.8² = 0.64 of its area: a 64 m square
+            on an 80 m lot; the area reading, 0.8, gives a 71.6 m square. The paper does not
+            say which; the side reading is calibrated against Table 2, docs/defaults.md).
         cell_size: m (paper: 10).
         oneway_fraction: fraction of segments made one-way (ours: 0.3); the directed graph
             stays strongly connected.
@@ -40,7 +43,7 @@ class ManhattanSpec:
     road_width: float = 20.0
     building_density: float = 0.6
     building_height: float = 50.0
-    occupancy: float = 0.8
+    occupancy: float = 0.64
     cell_size: float = 10.0
     oneway_fraction: float = 0.3
     origin: GeodeticOrigin = field(default_factory=lambda: GeodeticOrigin(40.7484, -73.9857))
