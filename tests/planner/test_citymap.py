@@ -20,8 +20,8 @@ def test_table1_numbers(table1_city: CityMap) -> None:
     city = table1_city
     assert len(city.buildings) == 60  # 60 % of 10 x 10 lots
     assert all(b.height == 50.0 for b in city.buildings)
-    # 80 % of an 80 m x 80 m lot, centred on the lot.
-    assert all(math.isclose(b.area, 0.8 * 80 * 80) for b in city.buildings)
+    # F_b = 80 % of an 80 m lot's side (docs/defaults.md): 64 m x 64 m, centred on the lot.
+    assert all(math.isclose(b.area, 64.0 * 64.0) for b in city.buildings)
     assert len(city.roads.intersections) == 121
     assert len(city.roads.segments) == 220
     assert int(city.roads.seg_oneway.sum()) == 66  # 30 %

@@ -13,7 +13,7 @@ def test_defaults_are_the_documented_ones() -> None:
     assert (c.uav.speed, c.uav.r_min, c.prediction.horizon, c.dt) == (29.0, 100.0, 7, 1.0)
     assert (c.target.v1, c.target.v2, c.target.v3) == (22.0, 18.0, 4.0)
     assert (c.sensor.range, c.prediction.n_sim) == (400.0, 100)
-    assert (c.guidance.w1, c.guidance.w2, c.guidance.w3) == (1.0, 0.1, 10.0)
+    assert (c.guidance.w1, c.guidance.w2, c.guidance.w3) == (1.0, 0.01, 10.0)
     assert c.guidance.rate_fractions == (-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0)
 
 

@@ -255,7 +255,9 @@ def test_same_seed_same_commands_and_the_paper_s_result_type(table1_city: CityMa
 
 
 # The paper mode's Eq. 49 choices of this flight (session seed 5, 40 steps), recorded from the
-# planner before the cooperative mode existed: adding it must not change them.
+# planner before the cooperative mode existed: adding it must not change them. Recorded with
+# the defaults of then, W2 = 0.1 on the city of F_b read as 80 % of the lot's area, which the
+# test keeps.
 PAPER_CHOICES = [
     [4, 8], [6, 5], [6, 8], [7, 7], [7, 8], [6, 8], [6, 7], [6, 8], [6, 7], [6, 8], [5, 8],
     [4, 8], [4, 8], [4, 8], [4, 8], [4, 8], [8, 8], [8, 7], [8, 7], [8, 7], [8, 6], [8, 6],
@@ -264,8 +266,10 @@ PAPER_CHOICES = [
 ]
 
 
-def test_paper_mode_commands_are_unchanged(table1_city: CityMap) -> None:
-    _, results = fly(table1_city, PlannerConfig(), 40, seed=5)
+def test_paper_mode_commands_are_unchanged() -> None:
+    city = generate_manhattan(ManhattanSpec(occupancy=0.8), np.random.default_rng(7))
+    config = PlannerConfig(guidance=GuidanceParams(w2=0.1))
+    _, results = fly(city, config, 40, seed=5)
     assert [[int(c) for c in r.choice] for r in results] == PAPER_CHOICES
     assert all(r.paths.shape == (2, 7, 3) for r in results)
 
