@@ -115,7 +115,9 @@ def test_a_sweep_pairs_the_campaigns_on_the_same_seeds(tmp_path: Path) -> None:
     assert summary["key"] == "planner.guidance.w2" and summary["values"] == ["0.1", "5"]
     assert (tmp_path / "sweep" / "sweep.md").read_text() in out
     # The first value's runs are the plain campaign's, run for run (same seeds, same config).
-    status, _, err = _cli(*SMALL, "--out", str(tmp_path / "plain"))
+    config = tmp_path / "w2.yaml"
+    config.write_text("planner:\n  guidance:\n    w2: 0.1\n")
+    status, _, err = _cli(*SMALL, "--config", str(config), "--out", str(tmp_path / "plain"))
     assert status == 0, err
 
     def ratios(path: Path) -> dict[tuple[str, str], str]:
