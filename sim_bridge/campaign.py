@@ -37,6 +37,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from gcs.target_dynamics import check_target_models
 from gcs.visibility_cache import VisibilityCache
 from planner.citymap import CityMap
 from planner.config import INFORMATION_LEVELS, PLANNERS, PlannerConfig
@@ -199,6 +200,7 @@ class Campaign:
     cache_dir: str | None = None
 
     def __post_init__(self) -> None:
+        check_target_models(self.config.target, self.scenario.target)
         select_keys(self.behaviours, BEHAVIOURS, "behaviour")
         select_keys(self.levels, INFORMATION_LEVELS, "level")
         select_keys(self.planners, PLANNERS, "planner")

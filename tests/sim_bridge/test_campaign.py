@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from planner.config import INFORMATION_LEVELS, PlannerConfig, dataclass_from_mapping
+from planner.config import INFORMATION_LEVELS, PlannerConfig, TargetParams, dataclass_from_mapping
 from planner.errors import ConfigError
 from planner.manhattan import ManhattanSpec, generate_manhattan
 from sim_bridge.campaign import (
@@ -382,3 +382,12 @@ def test_observe_sees_every_planning_step_and_changes_nothing() -> None:
     plain = run_scenario(city, config, spec, np.random.SeedSequence([3, b, 0]))
     assert seen == [(k, float(k)) for k in range(15)]
     assert np.array_equal(watched.visible, plain.visible)
+
+
+def test_a_campaign_refuses_a_planner_model_its_target_contradicts() -> None:
+    slow_model = PlannerConfig().replace(target=TargetParams(v1=18.0, v2=14.0, v_max=20.0))
+    with pytest.raises(ConfigError, match="scenario.target.v_max: 25 exceeds planner.target"):
+        _campaign(config=slow_model)
+    fits = TargetDynamics(v1=18.0, v2=14.0, v_max=20.0, cruise_speed_range=(5.0, 20.0),
+                          fast_cruise_speed_range=(19.0, 20.0))
+    assert _campaign(config=slow_model, scenario=ScenarioSpec(target=fits)).scenario.target == fits
