@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,7 +26,7 @@ from planner.config import PlannerConfig
 from planner.kinematics import UavState
 from planner.prediction import Predictor, ProbabilityMap
 from planner.seeds import ScenarioStreams
-from planner.session import PlannerSession
+from planner.session import PlannerSession, PlanStep
 from planner.tracking import Detection
 from planner.visibility import VisibilityModel
 
@@ -95,8 +96,8 @@ class TargetTruth:
 
     Attributes:
         city: the map it drives on (``run_scenario`` requires the same object).
-        key: (behaviour, steps, ΔT, record length, the target and record streams' entropy
-            and spawn keys); ``run_scenario`` checks it against its own.
+        key: (behaviour, simulated dynamics, steps, ΔT, record length, the target and
+            record streams' entropy and spawn keys); ``run_scenario`` checks it against its own.
         states: the state at t = k·ΔT for k = 0..steps (the last one is never observed).
         record: the initial behavioural record (section 6).
     """
@@ -109,7 +110,7 @@ class TargetTruth:
 
 def _truth_key(spec: ScenarioSpec, steps: int, dt: float, target_ss: np.random.SeedSequence,
                record_ss: np.random.SeedSequence) -> tuple[object, ...]:
-    return (spec.behaviour, steps, dt, spec.record_length, target_ss.entropy,
+    return (spec.behaviour, spec.target, steps, dt, spec.record_length, target_ss.entropy,
             target_ss.spawn_key, record_ss.entropy, record_ss.spawn_key)
 
 
@@ -137,14 +138,16 @@ def scenario_record(
 def _record(city: CityMap, spec: ScenarioSpec,
             record_ss: np.random.SeedSequence) -> list[Passage]:
     return initial_behavioural_record(
-        city, spec.behaviour, np.random.default_rng(record_ss), n=spec.record_length)
+        city, spec.behaviour, np.random.default_rng(record_ss), n=spec.record_length,
+        dynamics=spec.target)
 
 
 def _drive_target(
     city: CityMap, spec: ScenarioSpec, target_ss: np.random.SeedSequence,
     record_ss: np.random.SeedSequence, dt: float, steps: int,
 ) -> TargetTruth:
-    target = TargetSimulator(city, spec.behaviour, np.random.default_rng(target_ss), t0=0.0)
+    target = TargetSimulator(city, spec.behaviour, np.random.default_rng(target_ss), t0=0.0,
+                             dynamics=spec.target)
     record = _record(city, spec, record_ss)
     states = [target.state]
     for _ in range(steps):
@@ -181,6 +184,7 @@ def run_scenario(
     record_trace: bool = False,
     snapshot_step: int | None = None,
     truth: TargetTruth | None = None,
+    observe: Callable[[int, PlanStep], None] | None = None,
 ) -> ScenarioResult:
     """Fly one scenario in lockstep at ΔT = ``config.dt``.
 
@@ -191,6 +195,10 @@ def run_scenario(
     ``truth``: the target of this scenario already driven (:func:`simulate_target` of the
     same city, spec, seed and ΔT), shared by the runs of one scenario; the outcome is the
     same as without it.
+
+    ``observe``: called with (step index k, the planner's step) after every planning step,
+    for measurements of the planner's internals (benchmarks/prediction_accuracy.py); it
+    must not change what it is given.
 
     Raises:
         ValueError: ``truth`` belongs to another city, scenario, seed or ΔT.
@@ -248,6 +256,8 @@ def run_scenario(
         started = time.perf_counter()
         plan = session.step(t, uavs, detections)
         plan_s[k] = time.perf_counter() - started
+        if observe is not None:
+            observe(k, plan)
         if snapshot_step is not None and k == snapshot_step:
             # The map alone: its carry (the samples' state) is the planner's, not the figure's.
             snapshot = (None if plan.prediction is None

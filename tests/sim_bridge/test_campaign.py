@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from planner.config import INFORMATION_LEVELS, PlannerConfig, dataclass_from_mapping
+from planner.config import INFORMATION_LEVELS, PlannerConfig, TargetParams, dataclass_from_mapping
 from planner.errors import ConfigError
 from planner.manhattan import ManhattanSpec, generate_manhattan
 from sim_bridge.campaign import (
@@ -37,7 +37,7 @@ from sim_bridge.campaign_report import (
     write_outputs,
 )
 from sim_bridge.closed_loop import ScenarioSpec, run_scenario, simulate_target, trace_columns
-from sim_bridge.target import BEHAVIOURS
+from sim_bridge.target import BEHAVIOURS, TargetDynamics
 from sim_bridge.vehicle import VehicleParams
 
 
@@ -170,6 +170,9 @@ def test_a_target_driven_in_advance_flies_the_same_run() -> None:
                         dataclasses.replace(spec, behaviour="traffic_rules"), city),
                        (np.random.SeedSequence([3, b, 0]),
                         dataclasses.replace(spec, duration=20.0), city),
+                       (np.random.SeedSequence([3, b, 0]),  # another simulated target
+                        dataclasses.replace(spec, target=TargetDynamics(stop_probability=0.0)),
+                        city),
                        (np.random.SeedSequence([3, b, 0]), spec,
                         generate_manhattan(ManhattanSpec(), np.random.default_rng(1)))):
         with pytest.raises(ValueError, match="truth"):
@@ -351,3 +354,40 @@ def test_summary_of_a_real_campaign_is_identical_when_run_again() -> None:
     other = summarise(run_campaign(dataclasses.replace(c, seed=4), workers=1))
     assert first["table"] == again["table"]
     assert first["table"] != other["table"]
+
+
+def test_the_campaign_drives_the_configured_simulated_target() -> None:
+    # scenario.target is the truth the campaign drives; planner.target stays the model.
+    slow = TargetDynamics(cruise_speed_range=(6.0, 6.0), stop_probability=0.0)
+    speeds = {}
+    for name, dyn in (("slow", slow), ("default", TargetDynamics())):
+        campaign = _campaign(scenario=ScenarioSpec(duration=60.0, target=dyn),
+                             behaviours=("random",), levels=("none",), traces=True)
+        (outcome,) = run_campaign(campaign, workers=1).outcomes
+        assert outcome.trace is not None
+        xy = np.column_stack((outcome.trace["target_x"], outcome.trace["target_y"]))
+        speeds[name] = float(np.linalg.norm(np.diff(xy, axis=0), axis=1).max())  # m per 1 s
+    assert speeds["slow"] <= 6.0 + 1e-6  # a chord is never longer than the road driven
+    assert speeds["default"] > 10.0
+
+
+def test_observe_sees_every_planning_step_and_changes_nothing() -> None:
+    b = BEHAVIOURS.index("random")
+    city = generate_manhattan(ManhattanSpec(), np.random.default_rng(map_seed(3, b, 0)))
+    spec = ScenarioSpec(behaviour="random", duration=15.0)
+    config = PlannerConfig().with_level("dynamics")
+    seen: list[tuple[int, float]] = []
+    watched = run_scenario(city, config, spec, np.random.SeedSequence([3, b, 0]),
+                           observe=lambda k, plan: seen.append((k, plan.t)))
+    plain = run_scenario(city, config, spec, np.random.SeedSequence([3, b, 0]))
+    assert seen == [(k, float(k)) for k in range(15)]
+    assert np.array_equal(watched.visible, plain.visible)
+
+
+def test_a_campaign_refuses_a_planner_model_its_target_contradicts() -> None:
+    slow_model = PlannerConfig().replace(target=TargetParams(v1=18.0, v2=14.0, v_max=20.0))
+    with pytest.raises(ConfigError, match="scenario.target.v_max: 25 exceeds planner.target"):
+        _campaign(config=slow_model)
+    fits = TargetDynamics(v1=18.0, v2=14.0, v_max=20.0, cruise_speed_range=(5.0, 20.0),
+                          fast_cruise_speed_range=(19.0, 20.0))
+    assert _campaign(config=slow_model, scenario=ScenarioSpec(target=fits)).scenario.target == fits
