@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.metadata
+import os
 import sys
 import tomllib
 from collections.abc import Sequence
@@ -64,15 +65,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     words = list(sys.argv[1:] if argv is None else argv)
     known = commands()
     first = words[0] if words else None
-    parser = build_parser(first if first in known else None)
-    args = parser.parse_args(words)
     try:
+        parser = build_parser(first if first in known else None)
+        args = parser.parse_args(words)
         status: int = args.run(args)
     except PlannerError as exc:
         print(f"persense {args.command}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # The reader went away (``persense replay run.tlog | head``): stop quietly, as
+        # the shell's own tools do, and keep the interpreter's final flush of stdout from
+        # raising the same error again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, what a shell reports for a tool its pipe closed
     return status
 
 

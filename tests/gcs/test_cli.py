@@ -73,3 +73,4 @@ def test_the_docs_synopsis_lists_every_option_of_the_command(command: str) -> No
     unknown = sorted(documented - set().union(*actions))
     assert (missing, unknown) == ([], []), (
         f"persense {command}: in --help only {missing}, in {SYNOPSES[command]} only {unknown}")
+

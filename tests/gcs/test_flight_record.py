@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 import struct
+import subprocess
+import sys
 import zlib
 from pathlib import Path
 from typing import Any
@@ -287,3 +289,19 @@ def test_the_loader_reads_a_run_s_files_and_names_what_it_cannot(tmp_path: Path)
         load_flight_record(tmp_path / "nope.tlog")
     with pytest.raises(FlightRecordError, match="is a directory"):
         load_flight_record(tmp_path)
+
+
+def test_a_reader_that_goes_away_ends_persense_replay_quietly(tmp_path: Path) -> None:
+    # `persense replay run.tlog --at 5 | head`: the pipe closes before the command has
+    # written; no traceback, the shell's 141 (128 + SIGPIPE).
+    tlog, _ = _flight()
+    (tmp_path / "gcs.tlog").write_bytes(tlog)
+    side_path(tmp_path / "gcs.tlog").write_bytes(_side())
+    proc = subprocess.Popen([sys.executable, "-m", "gcs.cli", "replay",
+                             str(tmp_path / "gcs.tlog"), "--at", "5"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()
+    with proc.stderr:
+        err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 141 and err == ""
