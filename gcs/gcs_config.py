@@ -355,20 +355,17 @@ def unprotected_inputs(gcs: GcsSettings) -> list[str]:
         if gcs.mqtt.tls_ca is None:
             out.append(f"MQTT {gcs.mqtt.host}:{gcs.mqtt.port} is not encrypted (gcs.mqtt.tls_ca "
                        "is null): passwords, commands and detections cross in clear")
-    for i, url in enumerate(gcs.mavlink):
-        link = parse_link_url(url)
-        if isinstance(link, UdpInUrl | TcpInUrl) and not _loopback(link.host):
-            out.append(f"gcs.mavlink[{i}] {url} listens on a non-loopback address: any host "
-                       "that can reach it is heard")
+    for key, urls, what in (("gcs.mavlink", gcs.mavlink, "is heard"),
+                            ("gcs.forward", gcs.forward, "can command the vehicles")):
+        for i, url in enumerate(urls):
+            link = parse_link_url(url)
+            if isinstance(link, UdpInUrl | TcpInUrl) and not _loopback(link.host):
+                out.append(f"{key}[{i}] {url} listens on a non-loopback address: any host "
+                           f"that can reach it {what}")
     address = gcs.http.address()
     if address is not None and not _loopback(address[0]):
         out.append(f"the console on {address[0]}:{address[1]} is plain HTTP: its token and "
                    "commands cross in clear unless a TLS proxy is in front (docs/security.md)")
-    for i, url in enumerate(gcs.forward):
-        link = parse_link_url(url)
-        if isinstance(link, UdpInUrl | TcpInUrl) and not _loopback(link.host):
-            out.append(f"gcs.forward[{i}] {url} listens on a non-loopback address: any host "
-                       "that can reach it can command the vehicles")
     return out
 
 

@@ -95,30 +95,28 @@ def decode_members(data: bytes) -> tuple[list[bytes], list[str]]:
     """
     members: list[bytes] = []
     problems: list[str] = []
+
+    def skip(offset: int, reason: str) -> int:
+        """The next gzip header after a damaged member at ``offset`` (-1: none)."""
+        nxt = data.find(_GZIP_MAGIC, offset + 1)
+        problems.append(f"member at offset {offset}: {reason}"
+                        + ("" if nxt < 0 else f", skipped to offset {nxt}"))
+        return nxt
+
     offset = 0
-    while offset < len(data):
+    while 0 <= offset < len(data):
         if not data.startswith(_GZIP_MAGIC, offset):
-            nxt = data.find(_GZIP_MAGIC, offset + 1)
-            problems.append(f"member at offset {offset}: not a gzip member"
-                            + ("" if nxt < 0 else f", skipped to offset {nxt}"))
-            if nxt < 0:
-                break
-            offset = nxt
+            offset = skip(offset, "not a gzip member")
             continue
         d = zlib.decompressobj(wbits=31)  # 16 + 15: a gzip header and trailer
         try:
             content = d.decompress(data[offset:])
-            if not d.eof:
-                problems.append(f"member at offset {offset}: truncated")
-                break
         except zlib.error as exc:
-            nxt = data.find(_GZIP_MAGIC, offset + 1)
-            problems.append(f"member at offset {offset}: {exc}"
-                            + ("" if nxt < 0 else f", skipped to offset {nxt}"))
-            if nxt < 0:
-                break
-            offset = nxt
+            offset = skip(offset, str(exc))
             continue
+        if not d.eof:
+            problems.append(f"member at offset {offset}: truncated")
+            break
         members.append(content)
         offset = len(data) - len(d.unused_data)
     return members, problems
