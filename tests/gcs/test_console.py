@@ -162,6 +162,9 @@ def test_the_console_shows_the_flight_and_its_commands_reach_the_uavs(tmp_path: 
                               "td => td.dataset.mode.startsWith('LOITER')) && "
                               "persense.state.paused", "LOITER on the page", 10.0)
             assert page.inner_text("#guidance") == "PAUSED"
+            # Only "Resume all" ends a pause of every vehicle: the per-vehicle buttons wait.
+            assert page.locator("#uavs button").evaluate_all(
+                "bs => bs.length == 2 && bs.every(b => b.disabled)")
             # The daemon's own record of the commands (status last_commands), newest first.
             until_page(page, "document.querySelectorAll('#log-all li').length == 2",
                         "the daemon's record of the two commands", 10.0)

@@ -359,9 +359,13 @@
       row.link.textContent = link[0];
       row.cells[3].textContent = fmt(u.z, 0);
       row.cells[4].textContent = fmt(u.heading_deg, 0) + "°";
-      const paused = u.held === "operator";
-      row.btn.textContent = paused ? "Resume" : "Pause";
-      row.btn.dataset.action = paused ? "resume" : "pause";
+      // Held by the operator or taken by a pilot: the operator's resume hands it back.
+      // While every vehicle is paused only "Resume all" ends the pause.
+      const held = u.held === "operator" || u.held === "pilot";
+      row.btn.textContent = held ? "Resume" : "Pause";
+      row.btn.dataset.action = held ? "resume" : "pause";
+      row.btn.disabled = !!st.paused;
+      row.btn.title = st.paused ? "every vehicle is paused: Resume all ends the pause" : "";
     }
     for (const k in rows) if (!seen.has(k)) { rows[k].tr.remove(); delete rows[k]; }
     const t = st.track;
