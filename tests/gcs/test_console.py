@@ -161,7 +161,9 @@ def test_the_console_shows_the_flight_and_its_commands_reach_the_uavs(tmp_path: 
             until_page(page, "[...document.querySelectorAll('#uavs td[data-mode]')].every("
                               "td => td.dataset.mode.startsWith('LOITER')) && "
                               "persense.state.paused", "LOITER on the page", 10.0)
-            assert page.inner_text("#guidance") == "PAUSED"
+            # The panels are drawn a few times a second: wait for the badge, not a frame.
+            until_page(page, "document.querySelector('#guidance').textContent == 'PAUSED'",
+                        "the PAUSED badge", 10.0)
             # Only "Resume all" ends a pause of every vehicle: the per-vehicle buttons wait.
             assert page.locator("#uavs button").evaluate_all(
                 "bs => bs.length == 2 && bs.every(b => b.disabled)")
@@ -201,7 +203,9 @@ def _the_replay_shows_the_same_flight(out: Path, *, paused_at: float) -> None:
         # steps end at the pause), and the plan layers are there.
         modes = page.evaluate("persense.state.uavs.map(u => u.mode_name)")
         assert all(m.startswith("LOITER") for m in modes), modes
-        assert page.inner_text("#guidance") == "PAUSED"  # the pause is in the side record
+        # The pause is in the side record (the panels are drawn a few times a second).
+        until_page(page, "document.querySelector('#guidance').textContent == 'PAUSED'",
+                    "the replay's PAUSED badge", 10.0)
         assert page.evaluate("persense.state.vehicles_t") >= paused_at
         steps_at_end = page.evaluate("persense.visibility.length")
         assert steps_at_end > 5
