@@ -35,6 +35,7 @@ import logging
 import os
 import re
 import struct
+from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
@@ -101,7 +102,7 @@ def tlog_segments(path: str | Path) -> list[Path]:
     return head + [p for _, p in sorted(numbered)]
 
 
-class SegmentedRecordLog:
+class SegmentedRecordLog(ABC):
     """Records appended to numbered segment files, with the discipline of a telemetry log.
 
     The part :class:`TlogWriter` and the planner's side record
@@ -146,9 +147,9 @@ class SegmentedRecordLog:
         self._write_errors = 0
         self._error: str | None = None  # the last write's failure, until one succeeds
 
+    @abstractmethod
     def segment_file(self, index: int) -> Path:
-        """The path of segment ``index``."""
-        raise NotImplementedError
+        """The path of segment ``index`` (each kind of log names its own)."""
 
     @property
     def path(self) -> Path:
